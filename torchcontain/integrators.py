@@ -1,0 +1,108 @@
+"""Fixed-step integrators for batched ODEs ``dx/dt = f(t, x)``.
+
+Two schemes, one calling convention:
+
+* :func:`rk4_step` -- classical explicit Runge-Kutta of order 4. Works on a state of any
+  shape; ``f`` returns a tensor of the same shape.
+* :func:`ros2_step` -- the two-stage L-stable Rosenbrock method ROS2 of Verwer, Spee,
+  Blom and Hundsdorfer (SIAM J. Sci. Comput. 20(4), 1999), order 2, with the exact
+  Jacobian of ``f`` from :mod:`torch.func`. It is linearly implicit: each step solves two
+  linear systems with ``I - gamma*h*J`` and needs no Newton iteration. It is meant for
+  the learned attitude loop, whose optimal closed loop has eigenvalues near
+  -3e7 1/s (see ``docs/paper-deviations.md``): explicit schemes would need
+  ``h < 1e-7 s`` there, ROS2 is stable at any step and damps the fast modes (L-stable).
+
+Batch convention for :func:`ros2_step`: ``x`` has shape ``(B, n)`` (B independent
+systems, e.g. worlds) and ``f(t, x)`` maps ``(B, n) -> (B, n)`` row by row: row ``b`` of
+the output may depend on row ``b`` of the input only. The Jacobian is formed per row with
+``torch.func.vmap(torch.func.jacfwd(...))``, so ``f`` must be composable with
+``torch.func`` (no in-place writes into its input, no ``.item()``, no data-dependent
+Python control flow). Time ``t`` is a 0-dim tensor or a float, in seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch.func import jacfwd, jvp, vmap
+
+Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+#: ROS2 parameter gamma = 1 + 1/sqrt(2): the value that makes the method L-stable.
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
+
+
+def rk4_step(f: Rhs, t: torch.Tensor | float, x: torch.Tensor, h: float) -> torch.Tensor:
+    """One classical RK4 step of size ``h`` seconds from ``(t, x)``; returns ``x(t + h)``."""
+    k1 = f(t, x)
+    k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
+    k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
+    k4 = f(t + h, x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def batched_jacobian(f: Rhs, t: torch.Tensor | float, x: torch.Tensor):
+    """Jacobians of a row-wise batched ``f`` at ``(t, x)``.
+
+    Returns ``(J, f_t)``: ``J`` of shape ``(B, n, n)`` with ``J[b] = df_b/dx_b`` and the
+    explicit time derivative ``f_t`` of shape ``(B, n)``, both by forward-mode autodiff.
+    """
+    t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
+
+    def row(xb: torch.Tensor) -> torch.Tensor:
+        return f(t, xb.unsqueeze(0)).squeeze(0)
+
+    J = vmap(jacfwd(row))(x)
+    # df/dt along t with x frozen; one JVP for the whole batch.
+    _, f_t = jvp(lambda tt: f(tt, x), (t,), (torch.ones_like(t),))
+    return J, f_t
+
+
+def ros2_step(
+    f: Rhs,
+    t: torch.Tensor | float,
+    x: torch.Tensor,
+    h: float,
+    jac: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """One step of the L-stable Rosenbrock method ROS2 (order 2).
+
+    Parameters
+    ----------
+    f : callable
+        Right-hand side ``f(t, x) -> dx/dt`` for ``x`` of shape ``(B, n)``, row-wise.
+    t : float or 0-dim tensor
+        Current time [s].
+    x : torch.Tensor, shape (B, n)
+        Current state.
+    h : float
+        Step size [s].
+    jac : (J, f_t), optional
+        Precomputed Jacobians as returned by :func:`batched_jacobian`; pass them to reuse
+        one Jacobian over several steps (a W-method: still stable, lower order).
+
+    Returns
+    -------
+    torch.Tensor, shape (B, n)
+        State at ``t + h``.
+    """
+    if x.ndim != 2:
+        raise ValueError(f"ros2_step: x must have shape (B, n), got {tuple(x.shape)}")
+    J, f_t = batched_jacobian(f, t, x) if jac is None else jac
+    n = x.shape[1]
+    eye = torch.eye(n, dtype=x.dtype, device=x.device)
+    gh = ROS2_GAMMA * h
+    lu, piv = torch.linalg.lu_factor(eye - gh * J)
+
+    def solve(rhs: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.lu_solve(lu, piv, rhs.unsqueeze(-1)).squeeze(-1)
+
+    # Autonomised form (t' = 1): the time column of the Jacobian adds +-gamma*h*f_t.
+    k1 = solve(f(t, x) + gh * f_t)
+    k2 = solve(f(t + h, x + h * k1) - 2.0 * k1 - gh * f_t)
+    return x + (1.5 * h) * k1 + (0.5 * h) * k2
+
+
+INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step}
