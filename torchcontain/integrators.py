@@ -66,6 +66,7 @@ def ros2_step(
     x: torch.Tensor,
     h: float,
     jac: tuple[torch.Tensor, torch.Tensor] | None = None,
+    solve: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """One step of the L-stable Rosenbrock method ROS2 (order 2).
 
@@ -81,7 +82,12 @@ def ros2_step(
         Step size [s].
     jac : (J, f_t), optional
         Precomputed Jacobians as returned by :func:`batched_jacobian`; pass them to reuse
-        one Jacobian over several steps (a W-method: still stable, lower order).
+        one Jacobian over several steps.
+    solve : callable, optional
+        ``solve(r)`` returning ``(I - gamma*h*W)^-1 r`` for some matrix ``W`` of the caller's
+        choice (e.g. a block-diagonal part of the Jacobian); then ``jac`` is ignored and
+        ``f_t`` is taken as 0. ROS2 keeps order 2 for *any* ``W`` (it is a W-method: with
+        ``W = 0`` it is Heun's method), and it is stable for stiff modes that ``W`` contains.
 
     Returns
     -------
@@ -90,14 +96,16 @@ def ros2_step(
     """
     if x.ndim != 2:
         raise ValueError(f"ros2_step: x must have shape (B, n), got {tuple(x.shape)}")
-    J, f_t = batched_jacobian(f, t, x) if jac is None else jac
-    n = x.shape[1]
-    eye = torch.eye(n, dtype=x.dtype, device=x.device)
     gh = ROS2_GAMMA * h
-    lu, piv = torch.linalg.lu_factor(eye - gh * J)
+    if solve is None:
+        J, f_t = batched_jacobian(f, t, x) if jac is None else jac
+        eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+        lu, piv = torch.linalg.lu_factor(eye - gh * J)
 
-    def solve(rhs: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.lu_solve(lu, piv, rhs.unsqueeze(-1)).squeeze(-1)
+        def solve(rhs: torch.Tensor) -> torch.Tensor:
+            return torch.linalg.lu_solve(lu, piv, rhs.unsqueeze(-1)).squeeze(-1)
+    else:
+        f_t = torch.zeros_like(x)
 
     # Autonomised form (t' = 1): the time column of the Jacobian adds +-gamma*h*f_t.
     k1 = solve(f(t, x) + gh * f_t)
@@ -105,4 +113,6 @@ def ros2_step(
     return x + (1.5 * h) * k1 + (0.5 * h) * k2
 
 
-INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step}
+#: Names accepted by the simulator. "ros2w" is ROS2 as a W-method with the exact Jacobian
+#: of each vehicle's own states only (block-diagonal): see ``TeamSimulator``.
+INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step, "ros2w": ros2_step}

@@ -1,0 +1,560 @@
+"""Tests of torchcontain.control: attitude reference, prefilter, policies, cascade controller."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from torch.func import jacfwd
+
+from torchcontain.control import (
+    DEFAULT_TILT_MAX,
+    CascadeController,
+    HoverAttitudeController,
+    LinearPolicy,
+    ObserverReference,
+    ReferencePrefilter,
+    attitude_reference,
+)
+from torchcontain.dynamics import thrust_direction as thrust_dir
+from torchcontain.integrators import batched_jacobian, rk4_step, ros2_step
+from torchcontain.params import GRAVITY as G
+from torchcontain.params import QuadrotorParams
+from torchcontain.signals import SumOfSinusoids
+from torchcontain.simulator import TeamSimulator, TeamState
+
+# Paper numbers (Section IV).
+J_PAPER = torch.tensor([0.013, 0.015, 0.0076], dtype=torch.float64) * 1e-3
+B_THETA = torch.tensor([43.65, 44.18, 118.54], dtype=torch.float64)
+
+
+def rotation_zyx(phi, th, psi) -> np.ndarray:
+    """Rz(psi) Ry(theta) Rx(phi) as explicit matrix products (numpy, for a second check)."""
+    c, s = np.cos, np.sin
+    Rx = np.array([[1, 0, 0], [0, c(phi), -s(phi)], [0, s(phi), c(phi)]])
+    Ry = np.array([[c(th), 0, s(th)], [0, 1, 0], [-s(th), 0, c(th)]])
+    Rz = np.array([[c(psi), -s(psi), 0], [s(psi), c(psi), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def game_gain(b: np.ndarray, Q: float, R: float, gamma2: float, alpha: float) -> np.ndarray:
+    """Model-based game-ARE gain (3, 6) of the double integrator with input gain diag(b), via scipy."""
+    A = np.block([[np.zeros((3, 3)), np.eye(3)], [np.zeros((3, 3)), np.zeros((3, 3))]])
+    B = np.vstack((np.zeros((3, 3)), np.diag(b)))
+    D = np.vstack((np.zeros((3, 3)), np.eye(3)))
+    BB = np.hstack((B, D))
+    RR = scipy.linalg.block_diag(R * np.eye(3), -gamma2 * np.eye(3))
+    P = scipy.linalg.solve_continuous_are(A - 0.5 * alpha * np.eye(6), BB, Q * np.eye(6), RR)
+    return -(B.T @ P) / R
+
+
+def random_u_p(n, gen, tilt_max=DEFAULT_TILT_MAX, min_thrust=0.1 * G, dtype=torch.float64):
+    """Random virtual inputs strictly inside the limits (tilt < tilt_max, u_z >= min_thrust)."""
+    tilt = 0.999 * tilt_max * torch.rand(n, generator=gen, dtype=dtype)
+    az = 2 * math.pi * torch.rand(n, generator=gen, dtype=dtype)
+    uz = min_thrust + 30.0 * torch.rand(n, generator=gen, dtype=dtype)
+    h = uz * torch.tan(tilt)
+    return torch.stack((h * torch.cos(az), h * torch.sin(az), uz), -1)
+
+
+# --------------------------------------------------------------------------------------
+# attitude_reference
+# --------------------------------------------------------------------------------------
+
+
+def test_attitude_reference_round_trip_inside_limits():
+    gen = torch.Generator().manual_seed(0)
+    u_p = random_u_p(4000, gen)
+    psi = (2 * torch.rand(4000, generator=gen, dtype=torch.float64) - 1) * math.pi
+    ref = attitude_reference(u_p, psi)
+    assert ref.theta_r.shape == (4000, 3) and ref.u_z.shape == (4000,) and ref.saturated.shape == (4000, 2)
+    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-12)
+    torch.testing.assert_close(ref.theta_r[:, 2], psi, rtol=0, atol=0)
+    torch.testing.assert_close(ref.u_p, u_p, rtol=0, atol=0)
+    assert (ref.saturated == 0).all()
+    # Independent check with explicit rotation matrices for a few samples.
+    for k in range(5):
+        phi, th, ps = ref.theta_r[k].tolist()
+        np.testing.assert_allclose(ref.u_z[k].item() * rotation_zyx(phi, th, ps)[:, 2], u_p[k].numpy(),
+                                   rtol=0, atol=1e-12)
+
+
+def test_attitude_reference_is_the_fixed_point_of_corrected_eq20():
+    """Eq. (20) evaluated with 'current' angles = the reference returns the reference (|psi| < 90 deg)."""
+    gen = torch.Generator().manual_seed(1)
+    u_p = random_u_p(500, gen)
+    psi = (2 * torch.rand(500, generator=gen, dtype=torch.float64) - 1) * 1.3
+    ref = attitude_reference(u_p, psi)
+    phi, th, ps = ref.theta_r.unbind(-1)
+    u_z = u_p[:, 2] / (torch.cos(th) * torch.cos(phi))
+    phi20 = torch.asin((torch.sin(th) * torch.sin(ps) * torch.cos(phi) - u_p[:, 1] / u_z) / torch.cos(ps))
+    th20 = torch.asin((u_p[:, 0] / u_z - torch.sin(phi) * torch.sin(ps)) / (torch.cos(ps) * torch.cos(phi)))
+    torch.testing.assert_close(u_z, ref.u_z, rtol=1e-13, atol=0)
+    torch.testing.assert_close(phi20, phi, rtol=0, atol=1e-12)
+    torch.testing.assert_close(th20, th, rtol=0, atol=1e-12)
+
+
+def test_attitude_reference_hover_and_yaw_only():
+    u_p = torch.tensor([[0.0, 0.0, G]], dtype=torch.float64)
+    ref = attitude_reference(u_p, 0.7)
+    torch.testing.assert_close(ref.theta_r, torch.tensor([[0.0, 0.0, 0.7]], dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(ref.u_z, torch.tensor([G], dtype=torch.float64), rtol=0, atol=0)
+
+
+def test_tilt_limit_scales_horizontal_keeps_vertical():
+    gen = torch.Generator().manual_seed(2)
+    n = 1000
+    tilt_max = math.radians(35.0)
+    az = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
+    uz = 1.0 + 20 * torch.rand(n, generator=gen, dtype=torch.float64)
+    tilt = tilt_max + (math.pi / 2 - tilt_max) * (0.001 + 0.998 * torch.rand(n, generator=gen, dtype=torch.float64))
+    h = uz * torch.tan(tilt)
+    u_p = torch.stack((h * torch.cos(az), h * torch.sin(az), uz), -1)
+    psi = (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1) * math.pi
+    ref = attitude_reference(u_p, psi, tilt_max=tilt_max, min_thrust=0.5)
+    # Vertical part kept, horizontal direction kept, tilt exactly at the limit.
+    torch.testing.assert_close(ref.u_p[:, 2], uz, rtol=0, atol=0)
+    torch.testing.assert_close(torch.atan2(ref.u_p[:, 1], ref.u_p[:, 0]), torch.atan2(u_p[:, 1], u_p[:, 0]),
+                               rtol=0, atol=1e-12)
+    tilt_out = torch.acos(ref.u_p[:, 2] / torch.linalg.vector_norm(ref.u_p, dim=-1))
+    torch.testing.assert_close(tilt_out, torch.full_like(tilt_out, tilt_max), rtol=0, atol=1e-12)
+    # The attitude reference realises the limited vector and its tilt.
+    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), ref.u_p, rtol=0, atol=1e-12)
+    tilt_att = torch.acos(torch.cos(ref.theta_r[:, 0]) * torch.cos(ref.theta_r[:, 1]))
+    torch.testing.assert_close(tilt_att, torch.full_like(tilt_att, tilt_max), rtol=0, atol=1e-12)
+    assert (ref.saturated[:, 1] == 1).all() and (ref.saturated[:, 0] == 0).all()
+
+
+def test_thrust_positivity_then_tilt():
+    u_p = torch.tensor([[0.0, 0.0, -5.0],      # pure downward: thrust-limited only
+                        [3.0, -4.0, -2.0],     # downward and sideways: both limits
+                        [0.1, 0.0, 0.5]],      # tiny vertical, small horizontal: thrust only
+                       dtype=torch.float64)
+    tilt_max, m = math.radians(45.0), 1.0
+    ref = attitude_reference(u_p, 0.0, tilt_max=tilt_max, min_thrust=m)
+    expected = torch.tensor([[0.0, 0.0, 1.0], [0.6, -0.8, 1.0], [0.1, 0.0, 1.0]], dtype=torch.float64)
+    torch.testing.assert_close(ref.u_p, expected, rtol=0, atol=1e-15)
+    torch.testing.assert_close(ref.saturated, torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.0, 0.0]],
+                                                           dtype=torch.float64), rtol=0, atol=0)
+    assert (thrust_dir(ref.theta_r)[:, 2] > 0).all()
+
+
+def test_limits_disabled_is_paper_literal():
+    """Without limits a downward u_p is realised by |theta_r| > 90 deg (the flip of NOTES.md)."""
+    u_p = torch.tensor([[1.0, 0.5, -3.0], [-2.0, 1.0, 4.0]], dtype=torch.float64)
+    ref = attitude_reference(u_p, 0.3, tilt_max=None, min_thrust=None)
+    torch.testing.assert_close(ref.u_p, u_p, rtol=0, atol=0)
+    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-14)
+    assert ref.theta_r[0, 1].abs() > math.pi / 2
+    assert (ref.saturated == 0).all()
+
+
+def test_attitude_reference_gradient_finite_and_correct():
+    def f(u):
+        r = attitude_reference(u, 0.4)
+        return torch.cat((r.theta_r, r.u_z.unsqueeze(-1)))
+
+    points = [torch.tensor([0.0, 0.0, G]),           # hover: |h| = 0
+              torch.tensor([0.0, 0.0, -3.0]),        # thrust-limited with |h| = 0
+              torch.tensor([30.0, -20.0, 5.0]),      # tilt-limited
+              torch.tensor([1.0, -2.0, 8.0])]        # inside the limits
+    for u in points:
+        Jf = jacfwd(f)(u.double())
+        assert torch.isfinite(Jf).all(), u
+    # Inside the limits: forward-mode Jacobian equals central finite differences.
+    u0 = points[-1].double()
+    eps = 1e-6
+    fd = torch.stack([(f(u0 + eps * e) - f(u0 - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], -1)
+    torch.testing.assert_close(jacfwd(f)(u0), fd, rtol=0, atol=1e-8)
+    # Tilt-limited point: also matches finite differences (the limited map is smooth there).
+    u1 = points[2].double()
+    fd = torch.stack([(f(u1 + eps * e) - f(u1 - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], -1)
+    torch.testing.assert_close(jacfwd(f)(u1), fd, rtol=0, atol=1e-8)
+
+
+def test_attitude_reference_float32_and_batch_shape():
+    gen = torch.Generator().manual_seed(3)
+    u_p = random_u_p(24, gen).reshape(2, 3, 4, 3).float()
+    ref = attitude_reference(u_p, torch.zeros(2, 3, 4))
+    assert ref.theta_r.dtype == torch.float32 and ref.theta_r.shape == (2, 3, 4, 3)
+    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=2e-5)
+
+
+def test_attitude_reference_bad_input():
+    u = torch.zeros(4, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="u_p"):
+        attitude_reference(torch.zeros(4, 2))
+    with pytest.raises(TypeError, match="u_p"):
+        attitude_reference(np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="tilt_max"):
+        attitude_reference(u, tilt_max=math.pi / 2)
+    with pytest.raises(ValueError, match="tilt_max"):
+        attitude_reference(u, tilt_max=0.5, min_thrust=None)
+    with pytest.raises(ValueError, match="min_thrust"):
+        attitude_reference(u, min_thrust=-1.0)
+    with pytest.raises(ValueError, match="psi_r"):
+        attitude_reference(u, torch.zeros(5))
+
+
+# --------------------------------------------------------------------------------------
+# ReferencePrefilter
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("zeta", [0.5, 1.0, 2.0])
+def test_prefilter_matches_closed_form_and_rate_is_exact(zeta):
+    omega = torch.tensor([25.0, 10.0, 40.0], dtype=torch.float64)
+    pf = ReferencePrefilter(omega, zeta)
+    theta0 = torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64)
+    theta_r = torch.tensor([[0.5, 0.4, -0.1]], dtype=torch.float64)
+    c = pf.initial_state(theta0)
+    torch.testing.assert_close(c, torch.cat((theta0, torch.zeros_like(theta0)), -1), rtol=0, atol=0)
+    h, n = 2e-4, 2000
+    traj = [c]
+    for _ in range(n):
+        c = rk4_step(lambda t, y: pf.derivative(y, theta_r), 0.0, c, h)
+        traj.append(c)
+    traj = torch.cat(traj)  # (n+1, 6)
+    T = n * h
+    for k in range(3):  # exact solution of the per-axis linear ODE with constant input
+        w = omega[k].item()
+        A = np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]])
+        x0 = np.array([theta0[0, k].item() - theta_r[0, k].item(), 0.0])
+        xT = scipy.linalg.expm(A * T) @ x0
+        np.testing.assert_allclose(traj[-1, [k, k + 3]].numpy(), xT + [theta_r[0, k].item(), 0.0],
+                                   rtol=0, atol=1e-9)
+    # The rate state is the time derivative of the reference state (central differences, O(h^2)).
+    fd = (traj[2:, :3] - traj[:-2, :3]) / (2 * h)
+    err = (fd - traj[1:-1, 3:]).abs().max().item()
+    # Truncation bound h^2/6 max|x'''| with x''' = -w^2 x' - 2 zeta w x'' from the ODE itself.
+    w = omega.unsqueeze(0)
+    acc = w * w * (theta_r - traj[:, :3]) - 2 * zeta * w * traj[:, 3:]
+    jerk = -w * w * traj[:, 3:] - 2 * zeta * w * acc
+    bound = jerk.abs().max().item() * h * h / 6
+    assert err < 1.05 * bound + 1e-10
+    assert err > 0.2 * bound  # the check is not vacuous
+
+
+def test_prefilter_steady_state():
+    pf = ReferencePrefilter()
+    theta_r = torch.tensor([[0.3, -0.2, 0.05]], dtype=torch.float64)
+    c = pf.initial_state(torch.zeros(1, 3, dtype=torch.float64))
+    for _ in range(1500):
+        c = rk4_step(lambda t, y: pf.derivative(y, theta_r), 0.0, c, 2e-3)
+    th, rate = pf.output(c)
+    torch.testing.assert_close(th, theta_r, rtol=0, atol=1e-12)
+    torch.testing.assert_close(rate, torch.zeros_like(rate), rtol=0, atol=1e-10)
+    d = pf.derivative(torch.cat((theta_r, torch.zeros_like(theta_r)), -1), theta_r)
+    assert (d == 0).all()
+
+
+def test_prefilter_bad_input():
+    with pytest.raises(ValueError, match="omega"):
+        ReferencePrefilter(omega=-1.0)
+    with pytest.raises(ValueError, match="zeta"):
+        ReferencePrefilter(zeta=torch.ones(2))
+
+
+# --------------------------------------------------------------------------------------
+# LinearPolicy
+# --------------------------------------------------------------------------------------
+
+
+def test_linear_policy_shared_and_per_follower():
+    gen = torch.Generator().manual_seed(4)
+    K = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    Kf = torch.randn(4, 3, 6, generator=gen, dtype=torch.float64)
+    delta = torch.randn(5, 4, 6, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(LinearPolicy(K)(delta), torch.einsum("mn,wfn->wfm", K, delta), rtol=1e-14, atol=0)
+    torch.testing.assert_close(LinearPolicy(Kf)(delta), torch.einsum("fmn,wfn->wfm", Kf, delta), rtol=1e-14, atol=0)
+    pol = LinearPolicy(Kf)
+    assert "K" in pol.state_dict() and pol.m == 3 and pol.n == 6
+    assert pol(delta.float()).dtype == torch.float32
+    with pytest.raises(ValueError, match="delta"):
+        pol(torch.zeros(5, 3, 6, dtype=torch.float64))
+    with pytest.raises(ValueError, match="delta"):
+        LinearPolicy(K)(torch.zeros(5, 4, 5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="K"):
+        LinearPolicy(torch.zeros(6, dtype=torch.float64))
+    with pytest.raises(TypeError, match="K"):
+        LinearPolicy(np.zeros((3, 6)))
+
+
+# --------------------------------------------------------------------------------------
+# CascadeController
+# --------------------------------------------------------------------------------------
+
+
+def oscillator_rate(omega_ref: float):
+    """Reference stand-in: xi follows a harmonic oscillator, (r, r_dot, r_ddot) = (p, v, -w^2 p)."""
+
+    def rate(state):
+        xi = state.observers
+        return xi[..., :3], xi[..., 3:], -omega_ref ** 2 * xi[..., :3]
+
+    return rate
+
+
+def make_state(W, n_f, gen, n_c=0, attitude_scale=0.2):
+    x = torch.zeros(W, n_f, 12, dtype=torch.float64)
+    x[..., :6] = torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
+    x[..., 6:] = attitude_scale * torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
+    xi = torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
+    return TeamState(torch.zeros(W, 5, 6, dtype=torch.float64), xi, x,
+                     torch.zeros(W, n_f, n_c, dtype=torch.float64))
+
+
+K_P = torch.as_tensor(game_gain(np.ones(3), 17.0, 2.0, 4.0, 0.04))
+K_TH = torch.as_tensor(game_gain((B_THETA / J_PAPER).numpy(), 90.0, 1.0, 6.0, 0.04))
+
+
+def test_model_based_position_gain_matches_notes():
+    """Sanity of the scipy helper against NOTES.md: K = -[4.0090 I, 5.7078 I]."""
+    np.testing.assert_allclose(K_P[:, :3].numpy(), -4.0090 * np.eye(3), atol=5e-5)
+    np.testing.assert_allclose(K_P[:, 3:].numpy(), -5.7078 * np.eye(3), atol=5e-5)
+
+
+def cascade(prefilter=True, **kw):
+    return CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH),
+                             oscillator_rate(0.5), 1.0,
+                             prefilter=ReferencePrefilter() if prefilter else None, **kw)
+
+
+def test_cascade_shapes_and_signals():
+    gen = torch.Generator().manual_seed(5)
+    ctl = cascade()
+    state = make_state(3, 4, gen, n_c=6)
+    state = state._replace(ctrl=ctl.initial_state(state))
+    u, cdot, sig = ctl(0.0, state)
+    assert ctl.n_states == 6
+    assert u.shape == (3, 4, 4) and cdot.shape == (3, 4, 6)
+    widths = {"u_p": 3, "u_p_raw": 3, "u_ff": 3, "nu": 3, "nu_applied": 3, "u_z": 1, "theta_ref": 3, "theta_ref_dot": 3,
+              "theta_ref_raw": 3, "delta_p": 6, "delta_theta": 6, "u_theta": 3, "thrust_limited": 1,
+              "tilt_limited": 1}
+    for k, w in widths.items():
+        assert sig[k].shape == (3, 4, w), k
+    # Initialised at the current attitude with zero rate: zero reference error in the angles.
+    torch.testing.assert_close(sig["delta_theta"][..., :3], torch.zeros(3, 4, 3, dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(sig["delta_theta"][..., 3:], state.followers[..., 9:], rtol=0, atol=0)
+    torch.testing.assert_close(u[..., 0:1], torch.linalg.vector_norm(sig["u_p"], dim=-1, keepdim=True), rtol=0, atol=0)
+    torch.testing.assert_close(u[..., 1:], LinearPolicy(K_TH)(sig["delta_theta"]), rtol=1e-14, atol=0)
+    # float32 in, float32 out.
+    s32 = TeamState(*(f.float() for f in state))
+    u32, _, _ = ctl(0.0, s32)
+    assert u32.dtype == torch.float32
+
+
+def test_cascade_without_prefilter_is_paper_literal():
+    gen = torch.Generator().manual_seed(6)
+    ctl = cascade(prefilter=False)
+    state = make_state(2, 4, gen)
+    _, cdot, sig = ctl(0.0, state)
+    assert ctl.n_states == 0 and cdot is None and ctl.initial_state(state).shape == (2, 4, 0)
+    torch.testing.assert_close(sig["theta_ref"], sig["theta_ref_raw"], rtol=0, atol=0)
+    assert (sig["theta_ref_dot"] == 0).all()
+    x = state.followers
+    torch.testing.assert_close(sig["delta_theta"], torch.cat((x[..., 6:9] - sig["theta_ref_raw"], x[..., 9:]), -1),
+                               rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("b_true", [1.0, 1.3])
+def test_position_channel_is_exactly_linear_under_ideal_attitude(b_true):
+    """Theta = Theta_r, no disturbance: delta_p'' = b_p nu + (b_p/b_nom - 1)(xi_dot_v + g e3)."""
+    gen = torch.Generator().manual_seed(7)
+    W, n_f = 4, 3
+    ctl = cascade(prefilter=False, tilt_max=None, min_thrust=None)
+    state = make_state(W, n_f, gen)
+    # Small errors so that u_p stays near hover (no limit could have been active anyway).
+    x = state.followers.clone()
+    x[..., :6] = state.observers + 0.3 * torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
+    state = state._replace(followers=x)
+    _, _, sig = ctl(0.0, state)
+    x = x.clone()
+    x[..., 6:9] = sig["theta_ref_raw"]            # ideal attitude
+    state = state._replace(followers=x)
+    u, _, sig = ctl(0.0, state)
+    acc = b_true * u[..., :1] * thrust_dir(x[..., 6:9]) - torch.tensor([0.0, 0.0, G], dtype=torch.float64)
+    xi_dot = torch.cat(oscillator_rate(0.5)(state)[1:], -1)  # the oscillator is its own [r_dot, r_ddot]
+    delta_ddot = acc - xi_dot[..., 3:]
+    delta = torch.cat((x[..., :3] - state.observers[..., :3], x[..., 3:6] - state.observers[..., 3:]), -1)
+    nu = delta @ K_P.T
+    Delta = (b_true - 1.0) * (xi_dot[..., 3:] + torch.tensor([0.0, 0.0, G], dtype=torch.float64))
+    torch.testing.assert_close(delta_ddot, b_true * nu + Delta, rtol=0, atol=1e-12)
+    torch.testing.assert_close(sig["nu"], nu, rtol=0, atol=1e-14)
+    torch.testing.assert_close(sig["nu_applied"], nu, rtol=0, atol=1e-13)
+    # Hence delta_dot = A delta + B nu exactly for b_p = b_nominal.
+    A = torch.zeros(6, 6, dtype=torch.float64)
+    A[:3, 3:] = torch.eye(3)
+    Bm = torch.cat((torch.zeros(3, 3), b_true * torch.eye(3))).double()
+    delta_dot = torch.cat((x[..., 3:6] - xi_dot[..., :3], delta_ddot), -1)
+    if b_true == 1.0:
+        torch.testing.assert_close(delta_dot, delta @ A.T + nu @ Bm.T, rtol=0, atol=1e-12)
+
+
+def test_exploration_is_added():
+    gen = torch.Generator().manual_seed(8)
+    W, n_f = 2, 4
+    e_p = SumOfSinusoids.random((W, n_f, 3), 3, 0.5, 0.5, 5.0, generator=gen)
+    e_th = SumOfSinusoids.random((W, n_f, 3), 3, 0.01, 0.5, 5.0, generator=gen)
+    state = make_state(W, n_f, gen, n_c=6)
+    base = cascade(tilt_max=None, min_thrust=None)
+    expl = cascade(tilt_max=None, min_thrust=None, exploration_position=e_p, exploration_attitude=e_th)
+    t = torch.tensor(0.37, dtype=torch.float64)
+    u0, _, s0 = base(t, state)
+    u1, c1, s1 = expl(t, state)
+    torch.testing.assert_close(s1["nu"] - s0["nu"], e_p(t), rtol=0, atol=1e-14)
+    torch.testing.assert_close(s1["u_p_raw"] - s0["u_p_raw"], e_p(t), rtol=0, atol=1e-14)
+    # The attitude policy sees the same error (prefilter state is given), so u_Theta differs by e_th.
+    torch.testing.assert_close(u1[..., 1:] - u0[..., 1:], e_th(t), rtol=0, atol=1e-9)
+    torch.testing.assert_close(s1["u_z"], torch.linalg.vector_norm(s1["u_p"], dim=-1, keepdim=True), rtol=0, atol=0)
+    # Position exploration changes Theta_r and hence the prefilter derivative.
+    assert not torch.allclose(c1, base(t, state)[1])
+
+
+def test_cascade_limits_reported():
+    gen = torch.Generator().manual_seed(9)
+    ctl = cascade()
+    state = make_state(1, 2, gen, n_c=6)
+    x = state.followers.clone()
+    x[0, 0, :3] = state.observers[0, 0, :3] + torch.tensor([20.0, 0.0, 0.0], dtype=torch.float64)
+    x[0, 1, :3] = state.observers[0, 1, :3] + torch.tensor([0.0, 0.0, 10.0], dtype=torch.float64)
+    x[..., 3:6] = state.observers[..., 3:]
+    _, _, sig = ctl(0.0, state._replace(followers=x))
+    assert sig["tilt_limited"][0, 0, 0] == 1 and sig["thrust_limited"][0, 1, 0] == 1
+    assert sig["thrust_limited"][0, 0, 0] == 0
+    # Tilt-limited follower 1: the applied channel input is the limited one, at 45 deg tilt.
+    up = sig["u_p"][0, 0]
+    torch.testing.assert_close(up[:2].norm(), up[2] * math.tan(DEFAULT_TILT_MAX), rtol=1e-14, atol=0)
+    torch.testing.assert_close(sig["nu_applied"][0, 0], up - sig["u_ff"][0, 0], rtol=0, atol=0)
+    assert (sig["nu_applied"][0, 0] - sig["nu"][0, 0]).abs().max() > 1.0
+    torch.testing.assert_close(sig["u_p"][0, 1, 2], torch.tensor(0.1 * G, dtype=torch.float64), rtol=1e-15, atol=0)
+
+
+def test_cascade_bad_input():
+    with pytest.raises(TypeError, match="position_policy"):
+        CascadeController(None, LinearPolicy(K_TH), None, 1.0)
+    with pytest.raises(ValueError, match="b_p_nominal"):
+        CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH), None, -1.0)
+    with pytest.raises(TypeError, match="prefilter"):
+        CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH), None, 1.0, prefilter="yes")
+    ctl = cascade()
+    gen = torch.Generator().manual_seed(10)
+    state = make_state(2, 3, gen, n_c=6)
+    with pytest.raises(ValueError, match="observers"):
+        ctl(0.0, state._replace(observers=torch.zeros(2, 4, 6, dtype=torch.float64)))
+    with pytest.raises(ValueError, match="ctrl"):
+        ctl(0.0, state._replace(ctrl=torch.zeros(2, 3, 0, dtype=torch.float64)))
+
+
+def test_hover_attitude_controller():
+    gen = torch.Generator().manual_seed(11)
+    e_th = SumOfSinusoids.random((2, 4, 3), 3, 0.01, 0.5, 5.0, generator=gen)
+    ref = torch.tensor([0.1, -0.1, 0.2], dtype=torch.float64)
+    ctl = HoverAttitudeController(LinearPolicy(K_TH), G, e_th, attitude_ref=ref)
+    state = make_state(2, 4, gen)
+    u, cdot, sig = ctl(0.5, state)
+    x = state.followers
+    delta = torch.cat((x[..., 6:9] - ref, x[..., 9:]), -1)
+    assert cdot is None and ctl.n_states == 0 and u.shape == (2, 4, 4)
+    torch.testing.assert_close(u[..., 0], torch.full((2, 4), G, dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(u[..., 1:], delta @ K_TH.T + e_th(0.5), rtol=1e-13, atol=1e-9)
+    torch.testing.assert_close(sig["delta_theta"], delta, rtol=0, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Composability with torch.func and the stiff integrator: a miniature closed loop
+# --------------------------------------------------------------------------------------
+
+
+def mini_closed_loop(ctl, n_f, omega_ref=0.5):
+    """RHS of a one-team closed loop with the exact follower model of docs/conventions.md
+    (b_p = 1, paper J and b_Theta) and oscillator 'observers', flattened to (B, n) rows."""
+    n_c = ctl.n_states
+    sizes = [n_f * 6, n_f * 12, n_f * n_c]
+
+    def unpack(y):
+        xi, x, c = torch.split(y, sizes, dim=-1)
+        B = y.shape[0]
+        return TeamState(y.new_zeros(B, 1, 6), xi.reshape(B, n_f, 6), x.reshape(B, n_f, 12),
+                         c.reshape(B, n_f, n_c))
+
+    def rhs(t, y):
+        s = unpack(y)
+        u, cdot, _ = ctl(t, s)
+        x = s.followers
+        J = J_PAPER.to(y.dtype)
+        acc = u[..., :1] * thrust_dir(x[..., 6:9]) - torch.tensor([0.0, 0.0, G], dtype=y.dtype)
+        w = x[..., 9:]
+        wdd = (-torch.linalg.cross(w, J * w) + B_THETA.to(y.dtype) * u[..., 1:]) / J
+        xi_dot = torch.cat(oscillator_rate(omega_ref)(s)[1:], -1)
+        parts = [xi_dot.flatten(1), torch.cat((x[..., 3:6], acc, w, wdd), -1).flatten(1)]
+        if n_c:
+            parts.append(cdot.flatten(1))
+        return torch.cat(parts, -1)
+
+    return rhs, unpack
+
+
+def test_jacfwd_through_controller_is_finite():
+    gen = torch.Generator().manual_seed(12)
+    e_p = SumOfSinusoids.random((1, 2, 3), 3, 0.3, 0.5, 5.0, generator=gen)
+    ctl = cascade(exploration_position=e_p)
+    rhs, _ = mini_closed_loop(ctl, 2)
+    y = torch.randn(3, 2 * (6 + 12 + 6), generator=gen, dtype=torch.float64)
+    y[:, 12:36] *= 0.1
+    Jac, f_t = batched_jacobian(lambda t, yy: rhs(t, yy), torch.tensor(0.2, dtype=torch.float64), y)
+    assert Jac.shape == (3, 48, 48) and torch.isfinite(Jac).all() and torch.isfinite(f_t).all()
+    # Forward mode agrees with reverse mode on one row.
+    Jr = torch.autograd.functional.jacobian(lambda yy: rhs(0.2, yy.unsqueeze(0)).squeeze(0), y[0])
+    torch.testing.assert_close(Jac[0], Jr, rtol=1e-12, atol=1e-6)
+
+
+def test_stiff_closed_loop_tracks_with_model_based_gains():
+    """ROS2 through the controller (Jacobian by vmap(jacfwd)) flies the stiff attitude loop at h = 5 ms:
+    with the prefilter the attitude error stays far below the paper's 0.2 deg and the position
+    error contracts at the position loop's slow rate."""
+    n_f = 2
+    ctl = cascade()
+    rhs, unpack = mini_closed_loop(ctl, n_f)
+    xi0 = torch.tensor([[2.0, 0.0, 1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, 0.0, 0.5, 0.0, 0.0]], dtype=torch.float64)
+    x0 = torch.zeros(n_f, 12, dtype=torch.float64)
+    x0[:, :3] = torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    c0 = ctl.initial_state(x0.unsqueeze(0))
+    y = torch.cat((xi0.flatten(), x0.flatten(), c0.flatten())).unsqueeze(0)
+    h, att_err, pos_err = 5e-3, [], []
+    for k in range(400):
+        y = ros2_step(rhs, k * h, y, h)
+        s = unpack(y)
+        _, _, sig = ctl((k + 1) * h, s)
+        att_err.append(sig["delta_theta"][..., :3].abs().max().item())
+        pos_err.append(sig["delta_p"][..., :3].norm(dim=-1).max().item())
+    assert math.isfinite(att_err[-1])
+    assert max(att_err) < math.radians(0.2)
+    # After 2 s the slow position mode (-0.82 1/s) has shrunk the error well below its initial value.
+    assert pos_err[-1] < 0.5 * pos_err[0]
+
+
+def test_cascade_in_team_simulator_ros2():
+    """The controller drives torchcontain.simulator's ROS2 loop (Jacobian through the controller,
+    the simulator's own observer_rate as feedforward): finite, attitude error far below 0.2 deg,
+    and the recorded signals have the protocol's shapes."""
+    params = QuadrotorParams.paper(n_followers=2)
+    assert torch.allclose(params.b_theta[0], B_THETA) and torch.allclose(params.J[0], J_PAPER)
+    pinning = torch.ones(2, 3, dtype=torch.float64)
+    sim = TeamSimulator(params, torch.zeros(2, 2, dtype=torch.float64), pinning, integrator="ros2", dt=5e-3)
+    ctl = CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH), ObserverReference(sim), params.b_p,
+                            prefilter=ReferencePrefilter())
+    leaders = torch.zeros(3, 6, dtype=torch.float64)
+    leaders[:, :3] = torch.tensor([[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0]])
+    followers = torch.zeros(2, 12, dtype=torch.float64)
+    followers[:, :3] = torch.tensor([[1.0, 1.0, 0.0], [-2.0, 0.5, -1.0]])
+    s0 = sim.initial_state(leaders, followers, n_c=ctl.n_states)
+    s0 = s0._replace(ctrl=ctl.initial_state(s0))
+    traj = sim.rollout(s0, ctl, 1.0, record_every=20)
+    att_err = traj.signals["delta_theta"][..., :3].abs().max().item()
+    assert traj.signals["tilt_limited"].shape == (len(traj), 1, 2, 1)
+    assert torch.isfinite(traj.followers).all()
+    assert att_err < math.radians(0.2) * 1e-2

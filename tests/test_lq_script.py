@@ -1,0 +1,76 @@
+"""``python -m train.lq --out FILE``: the JSON document of the LQ verification."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchcontain.game import solve_game_are
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = {"P", "K", "rel_error_P", "rel_error_K", "iterations", "condition_number", "wall_s"}
+TOL = {
+    ("position", "lstsq"): 1e-7,
+    ("f16", "lstsq"): 1e-7,
+    ("attitude", "lstsq"): 1e-5,
+    ("position", "adam"): 1e-3,
+    ("f16", "adam"): 1e-3,
+    ("attitude", "adam"): 1e-2,
+}
+MAX_ITER = {"position": 8, "f16": 8, "attitude": 30}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_lq_script_writes_the_documented_json(tmp_path):
+    from train.lq import main
+
+    out = tmp_path / "sub" / "lq.json"
+    main(["--out", str(out)])
+    doc = json.loads(out.read_text())
+    names = [s["name"] for s in doc["systems"]]
+    assert names == ["position", "attitude", "f16"]
+    for s in doc["systems"]:
+        assert {"name", "A", "B", "D", "Q", "R", "gamma2", "alpha", "P_star", "results"} <= set(s)
+        A, B, D, Q, R = (np.array(s[k]) for k in "ABDQR")
+        sol = solve_game_are(A, B, D, Q, R, s["gamma2"], s["alpha"])
+        np.testing.assert_allclose(np.array(s["P_star"]), sol.P.numpy(), rtol=1e-12)
+        for solver in ("lstsq", "adam"):
+            r = s["results"][solver]
+            assert KEYS <= set(r)
+            P, K = np.array(r["P"]), np.array(r["K"])
+            assert P.shape == A.shape and K.shape == (B.shape[1], A.shape[0])
+            # the reported errors are the errors of the reported matrices (K as in u = K x)
+            assert r["rel_error_P"] == pytest.approx(
+                np.linalg.norm(P - sol.P.numpy()) / np.linalg.norm(sol.P.numpy()),
+                rel=1e-6,
+                abs=1e-15,
+            )
+            assert r["rel_error_K"] == pytest.approx(
+                np.linalg.norm(K - sol.K.numpy()) / np.linalg.norm(sol.K.numpy()),
+                rel=1e-6,
+                abs=1e-15,
+            )
+            assert (
+                r["rel_error_P"] <= TOL[s["name"], solver]
+                and r["rel_error_K"] <= TOL[s["name"], solver]
+            )
+            assert 1 <= r["iterations"] <= MAX_ITER[s["name"]] and r["converged"]
+            assert r["condition_number"] >= 1 and r["wall_s"] > 0
+
+
+def test_lq_script_cli_needs_out():
+    proc = subprocess.run(
+        [sys.executable, "-m", "train.lq"], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 2 and "--out" in proc.stderr

@@ -1,0 +1,997 @@
+"""Typed, documented, strictly checked experiment configurations.
+
+Every configuration is a :func:`dataclasses.dataclass` whose fields are declared with
+:func:`param`, which stores a one-line description and the unit in the field metadata::
+
+    @dataclass
+    class SimConfig:
+        dt: float = param(1e-3, "integration step", "s")
+
+Generic machinery (works for any such dataclass, nested to any depth):
+
+* :func:`to_dict` / :func:`from_dict` -- plain ``dict`` (JSON/YAML/``torch.load``-safe:
+  only dicts, lists, str, int, float, bool, None) and back. :func:`from_dict` is strict:
+  an unknown key raises :class:`ConfigError` naming the dotted key and listing the valid
+  ones; a value of the wrong type raises :class:`ConfigTypeError` naming the field, the
+  expected and the found type. Missing keys take their defaults, so files may be partial.
+* :func:`load_config` -- YAML (``.yaml``/``.yml``) or JSON (``.json``) file plus dotted
+  overrides ``"learner.position.gamma2=4"``, ``"sim.dt=1e-3"`` (values parsed as YAML,
+  so ``[1, 2, 3]``, ``null``, ``true`` and ``1e-3`` work; quote strings that YAML would
+  read otherwise, e.g. ``log.name='no'``), then ``validate()``.
+* :func:`apply_overrides` -- the same overrides applied to an existing config (e.g. the
+  one stored in a checkpoint).
+* :func:`save_config` -- JSON, written atomically.
+* :func:`config_table` -- markdown table ``field | value | unit | doc`` (TensorBoard text);
+  :func:`config_help` -- plain-text list of every key with type, default, unit and doc.
+
+Validators reused by the concrete configs, all raising :class:`ConfigError` (a
+``ValueError``) whose message starts with the field name: :func:`check_spd`,
+:func:`check_psd`, :func:`check_positive`, :func:`check_nonnegative`, :func:`check_range`,
+:func:`check_multiple`.
+
+Concrete configurations of this project: :class:`ExperimentConfig` gathers
+:class:`ScenarioConfig`, :class:`SimConfig`, :class:`ControlConfig`, :class:`LearnerConfig`
+(one :class:`ChannelLearnerConfig` per learned channel) and :class:`LogConfig`. Their
+defaults are the paper's numbers where the paper gives them (Section IV: alpha = 0.04,
+gamma_p^2 = 4, R_p = 2 I3, Q_p = 17 I6, Q_Theta = 90 I6, R_Theta = I3, gamma_Theta^2 = 6,
+delta_T = 0.06 s) and documented choices elsewhere. ``ExperimentConfig.validate()``
+checks every single-field and cross-field rule; errors name the dotted field, e.g.
+``"learner.position.delta_T: expected an integer multiple of ..."``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import json
+import math
+import re
+import types
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import MISSING, dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union
+
+import torch
+import yaml
+
+__all__ = [
+    "ChannelLearnerConfig",
+    "ConfigError",
+    "ConfigTypeError",
+    "ControlConfig",
+    "ExperimentConfig",
+    "LearnerConfig",
+    "LogConfig",
+    "ScenarioConfig",
+    "SimConfig",
+    "apply_overrides",
+    "check_multiple",
+    "check_nonnegative",
+    "check_positive",
+    "check_psd",
+    "check_range",
+    "check_spd",
+    "check_types",
+    "config_help",
+    "config_table",
+    "field_info",
+    "from_dict",
+    "load_config",
+    "param",
+    "parse_override",
+    "save_config",
+    "to_dict",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message starts with the dotted field name."""
+
+
+class ConfigTypeError(ConfigError, TypeError):
+    """A configuration value has the wrong type (also a ``TypeError``)."""
+
+
+# --------------------------------------------------------------------------------------
+# Field declaration
+# --------------------------------------------------------------------------------------
+
+def param(default: Any, doc: str, unit: str = "") -> Any:
+    """Declare a documented configuration field.
+
+    Parameters
+    ----------
+    default : object
+        Default value. Lists, dicts and dataclass instances are deep-copied for every new
+        config (a ``default_factory``), so instances never share mutable defaults; a nested
+        section is declared with an instance, e.g. ``param(SimConfig(), "simulation")``.
+    doc : str
+        One-line description (shown by :func:`config_table` and :func:`config_help`).
+    unit : str, optional
+        SI unit of the value, ``""`` for dimensionless, strings, flags and counts.
+    """
+    if not isinstance(doc, str) or not doc.strip():
+        raise ValueError(f"param: doc must be a non-empty string, got {doc!r}")
+    meta = {"doc": doc, "unit": unit}
+    if isinstance(default, (list, dict, set)) or dataclasses.is_dataclass(default):
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def field_info(cls_or_cfg: Any) -> dict[str, dict[str, Any]]:
+    """``{dotted_name: {"type", "default", "unit", "doc"}}`` for every leaf field (recursive)."""
+    cls = cls_or_cfg if isinstance(cls_or_cfg, type) else type(cls_or_cfg)
+    out: dict[str, dict[str, Any]] = {}
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        tp = hints[f.name]
+        if f.default is not MISSING:
+            default = f.default
+        elif f.default_factory is not MISSING:
+            default = f.default_factory()
+        else:
+            default = MISSING
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            for k, v in field_info(tp).items():
+                out[f"{f.name}.{k}"] = v
+            # A nested default may differ from the nested class' own defaults
+            # (e.g. the attitude channel's Q): report the actual defaults.
+            if dataclasses.is_dataclass(default):
+                for k, v in _flatten(to_dict(default)).items():
+                    out[f"{f.name}.{k}"]["default"] = v
+            continue
+        out[f.name] = {"type": _type_name(tp), "default": to_dict(default) if default is not MISSING
+                       else MISSING, "unit": f.metadata.get("unit", ""),
+                       "doc": f.metadata.get("doc", "")}
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# dict <-> dataclass
+# --------------------------------------------------------------------------------------
+
+def to_dict(cfg: Any) -> Any:
+    """Recursively convert a config to plain dicts/lists/scalars (tuples become lists)."""
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (list, tuple)):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, Mapping):
+        return {k: to_dict(v) for k, v in cfg.items()}
+    return cfg
+
+
+def from_dict(cls: type, d: Mapping[str, Any], prefix: str = "", base: Any = None) -> Any:
+    """Build a ``cls`` instance from a (possibly partial) nested mapping, strictly.
+
+    Parameters
+    ----------
+    cls : dataclass type
+    d : Mapping
+        Keys are field names; nested dataclass fields take nested mappings. Missing keys,
+        at any depth, keep the value of ``base``.
+    prefix : str, optional
+        Dotted path of ``d`` inside a larger config, used in error messages.
+    base : cls instance, optional
+        Values for the missing keys; default ``cls()`` with its field defaults. Nested
+        sections are merged key by key with the *section's own default*, so
+        ``{"learner": {"attitude": {"gamma2": 5}}}`` keeps the attitude channel's ``Q``
+        (which differs from the class default of :class:`ChannelLearnerConfig`).
+
+    Raises
+    ------
+    ConfigError
+        Unknown key (the message lists the valid keys and the closest match), missing
+        required key, value outside a ``Literal`` set.
+    ConfigTypeError
+        Value of the wrong type; the message names the field, the expected and found type.
+    """
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise TypeError(f"from_dict: cls must be a dataclass type, got {cls!r}")
+    where = prefix.rstrip(".") or "<top level>"
+    if dataclasses.is_dataclass(d) and isinstance(d, cls):
+        d = to_dict(d)
+    if not isinstance(d, Mapping):
+        raise ConfigTypeError(f"{where}: expected a mapping of {cls.__name__} fields, "
+                              f"got {type(d).__name__} ({_short(d)})")
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    for key in d:
+        if not isinstance(key, str) or key not in fields:
+            close = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f" (did you mean '{prefix}{close[0]}'?)" if close else ""
+            raise ConfigError(f"unknown key '{prefix}{key}'{hint}; valid keys of {where}: "
+                              f"{', '.join(fields)}")
+    if base is not None and not isinstance(base, cls):
+        raise TypeError(f"from_dict: base must be a {cls.__name__}, got {type(base).__name__}")
+    kwargs = {}
+    for name, f in fields.items():
+        if base is not None:
+            sub_base = getattr(base, name)
+        elif f.default is not MISSING:
+            sub_base = f.default
+        elif f.default_factory is not MISSING:
+            sub_base = f.default_factory()
+        else:
+            sub_base = MISSING
+        if name in d:
+            kwargs[name] = _coerce(d[name], hints[name], f"{prefix}{name}",
+                                   None if sub_base is MISSING else sub_base)
+        elif sub_base is MISSING:
+            raise ConfigError(f"missing required key '{prefix}{name}' of {where}")
+        else:
+            kwargs[name] = copy.deepcopy(sub_base)
+    return cls(**kwargs)
+
+
+def check_types(cfg: Any, prefix: str = "") -> None:
+    """Check that every field of an existing config instance has its declared type.
+
+    Useful for configs built directly in Python (which bypasses :func:`from_dict`).
+    """
+    from_dict(type(cfg), to_dict(cfg), prefix)
+
+
+_NoneType = type(None)
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _short(v: Any, n: int = 60) -> str:
+    s = repr(v)
+    return s if len(s) <= n else s[: n - 3] + "..."
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is _NoneType:
+        return "None"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (Union, types.UnionType):
+        return " | ".join(_type_name(a) for a in args)
+    if origin in (list, tuple, dict):
+        inner = ", ".join("..." if a is Ellipsis else _type_name(a) for a in args)
+        return f"{origin.__name__}[{inner}]"
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp)
+
+
+def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
+    """Check ``value`` against the annotation ``tp`` and return the canonical value.
+
+    ``base``: the current value of the field, used for missing keys of a section.
+    """
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, key + ".", base if isinstance(base, tp) else None)
+    if origin in (Union, types.UnionType):
+        if value is None and _NoneType in args:
+            return None
+        errors = []
+        for a in args:
+            if a is _NoneType:
+                continue
+            try:
+                return _coerce(value, a, key, base)
+            except ConfigError as e:  # try the next alternative
+                errors.append(e)
+        # A single non-None alternative: its own (more precise) message is the best one.
+        if len([a for a in args if a is not _NoneType]) == 1:
+            raise errors[0]
+        raise ConfigTypeError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} "
+                              f"({_short(value)})")
+    if origin is Literal:
+        if any(value == a and type(value) is type(a) for a in args):
+            return value
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {_short(value)}")
+    if tp is bool:
+        if type(value) is bool:
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return int(value)
+    elif tp is float:
+        # ints are exact floats; bools are not numbers here.
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif tp is _NoneType:
+        if value is None:
+            return None
+    elif origin in (list, tuple):
+        if isinstance(value, (list, tuple)):
+            if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+                if len(value) != len(args):
+                    raise ConfigError(f"{key}: expected {len(args)} entries ({_type_name(tp)}), "
+                                      f"got {len(value)}")
+                return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in
+                             enumerate(zip(value, args)))
+            elem = args[0] if args else Any
+            items = [_coerce(v, elem, f"{key}[{i}]") for i, v in enumerate(value)]
+            return tuple(items) if origin is tuple else items
+    elif origin is dict:
+        if isinstance(value, Mapping):
+            kt, vt = args if args else (Any, Any)
+            return {_coerce(k, kt, f"{key} (key)"): _coerce(v, vt, f"{key}.{k}")
+                    for k, v in value.items()}
+    else:
+        raise TypeError(f"{key}: unsupported annotation {tp!r} in a config dataclass")
+    raise ConfigTypeError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} "
+                          f"({_short(value)})")
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Files and overrides
+# --------------------------------------------------------------------------------------
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that reads ``1e-3`` as a float (YAML 1.1 wants ``1.0e-3``) and rejects
+    duplicate keys instead of silently keeping the last one."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise ConfigError(f"duplicate key {key!r} at line {key_node.start_mark.line + 1}")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def _yaml_load(text: str, what: str) -> Any:
+    try:
+        return yaml.load(text, Loader=_StrictLoader)
+    except ConfigError as e:
+        raise ConfigError(f"{what}: {e}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{what}: not valid YAML: {e}") from None
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """Split ``"a.b.c=value"`` into ``("a.b.c", parsed_value)``; the value is parsed as YAML.
+
+    An empty value (``"a.b="``) is ``None``, like ``"a.b=null"``.
+    """
+    if not isinstance(item, str) or "=" not in item:
+        raise ConfigError(f"override {item!r}: expected 'dotted.key=value'")
+    key, _, text = item.partition("=")
+    key = key.strip()
+    if not key or any(not part.strip() for part in key.split(".")):
+        raise ConfigError(f"override {item!r}: empty key or key component")
+    return key, _yaml_load(text, f"override {item!r}")
+
+
+def _set_dotted(d: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = d
+    for i, part in enumerate(parts[:-1]):
+        nxt = node.get(part)
+        if nxt is None:
+            nxt = node[part] = {}
+        elif not isinstance(nxt, dict):
+            raise ConfigError(f"override '{key}': '{'.'.join(parts[:i + 1])}' is a value, "
+                              f"not a section (found {_short(nxt)})")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def _merge_overrides(d: dict, overrides: Iterable[str]) -> dict:
+    if isinstance(overrides, str):
+        raise ConfigTypeError(f"overrides: expected a sequence of 'key=value' strings, got the "
+                              f"single string {overrides!r}")
+    for item in overrides:
+        key, value = parse_override(item)
+        _set_dotted(d, key, value)
+    return d
+
+
+def _maybe_validate(cfg: Any, validate: bool) -> Any:
+    if validate and hasattr(cfg, "validate"):
+        cfg.validate()
+    return cfg
+
+
+def load_config(cls: type, path: str | Path | None = None, overrides: Sequence[str] = (),
+                validate: bool = True) -> Any:
+    """Load a config from an optional YAML/JSON file plus dotted overrides.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        E.g. :class:`ExperimentConfig`.
+    path : str or Path, optional
+        ``.yaml``/``.yml`` or ``.json`` file holding a (partial) nested mapping; omitted
+        keys take the defaults. ``None``: defaults only.
+    overrides : sequence of str
+        ``"dotted.key=value"`` items applied after the file, in order (later wins).
+    validate : bool
+        Call ``cfg.validate()`` when the class defines it (default True).
+    """
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist")
+        text = path.read_text()
+        suffix = path.suffix.lower()
+        if suffix == ".json":
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{path}: not valid JSON: {e}") from None
+        elif suffix in (".yaml", ".yml"):
+            data = _yaml_load(text, str(path))
+            data = {} if data is None else data
+        else:
+            raise ConfigError(f"config file {str(path)!r}: expected a .yaml, .yml or .json "
+                              f"extension, got {suffix!r}")
+        if not isinstance(data, dict):
+            raise ConfigTypeError(f"{path}: expected a mapping at the top level, got "
+                                  f"{type(data).__name__}")
+    data = _merge_overrides(data, overrides)
+    return _maybe_validate(from_dict(cls, data), validate)
+
+
+def apply_overrides(cfg: Any, overrides: Sequence[str], validate: bool = True) -> Any:
+    """Return a new config equal to ``cfg`` with the dotted ``overrides`` applied
+    (``cfg`` itself is not modified)."""
+    data = _merge_overrides({}, overrides)
+    return _maybe_validate(from_dict(type(cfg), data, base=cfg), validate)
+
+
+def save_config(cfg: Any, path: str | Path) -> Path:
+    """Write ``to_dict(cfg)`` as indented JSON, atomically; returns the path."""
+    from .checkpoint import atomic_write_bytes  # local: checkpoint does not import config
+
+    text = json.dumps(to_dict(cfg), indent=2, allow_nan=True) + "\n"
+    path = Path(path)
+    atomic_write_bytes(path, text.encode())
+    return path
+
+
+def _fmt_value(v: Any) -> str:
+    if v is MISSING:
+        return "(required)"
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
+def config_table(cfg: Any) -> str:
+    """Markdown table ``| field | value | unit | doc |`` of every leaf field (dotted names)."""
+    info = field_info(cfg)
+    values = _flatten(to_dict(cfg))
+
+    def esc(s: str) -> str:
+        return s.replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| field | value | unit | doc |", "|---|---|---|---|"]
+    for key, meta in info.items():
+        val = values.get(key, {})  # an empty nested mapping has no leaves
+        lines.append(f"| {esc(key)} | {esc(_fmt_value(val))} | {esc(meta['unit'])} | "
+                     f"{esc(meta['doc'])} |")
+    return "\n".join(lines)
+
+
+def config_help(cls: type) -> str:
+    """Plain text, one line per key: ``key (type, default, [unit]): doc``."""
+    lines = []
+    for key, meta in field_info(cls).items():
+        unit = f", [{meta['unit']}]" if meta["unit"] else ""
+        lines.append(f"{key} ({meta['type']}, default {_fmt_value(meta['default'])}{unit}): "
+                     f"{meta['doc']}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Validators
+# --------------------------------------------------------------------------------------
+
+def _as_matrix(name: str, M: Any, n: int | None, what: str) -> torch.Tensor:
+    """Scalar -> M*I_n; flat list -> diag; nested list / tensor -> full matrix (float64)."""
+    try:
+        A = torch.as_tensor(M, dtype=torch.float64).detach().cpu()
+    except (TypeError, ValueError, RuntimeError):
+        raise ConfigError(f"{name}: expected a {what} matrix given as a number, a list of "
+                          f"diagonal entries or a nested list, got {_short(M)}") from None
+    expect = f"({n}, {n})" if n is not None else "(n, n)"
+    if A.ndim == 0:
+        if n is None:
+            raise ConfigError(f"{name}: a scalar needs the dimension n to build M*I")
+        A = A * torch.eye(n, dtype=torch.float64)
+    elif A.ndim == 1:
+        A = torch.diag(A)
+    elif A.ndim != 2:
+        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got an array of "
+                          f"shape {tuple(A.shape)}")
+    if A.shape[0] != A.shape[1] or (n is not None and A.shape[0] != n):
+        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got shape "
+                          f"{tuple(A.shape)}")
+    if not torch.isfinite(A).all():
+        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got NaN or Inf entries")
+    asym = (A - A.T).abs().max().item()
+    if asym > 1e-12 * max(1.0, A.abs().max().item()):
+        i, j = divmod(int((A - A.T).abs().argmax()), A.shape[0])
+        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got a non-symmetric "
+                          f"one (M[{i},{j}] = {A[i, j].item():g} != M[{j},{i}] = "
+                          f"{A[j, i].item():g})")
+    return A
+
+
+def check_spd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
+              device: torch.device | str | None = None) -> torch.Tensor:
+    """Check that ``M`` is a symmetric positive-definite matrix and return it as a tensor.
+
+    Parameters
+    ----------
+    name : str
+        Field name used in the error message (e.g. ``"learner.position.Q"``).
+    M : float, sequence of float, nested sequence or tensor
+        A number ``q`` means ``q * I_n``; a flat list means ``diag(list)``; a nested list
+        or 2-D tensor is the full matrix.
+    n : int, optional
+        Required dimension (needed for the scalar form).
+
+    Returns
+    -------
+    torch.Tensor, shape (n, n), of ``dtype`` on ``device``.
+
+    Raises
+    ------
+    ConfigError
+        Not square / wrong size, non-finite, not symmetric (tolerance 1e-12 relative to
+        the largest entry), or smallest eigenvalue <= 0 (the message gives it).
+    """
+    A = _as_matrix(name, M, n, "symmetric positive-definite")
+    lam = torch.linalg.eigvalsh(A)
+    # Relative floor: an eigenvalue at rounding level of the largest one is numerically 0.
+    if lam.min().item() <= 1e-14 * max(lam.abs().max().item(), 1e-300):
+        raise ConfigError(f"{name}: expected a symmetric positive-definite ({A.shape[0]}, "
+                          f"{A.shape[0]}) matrix, got smallest eigenvalue {lam.min().item():.6g}")
+    return A.to(dtype=dtype, device=device)
+
+
+def check_psd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
+              device: torch.device | str | None = None) -> torch.Tensor:
+    """Like :func:`check_spd` for a symmetric positive *semi*-definite matrix
+    (smallest eigenvalue >= -1e-12 times the largest magnitude)."""
+    A = _as_matrix(name, M, n, "symmetric positive-semidefinite")
+    lam = torch.linalg.eigvalsh(A)
+    if lam.min().item() < -1e-12 * max(lam.abs().max().item(), 1.0):
+        raise ConfigError(f"{name}: expected a symmetric positive-semidefinite ({A.shape[0]}, "
+                          f"{A.shape[0]}) matrix, got smallest eigenvalue {lam.min().item():.6g}")
+    return A.to(dtype=dtype, device=device)
+
+
+def _values(name: str, x: Any) -> list[float]:
+    if isinstance(x, bool):
+        raise ConfigTypeError(f"{name}: expected a number, got bool ({x})")
+    if isinstance(x, (int, float)):
+        return [float(x)]
+    if isinstance(x, torch.Tensor):
+        return [float(v) for v in x.detach().reshape(-1).tolist()]
+    if isinstance(x, (list, tuple)):
+        out = []
+        for v in x:
+            out.extend(_values(name, v))
+        return out
+    raise ConfigTypeError(f"{name}: expected a number or a sequence of numbers, got "
+                          f"{type(x).__name__} ({_short(x)})")
+
+
+def check_positive(name: str, x: Any) -> None:
+    """Every entry of ``x`` (number or nested sequence) is finite and > 0."""
+    for v in _values(name, x):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name}: expected a finite value > 0, got {_short(x)}")
+
+
+def check_nonnegative(name: str, x: Any) -> None:
+    """Every entry of ``x`` is finite and >= 0."""
+    for v in _values(name, x):
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{name}: expected a finite value >= 0, got {_short(x)}")
+
+
+def check_range(name: str, x: float, lo: float | None = None, hi: float | None = None, *,
+                lo_open: bool = False, hi_open: bool = False) -> None:
+    """``lo <= x <= hi`` (``<`` on a side marked open); ``None`` leaves a side unbounded."""
+    v = _values(name, x)[0]
+    ok = math.isfinite(v)
+    if lo is not None:
+        ok = ok and (v > lo if lo_open else v >= lo)
+    if hi is not None:
+        ok = ok and (v < hi if hi_open else v <= hi)
+    if not ok:
+        left = "-inf" if lo is None else f"{lo:g}"
+        right = "inf" if hi is None else f"{hi:g}"
+        interval = f"{'(' if lo_open or lo is None else '['}{left}, {right}" \
+                   f"{')' if hi_open or hi is None else ']'}"
+        raise ConfigError(f"{name}: expected a value in {interval}, got {_short(x)}")
+
+
+def check_multiple(name: str, value: float, step: float, step_name: str = "the step",
+                   rtol: float = 1e-9) -> int:
+    """Check that ``value`` is a positive integer multiple of ``step`` and return the ratio.
+
+    ``value / step`` must be within ``rtol`` (relative) of an integer >= 1, so that e.g.
+    ``0.06 / 1e-3`` (= 59.99999999999999 in floating point) is accepted as 60.
+    """
+    check_positive(name, value)
+    check_positive(step_name, step)
+    ratio = value / step
+    k = round(ratio)
+    if k < 1 or abs(ratio - k) > rtol * max(1.0, abs(ratio)):
+        raise ConfigError(f"{name}: expected an integer multiple of {step_name} = {step:g}, "
+                          f"got {value:g} ({value:g} / {step:g} = {ratio:.6g})")
+    return int(k)
+
+
+def _check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name}: expected one of {', '.join(map(repr, choices))}, "
+                          f"got {_short(value)}")
+
+
+def _check_points(name: str, pts: Any, dim: int) -> int | None:
+    """``pts`` is None or a non-empty list of finite ``dim``-vectors; returns their count."""
+    if pts is None:
+        return None
+    if len(pts) == 0:
+        raise ConfigError(f"{name}: expected a non-empty list of {dim}-vectors or null, got []")
+    for i, p in enumerate(pts):
+        if len(p) != dim:
+            raise ConfigError(f"{name}[{i}]: expected {dim} entries, got {len(p)}")
+        if not all(math.isfinite(v) for v in p):
+            raise ConfigError(f"{name}[{i}]: expected finite entries, got {_short(p)}")
+    return len(pts)
+
+
+# --------------------------------------------------------------------------------------
+# Concrete configurations
+# --------------------------------------------------------------------------------------
+
+Matrix = float | list[float] | list[list[float]]
+
+#: Dimension of the learned channels' error state ``delta = [e; e_dot]`` and input.
+_N_STATE, _N_INPUT = 6, 3
+
+
+@dataclass
+class ChannelLearnerConfig:
+    """Off-policy integral RL for one channel (position or attitude) of every follower.
+
+    Cost ``J = int e^{-alpha (tau - t)} (delta^T Q delta + u^T R u - gamma2 Delta^T Delta)``
+    (paper eq. (11)); error state ``delta = [e; e_dot]`` (6), input ``u`` (3), see
+    ``docs/conventions.md``. ``Q`` and ``R`` accept a number (times I), a list of diagonal
+    entries or a full nested-list matrix.
+    """
+
+    Q: Matrix = param([17.0] * 6, "state weight Q (6x6 SPD): number*I, diagonal list or matrix",
+                      "cost/error^2")
+    R: Matrix = param([2.0] * 3, "input weight R (3x3 SPD): number*I, diagonal list or matrix",
+                      "cost/input^2")
+    gamma2: float = param(4.0, "disturbance attenuation level gamma^2 of the zero-sum game (> 0)",
+                          "")
+    alpha: float = param(0.04, "discount rate alpha of the cost (paper: alpha_i)", "1/s")
+    delta_T: float = param(0.06, "integral-RL interval length delta_T; an integer multiple of "
+                                 "the sample step sim.dt*sim.record_every", "s")
+    n_intervals: int = param(300, "number of delta_T intervals of recorded data per follower "
+                                  "(rows of the least-squares problem)", "")
+    solver: Literal["lstsq", "adam"] = param(
+        "lstsq", "policy-evaluation solver: 'lstsq' (batch least squares) or 'adam' "
+                 "(gradient descent on the squared Bellman residual)", "")
+    ridge: float = param(0.0, "Tikhonov regularisation added to the normal equations, "
+                              "relative to their largest diagonal entry (0 = none)", "")
+    eps_u: float = param(1e-6, "stop when the change of the control policy between iterations "
+                               "is <= eps_u (Algorithm 1, step 3, epsilon^u)", "")
+    eps_delta: float = param(1e-6, "stop when the change of the disturbance policy between "
+                                   "iterations is <= eps_delta (Algorithm 1, epsilon^Delta)", "")
+    max_iterations: int = param(30, "maximum number of policy iterations", "")
+    adam_lr: float = param(1e-2, "Adam learning rate (solver='adam' only)", "")
+    adam_steps: int = param(2000, "Adam steps per policy evaluation (solver='adam' only)", "")
+    exploration_amplitude: float = param(
+        1.0, "amplitude of the sum-of-sinusoids exploration added to the behaviour input "
+             "(RMS = amplitude/sqrt(2))", "input units (m/s^2 or (rad/s)^2)")
+    exploration_terms: int = param(10, "number of sinusoids per input channel", "")
+    exploration_w_min: float = param(0.5, "lowest exploration frequency", "rad/s")
+    exploration_w_max: float = param(20.0, "highest exploration frequency (below the Nyquist "
+                                           "frequency pi/(sim.dt*sim.record_every))", "rad/s")
+    disturbance_exploration_amplitude: float = param(
+        1.0, "amplitude of the exploratory disturbance Delta used while collecting data "
+             "(Algorithm 1, step 1; 0 = the scenario's disturbance only, which may leave the "
+             "least-squares problem rank-deficient)", "m/s^2 or rad/s^2")
+    episodes: int = param(1, "independent episodes (parallel worlds) the n_intervals are recorded in, "
+                             "each from its own random initial attitude (attitude channel; the "
+                             "position channel records one flight of the scenario: 1)", "")
+    k0_pos: float = param(1.0, "initial admissible policy u = -(k0_pos e + k0_vel e_dot) per "
+                               "axis: gain on the error", "input/(m or rad)")
+    k0_vel: float = param(2.0, "initial admissible policy: gain on the error rate",
+                          "input/(m/s or rad/s)")
+
+    def Q_matrix(self, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+        """``Q`` as a (6, 6) tensor (validated)."""
+        return check_spd("Q", self.Q, _N_STATE, dtype=dtype, device=device)
+
+    def R_matrix(self, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+        """``R`` as a (3, 3) tensor (validated)."""
+        return check_spd("R", self.R, _N_INPUT, dtype=dtype, device=device)
+
+    def validate(self, prefix: str = "") -> None:
+        """Check every field on its own (sample-step rules are in ExperimentConfig)."""
+        check_types(self, prefix)
+        check_spd(prefix + "Q", self.Q, _N_STATE)
+        check_spd(prefix + "R", self.R, _N_INPUT)
+        check_positive(prefix + "gamma2", self.gamma2)
+        check_nonnegative(prefix + "alpha", self.alpha)
+        check_positive(prefix + "delta_T", self.delta_T)
+        check_range(prefix + "n_intervals", self.n_intervals, 1)
+        check_range(prefix + "episodes", self.episodes, 1)
+        if self.n_intervals % self.episodes:
+            raise ConfigError(f"{prefix}n_intervals: expected a multiple of {prefix}episodes = "
+                              f"{self.episodes}, got {self.n_intervals}")
+        check_nonnegative(prefix + "ridge", self.ridge)
+        check_nonnegative(prefix + "eps_u", self.eps_u)
+        check_nonnegative(prefix + "eps_delta", self.eps_delta)
+        check_range(prefix + "max_iterations", self.max_iterations, 1)
+        check_positive(prefix + "adam_lr", self.adam_lr)
+        check_range(prefix + "adam_steps", self.adam_steps, 1)
+        check_nonnegative(prefix + "exploration_amplitude", self.exploration_amplitude)
+        check_range(prefix + "exploration_terms", self.exploration_terms, 1)
+        check_nonnegative(prefix + "exploration_w_min", self.exploration_w_min)
+        check_range(prefix + "exploration_w_max", self.exploration_w_max, self.exploration_w_min,
+                    lo_open=True)
+        check_nonnegative(prefix + "disturbance_exploration_amplitude",
+                          self.disturbance_exploration_amplitude)
+        # Both gains > 0 make each axis' closed loop (a double integrator with positive
+        # input gain) Hurwitz: the policy iteration needs an admissible start.
+        check_positive(prefix + "k0_pos", self.k0_pos)
+        check_positive(prefix + "k0_vel", self.k0_vel)
+
+
+def _position_channel() -> ChannelLearnerConfig:
+    # 80 intervals of 0.06 s (4.8 s of the scenario flown under the behaviour policy).
+    return ChannelLearnerConfig(n_intervals=80)
+
+
+def _attitude_channel() -> ChannelLearnerConfig:
+    # Paper: Q_Theta = 90 I6, R_Theta = I3, gamma_Theta^2 = 6. The attitude input is in
+    # (rad/s)^2 with an input gain b_Theta/J ~ 3e6 1/s^2 per unit (NOTES.md). The behaviour
+    # loop (k0) is fast (poles ~ -100 1/s on roll/pitch) and the exploration has the size of
+    # that feedback: the actor is identified through u - u^n, so a recorded u orders of
+    # magnitude below the optimal feedback leaves the actor columns nearly collinear. Measured
+    # (this config, `python -m train.paper`): learned K within ~1e-4 of the game-ARE gain.
+    return ChannelLearnerConfig(Q=[90.0] * 6, R=[1.0] * 3, gamma2=6.0, n_intervals=96, episodes=16,
+                                exploration_amplitude=1e-3, exploration_w_min=1.0, exploration_w_max=100.0,
+                                k0_pos=1e-3, k0_vel=3e-5, disturbance_exploration_amplitude=1.0,
+                                max_iterations=40)
+
+
+@dataclass
+class LearnerConfig:
+    """Learning of both channels."""
+
+    position: ChannelLearnerConfig = param(_position_channel(),
+                                           "position channel (paper: Q_p, R_p, gamma_p^2)")
+    attitude: ChannelLearnerConfig = param(_attitude_channel(),
+                                           "attitude channel (paper: Q_Theta, R_Theta, "
+                                           "gamma_Theta^2)")
+    seed: int = param(0, "seed of every random generator (exploration signals, initial "
+                         "phases); same seed and device -> identical learned weights", "")
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        self.position.validate(prefix + "position.")
+        self.attitude.validate(prefix + "attitude.")
+        check_range(prefix + "seed", self.seed, 0)
+
+
+@dataclass
+class SimConfig:
+    """Time integration of the team."""
+
+    dt: float = param(5e-3, "integration step of the evaluation flights", "s")
+    position_dt: float = param(1e-3, "integration step of the position-channel data flight, recorded "
+                                     "at every step (the learner needs data that satisfy the dynamics "
+                                     "closely: ROS2's error at 5e-3 s costs ~10% in the learned gain, "
+                                     "at 1e-3 s well under 1%)", "s")
+    attitude_dt: float = param(2.5e-4, "integration step (RK4) of the attitude-channel hover "
+                                     "experiment, recorded at every step", "s")
+    duration: float = param(20.0, "simulated time of an evaluation run", "s")
+    integrator: Literal["rk4", "ros2", "ros2w"] = param(
+        "ros2w", "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
+                 "per-vehicle Jacobian blocks, fast), 'ros2' (full exact Jacobian) or 'rk4' "
+                 "(explicit: unstable with the learned attitude loop)", "")
+    record_every: int = param(2, "evaluation flights record one sample every record_every steps "
+                                 "(the figures' and metrics' sample step is dt*record_every)", "")
+    dtype: Literal["float64", "float32"] = param("float64", "floating-point precision", "")
+    device: str = param("cpu", "torch device, e.g. 'cpu', 'cuda', 'cuda:1'", "")
+
+    @property
+    def sample_dt(self) -> float:
+        """Time between recorded samples, ``dt * record_every`` [s]."""
+        return self.dt * self.record_every
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return {"float64": torch.float64, "float32": torch.float32}[self.dtype]
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        check_positive(prefix + "dt", self.dt)
+        check_positive(prefix + "attitude_dt", self.attitude_dt)
+        check_positive(prefix + "position_dt", self.position_dt)
+        check_positive(prefix + "duration", self.duration)
+        check_range(prefix + "record_every", self.record_every, 1)
+        if self.dt > self.duration:
+            raise ConfigError(f"{prefix}dt: expected dt <= {prefix}duration = "
+                              f"{self.duration:g} s, got {self.dt:g} s")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, ValueError):
+            raise ConfigError(f"{prefix}device: expected a torch device string such as 'cpu' "
+                              f"or 'cuda:0', got {self.device!r}") from None
+
+
+@dataclass
+class ControlConfig:
+    """Cascade controller details outside the learned gains (``torchcontain.control``)."""
+
+    tilt_max_deg: float | None = param(
+        45.0, "maximum angle between the thrust vector u_p and e3 in the reference extraction "
+              "(prevents flips; null disables it, paper-literal)", "deg")
+    min_thrust_fraction: float | None = param(
+        0.1, "lower bound of the vertical virtual input as a fraction of its hover value "
+             "(null disables it, paper-literal)", "")
+    prefilter: bool = param(True, "smooth the attitude reference with a critically damped "
+                                  "2nd-order prefilter, which provides Theta_r_dot (false: "
+                                  "paper-literal, no reference rate)", "")
+    prefilter_omega: float = param(25.0, "prefilter natural frequency", "rad/s")
+    prefilter_zeta: float = param(1.0, "prefilter damping ratio", "")
+    yaw_ref: float = param(0.0, "yaw reference psi_r (not given by the paper)", "rad")
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        if self.tilt_max_deg is not None:
+            check_range(prefix + "tilt_max_deg", self.tilt_max_deg, 0.0, 90.0, lo_open=True,
+                        hi_open=True)
+        if self.min_thrust_fraction is not None:
+            check_range(prefix + "min_thrust_fraction", self.min_thrust_fraction, 0.0, 1.0,
+                        hi_open=True)
+        check_positive(prefix + "prefilter_omega", self.prefilter_omega)
+        check_positive(prefix + "prefilter_zeta", self.prefilter_zeta)
+        check_range(prefix + "yaw_ref", self.yaw_ref, -math.pi, math.pi)
+
+
+@dataclass
+class ScenarioConfig:
+    """Team, leaders, observers and disturbances (``torchcontain.scenario``). ``None``
+    initial states take the preset's."""
+
+    preset: Literal["paper"] = param(
+        "paper", "'paper': the paper's Section IV scenario with the documented choices "
+                 "(docs/paper-deviations.md); the paper-literal variant is the config file "
+                 "configs/paper_literal.yaml", "")
+    observer_gain: float = param(10.0, "containment-observer gain varrho_l of eq. (7)", "1/s")
+    observer_init: Literal["target", "follower", "zero"] = param(
+        "target", "initial observer states xi (paper silent): each at its containment target "
+                  "(M^-1 W) zeta(0), at its own follower's position with zero velocity, or all "
+                  "at the origin", "")
+    disturbance: Literal["paper", "zero"] = param("paper", "disturbances d_p, d_Theta: the "
+                                                           "paper's, or none", "")
+    leader_positions: list[list[float]] | None = param(
+        None, "initial leader positions, one [x, y, z] per leader (null: preset)", "m")
+    leader_velocities: list[list[float]] | None = param(
+        None, "initial leader velocities, one [vx, vy, vz] per leader (null: preset, zero)",
+        "m/s")
+    follower_positions: list[list[float]] | None = param(
+        None, "initial follower positions, one [x, y, z] per follower (null: preset); "
+              "followers start at rest and level, as in the paper", "m")
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        check_positive(prefix + "observer_gain", self.observer_gain)
+        n_pos = _check_points(prefix + "leader_positions", self.leader_positions, 3)
+        n_vel = _check_points(prefix + "leader_velocities", self.leader_velocities, 3)
+        _check_points(prefix + "follower_positions", self.follower_positions, 3)
+        if n_pos is not None and n_vel is not None and n_pos != n_vel:
+            raise ConfigError(f"{prefix}leader_velocities: expected {n_pos} entries (as "
+                              f"{prefix}leader_positions), got {n_vel}")
+
+
+@dataclass
+class LogConfig:
+    """Run directory, monitoring and checkpoints."""
+
+    run_dir: str = param("runs", "root directory of the runs; a run writes runs/<name>/", "")
+    name: str = param("paper", "run name; an existing runs/<name> is never overwritten "
+                               "(a suffix -1, -2, ... is added) unless resuming", "")
+    quiet: bool = param(False, "no progress bars", "")
+    tensorboard: bool = param(True, "write TensorBoard events into the run directory", "")
+    checkpoint_every: int = param(1, "write checkpoints/latest.pt every this many policy "
+                                     "iterations", "")
+    keep_step_checkpoints: bool = param(False, "also keep checkpoints/step_XXXXXX.pt for "
+                                               "every checkpoint written", "")
+    progress: bool = param(True, "progress bars on long loops (off anyway when quiet or "
+                                 "stderr is not a terminal)", "")
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        if not self.run_dir:
+            raise ConfigError(f"{prefix}run_dir: expected a non-empty path")
+        if not self.name or self.name in (".", "..") or "/" in self.name or "\\" in self.name:
+            raise ConfigError(f"{prefix}name: expected a non-empty directory name without path "
+                              f"separators, got {self.name!r}")
+        check_range(prefix + "checkpoint_every", self.checkpoint_every, 1)
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything a training or evaluation run needs; saved in the run directory and in
+    every checkpoint (``to_dict``)."""
+
+    scenario: ScenarioConfig = param(ScenarioConfig(), "team, leaders, observers, disturbances")
+    sim: SimConfig = param(SimConfig(), "time integration")
+    control: ControlConfig = param(ControlConfig(), "cascade controller")
+    learner: LearnerConfig = param(LearnerConfig(), "reinforcement learning of both channels")
+    log: LogConfig = param(LogConfig(), "run directory, monitoring, checkpoints")
+
+    def validate(self) -> ExperimentConfig:
+        """Check every field and the cross-field rules; returns ``self``.
+
+        Cross-field rules: each channel's ``delta_T`` is an even multiple of its data's sample
+        step (``sim.position_dt`` for the position channel, ``sim.attitude_dt`` for the attitude
+        channel; even for Simpson's rule); ``exploration_w_max`` is below that step's Nyquist
+        frequency.
+        """
+        check_types(self)
+        self.scenario.validate("scenario.")
+        self.sim.validate("sim.")
+        self.control.validate("control.")
+        self.learner.validate("learner.")
+        self.log.validate("log.")
+        steps = {"position": ("sim.position_dt", self.sim.position_dt),
+                 "attitude": ("sim.attitude_dt", self.sim.attitude_dt)}
+        for ch in ("position", "attitude"):
+            c = getattr(self.learner, ch)
+            name, h = steps[ch]
+            k = check_multiple(f"learner.{ch}.delta_T", c.delta_T, h, f"the sample step {name}")
+            if k % 2:
+                raise ConfigError(f"learner.{ch}.delta_T: Simpson's rule needs an even number of sample "
+                                  f"steps {name} per interval, got delta_T/{name} = {k}")
+            nyquist = math.pi / h
+            if c.exploration_w_max >= nyquist:
+                raise ConfigError(f"learner.{ch}.exploration_w_max: expected < the Nyquist "
+                                  f"frequency pi/{name} = {nyquist:g} rad/s, "
+                                  f"got {c.exploration_w_max:g} rad/s")
+        return self

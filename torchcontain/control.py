@@ -1,0 +1,705 @@
+"""Cascade containment controller: position loop -> attitude reference -> attitude loop.
+
+The paper's controller (Section III) is a cascade per follower:
+
+1. **Position channel** (eqs (8)-(9), (16)-(19)). In error coordinates
+   ``delta_p = [p - p_hat_r; v - v_hat_r]`` (NOTES item 7) relative to the follower's own
+   containment observer ``xi = [p_hat_r; v_hat_r]`` the translational dynamics read
+   ``delta_p_dot = A delta_p + B nu + D Delta_p`` with ``A = [[0, I], [0, 0]]``,
+   ``B = [0; b_p I]``, ``D = [0; I]``, where ``nu = u_p - u_ff`` is the virtual input of
+   eq. (2) minus the feedforward ``u_ff = (xi_dot_v + g e3) / b_p_nominal``. A learned
+   (or model-based) policy gives ``nu = K_p delta_p``.
+2. **Attitude reference** (eq. (20), corrected): the exact inverse of the thrust direction
+   ``R_IB(phi_r, theta_r, psi_r) e3 = u_p / |u_p|`` for a given yaw reference, with thrust
+   positivity and a tilt limit, see :func:`attitude_reference`.
+3. **Attitude channel** (eqs (21)-(22)): ``delta_Theta = [Theta - Theta_ref;
+   Theta_dot - Theta_ref_dot]``, ``u_Theta = K_Theta delta_Theta``. The reference and its
+   exact rate come from a second-order :class:`ReferencePrefilter` (or, paper-literal,
+   ``Theta_ref = Theta_r`` with zero rate).
+
+Controller protocol (shared with :mod:`torchcontain.simulator`): a controller is called
+as ``controller(t, state)`` with a ``TeamState`` (fields ``leaders (W, n_l, 6)``,
+``observers (W, n_f, 6)``, ``followers (W, n_f, 12)``, ``ctrl (W, n_f, n_c)``) and returns
+``(u, ctrl_dot, signals)``: ``u (W, n_f, 4) = [u_z, u_phi, u_theta, u_psi]``,
+``ctrl_dot (W, n_f, n_c)`` or ``None`` when ``n_states == 0``, and a dict of logged
+signals of shape ``(W, n_f, k)``. ``controller.initial_state(state_or_followers)`` gives the
+controller state at the start of a flight.
+
+Every function here is batched over ``(W, n_f)``, keeps the dtype and device of its
+inputs, and is composable with :mod:`torch.func` (``jacfwd``/``vmap``/``jvp``): no
+``.item()``, no Python branching on tensor values (limits use ``torch.where`` and
+``torch.maximum``), no in-place writes into inputs. This matters because the closed loop
+is integrated with the Rosenbrock scheme of :mod:`torchcontain.integrators`, whose
+Jacobian is taken through the controller with ``vmap(jacfwd(...))``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from torchcontain.observer import observer_error
+from torchcontain.params import GRAVITY
+
+__all__ = [
+    "DEFAULT_MIN_THRUST_FRACTION",
+    "DEFAULT_PREFILTER_OMEGA",
+    "DEFAULT_PREFILTER_ZETA",
+    "DEFAULT_TILT_MAX",
+    "AttitudeReference",
+    "CascadeController",
+    "HoverAttitudeController",
+    "LinearPolicy",
+    "ReferencePrefilter",
+    "attitude_reference",
+]
+
+#: Default tilt limit [rad] (45 deg): the largest angle allowed between ``u_p`` and ``e3``.
+#: At hover thrust it allows a horizontal acceleration of ``g``, twice the largest leader
+#: acceleration of the paper's example (``5 sin(.)`` in x), so the limit is only active
+#: during the initial transient, where it prevents the flips described in NOTES.md.
+DEFAULT_TILT_MAX = math.pi / 4.0
+
+#: Default minimum vertical virtual input, as a fraction of the hover value ``g / b_p``.
+#: 10 % of hover: a follower that must descend may fall at up to 0.9 g but never commands
+#: a thrust vector pointing down (which makes ``theta_r`` jump to ~180 deg, NOTES.md).
+DEFAULT_MIN_THRUST_FRACTION = 0.1
+
+#: Default prefilter natural frequency [rad/s]: 25 rad/s (critically damped: 90 % of a step
+#: in ~0.16 s) is far faster than the position loop's fastest closed-loop mode (~4.9 1/s),
+#: so the inner-loop lag barely changes the position dynamics, and far slower than the
+#: attitude loop's rate mode (~3e7 1/s), so the reference stays trackable.
+DEFAULT_PREFILTER_OMEGA = 25.0
+
+#: Default prefilter damping ratio: critical damping, so the filtered reference never
+#: overshoots the (tilt-limited) raw reference.
+DEFAULT_PREFILTER_ZETA = 1.0
+
+TimeSignal = Callable[[torch.Tensor | float], torch.Tensor]
+
+
+class _Default:
+    """Sentinel: 'use the documented default' (distinct from ``None`` = 'disabled')."""
+
+    def __repr__(self) -> str:
+        return "DEFAULT"
+
+
+_DEFAULT = _Default()
+
+
+# --------------------------------------------------------------------------------------
+# Attitude reference (eq. (20), corrected)
+# --------------------------------------------------------------------------------------
+
+
+class AttitudeReference(NamedTuple):
+    """Result of :func:`attitude_reference`.
+
+    Attributes
+    ----------
+    theta_r : torch.Tensor, shape (..., 3)
+        Attitude reference ``[phi_r, theta_r, psi_r]`` [rad]; ``phi_r`` in ``[-pi/2, pi/2]``,
+        ``theta_r`` in ``(-pi, pi]`` (in ``(-tilt_max, tilt_max)`` when limits are on).
+    u_z : torch.Tensor, shape (...,)
+        Collective thrust command ``|u_p|`` (per unit ``b_p``; same units as ``u_p``).
+    u_p : torch.Tensor, shape (..., 3)
+        The virtual input after the thrust-positivity and tilt limits; ``u_z R e3 = u_p``.
+    saturated : torch.Tensor, shape (..., 2)
+        0/1 flags (dtype of ``u_p``): ``[..., 0]`` the thrust-positivity limit was active,
+        ``[..., 1]`` the tilt limit was active.
+    """
+
+    theta_r: torch.Tensor
+    u_z: torch.Tensor
+    u_p: torch.Tensor
+    saturated: torch.Tensor
+
+
+def _check_limits(tilt_max, min_thrust, where: str) -> None:
+    if tilt_max is not None:
+        if isinstance(tilt_max, torch.Tensor) or not isinstance(tilt_max, (int, float)):
+            raise TypeError(f"{where}: tilt_max must be a float in (0, pi/2) rad or None, "
+                            f"got {type(tilt_max).__name__}")
+        if not (0.0 < float(tilt_max) < math.pi / 2):
+            raise ValueError(f"{where}: tilt_max must lie in (0, pi/2) rad, got {tilt_max!r}")
+        if min_thrust is None:
+            raise ValueError(f"{where}: the tilt limit needs a positive min_thrust (the allowed "
+                             f"horizontal part is tan(tilt_max) * u_p,z), got min_thrust=None")
+    if min_thrust is not None:
+        m = torch.as_tensor(min_thrust)
+        if m.is_complex() or not (m.is_floating_point() or m.dtype in (torch.int32, torch.int64)):
+            raise TypeError(f"{where}: min_thrust must be a real number or tensor, got {m.dtype}")
+        if not bool(torch.isfinite(m).all()) or not bool((m > 0).all()):
+            raise ValueError(f"{where}: min_thrust must be finite and > 0 (or None to disable "
+                             f"thrust positivity), got {min_thrust!r}")
+
+
+def _attitude_reference(u_p: torch.Tensor, psi_r, tilt_max, min_thrust) -> AttitudeReference:
+    """:func:`attitude_reference` without argument validation (for the hot path)."""
+    ux, uy, uz = u_p.unbind(-1)
+    zero = torch.zeros_like(uz)
+    if min_thrust is not None:
+        m = torch.as_tensor(min_thrust, dtype=u_p.dtype, device=u_p.device)
+        thrust_limited = (uz < m).to(u_p.dtype)
+        uz = torch.maximum(uz, m)
+    else:
+        thrust_limited = zero
+    if tilt_max is not None:
+        # Allowed horizontal magnitude for the (limited) vertical part: |h| <= tan(tilt) u_z.
+        h_max = math.tan(tilt_max) * uz
+        h2 = ux * ux + uy * uy
+        over = h2 > h_max * h_max
+        # Double-where: the sqrt is only differentiated where |h| > h_max > 0, so hover
+        # (h = 0) has a finite gradient.
+        h_norm = torch.sqrt(torch.where(over, h2, torch.ones_like(h2)))
+        scale = torch.where(over, h_max / h_norm, torch.ones_like(h2))
+        ux, uy = ux * scale, uy * scale
+        tilt_limited = over.to(u_p.dtype)
+    else:
+        tilt_limited = zero
+    u_lim = torch.stack((ux, uy, uz), dim=-1)
+    u_z = torch.linalg.vector_norm(u_lim, dim=-1)
+    psi = torch.as_tensor(psi_r, dtype=u_p.dtype, device=u_p.device).expand_as(u_z)
+    c_psi, s_psi = torch.cos(psi), torch.sin(psi)
+    # n' = Rz(psi)^T u = u_z [c_phi s_theta, -s_phi, c_phi c_theta]; atan2 needs no
+    # normalisation and is better conditioned than asin near |phi| = 90 deg.
+    a = c_psi * ux + s_psi * uy          # u_z c_phi s_theta
+    b = s_psi * ux - c_psi * uy          # u_z s_phi
+    phi = torch.atan2(b, torch.sqrt(a * a + uz * uz))   # c_phi >= 0 branch
+    theta = torch.atan2(a, uz)
+    theta_r = torch.stack((phi, theta, psi), dim=-1)
+    return AttitudeReference(theta_r, u_z, u_lim, torch.stack((thrust_limited, tilt_limited), -1))
+
+
+def attitude_reference(
+    u_p: torch.Tensor,
+    psi_r: torch.Tensor | float = 0.0,
+    tilt_max: float | None = DEFAULT_TILT_MAX,
+    min_thrust: torch.Tensor | float | None = DEFAULT_MIN_THRUST_FRACTION * GRAVITY,
+) -> AttitudeReference:
+    """Attitude reference and thrust from the virtual input: the exact inverse of eq. (2).
+
+    Solves ``u_z R_IB(phi_r, theta_r, psi_r) e3 = u_p`` for ``(phi_r, theta_r, u_z)`` at the
+    given yaw reference ``psi_r``, with ``R_IB = Rz(psi) Ry(theta) Rx(phi)``. With
+    ``n' = Rz(psi_r)^T u_p / |u_p| = [c_phi s_theta, -s_phi, c_phi c_theta]``::
+
+        phi_r   = asin(s_psi n_x - c_psi n_y)      (computed as an atan2, same value)
+        theta_r = atan2(c_psi n_x + s_psi n_y, n_z)
+        u_z     = |u_p|
+
+    Corrections to the paper's eq. (20) (NOTES.md items 1-2):
+
+    * eq. (20) uses the *current* angles ``phi_i, theta_i, psi_i`` where the *reference*
+      angles belong (it is then an implicit equation; the true reference is its fixed
+      point, which this function returns in closed form);
+    * it divides by ``cos psi`` and ``cos phi`` (singular at ``psi = +-90 deg``); the
+      closed form above has no such singularity;
+    * ``u_z = u_p^z / (cos theta cos phi)`` with current angles is the thrust only once the
+      attitude is reached; the exact inverse gives ``u_z = |u_p|``;
+    * the second row of eq. (2) it inverts has a misprint (``cos psi sin psi`` for
+      ``sin phi cos psi``).
+
+    Limits (applied *before* the inversion, in this order; NOTES.md: without them three of
+    the four followers flip at the paper's initial conditions):
+
+    1. thrust positivity: ``u_p,z <- max(u_p,z, min_thrust)``;
+    2. tilt limit: if the angle between ``u_p`` and ``e3`` exceeds ``tilt_max``, the
+       horizontal part is scaled down to ``tan(tilt_max) u_p,z``; the vertical part is
+       kept (altitude control has priority over horizontal motion).
+
+    Parameters
+    ----------
+    u_p : torch.Tensor, shape (..., 3)
+        Virtual input of eq. (2) (commanded acceleration divided by ``b_p``).
+    psi_r : float or torch.Tensor broadcastable to ``u_p.shape[:-1]``
+        Yaw reference [rad].
+    tilt_max : float or None
+        Tilt limit [rad], in ``(0, pi/2)``; default :data:`DEFAULT_TILT_MAX` (45 deg).
+        ``None`` disables it (requires ``min_thrust=None`` too to be paper-literal).
+    min_thrust : float, torch.Tensor or None
+        Lower bound on ``u_p,z`` (units of ``u_p``), > 0. Default ``0.1 g`` (10 % of hover
+        at ``b_p = 1``, the paper's value); for other ``b_p`` use ``0.1 g / b_p``. ``None``
+        disables it (paper-literal; then ``u_p,z < 0`` gives ``|theta_r| > 90 deg`` and
+        ``u_p = 0`` gives NaN).
+
+    Returns
+    -------
+    AttitudeReference
+        ``(theta_r (..., 3), u_z (...,), u_p limited (..., 3), saturated (..., 2))``.
+
+    Notes
+    -----
+    Piecewise smooth in ``u_p`` (``torch.maximum``/``torch.where``, no Python branching on
+    values), so ``torch.func.jacfwd`` through it is finite everywhere, hover included.
+    """
+    if not isinstance(u_p, torch.Tensor):
+        raise TypeError(f"attitude_reference: u_p must be a torch.Tensor, got {type(u_p).__name__}")
+    if u_p.ndim < 1 or u_p.shape[-1] != 3:
+        raise ValueError(f"attitude_reference: u_p must have shape (..., 3), got {tuple(u_p.shape)}")
+    if not u_p.is_floating_point():
+        raise TypeError(f"attitude_reference: u_p must be floating point, got {u_p.dtype}")
+    _check_limits(tilt_max, min_thrust, "attitude_reference")
+    psi_t = torch.as_tensor(psi_r, dtype=u_p.dtype, device=u_p.device)
+    try:
+        torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"attitude_reference: psi_r must broadcast to {tuple(u_p.shape[:-1])}, "
+                         f"got shape {tuple(psi_t.shape)}") from None
+    if torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1]) != u_p.shape[:-1]:
+        raise ValueError(f"attitude_reference: psi_r of shape {tuple(psi_t.shape)} would enlarge "
+                         f"the batch shape {tuple(u_p.shape[:-1])} of u_p")
+    return _attitude_reference(u_p, psi_t, tilt_max, min_thrust)
+
+
+# --------------------------------------------------------------------------------------
+# Reference prefilter
+# --------------------------------------------------------------------------------------
+
+
+class ReferencePrefilter(nn.Module):
+    """Second-order low-pass on the attitude reference, giving an exact reference rate.
+
+    Per axis: ``Theta_f'' = omega^2 (Theta_r - Theta_f) - 2 zeta omega Theta_f'``. The
+    controller state is ``c = [Theta_f (3), Theta_f' (3)]`` (``n_states = 6``), started at
+    the vehicle's current attitude with zero rate (:meth:`initial_state`), so the attitude
+    error starts at exactly zero.
+
+    Why (NOTES.md, measured facts): the optimal attitude loop's angle mode decays at only
+    ~0.98 1/s, so a moving reference must enter the attitude error with its rate,
+    ``delta_Theta = [Theta - Theta_ref; Theta_dot - Theta_ref_dot]``. Differentiating
+    ``Theta_r`` itself would need ``d u_p / dt`` and hence the vehicle's acceleration (the
+    model); the prefilter gives ``Theta_ref_dot`` exactly (it is a state) and model-free,
+    and it removes the step of ``Theta_r`` at ``t = 0``. The paper has no prefilter
+    (it tracks ``Theta_r`` with an implicit zero rate); this is a documented addition.
+
+    Parameters
+    ----------
+    omega : float or torch.Tensor of shape (3,)
+        Natural frequency per axis [rad/s], > 0; default :data:`DEFAULT_PREFILTER_OMEGA`.
+    zeta : float or torch.Tensor of shape (3,)
+        Damping ratio per axis, > 0; default :data:`DEFAULT_PREFILTER_ZETA` (critical).
+    """
+
+    n_states = 6
+
+    def __init__(self, omega: float | torch.Tensor = DEFAULT_PREFILTER_OMEGA,
+                 zeta: float | torch.Tensor = DEFAULT_PREFILTER_ZETA):
+        super().__init__()
+        for name, v in (("omega", omega), ("zeta", zeta)):
+            t = torch.as_tensor(v, dtype=torch.float64)
+            if t.ndim > 1 or (t.ndim == 1 and t.shape[0] != 3):
+                raise ValueError(f"ReferencePrefilter: {name} must be a scalar or have shape (3,), "
+                                 f"got shape {tuple(t.shape)}")
+            if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
+                raise ValueError(f"ReferencePrefilter: {name} must be finite and > 0, got {v!r}")
+            self.register_buffer(name, t.expand(3).clone())
+
+    def initial_state(self, theta: torch.Tensor, theta_dot: torch.Tensor | None = None) -> torch.Tensor:
+        """``c(0) = [theta, theta_dot]``, ``theta_dot = 0`` unless given; shape ``(..., 6)``."""
+        if theta.shape[-1:] != (3,):
+            raise ValueError(f"ReferencePrefilter.initial_state: theta must have shape (..., 3), "
+                             f"got {tuple(theta.shape)}")
+        rate = torch.zeros_like(theta) if theta_dot is None else theta_dot.expand_as(theta)
+        return torch.cat((theta, rate), dim=-1)
+
+    @staticmethod
+    def output(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Theta_ref, Theta_ref_dot)`` [rad, rad/s] from the state ``c`` of shape (..., 6)."""
+        return c[..., :3], c[..., 3:]
+
+    def derivative(self, c: torch.Tensor, theta_r: torch.Tensor) -> torch.Tensor:
+        """``dc/dt`` for the raw reference ``theta_r (..., 3)`` [rad]; shape ``(..., 6)``."""
+        w = self.omega.to(c.dtype)
+        z = self.zeta.to(c.dtype)
+        th, rate = c[..., :3], c[..., 3:]
+        acc = w * w * (theta_r - th) - 2.0 * z * w * rate
+        return torch.cat((rate, acc), dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"omega={self.omega.tolist()}, zeta={self.zeta.tolist()}"
+
+
+# --------------------------------------------------------------------------------------
+# Policies
+# --------------------------------------------------------------------------------------
+
+
+class LinearPolicy(nn.Module):
+    """Linear state feedback ``u = K delta``, batched.
+
+    Parameters
+    ----------
+    K : torch.Tensor, shape (m, n) or (n_f, m, n)
+        Gain, shared by all followers or one per follower. Stored as the buffer ``.K``
+        (moves with ``.to()``, saved in ``state_dict``); cast to the input's dtype on use.
+
+    Calling the policy with ``delta`` of shape ``(..., n)`` (shared K) or ``(..., n_f, n)``
+    (per-follower K) returns ``u`` of shape ``(..., m)`` / ``(..., n_f, m)``.
+    """
+
+    def __init__(self, K: torch.Tensor):
+        super().__init__()
+        if not isinstance(K, torch.Tensor):
+            raise TypeError(f"LinearPolicy: K must be a torch.Tensor, got {type(K).__name__}")
+        if not K.is_floating_point():
+            raise TypeError(f"LinearPolicy: K must be floating point, got {K.dtype}")
+        if K.ndim not in (2, 3):
+            raise ValueError(f"LinearPolicy: K must have shape (m, n) or (n_f, m, n), "
+                             f"got {tuple(K.shape)}")
+        if not bool(torch.isfinite(K).all()):
+            raise ValueError("LinearPolicy: K contains NaN or Inf")
+        self.register_buffer("K", K.detach().clone())
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.K.shape[-2]
+
+    @property
+    def n(self) -> int:
+        """State (error) dimension."""
+        return self.K.shape[-1]
+
+    def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        K = self.K.to(dtype=delta.dtype)
+        if delta.shape[-1] != self.n:
+            raise ValueError(f"LinearPolicy: delta must have shape (..., {self.n}), "
+                             f"got {tuple(delta.shape)}")
+        if K.ndim == 2:
+            return delta @ K.mT
+        if delta.ndim < 2 or delta.shape[-2] != K.shape[0]:
+            raise ValueError(f"LinearPolicy: per-follower K of shape {tuple(K.shape)} needs delta "
+                             f"of shape (..., {K.shape[0]}, {self.n}), got {tuple(delta.shape)}")
+        return (K @ delta.unsqueeze(-1)).squeeze(-1)
+
+    def extra_repr(self) -> str:
+        return f"K shape={tuple(self.K.shape)}"
+
+
+# --------------------------------------------------------------------------------------
+# Controllers
+# --------------------------------------------------------------------------------------
+
+
+def _check_callable(name: str, v, where: str) -> None:
+    if v is not None and not callable(v):
+        raise TypeError(f"{where}: {name} must be callable or None, got {type(v).__name__}")
+
+
+def _followers_of(state) -> torch.Tensor:
+    return state if isinstance(state, torch.Tensor) else state.followers
+
+
+def _check_team(state, n_c: int, where: str) -> None:
+    x, xi = state.followers, state.observers
+    if x.ndim != 3 or x.shape[-1] != 12:
+        raise ValueError(f"{where}: state.followers must have shape (W, n_f, 12), got {tuple(x.shape)}")
+    if xi.shape != x.shape[:-1] + (6,):
+        raise ValueError(f"{where}: state.observers must have shape {tuple(x.shape[:-1]) + (6,)}, "
+                         f"got {tuple(xi.shape)}")
+    if n_c and state.ctrl.shape != x.shape[:-1] + (n_c,):
+        raise ValueError(f"{where}: state.ctrl must have shape {tuple(x.shape[:-1]) + (n_c,)}, "
+                         f"got {tuple(state.ctrl.shape)}")
+
+
+class ObserverReference:
+    """Each follower's position reference from its containment observer, with exact rates.
+
+    ``r = p_hat_r``, ``r_dot = xi_dot[:3]`` and ``r_ddot = d/dt xi_dot[:3]``. With
+    ``xi_dot = f_l(xi) + rho eps(xi, zeta)`` (eq. (7)), ``f_l(xi)[:3] = xi[3:]`` (the leader
+    state is ``[p; p_dot]`` by definition, eq. (4)) and ``eps`` linear in its arguments,
+    ``r_ddot = xi_dot[3:] + rho eps(xi_dot, zeta_dot)[:3]``: the follower's own observer, its
+    neighbours' observers and the leaders it hears, nothing of the vehicle. Using ``r_dot``
+    rather than ``v_hat_r`` makes the position error channel exactly linear (``p_hat_r``
+    moves at ``v_hat_r + rho eps_p``, not at ``v_hat_r``); see docs/paper-deviations.md.
+
+    Parameters
+    ----------
+    sim : TeamSimulator (or any object with ``observer_rate``, ``leader_dynamics``, ``A``,
+        ``pinning`` and ``observer_gain``)
+    """
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def __call__(self, state):
+        sim = self.sim
+        xi_dot = sim.observer_rate(state)
+        eps_rate = observer_error(xi_dot, sim.leader_dynamics(state.leaders), sim.A, sim.pinning)
+        return state.observers[..., :3], xi_dot[..., :3], xi_dot[..., 3:] + sim.observer_gain * eps_rate[..., :3]
+
+
+class CascadeController(nn.Module):
+    """Cascade containment controller of one team per world (the paper's Section III).
+
+    For each follower, with ``(r, r_dot, r_ddot)`` its position reference and the reference's
+    exact first and second time derivatives (from its containment observer, see
+    :class:`ObserverReference`; all computed from information the follower has, so they are
+    a legitimate feedforward):
+
+    1. ``delta_p = [p - r; v - r_dot]``;
+    2. ``nu = position_policy(delta_p)`` (+ ``exploration_position(t)``);
+    3. ``u_ff = (r_ddot + g e3) / b_p_nominal`` and ``u_p = u_ff + nu``;
+    4. ``Theta_r, u_z = attitude_reference(u_p, psi_r)`` (limits applied, see there);
+    5. ``(Theta_ref, Theta_ref_dot)`` = prefilter state, or ``(Theta_r, 0)`` without
+       prefilter (the paper-literal reading);
+    6. ``delta_Theta = [Theta - Theta_ref; Theta_dot - Theta_ref_dot]``;
+    7. ``u_Theta = attitude_policy(delta_Theta)`` (+ ``exploration_attitude(t)``);
+    8. ``u = [u_z, u_Theta]``.
+
+    Feedforward and model knowledge: feeding forward the reference's acceleration is what
+    brings the position error under 0.5 m (NOTES.md: feeding forward only ``f_l(xi)``
+    leaves errors up to 1.6 m). ``b_p_nominal`` is the only model-like number in the law.
+    With the true ``b_p`` the position channel is exactly
+    ``delta_p_dot = A delta_p + B nu + D Delta_p``, ``B = [0; b_p I]``, with
+    ``Delta_p = (b_p / b_p_nominal - 1)(r_ddot + g e3) + b_p (u_z R e3 - u_p) + d_p / m``:
+    the nominal-gain mismatch, the attitude-tracking error and the disturbance all enter
+    ``Delta_p``, which the H-infinity design attenuates (gamma_p), and which the learner
+    sees in its data.
+
+    Parameters
+    ----------
+    position_policy : callable
+        ``delta_p (W, n_f, 6) -> nu (W, n_f, 3)``, e.g. :class:`LinearPolicy`.
+    attitude_policy : callable
+        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)``.
+    reference : callable or None
+        ``state -> (r, r_dot, r_ddot)``, each (W, n_f, 3), e.g. :class:`ObserverReference`.
+        ``None``: ``r = p_hat_r``, ``r_dot = v_hat_r`` and no acceleration feedforward
+        (gravity compensation only).
+    b_p_nominal : float or torch.Tensor of shape (n_f,)
+        Nominal translational input gain ``k_omega / m`` used in the feedforward, > 0.
+    yaw_ref : float, torch.Tensor broadcastable to (W, n_f), or callable ``t -> tensor``
+        Yaw reference ``psi_r`` [rad] (the paper does not give one; default 0).
+    tilt_max : float or None
+        Tilt limit [rad]; default :data:`DEFAULT_TILT_MAX`; ``None`` disables.
+    min_thrust : float, torch.Tensor of shape (n_f,), or None
+        Lower bound on ``u_p,z``; default ``DEFAULT_MIN_THRUST_FRACTION * g / b_p_nominal``
+        (10 % of nominal hover); ``None`` disables (paper-literal, together with
+        ``tilt_max=None``).
+    prefilter : ReferencePrefilter or None
+        Reference prefilter; ``None`` tracks ``Theta_r`` with zero reference rate.
+    exploration_position, exploration_attitude : callable or None
+        ``t -> (W, n_f, 3)`` (or broadcastable) signals added to ``nu`` / ``u_Theta``
+        (behaviour policy for off-policy learning), e.g. :class:`~torchcontain.signals.SumOfSinusoids`.
+        The position exploration is added *before* the limits.
+
+    Attributes
+    ----------
+    n_states : int
+        Controller states per follower: 6 with a prefilter, else 0.
+
+    Signals (all ``(W, n_f, k)``): ``u_p`` (after limits), ``u_p_raw``, ``u_ff``, ``nu``
+    (policy + exploration, before limits), ``nu_applied = u_p - u_ff`` (after limits: the
+    channel input a learner should record when a limit can be active; otherwise equal to
+    ``nu``), ``u_z`` (1), ``theta_ref`` (tracked by the
+    attitude loop), ``theta_ref_dot``, ``theta_ref_raw`` (``Theta_r``), ``delta_p`` (6),
+    ``delta_theta`` (6), ``u_theta``, ``thrust_limited`` (1), ``tilt_limited`` (1).
+    """
+
+    def __init__(
+        self,
+        position_policy: Callable[[torch.Tensor], torch.Tensor],
+        attitude_policy: Callable[[torch.Tensor], torch.Tensor],
+        reference: Callable[[object], tuple] | None,
+        b_p_nominal: float | torch.Tensor,
+        *,
+        yaw_ref: float | torch.Tensor | TimeSignal = 0.0,
+        tilt_max: float | None = DEFAULT_TILT_MAX,
+        min_thrust: float | torch.Tensor | None | _Default = _DEFAULT,
+        prefilter: ReferencePrefilter | None = None,
+        exploration_position: TimeSignal | None = None,
+        exploration_attitude: TimeSignal | None = None,
+    ):
+        super().__init__()
+        where = "CascadeController"
+        for name, v in (("position_policy", position_policy), ("attitude_policy", attitude_policy)):
+            if not callable(v):
+                raise TypeError(f"{where}: {name} must be callable, got {type(v).__name__}")
+        _check_callable("reference", reference, where)
+        _check_callable("exploration_position", exploration_position, where)
+        _check_callable("exploration_attitude", exploration_attitude, where)
+        if prefilter is not None and not isinstance(prefilter, ReferencePrefilter):
+            raise TypeError(f"{where}: prefilter must be a ReferencePrefilter or None, "
+                            f"got {type(prefilter).__name__}")
+        b = torch.as_tensor(b_p_nominal, dtype=torch.float64) if not isinstance(b_p_nominal, torch.Tensor) \
+            else b_p_nominal.detach().clone()
+        if b.ndim > 1:
+            raise ValueError(f"{where}: b_p_nominal must be a scalar or have shape (n_f,), "
+                             f"got shape {tuple(b.shape)}")
+        if not bool(torch.isfinite(b).all()) or not bool((b > 0).all()):
+            raise ValueError(f"{where}: b_p_nominal must be finite and > 0, got {b_p_nominal!r}")
+        if isinstance(min_thrust, _Default):
+            min_thrust = DEFAULT_MIN_THRUST_FRACTION * GRAVITY / b
+        elif min_thrust is not None:
+            min_thrust = torch.as_tensor(min_thrust, dtype=b.dtype)
+            if min_thrust.ndim > 1:
+                raise ValueError(f"{where}: min_thrust must be a scalar or have shape (n_f,), "
+                                 f"got shape {tuple(min_thrust.shape)}")
+        _check_limits(tilt_max, min_thrust, where)
+        if not callable(yaw_ref):
+            y = torch.as_tensor(yaw_ref, dtype=torch.float64) if not isinstance(yaw_ref, torch.Tensor) \
+                else yaw_ref.detach().clone()
+            if not bool(torch.isfinite(y).all()):
+                raise ValueError(f"{where}: yaw_ref contains NaN or Inf")
+            if y.ndim > 2:
+                raise ValueError(f"{where}: yaw_ref must broadcast to (W, n_f), got shape {tuple(y.shape)}")
+            self.register_buffer("yaw_ref", y)
+        else:
+            self.yaw_ref = yaw_ref
+        self.position_policy = position_policy
+        self.attitude_policy = attitude_policy
+        self.reference = reference
+        self.register_buffer("b_p_nominal", b)
+        self.tilt_max = None if tilt_max is None else float(tilt_max)
+        if min_thrust is None:
+            self.min_thrust = None
+        else:
+            self.register_buffer("min_thrust", min_thrust)
+        self.prefilter = prefilter
+        self.exploration_position = exploration_position
+        self.exploration_attitude = exploration_attitude
+        self.n_states = 0 if prefilter is None else prefilter.n_states
+
+    def initial_state(self, state) -> torch.Tensor:
+        """Controller state at the start of a flight, shape ``(W, n_f, n_states)``.
+
+        ``state`` is a ``TeamState`` or the followers' tensor ``(W, n_f, 12)``; the prefilter
+        starts at the current attitude with zero rate.
+        """
+        x = _followers_of(state)
+        if x.ndim != 3 or x.shape[-1] != 12:
+            raise ValueError(f"CascadeController.initial_state: followers must have shape "
+                             f"(W, n_f, 12), got {tuple(x.shape)}")
+        if self.prefilter is None:
+            return x.new_zeros(x.shape[:-1] + (0,))
+        return self.prefilter.initial_state(x[..., 6:9])
+
+    def _psi_r(self, t, like: torch.Tensor) -> torch.Tensor:
+        y = self.yaw_ref(t) if callable(self.yaw_ref) else self.yaw_ref
+        return torch.as_tensor(y, dtype=like.dtype, device=like.device).expand(like.shape[:-1])
+
+    def forward(self, t, state):
+        _check_team(state, self.n_states, "CascadeController")
+        x, xi = state.followers, state.observers
+        dt = x.dtype
+        p, v, th, th_dot = x[..., 0:3], x[..., 3:6], x[..., 6:9], x[..., 9:12]
+        b = self.b_p_nominal.to(dt)
+        b = b.unsqueeze(-1) if b.ndim == 1 else b
+
+        # Position channel.
+        if self.reference is None:
+            r, r_dot, r_ddot = xi[..., :3], xi[..., 3:], torch.zeros_like(p)
+        else:
+            r, r_dot, r_ddot = self.reference(state)
+        delta_p = torch.cat((p - r, v - r_dot), dim=-1)
+        nu = self.position_policy(delta_p)
+        if self.exploration_position is not None:
+            nu = nu + self.exploration_position(t)
+        g_e3 = torch.tensor((0.0, 0.0, GRAVITY), dtype=dt, device=x.device)
+        u_ff = (r_ddot + g_e3) / b
+        u_p_raw = u_ff + nu
+
+        # Attitude reference (eq. (20) corrected) with limits.
+        min_thrust = None if self.min_thrust is None else (
+            self.min_thrust.to(dt) if self.min_thrust.ndim == 0 else self.min_thrust.to(dt).expand(x.shape[:-1]))
+        ref = _attitude_reference(u_p_raw, self._psi_r(t, x), self.tilt_max, min_thrust)
+
+        if self.prefilter is None:
+            th_ref, th_ref_dot = ref.theta_r, torch.zeros_like(ref.theta_r)
+            ctrl_dot = None
+        else:
+            c = state.ctrl
+            th_ref, th_ref_dot = self.prefilter.output(c)
+            ctrl_dot = self.prefilter.derivative(c, ref.theta_r)
+
+        # Attitude channel.
+        delta_th = torch.cat((th - th_ref, th_dot - th_ref_dot), dim=-1)
+        u_th = self.attitude_policy(delta_th)
+        if self.exploration_attitude is not None:
+            u_th = u_th + self.exploration_attitude(t)
+        u_z = ref.u_z.unsqueeze(-1)
+        u = torch.cat((u_z, u_th), dim=-1)
+        signals = {
+            "r": r, "r_dot": r_dot, "r_ddot": r_ddot,
+            "u_p": ref.u_p, "u_p_raw": u_p_raw, "u_ff": u_ff, "nu": nu, "nu_applied": ref.u_p - u_ff,
+            "u_z": u_z,
+            "theta_ref": th_ref, "theta_ref_dot": th_ref_dot, "theta_ref_raw": ref.theta_r,
+            "delta_p": delta_p, "delta_theta": delta_th, "u_theta": u_th,
+            "thrust_limited": ref.saturated[..., 0:1], "tilt_limited": ref.saturated[..., 1:2],
+        }
+        return u, ctrl_dot, signals
+
+
+class HoverAttitudeController(nn.Module):
+    """Attitude-channel data collection: constant thrust, attitude loop only.
+
+    The rotational dynamics do not depend on the translational state, so the attitude
+    channel can be excited alone: ``u = [u_z_hover, u_Theta]`` with
+    ``u_Theta = attitude_policy(delta_Theta) + exploration_attitude(t)`` and
+    ``delta_Theta = [Theta - Theta_ref; Theta_dot]`` for a constant reference (zero rate).
+
+    Parameters
+    ----------
+    attitude_policy : callable
+        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)``.
+    u_z_hover : float or torch.Tensor broadcastable to (W, n_f)
+        Constant collective command (e.g. ``g / b_p``, units of ``u_z``).
+    exploration_attitude : callable or None
+        ``t -> (W, n_f, 3)`` (or broadcastable) added to ``u_Theta``.
+    attitude_ref : float or torch.Tensor broadcastable to (W, n_f, 3)
+        Constant attitude reference [rad]; default 0.
+
+    ``n_states = 0``. Signals: ``delta_theta`` (6), ``u_theta`` (3), ``theta_ref`` (3),
+    ``u_z`` (1).
+    """
+
+    n_states = 0
+
+    def __init__(self, attitude_policy: Callable[[torch.Tensor], torch.Tensor],
+                 u_z_hover: float | torch.Tensor, exploration_attitude: TimeSignal | None = None,
+                 attitude_ref: float | torch.Tensor = 0.0):
+        super().__init__()
+        where = "HoverAttitudeController"
+        if not callable(attitude_policy):
+            raise TypeError(f"{where}: attitude_policy must be callable, got {type(attitude_policy).__name__}")
+        _check_callable("exploration_attitude", exploration_attitude, where)
+        uz = torch.as_tensor(u_z_hover, dtype=torch.float64) if not isinstance(u_z_hover, torch.Tensor) \
+            else u_z_hover.detach().clone()
+        if uz.ndim > 2 or not bool(torch.isfinite(uz).all()) or not bool((uz >= 0).all()):
+            raise ValueError(f"{where}: u_z_hover must be finite, >= 0 and broadcast to (W, n_f), "
+                             f"got {u_z_hover!r}")
+        ref = torch.as_tensor(attitude_ref, dtype=torch.float64) if not isinstance(attitude_ref, torch.Tensor) \
+            else attitude_ref.detach().clone()
+        if ref.ndim > 3 or (ref.ndim >= 1 and ref.shape[-1] not in (1, 3)) or not bool(torch.isfinite(ref).all()):
+            raise ValueError(f"{where}: attitude_ref must be finite and broadcast to (W, n_f, 3), "
+                             f"got shape {tuple(ref.shape)}")
+        self.attitude_policy = attitude_policy
+        self.exploration_attitude = exploration_attitude
+        self.register_buffer("u_z_hover", uz)
+        self.register_buffer("attitude_ref", ref)
+
+    def initial_state(self, state) -> torch.Tensor:
+        """Empty controller state, shape ``(W, n_f, 0)``."""
+        x = _followers_of(state)
+        return x.new_zeros(x.shape[:-1] + (0,))
+
+    def forward(self, t, state):
+        x = state.followers
+        if x.ndim != 3 or x.shape[-1] != 12:
+            raise ValueError(f"HoverAttitudeController: state.followers must have shape (W, n_f, 12), "
+                             f"got {tuple(x.shape)}")
+        th, th_dot = x[..., 6:9], x[..., 9:12]
+        th_ref = self.attitude_ref.to(x.dtype).expand_as(th)
+        delta_th = torch.cat((th - th_ref, th_dot), dim=-1)
+        u_th = self.attitude_policy(delta_th)
+        if self.exploration_attitude is not None:
+            u_th = u_th + self.exploration_attitude(t)
+        u_z = self.u_z_hover.to(x.dtype).expand(x.shape[:-1]).unsqueeze(-1)
+        u = torch.cat((u_z, u_th), dim=-1)
+        return u, None, {"delta_theta": delta_th, "u_theta": u_th, "theta_ref": th_ref, "u_z": u_z}

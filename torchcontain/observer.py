@@ -1,0 +1,112 @@
+"""Distributed containment observers, eq. (7).
+
+Each follower ``i`` runs ``xi_i = [p_hat_r (3), v_hat_r (3)]`` with::
+
+    eps_i  = sum_j A[i, j] (xi_j - xi_i) + sum_v pinning[i, v] (zeta_v - xi_i)
+    xi_dot_i = f_l(xi_i) + gain * eps_i
+
+``A[i, j] > 0`` means follower ``i`` receives follower ``j``'s observer state;
+``pinning[i, v] > 0`` means it receives leader ``v``'s state. The paper writes the leader
+term with the path indicators ``rho_i^v``; we use direct pinning weights (NOTES.md
+item 8). Graph validation (connectivity, gain bound) is in :mod:`torchcontain.graph`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+__all__ = ["observer_error", "observer_rhs", "graph_tensors"]
+
+
+def graph_tensors(A, pinning=None, n_f: int | None = None, n_l: int | None = None, fn: str = "observer"):
+    """``(A, pinning)`` as tensors from tensors or from a graph object.
+
+    ``A`` may be a tensor (then ``pinning`` is required) or any object with ``.A`` and
+    ``.pinning`` attributes (e.g. :class:`torchcontain.graph.CommunicationGraph`), in which
+    case ``pinning`` must be None. Checks shapes ``(..., n_f, n_f)`` and ``(..., n_f, n_l)``
+    and, if given, the expected ``n_f`` and ``n_l``.
+    """
+    if not torch.is_tensor(A) and hasattr(A, "A") and hasattr(A, "pinning"):
+        if pinning is not None:
+            raise ValueError(f"{fn}: pass either a graph object or the tensors (A, pinning), not both")
+        A, pinning = A.A, A.pinning
+    for name, v in (("A", A), ("pinning", pinning)):
+        if not torch.is_tensor(v):
+            raise TypeError(f"{fn}: {name} must be a torch.Tensor (or pass a graph with .A and .pinning), "
+                            f"got {type(v).__name__}")
+        if v.ndim < 2:
+            raise ValueError(f"{fn}: {name} must be a matrix, got shape {tuple(v.shape)}")
+    if A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"{fn}: A must have shape (n_f, n_f), got {tuple(A.shape)}")
+    if pinning.shape[-2] != A.shape[-1]:
+        raise ValueError(f"{fn}: pinning must have shape (n_f, n_l) with n_f = {A.shape[-1]} (from A), "
+                         f"got {tuple(pinning.shape)}")
+    if n_f is not None and A.shape[-1] != n_f:
+        raise ValueError(f"{fn}: A must be ({n_f}, {n_f}) for {n_f} followers, got {tuple(A.shape)}")
+    if n_l is not None and pinning.shape[-1] != n_l:
+        raise ValueError(f"{fn}: pinning must be ({A.shape[-1]}, {n_l}) for {n_l} leaders, got {tuple(pinning.shape)}")
+    return A, pinning
+
+
+def _error(xi, zeta, A, pinning):
+    # sum_j a_ij (xi_j - xi_i) = (A xi)_i - deg_i xi_i, same for the leader term.
+    deg = (A.sum(-1) + pinning.sum(-1)).unsqueeze(-1)
+    return torch.matmul(A, xi) + torch.matmul(pinning, zeta) - deg * xi
+
+
+def _check_states(xi, zeta, fn):
+    for name, v, rows in (("xi", xi, "n_f"), ("zeta", zeta, "n_l")):
+        if not torch.is_tensor(v):
+            raise TypeError(f"{fn}: {name} must be a torch.Tensor, got {type(v).__name__}")
+        if v.ndim < 2 or v.shape[-1] != 6:
+            raise ValueError(f"{fn}: {name} must have shape (W, {rows}, 6), got {tuple(v.shape)}")
+
+
+def observer_error(xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None) -> torch.Tensor:
+    """Local estimation errors ``eps_i`` of eq. (7).
+
+    Parameters
+    ----------
+    xi : torch.Tensor, shape (W, n_f, 6)
+        Observer states ``[p_hat_r (m), v_hat_r (m/s)]``.
+    zeta : torch.Tensor, shape (W, n_l, 6)
+        Leader states ``[p (m), v (m/s)]``.
+    A : torch.Tensor (n_f, n_f) or graph object
+        Follower adjacency weights (or a graph with ``.A`` and ``.pinning``).
+    pinning : torch.Tensor (n_f, n_l), optional
+        Leader-to-follower weights (omit when ``A`` is a graph object).
+
+    Returns
+    -------
+    torch.Tensor, shape (W, n_f, 6)
+    """
+    _check_states(xi, zeta, "observer_error")
+    A, pinning = graph_tensors(A, pinning, xi.shape[-2], zeta.shape[-2], "observer_error")
+    return _error(xi, zeta, A, pinning)
+
+
+def observer_rhs(xi: torch.Tensor, zeta: torch.Tensor, A, pinning, f_l: Callable[[torch.Tensor], torch.Tensor],
+                 gain: float | torch.Tensor) -> torch.Tensor:
+    """Observer dynamics ``xi_dot = f_l(xi) + gain * eps``, eq. (7).
+
+    Parameters
+    ----------
+    xi, zeta, A, pinning
+        As in :func:`observer_error` (``pinning`` may be None when ``A`` is a graph).
+    f_l : callable
+        Leader dynamics ``(..., 6) -> (..., 6)``.
+    gain : float or tensor broadcastable to (W, n_f, 1)
+        Observer gain ``varrho_l`` [1/s], positive.
+
+    Returns
+    -------
+    torch.Tensor, shape (W, n_f, 6)
+        ``[v_hat_r, a_hat_r]`` rate of the observer states.
+    """
+    _check_states(xi, zeta, "observer_rhs")
+    A, pinning = graph_tensors(A, pinning, xi.shape[-2], zeta.shape[-2], "observer_rhs")
+    if isinstance(gain, (int, float)) and not (gain > 0 and gain != float("inf")):
+        raise ValueError(f"observer_rhs: gain must be a finite positive number, got {gain!r}")
+    return f_l(xi) + gain * _error(xi, zeta, A, pinning)

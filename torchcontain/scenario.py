@@ -1,0 +1,182 @@
+"""The paper's Section IV scenario: every printed number, and a documented choice where
+the paper is silent (see ``docs/paper-deviations.md``).
+
+A :class:`Scenario` bundles what the simulator needs for one world: vehicle parameters,
+communication graph, leader dynamics, disturbances and initial states. It holds no
+controller: the cascade controller is built from learned or model-based policies by
+:mod:`torchcontain.training`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from .disturbances import PaperDisturbance, ZeroDisturbance
+from .graph import CommunicationGraph
+from .leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
+from .params import QuadrotorParams
+
+#: Leaders' initial positions p_lv(0) [m], Sec. IV.
+PAPER_LEADER_POSITIONS = (
+    (-0.5, -0.4, -8.7),
+    (-7.7, -4.8, -0.2),
+    (-0.1, 0.2, 0.0),
+    (-0.5, 9.0, -0.5),
+    (-7.3, 5.0, 1.0),
+)
+#: Followers' initial positions p_fi(0) [m], Sec. IV.
+PAPER_FOLLOWER_POSITIONS = (
+    (8.0, 5.0, 0.0),
+    (-2.0, 3.0, -4.0),
+    (1.0, 6.0, 2.0),
+    (0.2, 8.4, 0.1),
+)
+
+#: Follower graph (Fig. 1 is not legible in the text): a directed ring in which follower
+#: i listens to follower i-1 (A[i, i-1] = 1), strongly connected as the paper assumes.
+PAPER_A = (
+    (0.0, 0.0, 0.0, 1.0),
+    (1.0, 0.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0, 0.0),
+    (0.0, 0.0, 1.0, 0.0),
+)
+#: Sparse leader->follower pinning (NOTES item 8): follower i hears leaders i and i+1
+#: (follower 4 hears leaders 4 and 5), so the followers converge to distinct convex
+#: combinations of all five leaders (the ring spreads every leader to every follower).
+PAPER_PINNING = (
+    (1.0, 1.0, 0.0, 0.0, 0.0),
+    (0.0, 1.0, 1.0, 0.0, 0.0),
+    (0.0, 0.0, 1.0, 1.0, 0.0),
+    (0.0, 0.0, 0.0, 1.0, 1.0),
+)
+#: Observer gain rho_l (paper silent); checked against the bound of eq. (7) in the tests.
+PAPER_OBSERVER_GAIN = 10.0
+
+OBSERVER_INITS = ("target", "follower", "zero")
+
+
+@dataclass
+class Scenario:
+    """One world of the containment problem.
+
+    Attributes
+    ----------
+    params : QuadrotorParams
+        Follower parameters, batch shape ``(n_f,)``.
+    graph : CommunicationGraph
+        Follower graph ``A`` and leader pinning weights.
+    leader_dynamics : callable
+        ``f_l(zeta) -> zeta_dot`` on ``(..., 6)``.
+    leader_lipschitz : float
+        Lipschitz constant of ``f_l`` (for the observer-gain bound of eq. (7)).
+    observer_gain : float
+        ``rho_l`` of eq. (7) [1/s].
+    disturbance : callable
+        ``d(t, W, n_f, dtype, device) -> (d_p [N], d_Theta [N m])``.
+    leaders0, followers0, observers0 : torch.Tensor
+        Initial states ``(n_l, 6)``, ``(n_f, 12)``, ``(n_f, 6)``.
+    """
+
+    params: QuadrotorParams
+    graph: CommunicationGraph
+    leader_dynamics: Callable[[torch.Tensor], torch.Tensor]
+    leader_lipschitz: float
+    observer_gain: float
+    disturbance: Callable
+    leaders0: torch.Tensor
+    followers0: torch.Tensor
+    observers0: torch.Tensor
+    name: str = "custom"
+    notes: dict = field(default_factory=dict)
+
+    @property
+    def n_followers(self) -> int:
+        return self.followers0.shape[0]
+
+    @property
+    def n_leaders(self) -> int:
+        return self.leaders0.shape[0]
+
+
+def paper_scenario(
+    observer_init: str = "target",
+    disturbance: str = "paper",
+    observer_gain: float = PAPER_OBSERVER_GAIN,
+    leader_positions=None,
+    leader_velocities=None,
+    follower_positions=None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> Scenario:
+    """Build the Section IV scenario.
+
+    Parameters
+    ----------
+    observer_init : {"target", "follower", "zero"}
+        Initial observer states (paper silent). ``"target"`` (default): each observer starts
+        at its containment target for the initial leader states, the convex combination
+        ``(M^-1 W) zeta(0)`` that eq. (7) converges to for linear leaders, so the reference
+        the follower tracks is smooth from t = 0; ``"follower"``: at its own follower's
+        position with zero velocity (the observer then jumps to its target within ~1/rho_l
+        s, at reference speeds of hundreds of m/s, which saturates every follower);
+        ``"zero"``: all at the origin (the same jump).
+    disturbance : {"paper", "zero"}
+        The printed d_p, d_Theta (applied to all four followers) or none.
+    observer_gain : float
+        rho_l [1/s].
+    leader_positions, leader_velocities, follower_positions : array-like, optional
+        Overrides of the initial states, shapes (5, 3), (5, 3), (4, 3) [m, m/s]; leaders'
+        velocities default to zero (paper silent).
+    """
+    if observer_init not in OBSERVER_INITS:
+        raise ValueError(f"observer_init: expected one of {OBSERVER_INITS}, got {observer_init!r}")
+    if disturbance not in ("paper", "zero"):
+        raise ValueError(f"disturbance: expected 'paper' or 'zero', got {disturbance!r}")
+    kw = dict(dtype=dtype, device=device)
+
+    def arr(name, value, default, shape):
+        t = torch.as_tensor(default if value is None else value, **kw)
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name}: contains NaN or Inf")
+        return t
+
+    p_l = arr("leader_positions", leader_positions, PAPER_LEADER_POSITIONS, (5, 3))
+    v_l = arr("leader_velocities", leader_velocities, torch.zeros(5, 3), (5, 3))
+    p_f = arr("follower_positions", follower_positions, PAPER_FOLLOWER_POSITIONS, (4, 3))
+    leaders0 = torch.cat([p_l, v_l], -1)
+    followers0 = torch.cat([p_f, torch.zeros(4, 9, **kw)], -1)
+    graph = CommunicationGraph(torch.tensor(PAPER_A, **kw), torch.tensor(PAPER_PINNING, **kw))
+    if observer_init == "target":
+        observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
+    elif observer_init == "follower":
+        observers0 = torch.cat([p_f, torch.zeros(4, 3, **kw)], -1)
+    else:
+        observers0 = torch.zeros(4, 6, **kw)
+    return Scenario(
+        params=QuadrotorParams.paper(4, dtype=dtype, device=device),
+        graph=graph,
+        leader_dynamics=paper_leader_dynamics,
+        leader_lipschitz=LIPSCHITZ_PAPER,
+        observer_gain=float(observer_gain),
+        disturbance=PaperDisturbance() if disturbance == "paper" else ZeroDisturbance(),
+        leaders0=leaders0,
+        followers0=followers0,
+        observers0=observers0,
+        name="paper",
+        notes={"observer_init": observer_init, "disturbance": disturbance},
+    )
+
+
+def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -> Scenario:
+    """Build the scenario described by a :class:`torchcontain.config.ScenarioConfig`."""
+    if cfg.preset != "paper":
+        raise ValueError(f"scenario.preset: expected 'paper', got {cfg.preset!r}")
+    return paper_scenario(observer_init=cfg.observer_init, disturbance=cfg.disturbance,
+                          observer_gain=cfg.observer_gain, leader_positions=cfg.leader_positions,
+                          leader_velocities=cfg.leader_velocities, follower_positions=cfg.follower_positions,
+                          dtype=dtype, device=device)

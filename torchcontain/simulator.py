@@ -1,0 +1,810 @@
+"""Vectorised simulator of quadrotor teams: leaders, containment observers, followers.
+
+``W`` independent worlds are simulated at once, each with ``n_l`` leaders
+(``zeta_dot = f_l(zeta)``, eq. (4)), ``n_f`` containment observers (eq. (7)) and ``n_f``
+quadrotor followers (eq. (1)) driven by a controller, plus an optional controller state.
+
+Controller protocol
+-------------------
+A controller is a callable ``controller(t, state)`` with ``t`` a 0-dim tensor [s] and
+``state`` a :class:`TeamState`. It returns either the commands ``u`` of shape
+``(W, n_f, 4)`` (``[u_z, u_phi, u_theta, u_psi]`` in (rad/s)^2), or a tuple
+``(u, ctrl_dot, signals)``: ``ctrl_dot`` of shape ``(W, n_f, n_c)`` (or None) is the rate
+of the controller's own state ``state.ctrl`` and ``signals`` a dict of tensors of shape
+``(W, n_f, k)`` that are recorded in :class:`Trajectory`. ``n_c`` is read from the
+controller's attribute ``n_states`` (default 0). Controllers may call
+:meth:`TeamSimulator.observer_rate` for feed-forward. With ``integrator="ros2"`` the
+controller is differentiated by ``torch.func`` (forward mode, vmapped over tangents), so
+it must be pure tensor code: no ``.item()``, no in-place writes into the state, no
+Python branching on values.
+
+Layout
+------
+The flat layout is ``(W, n)`` per world: leaders, observers, followers, controller
+states, each vehicle's components contiguous (:meth:`TeamState.pack`). Within an RK4
+step the followers are carried as 12 separate component tensors ``(W, n_f)``, so that
+``torch.compile`` vectorises the follower model over vehicles (measured ~2x faster
+than stage arithmetic on the flat layout at 65536 vehicles). The :class:`TeamState` a
+controller sees may be a view into the flat state; treat it as read-only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Callable, NamedTuple
+
+import numpy as np
+import torch
+from torch._higher_order_ops.while_loop import while_loop
+from torch.func import jvp, vmap
+
+from . import integrators
+from .disturbances import ZeroDisturbance, check_disturbance_output
+from .dynamics import apply_rotor_limits, follower_coefficients, follower_rhs_components
+from .leaders import paper_leader_dynamics
+from .observer import _error, graph_tensors
+from .params import QuadrotorParams
+
+__all__ = ["TeamState", "StepInfo", "Trajectory", "TeamSimulator", "NonFiniteStateError"]
+
+_LEADER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z")
+_FOLLOWER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "phi", "theta", "psi",
+                        "phi_dot", "theta_dot", "psi_dot")
+
+
+class NonFiniteStateError(FloatingPointError):
+    """The simulated state became NaN or Inf.
+
+    Attributes
+    ----------
+    world : int
+        Index of the first affected world.
+    kind : str
+        ``"leader"``, ``"observer"``, ``"follower"`` or ``"controller"`` (controller state).
+    vehicle : int
+        Index of the vehicle within its kind.
+    component : str
+        Name of the first non-finite state component.
+    time : float
+        Time [s] of the first non-finite state.
+    n_bad : int
+        Number of non-finite entries in the whole batch at that time.
+    """
+
+    def __init__(self, world: int, kind: str, vehicle: int, component: str, time: float, n_bad: int,
+                 note: str = ""):
+        self.world, self.kind, self.vehicle, self.component = world, kind, vehicle, component
+        self.time, self.n_bad = time, n_bad
+        super().__init__(f"non-finite state at t = {time:.9g} s in world {world}, {kind} {vehicle} "
+                         f"(component {component}); {n_bad} non-finite entries in the batch{note}")
+
+
+class TeamState(NamedTuple):
+    """State of ``W`` worlds.
+
+    Attributes
+    ----------
+    leaders : torch.Tensor, shape (W, n_l, 6)
+        ``zeta = [p (m), v (m/s)]``.
+    observers : torch.Tensor, shape (W, n_f, 6)
+        ``xi = [p_hat_r (m), v_hat_r (m/s)]``.
+    followers : torch.Tensor, shape (W, n_f, 12)
+        ``[p, v, Theta, Theta_dot]``.
+    ctrl : torch.Tensor, shape (W, n_f, n_c)
+        Controller states (``n_c`` may be 0).
+    """
+
+    leaders: torch.Tensor
+    observers: torch.Tensor
+    followers: torch.Tensor
+    ctrl: torch.Tensor
+
+    @property
+    def n_worlds(self) -> int:
+        return self.followers.shape[0]
+
+    @staticmethod
+    def size(n_l: int, n_f: int, n_c: int = 0) -> int:
+        """Length ``n`` of the packed per-world state."""
+        return 6 * n_l + 6 * n_f + 12 * n_f + n_c * n_f
+
+    def pack(self) -> torch.Tensor:
+        """Flat ``(W, n)``: leaders, observers, followers, controller states."""
+        W = self.followers.shape[0]
+        return torch.cat([v.reshape(W, -1) for v in self], dim=-1)
+
+    @staticmethod
+    def unpack(flat: torch.Tensor, n_l: int, n_f: int, n_c: int = 0) -> "TeamState":
+        """Inverse of :meth:`pack` (views of ``flat``), ``flat`` of shape ``(W, n)``."""
+        n = TeamState.size(n_l, n_f, n_c)
+        if not torch.is_tensor(flat) or flat.ndim != 2 or flat.shape[1] != n:
+            got = tuple(flat.shape) if torch.is_tensor(flat) else type(flat).__name__
+            raise ValueError(f"TeamState.unpack: flat must have shape (W, {n}) for n_l={n_l}, n_f={n_f}, "
+                             f"n_c={n_c}, got {got}")
+        W = flat.shape[0]
+        o1, o2, o3 = 6 * n_l, 6 * n_l + 6 * n_f, 6 * n_l + 18 * n_f
+        return TeamState(flat[:, :o1].reshape(W, n_l, 6), flat[:, o1:o2].reshape(W, n_f, 6),
+                         flat[:, o2:o3].reshape(W, n_f, 12), flat[:, o3:].reshape(W, n_f, n_c))
+
+
+class StepInfo(NamedTuple):
+    """What happened at one evaluation of the team dynamics (all batch-first)."""
+
+    xi_dot: torch.Tensor      # (W, n_f, 6) observer rates
+    u_cmd: torch.Tensor       # (W, n_f, 4) commanded
+    u_applied: torch.Tensor   # (W, n_f, 4) after rotor limits
+    saturated: torch.Tensor   # (W, n_f) bool
+    d_p: torch.Tensor         # (W, n_f, 3) [N]
+    d_theta: torch.Tensor     # (W, n_f, 3) [N m]
+    accel: torch.Tensor       # (W, n_f, 6) [p_ddot, Theta_ddot]
+    signals: dict             # name -> (W, n_f, k)
+
+
+@dataclass
+class Trajectory:
+    """Recorded rollout: every array is time-first, ``T`` records.
+
+    State fields hold the state at ``t``; ``xi_dot``, ``u_cmd``, ``u_applied``,
+    ``saturated``, ``d_p``, ``d_theta``, ``accel`` and ``signals`` were evaluated at that
+    same ``(t, state)``. This is the form the off-policy learner's replay buffer takes.
+    """
+
+    t: torch.Tensor           # (T,) [s]
+    leaders: torch.Tensor     # (T, W, n_l, 6)
+    observers: torch.Tensor   # (T, W, n_f, 6)
+    followers: torch.Tensor   # (T, W, n_f, 12)
+    ctrl: torch.Tensor        # (T, W, n_f, n_c)
+    xi_dot: torch.Tensor      # (T, W, n_f, 6)
+    u_cmd: torch.Tensor       # (T, W, n_f, 4)
+    u_applied: torch.Tensor   # (T, W, n_f, 4)
+    saturated: torch.Tensor   # (T, W, n_f) bool
+    d_p: torch.Tensor         # (T, W, n_f, 3)
+    d_theta: torch.Tensor     # (T, W, n_f, 3)
+    accel: torch.Tensor       # (T, W, n_f, 6)
+    signals: dict = field(default_factory=dict)  # name -> (T, W, n_f, k)
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+    def state(self, k: int = -1) -> TeamState:
+        """The recorded :class:`TeamState` number ``k`` (default: the final one)."""
+        return TeamState(self.leaders[k], self.observers[k], self.followers[k], self.ctrl[k])
+
+    def to_numpy_dict(self) -> dict:
+        """``{name: ndarray}``; signals are stored as ``"signals/<name>"``."""
+        out = {f.name: getattr(self, f.name).detach().cpu().numpy() for f in fields(self) if f.name != "signals"}
+        out.update({f"signals/{k}": v.detach().cpu().numpy() for k, v in self.signals.items()})
+        return out
+
+    def save_npz(self, path) -> None:
+        """Write :meth:`to_numpy_dict` to a compressed ``.npz`` file."""
+        np.savez_compressed(path, **self.to_numpy_dict())
+
+
+def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{fn}: {name} must be a finite positive number, got {v!r}")
+    return float(v)
+
+
+class TeamSimulator:
+    """Fixed-step simulator of ``W`` quadrotor teams.
+
+    Parameters
+    ----------
+    params : QuadrotorParams
+        Followers' parameters, batch ``(n_f,)`` or ``(W, n_f)``. Its dtype and device are
+        the simulation's.
+    A : torch.Tensor (n_f, n_f) or (W, n_f, n_f), or a graph object
+        Follower adjacency weights (``A[i, j] > 0``: follower ``i`` hears ``j``), or an
+        object with ``.A`` and ``.pinning`` (then ``pinning`` must be None).
+    pinning : torch.Tensor (n_f, n_l) or (W, n_f, n_l)
+        Leader-to-follower weights.
+    leader_dynamics : callable
+        Batched ``f_l``: ``(..., 6) -> (..., 6)``; used for leaders and observers.
+    disturbance : callable
+        ``d(t, W, n_f, dtype, device) -> (d_p [N], d_theta [N m])``, each (W, n_f, 3).
+    observer_gain : float
+        ``varrho_l`` of eq. (7) [1/s].
+    integrator : {"rk4", "ros2", "ros2w"}
+        Explicit RK4; the L-stable Rosenbrock ROS2 with the exact per-world Jacobian
+        of the whole closed loop (leaders, observers, followers, controller state); or
+        ROS2 as a W-method with each follower's own Jacobian block only
+        (:meth:`block_solver`): still order 2 and L-stable on the stiff vehicle modes, and
+        much cheaper (12 + n_c JVPs per step instead of one per team state).
+    dt : float
+        Step [s].
+    w2_max : float or tensor broadcastable to (W, n_f), optional
+        Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
+    compile : bool or str
+        ``torch.compile`` the step (a str is the compile ``mode``).
+
+    Notes
+    -----
+    A and pinning are converted to the params' dtype (they are constants, not data) but
+    must be on its device. The topology checks of eq. (7) (reachability, the gain bound)
+    live in :mod:`torchcontain.graph`; here only shapes, finiteness and signs are checked.
+    """
+
+    def __init__(self, params: QuadrotorParams, A, pinning=None, leader_dynamics: Callable = paper_leader_dynamics,
+                 disturbance: Callable = None, observer_gain: float = 10.0, integrator: str = "rk4",
+                 dt: float = 1e-3, w2_max=None, compile: bool | str = False):
+        if not isinstance(params, QuadrotorParams):
+            raise TypeError(f"TeamSimulator: params must be a QuadrotorParams, got {type(params).__name__}")
+        self.params = params
+        self.dtype, self.device = params.dtype, params.device
+        self.n_f = params.n_followers
+        A, pinning = graph_tensors(A, pinning, n_f=self.n_f, fn="TeamSimulator")
+        mats = []
+        for name, M in (("A", A), ("pinning", pinning)):
+            if M.device != self.device:
+                raise ValueError(f"TeamSimulator: {name} is on {M.device}, params on {self.device}")
+            if M.ndim not in (2, 3):
+                raise ValueError(f"TeamSimulator: {name} must be 2-D or (W, ., .), got shape {tuple(M.shape)}")
+            M = M.to(self.dtype)
+            if not torch.isfinite(M).all():
+                raise ValueError(f"TeamSimulator: {name} contains NaN or Inf")
+            if (M < 0).any():
+                idx = tuple(int(i) for i in (M < 0).nonzero()[0])
+                raise ValueError(f"TeamSimulator: {name} must be non-negative, got {name}{list(idx)} = {M[idx].item()}")
+            mats.append(M)
+        self.A, self.pinning = mats
+        self.n_l = self.pinning.shape[-1]
+        self._fixed_W = None
+        for name, batch in (("params", params.batch_shape[:-1]), ("A", self.A.shape[:-2]),
+                            ("pinning", self.pinning.shape[:-2])):
+            if batch:
+                if self._fixed_W is not None and self._fixed_W != batch[0]:
+                    raise ValueError(f"TeamSimulator: {name} has {batch[0]} worlds, another input {self._fixed_W}")
+                self._fixed_W = batch[0]
+        if not callable(leader_dynamics):
+            raise TypeError(f"TeamSimulator: leader_dynamics must be callable, got {type(leader_dynamics).__name__}")
+        self.leader_dynamics = leader_dynamics
+        self.disturbance = ZeroDisturbance() if disturbance is None else disturbance
+        if not callable(self.disturbance):
+            raise TypeError(f"TeamSimulator: disturbance must be callable, got {type(disturbance).__name__}")
+        self.observer_gain = _positive_float("observer_gain", observer_gain)
+        if integrator not in integrators.INTEGRATORS:
+            raise ValueError(f"TeamSimulator: integrator must be one of {sorted(integrators.INTEGRATORS)}, "
+                             f"got {integrator!r}")
+        self.integrator = integrator
+        self.dt = _positive_float("dt", dt)
+        if w2_max is not None:
+            w = torch.as_tensor(w2_max, dtype=self.dtype, device=self.device)
+            if not (torch.isfinite(w) & (w > 0)).all():
+                raise ValueError(f"TeamSimulator: w2_max must be finite and positive, got {w2_max!r}")
+            try:
+                torch.broadcast_shapes(w.shape, params.batch_shape)
+            except RuntimeError:
+                raise ValueError(f"TeamSimulator: w2_max of shape {tuple(w.shape)} does not broadcast to the "
+                                 f"vehicles' batch shape {tuple(params.batch_shape)}") from None
+            w2_max = w if w.ndim else float(w)
+        self.w2_max = w2_max
+        self._coeffs = follower_coefficients(params)   # batch (n_f,) or (W, n_f)
+        self._compile = compile
+        self._compiled = {}
+
+    # ------------------------------------------------------------------ layout
+    def _sizes(self, n_c: int):
+        n_l, n_f = self.n_l, self.n_f
+        return 6 * n_l, 6 * n_l + 6 * n_f, 6 * n_l + 18 * n_f, TeamState.size(n_l, n_f, n_c)
+
+    def _views(self, x: torch.Tensor, n_c: int) -> TeamState:
+        """TeamState views into a flat ``(W, n)`` state."""
+        o1, o2, o3, _ = self._sizes(n_c)
+        return TeamState(x[:, :o1].unflatten(1, (self.n_l, 6)), x[:, o1:o2].unflatten(1, (self.n_f, 6)),
+                         x[:, o2:o3].unflatten(1, (self.n_f, 12)), x[:, o3:].unflatten(1, (self.n_f, n_c)))
+
+    def _split(self, x: torch.Tensor, n_c: int):
+        """Flat state -> stage parts ``(leaders, observers, followers, follower components, ctrl)``."""
+        s = self._views(x, n_c)
+        return (s.leaders, s.observers, s.followers, s.followers.unbind(-1), s.ctrl)
+
+    @staticmethod
+    def _join(parts) -> torch.Tensor:
+        """Stage parts (followers as 12 components) -> flat ``(W, n)``."""
+        lead, obs, _, fc, ctrl = parts
+        W = lead.shape[0]
+        return torch.cat([lead.reshape(W, -1), obs.reshape(W, -1), torch.stack(fc, -1).reshape(W, -1),
+                          ctrl.reshape(W, -1)], dim=1)
+
+    # ------------------------------------------------------------------ checks
+    def _check_state(self, state, n_c: int, fn: str, t: float | None = None) -> TeamState:
+        if not isinstance(state, tuple) or len(state) != 4:
+            raise TypeError(f"{fn}: state must be a TeamState (leaders, observers, followers, ctrl), "
+                            f"got {type(state).__name__}")
+        state = TeamState(*state)
+        W = state.followers.shape[0] if torch.is_tensor(state.followers) and state.followers.ndim else None
+        expect = {"leaders": (self.n_l, 6), "observers": (self.n_f, 6), "followers": (self.n_f, 12),
+                  "ctrl": (self.n_f, n_c)}
+        for name, v in zip(TeamState._fields, state):
+            if not torch.is_tensor(v):
+                raise TypeError(f"{fn}: state.{name} must be a torch.Tensor, got {type(v).__name__}")
+            if v.ndim != 3 or tuple(v.shape[1:]) != expect[name] or v.shape[0] != W:
+                raise ValueError(f"{fn}: state.{name} must have shape (W, {expect[name][0]}, {expect[name][1]}) "
+                                 f"with W = {W} (from followers), got {tuple(v.shape)}")
+            if v.dtype != self.dtype or v.device != self.device:
+                raise TypeError(f"{fn}: state.{name} must be {self.dtype} on {self.device} (the params'), "
+                                f"got {v.dtype} on {v.device}")
+        if self._fixed_W is not None and W != self._fixed_W:
+            raise ValueError(f"{fn}: the parameters/graph are given for {self._fixed_W} worlds, the state has {W}")
+        if W == 0:
+            raise ValueError(f"{fn}: the state has no worlds (W = 0)")
+        if t is not None:
+            x = state.pack()
+            if not torch.isfinite(x).all():
+                raise self._nonfinite_error(x, n_c, t, note=" (initial state)")
+        return state
+
+    def _nonfinite_error(self, x: torch.Tensor, n_c: int, t: float, note: str = "") -> NonFiniteStateError:
+        bad = ~torch.isfinite(x)                     # (W, n)
+        w = int(bad.any(1).nonzero()[0])
+        col = int(bad[w].nonzero()[0])
+        o1, o2, o3, _ = self._sizes(n_c)
+        if col < o1:
+            kind, veh, comp = "leader", col // 6, _LEADER_COMPONENTS[col % 6]
+        elif col < o2:
+            kind, veh, comp = "observer", (col - o1) // 6, _LEADER_COMPONENTS[(col - o1) % 6]
+        elif col < o3:
+            kind, veh, comp = "follower", (col - o2) // 12, _FOLLOWER_COMPONENTS[(col - o2) % 12]
+        else:
+            kind, veh, comp = "controller", (col - o3) // n_c, f"c[{(col - o3) % n_c}]"
+        return NonFiniteStateError(w, kind, veh, comp, float(t), int(bad.sum()), note)
+
+    def _controller_outputs(self, out, W: int, n_c: int):
+        """Normalise and shape-check a controller's return value."""
+        if torch.is_tensor(out):
+            u, cdot, signals = out, None, {}
+        elif isinstance(out, tuple) and len(out) == 3:
+            u, cdot, signals = out
+            signals = {} if signals is None else signals
+        else:
+            raise TypeError("controller: must return a tensor u (W, n_f, 4) or a tuple (u, ctrl_dot, signals), "
+                            f"got {type(out).__name__}" + (f" of length {len(out)}" if isinstance(out, tuple) else ""))
+        if not torch.is_tensor(u) or tuple(u.shape) != (W, self.n_f, 4):
+            raise ValueError(f"controller: u must have shape (W, n_f, 4) = {(W, self.n_f, 4)}, got "
+                             f"{tuple(u.shape) if torch.is_tensor(u) else type(u).__name__}")
+        if cdot is None:
+            cdot = u.new_zeros((W, self.n_f, n_c))
+        elif not torch.is_tensor(cdot) or tuple(cdot.shape) != (W, self.n_f, n_c):
+            raise ValueError(f"controller: ctrl_dot must have shape (W, n_f, n_states) = {(W, self.n_f, n_c)}, got "
+                             f"{tuple(cdot.shape) if torch.is_tensor(cdot) else type(cdot).__name__}")
+        if not isinstance(signals, dict):
+            raise TypeError(f"controller: signals must be a dict of tensors, got {type(signals).__name__}")
+        for k, s in signals.items():
+            if not torch.is_tensor(s) or s.ndim != 3 or tuple(s.shape[:2]) != (W, self.n_f):
+                raise ValueError(f"controller: signal {k!r} must have shape (W, n_f, k) with (W, n_f) = "
+                                 f"{(W, self.n_f)}, got {tuple(s.shape) if torch.is_tensor(s) else type(s).__name__}")
+        return u, cdot, signals
+
+    def _validate_controller(self, t, state: TeamState, controller):
+        """One checked call of the controller at the start of a run (dtype, device, finiteness)."""
+        n_c = self._n_c(controller)
+        W = state.followers.shape[0]
+        u, cdot, signals = self._controller_outputs(controller(self._time(t), state), W, n_c)
+        for name, v in [("u", u), ("ctrl_dot", cdot)] + [(f"signal {k!r}", s) for k, s in signals.items()]:
+            if v.device != self.device or (v.dtype != self.dtype and v.dtype != torch.bool):
+                raise TypeError(f"controller: {name} must be {self.dtype} on {self.device}, got {v.dtype} on {v.device}")
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                w, i = (int(j) for j in (~torch.isfinite(v)).nonzero()[0][:2])
+                raise ValueError(f"controller: {name} is not finite at t = {float(t):.9g} s for world {w}, follower {i}")
+        check_disturbance_output(self.disturbance(self._time(t), W, self.n_f, self.dtype, self.device),
+                                 W, self.n_f, self.dtype, self.device)
+
+    @staticmethod
+    def _n_c(controller) -> int:
+        n_c = getattr(controller, "n_states", 0)
+        if isinstance(n_c, bool) or not isinstance(n_c, int) or n_c < 0:
+            raise ValueError(f"controller.n_states must be a non-negative int, got {n_c!r}")
+        return n_c
+
+    def _time(self, t) -> torch.Tensor:
+        if torch.is_tensor(t):
+            return t.to(dtype=self.dtype, device=self.device)
+        return torch.tensor(float(t), dtype=self.dtype, device=self.device)
+
+    # ------------------------------------------------------------------ dynamics
+    def observer_rate(self, state: TeamState) -> torch.Tensor:
+        """``xi_dot = f_l(xi) + varrho_l eps`` of eq. (7) for ``state``, shape (W, n_f, 6).
+
+        This is the acceleration reference each follower knows locally (feed-forward).
+        """
+        xi, zeta = state.observers, state.leaders
+        return self.leader_dynamics(xi) + self.observer_gain * self._obs_error(xi, zeta)
+
+    def _obs_error(self, xi, zeta):
+        if self.n_f <= 16 and torch.compiler.is_compiling():
+            # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
+            # (a matmul is an opaque library call). Same sums as observer._error.
+            A, Pn = self.A, self.pinning
+            deg = (A.sum(-1) + Pn.sum(-1)).unsqueeze(-1)
+            return ((A.unsqueeze(-1) * xi.unsqueeze(-3)).sum(-2) + (Pn.unsqueeze(-1) * zeta.unsqueeze(-3)).sum(-2)
+                    - deg * xi)
+        return _error(xi, zeta, self.A, self.pinning)
+
+    def _stage(self, t, parts, controller, n_c: int, with_info: bool = False):
+        """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
+
+        The follower model is evaluated component by component and the stage
+        combinations of RK4 act on the components, so that under ``torch.compile`` the
+        follower arithmetic of a whole step fuses into vectorised loops (the flat
+        vehicle-major layout is only read at the start and written at the end of a step).
+        """
+        lead, obs, fol, fc, ctrl = parts
+        if fol is None:
+            fol = torch.stack(fc, -1)
+        W = lead.shape[0]
+        state = TeamState(lead, obs, fol, ctrl)
+        lead_dot = self.leader_dynamics(lead)
+        xi_dot = self.observer_rate(state)
+        u_cmd, cdot, signals = self._controller_outputs(controller(t, state), W, n_c)
+        u_app, sat = apply_rotor_limits(u_cmd, self.w2_max)
+        if getattr(self.disturbance, "is_zero", False):
+            d_p = d_t = None
+        else:
+            d_p, d_t = self.disturbance(t, W, self.n_f, self.dtype, self.device)
+        fdot = follower_rhs_components(fc, u_app.unbind(-1), None if d_p is None else d_p.unbind(-1),
+                                       None if d_t is None else d_t.unbind(-1), self._coeffs)
+        fdot = tuple(torch.broadcast_tensors(*fdot))
+        rates = (lead_dot, xi_dot, None, fdot, cdot)
+        if not with_info:
+            return rates, None
+        if d_p is None:
+            d_p = d_t = u_app.new_zeros((W, self.n_f, 3))
+        accel = torch.stack([fdot[k] for k in (3, 4, 5, 9, 10, 11)], dim=-1)
+        return rates, StepInfo(xi_dot, u_cmd, u_app, sat, d_p, d_t, accel, dict(signals))
+
+    def _derivative(self, t, x: torch.Tensor, controller, n_c: int, with_info: bool = False):
+        """Flat ``(W, n)`` state -> flat rate, and a StepInfo if ``with_info``."""
+        rates, info = self._stage(t, self._split(x, n_c), controller, n_c, with_info)
+        return self._join(rates), info
+
+    def evaluate(self, t, state: TeamState, controller):
+        """Rates and diagnostics at ``(t, state)``.
+
+        Returns
+        -------
+        rate : TeamState
+            Time derivative of every part of the state.
+        info : StepInfo
+        """
+        n_c = self._n_c(controller)
+        state = self._check_state(state, n_c, "TeamSimulator.evaluate")
+        xdot, info = self._derivative(self._time(t), state.pack(), controller, n_c, with_info=True)
+        return TeamState.unpack(xdot, self.n_l, self.n_f, n_c), info
+
+    def rhs(self, t, flat_x: torch.Tensor, controller) -> torch.Tensor:
+        """Closed-loop ``dx/dt`` in the flat layout of :meth:`TeamState.pack`: ``(W, n) -> (W, n)``.
+
+        Row-wise (worlds are independent) and composable with ``torch.func`` given a
+        pure controller, e.g. for Jacobians or for ``integrators.rk4_step``.
+        """
+        n_c = self._n_c(controller)
+        n = TeamState.size(self.n_l, self.n_f, n_c)
+        if not torch.is_tensor(flat_x) or flat_x.ndim != 2 or flat_x.shape[1] != n:
+            got = tuple(flat_x.shape) if torch.is_tensor(flat_x) else type(flat_x).__name__
+            raise ValueError(f"TeamSimulator.rhs: flat_x must have shape (W, {n}), got {got}")
+        return self._derivative(self._time(t), flat_x, controller, n_c)[0]
+
+    def jacobian(self, t, x: torch.Tensor, controller, n_c: int | None = None):
+        """Per-world Jacobian ``(W, n, n)`` and ``df/dt`` ``(W, n)`` of :meth:`rhs` at flat ``x``.
+
+        Worlds are independent, so pushing the tangent ``e_k`` for *all* worlds at once
+        gives column ``k`` of every world's Jacobian: ``n`` forward-mode JVPs (vmapped over
+        ``k``) of the full-batch RHS. Unlike vmapping over worlds, the controller and the
+        disturbance always see the whole batch, so per-world parameters work.
+        """
+        n_c = self._n_c(controller) if n_c is None else n_c
+        W, n = x.shape
+        t = self._time(t)
+        f = lambda y: self._derivative(t, y, controller, n_c)[0]
+        basis = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, W, n).contiguous()
+        cols = vmap(lambda v: jvp(f, (x,), (v,))[1])(basis)             # (k, W, n_out)
+        _, f_t = jvp(lambda tt: self._derivative(tt, x, controller, n_c)[0], (t,), (torch.ones_like(t),))
+        return cols.permute(1, 2, 0), f_t
+
+    def _vehicle_index(self, n_c: int, device) -> torch.Tensor:
+        """(n_f, 12 + n_c) flat column indices of each follower's own states (vehicle, then controller)."""
+        _, o2, o3, _ = self._sizes(n_c)
+        i = torch.arange(self.n_f, device=device).unsqueeze(1)
+        fol = o2 + 12 * i + torch.arange(12, device=device)
+        ctl = o3 + n_c * i + torch.arange(n_c, device=device)
+        return torch.cat([fol, ctl], dim=1)
+
+    def block_solver(self, t, xT: torch.Tensor, controller, n_c: int, h: float):
+        """``r -> (I - gamma h W)^-1 r`` for the block-diagonal ``W`` of the "ros2w" integrator.
+
+        ``xT`` and ``r`` are transposed flat states ``(n, W)``.
+
+        ``W`` holds, for every follower, the Jacobian of its own 12 + n_c states (vehicle and
+        controller) with respect to themselves, and zero elsewhere: the stiff modes (the
+        learned attitude loop, eigenvalues near -3e7 1/s) live inside these blocks; leaders
+        and observers are not stiff and are advanced explicitly (W = 0 there: Heun's method).
+
+        The blocks come from one-sided finite differences, all in *one* evaluation of the
+        right-hand side on ``(13 + n_c) W`` worlds: a follower's rates do not depend on
+        another follower's states, so the same local coordinate of every follower is
+        perturbed at once. Measured on this project's 2-core CPU this is ~10x cheaper than
+        the exact forward-mode blocks (``torch.func`` runs eager forward-mode AD through
+        Python decompositions), and exactness is not needed: ROS2 keeps order 2 for any
+        ``W``, and its stability only needs ``W`` to carry the stiff eigenvalues, which a
+        relative perturbation of ~1.5e-8 reproduces to ~1e-7 relative. Consequence: the
+        controller and disturbance must accept a batch of any number of worlds
+        (broadcasting their per-world tensors), and per-world parameters or graphs are not
+        supported by "ros2w".
+        """
+        n, W = xT.shape
+        if self._fixed_W is not None and self._fixed_W != 1:
+            raise ValueError('TeamSimulator: integrator "ros2w" evaluates extra worlds and needs parameters '
+                             'and graph shared by all worlds; use "ros2" for per-world parameters')
+        idx = self._vehicle_index(n_c, xT.device)                     # (n_f, m)
+        n_f, m = idx.shape
+        eps = torch.finfo(xT.dtype).eps ** 0.5 * xT[idx].abs().clamp_min(1.0)   # (n_f, m, W)
+        X = xT.unsqueeze(0).repeat(m + 1, 1, 1)                        # (m + 1, n, W)
+        cols = torch.arange(m, device=xT.device)
+        X[(cols + 1).unsqueeze(0).expand(n_f, m), idx] += eps
+        XT = X.permute(1, 0, 2).reshape(n, (m + 1) * W)
+        F = self._derivative(t, XT.transpose(0, 1), controller, n_c)[0].transpose(0, 1)
+        F = F.reshape(n, m + 1, W)[idx]                                # (n_f, m_row, m + 1, W)
+        blocks = (F[:, :, 1:] - F[:, :, :1]) / eps.unsqueeze(1)        # (n_f, m_row, m_col, W)
+        eye = torch.eye(m, dtype=xT.dtype, device=xT.device)
+        lu, piv = torch.linalg.lu_factor(eye - (integrators.ROS2_GAMMA * h) * blocks.permute(3, 0, 1, 2))
+
+        def solve(r: torch.Tensor) -> torch.Tensor:
+            local = r[idx].permute(2, 0, 1).unsqueeze(-1)              # (W, n_f, m, 1)
+            sol = torch.linalg.lu_solve(lu, piv, local).squeeze(-1).permute(1, 2, 0)
+            return r.index_put((idx,), sol)
+        return solve
+
+    # ------------------------------------------------------------------ stepping
+    def _rk4(self, t, x: torch.Tensor, controller, n_c: int, with_info: bool):
+        """Classical RK4 (the tableau and operation order of integrators.rk4_step).
+
+        Eager: stage combinations on the flat state (fewest operator calls). Compiled: on
+        the stage parts with followers as components (best fused kernels). Both do the
+        same elementwise arithmetic, so they agree to the last bit.
+        """
+        h = self.dt
+        if not torch.compiler.is_compiling():
+            k1, info = self._derivative(t, x, controller, n_c, with_info)
+            k2 = self._derivative(t + 0.5 * h, x + (0.5 * h) * k1, controller, n_c)[0]
+            k3 = self._derivative(t + 0.5 * h, x + (0.5 * h) * k2, controller, n_c)[0]
+            k4 = self._derivative(t + h, x + h * k3, controller, n_c)[0]
+            return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), info
+        p0 = self._split(x, n_c)
+
+        def comb(p, k, a):
+            return (p[0] + a * k[0], p[1] + a * k[1], None, tuple(pi + a * ki for pi, ki in zip(p[3], k[3])),
+                    p[4] + a * k[4])
+
+        k1, info = self._stage(t, p0, controller, n_c, with_info)
+        k2 = self._stage(t + 0.5 * h, comb(p0, k1, 0.5 * h), controller, n_c)[0]
+        k3 = self._stage(t + 0.5 * h, comb(p0, k2, 0.5 * h), controller, n_c)[0]
+        k4 = self._stage(t + h, comb(p0, k3, h), controller, n_c)[0]
+
+        def fin(x0, a, b, c, d):
+            return x0 + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+
+        p1 = (fin(p0[0], k1[0], k2[0], k3[0], k4[0]), fin(p0[1], k1[1], k2[1], k3[1], k4[1]), None,
+              tuple(fin(*z) for z in zip(p0[3], k1[3], k2[3], k3[3], k4[3])),
+              fin(p0[4], k1[4], k2[4], k3[4], k4[4]))
+        return self._join(p1), info
+
+    def _step_T(self, t: torch.Tensor, x: torch.Tensor, controller, n_c: int, with_info: bool):
+        """One step of the flat ``(W, n)`` state; returns (x_next, info at (t, x) or None)."""
+        h = self.dt
+        if self.integrator == "rk4":
+            return self._rk4(t, x, controller, n_c, with_info)
+        info = self._derivative(t, x, controller, n_c, True)[1] if with_info else None
+        f = lambda tt, X: self._derivative(tt, X, controller, n_c)[0]
+        if self.integrator == "ros2w":
+            xT = x.transpose(0, 1)
+            solve_T = self.block_solver(t, xT, controller, n_c, h)
+            solve = lambda r: solve_T(r.transpose(0, 1)).transpose(0, 1)
+            return integrators.ros2_step(f, t, x, h, solve=solve).contiguous(), info
+        J, f_t = self.jacobian(t, x, controller, n_c)
+        return integrators.ros2_step(f, t, x, h, jac=(J, f_t)), info
+
+    def _advance_T(self, t0: torch.Tensor, x: torch.Tensor, n: torch.Tensor, controller, n_c: int):
+        """``n`` (0-dim int64 tensor) steps from ``(t0, x)`` without diagnostics.
+
+        Written with ``while_loop`` so that, compiled, the whole loop is one call: the
+        per-call overhead of a compiled function (~20 us here) is paid once per chunk,
+        not once per step.
+        """
+        h = self.dt
+
+        def body(i, y):
+            t = t0 + i.to(y.dtype) * h
+            return i + 1, self._step_T(t, y, controller, n_c, False)[0]
+
+        if torch.compiler.is_compiling() and self.integrator == "rk4":
+            return while_loop(lambda i, y: i < n, body, (torch.zeros_like(n), x))[1]
+        i = torch.zeros_like(n)
+        for _ in range(int(n)):
+            i, x = body(i, x)
+        return x
+
+    def _compiled_fn(self, name: str, fn):
+        """``torch.compile`` ``fn`` once per simulator.
+
+        ``compile=True`` on CPU uses the C++ wrapper and pointwise concatenation (measured:
+        the per-call and per-step overheads of a small team drop ~2x, as fewer buffers are
+        allocated); a str selects that compile mode instead.
+        """
+        if name not in self._compiled:
+            if isinstance(self._compile, str):
+                self._compiled[name] = torch.compile(fn, mode=self._compile, dynamic=False)
+            else:
+                opts = {"cpp_wrapper": True, "force_pointwise_cat": True} if self.device.type == "cpu" else None
+                self._compiled[name] = torch.compile(fn, options=opts, dynamic=False)
+        return self._compiled[name]
+
+    def _stepper(self, with_info: bool):
+        """``(t, x, controller, n_c) -> (x_next, info)``, compiled if requested."""
+        fn = lambda t, x, c, n_c: self._step_T(t, x, c, n_c, with_info)
+        return self._compiled_fn(f"step{int(with_info)}", fn) if self._compile else fn
+
+    def _advancer(self):
+        """``(t0, x, n, controller, n_c) -> x`` after ``n`` steps, compiled if requested."""
+        return self._compiled_fn("advance", self._advance_T) if self._compile else self._advance_T
+
+    def step(self, t, state: TeamState, controller) -> TeamState:
+        """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""
+        n_c = self._n_c(controller)
+        state = self._check_state(state, n_c, "TeamSimulator.step")
+        x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
+        return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
+
+    def advance(self, t, state: TeamState, controller, n_steps: int) -> TeamState:
+        """``n_steps`` steps from ``(t, state)``, returning only the final state.
+
+        With ``compile`` and RK4 the loop runs inside one compiled call (the fastest way
+        to step a small team). No finiteness check; see :meth:`rollout`.
+        """
+        n_c = self._n_c(controller)
+        state = self._check_state(state, n_c, "TeamSimulator.advance")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
+            raise ValueError(f"TeamSimulator.advance: n_steps must be a non-negative int, got {n_steps!r}")
+        n = torch.tensor(n_steps, dtype=torch.int64, device=self.device)
+        x = self._advancer()(self._time(t), state.pack(), n, controller, n_c)
+        return TeamState.unpack(x, self.n_l, self.n_f, n_c)
+
+    def rollout(self, state0: TeamState, controller, duration: float, record_every: int = 1,
+                progress: Callable[[float], None] | None = None, t0: float = 0.0) -> Trajectory:
+        """Simulate ``duration`` seconds from ``state0`` at time ``t0``.
+
+        Parameters
+        ----------
+        state0 : TeamState
+        controller : callable
+            See the module docstring.
+        duration : float
+            [s]; must be a whole number of steps ``dt`` (to 1e-9 relative).
+        record_every : int
+            Record every ``record_every``-th step; the final state is always recorded.
+        progress : callable(fraction), optional
+            Called after each record with the fraction of steps done.
+        t0 : float
+            Initial time [s].
+
+        Returns
+        -------
+        Trajectory
+
+        Raises
+        ------
+        NonFiniteStateError
+            The state became NaN/Inf; names the world, vehicle and first time. The state
+            is checked at every record; on failure the last interval is replayed step by
+            step to find the first non-finite step.
+        """
+        n_c = self._n_c(controller)
+        if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
+            raise ValueError(f"rollout: record_every must be a positive int, got {record_every!r}")
+        duration = float(duration)
+        if not math.isfinite(duration) or duration < 0:
+            raise ValueError(f"rollout: duration must be a finite non-negative number of seconds, got {duration!r}")
+        if not math.isfinite(float(t0)):
+            raise ValueError(f"rollout: t0 must be finite, got {t0!r}")
+        n_steps = round(duration / self.dt)
+        if abs(n_steps * self.dt - duration) > 1e-9 * max(duration, self.dt):
+            raise ValueError(f"rollout: duration {duration} s is not a whole number of steps dt = {self.dt} s")
+        state0 = self._check_state(state0, n_c, "rollout", t=t0)
+        self._validate_controller(t0, state0, controller)
+
+        step = self._stepper(True)
+        advance = self._advancer()
+        times = lambda k: self._time(t0 + k * self.dt)
+        x = state0.pack()
+        rec_t, rec_x, rec_i = [], [], []
+        k = 0
+        last_good = (0, x)
+        while k < n_steps:
+            # The first step after a record yields the diagnostics at that record (RK4's k1).
+            n_here = min(record_every, n_steps - k)
+            rec_t.append(t0 + k * self.dt)
+            rec_x.append(x)
+            x, info = step(times(k), x, controller, n_c)
+            rec_i.append(info)
+            if n_here > 1:
+                n_rest = torch.tensor(n_here - 1, dtype=torch.int64, device=self.device)
+                x = advance(times(k + 1), x, n_rest, controller, n_c)
+            k += n_here
+            if not bool(torch.isfinite(x).all()):
+                raise self._locate_nonfinite(last_good, k, controller, n_c, t0)
+            last_good = (k, x)
+            if progress is not None:
+                progress(k / n_steps)
+        # Final record.
+        _, info = self._derivative(times(n_steps), x, controller, n_c, with_info=True)
+        rec_t.append(t0 + n_steps * self.dt)
+        rec_x.append(x)
+        rec_i.append(info)
+        if progress is not None and n_steps == 0:
+            progress(1.0)
+        return self._assemble(rec_t, rec_x, rec_i, n_c)
+
+    def _locate_nonfinite(self, last_good, k_bad: int, controller, n_c: int, t0: float) -> NonFiniteStateError:
+        """Replay from the last finite state one step at a time to find the first bad step."""
+        k, x = last_good
+        while k < k_bad:
+            x, _ = self._step_T(self._time(t0 + k * self.dt), x, controller, n_c, False)
+            k += 1
+            if not bool(torch.isfinite(x).all()):
+                return self._nonfinite_error(x, n_c, t0 + k * self.dt)
+        return self._nonfinite_error(x, n_c, t0 + k_bad * self.dt,
+                                     note=" (replay did not reproduce it: time is that of detection)")
+
+    def _assemble(self, rec_t, rec_x, rec_i, n_c: int) -> Trajectory:
+        X = torch.stack(rec_x, 0)                                       # (T, W, n)
+        T, W = X.shape[:2]
+        states = TeamState.unpack(X.reshape(T * W, -1), self.n_l, self.n_f, n_c)
+        states = TeamState(*(v.reshape(T, W, *v.shape[1:]) for v in states))
+        stack = lambda seq: torch.stack(list(seq), 0)
+        sig_keys = set(rec_i[0].signals)
+        for info in rec_i:
+            if set(info.signals) != sig_keys:
+                raise ValueError(f"controller: the signal names changed during the run: {sorted(sig_keys)} vs "
+                                 f"{sorted(info.signals)}")
+        return Trajectory(
+            t=torch.tensor(rec_t, dtype=self.dtype, device=self.device),
+            leaders=states.leaders, observers=states.observers, followers=states.followers, ctrl=states.ctrl,
+            xi_dot=stack(i.xi_dot for i in rec_i), u_cmd=stack(i.u_cmd for i in rec_i),
+            u_applied=stack(i.u_applied for i in rec_i), saturated=stack(i.saturated for i in rec_i),
+            d_p=stack(i.d_p for i in rec_i), d_theta=stack(i.d_theta for i in rec_i),
+            accel=stack(i.accel for i in rec_i),
+            signals={key: stack(i.signals[key] for i in rec_i) for key in sorted(sig_keys)},
+        )
+
+    # ------------------------------------------------------------------ helpers
+    def initial_state(self, leaders: torch.Tensor, followers: torch.Tensor, observers: torch.Tensor | None = None,
+                      ctrl: torch.Tensor | None = None, n_worlds: int | None = None, n_c: int = 0) -> TeamState:
+        """Build a :class:`TeamState`, broadcasting unbatched inputs to ``n_worlds``.
+
+        ``leaders`` (n_l, 6) or (W, n_l, 6); ``followers`` (n_f, 12) or (W, n_f, 12);
+        ``observers`` default to each follower's own ``[p, v]`` (the reference starts at
+        the vehicle: the paper does not give the observers' initial states);
+        ``ctrl`` defaults to zeros of width ``n_c``.
+        """
+        def batch(name, v, rows, cols):
+            v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
+            if v.ndim == 2:
+                v = v.unsqueeze(0)
+            if v.ndim != 3 or tuple(v.shape[1:]) != (rows, cols):
+                raise ValueError(f"initial_state: {name} must have shape ({rows}, {cols}) or (W, {rows}, {cols}), "
+                                 f"got {tuple(v.shape)}")
+            return v
+        lead = batch("leaders", leaders, self.n_l, 6)
+        fol = batch("followers", followers, self.n_f, 12)
+        obs = fol[..., :6] if observers is None else batch("observers", observers, self.n_f, 6)
+        c = (torch.zeros(1, self.n_f, n_c, dtype=self.dtype, device=self.device) if ctrl is None
+             else batch("ctrl", ctrl, self.n_f, n_c))
+        W = n_worlds or max(v.shape[0] for v in (lead, fol, obs, c))
+        try:
+            return TeamState(*(v.expand(W, *v.shape[1:]).clone() for v in (lead, obs, fol, c)))
+        except RuntimeError:
+            raise ValueError("initial_state: world counts disagree: "
+                             f"leaders {lead.shape[0]}, followers {fol.shape[0]}, observers {obs.shape[0]}, "
+                             f"ctrl {c.shape[0]}, n_worlds {n_worlds}") from None

@@ -1,0 +1,500 @@
+"""Learning and flying the cascade containment controller on a scenario.
+
+The library side of ``train.paper`` and ``train.evaluate`` (the scripts only parse
+arguments, log and write files). The steps follow Algorithm 1 for each channel:
+
+1. :func:`collect_attitude_data` -- hover experiment: constant thrust, attitude loop under a
+   weak admissible policy plus exploration on ``u_Theta`` and on the disturbance torque.
+2. :func:`make_learner` on that buffer -> learned attitude actor.
+3. :func:`collect_position_data` -- the scenario flown by the cascade with the *learned*
+   attitude loop and a behaviour position policy plus exploration on ``u_p`` and on the
+   disturbance force.
+4. :func:`make_learner` on that buffer -> learned position actor.
+5. :func:`fly` -- the scenario under the learned cascade (or a model-based one, for
+   comparison), returning the arrays of ``trajectories.npz``.
+
+The learner sees only recorded signals: the channel error ``delta``, the applied channel
+input and the measured disturbance ``Delta`` (docs/conventions.md); the true model appears
+only in :func:`model_based_gains` (the comparison) and in computing the measured ``Delta``
+from the simulator's truth (an ideal disturbance measurement).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from .config import ChannelLearnerConfig, ControlConfig, LearnerConfig
+from .control import CascadeController, HoverAttitudeController, LinearPolicy, ObserverReference, ReferencePrefilter
+from .disturbances import CallableDisturbance, SumDisturbance
+from .game import solve_game_are
+from .hull import hull_distance
+from .irl import IntervalBuffer, LinearApproximator, PolicyIteration, PolynomialFeatures
+from .observer import observer_error
+from .params import GRAVITY
+from .scenario import Scenario
+from .signals import SumOfSinusoids
+from .simulator import TeamSimulator, TeamState, Trajectory
+
+#: Channel error dimension and input dimension (both channels).
+N_DELTA, N_INPUT = 6, 3
+
+
+# --------------------------------------------------------------------------- models (comparison only)
+def channel_matrices(scenario: Scenario, channel: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """True ``(A, B, D)`` of a channel's error dynamics per follower, shapes (n_f, 6, 6), (n_f, 6, 3), (n_f, 6, 3).
+
+    ``delta_dot = A delta + B u + D Delta`` with ``A = [[0, I], [0, 0]]``, ``D = [0; I]`` and
+    ``B = [0; b_p I]`` (position) or ``[0; diag(b_Theta / J)]`` (attitude). Used only by the
+    model-based comparison and the tests, never by the learner.
+    """
+    p = scenario.params
+    n_f = p.n_followers
+    kw = dict(dtype=p.dtype, device=p.device)
+    A = torch.zeros(n_f, 6, 6, **kw)
+    A[:, :3, 3:] = torch.eye(3, **kw)
+    D = torch.zeros(n_f, 6, 3, **kw)
+    D[:, 3:] = torch.eye(3, **kw)
+    if channel == "position":
+        gain = p.b_p.unsqueeze(-1).expand(n_f, 3)
+    elif channel == "attitude":
+        gain = p.b_theta / p.J
+    else:
+        raise ValueError(f"channel: expected 'position' or 'attitude', got {channel!r}")
+    B = torch.zeros(n_f, 6, 3, **kw)
+    B[:, 3:] = torch.diag_embed(gain)
+    return A, B, D
+
+
+def model_based_gains(scenario: Scenario, learner: LearnerConfig) -> dict[str, torch.Tensor]:
+    """Game-ARE gains ``K`` (n_f, 3, 6) of both channels from the true model (eq. (14))."""
+    out = {}
+    for channel in ("position", "attitude"):
+        cfg: ChannelLearnerConfig = getattr(learner, channel)
+        A, B, D = channel_matrices(scenario, channel)
+        Ks = [solve_game_are(A[i], B[i], D[i], cfg.Q_matrix(), cfg.R_matrix(), cfg.gamma2, cfg.alpha).K
+              for i in range(A.shape[0])]
+        out[channel] = torch.stack([torch.as_tensor(K, dtype=A.dtype, device=A.device) for K in Ks])
+    return out
+
+
+def initial_gain(cfg: ChannelLearnerConfig, n_f: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """Initial admissible policy ``u = -(k0_pos e + k0_vel e_dot)`` as gains (n_f, 3, 6)."""
+    eye = torch.eye(3, dtype=dtype, device=device)
+    K = -torch.cat([cfg.k0_pos * eye, cfg.k0_vel * eye], dim=1)
+    return K.expand(n_f, 3, 6).clone()
+
+
+# --------------------------------------------------------------------------- policies
+class FollowerPolicy(nn.Module):
+    """Adapts a learner-batched approximator (batch = followers) to the controller's ``(W, n_f, k)`` layout."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        return self.module(delta.transpose(0, 1)).transpose(0, 1)
+
+
+def make_approximators(n_f: int, dtype=torch.float64, device=None) -> dict[str, LinearApproximator]:
+    """The approximators of eq. (19) for one channel of ``n_f`` followers.
+
+    Value: quadratic basis in ``delta`` (21 terms, the LQ value ``delta^T P delta``); actor and
+    disturbance: linear basis (``u = K delta``, ``Delta = L delta``).
+    """
+    quad = PolynomialFeatures(N_DELTA, quadratic=True)
+    lin = lambda: PolynomialFeatures(N_DELTA, quadratic=False, linear=True)  # noqa: E731
+    return {
+        "value": LinearApproximator(quad, 1, n_f, dtype=dtype, device=device),
+        "actor": LinearApproximator(lin(), N_INPUT, n_f, dtype=dtype, device=device),
+        "disturbance": LinearApproximator(lin(), N_INPUT, n_f, dtype=dtype, device=device),
+    }
+
+
+def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -> PolicyIteration:
+    """Algorithm 1 for one channel of every follower at once (batch = followers)."""
+    Z = buffer.data().Z
+    n_f = Z.shape[0]
+    apx = make_approximators(n_f, dtype=Z.dtype, device=Z.device)
+    K0 = initial_gain(cfg, n_f, dtype=Z.dtype, device=Z.device)
+    solver = "lstsq" if cfg.solver == "lstsq" else _adam(cfg)
+    return PolicyIteration(buffer, apx["value"], apx["actor"], apx["disturbance"],
+                           Q=cfg.Q_matrix(Z.dtype, Z.device), R=cfg.R_matrix(Z.dtype, Z.device),
+                           gamma2=cfg.gamma2, alpha=cfg.alpha, initial_policy=K0, solver=solver,
+                           eps_u=cfg.eps_u, eps_delta=cfg.eps_delta, seed=seed)
+
+
+def _adam(cfg: ChannelLearnerConfig):
+    from .irl import Adam
+    return Adam(lr=cfg.adam_lr, steps=cfg.adam_steps)
+
+
+# --------------------------------------------------------------------------- simulation helpers
+def make_simulator(scenario: Scenario, dt: float, integrator: str, disturbance=None) -> TeamSimulator:
+    return TeamSimulator(scenario.params, scenario.graph, leader_dynamics=scenario.leader_dynamics,
+                         disturbance=scenario.disturbance if disturbance is None else disturbance,
+                         observer_gain=scenario.observer_gain, integrator=integrator, dt=dt)
+
+
+def make_cascade(sim: TeamSimulator, scenario: Scenario, position_policy, attitude_policy,
+                 control: ControlConfig, exploration_position=None) -> CascadeController:
+    """The cascade controller of the paper with the documented limits and prefilter."""
+    prefilter = ReferencePrefilter(control.prefilter_omega, control.prefilter_zeta) if control.prefilter else None
+    kw = {}
+    if control.min_thrust_fraction is None:
+        kw["min_thrust"] = None
+    else:
+        kw["min_thrust"] = control.min_thrust_fraction * GRAVITY / scenario.params.b_p
+    return CascadeController(
+        position_policy, attitude_policy, ObserverReference(sim), scenario.params.b_p,
+        yaw_ref=control.yaw_ref,
+        tilt_max=None if control.tilt_max_deg is None else math.radians(control.tilt_max_deg),
+        prefilter=prefilter, exploration_position=exploration_position, **kw)
+
+
+def _initial_state(sim: TeamSimulator, scenario: Scenario, controller) -> TeamState:
+    n_c = getattr(controller, "n_states", 0)
+    s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_c=n_c)
+    return s0._replace(ctrl=controller.initial_state(s0)) if n_c else s0
+
+
+def _exploration(shape, cfg: ChannelLearnerConfig, amplitude: float, generator: torch.Generator, dtype, device):
+    return SumOfSinusoids.random(shape, cfg.exploration_terms, amplitude, cfg.exploration_w_min,
+                                 cfg.exploration_w_max, generator=generator, dtype=dtype).to(device)
+
+
+def _learner_layout(x: torch.Tensor) -> torch.Tensor:
+    """(T, W, n_f, k) -> (n_f, W, T, k): one learner per follower, one episode per world."""
+    return x.permute(2, 1, 0, 3).contiguous()
+
+
+# --------------------------------------------------------------------------- data collection
+def collect_attitude_data(scenario: Scenario, cfg: ChannelLearnerConfig, dt: float, generator: torch.Generator,
+                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+    """Algorithm 1 step 1 for the attitude channel: a hover experiment (RK4, step ``dt``).
+
+    ``cfg.episodes`` episodes are flown at once as parallel worlds, each from a random
+    initial attitude (uniform in +-0.2 rad) and rate (+-0.5 rad/s) with its own exploration
+    phases, for ``cfg.n_intervals / cfg.episodes`` intervals each: the simulation cost is
+    per step, not per world, on a CPU at this size. Behaviour input
+    ``u_Theta = K0 delta_Theta + e(t)`` (``K0`` from ``cfg.k0_*``, ``e`` a sum of sinusoids of
+    amplitude ``cfg.exploration_amplitude``), an exploratory disturbance torque
+    ``J * e_d(t)`` (``e_d`` of amplitude ``cfg.disturbance_exploration_amplitude`` rad/s^2),
+    thrust ``g / b_p``. Returns the buffer (``Z = delta_Theta``, ``u = u_Theta`` applied,
+    ``Delta = Theta_ddot - (b_Theta/J) u_Theta``, one learner per follower) and the trajectory.
+    """
+    p = scenario.params
+    n_f, kw = p.n_followers, dict(dtype=p.dtype, device=p.device)
+    E = cfg.episodes
+    e_u = _exploration((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
+    e_d = _exploration((E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    torque = CallableDisturbance(lambda t: (0.0, p.J * e_d(t)))
+    sim = make_simulator(scenario, dt, "rk4", disturbance=torque)
+    ctrl = HoverAttitudeController(LinearPolicy(initial_gain(cfg, n_f, **kw)), GRAVITY / p.b_p,
+                                   exploration_attitude=e_u)
+    s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_worlds=E)
+    x0 = s0.followers.clone()
+    x0[..., 6:9] = 0.2 * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=p.dtype) - 1).to(p.device)
+    x0[..., 9:12] = 0.5 * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=p.dtype) - 1).to(p.device)
+    traj = sim.rollout(s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress)
+    u = traj.u_applied[..., 1:]
+    Delta = traj.accel[..., 3:] - (p.b_theta / p.J) * u
+    buf = IntervalBuffer(dt, cfg.delta_T)
+    buf.append(*(_learner_layout(v) for v in (traj.signals["delta_theta"], u, Delta)))
+    return buf, traj
+
+
+def collect_position_data(scenario: Scenario, cfg: ChannelLearnerConfig, control: ControlConfig, attitude_policy,
+                          dt: float, integrator: str, generator: torch.Generator,
+                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+    """Algorithm 1 step 1 for the position channel: the scenario flown by the cascade.
+
+    The attitude loop is the learned one; the position input is ``nu = K0 delta_p + e(t)``;
+    the disturbance is the scenario's plus an exploratory force ``m * amplitude``. Returns the
+    buffer (``Z = delta_p``, ``u = nu`` as applied after the limits,
+    ``Delta = p_ddot - r_ddot - b_p nu``) and the raw trajectory.
+    """
+    p = scenario.params
+    n_f, kw = p.n_followers, dict(dtype=p.dtype, device=p.device)
+    if cfg.episodes != 1:
+        raise ValueError(f"learner.position.episodes: the position channel records one flight of the scenario, "
+                         f"expected 1, got {cfg.episodes}")
+    e_u = _exploration((1, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
+    e_d = _exploration((1, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    force = CallableDisturbance(lambda t: (p.m.unsqueeze(-1) * e_d(t), 0.0))
+    sim = make_simulator(scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force))
+    ctrl = make_cascade(sim, scenario, LinearPolicy(initial_gain(cfg, n_f, **kw)), attitude_policy, control,
+                        exploration_position=e_u)
+    traj = sim.rollout(_initial_state(sim, scenario, ctrl), ctrl, cfg.n_intervals * cfg.delta_T, progress=progress)
+    nu = traj.signals["nu_applied"]
+    Delta = traj.accel[..., :3] - traj.signals["r_ddot"] - p.b_p.unsqueeze(-1) * nu
+    buf = IntervalBuffer(dt, cfg.delta_T)
+    buf.append(*(_learner_layout(v) for v in (traj.signals["delta_p"], nu, Delta)))
+    return buf, traj
+
+
+# --------------------------------------------------------------------------- flight
+def fly(scenario: Scenario, position_policy, attitude_policy, control: ControlConfig, duration: float, dt: float,
+        integrator: str, record_dt: float = 0.01, progress: Callable[[float], None] | None = None
+        ) -> dict[str, np.ndarray]:
+    """Fly the scenario under a cascade; returns the arrays of ``trajectories.npz``.
+
+    Keys: ``t`` (T,), ``leader_pos`` (T, n_l, 3), ``follower_pos``, ``follower_ref_pos``
+    (T, n_f, 3) [m], ``follower_att``, ``follower_att_ref`` (T, n_f, 3) [rad],
+    ``observer_error`` (T, n_f) (norm of eps_oi of eq. (7)), ``hull_distance`` (T, n_f) [m],
+    ``rotor_saturated`` (T, n_f), ``tilt_limited`` (T, n_f). World 0 of the run.
+    """
+    record_every = round(record_dt / dt)
+    if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
+        raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
+    sim = make_simulator(scenario, dt, integrator)
+    ctrl = make_cascade(sim, scenario, position_policy, attitude_policy, control)
+    traj = sim.rollout(_initial_state(sim, scenario, ctrl), ctrl, duration, record_every=record_every,
+                       progress=progress)
+    lead, fol = traj.leaders[:, 0], traj.followers[:, 0]
+    eps = observer_error(traj.observers[:, 0], lead, sim.A, sim.pinning)
+    out = {
+        "t": traj.t,
+        "leader_pos": lead[..., :3],
+        "follower_pos": fol[..., :3],
+        "follower_ref_pos": traj.observers[:, 0, :, :3],
+        "follower_att": fol[..., 6:9],
+        "follower_att_ref": traj.signals["theta_ref"][:, 0],
+        "observer_error": eps.norm(dim=-1),
+        "hull_distance": hull_distance(fol[..., :3], lead[..., :3]),
+        "rotor_saturated": traj.saturated[:, 0],
+        "tilt_limited": traj.signals["tilt_limited"][:, 0, :, 0],
+    }
+    return {k: v.detach().cpu().numpy() for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- training with checkpoints
+CHANNELS = ("attitude", "position")
+#: Top-level keys of a training checkpoint (docs: README "Checkpoint format").
+CHECKPOINT_KEYS = ("config", "counters", "policies", "replay", "rng")
+
+
+def _generator(seed: int, channel: str) -> torch.Generator:
+    # One generator per channel, so that resuming one channel's data never depends on how
+    # far the other one's random stream had advanced.
+    return torch.Generator().manual_seed(int(seed) * 2 + CHANNELS.index(channel))
+
+
+class CascadeTrainer:
+    """Algorithm 1 for the attitude, then the position channel of every follower, resumable.
+
+    The trainer holds the replay buffers and the policy-iteration objects; after every
+    policy iteration it hands a checkpoint payload to ``save`` (so a killed run redoes at
+    most that iteration). It prints nothing: ``on_report(channel, report, step)`` receives
+    every :class:`~torchcontain.irl.IterationReport` with the global iteration counter and
+    ``progress(desc)`` may return a ``fraction -> None`` callback for long simulations.
+
+    Parameters
+    ----------
+    cfg : ExperimentConfig
+    scenario : Scenario
+    save : callable ``(payload, step) -> None``, optional
+    on_report, progress : callables, optional
+    """
+
+    def __init__(self, cfg, scenario: Scenario, save=None, on_report=None, progress=None):
+        from .config import to_dict
+        self.cfg, self.scenario = cfg, scenario
+        self._config_dict = to_dict(cfg)
+        self.save_fn, self.on_report, self.progress = save, on_report, progress
+        self.stage = CHANNELS[0]
+        self.buffers: dict[str, IntervalBuffer | None] = {c: None for c in CHANNELS}
+        self.learners: dict[str, PolicyIteration | None] = {c: None for c in CHANNELS}
+        self._pending: dict[str, dict | None] = {c: None for c in CHANNELS}
+        self.data_wall_s: dict[str, float] = {}
+        self.sim_steps_per_s: dict[str, float] = {}
+
+    # ---------------------------------------------------------------- persistence
+    @property
+    def global_step(self) -> int:
+        return sum(pi.iteration for pi in self.learners.values() if pi is not None) + sum(
+            int(sd["iteration"]) for c, sd in self._pending.items() if sd is not None and self.learners[c] is None)
+
+    def payload(self, include_replay: bool = True) -> dict:
+        """Checkpoint payload: config, counters, learner states, replay buffers, RNG states."""
+        from .checkpoint import rng_state
+        counters = {"stage": self.stage, "global_step": self.global_step}
+        policies = {}
+        for c in CHANNELS:
+            pi = self.learners[c]
+            sd = pi.state_dict() if pi is not None else self._pending[c]
+            counters[f"iterations_{c}"] = 0 if sd is None else int(sd["iteration"])
+            policies[c] = sd
+        replay = ({c: (b.state_dict() if b is not None else None) for c, b in self.buffers.items()}
+                  if include_replay else None)
+        return {"config": self._config_dict, "counters": counters, "policies": policies, "replay": replay,
+                "rng": rng_state()}
+
+    def load_payload(self, payload: dict) -> None:
+        """Continue from a checkpoint written by :meth:`payload` (same config)."""
+        from .checkpoint import CheckpointError, set_rng_state
+        if payload["config"] != self._config_dict:
+            raise CheckpointError("resume: the checkpoint was written with a different configuration; "
+                                  "resume with the same config, or start a new run")
+        self.stage = payload["counters"]["stage"]
+        replay = payload.get("replay") or {}
+        for c in CHANNELS:
+            sd = replay.get(c)
+            if sd is not None:
+                cfg_c = getattr(self.cfg.learner, c)
+                buf = IntervalBuffer(self._dt(c), cfg_c.delta_T)
+                buf.load_state_dict(sd)
+                self.buffers[c] = buf
+            self._pending[c] = payload["policies"].get(c)
+        set_rng_state(payload["rng"])
+
+    def _save(self) -> None:
+        if self.save_fn is not None:
+            self.save_fn(self.payload(), self.global_step)
+
+    # ---------------------------------------------------------------- stages
+    def _dt(self, channel: str) -> float:
+        return self.cfg.sim.attitude_dt if channel == "attitude" else self.cfg.sim.position_dt
+
+    def _collect(self, channel: str) -> IntervalBuffer:
+        import time
+        cfg_c = getattr(self.cfg.learner, channel)
+        gen = _generator(self.cfg.learner.seed, channel)
+        cb = self.progress(f"{channel} data") if self.progress else None
+        t0 = time.perf_counter()
+        if channel == "attitude":
+            buf, traj = collect_attitude_data(self.scenario, cfg_c, self._dt(channel), gen, progress=cb)
+        else:
+            buf, traj = collect_position_data(self.scenario, cfg_c, self.cfg.control, self.attitude_policy(),
+                                              self._dt(channel), self.cfg.sim.integrator, gen, progress=cb)
+        wall = time.perf_counter() - t0
+        self.data_wall_s[channel] = wall
+        self.sim_steps_per_s[channel] = (len(traj) - 1) / wall
+        return buf
+
+    def _learner(self, channel: str) -> PolicyIteration:
+        if self.learners[channel] is None:
+            cfg_c = getattr(self.cfg.learner, channel)
+            pi = make_learner(self.buffers[channel], cfg_c, self.cfg.learner.seed)
+            if self._pending[channel] is not None:
+                pi.load_state_dict(self._pending[channel])
+                self._pending[channel] = None
+            self.learners[channel] = pi
+        return self.learners[channel]
+
+    def run(self) -> dict:
+        """Run (or finish) both channels; returns ``{channel: PIResult-like dict}``."""
+        summary = {}
+        for channel in CHANNELS:
+            if CHANNELS.index(self.stage) > CHANNELS.index(channel) or self.stage == "done":
+                pi = self._learner(channel)
+                summary[channel] = {"iterations": pi.iteration, "converged": pi.converged}
+                continue
+            if self.buffers[channel] is None:
+                self.buffers[channel] = self._collect(channel)
+                self._save()
+            pi = self._learner(channel)
+            cfg_c = getattr(self.cfg.learner, channel)
+            while not pi.converged and pi.iteration < cfg_c.max_iterations:
+                report = pi.step()
+                if self.on_report is not None:
+                    self.on_report(channel, report, self.global_step)
+                self._save()
+            summary[channel] = {"iterations": pi.iteration, "converged": pi.converged,
+                                "hit_iteration_cap": not pi.converged}
+            self.stage = CHANNELS[CHANNELS.index(channel) + 1] if channel != CHANNELS[-1] else "done"
+            self._save()
+        return summary
+
+    # ---------------------------------------------------------------- results
+    def attitude_policy(self) -> FollowerPolicy:
+        return FollowerPolicy(self._learner("attitude").actor)
+
+    def position_policy(self) -> FollowerPolicy:
+        return FollowerPolicy(self._learner("position").actor)
+
+
+def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, FollowerPolicy]:
+    """The learned actors of a checkpoint as controller policies, checked key by key and shape by shape."""
+    from .checkpoint import CheckpointError, load_state_dict_strict
+    pols = payload.get("policies") or {}
+    out = {}
+    for c in CHANNELS:
+        sd = pols.get(c)
+        if sd is None or "actor" not in sd:
+            raise CheckpointError(f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?")
+        n_f = sd["actor"]["weight"].shape[0]
+        actor = make_approximators(n_f, dtype=dtype, device=device)["actor"]
+        load_state_dict_strict(actor, sd["actor"], name=f"policies.{c}.actor")
+        out[c] = FollowerPolicy(actor)
+    return out
+
+
+def learned_gains(policies: dict[str, FollowerPolicy]) -> dict[str, torch.Tensor]:
+    """``K`` (n_f, 3, 6) of each learned actor, ``u = K delta``."""
+    return {c: p.module.gain().detach() for c, p in policies.items()}
+
+
+# --------------------------------------------------------------------------- evaluation report
+def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, FollowerPolicy], out_dir, *,
+                      duration: float | None = None, progress=None, logger=None, step: int = 0,
+                      extra: dict | None = None) -> dict:
+    """Fly the learned and the model-based cascade and write the run's outputs.
+
+    Writes ``metrics.json``, ``trajectories.npz`` (learned cascade; every figure is drawn from
+    this file), ``trajectories_model_based.npz`` and ``figures/*.png`` into ``out_dir``; logs
+    ``eval/*`` scalars and the figures when a :class:`~torchcontain.runlog.RunLogger` is given.
+    Returns the metrics dict.
+    """
+    import json
+    import time
+    from pathlib import Path
+
+    from .metrics import flight_metrics
+    from .plotting import make_paper_figures, save_figures
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    duration = cfg.sim.duration if duration is None else float(duration)
+    record_dt = cfg.sim.dt * cfg.sim.record_every
+    mb = model_based_gains(scenario, cfg.learner)
+    runs = {"learned": (policies["position"], policies["attitude"]),
+            "model_based": (LinearPolicy(mb["position"]), LinearPolicy(mb["attitude"]))}
+    trajs, walls = {}, {}
+    for name, (pp, pa) in runs.items():
+        cb = progress(f"flight ({name})") if progress else None
+        t0 = time.perf_counter()
+        trajs[name] = fly(scenario, pp, pa, cfg.control, duration, cfg.sim.dt, cfg.sim.integrator,
+                          record_dt=record_dt, progress=cb)
+        walls[name] = time.perf_counter() - t0
+    np.savez_compressed(out_dir / "trajectories.npz", **trajs["learned"])
+    np.savez_compressed(out_dir / "trajectories_model_based.npz", **trajs["model_based"])
+    with np.load(out_dir / "trajectories.npz") as f:
+        learned = {k: f[k] for k in f.files}
+    metrics = flight_metrics(learned)
+    metrics["model_based"] = flight_metrics(trajs["model_based"])
+    K = learned_gains(policies)
+    for c in CHANNELS:
+        rel = (K[c] - mb[c]).flatten(1).norm(dim=1) / mb[c].flatten(1).norm(dim=1)
+        metrics[f"gain_rel_error_{c}_max"] = float(rel.max())
+    metrics["eval_wall_s"] = walls["learned"] + walls["model_based"]
+    metrics["eval_sim_steps_per_s"] = duration / cfg.sim.dt / walls["learned"]
+    figs = make_paper_figures(learned, label="learned cascade")
+    save_figures(figs, out_dir / "figures")
+    if logger is not None:
+        logger.scalars({"eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
+                        "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
+                        "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
+                        "eval/observer_error_max_final": metrics["observer_error_max_final"],
+                        "time/sim_steps_per_s": metrics["eval_sim_steps_per_s"]}, step)
+        for name, fig in figs.items():
+            logger.figure(f"eval/{name}", fig, step)
+    metrics.update(extra or {})
+    with open(out_dir / "metrics.json", "w") as f:
+        json.dump(metrics, f, indent=2, sort_keys=True)
+    return metrics

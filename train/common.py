@@ -1,0 +1,46 @@
+"""Argument handling shared by the training and evaluation scripts (thin by design)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import torch
+
+from torchcontain.runlog import progress as progress_bar
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default=None, help="run directory (default: runs/<log.name>); never overwritten: "
+                                                 "an existing one gets a -1, -2, ... suffix unless --resume")
+    p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (sets sim.device)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. --set learner.position.gamma2=5 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def progress_factory(enabled: bool):
+    """``desc -> (fraction -> None)`` callbacks driving tqdm bars (off when not a terminal)."""
+    if not enabled:
+        return None
+
+    def make(desc: str):
+        bar = progress_bar(100, desc=desc, enabled=True, leave=False,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}")
+        state = {"done": 0}
+
+        def update(fraction: float) -> None:
+            target = int(round(100 * fraction))
+            if target > state["done"]:
+                bar.update(target - state["done"])
+                state["done"] = target
+            if fraction >= 1.0:
+                bar.close()
+        return update
+    return make
+
+
+def resolve_device(device: str) -> str:
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        sys.exit(f"error: --device {device}: CUDA is not available on this machine")
+    return device

@@ -1,0 +1,126 @@
+"""Reproduce the paper's Section IV: learn both channels of every follower from simulated
+data, then fly 20 s under the learned cascade and under the model-based one.
+
+    python -m train.paper [--out DIR] [--seed N] [--device D] [--solver lstsq|adam]
+                          [--config FILE] [--set KEY=VALUE ...] [--resume] [--quiet]
+                          [--export PATH]
+
+Writes into the run directory (default ``runs/paper``): ``config.json``, TensorBoard
+events, ``checkpoints/latest.pt`` (after every policy iteration), ``metrics.json``,
+``trajectories.npz`` and ``figures/``. ``tensorboard --logdir runs`` shows the curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchcontain.checkpoint import CheckpointManager, save_checkpoint
+from torchcontain.config import ExperimentConfig, load_config, save_config
+from torchcontain.runlog import RunLogger, make_run_dir, run_paths
+from torchcontain.scenario import scenario_from_config
+from torchcontain.training import CHECKPOINT_KEYS, CascadeTrainer, evaluate_cascades
+
+from .common import add_common_arguments, progress_factory, resolve_device
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.paper", description=__doc__.split("\n\n")[0])
+    add_common_arguments(p)
+    p.add_argument("--config", default=None, help="YAML or JSON config file (e.g. configs/paper_literal.yaml)")
+    p.add_argument("--seed", type=int, default=None, help="sets learner.seed")
+    p.add_argument("--solver", choices=("lstsq", "adam"), default=None, help="policy-evaluation solver of both channels")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (or runs/<log.name>) from "
+                                                         "checkpoints/latest.pt")
+    p.add_argument("--export", default=None, metavar="PATH",
+                   help="also write a small policy-only checkpoint (no replay buffers) to PATH")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        overrides.append(f"learner.seed={args.seed}")
+    if args.solver is not None:
+        overrides += [f"learner.position.solver={args.solver}", f"learner.attitude.solver={args.solver}"]
+    if args.device is not None:
+        overrides.append(f"sim.device={resolve_device(args.device)}")
+    if args.quiet:
+        overrides.append("log.quiet=true")
+    cfg = load_config(ExperimentConfig, args.config, overrides)
+
+    # Run directory: never overwrite a previous run silently.
+    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / cfg.log.name
+    run_dir = make_run_dir(out.parent, out.name, resume=args.resume)
+    paths = run_paths(run_dir)
+    ckpt = CheckpointManager(run_dir, keep_steps=cfg.log.keep_step_checkpoints)
+    payload = ckpt.resume_payload(expected_keys=CHECKPOINT_KEYS) if args.resume and ckpt.latest() else None
+    save_config(cfg, paths.config)
+    print(f"run directory: {run_dir}" + (" (resuming)" if payload else ""))
+
+    torch.manual_seed(cfg.learner.seed)
+    scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
+    start_step = payload["counters"]["global_step"] if payload else 0
+    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=start_step if payload else None)
+    if not payload:
+        logger.hparams_table(cfg)
+    progress = progress_factory(cfg.log.progress and not cfg.log.quiet)
+
+    def on_report(channel, rep, step):
+        logger.scalars({f"train/bellman_residual/{channel}": rep.bellman_residual,
+                        f"train/policy_change_u/{channel}": rep.policy_change_u,
+                        f"train/policy_change_delta/{channel}": rep.policy_change_delta,
+                        f"train/condition_number/{channel}": rep.condition_number,
+                        f"time/iteration_wall_s/{channel}": rep.wall_s}, step)
+        if not cfg.log.quiet:
+            print(f"[{channel}] iteration {rep.iteration + 1}: residual {rep.bellman_residual:.2e}, "
+                  f"policy change u {rep.policy_change_u:.2e}, Delta {rep.policy_change_delta:.2e}, "
+                  f"cond {rep.condition_number:.1e}{'  converged' if rep.converged else ''}")
+
+    def save(pl, step):
+        if step % cfg.log.checkpoint_every == 0 or pl["counters"]["stage"] == "done":
+            ckpt.save(pl, step)
+
+    trainer = CascadeTrainer(cfg, scenario, save=save, on_report=on_report, progress=progress)
+    if payload:
+        trainer.load_payload(payload)
+    t0 = time.perf_counter()
+    summary = trainer.run()
+    train_wall = time.perf_counter() - t0
+    for channel, sps in trainer.sim_steps_per_s.items():
+        logger.scalar(f"time/sim_steps_per_s/{channel}_data", sps, trainer.global_step)
+    for channel, s in summary.items():
+        if not s["converged"]:
+            print(f"warning: the {channel} policy iteration hit its cap "
+                  f"(learner.{channel}.max_iterations = {getattr(cfg.learner, channel).max_iterations}) "
+                  f"without converging")
+    ckpt.save(trainer.payload(), trainer.global_step)
+    if args.export:
+        save_checkpoint(args.export, trainer.payload(include_replay=False), step=trainer.global_step)
+        print(f"exported policies to {args.export}")
+
+    policies = {"position": trainer.position_policy(), "attitude": trainer.attitude_policy()}
+    extra = {"policy_iterations_position": summary["position"]["iterations"],
+             "policy_iterations_attitude": summary["attitude"]["iterations"],
+             "converged_position": summary["position"]["converged"],
+             "converged_attitude": summary["attitude"]["converged"],
+             "train_wall_s": train_wall}
+    metrics = evaluate_cascades(cfg, scenario, policies, run_dir, progress=progress, logger=logger,
+                                step=trainer.global_step, extra=extra)
+    logger.close()
+    if not cfg.log.quiet:
+        keys = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s", "hull_distance_max_m_after_10s",
+                "min_follower_separation_m_final")
+        print(json.dumps({k: {"learned": metrics[k], "model_based": metrics["model_based"][k]} for k in keys},
+                         indent=1))
+        print(f"train {train_wall:.1f} s, eval {metrics['eval_wall_s']:.1f} s; outputs in {run_dir}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
