@@ -8,12 +8,29 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from torchcontain import integrators
-from torchcontain.disturbances import (CallableDisturbance, PaperDisturbance, SinusoidDisturbance, SumDisturbance,
-                                       ZeroDisturbance, check_disturbance_output)
-from torchcontain.dynamics import (ALLOCATION, ALLOCATION_INV, apply_rotor_limits, commands_to_rotor_speeds_sq,
-                                   coriolis_matrix, follower_accelerations, follower_coefficients, follower_rhs,
-                                   follower_rk4_step, rotation_matrix, rotor_speeds_sq_to_commands, skew,
-                                   thrust_direction)
+from torchcontain.disturbances import (
+    CallableDisturbance,
+    PaperDisturbance,
+    SinusoidDisturbance,
+    SumDisturbance,
+    ZeroDisturbance,
+    check_disturbance_output,
+)
+from torchcontain.dynamics import (
+    ALLOCATION,
+    ALLOCATION_INV,
+    apply_rotor_limits,
+    commands_to_rotor_speeds_sq,
+    coriolis_matrix,
+    follower_accelerations,
+    follower_coefficients,
+    follower_rhs,
+    follower_rk4_step,
+    rotation_matrix,
+    rotor_speeds_sq_to_commands,
+    skew,
+    thrust_direction,
+)
 from torchcontain.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
 from torchcontain.observer import observer_error, observer_rhs
 from torchcontain.params import GRAVITY, QuadrotorParams
@@ -62,7 +79,7 @@ def test_params_broadcast_to_world_batch():
     ("l_t", [[1.0, float("inf")]] * 3, r"l_t.*follower 0"),
 ])
 def test_params_validation_names_field_and_follower(field, value, match):
-    kw = dict(m=[1.0] * 3, J=[[1e-3] * 3] * 3, k_omega=[1.0] * 3, l_t=[[0.2, 0.2]] * 3, k_tau=[0.1] * 3)
+    kw = {"m": [1.0] * 3, "J": [[1e-3] * 3] * 3, "k_omega": [1.0] * 3, "l_t": [[0.2, 0.2]] * 3, "k_tau": [0.1] * 3}
     kw[field] = value
     with pytest.raises(ValueError, match=match):
         QuadrotorParams(**kw)
@@ -146,7 +163,7 @@ def test_rotor_limits_report_saturation_and_keep_w2_nonnegative():
 # ---------------------------------------------------------------------- vehicle RHS
 def numpy_rhs(x, u, d_p, d_t, m, J, k_omega, l_t, k_tau):
     """Independent reference: rotation matrix, cross product, explicit torques."""
-    p, v, Th, w = x[:3], x[3:6], x[6:9], x[9:]
+    v, Th, w = x[3:6], x[6:9], x[9:]
     R = Rotation.from_euler("ZYX", [Th[2], Th[1], Th[0]]).as_matrix()
     F = k_omega * u[0] * R @ np.array([0, 0, 1.0]) - m * GRAVITY * np.array([0, 0, 1.0]) + d_p
     tau = np.array([l_t[0] * k_omega * u[1], l_t[1] * k_omega * u[2], k_tau * k_omega * u[3]])

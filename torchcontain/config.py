@@ -734,6 +734,10 @@ class ChannelLearnerConfig:
     episodes: int = param(1, "independent episodes (parallel worlds) the n_intervals are recorded in, "
                              "each from its own random initial attitude (attitude channel; the "
                              "position channel records one flight of the scenario: 1)", "")
+    initial_policy: Literal["gains", "identified"] = param(
+        "gains", "u^0 of Algorithm 1: 'gains' = the behaviour gains k0_pos, k0_vel; 'identified' = the "
+                 "game-ARE gain of a linear model fitted to the recorded data (no prior model; it only "
+                 "shortens policy iteration, which then refines the gain model-free)", "")
     k0_pos: float = param(1.0, "initial admissible policy u = -(k0_pos e + k0_vel e_dot) per "
                                "axis: gain on the error", "input/(m or rad)")
     k0_vel: float = param(2.0, "initial admissible policy: gain on the error rate",
@@ -781,7 +785,9 @@ class ChannelLearnerConfig:
 
 def _position_channel() -> ChannelLearnerConfig:
     # 80 intervals of 0.06 s (4.8 s of the scenario flown under the behaviour policy).
-    return ChannelLearnerConfig(n_intervals=80)
+    # Exploration of 4 m/s^2 on u_p and on Delta_p: with 1 m/s^2 the flight's own transient
+    # dominates the data and the least-squares condition number is ~5e6 instead of ~1e5.
+    return ChannelLearnerConfig(n_intervals=80, exploration_amplitude=4.0, disturbance_exploration_amplitude=4.0)
 
 
 def _attitude_channel() -> ChannelLearnerConfig:
@@ -794,7 +800,7 @@ def _attitude_channel() -> ChannelLearnerConfig:
     return ChannelLearnerConfig(Q=[90.0] * 6, R=[1.0] * 3, gamma2=6.0, n_intervals=96, episodes=16,
                                 exploration_amplitude=1e-3, exploration_w_min=1.0, exploration_w_max=100.0,
                                 k0_pos=1e-3, k0_vel=3e-5, disturbance_exploration_amplitude=1.0,
-                                max_iterations=40)
+                                initial_policy="identified", max_iterations=40)
 
 
 @dataclass
@@ -835,6 +841,9 @@ class SimConfig:
     record_every: int = param(2, "evaluation flights record one sample every record_every steps "
                                  "(the figures' and metrics' sample step is dt*record_every)", "")
     dtype: Literal["float64", "float32"] = param("float64", "floating-point precision", "")
+    threads: int = param(1, "CPU threads for torch (0 = torch's default). A paper team's tensors are "
+                            "tiny, so one thread avoids OpenMP overhead (measured: 2.8 vs 5.2 ms per "
+                            "ROS2-W step on 2 cores); raise it for many worlds", "")
     device: str = param("cpu", "torch device, e.g. 'cpu', 'cuda', 'cuda:1'", "")
 
     @property
@@ -853,6 +862,7 @@ class SimConfig:
         check_positive(prefix + "position_dt", self.position_dt)
         check_positive(prefix + "duration", self.duration)
         check_range(prefix + "record_every", self.record_every, 1)
+        check_range(prefix + "threads", self.threads, 0)
         if self.dt > self.duration:
             raise ConfigError(f"{prefix}dt: expected dt <= {prefix}duration = "
                               f"{self.duration:g} s, got {self.dt:g} s")

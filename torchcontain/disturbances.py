@@ -11,14 +11,22 @@ differentiated in ``t`` by forward-mode autodiff) and must not depend on the sta
 
 from __future__ import annotations
 
-from typing import Callable
+import math
+from collections.abc import Callable
 
 import torch
 
 from .signals import SumOfSinusoids
 
-__all__ = ["Disturbance", "ZeroDisturbance", "PaperDisturbance", "SinusoidDisturbance",
-           "CallableDisturbance", "SumDisturbance", "check_disturbance_output"]
+__all__ = [
+    "CallableDisturbance",
+    "Disturbance",
+    "PaperDisturbance",
+    "SinusoidDisturbance",
+    "SumDisturbance",
+    "ZeroDisturbance",
+    "check_disturbance_output",
+]
 
 
 def check_disturbance_output(out, W: int, n_f: int, dtype: torch.dtype, device, name: str = "disturbance"):
@@ -51,7 +59,7 @@ class Disturbance:
     def __call__(self, t: torch.Tensor, W: int, n_f: int, dtype: torch.dtype, device):  # pragma: no cover
         raise NotImplementedError
 
-    def __add__(self, other: "Disturbance") -> "SumDisturbance":
+    def __add__(self, other: Disturbance) -> SumDisturbance:
         if not callable(other):
             return NotImplemented
         return SumDisturbance(self, other)
@@ -82,7 +90,7 @@ class PaperDisturbance(Disturbance):
 
     def __init__(self, force_scale: float = 1.0, torque_scale: float = 1.0):
         for name, v in (("force_scale", force_scale), ("torque_scale", torque_scale)):
-            if not isinstance(v, (int, float)) or v != v or abs(v) == float("inf"):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"PaperDisturbance: {name} must be a finite number, got {v!r}")
         self.force_scale = float(force_scale)
         self.torque_scale = float(torque_scale)

@@ -18,17 +18,29 @@ whole RK4 step into one or two vectorised loops. :func:`rotation_matrix` and
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 
 from .params import GRAVITY, QuadrotorParams
 
 __all__ = [
-    "ALLOCATION", "ALLOCATION_INV", "rotation_matrix", "thrust_direction", "skew", "coriolis_matrix",
-    "commands_to_rotor_speeds_sq", "rotor_speeds_sq_to_commands", "apply_rotor_limits",
-    "FollowerCoefficients", "follower_coefficients", "follower_rhs", "follower_accelerations",
-    "follower_rhs_components", "follower_rk4_step",
+    "ALLOCATION",
+    "ALLOCATION_INV",
+    "FollowerCoefficients",
+    "apply_rotor_limits",
+    "commands_to_rotor_speeds_sq",
+    "coriolis_matrix",
+    "follower_accelerations",
+    "follower_coefficients",
+    "follower_rhs",
+    "follower_rhs_components",
+    "follower_rk4_step",
+    "rotation_matrix",
+    "rotor_speeds_sq_to_commands",
+    "skew",
+    "thrust_direction",
 ]
 
 #: Rotor map ``u = ALLOCATION @ w2`` with ``w2 = (omega_1^2, ..., omega_4^2)``:

@@ -23,8 +23,9 @@ The *stabilizing* GARE solution is the one for which ``A + B K + D L - alpha/2 I
 i.e. ``Re eig(A + B K + D L) < alpha/2``: the discounted game only controls the state
 weighted by ``exp(-alpha t / 2)``. That is the condition checked here (together with the
 residual and ``P >= 0``). (The learner's initial policy ``u^0 = K0 x``, with ``Delta^0 = 0``,
-is admissible when ``A + B K0 - alpha/2 I`` is Hurwitz.) With ``alpha > 0`` it does *not* imply that the loop actually flown, ``A + B K``
-(and ``A + B K + D L``), is Hurwitz; both spectra are returned so callers can check it.
+is admissible when ``A + B K0 - alpha/2 I`` is Hurwitz.) With ``alpha > 0`` the condition
+does *not* imply that the loop actually flown, ``A + B K`` (or ``A + B K + D L``), is Hurwitz;
+both spectra are returned so callers can check it.
 
 Below the achievable attenuation level ``gamma2_min`` the GARE has no stabilizing
 positive-semidefinite solution. ``scipy.linalg.solve_continuous_are`` does not always notice:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["paper_leader_dynamics", "LIPSCHITZ_PAPER"]
+__all__ = ["LIPSCHITZ_PAPER", "paper_leader_dynamics"]
 
 #: Global Lipschitz constant (Euclidean norm) of :func:`paper_leader_dynamics`.
 #:

@@ -13,11 +13,11 @@ item 8). Graph validation (connectivity, gain bound) is in :mod:`torchcontain.gr
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
-__all__ = ["observer_error", "observer_rhs", "graph_tensors"]
+__all__ = ["graph_tensors", "observer_error", "observer_rhs"]
 
 
 def graph_tensors(A, pinning=None, n_f: int | None = None, n_l: int | None = None, fn: str = "observer"):

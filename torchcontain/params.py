@@ -111,7 +111,7 @@ class QuadrotorParams:
     # ------------------------------------------------------------------ constructors
     @classmethod
     def paper(cls, n_followers: int = 4, dtype: torch.dtype = torch.float64,
-              device: torch.device | str | None = None) -> "QuadrotorParams":
+              device: torch.device | str | None = None) -> QuadrotorParams:
         """The paper's Section IV vehicles, ``n_followers`` identical copies.
 
         ``m = k_omega = 1`` reproduce ``b_p = I``; ``J = diag(0.013, 0.015, 0.0076)e-3``;
@@ -121,7 +121,7 @@ class QuadrotorParams:
         """
         if not isinstance(n_followers, int) or n_followers < 1:
             raise ValueError(f"QuadrotorParams.paper: n_followers must be a positive int, got {n_followers!r}")
-        kw = dict(dtype=dtype, device=device)
+        kw = {"dtype": dtype, "device": device}
         ones = torch.ones(n_followers, **kw)
         J = torch.tensor([0.013e-3, 0.015e-3, 0.0076e-3], **kw).expand(n_followers, 3)
         l_t = torch.tensor([43.65, 44.18], **kw).expand(n_followers, 2)
@@ -162,6 +162,6 @@ class QuadrotorParams:
         u[..., 0] = self.m * GRAVITY / self.k_omega
         return u
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "QuadrotorParams":
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> QuadrotorParams:
         """A copy on ``device`` and/or with floating ``dtype``."""
         return QuadrotorParams(**{f.name: getattr(self, f.name).to(device=device, dtype=dtype) for f in fields(self)})

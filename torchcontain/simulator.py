@@ -21,18 +21,29 @@ Python branching on values.
 Layout
 ------
 The flat layout is ``(W, n)`` per world: leaders, observers, followers, controller
-states, each vehicle's components contiguous (:meth:`TeamState.pack`). Within an RK4
-step the followers are carried as 12 separate component tensors ``(W, n_f)``, so that
-``torch.compile`` vectorises the follower model over vehicles (measured ~2x faster
-than stage arithmetic on the flat layout at 65536 vehicles). The :class:`TeamState` a
-controller sees may be a view into the flat state; treat it as read-only.
+states, each vehicle's components contiguous (:meth:`TeamState.pack`). Eager RK4 does its
+stage arithmetic on that flat tensor (fewest operator calls); compiled RK4 carries the
+followers as 12 component tensors ``(W, n_f)`` through the stages, which gives better
+fused kernels. Both do the same elementwise arithmetic and agree bit for bit. The
+:class:`TeamState` a controller sees may be a view into the flat state; treat it as
+read-only.
+
+Integrators
+-----------
+``"rk4"`` (explicit, fast), ``"ros2"`` (L-stable Rosenbrock with the exact per-world
+Jacobian of the whole closed loop by forward-mode autodiff: n JVPs per step, ~10-25 ms
+per step for one paper team in eager mode) and ``"ros2w"`` (ROS2 as a W-method with
+each follower's own Jacobian block by finite differences, ~2 ms per step). Use ROS2 for
+stiff closed loops (the learned attitude loop has eigenvalues near -3e7 1/s, where RK4
+needs dt < 1e-7 s).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -46,7 +57,7 @@ from .leaders import paper_leader_dynamics
 from .observer import _error, graph_tensors
 from .params import QuadrotorParams
 
-__all__ = ["TeamState", "StepInfo", "Trajectory", "TeamSimulator", "NonFiniteStateError"]
+__all__ = ["NonFiniteStateError", "StepInfo", "TeamSimulator", "TeamState", "Trajectory"]
 
 _LEADER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z")
 _FOLLOWER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "phi", "theta", "psi",
@@ -115,7 +126,7 @@ class TeamState(NamedTuple):
         return torch.cat([v.reshape(W, -1) for v in self], dim=-1)
 
     @staticmethod
-    def unpack(flat: torch.Tensor, n_l: int, n_f: int, n_c: int = 0) -> "TeamState":
+    def unpack(flat: torch.Tensor, n_l: int, n_f: int, n_c: int = 0) -> TeamState:
         """Inverse of :meth:`pack` (views of ``flat``), ``flat`` of shape ``(W, n)``."""
         n = TeamState.size(n_l, n_f, n_c)
         if not torch.is_tensor(flat) or flat.ndim != 2 or flat.shape[1] != n:
@@ -211,14 +222,19 @@ class TeamSimulator:
         Explicit RK4; the L-stable Rosenbrock ROS2 with the exact per-world Jacobian
         of the whole closed loop (leaders, observers, followers, controller state); or
         ROS2 as a W-method with each follower's own Jacobian block only
-        (:meth:`block_solver`): still order 2 and L-stable on the stiff vehicle modes, and
-        much cheaper (12 + n_c JVPs per step instead of one per team state).
+        (:meth:`block_solver`, finite-difference blocks from one batched evaluation):
+        still order 2 and stable on the stiff vehicle modes, and much cheaper than the
+        full forward-mode Jacobian (one JVP per team state).
     dt : float
         Step [s].
     w2_max : float or tensor broadcastable to (W, n_f), optional
         Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
     compile : bool or str
-        ``torch.compile`` the step (a str is the compile ``mode``).
+        ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
+        CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
+        steps of :meth:`rollout` then run as one compiled ``while_loop`` per chunk. The
+        first call compiles (tens of seconds on 2 CPU cores); the controller must be
+        traceable by ``torch.compile``.
 
     Notes
     -----
@@ -228,7 +244,7 @@ class TeamSimulator:
     """
 
     def __init__(self, params: QuadrotorParams, A, pinning=None, leader_dynamics: Callable = paper_leader_dynamics,
-                 disturbance: Callable = None, observer_gain: float = 10.0, integrator: str = "rk4",
+                 disturbance: Callable | None = None, observer_gain: float = 10.0, integrator: str = "rk4",
                  dt: float = 1e-3, w2_max=None, compile: bool | str = False):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(f"TeamSimulator: params must be a QuadrotorParams, got {type(params).__name__}")
@@ -619,7 +635,7 @@ class TeamSimulator:
             t = t0 + i.to(y.dtype) * h
             return i + 1, self._step_T(t, y, controller, n_c, False)[0]
 
-        if torch.compiler.is_compiling() and self.integrator == "rk4":
+        if torch.compiler.is_compiling():
             return while_loop(lambda i, y: i < n, body, (torch.zeros_like(n), x))[1]
         i = torch.zeros_like(n)
         for _ in range(int(n)):
@@ -648,7 +664,18 @@ class TeamSimulator:
 
     def _advancer(self):
         """``(t0, x, n, controller, n_c) -> x`` after ``n`` steps, compiled if requested."""
-        return self._compiled_fn("advance", self._advance_T) if self._compile else self._advance_T
+        if not self._compile:
+            return self._advance_T
+        if self.integrator == "rk4":
+            return self._compiled_fn("advance", self._advance_T)
+        step = self._stepper(False)
+
+        def loop(t0, x, n, controller, n_c):
+            # Rosenbrock steps: a Python loop over the compiled step.
+            for k in range(int(n)):
+                x = step(t0 + k * self.dt, x, controller, n_c)[0]
+            return x
+        return loop
 
     def step(self, t, state: TeamState, controller) -> TeamState:
         """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""

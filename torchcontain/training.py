@@ -34,6 +34,7 @@ from .disturbances import CallableDisturbance, SumDisturbance
 from .game import solve_game_are
 from .hull import hull_distance
 from .irl import IntervalBuffer, LinearApproximator, PolicyIteration, PolynomialFeatures
+from .irl.initial import initial_gain_from_data
 from .observer import observer_error
 from .params import GRAVITY
 from .scenario import Scenario
@@ -121,10 +122,14 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
     Z = buffer.data().Z
     n_f = Z.shape[0]
     apx = make_approximators(n_f, dtype=Z.dtype, device=Z.device)
-    K0 = initial_gain(cfg, n_f, dtype=Z.dtype, device=Z.device)
+    Q, R = cfg.Q_matrix(Z.dtype, Z.device), cfg.R_matrix(Z.dtype, Z.device)
+    if cfg.initial_policy == "identified":
+        K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
+    else:
+        K0 = initial_gain(cfg, n_f, dtype=Z.dtype, device=Z.device)
     solver = "lstsq" if cfg.solver == "lstsq" else _adam(cfg)
     return PolicyIteration(buffer, apx["value"], apx["actor"], apx["disturbance"],
-                           Q=cfg.Q_matrix(Z.dtype, Z.device), R=cfg.R_matrix(Z.dtype, Z.device),
+                           Q=Q, R=R,
                            gamma2=cfg.gamma2, alpha=cfg.alpha, initial_policy=K0, solver=solver,
                            eps_u=cfg.eps_u, eps_delta=cfg.eps_delta, seed=seed)
 
@@ -300,13 +305,15 @@ class CascadeTrainer:
     scenario : Scenario
     save : callable ``(payload, step) -> None``, optional
     on_report, progress : callables, optional
+    on_data : callable ``(channel, sim_steps_per_s, step) -> None``, optional
+        Called after each data collection.
     """
 
-    def __init__(self, cfg, scenario: Scenario, save=None, on_report=None, progress=None):
+    def __init__(self, cfg, scenario: Scenario, save=None, on_report=None, progress=None, on_data=None):
         from .config import to_dict
         self.cfg, self.scenario = cfg, scenario
         self._config_dict = to_dict(cfg)
-        self.save_fn, self.on_report, self.progress = save, on_report, progress
+        self.save_fn, self.on_report, self.progress, self.on_data = save, on_report, progress, on_data
         self.stage = CHANNELS[0]
         self.buffers: dict[str, IntervalBuffer | None] = {c: None for c in CHANNELS}
         self.learners: dict[str, PolicyIteration | None] = {c: None for c in CHANNELS}
@@ -375,6 +382,8 @@ class CascadeTrainer:
         wall = time.perf_counter() - t0
         self.data_wall_s[channel] = wall
         self.sim_steps_per_s[channel] = (len(traj) - 1) / wall
+        if self.on_data is not None:
+            self.on_data(channel, self.sim_steps_per_s[channel], self.global_step)
         return buf
 
     def _learner(self, channel: str) -> PolicyIteration:
@@ -430,6 +439,9 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
             raise CheckpointError(f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?")
         n_f = sd["actor"]["weight"].shape[0]
         actor = make_approximators(n_f, dtype=dtype, device=device)["actor"]
+        # Per-learner normalisation buffers get their (n_f, .) shape from a fit; the values
+        # are then overwritten by the checkpoint's.
+        actor.fit_normalization(torch.ones(n_f, 1, N_DELTA, dtype=dtype, device=device))
         load_state_dict_strict(actor, sd["actor"], name=f"policies.{c}.actor")
         out[c] = FollowerPolicy(actor)
     return out

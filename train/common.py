@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 import torch
@@ -38,6 +39,16 @@ def progress_factory(enabled: bool):
                 bar.close()
         return update
     return make
+
+
+SUMMARY_KEYS = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s", "hull_distance_max_m_after_10s",
+                "min_follower_separation_m_final")
+
+
+def print_summary(metrics: dict) -> None:
+    """The paper's claims, learned beside model-based."""
+    print(json.dumps({k: {"learned": metrics[k], "model_based": metrics["model_based"][k]} for k in SUMMARY_KEYS},
+                     indent=1))
 
 
 def resolve_device(device: str) -> str:

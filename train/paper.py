@@ -13,19 +13,19 @@ events, ``checkpoints/latest.pt`` (after every policy iteration), ``metrics.json
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from torchcontain.checkpoint import CheckpointManager, save_checkpoint
+from torchcontain.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
 from torchcontain.config import ExperimentConfig, load_config, save_config
 from torchcontain.runlog import RunLogger, make_run_dir, run_paths
 from torchcontain.scenario import scenario_from_config
 from torchcontain.training import CHECKPOINT_KEYS, CascadeTrainer, evaluate_cascades
 
-from .common import add_common_arguments, progress_factory, resolve_device
+from .common import add_common_arguments, print_summary, progress_factory, resolve_device
 
 
 def parse_args(argv=None):
@@ -59,14 +59,21 @@ def main(argv=None) -> dict:
     run_dir = make_run_dir(out.parent, out.name, resume=args.resume)
     paths = run_paths(run_dir)
     ckpt = CheckpointManager(run_dir, keep_steps=cfg.log.keep_step_checkpoints)
-    payload = ckpt.resume_payload(expected_keys=CHECKPOINT_KEYS) if args.resume and ckpt.latest() else None
+    try:
+        payload = ckpt.resume_payload(expected_keys=CHECKPOINT_KEYS) if args.resume and ckpt.latest() else None
+    except CheckpointError as exc:
+        sys.exit(f"error: {exc}")
     save_config(cfg, paths.config)
     print(f"run directory: {run_dir}" + (" (resuming)" if payload else ""))
 
+    if cfg.sim.threads:
+        torch.set_num_threads(cfg.sim.threads)
     torch.manual_seed(cfg.learner.seed)
     scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
     start_step = payload["counters"]["global_step"] if payload else 0
-    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=start_step if payload else None)
+    # The checkpoint already holds iteration `start_step` (and its logged point): purge only
+    # what a killed run logged after it.
+    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=start_step + 1 if payload else None)
     if not payload:
         logger.hparams_table(cfg)
     progress = progress_factory(cfg.log.progress and not cfg.log.quiet)
@@ -86,14 +93,15 @@ def main(argv=None) -> dict:
         if step % cfg.log.checkpoint_every == 0 or pl["counters"]["stage"] == "done":
             ckpt.save(pl, step)
 
-    trainer = CascadeTrainer(cfg, scenario, save=save, on_report=on_report, progress=progress)
+    def on_data(channel, sps, step):
+        logger.scalar(f"time/sim_steps_per_s/{channel}_data", sps, step)
+
+    trainer = CascadeTrainer(cfg, scenario, save=save, on_report=on_report, progress=progress, on_data=on_data)
     if payload:
         trainer.load_payload(payload)
     t0 = time.perf_counter()
     summary = trainer.run()
     train_wall = time.perf_counter() - t0
-    for channel, sps in trainer.sim_steps_per_s.items():
-        logger.scalar(f"time/sim_steps_per_s/{channel}_data", sps, trainer.global_step)
     for channel, s in summary.items():
         if not s["converged"]:
             print(f"warning: the {channel} policy iteration hit its cap "
@@ -114,10 +122,7 @@ def main(argv=None) -> dict:
                                 step=trainer.global_step, extra=extra)
     logger.close()
     if not cfg.log.quiet:
-        keys = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s", "hull_distance_max_m_after_10s",
-                "min_follower_separation_m_final")
-        print(json.dumps({k: {"learned": metrics[k], "model_based": metrics["model_based"][k]} for k in keys},
-                         indent=1))
+        print_summary(metrics)
         print(f"train {train_wall:.1f} s, eval {metrics['eval_wall_s']:.1f} s; outputs in {run_dir}")
     return metrics
 

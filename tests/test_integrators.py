@@ -1,0 +1,161 @@
+"""RK4 and the L-stable Rosenbrock scheme ROS2, alone and inside the simulator (float64).
+
+The stiff test problem is the paper's attitude channel (J, b_Theta of Section IV) closed by
+the discounted game-ARE gains for Q = 90 I6, R = I3, gamma^2 = 6: eigenvalues near -3e7,
+-1.5e8 (rates) and -0.98 (angles), as NOTES.md reports.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import torch
+from scipy.integrate import solve_ivp
+
+from torchcontain import integrators
+from torchcontain.params import QuadrotorParams
+from torchcontain.simulator import NonFiniteStateError, TeamSimulator, TeamState
+
+D64 = torch.float64
+J_PAPER = np.array([0.013, 0.015, 0.0076]) * 1e-3
+B_PAPER = np.array([43.65, 44.18, 118.54])
+
+
+def attitude_game_gains(alpha=0.04, gamma2=6.0):
+    """K (3, 6) with u = K [e; e_dot] from the discounted game ARE of the attitude channel."""
+    A = np.block([[np.zeros((3, 3)), np.eye(3)], [np.zeros((3, 3)), np.zeros((3, 3))]])
+    B = np.vstack([np.zeros((3, 3)), np.diag(B_PAPER / J_PAPER)])
+    D = np.vstack([np.zeros((3, 3)), np.eye(3)])
+    Ad = A - 0.5 * alpha * np.eye(6)
+    P = sla.solve_continuous_are(Ad, np.hstack([B, D]), 90.0 * np.eye(6),
+                                 sla.block_diag(np.eye(3), -gamma2 * np.eye(3)))
+    K = -B.T @ P
+    return A, B, K
+
+
+def test_attitude_closed_loop_is_stiff():
+    A, B, K = attitude_game_gains()
+    ev = np.linalg.eigvals(A + B @ K).real
+    assert ev.min() < -2e7 and np.sort(ev)[-1] == pytest.approx(-0.9802, abs=1e-3)
+
+
+def test_ros2_stable_and_accurate_where_rk4_diverges_on_the_linear_loop():
+    A, B, K = attitude_game_gains()
+    Acl = A + B @ K
+    Acl_t = torch.tensor(Acl, dtype=D64)
+    f = lambda t, x: x @ Acl_t.T
+    x0 = torch.tensor([[0.1, -0.2, 0.3, 0.0, 0.0, 0.0]], dtype=D64)
+    h, T = 1e-3, 2.0
+    x = x0
+    for _ in range(round(T / h)):
+        x = integrators.ros2_step(f, 0.0, x, h)
+    ref = solve_ivp(lambda t, y: Acl @ y, (0.0, T), x0[0].numpy(), method="Radau", rtol=1e-10, atol=1e-14,
+                    jac=lambda t, y: Acl).y[:, -1]
+    exact = sla.expm(Acl * T) @ x0[0].numpy()
+    assert np.abs(ref - exact).max() <= 1e-8 * np.abs(exact).max()       # the reference is right
+    assert np.abs(x[0].numpy() - ref).max() <= 1e-4 * np.abs(ref).max()
+    # RK4 at the same step leaves its stability region (|h lambda| ~ 1e5) and blows up.
+    y = x0
+    for _ in range(20):
+        y = integrators.rk4_step(f, 0.0, y, h)
+    assert not torch.isfinite(y).all() or y.abs().max() > 1e30
+
+
+class AttitudeHold:
+    """Hover thrust plus the stiff game-ARE attitude feedback around Theta = 0."""
+
+    def __init__(self, params, K):
+        self.hover = params.hover_command()
+        self.K = torch.tensor(K, dtype=D64)
+
+    def __call__(self, t, s: TeamState):
+        f = s.followers
+        u_att = torch.cat([f[..., 6:9], f[..., 9:12]], -1) @ self.K.T
+        return torch.cat([self.hover.expand(f.shape[0], -1, -1)[..., :1], u_att], -1)
+
+
+def stiff_team(integrator, dt=1e-3):
+    P = QuadrotorParams.paper(n_followers=2)
+    A = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64)
+    sim = TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), integrator=integrator, dt=dt)
+    fol = torch.zeros(2, 12, dtype=D64)
+    fol[:, 6:9] = torch.tensor([[0.2, -0.1, 0.3], [-0.15, 0.25, 0.05]], dtype=D64)
+    fol[:, 9:] = torch.tensor([[-0.1, 0.2, -0.35], [0.3, 0.1, -0.4]], dtype=D64)   # no rotor saturates
+    lead = torch.tensor([[0.0, 0.0, 1.0, 0.5, 0.0, 0.0]], dtype=D64)
+    return sim, sim.initial_state(lead, fol), AttitudeHold(P, attitude_game_gains()[2])
+
+
+def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
+    """The full nonlinear team (gyroscopic coupling, observers, leaders) under the stiff
+    attitude loop: ROS2 at dt = 1e-3 vs Radau (rtol 1e-10, exact Jacobian)."""
+    sim, s0, ctrl = stiff_team("ros2")
+    T = 0.5
+    traj = sim.rollout(s0, ctrl, T, record_every=125)
+    x0 = s0.pack()[0].numpy()
+    rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
+    jac = lambda t, y: sim.jacobian(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0][0].numpy()
+    ref = solve_ivp(rhs, (0.0, T), x0, method="Radau", rtol=1e-10, atol=1e-12, jac=jac,
+                    t_eval=traj.t.numpy())
+    assert ref.success
+    X = torch.stack([traj.state(k).pack()[0] for k in range(len(traj))]).numpy()
+    err = np.abs(X - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
+    assert err.max() <= 1e-4, err
+    assert not traj.saturated.any()     # the loop stayed linear in the commands (no clamped rotor)
+    # The attitude error decayed along the slow mode (~ -0.98 1/s).
+    Th = traj.followers[..., 6:9].abs().amax(dim=(1, 2, 3))
+    assert Th[-1] < 0.7 * Th[0]
+    # The W-method variant (per-follower finite-difference blocks) is just as accurate here.
+    sim_w, _, _ = stiff_team("ros2w")
+    traj_w = sim_w.rollout(s0, ctrl, T, record_every=125)
+    Xw = torch.stack([traj_w.state(k).pack()[0] for k in range(len(traj_w))]).numpy()
+    err_w = np.abs(Xw - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
+    assert err_w.max() <= 1e-4, err_w
+    # RK4 in the same simulator, same step: the state blows up and the error says where.
+    sim_rk4, s0, ctrl = stiff_team("rk4")
+    with pytest.raises(NonFiniteStateError) as info:
+        sim_rk4.rollout(s0, ctrl, 0.05, record_every=10)
+    assert info.value.kind == "follower" and info.value.time <= 0.05
+
+
+def _smooth_team(integrator, dt):
+    P = QuadrotorParams.paper(n_followers=2)
+    sim = TeamSimulator(P, torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64),
+                        torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=D64), integrator=integrator, dt=dt,
+                        observer_gain=2.0)
+    g = torch.Generator().manual_seed(3)
+    fol = 0.1 * torch.randn(2, 12, generator=g, dtype=D64)
+    lead = torch.randn(2, 6, generator=g, dtype=D64)
+    hover = P.hover_command()
+
+    def ctrl(t, s):
+        f = s.followers
+        # Gentle, smooth, time-varying attitude feedback (non-stiff): |lambda| ~ 10.
+        u = hover.expand(f.shape[0], -1, -1) + torch.cat(
+            [0.5 * torch.sin(3 * t) * torch.ones_like(f[..., :1]),
+             (-3e-5 * f[..., 6:9] - 6e-6 * f[..., 9:12]) / torch.tensor([43.65, 44.18, 118.54], dtype=D64)
+             * 1e1], -1)
+        return u
+    return sim, sim.initial_state(lead, fol), ctrl
+
+
+def test_ros2_is_second_order_on_a_smooth_problem():
+    T = 0.24
+    ref_sim, s0, ctrl = _smooth_team("rk4", 2e-4)
+    ref = ref_sim.rollout(s0, ctrl, T, record_every=1200).state().pack()
+    errs = []
+    for dt in (8e-3, 4e-3, 2e-3):
+        sim, s0, ctrl = _smooth_team("ros2", dt)
+        x = sim.rollout(s0, ctrl, T, record_every=1000).state().pack()
+        errs.append((x - ref).abs().max().item())
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    print("ROS2 errors", errs, "orders", orders)
+    assert np.all((orders > 1.8) & (orders < 2.3)), (errs, orders)
+
+
+def test_jacobian_matches_per_world_jacfwd():
+    sim, s0, ctrl = stiff_team("ros2")
+    x = torch.cat([s0.pack(), 1.1 * s0.pack()], 0)
+    J, f_t = sim.jacobian(0.3, x, ctrl)
+    for w in range(2):
+        Jw = torch.func.jacfwd(lambda y: sim.rhs(0.3, y.unsqueeze(0), ctrl)[0])(x[w])
+        torch.testing.assert_close(J[w], Jw, rtol=1e-12, atol=1e-9)
+    assert f_t.abs().max() == 0            # nothing depends on t explicitly here

@@ -1,0 +1,75 @@
+"""Fly the policies of a checkpoint in the simulator: the same outputs as ``train.paper``.
+
+    python -m train.evaluate --checkpoint PATH [--out DIR] [--duration S] [--seed N]
+                             [--device D] [--set KEY=VALUE ...] [--quiet]
+
+``--set`` overrides the scenario stored in the checkpoint, e.g.
+``--set scenario.disturbance=zero`` or
+``--set "scenario.follower_positions=[[0,0,0],[1,1,1],[2,0,1],[0,3,0]]"``. Writes
+``metrics.json``, ``trajectories.npz`` and ``figures/`` into the run directory (default
+``runs/eval``, never overwritten).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from torchcontain.checkpoint import CheckpointError, load_checkpoint
+from torchcontain.config import ExperimentConfig, apply_overrides, from_dict, save_config
+from torchcontain.runlog import make_run_dir, run_paths
+from torchcontain.scenario import scenario_from_config
+from torchcontain.training import CHECKPOINT_KEYS, evaluate_cascades, load_policies
+
+from .common import add_common_arguments, print_summary, progress_factory, resolve_device
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="checkpoint file (e.g. checkpoints/paper.pt)")
+    p.add_argument("--duration", type=float, default=None, help="flight time [s] (default: sim.duration)")
+    p.add_argument("--seed", type=int, default=0, help="seeds torch's global generator (the flight is "
+                                                          "deterministic; kept for scenarios that draw)")
+    add_common_arguments(p)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    device = resolve_device(args.device) if args.device else "cpu"
+    try:
+        payload = load_checkpoint(args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
+        cfg = from_dict(ExperimentConfig, payload["config"])
+        policies = load_policies(payload, dtype=torch.float64, device=device)
+    except CheckpointError as exc:
+        sys.exit(f"error: {exc}")
+    overrides = list(args.overrides) + [f"sim.device={device}"]
+    if args.duration is not None:
+        overrides.append(f"sim.duration={args.duration}")
+    if args.quiet:
+        overrides.append("log.quiet=true")
+    cfg = apply_overrides(cfg, overrides)
+    if cfg.sim.threads:
+        torch.set_num_threads(cfg.sim.threads)
+    torch.manual_seed(args.seed)
+
+    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "eval"
+    run_dir = make_run_dir(out.parent, out.name)
+    save_config(cfg, run_paths(run_dir).config)
+    scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
+    if cfg.sim.torch_dtype != torch.float64:
+        policies = load_policies(payload, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
+    metrics = evaluate_cascades(cfg, scenario, policies, run_dir,
+                                progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
+                                extra={"checkpoint": str(args.checkpoint)})
+    if not cfg.log.quiet:
+        print_summary(metrics)
+        print(f"outputs in {run_dir}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
