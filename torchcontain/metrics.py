@@ -11,8 +11,8 @@ Trajectory dictionary (numpy arrays, SI units, angles in rad)
 (T, n_f, 3) [m]; ``follower_ref_pos`` (T, n_f, 3) [m] (the observers' position
 estimates, the position reference); ``follower_att`` (T, n_f, 3) and ``follower_att_ref``
 (T, n_f, 3) [rad] (the attitude and the reference the attitude loop tracks);
-``observer_error`` (T, n_f) (norm of each observer's deviation from its containment
-target); optional ``hull_distance`` (T, n_f) [m] (computed with
+``observer_error`` (T, n_f) (norm of each observer's local estimation error
+``eps_oi`` of eq. (7)); optional ``hull_distance`` (T, n_f) [m] (computed with
 :func:`torchcontain.hull.hull_distance` when absent); optional ``follower_att_ref_raw``
 (T, n_f, 3) [rad], the unfiltered reference ``Theta_r`` when a prefilter is used (then
 ``follower_att_ref`` is the filtered reference the attitude loop tracks).

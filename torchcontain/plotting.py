@@ -165,74 +165,63 @@ def _fig_observer(traj, label, n_f) -> Figure:
     for i in range(n_f):
         ax1.plot(t[::s], e[::s, i], color=cols[i], label=f"observer {i + 1}")
         ax2.semilogy(t[::s], _log_positive(e[::s, i]), color=cols[i])
-    ax1.set_ylabel("‖ξ_i − ξ_i*‖ [SI: m, m/s]")
+    ax1.set_ylabel("‖ε_oi‖ [SI: m, m/s]")
     ax1.set_title("linear scale", fontsize=10)
-    ax2.set_ylabel("‖ξ_i − ξ_i*‖ (log; 0 not drawn)")
+    ax2.set_ylabel("‖ε_oi‖ (log; 0 not drawn)")
     ax2.set_title("log scale", fontsize=10)
     ax2.set_xlabel("time t [s]")
     for ax in (ax1, ax2):
         ax.grid(True, which="both", alpha=0.3)
     ax1.legend(fontsize=8, ncols=min(n_f, 4))
-    _suptitle(fig, "Fig. 3: containment-observer errors ‖ξ_i − ξ_i*‖ (ξ_i*: containment target)", label)
+    _suptitle(fig, "Fig. 3: local estimation errors ‖ε_oi‖ of the containment observers, eq. (7)", label)
+    return fig
+
+
+def _fig_errors(t, per_axis, norm, label, n_f, threshold, t0, *, names, axis_ylabel, norm_ylabel, claim,
+                title) -> Figure:
+    """Per-follower panels of the per-axis errors over a log panel of their norm (Figs. 4, 5)."""
+    s = _stride(t.shape[0])
+    cols = _follower_colors(n_f)
+    fig = _new_figure(max(10.0, 3.2 * n_f), 7.5)
+    gs = fig.add_gridspec(2, n_f, height_ratios=(1.0, 1.2))
+    axes = [fig.add_subplot(gs[0, i]) for i in range(n_f)]
+    for i, ax in enumerate(axes):
+        for k in range(3):
+            ax.plot(t[::s], per_axis[::s, i, k], label=names[k], color=f"C{k}", linewidth=1.1)
+        ax.set_title(f"follower {i + 1}", fontsize=10)
+        ax.set_xlabel("time t [s]")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel(axis_ylabel)
+    axes[0].legend(fontsize=8)
+    axn = fig.add_subplot(gs[1, :])
+    for i in range(n_f):
+        axn.semilogy(t[::s], _log_positive(norm[::s, i]), color=cols[i], label=f"follower {i + 1}")
+    _claim(axn, t0, t[-1], threshold, claim)
+    axn.set_xlabel("time t [s]")
+    axn.set_ylabel(norm_ylabel)
+    axn.grid(True, which="both", alpha=0.3)
+    axn.legend(fontsize=8, ncols=min(n_f, 4), loc="best")
+    _suptitle(fig, title, label)
     return fig
 
 
 def _fig_position(traj, label, n_f, threshold, t0) -> Figure:
     t = np.asarray(traj["t"], float)
     d = np.asarray(traj["follower_pos"], float) - np.asarray(traj["follower_ref_pos"], float)
-    en = position_errors(traj)
-    s = _stride(t.shape[0])
-    cols = _follower_colors(n_f)
-    fig = _new_figure(max(10.0, 3.2 * n_f), 7.5)
-    gs = fig.add_gridspec(2, n_f, height_ratios=(1.0, 1.2))
-    axes = [fig.add_subplot(gs[0, i]) for i in range(n_f)]
-    for i, ax in enumerate(axes):
-        for k in range(3):
-            ax.plot(t[::s], d[::s, i, k], label=f"δ_{_AXES[k]}", color=f"C{k}", linewidth=1.1)
-        ax.set_title(f"follower {i + 1}", fontsize=10)
-        ax.set_xlabel("time t [s]")
-        ax.grid(True, alpha=0.3)
-    axes[0].set_ylabel("p − p̂_r per axis [m]")
-    axes[0].legend(fontsize=8)
-    axn = fig.add_subplot(gs[1, :])
-    for i in range(n_f):
-        axn.semilogy(t[::s], _log_positive(en[::s, i]), color=cols[i], label=f"follower {i + 1}")
-    _claim(axn, t0, t[-1], threshold, f"claim: < {threshold:g} m for t ≥ {t0:g} s")
-    axn.set_xlabel("time t [s]")
-    axn.set_ylabel("‖p − p̂_r‖ [m] (log)")
-    axn.grid(True, which="both", alpha=0.3)
-    axn.legend(fontsize=8, ncols=min(n_f, 4), loc="best")
-    _suptitle(fig, "Fig. 4: position tracking errors δ_p = p − p̂_r", label)
-    return fig
+    return _fig_errors(t, d, position_errors(traj), label, n_f, threshold, t0,
+                       names=[f"δ_{a}" for a in _AXES], axis_ylabel="p − p̂_r per axis [m]",
+                       norm_ylabel="‖p − p̂_r‖ [m] (log)", claim=f"claim: < {threshold:g} m for t ≥ {t0:g} s",
+                       title="Fig. 4: position tracking errors δ_p = p − p̂_r")
 
 
 def _fig_attitude(traj, label, n_f, threshold, t0) -> Figure:
     t = np.asarray(traj["t"], float)
     e = attitude_errors_deg(traj)               # (T, n_f, 3)
-    emax = np.abs(e).max(-1)
-    s = _stride(t.shape[0])
-    cols = _follower_colors(n_f)
-    fig = _new_figure(max(10.0, 3.2 * n_f), 7.5)
-    gs = fig.add_gridspec(2, n_f, height_ratios=(1.0, 1.2))
-    axes = [fig.add_subplot(gs[0, i]) for i in range(n_f)]
-    for i, ax in enumerate(axes):
-        for k in range(3):
-            ax.plot(t[::s], e[::s, i, k], label=_ANGLES[k], color=f"C{k}", linewidth=1.1)
-        ax.set_title(f"follower {i + 1}", fontsize=10)
-        ax.set_xlabel("time t [s]")
-        ax.grid(True, alpha=0.3)
-    axes[0].set_ylabel("Θ − Θ_ref per axis [deg]")
-    axes[0].legend(fontsize=8)
-    axn = fig.add_subplot(gs[1, :])
-    for i in range(n_f):
-        axn.semilogy(t[::s], _log_positive(emax[::s, i]), color=cols[i], label=f"follower {i + 1}")
-    _claim(axn, t0, t[-1], threshold, f"claim: < {threshold:g}° for t ≥ {t0:g} s")
-    axn.set_xlabel("time t [s]")
-    axn.set_ylabel("max over axes |Θ − Θ_ref| [deg] (log)")
-    axn.grid(True, which="both", alpha=0.3)
-    axn.legend(fontsize=8, ncols=min(n_f, 4), loc="best")
-    _suptitle(fig, "Fig. 5: attitude tracking errors δ_Θ = Θ − Θ_ref", label)
-    return fig
+    return _fig_errors(t, e, np.abs(e).max(-1), label, n_f, threshold, t0,
+                       names=_ANGLES, axis_ylabel="Θ − Θ_ref per axis [deg]",
+                       norm_ylabel="max over axes |Θ − Θ_ref| [deg] (log)",
+                       claim=f"claim: < {threshold:g}° for t ≥ {t0:g} s",
+                       title="Fig. 5: attitude tracking errors δ_Θ = Θ − Θ_ref")
 
 
 def _fig_containment(traj, label, n_f, threshold, t0) -> Figure:
