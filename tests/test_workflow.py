@@ -655,3 +655,14 @@ def test_evaluate_device_cuda(workflow, evaluations, tmp_path):
     )
     for k in ("follower_pos", "follower_att", "observer_error"):
         np.testing.assert_allclose(mine[k], ref[k], rtol=1e-6, atol=1e-8, err_msg=k)
+
+
+def test_best_checkpoint_holds_the_finished_policies(workflow):
+    _require(workflow, "A")
+    best = workflow["A"] / "checkpoints" / "best.pt"
+    assert best.is_file(), "checkpoints/best.pt missing after a finished run"
+    payload = load_checkpoint(best)
+    assert payload["counters"]["stage"] == "done"
+    latest = load_checkpoint(_latest(workflow["A"]))
+    for c in ("attitude", "position"):
+        assert torch.equal(payload["policies"][c]["actor"]["weight"], latest["policies"][c]["actor"]["weight"])

@@ -90,8 +90,11 @@ def main(argv=None) -> dict:
                   f"cond {rep.condition_number:.1e}{'  converged' if rep.converged else ''}")
 
     def save(pl, step):
-        if step % cfg.log.checkpoint_every == 0 or pl["counters"]["stage"] == "done":
-            ckpt.save(pl, step)
+        # best.pt: the finished policies of both channels (policy iteration has no better
+        # intermediate iterate to keep); latest.pt after every policy iteration.
+        done = pl["counters"]["stage"] == "done"
+        if step % cfg.log.checkpoint_every == 0 or done:
+            ckpt.save(pl, step, is_best=done)
 
     def on_data(channel, sps, step):
         logger.scalar(f"time/sim_steps_per_s/{channel}_data", sps, step)
@@ -107,7 +110,7 @@ def main(argv=None) -> dict:
             print(f"warning: the {channel} policy iteration hit its cap "
                   f"(learner.{channel}.max_iterations = {getattr(cfg.learner, channel).max_iterations}) "
                   f"without converging")
-    ckpt.save(trainer.payload(), trainer.global_step)
+    ckpt.save(trainer.payload(), trainer.global_step, is_best=True)
     if args.export:
         save_checkpoint(args.export, trainer.payload(include_replay=False), step=trainer.global_step)
         print(f"exported policies to {args.export}")
