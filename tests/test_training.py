@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchcontain.config import ExperimentConfig
-from torchcontain.control import LinearPolicy, ObserverReference
+from torchcontain.control import LinearPolicy
 from torchcontain.graph import ObserverGainWarning
 from torchcontain.observer import observer_error
 from torchcontain.scenario import PAPER_OBSERVER_GAIN, paper_scenario

@@ -366,11 +366,10 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
     4 followers <= 0.5 s, 1024 followers <= 10 s)."""
     from torchcontain.irl.bench import bench_learner
     out = []
+    sizes = (4, 64) if cfg.quick else (4, 1024)
     for device in cfg.devices:
-        for dtype_name in ("float64",) if not cfg.quick else ("float64",):
-            sizes = (4, 64) if cfg.quick else (4, 1024)
-            r = bench_learner(device=device, dtype=getattr(torch, dtype_name), n_followers=sizes)
-            out.append(r)
+        # float64 only: the attitude-scale problems need it (float32 is rank deficient there).
+        out.append(bench_learner(device=device, dtype=torch.float64, n_followers=sizes))
     targets = {}
     for r in out:
         for e in r["results"]:
