@@ -720,6 +720,9 @@ class ChannelLearnerConfig:
     max_iterations: int = param(30, "maximum number of policy iterations", "")
     adam_lr: float = param(1e-2, "Adam learning rate (solver='adam' only)", "")
     adam_steps: int = param(2000, "Adam steps per policy evaluation (solver='adam' only)", "")
+    adam_freeze_rcond: float = param(
+        1e-4, "Adam leaves directions whose singular value (column-normalised) is below "
+              "adam_freeze_rcond * s_max at their warm start (solver='adam' only)", "")
     exploration_amplitude: float = param(
         1.0, "amplitude of the sum-of-sinusoids exploration added to the behaviour input "
              "(RMS = amplitude/sqrt(2))", "input units (m/s^2 or (rad/s)^2)")
@@ -770,6 +773,7 @@ class ChannelLearnerConfig:
         check_range(prefix + "max_iterations", self.max_iterations, 1)
         check_positive(prefix + "adam_lr", self.adam_lr)
         check_range(prefix + "adam_steps", self.adam_steps, 1)
+        check_nonnegative(prefix + "adam_freeze_rcond", self.adam_freeze_rcond)
         check_nonnegative(prefix + "exploration_amplitude", self.exploration_amplitude)
         check_range(prefix + "exploration_terms", self.exploration_terms, 1)
         check_nonnegative(prefix + "exploration_w_min", self.exploration_w_min)

@@ -33,7 +33,7 @@ from .control import CascadeController, HoverAttitudeController, LinearPolicy, O
 from .disturbances import CallableDisturbance, SumDisturbance
 from .game import solve_game_are
 from .hull import hull_distance
-from .irl import Adam, IntervalBuffer, LinearApproximator, PolicyIteration, PolynomialFeatures
+from .irl import Adam, IntervalBuffer, LeastSquares, LinearApproximator, PolicyIteration, PolynomialFeatures
 from .irl.initial import initial_gain_from_data
 from .observer import observer_error
 from .params import GRAVITY
@@ -127,7 +127,8 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
         K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
     else:
         K0 = initial_gain(cfg, n_f, dtype=Z.dtype, device=Z.device)
-    solver = "lstsq" if cfg.solver == "lstsq" else Adam(lr=cfg.adam_lr, steps=cfg.adam_steps)
+    solver = LeastSquares(ridge=cfg.ridge) if cfg.solver == "lstsq" else Adam(
+        lr=cfg.adam_lr, steps=cfg.adam_steps, freeze_rcond=cfg.adam_freeze_rcond)
     return PolicyIteration(buffer, apx["value"], apx["actor"], apx["disturbance"],
                            Q=Q, R=R,
                            gamma2=cfg.gamma2, alpha=cfg.alpha, initial_policy=K0, solver=solver,
