@@ -121,6 +121,15 @@ def param(default: Any, doc: str, unit: str = "") -> Any:
     return field(default=default, metadata=meta)
 
 
+def _field_default(f: dataclasses.Field):
+    """A dataclass field's default value (a fresh one from its factory), or ``MISSING``."""
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    return MISSING
+
+
 def field_info(cls_or_cfg: Any) -> dict[str, dict[str, Any]]:
     """``{dotted_name: {"type", "default", "unit", "doc"}}`` for every leaf field (recursive)."""
     cls = cls_or_cfg if isinstance(cls_or_cfg, type) else type(cls_or_cfg)
@@ -130,12 +139,7 @@ def field_info(cls_or_cfg: Any) -> dict[str, dict[str, Any]]:
         if not f.init:
             continue
         tp = hints[f.name]
-        if f.default is not MISSING:
-            default = f.default
-        elif f.default_factory is not MISSING:
-            default = f.default_factory()
-        else:
-            default = MISSING
+        default = _field_default(f)
         if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             for k, v in field_info(tp).items():
                 out[f"{f.name}.{k}"] = v
@@ -211,14 +215,7 @@ def from_dict(cls: type, d: Mapping[str, Any], prefix: str = "", base: Any = Non
         raise TypeError(f"from_dict: base must be a {cls.__name__}, got {type(base).__name__}")
     kwargs = {}
     for name, f in fields.items():
-        if base is not None:
-            sub_base = getattr(base, name)
-        elif f.default is not MISSING:
-            sub_base = f.default
-        elif f.default_factory is not MISSING:
-            sub_base = f.default_factory()
-        else:
-            sub_base = MISSING
+        sub_base = getattr(base, name) if base is not None else _field_default(f)
         if name in d:
             kwargs[name] = _coerce(d[name], hints[name], f"{prefix}{name}",
                                    None if sub_base is MISSING else sub_base)

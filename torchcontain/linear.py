@@ -207,10 +207,22 @@ class LQSystem:
         return self.A.shape[0], self.B.shape[1], self.D.shape[1]
 
 
-def _double_integrator(gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    I3, Z3 = torch.eye(3, dtype=torch.float64), torch.zeros(3, 3, dtype=torch.float64)
-    A = torch.cat([torch.cat([Z3, I3], 1), torch.cat([Z3, Z3], 1)])
-    return A, torch.cat([Z3, torch.diag(gain)]), torch.cat([Z3, I3])
+def double_integrator(gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(A, B, D)`` of a per-axis double-integrator error channel ``[e; e_dot]``.
+
+    ``A = [[0, I], [0, 0]]``, ``B = [0; diag(gain)]``, ``D = [0; I]``; ``gain`` of shape
+    ``(..., 3)`` gives batched matrices ``(..., 6, 6)``, ``(..., 6, 3)``, ``(..., 6, 3)`` on its
+    dtype and device (both learned channels of the quadrotor have this form).
+    """
+    batch, kw = gain.shape[:-1], dict(dtype=gain.dtype, device=gain.device)
+    eye = torch.eye(3, **kw)
+    A = torch.zeros(*batch, 6, 6, **kw)
+    A[..., :3, 3:] = eye
+    B = torch.zeros(*batch, 6, 3, **kw)
+    B[..., 3:, :] = torch.diag_embed(gain)
+    D = torch.zeros(*batch, 6, 3, **kw)
+    D[..., 3:, :] = eye
+    return A, B, D
 
 
 def position_channel() -> LQSystem:
@@ -218,7 +230,7 @@ def position_channel() -> LQSystem:
 
     ``Q = 17 I6, R = 2 I3, gamma2 = 4, alpha = 0.04``; behaviour ``u = -[I, 2I] x + e``.
     """
-    A, B, D = _double_integrator(torch.ones(3, dtype=torch.float64))
+    A, B, D = double_integrator(torch.ones(3, dtype=torch.float64))
     I3 = torch.eye(3, dtype=torch.float64)
     return LQSystem(
         "position",
@@ -260,7 +272,7 @@ def attitude_channel(J=PAPER_J, b_theta=PAPER_B_THETA) -> LQSystem:
     """
     Jt = torch.as_tensor(J, dtype=torch.float64)
     bt = torch.as_tensor(b_theta, dtype=torch.float64)
-    A, B, D = _double_integrator(bt / Jt)
+    A, B, D = double_integrator(bt / Jt)
     inv = torch.diag(Jt / bt)
     Kb = -torch.cat([1e4 * inv, 200.0 * inv], 1)
     return LQSystem(

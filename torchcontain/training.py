@@ -35,6 +35,7 @@ from .game import solve_game_are
 from .hull import hull_distance
 from .irl import Adam, IntervalBuffer, LeastSquares, LinearApproximator, PolicyIteration, PolynomialFeatures
 from .irl.initial import initial_gain_from_data
+from .linear import double_integrator
 from .observer import observer_error
 from .params import GRAVITY
 from .scenario import Scenario
@@ -54,21 +55,13 @@ def channel_matrices(scenario: Scenario, channel: str) -> tuple[torch.Tensor, to
     model-based comparison and the tests, never by the learner.
     """
     p = scenario.params
-    n_f = p.n_followers
-    kw = dict(dtype=p.dtype, device=p.device)
-    A = torch.zeros(n_f, 6, 6, **kw)
-    A[:, :3, 3:] = torch.eye(3, **kw)
-    D = torch.zeros(n_f, 6, 3, **kw)
-    D[:, 3:] = torch.eye(3, **kw)
     if channel == "position":
-        gain = p.b_p.unsqueeze(-1).expand(n_f, 3)
+        gain = p.b_p.unsqueeze(-1).expand(p.n_followers, 3)
     elif channel == "attitude":
         gain = p.b_theta / p.J
     else:
         raise ValueError(f"channel: expected 'position' or 'attitude', got {channel!r}")
-    B = torch.zeros(n_f, 6, 3, **kw)
-    B[:, 3:] = torch.diag_embed(gain)
-    return A, B, D
+    return double_integrator(gain)
 
 
 def model_based_gains(scenario: Scenario, learner: LearnerConfig) -> dict[str, torch.Tensor]:
