@@ -11,8 +11,8 @@ import pytest
 import torch
 
 import torchcontain
-from torchcontain import checkpoint as ckpt
-from torchcontain.checkpoint import (
+from torchcontain.workflow import checkpoint as ckpt
+from torchcontain.workflow.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
     CheckpointManager,
@@ -23,7 +23,7 @@ from torchcontain.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from torchcontain.config import ExperimentConfig, from_dict, to_dict
+from torchcontain.workflow.config import ExperimentConfig, from_dict, to_dict
 
 
 def _policy(seed: int = 0) -> torch.nn.Module:

@@ -11,7 +11,7 @@ import pytest
 import torch
 import yaml
 
-from torchcontain.config import (
+from torchcontain.workflow.config import (
     ChannelLearnerConfig,
     ConfigError,
     ConfigTypeError,

@@ -10,7 +10,7 @@ import scipy.linalg
 import torch
 from torch.func import jacfwd
 
-from torchcontain.control import (
+from torchcontain.control.cascade import (
     DEFAULT_TILT_MAX,
     CascadeController,
     HoverAttitudeController,
@@ -19,12 +19,12 @@ from torchcontain.control import (
     ReferencePrefilter,
     attitude_reference,
 )
-from torchcontain.dynamics import thrust_direction as thrust_dir
-from torchcontain.integrators import batched_jacobian, rk4_step, ros2_step
-from torchcontain.params import GRAVITY as G
-from torchcontain.params import QuadrotorParams
-from torchcontain.signals import SumOfSinusoids
-from torchcontain.simulator import TeamSimulator, TeamState
+from torchcontain.sim.dynamics import thrust_direction as thrust_dir
+from torchcontain.sim.integrators import batched_jacobian, rk4_step, ros2_step
+from torchcontain.sim.params import GRAVITY as G
+from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.signals import SumOfSinusoids
+from torchcontain.sim.simulator import TeamSimulator, TeamState
 
 # Paper numbers (Section IV).
 J_PAPER = torch.tensor([0.013, 0.015, 0.0076], dtype=torch.float64) * 1e-3
@@ -569,7 +569,7 @@ def test_cascade_in_team_simulator_ros2():
 
 
 def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
-    from torchcontain.control import attitude_reference
+    from torchcontain.control.cascade import attitude_reference
     tilt, lo, hi, knee = math.radians(45), 0.1 * G, 2.0 * G, 0.8
     # Below every knee: identical to the hard limits (which are inactive there).
     u = torch.tensor([[1.0, -0.5, G], [0.0, 0.0, G]], dtype=torch.float64)

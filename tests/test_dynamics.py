@@ -7,8 +7,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torchcontain import integrators
-from torchcontain.disturbances import (
+from torchcontain.sim import integrators
+from torchcontain.sim.disturbances import (
     CallableDisturbance,
     PaperDisturbance,
     SinusoidDisturbance,
@@ -16,7 +16,7 @@ from torchcontain.disturbances import (
     ZeroDisturbance,
     check_disturbance_output,
 )
-from torchcontain.dynamics import (
+from torchcontain.sim.dynamics import (
     ALLOCATION,
     ALLOCATION_INV,
     apply_rotor_limits,
@@ -31,10 +31,10 @@ from torchcontain.dynamics import (
     skew,
     thrust_direction,
 )
-from torchcontain.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
-from torchcontain.observer import observer_error, observer_rhs
-from torchcontain.params import GRAVITY, QuadrotorParams
-from torchcontain.signals import SumOfSinusoids
+from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
+from torchcontain.sim.observer import observer_error, observer_rhs
+from torchcontain.sim.params import GRAVITY, QuadrotorParams
+from torchcontain.sim.signals import SumOfSinusoids
 
 D64 = torch.float64
 

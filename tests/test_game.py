@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchcontain.game import GameSolution, GammaTooSmallError, minimum_gamma2, solve_game_are
-from torchcontain.linear import attitude_channel, f16_short_period, position_channel
+from torchcontain.control.game import GameSolution, GammaTooSmallError, minimum_gamma2, solve_game_are
+from torchcontain.control.linear import attitude_channel, f16_short_period, position_channel
 
 SYSTEMS = [position_channel(), attitude_channel(), f16_short_period()]
 

@@ -9,8 +9,8 @@ import pytest
 import scipy.linalg
 import torch
 
-from torchcontain.graph import CommunicationGraph, ObserverGainWarning, lipschitz_estimate
-from torchcontain.hull import hull_distance
+from torchcontain.sim.graph import CommunicationGraph, ObserverGainWarning, lipschitz_estimate
+from torchcontain.sim.hull import hull_distance
 
 F64 = torch.float64
 

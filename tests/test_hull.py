@@ -8,7 +8,7 @@ import torch
 from scipy.optimize import nnls
 from scipy.spatial import ConvexHull
 
-from torchcontain.hull import hull_distance, hull_projection
+from torchcontain.sim.hull import hull_distance, hull_projection
 
 F64 = torch.float64
 

@@ -13,9 +13,9 @@ import scipy.linalg as sla
 import torch
 from scipy.integrate import solve_ivp
 
-from torchcontain import integrators
-from torchcontain.params import QuadrotorParams
-from torchcontain.simulator import NonFiniteStateError, TeamSimulator, TeamState
+from torchcontain.sim import integrators
+from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.simulator import NonFiniteStateError, TeamSimulator, TeamState
 
 D64 = torch.float64
 J_PAPER = np.array([0.013, 0.015, 0.0076]) * 1e-3

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchcontain.game import solve_game_are
+from torchcontain.control.game import solve_game_are
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = {"P", "K", "rel_error_P", "rel_error_K", "iterations", "condition_number", "wall_s"}

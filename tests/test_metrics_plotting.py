@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from torchcontain.metrics import (
+from torchcontain.workflow.metrics import (
     flight_metrics,
     follower_hull_distance,
     validate_trajectory,
     wrap_angle,
 )
-from torchcontain.plotting import FIGURE_NAMES, make_paper_figures, plot_paper_figures
+from torchcontain.workflow.plotting import FIGURE_NAMES, make_paper_figures, plot_paper_figures
 
 # Decay rates and amplitudes of the synthetic errors (closed forms checked below).
 LAM_P, LAM_A, LAM_O = 0.8, 2.0, 1.5

@@ -16,10 +16,10 @@ import dataclasses
 import pytest
 import torch
 
-from torchcontain import training as tr
-from torchcontain.config import load_config, ExperimentConfig
-from torchcontain.params import QuadrotorParams
-from torchcontain.scenario import paper_scenario
+from torchcontain.experiments import trainer as tr
+from torchcontain.workflow.config import load_config, ExperimentConfig
+from torchcontain.sim.params import QuadrotorParams
+from torchcontain.experiments.scenarios import paper_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -51,7 +51,7 @@ OTHER = ["scenario.vehicle.m=1.3", "scenario.vehicle.J=[0.052e-3,0.060e-3,0.0304
 
 @pytest.fixture(scope="module")
 def other_run():
-    from torchcontain.scenario import scenario_from_config
+    from torchcontain.experiments.scenarios import scenario_from_config
     cfg = load_config(ExperimentConfig, None, OTHER)
     sc = scenario_from_config(cfg.scenario)
     return cfg, sc, _train(cfg, sc)

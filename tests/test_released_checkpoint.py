@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchcontain.scenario import paper_scenario
-from torchcontain.config import ExperimentConfig, from_dict
-from torchcontain.training import CHECKPOINT_KEYS, estimates_b_p_hat, learned_gains, load_policies, model_based_gains
+from torchcontain.experiments.scenarios import paper_scenario
+from torchcontain.workflow.config import ExperimentConfig, from_dict
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, learned_gains, load_policies, model_based_gains
 
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
 

@@ -15,8 +15,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from torchcontain.config import ExperimentConfig, config_table
-from torchcontain.runlog import RunLogger, make_run_dir, progress, run_paths
+from torchcontain.workflow.config import ExperimentConfig, config_table
+from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
 
 # The tags the training workflow must write (issue: TensorBoard monitoring).
 ISSUE_TAGS = [

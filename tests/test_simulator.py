@@ -6,13 +6,13 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from torchcontain import integrators
-from torchcontain.disturbances import PaperDisturbance
-from torchcontain.dynamics import commands_to_rotor_speeds_sq, follower_rhs
-from torchcontain.leaders import paper_leader_dynamics
-from torchcontain.observer import observer_rhs
-from torchcontain.params import GRAVITY, QuadrotorParams
-from torchcontain.simulator import NonFiniteStateError, TeamSimulator, TeamState, Trajectory
+from torchcontain.sim import integrators
+from torchcontain.sim.disturbances import PaperDisturbance
+from torchcontain.sim.dynamics import commands_to_rotor_speeds_sq, follower_rhs
+from torchcontain.sim.leaders import paper_leader_dynamics
+from torchcontain.sim.observer import observer_rhs
+from torchcontain.sim.params import GRAVITY, QuadrotorParams
+from torchcontain.sim.simulator import NonFiniteStateError, TeamSimulator, TeamState, Trajectory
 
 D64 = torch.float64
 LEADERS0 = [[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0], [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]]
@@ -269,7 +269,7 @@ def test_float32_runs_and_tracks_float64():
 
 
 def test_accepts_a_graph_object():
-    from torchcontain.graph import CommunicationGraph
+    from torchcontain.sim.graph import CommunicationGraph
     A, pin = ring_graph()
     graph = CommunicationGraph(A, pin)
     sim = TeamSimulator(QuadrotorParams.paper(), graph)

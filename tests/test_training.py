@@ -8,12 +8,12 @@ import warnings
 import pytest
 import torch
 
-from torchcontain.config import ExperimentConfig
-from torchcontain.control import LinearPolicy
-from torchcontain.graph import ObserverGainWarning
-from torchcontain.observer import observer_error
-from torchcontain.scenario import PAPER_OBSERVER_GAIN, paper_scenario
-from torchcontain import training as tr
+from torchcontain.workflow.config import ExperimentConfig
+from torchcontain.control.cascade import LinearPolicy
+from torchcontain.sim.graph import ObserverGainWarning
+from torchcontain.sim.observer import observer_error
+from torchcontain.experiments.scenarios import PAPER_OBSERVER_GAIN, paper_scenario
+from torchcontain.experiments import trainer as tr
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(setup):
     position command) the exact rate equals central differences of the recorded Theta_r
     (h = 1e-4 s: error ~h^2), and the attitude follows Theta_r itself."""
     cfg, _, K = setup
-    from torchcontain.signals import SumOfSinusoids
+    from torchcontain.sim.signals import SumOfSinusoids
     sc = paper_scenario(observer_init="target")
     sim = tr.make_simulator(sc, 1e-4, "ros2w")
     e_p = SumOfSinusoids.random((1, 4, 3), 3, 0.5, 0.5, 5.0, generator=torch.Generator().manual_seed(0))
@@ -124,7 +124,7 @@ def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(set
     assert ((finals["ros2w"] - finals["ros2"])[..., :9].abs().amax(dim=(0, 1)) / scale).max() < 5e-3
     # The learned-size attitude loop (eigenvalues ~ -3e7 1/s) cannot be integrated explicitly.
     sim, ctrl, s0 = _cascade_sim(sc, K, "rk4", 2e-3)
-    from torchcontain.simulator import NonFiniteStateError
+    from torchcontain.sim.simulator import NonFiniteStateError
     with pytest.raises(NonFiniteStateError):
         sim.rollout(s0, ctrl, 0.1)
 

@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchcontain.checkpoint import METADATA_KEYS, CheckpointError, load_checkpoint, save_checkpoint
+from torchcontain.workflow.checkpoint import METADATA_KEYS, CheckpointError, load_checkpoint, save_checkpoint
 
 pytestmark = pytest.mark.slow
 

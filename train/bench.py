@@ -38,10 +38,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from torchcontain.disturbances import PaperDisturbance
-from torchcontain.dynamics import follower_coefficients, follower_rk4_step
-from torchcontain.params import GRAVITY, QuadrotorParams
-from torchcontain.simulator import TeamSimulator, TeamState
+from torchcontain.sim.disturbances import PaperDisturbance
+from torchcontain.sim.dynamics import follower_coefficients, follower_rk4_step
+from torchcontain.sim.params import GRAVITY, QuadrotorParams
+from torchcontain.sim.simulator import TeamSimulator, TeamState
 
 DT = 1e-3
 PAPER_LEADERS = [[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0], [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]]
@@ -364,7 +364,7 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
     """Issue-3 targets: position-channel policy iteration for 4 and for 1024 followers at once,
     least squares and Adam, wall time per iteration and to convergence (targets on this CPU:
     4 followers <= 0.5 s, 1024 followers <= 10 s)."""
-    from torchcontain.irl.bench import bench_learner
+    from torchcontain.experiments.learner_bench import bench_learner
     out = []
     sizes = (4, 64) if cfg.quick else (4, 1024)
     for device in cfg.devices:

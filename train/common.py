@@ -8,7 +8,7 @@ import sys
 
 import torch
 
-from torchcontain.runlog import progress as progress_bar
+from torchcontain.workflow.runlog import progress as progress_bar
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,11 +60,11 @@ def resolve_device(device: str) -> str:
 def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
     stderr and exit status 2 (argparse's status for bad usage), not a traceback."""
-    from torchcontain.checkpoint import CheckpointError
-    from torchcontain.config import ConfigError
-    from torchcontain.game import GammaTooSmallError
+    from torchcontain.workflow.checkpoint import CheckpointError
+    from torchcontain.workflow.config import ConfigError
+    from torchcontain.control.game import GammaTooSmallError
     from torchcontain.irl.learner import RankDeficientError
-    from torchcontain.simulator import NonFiniteStateError
+    from torchcontain.sim.simulator import NonFiniteStateError
     try:
         return main(argv)
     except (ConfigError, CheckpointError, GammaTooSmallError, RankDeficientError, NonFiniteStateError) as exc:

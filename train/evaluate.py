@@ -18,13 +18,13 @@ from pathlib import Path
 
 import torch
 
-from torchcontain.checkpoint import CheckpointError, load_checkpoint
-from torchcontain.config import ExperimentConfig, apply_overrides, from_dict, save_config
-from torchcontain.runlog import make_run_dir, run_paths
-from torchcontain.scenario import scenario_from_config
-from torchcontain.training import CHECKPOINT_KEYS, estimates_b_p_hat, evaluate_cascades, load_policies
+from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
+from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
+from torchcontain.workflow.runlog import make_run_dir, run_paths
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, evaluate_cascades, load_policies
 
-from .common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
+from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
 
 
 def parse_args(argv=None):

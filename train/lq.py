@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from torchcontain.irl.experiments import lq_report
+from torchcontain.experiments.lq import lq_report
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import torch
 
-from torchcontain.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
-from torchcontain.config import ExperimentConfig, load_config, save_config
-from torchcontain.runlog import RunLogger, make_run_dir, run_paths
-from torchcontain.scenario import scenario_from_config
-from torchcontain.training import CHECKPOINT_KEYS, CascadeTrainer, evaluate_cascades
+from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
+from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
+from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer, evaluate_cascades
 
-from .common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
+from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
 
 
 def parse_args(argv=None):

@@ -27,7 +27,7 @@ subset/linear map of ``Z``, :class:`CallableFeatures` for user features, :class:
 for an MLP critic (with ``solver=Adam(...)``).
 """
 
-from .bases import (
+from torchcontain.irl.bases import (
     BatchedMLP,
     CallableFeatures,
     Features,
@@ -36,9 +36,9 @@ from .bases import (
     PolynomialFeatures,
     value_gradient,
 )
-from .buffer import IntervalBuffer, IntervalData, simpson_discount_weights
-from .initial import identify_linear, initial_gain_from_data
-from .learner import (
+from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
+from torchcontain.irl.initial import identify_linear, initial_gain_from_data
+from torchcontain.irl.learner import (
     Adam,
     IterationReport,
     LeastSquares,

@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..game import GammaTooSmallError, solve_game_are
-from .buffer import IntervalBuffer, IntervalData
+from torchcontain.control.game import GammaTooSmallError, solve_game_are
+from torchcontain.irl.buffer import IntervalBuffer, IntervalData
 
 __all__ = ["identify_linear", "initial_gain_from_data"]
 

@@ -71,8 +71,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from .bases import BatchedMLP, LinearApproximator, LinearPolicy
-from .buffer import IntervalBuffer, IntervalData, simpson_discount_weights
+from torchcontain.irl.bases import BatchedMLP, LinearApproximator, LinearPolicy
+from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 
 __all__ = [
     "Adam",

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import torch
 
-from .params import GRAVITY, QuadrotorParams
+from torchcontain.sim.params import GRAVITY, QuadrotorParams
 
 __all__ = [
     "ALLOCATION",

@@ -100,7 +100,7 @@ def follower_hull_distance(leader_pos: np.ndarray, follower_pos: np.ndarray) -> 
     """
     import torch
 
-    from torchcontain.hull import hull_distance
+    from torchcontain.sim.hull import hull_distance
 
     d = hull_distance(torch.as_tensor(np.asarray(follower_pos, dtype=np.float64)),
                       torch.as_tensor(np.asarray(leader_pos, dtype=np.float64)))

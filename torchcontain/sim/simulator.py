@@ -53,12 +53,12 @@ import torch
 from torch._higher_order_ops.while_loop import while_loop
 from torch.func import jvp, vmap
 
-from . import integrators
-from .disturbances import ZeroDisturbance, check_disturbance_output
-from .dynamics import apply_rotor_limits, follower_coefficients, follower_rhs_components
-from .leaders import paper_leader_dynamics
-from .observer import _error, graph_tensors
-from .params import QuadrotorParams
+from torchcontain.sim import integrators
+from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
+from torchcontain.sim.dynamics import apply_rotor_limits, follower_coefficients, follower_rhs_components
+from torchcontain.sim.leaders import paper_leader_dynamics
+from torchcontain.sim.observer import _error, graph_tensors
+from torchcontain.sim.params import QuadrotorParams
 
 __all__ = ["NonFiniteStateError", "StepInfo", "TeamSimulator", "TeamState", "Trajectory"]
 

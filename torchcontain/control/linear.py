@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .integrators import rk4_step
-from .signals import SumOfSinusoids
+from torchcontain.sim.integrators import rk4_step
+from torchcontain.sim.signals import SumOfSinusoids
 
 __all__ = [
     "PAPER_B_THETA",

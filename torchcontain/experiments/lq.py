@@ -23,12 +23,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..game import solve_game_are
-from ..linear import LQSystem, attitude_channel, f16_short_period, position_channel, record
-from .bases import LinearApproximator, PolynomialFeatures
-from .buffer import IntervalBuffer
-from .initial import initial_gain_from_data
-from .learner import Adam, LeastSquares, PIResult, PolicyIteration
+from torchcontain.control.game import solve_game_are
+from torchcontain.control.linear import LQSystem, attitude_channel, f16_short_period, position_channel, record
+from torchcontain.irl.bases import LinearApproximator, PolynomialFeatures
+from torchcontain.irl.buffer import IntervalBuffer
+from torchcontain.irl.initial import initial_gain_from_data
+from torchcontain.irl.learner import Adam, LeastSquares, PIResult, PolicyIteration
 
 __all__ = ["LQSetup", "SolverSetup", "learn_lq", "lq_report", "lq_setups", "record_buffer"]
 

@@ -14,10 +14,10 @@ from typing import Callable
 
 import torch
 
-from .disturbances import PaperDisturbance, ZeroDisturbance
-from .graph import CommunicationGraph
-from .leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
-from .params import QuadrotorParams
+from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
+from torchcontain.sim.graph import CommunicationGraph
+from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
+from torchcontain.sim.params import QuadrotorParams
 
 #: Leaders' initial positions p_lv(0) [m], Sec. IV.
 PAPER_LEADER_POSITIONS = (

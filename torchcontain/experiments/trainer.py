@@ -33,21 +33,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from .config import ChannelLearnerConfig, ControlConfig, LearnerConfig
-from .control import CascadeController, HoverAttitudeController, LinearPolicy, ObserverReference, ReferencePrefilter
-from .disturbances import CallableDisturbance, SumDisturbance
-from .dynamics import thrust_direction
-from .game import solve_game_are
-from .hull import hull_distance
-from .irl import Adam, IntervalBuffer, LeastSquares, LinearApproximator, PolicyIteration, PolynomialFeatures
-from .irl.buffer import simpson_discount_weights
-from .irl.initial import initial_gain_from_data
-from .linear import double_integrator
-from .observer import observer_error
-from .params import GRAVITY
-from .scenario import Scenario
-from .signals import SumOfSinusoids
-from .simulator import TeamSimulator, TeamState, Trajectory
+from torchcontain.workflow.config import ChannelLearnerConfig, ControlConfig, LearnerConfig
+from torchcontain.control.cascade import CascadeController, HoverAttitudeController, LinearPolicy, ObserverReference, ReferencePrefilter
+from torchcontain.sim.disturbances import CallableDisturbance, SumDisturbance
+from torchcontain.sim.dynamics import thrust_direction
+from torchcontain.control.game import solve_game_are
+from torchcontain.sim.hull import hull_distance
+from torchcontain.irl import Adam, IntervalBuffer, LeastSquares, LinearApproximator, PolicyIteration, PolynomialFeatures
+from torchcontain.irl.buffer import simpson_discount_weights
+from torchcontain.irl.initial import initial_gain_from_data
+from torchcontain.control.linear import double_integrator
+from torchcontain.sim.observer import observer_error
+from torchcontain.sim.params import GRAVITY
+from torchcontain.experiments.scenarios import Scenario
+from torchcontain.sim.signals import SumOfSinusoids
+from torchcontain.sim.simulator import TeamSimulator, TeamState, Trajectory
 
 #: Channel error dimension and input dimension (both channels).
 N_DELTA, N_INPUT = 6, 3
@@ -447,7 +447,7 @@ class CascadeTrainer:
     """
 
     def __init__(self, cfg, scenario: Scenario, save=None, on_report=None, progress=None, on_data=None):
-        from .config import to_dict
+        from torchcontain.workflow.config import to_dict
         self.cfg, self.scenario = cfg, scenario
         self._config_dict = to_dict(cfg)
         self.save_fn, self.on_report, self.progress, self.on_data = save, on_report, progress, on_data
@@ -468,7 +468,7 @@ class CascadeTrainer:
 
     def payload(self, include_replay: bool = True) -> dict:
         """Checkpoint payload: config, counters, learner states, replay buffers, RNG states."""
-        from .checkpoint import rng_state
+        from torchcontain.workflow.checkpoint import rng_state
         counters = {"stage": self.stage, "global_step": self.global_step}
         policies = {}
         for c in CHANNELS:
@@ -483,7 +483,7 @@ class CascadeTrainer:
 
     def load_payload(self, payload: dict) -> None:
         """Continue from a checkpoint written by :meth:`payload` (same config)."""
-        from .checkpoint import CheckpointError, set_rng_state
+        from torchcontain.workflow.checkpoint import CheckpointError, set_rng_state
         if payload["config"] != self._config_dict:
             raise CheckpointError("resume: the checkpoint was written with a different configuration; "
                                   "resume with the same config, or start a new run")
@@ -582,7 +582,7 @@ class CascadeTrainer:
 
 def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, FollowerPolicy]:
     """The learned actors of a checkpoint as controller policies, checked key by key and shape by shape."""
-    from .checkpoint import CheckpointError, load_state_dict_strict
+    from torchcontain.workflow.checkpoint import CheckpointError, load_state_dict_strict
     pols = payload.get("policies") or {}
     out = {}
     for c in CHANNELS:
@@ -601,7 +601,7 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
 
 def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) -> torch.Tensor:
     """``b_p_hat`` (n_f,) of a checkpoint's ``estimates`` entry, with a clear error when absent."""
-    from .checkpoint import CheckpointError
+    from torchcontain.workflow.checkpoint import CheckpointError
     if not estimates or "b_p_hat" not in estimates:
         raise CheckpointError("checkpoint: no estimated input gain (estimates.b_p_hat); it is written "
                               "after the attitude data collection")
@@ -632,8 +632,8 @@ def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, FollowerPolic
     import time
     from pathlib import Path
 
-    from .metrics import flight_metrics
-    from .plotting import make_paper_figures, save_figures
+    from torchcontain.workflow.metrics import flight_metrics
+    from torchcontain.workflow.plotting import make_paper_figures, save_figures
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

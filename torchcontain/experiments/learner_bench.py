@@ -13,11 +13,11 @@ import time
 
 import torch
 
-from ..game import solve_game_are
-from ..linear import position_channel, record
-from .bases import LinearApproximator, PolynomialFeatures
-from .buffer import IntervalBuffer
-from .learner import Adam, LeastSquares, PolicyIteration
+from torchcontain.control.game import solve_game_are
+from torchcontain.control.linear import position_channel, record
+from torchcontain.irl.bases import LinearApproximator, PolynomialFeatures
+from torchcontain.irl.buffer import IntervalBuffer
+from torchcontain.irl.learner import Adam, LeastSquares, PolicyIteration
 
 __all__ = ["bench_learner"]
 

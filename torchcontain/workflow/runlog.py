@@ -203,7 +203,7 @@ class RunLogger:
 
     def hparams_table(self, cfg: Any, tag: str = "config/hparams", step: int = 0) -> None:
         """Log :func:`torchcontain.config.config_table` of ``cfg`` as text."""
-        from .config import config_table
+        from torchcontain.workflow.config import config_table
 
         self.text(tag, config_table(cfg), step)
 

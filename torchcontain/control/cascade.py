@@ -45,8 +45,8 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from torchcontain.observer import observer_error
-from torchcontain.params import GRAVITY
+from torchcontain.sim.observer import observer_error
+from torchcontain.sim.params import GRAVITY
 
 __all__ = [
     "ATTITUDE_REFERENCES",

@@ -57,7 +57,7 @@ from typing import Any, Literal, Union
 import torch
 import yaml
 
-from torchcontain.control import DEFAULT_LIMIT_KNEE, DEFAULT_MAX_THRUST_FRACTION
+from torchcontain.control.cascade import DEFAULT_LIMIT_KNEE, DEFAULT_MAX_THRUST_FRACTION
 
 __all__ = [
     "ChannelLearnerConfig",
@@ -472,7 +472,7 @@ def apply_overrides(cfg: Any, overrides: Sequence[str], validate: bool = True) -
 
 def save_config(cfg: Any, path: str | Path) -> Path:
     """Write ``to_dict(cfg)`` as indented JSON, atomically; returns the path."""
-    from .checkpoint import atomic_write_bytes  # local: checkpoint does not import config
+    from torchcontain.workflow.checkpoint import atomic_write_bytes  # local: checkpoint does not import config
 
     text = json.dumps(to_dict(cfg), indent=2, allow_nan=True) + "\n"
     path = Path(path)

@@ -24,7 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from torchcontain.metrics import (
+from torchcontain.workflow.metrics import (
     attitude_errors_deg,
     follower_hull_distance,
     position_errors,

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 
-from .signals import SumOfSinusoids
+from torchcontain.sim.signals import SumOfSinusoids
 
 __all__ = [
     "CallableDisturbance",
