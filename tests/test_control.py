@@ -10,8 +10,7 @@ import scipy.linalg
 import torch
 from torch.func import jacfwd
 
-from torchcontain.control.cascade import (
-    DEFAULT_TILT_MAX,
+from torchcontain.control import (
     CascadeController,
     HoverAttitudeController,
     LinearPolicy,
@@ -19,6 +18,7 @@ from torchcontain.control.cascade import (
     ReferencePrefilter,
     attitude_reference,
 )
+from torchcontain.control.reference import DEFAULT_TILT_MAX
 from torchcontain.sim.dynamics import thrust_direction as thrust_dir
 from torchcontain.sim.integrators import batched_jacobian, rk4_step, ros2_step
 from torchcontain.sim.params import GRAVITY as G
@@ -569,7 +569,7 @@ def test_cascade_in_team_simulator_ros2():
 
 
 def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
-    from torchcontain.control.cascade import attitude_reference
+    from torchcontain.control.reference import attitude_reference
     tilt, lo, hi, knee = math.radians(45), 0.1 * G, 2.0 * G, 0.8
     # Below every knee: identical to the hard limits (which are inactive there).
     u = torch.tensor([[1.0, -0.5, G], [0.0, 0.0, G]], dtype=torch.float64)

@@ -21,7 +21,6 @@ from torchcontain.irl import (
     IntervalBuffer,
     LeastSquares,
     LinearApproximator,
-    LinearPolicy,
     PolicyIteration,
     PolicyIterationWarning,
     PolynomialFeatures,
@@ -557,7 +556,6 @@ def test_polynomial_kernel_gain_and_normalisation_roundtrip():
     actor.set_gain(K)
     torch.testing.assert_close(actor.gain(), K, rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(actor(Z), Z @ K.transpose(1, 2), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(LinearPolicy(K)(Z), Z @ K.transpose(1, 2))
     with pytest.raises(ValueError, match="gain: defined for purely linear features"):
         J.gain()
     with pytest.raises(ValueError, match="not representable"):

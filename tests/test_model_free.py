@@ -16,7 +16,8 @@ import dataclasses
 import pytest
 import torch
 
-from torchcontain.experiments import trainer as tr
+from torchcontain import experiments as tr
+from torchcontain.experiments import collection, evaluation
 from torchcontain.workflow.config import load_config, ExperimentConfig
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.experiments.scenarios import paper_scenario
@@ -61,8 +62,8 @@ def test_paper_data_learn_the_game_are_gains(paper_run):
     """Measured (seed 0): position 3.6e-5, attitude 1.6e-4 (entry-wise, relative)."""
     cfg, sc, trainer = paper_run
     K_mb = tr.model_based_gains(sc, cfg.learner)
-    assert _rel(trainer.position_policy().module.gain(), K_mb["position"]) < 3e-4
-    assert _rel(trainer.attitude_policy().module.gain(), K_mb["attitude"]) < 1e-3
+    assert _rel(trainer.position_policy().K, K_mb["position"]) < 3e-4
+    assert _rel(trainer.attitude_policy().K, K_mb["attitude"]) < 1e-3
     # b_p from the hover experiment's velocities, without the model (residual ~1e-12 m/s).
     torch.testing.assert_close(trainer.b_p_hat(), sc.params.b_p, rtol=1e-9, atol=0)
 
@@ -72,8 +73,8 @@ def test_another_plant_is_learned_from_its_own_data(paper_run, other_run):
     cfg_o, sc_o, run_o = other_run
     K_o = tr.model_based_gains(sc_o, cfg_o.learner)
     K_p = tr.model_based_gains(sc_p, cfg_p.learner)
-    learned = {"position": run_o.position_policy().module.gain(),
-               "attitude": run_o.attitude_policy().module.gain()}
+    learned = {"position": run_o.position_policy().K,
+               "attitude": run_o.attitude_policy().K}
     for c in ("position", "attitude"):
         assert _rel(learned[c], K_o[c]) < 1e-2, c
     torch.testing.assert_close(run_o.b_p_hat(), sc_o.params.b_p, rtol=1e-9, atol=0)
@@ -116,7 +117,9 @@ def test_vehicle_numbers_do_not_leak(monkeypatch):
         sim.params = wrong
         return sim
 
-    monkeypatch.setattr(tr, "make_simulator", environment)
+    # Every module that builds the environment binds make_simulator by name.
+    for module in (collection, evaluation):
+        monkeypatch.setattr(module, "make_simulator", environment)
     leaky_sc = dataclasses.replace(sc, params=wrong)
     leaky_run = _train(cfg, leaky_sc)
     leaky, leaky_flight = leaky_run.payload(include_replay=False), flight(leaky_run, leaky_sc)

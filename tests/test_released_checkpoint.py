@@ -11,7 +11,7 @@ import torch
 
 from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.workflow.config import ExperimentConfig, from_dict
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, learned_gains, load_policies, model_based_gains
+from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, learned_gains, load_policies, model_based_gains
 
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from torchcontain.workflow.config import ExperimentConfig
-from torchcontain.control.cascade import LinearPolicy
+from torchcontain.control.policies import LinearPolicy, WorldPolicies
 from torchcontain.sim.graph import ObserverGainWarning
 from torchcontain.sim.observer import observer_error
 from torchcontain.experiments.scenarios import PAPER_OBSERVER_GAIN, paper_scenario
-from torchcontain.experiments import trainer as tr
+from torchcontain import experiments as tr
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def _cascade_sim(sc, K, integrator, dt):
     sim = tr.make_simulator(sc, dt, integrator)
     ctrl = tr.make_cascade(sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]), cfg.control,
                            sc.params.b_p)
-    return sim, ctrl, tr._initial_state(sim, sc, ctrl)
+    return sim, ctrl, tr.initial_state(sim, sc, ctrl)
 
 
 def test_reference_rates_are_the_time_derivatives_of_the_reference(setup):
@@ -99,7 +99,7 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(setup):
                            sc.params.b_p, exploration_position=e_p)
     assert ctrl.uses_accelerometer and ctrl.soft_start == 1.0
     with torch.no_grad():
-        traj = sim.rollout(tr._initial_state(sim, sc, ctrl), ctrl, 0.1)
+        traj = sim.rollout(tr.initial_state(sim, sc, ctrl), ctrl, 0.1)
     th, rate = traj.signals["theta_ref_raw"][:, 0], traj.signals["theta_ref_dot"][:, 0]
     fd = (th[2:] - th[:-2]) / 2e-4
     assert rate.abs().max() > 0.1
@@ -179,8 +179,8 @@ def test_world_policies_fly_each_world_as_alone(setup):
     other = {c: 0.9 * K[c] for c in K}
     alone = [tr.fly(sc, LinearPolicy(k["position"]), LinearPolicy(k["attitude"]), cfg.control, sc.params.b_p,
                     0.2, 5e-3, "ros2")[0] for k in (K, other)]
-    both = tr.fly(sc, tr.WorldPolicies([LinearPolicy(K["position"]), LinearPolicy(other["position"])]),
-                  tr.WorldPolicies([LinearPolicy(K["attitude"]), LinearPolicy(other["attitude"])]),
+    both = tr.fly(sc, WorldPolicies([LinearPolicy(K["position"]), LinearPolicy(other["position"])]),
+                  WorldPolicies([LinearPolicy(K["attitude"]), LinearPolicy(other["attitude"])]),
                   cfg.control, sc.params.b_p, 0.2, 5e-3, "ros2", n_worlds=2)
     for a, b in zip(alone, both):
         for key in ("follower_pos", "follower_att", "follower_att_ref"):
@@ -190,8 +190,8 @@ def test_world_policies_fly_each_world_as_alone(setup):
 
 def test_world_policies_need_a_multiple_of_their_worlds(setup):
     cfg, sc, K = setup
-    pp = tr.WorldPolicies([LinearPolicy(K["position"])] * 2)
-    pa = tr.WorldPolicies([LinearPolicy(K["attitude"])] * 2)
+    pp = WorldPolicies([LinearPolicy(K["position"])] * 2)
+    pa = WorldPolicies([LinearPolicy(K["attitude"])] * 2)
     with pytest.raises(ValueError, match="multiple"):
         tr.fly(sc, pp, pa, cfg.control, sc.params.b_p, 0.1, 5e-3, "ros2w", n_worlds=3)
     with pytest.raises(ValueError, match="multiple"):

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchcontain.workflow.runlog import progress as progress_bar
@@ -49,6 +51,32 @@ def print_summary(metrics: dict) -> None:
     """The paper's claims, learned beside model-based."""
     print(json.dumps({k: {"learned": metrics[k], "model_based": metrics["model_based"][k]} for k in SUMMARY_KEYS},
                      indent=1))
+
+
+def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | None = None) -> dict:
+    """Write an :class:`~torchcontain.experiments.evaluation.Evaluation` into ``run_dir``:
+    ``trajectories.npz`` (learned; every figure is drawn from it), ``trajectories_model_based.npz``,
+    ``figures/*.png`` and ``metrics.json`` (with ``extra`` merged in); logs ``eval/*`` scalars and
+    the figures when a logger is given. Returns the metrics written."""
+    from torchcontain.workflow.plotting import save_figures
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(run_dir / "trajectories.npz", **ev.trajectories["learned"])
+    np.savez_compressed(run_dir / "trajectories_model_based.npz", **ev.trajectories["model_based"])
+    save_figures(ev.figures, run_dir / "figures")
+    metrics = {**ev.metrics, **(extra or {})}
+    if logger is not None:
+        logger.scalars({"eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
+                        "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
+                        "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
+                        "eval/observer_error_max_final": metrics["observer_error_max_final"],
+                        "time/sim_steps_per_s": metrics["eval_sim_steps_per_s"]}, step)
+        for name, fig in ev.figures.items():
+            logger.figure(f"eval/{name}", fig, step)
+    with open(run_dir / "metrics.json", "w") as f:
+        json.dump(metrics, f, indent=2, sort_keys=True)
+    return metrics
 
 
 def resolve_device(device: str) -> str:

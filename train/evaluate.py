@@ -22,9 +22,10 @@ from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
 from torchcontain.workflow.runlog import make_run_dir, run_paths
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, evaluate_cascades, load_policies
+from torchcontain.experiments.evaluation import evaluate_cascades
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
 
-from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
+from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main, write_evaluation
 
 
 def parse_args(argv=None):
@@ -63,9 +64,9 @@ def main(argv=None) -> dict:
     scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
     if cfg.sim.torch_dtype != torch.float64:
         policies = load_policies(payload, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
-    metrics = evaluate_cascades(cfg, scenario, policies, run_dir, estimates=payload.get("estimates"),
-                                progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
-                                extra={"checkpoint": str(args.checkpoint)})
+    ev = evaluate_cascades(cfg, scenario, policies, estimates=payload.get("estimates"),
+                           progress=progress_factory(cfg.log.progress and not cfg.log.quiet))
+    metrics = write_evaluation(ev, run_dir, extra={"checkpoint": str(args.checkpoint)})
     if not cfg.log.quiet:
         print_summary(metrics)
         print(f"outputs in {run_dir}")

@@ -23,9 +23,10 @@ from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager,
 from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer, evaluate_cascades
+from torchcontain.experiments.evaluation import evaluate_cascades
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer
 
-from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main
+from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main, write_evaluation
 
 
 def parse_args(argv=None):
@@ -121,9 +122,8 @@ def main(argv=None) -> dict:
              "converged_position": summary["position"]["converged"],
              "converged_attitude": summary["attitude"]["converged"],
              "train_wall_s": train_wall}
-    metrics = evaluate_cascades(cfg, scenario, policies, run_dir, estimates=trainer.estimates,
-                                progress=progress, logger=logger,
-                                step=trainer.global_step, extra=extra)
+    ev = evaluate_cascades(cfg, scenario, policies, estimates=trainer.estimates, progress=progress)
+    metrics = write_evaluation(ev, run_dir, logger=logger, step=trainer.global_step, extra=extra)
     logger.close()
     if not cfg.log.quiet:
         print_summary(metrics)

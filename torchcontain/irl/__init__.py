@@ -32,7 +32,6 @@ from torchcontain.irl.bases import (
     CallableFeatures,
     Features,
     LinearApproximator,
-    LinearPolicy,
     PolynomialFeatures,
     value_gradient,
 )
@@ -58,7 +57,6 @@ __all__ = [
     "IterationReport",
     "LeastSquares",
     "LinearApproximator",
-    "LinearPolicy",
     "PIResult",
     "PolicyIteration",
     "PolicyIterationWarning",

@@ -36,7 +36,6 @@ __all__ = [
     "CallableFeatures",
     "Features",
     "LinearApproximator",
-    "LinearPolicy",
     "PolynomialFeatures",
     "value_gradient",
 ]
@@ -410,30 +409,6 @@ class LinearApproximator(nn.Module):
             )
         w = Ky * poly.divisor.to(K.dtype).unsqueeze(1)
         self.weight.copy_(torch.broadcast_to(w, self.weight.shape))
-
-
-class LinearPolicy(nn.Module):
-    """Fixed linear state feedback ``u = K Z`` (e.g. an initial admissible policy ``u^0``).
-
-    ``K`` has shape ``(m, n_Z)`` (shared) or ``(B, m, n_Z)`` (one per learner).
-    """
-
-    def __init__(self, K: torch.Tensor):
-        super().__init__()
-        K = torch.as_tensor(K)
-        if K.ndim not in (2, 3):
-            raise ValueError(f"K: expected shape (m, n_Z) or (B, m, n_Z), got {tuple(K.shape)}")
-        self.register_buffer("K", K if K.ndim == 3 else K.unsqueeze(0))
-
-    def forward(self, Z: torch.Tensor) -> torch.Tensor:
-        _check_input("Z", Z, self.K.shape[-1])
-        K = self.K.to(Z.dtype)
-        if K.shape[0] not in (1, Z.shape[0]):
-            raise ValueError(f"Z: expected batch size {K.shape[0]} like K, got {Z.shape[0]}")
-        B = Z.shape[0]
-        flat = Z.reshape(B, -1, Z.shape[-1])
-        out = flat @ K.transpose(1, 2)
-        return out.reshape(*Z.shape[:-1], K.shape[1])
 
 
 class BatchedMLP(nn.Module):

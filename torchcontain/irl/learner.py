@@ -71,7 +71,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from torchcontain.irl.bases import BatchedMLP, LinearApproximator, LinearPolicy
+from torchcontain.control.policies import LinearPolicy
+from torchcontain.irl.bases import BatchedMLP, LinearApproximator
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 
 __all__ = [
@@ -455,7 +456,9 @@ class PolicyIteration:
             self._u0_in_actor = True
         elif isinstance(initial_policy, torch.Tensor):
             K0 = initial_policy.to(dtype=dtype, device=device)
-            self._initial_policy = LinearPolicy(K0)
+            # The policies' convention puts the follower (= learner) axis at -2.
+            u0 = LinearPolicy(K0 if K0.ndim == 2 else K0.expand(self.B, -1, -1))
+            self._initial_policy = lambda Z: u0(Z.movedim(0, -2)).movedim(-2, 0)
             try:
                 actor.set_gain(K0)
                 self._u0_in_actor = True

@@ -45,10 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
-from typing import NamedTuple
 
-import numpy as np
 import torch
 from torch._higher_order_ops.while_loop import while_loop
 from torch.func import jvp, vmap
@@ -60,141 +57,16 @@ from torchcontain.sim.leaders import paper_leader_dynamics
 from torchcontain.sim.observer import _error, graph_tensors
 from torchcontain.sim.params import QuadrotorParams
 
-__all__ = ["NonFiniteStateError", "StepInfo", "TeamSimulator", "TeamState", "Trajectory"]
+from torchcontain.sim.state import (
+    _FOLLOWER_COMPONENTS,
+    _LEADER_COMPONENTS,
+    NonFiniteStateError,
+    StepInfo,
+    TeamState,
+    Trajectory,
+)
 
-_LEADER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z")
-_FOLLOWER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "phi", "theta", "psi",
-                        "phi_dot", "theta_dot", "psi_dot")
-
-
-class NonFiniteStateError(FloatingPointError):
-    """The simulated state became NaN or Inf.
-
-    Attributes
-    ----------
-    world : int
-        Index of the first affected world.
-    kind : str
-        ``"leader"``, ``"observer"``, ``"follower"`` or ``"controller"`` (controller state).
-    vehicle : int
-        Index of the vehicle within its kind.
-    component : str
-        Name of the first non-finite state component.
-    time : float
-        Time [s] of the first non-finite state.
-    n_bad : int
-        Number of non-finite entries in the whole batch at that time.
-    """
-
-    def __init__(self, world: int, kind: str, vehicle: int, component: str, time: float, n_bad: int,
-                 note: str = ""):
-        self.world, self.kind, self.vehicle, self.component = world, kind, vehicle, component
-        self.time, self.n_bad = time, n_bad
-        super().__init__(f"non-finite state at t = {time:.9g} s in world {world}, {kind} {vehicle} "
-                         f"(component {component}); {n_bad} non-finite entries in the batch{note}")
-
-
-class TeamState(NamedTuple):
-    """State of ``W`` worlds.
-
-    Attributes
-    ----------
-    leaders : torch.Tensor, shape (W, n_l, 6)
-        ``zeta = [p (m), v (m/s)]``.
-    observers : torch.Tensor, shape (W, n_f, 6)
-        ``xi = [p_hat_r (m), v_hat_r (m/s)]``.
-    followers : torch.Tensor, shape (W, n_f, 12)
-        ``[p, v, Theta, Theta_dot]``.
-    ctrl : torch.Tensor, shape (W, n_f, n_c)
-        Controller states (``n_c`` may be 0).
-    """
-
-    leaders: torch.Tensor
-    observers: torch.Tensor
-    followers: torch.Tensor
-    ctrl: torch.Tensor
-
-    @property
-    def n_worlds(self) -> int:
-        return self.followers.shape[0]
-
-    @staticmethod
-    def size(n_l: int, n_f: int, n_c: int = 0) -> int:
-        """Length ``n`` of the packed per-world state."""
-        return 6 * n_l + 6 * n_f + 12 * n_f + n_c * n_f
-
-    def pack(self) -> torch.Tensor:
-        """Flat ``(W, n)``: leaders, observers, followers, controller states."""
-        W = self.followers.shape[0]
-        return torch.cat([v.reshape(W, -1) for v in self], dim=-1)
-
-    @staticmethod
-    def unpack(flat: torch.Tensor, n_l: int, n_f: int, n_c: int = 0) -> TeamState:
-        """Inverse of :meth:`pack` (views of ``flat``), ``flat`` of shape ``(W, n)``."""
-        n = TeamState.size(n_l, n_f, n_c)
-        if not torch.is_tensor(flat) or flat.ndim != 2 or flat.shape[1] != n:
-            got = tuple(flat.shape) if torch.is_tensor(flat) else type(flat).__name__
-            raise ValueError(f"TeamState.unpack: flat must have shape (W, {n}) for n_l={n_l}, n_f={n_f}, "
-                             f"n_c={n_c}, got {got}")
-        W = flat.shape[0]
-        o1, o2, o3 = 6 * n_l, 6 * n_l + 6 * n_f, 6 * n_l + 18 * n_f
-        return TeamState(flat[:, :o1].reshape(W, n_l, 6), flat[:, o1:o2].reshape(W, n_f, 6),
-                         flat[:, o2:o3].reshape(W, n_f, 12), flat[:, o3:].reshape(W, n_f, n_c))
-
-
-class StepInfo(NamedTuple):
-    """What happened at one evaluation of the team dynamics (all batch-first)."""
-
-    xi_dot: torch.Tensor      # (W, n_f, 6) observer rates
-    u_cmd: torch.Tensor       # (W, n_f, 4) commanded
-    u_applied: torch.Tensor   # (W, n_f, 4) after rotor limits
-    saturated: torch.Tensor   # (W, n_f) bool
-    d_p: torch.Tensor         # (W, n_f, 3) [N]
-    d_theta: torch.Tensor     # (W, n_f, 3) [N m]
-    accel: torch.Tensor       # (W, n_f, 6) [p_ddot, Theta_ddot]
-    signals: dict             # name -> (W, n_f, k)
-
-
-@dataclass
-class Trajectory:
-    """Recorded rollout: every array is time-first, ``T`` records.
-
-    State fields hold the state at ``t``; ``xi_dot``, ``u_cmd``, ``u_applied``,
-    ``saturated``, ``d_p``, ``d_theta``, ``accel`` and ``signals`` were evaluated at that
-    same ``(t, state)``. This is the form the off-policy learner's replay buffer takes.
-    """
-
-    t: torch.Tensor           # (T,) [s]
-    leaders: torch.Tensor     # (T, W, n_l, 6)
-    observers: torch.Tensor   # (T, W, n_f, 6)
-    followers: torch.Tensor   # (T, W, n_f, 12)
-    ctrl: torch.Tensor        # (T, W, n_f, n_c)
-    xi_dot: torch.Tensor      # (T, W, n_f, 6)
-    u_cmd: torch.Tensor       # (T, W, n_f, 4)
-    u_applied: torch.Tensor   # (T, W, n_f, 4)
-    saturated: torch.Tensor   # (T, W, n_f) bool
-    d_p: torch.Tensor         # (T, W, n_f, 3)
-    d_theta: torch.Tensor     # (T, W, n_f, 3)
-    accel: torch.Tensor       # (T, W, n_f, 6)
-    signals: dict = field(default_factory=dict)  # name -> (T, W, n_f, k)
-
-    def __len__(self) -> int:
-        return self.t.shape[0]
-
-    def state(self, k: int = -1) -> TeamState:
-        """The recorded :class:`TeamState` number ``k`` (default: the final one)."""
-        return TeamState(self.leaders[k], self.observers[k], self.followers[k], self.ctrl[k])
-
-    def to_numpy_dict(self) -> dict:
-        """``{name: ndarray}``; signals are stored as ``"signals/<name>"``."""
-        out = {f.name: getattr(self, f.name).detach().cpu().numpy() for f in fields(self) if f.name != "signals"}
-        out.update({f"signals/{k}": v.detach().cpu().numpy() for k, v in self.signals.items()})
-        return out
-
-    def save_npz(self, path) -> None:
-        """Write :meth:`to_numpy_dict` to a compressed ``.npz`` file."""
-        np.savez_compressed(path, **self.to_numpy_dict())
-
+__all__ = ["TeamSimulator"]
 
 def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:

@@ -57,7 +57,7 @@ from typing import Any, Literal, Union
 import torch
 import yaml
 
-from torchcontain.control.cascade import DEFAULT_LIMIT_KNEE, DEFAULT_MAX_THRUST_FRACTION
+from torchcontain.control.reference import DEFAULT_LIMIT_KNEE, DEFAULT_MAX_THRUST_FRACTION
 
 __all__ = [
     "ChannelLearnerConfig",

@@ -1,0 +1,89 @@
+"""State-feedback policies of the cascade's channels.
+
+Convention (``docs/conventions.md``): a policy maps the error ``delta`` of shape
+``(..., n_f, n)`` (leading axes: worlds) to the input ``(..., n_f, m)``; a gain is shared
+``(m, n)`` or one per follower ``(n_f, m, n)``. The learner's linear actor gives exactly
+that per-follower gain (:meth:`~torchcontain.irl.LinearApproximator.gain`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["LinearPolicy", "WorldPolicies"]
+
+class LinearPolicy(nn.Module):
+    """Linear state feedback ``u = K delta``, batched.
+
+    Parameters
+    ----------
+    K : torch.Tensor, shape (m, n) or (n_f, m, n)
+        Gain, shared by all followers or one per follower. Stored as the buffer ``.K``
+        (moves with ``.to()``, saved in ``state_dict``); cast to the input's dtype on use.
+
+    Calling the policy with ``delta`` of shape ``(..., n)`` (shared K) or ``(..., n_f, n)``
+    (per-follower K) returns ``u`` of shape ``(..., m)`` / ``(..., n_f, m)``.
+    """
+
+    def __init__(self, K: torch.Tensor):
+        super().__init__()
+        if not isinstance(K, torch.Tensor):
+            raise TypeError(f"LinearPolicy: K must be a torch.Tensor, got {type(K).__name__}")
+        if not K.is_floating_point():
+            raise TypeError(f"LinearPolicy: K must be floating point, got {K.dtype}")
+        if K.ndim not in (2, 3):
+            raise ValueError(f"LinearPolicy: K must have shape (m, n) or (n_f, m, n), "
+                             f"got {tuple(K.shape)}")
+        if not bool(torch.isfinite(K).all()):
+            raise ValueError("LinearPolicy: K contains NaN or Inf")
+        self.register_buffer("K", K.detach().clone())
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.K.shape[-2]
+
+    @property
+    def n(self) -> int:
+        """State (error) dimension."""
+        return self.K.shape[-1]
+
+    def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        K = self.K.to(dtype=delta.dtype)
+        if delta.shape[-1] != self.n:
+            raise ValueError(f"LinearPolicy: delta must have shape (..., {self.n}), "
+                             f"got {tuple(delta.shape)}")
+        if K.ndim == 2:
+            return delta @ K.mT
+        if delta.ndim < 2 or delta.shape[-2] != K.shape[0]:
+            raise ValueError(f"LinearPolicy: per-follower K of shape {tuple(K.shape)} needs delta "
+                             f"of shape (..., {K.shape[0]}, {self.n}), got {tuple(delta.shape)}")
+        return (K @ delta.unsqueeze(-1)).squeeze(-1)
+
+    def extra_repr(self) -> str:
+        return f"K shape={tuple(self.K.shape)}"
+
+
+class WorldPolicies(nn.Module):
+    """Different policies in different worlds of one batch: world ``w`` uses ``policies[w % W]``.
+
+    Lets one simulation fly, e.g., the learned and the model-based cascade side by side. The
+    modulo makes it correct under the batch enlargements the simulator and the controller
+    make (ROS2-W's finite-difference worlds, the reference rate's two ends), which repeat the
+    ``W`` worlds as whole blocks. Every policy is evaluated on the whole batch (they are cheap
+    next to the simulator) and the rows are selected.
+    """
+
+    def __init__(self, policies):
+        super().__init__()
+        self.policies = nn.ModuleList(policies)
+
+    def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        W = len(self.policies)
+        if delta.shape[0] % W:
+            raise ValueError(f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of the "
+                             f"{W} policies; fly a multiple of {W} worlds")
+        which = torch.arange(delta.shape[0], device=delta.device) % W
+        outs = torch.stack([p(delta) for p in self.policies])            # (W, B, n_f, m)
+        return outs[which, torch.arange(delta.shape[0], device=delta.device)]

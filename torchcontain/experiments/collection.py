@@ -1,0 +1,173 @@
+"""Data of Algorithm 1, step 1, for both channels, and the thrust-gain estimate (D1, D2, D7).
+
+1. :func:`collect_attitude_data` -- hover experiment: constant thrust, attitude loop under a
+   weak admissible policy plus exploration on ``u_Theta`` and on the disturbance torque.
+2. :func:`collect_position_data` -- the scenario flown by the cascade with the attitude
+   channel's behaviour policy and a behaviour position policy plus exploration on ``u_p``
+   and on the disturbance force (D7).
+
+Model-free (D1): what is recorded are states, the commands as applied and the exogenous
+disturbance as the environment applies it (force [N], torque [N m]). The one number the
+cascade needs, ``b_p``, is estimated from the hover experiment (:func:`estimate_thrust_gain`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from torchcontain.experiments.builders import exploration_signal, initial_gain, initial_state, learner_layout, make_cascade, make_simulator
+from torchcontain.control.cascade import HoverAttitudeController
+from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.scenarios import Scenario
+from torchcontain.irl import IntervalBuffer
+from torchcontain.irl.buffer import simpson_discount_weights
+from torchcontain.sim.disturbances import CallableDisturbance, SumDisturbance
+from torchcontain.sim.dynamics import thrust_direction
+from torchcontain.sim.params import GRAVITY
+from torchcontain.sim.state import Trajectory
+from torchcontain.workflow.config import ChannelLearnerConfig, ControlConfig
+
+
+def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor, dict]:
+    """Estimate ``b_p = k_omega / m`` of every follower from a recorded flight.
+
+    Over every interval of length ``delta_T`` (Simpson's rule on the recorded samples) the
+    translational dynamics of eq. (1) integrate to::
+
+        v(t + dT) - v(t) + g e3 dT = b_p int u_z R(Theta) e3 dtau + (1 / m) int d_p dtau
+
+    with ``u_z`` the collective command as applied, ``Theta`` the measured attitude and
+    ``d_p`` the recorded disturbance force. Least squares over all intervals, axes and worlds
+    gives ``b_p`` (and ``1 / m`` where the force was excited). Only recorded signals and the
+    kinematics ``R(Theta) e3`` enter; no acceleration is needed.
+
+    Returns
+    -------
+    b_p_hat : torch.Tensor, shape (n_f,)
+    report : dict
+        ``inv_m_hat`` (list, NaN where ``d_p`` was not excited), ``residual_rms`` [m/s].
+    """
+    v, th = traj.followers[..., 3:6], traj.followers[..., 6:9]          # (T, W, n_f, 3)
+    dt = float(traj.t[1] - traj.t[0])
+    n_per = round(delta_T / dt)
+    n_int = (len(traj) - 1) // n_per
+    if n_int < 1 or n_per % 2:
+        raise ValueError(f"estimate_thrust_gain: need >= 1 interval of an even number of samples, got "
+                         f"{len(traj)} samples at dt = {dt:g} s for delta_T = {delta_T:g} s")
+    w = simpson_discount_weights(n_per + 1, dt, 0.0, dtype=v.dtype, device=v.device)
+    thrust = traj.u_applied[..., :1] * thrust_direction(th)              # (T, W, n_f, 3)
+    idx = torch.arange(n_int, device=v.device).unsqueeze(1) * n_per + torch.arange(n_per + 1, device=v.device)
+
+    def integral(x):                                                     # (n_int, W, n_f, 3)
+        return torch.einsum("s,ks...->k...", w, x[idx])
+
+    g = torch.tensor((0.0, 0.0, GRAVITY), dtype=v.dtype, device=v.device)
+    y = v[idx[:, -1]] - v[idx[:, 0]] + g * (n_per * dt)
+    cols = [integral(thrust)]
+    excited = bool((traj.d_p.abs() > 0).any())
+    if excited:
+        cols.append(integral(traj.d_p))
+    # Rows: intervals x worlds x axes, per follower.
+    X = torch.stack([c.permute(2, 0, 1, 3).reshape(c.shape[2], -1) for c in cols], dim=-1)
+    Y = y.permute(2, 0, 1, 3).reshape(y.shape[2], -1, 1)
+    sol = torch.linalg.lstsq(X, Y, driver="gelsd" if X.device.type == "cpu" else None).solution
+    res = (X @ sol - Y).pow(2).mean(dim=(1, 2)).sqrt()
+    inv_m = sol[:, 1, 0].tolist() if excited else [math.nan] * X.shape[0]
+    return sol[:, 0, 0], {"inv_m_hat": inv_m, "residual_rms": res.tolist()}
+
+
+# --------------------------------------------------------------------------- data collection
+def collect_attitude_data(scenario: Scenario, cfg: ChannelLearnerConfig, dt: float, generator: torch.Generator,
+                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+    """Algorithm 1 step 1 for the attitude channel: a hover experiment (RK4, step ``dt``).
+
+    ``cfg.episodes`` episodes are flown at once as parallel worlds, each from a random
+    initial attitude (uniform in +-``cfg.initial_offset`` rad) and rate (+-``cfg.initial_rate``
+    rad/s) with its own exploration phases, for ``cfg.n_intervals / cfg.episodes`` intervals each: the simulation cost is
+    per step, not per world, on a CPU at this size. Behaviour input
+    ``u_Theta = K0 delta_Theta + e(t)`` (``K0`` from ``cfg.k0_*``, ``e`` a sum of sinusoids of
+    amplitude ``cfg.exploration_amplitude``), an exploratory disturbance torque ``e_d(t)``
+    [N m] (amplitude ``cfg.disturbance_exploration_amplitude``), and the constant collective
+    command ``cfg.test_collective`` (a test-stand setting: the rotational dynamics do not
+    depend on it, and the vertical motion it causes identifies ``b_p``). The only torque is
+    the exploratory one (a test stand; the scenario's torque would tumble a vehicle under the
+    weak behaviour gains). Returns the buffer (``Z = delta_Theta``, ``u = u_Theta`` as
+    applied, ``Delta = d_Theta`` as applied [N m], one learner per follower) and the trajectory.
+    """
+    n_f = scenario.n_followers
+    kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    E = cfg.episodes
+    e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
+    e_d = exploration_signal((E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    torque = CallableDisturbance(lambda t: (0.0, e_d(t)))
+    sim = make_simulator(scenario, dt, "rk4", disturbance=torque)
+    ctrl = HoverAttitudeController(LinearPolicy(initial_gain(cfg, n_f, **kw)), cfg.test_collective,
+                                   exploration_attitude=e_u)
+    s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_worlds=E)
+    x0 = s0.followers.clone()
+    x0[..., 6:9] = cfg.initial_offset * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1).to(kw["device"])
+    x0[..., 9:12] = cfg.initial_rate * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1).to(kw["device"])
+    with torch.no_grad():
+        traj = sim.rollout(s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress)
+    buf = IntervalBuffer(dt, cfg.delta_T)
+    buf.append(*(learner_layout(v) for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)))
+    return buf, traj
+
+
+def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:
+    """``nu_a = u_z R(Theta) e3 - u_ff`` (T, W, n_f, 3): the position channel's input as applied.
+
+    ``u_z`` is the collective command after the rotor limits and ``Theta`` the measured
+    attitude, so ``nu_a`` includes the attitude loop's tracking error and every limit: the
+    recorded intervals then satisfy ``delta_p_dot = A delta_p + B nu_a + D d_p`` exactly
+    (for ``b_p_hat = b_p``), whatever the attitude loop does.
+    """
+    return traj.u_applied[..., :1] * thrust_direction(traj.followers[..., 6:9]) - traj.signals["u_ff"]
+
+
+def collect_position_data(scenario: Scenario, cfg: ChannelLearnerConfig, control: ControlConfig, attitude_policy,
+                          b_p_hat, dt: float, integrator: str, generator: torch.Generator,
+                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+    """Algorithm 1 step 1 for the position channel: the scenario flown by the cascade.
+
+    ``attitude_policy`` flies the attitude loop (the trainer passes the attitude channel's
+    behaviour policy, D7); the position input is ``nu = K0 delta_p + e(t)``;
+    the disturbance is the scenario's plus an exploratory force ``e_d(t)`` [N]. ``cfg.episodes``
+    worlds are flown at once; world ``k > 0`` starts with its followers displaced by a random
+    offset (uniform in +-``cfg.initial_offset`` m and +-``cfg.initial_rate`` m/s per axis;
+    observers at the followers as in the scenario, when it starts them there) and its own exploration phases. Returns the buffer
+    (``Z = delta_p``, ``u = nu_a`` of :func:`achieved_virtual_input`, ``Delta = d_p`` as
+    applied [N]; recorded after the first ``cfg.warmup_s`` s, which hold the observers'
+    start-up transient) and the raw trajectory.
+    """
+    n_f = scenario.n_followers
+    kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    E = cfg.episodes
+    e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
+    e_d = exploration_signal((E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    force = CallableDisturbance(lambda t: (e_d(t), 0.0))
+    sim = make_simulator(scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force))
+    ctrl = make_cascade(sim, LinearPolicy(initial_gain(cfg, n_f, **kw)), attitude_policy, control, b_p_hat,
+                        exploration_position=e_u)
+    s0 = initial_state(sim, scenario, ctrl, n_worlds=E)
+    offset = torch.cat([a * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1)
+                        for a in (cfg.initial_offset, cfg.initial_rate)], dim=-1)
+    offset[0] = 0.0
+    offset = offset.to(kw["device"])
+    obs_at_followers = bool(torch.equal(scenario.observers0, scenario.followers0[:, :6]))
+    fol = s0.followers.clone()
+    fol[..., :6] += offset
+    obs = s0.observers.clone()
+    if obs_at_followers:
+        obs += offset
+    s0 = s0._replace(followers=fol, observers=obs)
+    n_skip = round(cfg.warmup_s / dt)
+    with torch.no_grad():
+        traj = sim.rollout(s0, ctrl, n_skip * dt + cfg.n_intervals // E * cfg.delta_T, progress=progress)
+    signals = [v[n_skip:] for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)]
+    buf = IntervalBuffer(dt, cfg.delta_T)
+    buf.append(*(learner_layout(v) for v in signals))
+    return buf, traj

@@ -1,0 +1,146 @@
+"""Flying cascades and evaluating them against the paper's claims (no file is written here:
+``train.paper`` and ``train.evaluate`` write what :func:`evaluate_cascades` returns)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
+from torchcontain.experiments.gains import learned_gains, model_based_gains
+from torchcontain.experiments.builders import initial_state, make_cascade, make_simulator
+from torchcontain.control.policies import LinearPolicy, WorldPolicies
+from torchcontain.experiments.scenarios import Scenario
+from torchcontain.sim.hull import hull_distance
+from torchcontain.sim.observer import observer_error
+from torchcontain.sim.params import GRAVITY
+from torchcontain.workflow.config import ControlConfig
+
+
+def fly(scenario: Scenario, position_policy, attitude_policy, control: ControlConfig, b_p_hat, duration: float,
+        dt: float, integrator: str, record_dt: float = 0.01, progress: Callable[[float], None] | None = None,
+        n_worlds: int = 1) -> list[dict[str, np.ndarray]]:
+    """Fly the scenario under a cascade; returns the arrays of ``trajectories.npz``, one dict
+    per world (``n_worlds`` copies of the scenario in one batch; with :class:`WorldPolicies`
+    each world flies its own policies).
+
+    Keys: ``t`` (T,), ``leader_pos`` (T, n_l, 3), ``follower_pos``, ``follower_ref_pos``
+    (T, n_f, 3) [m], ``follower_att``, ``follower_att_ref`` (T, n_f, 3) [rad] (``Theta_r`` of
+    eq. (20), the reference the paper's attitude claim is measured against),
+    ``follower_att_ref_tracked`` (only when the attitude loop tracks a smoothed reference:
+    the prefilter's output), ``observer_error`` (T, n_f) (norm of eps_oi of eq. (7)),
+    ``hull_distance`` (T, n_f) [m], ``rotor_saturated``, ``tilt_limited``, ``thrust_limited``
+    (T, n_f), ``accel_demand`` and ``accel_measured`` (T, n_f) [m/s^2] (norm of the
+    acceleration the raw command asks for, ``b_p_hat u_p_raw - g e3``, and of the measured
+    one).
+    """
+    for name, pol in (("position_policy", position_policy), ("attitude_policy", attitude_policy)):
+        if isinstance(pol, WorldPolicies) and n_worlds % len(pol.policies):
+            # The batch copies (finite-difference worlds, the rate's two ends) repeat the
+            # worlds as blocks: world w keeps policies[w % P] only if P divides n_worlds.
+            raise ValueError(f"fly: {name} has {len(pol.policies)} per-world policies, n_worlds = {n_worlds} "
+                             f"is not a multiple of it")
+    record_every = round(record_dt / dt)
+    if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
+        raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
+    sim = make_simulator(scenario, dt, integrator)
+    ctrl = make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
+    with torch.no_grad():
+        traj = sim.rollout(initial_state(sim, scenario, ctrl, n_worlds=n_worlds), ctrl, duration,
+                           record_every=record_every, progress=progress)
+    g = torch.tensor((0.0, 0.0, GRAVITY), dtype=sim.dtype, device=sim.device)
+    b = ctrl.b_p_hat.to(sim.dtype).unsqueeze(-1)
+    worlds = []
+    for w in range(n_worlds):
+        lead, fol = traj.leaders[:, w], traj.followers[:, w]
+        eps = observer_error(traj.observers[:, w], lead, sim.A, sim.pinning)
+        out = {
+            "t": traj.t,
+            "leader_pos": lead[..., :3],
+            "follower_pos": fol[..., :3],
+            "follower_ref_pos": traj.observers[:, w, :, :3],
+            "follower_att": fol[..., 6:9],
+            "follower_att_ref": traj.signals["theta_ref_raw"][:, w],
+            "observer_error": eps.norm(dim=-1),
+            "hull_distance": hull_distance(fol[..., :3], lead[..., :3]),
+            "rotor_saturated": traj.saturated[:, w],
+            "tilt_limited": traj.signals["tilt_limited"][:, w, :, 0],
+            "thrust_limited": traj.signals["thrust_limited"][:, w, :, 0],
+            "accel_demand": (b * traj.signals["u_p_raw"][:, w] - g).norm(dim=-1),
+            "accel_measured": traj.accel[:, w, :, :3].norm(dim=-1),
+        }
+        if control.attitude_reference == "prefilter":
+            out["follower_att_ref_tracked"] = traj.signals["theta_ref"][:, w]
+        worlds.append({k: v.detach().cpu().numpy() for k, v in out.items()})
+    return worlds
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate_cascades` returns; ``train/`` writes it to a run directory.
+
+    Attributes
+    ----------
+    metrics : dict
+        The claims of the learned cascade (``flight_metrics``), ``model_based`` (the same for
+        the model-based one), the gains and their errors, the ``b_p`` estimate, timings.
+    trajectories : dict
+        ``{"learned": arrays, "model_based": arrays}``, the arrays of :func:`fly`.
+    figures : dict
+        The paper's figures of the learned cascade (name -> matplotlib Figure).
+    """
+
+    metrics: dict
+    trajectories: dict
+    figures: dict = field(default_factory=dict)
+
+
+def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, LinearPolicy], *,
+                      estimates: dict, duration: float | None = None, progress=None,
+                      figures: bool = True) -> Evaluation:
+    """Fly the learned and the model-based cascade (two worlds of one batch) and measure them.
+
+    Both cascades use the same estimated input gain ``estimates["b_p_hat"]`` (like with
+    like); the model-based one has the game-ARE gains of the true plant (eq. (14)) with the
+    ``D`` of the learner's ``Delta`` units (:func:`~torchcontain.experiments.gains.channel_matrices`).
+    Nothing is written: the scripts write ``metrics.json``, the trajectories and the figures.
+    """
+    import time
+
+    from torchcontain.workflow.metrics import flight_metrics
+    from torchcontain.workflow.plotting import make_paper_figures
+
+    duration = cfg.sim.duration if duration is None else float(duration)
+    record_dt = cfg.sim.dt * cfg.sim.record_every
+    mb = model_based_gains(scenario, cfg.learner)
+    b_hat = estimates_b_p_hat(estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    # World 0 flies the learned cascade, world 1 the model-based one, in one batch.
+    pp = WorldPolicies([policies["position"], LinearPolicy(mb["position"])])
+    pa = WorldPolicies([policies["attitude"], LinearPolicy(mb["attitude"])])
+    cb = progress("flights (learned, model-based)") if progress else None
+    t0 = time.perf_counter()
+    flown = fly(scenario, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
+                record_dt=record_dt, progress=cb, n_worlds=2)
+    wall = time.perf_counter() - t0
+    trajs = {"learned": flown[0], "model_based": flown[1]}
+    metrics = flight_metrics(trajs["learned"])
+    metrics["model_based"] = flight_metrics(trajs["model_based"])
+    K = learned_gains(policies)
+    for c in CHANNELS:
+        rel = (K[c] - mb[c]).flatten(1).norm(dim=1) / mb[c].flatten(1).norm(dim=1)
+        metrics[f"gain_rel_error_{c}_max"] = float(rel.max())
+        # Entry by entry, relative to the largest entry of the follower's gain (every axis).
+        ent = ((K[c] - mb[c]).abs().amax(dim=(1, 2)) / mb[c].abs().amax(dim=(1, 2)))
+        metrics[f"gain_entry_rel_error_{c}_max"] = float(ent.max())
+    metrics["gains"] = {"learned": {c: K[c].tolist() for c in ("position", "attitude")},
+                        "model_based": {c: mb[c].tolist() for c in ("position", "attitude")}}
+    b_true = scenario.params.b_p.to(b_hat)
+    metrics["b_p_estimate"] = {"b_p_hat": b_hat.tolist(), "b_p_true": b_true.tolist(),
+                               "rel_error_max": float(((b_hat - b_true).abs() / b_true).max())}
+    metrics["eval_wall_s"] = wall
+    metrics["eval_sim_steps_per_s"] = duration / cfg.sim.dt / wall
+    figs = make_paper_figures(trajs["learned"], label="learned cascade") if figures else {}
+    return Evaluation(metrics, trajs, figs)
