@@ -21,7 +21,7 @@ from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.scenarios import Scenario, paper_scenario
 from torchcontain.experiments.trainer import CascadeTrainer
 from torchcontain.irl.buffer import IntervalBuffer
-from torchcontain.irl.learner import PolicyIteration
+from torchcontain.irl.policy_iteration import PolicyIteration
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.simulator import TeamSimulator
 from torchcontain.workflow.checkpoint import load_checkpoint

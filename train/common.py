@@ -91,7 +91,7 @@ def run_main(main, argv=None):
     from torchcontain.workflow.checkpoint import CheckpointError
     from torchcontain.workflow.config import ConfigError
     from torchcontain.control.game import GammaTooSmallError
-    from torchcontain.irl.learner import RankDeficientError
+    from torchcontain.irl.solvers import RankDeficientError
     from torchcontain.sim.simulator import NonFiniteStateError
     try:
         return main(argv)

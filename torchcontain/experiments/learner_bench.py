@@ -15,9 +15,11 @@ import torch
 
 from torchcontain.control.game import solve_game_are
 from torchcontain.control.linear import position_channel, record
-from torchcontain.irl.bases import LinearApproximator, PolynomialFeatures
+from torchcontain.irl.approximators import LinearApproximator
+from torchcontain.irl.bases import PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer
-from torchcontain.irl.learner import Adam, LeastSquares, PolicyIteration
+from torchcontain.irl.policy_iteration import PolicyIteration
+from torchcontain.irl.solvers import Adam, LeastSquares
 
 __all__ = ["bench_learner"]
 

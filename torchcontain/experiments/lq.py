@@ -25,10 +25,12 @@ import torch
 
 from torchcontain.control.game import solve_game_are
 from torchcontain.control.linear import LQSystem, attitude_channel, f16_short_period, position_channel, record
-from torchcontain.irl.bases import LinearApproximator, PolynomialFeatures
+from torchcontain.irl.approximators import LinearApproximator
+from torchcontain.irl.bases import PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer
 from torchcontain.irl.initial import initial_gain_from_data
-from torchcontain.irl.learner import Adam, LeastSquares, PIResult, PolicyIteration
+from torchcontain.irl.policy_iteration import PIResult, PolicyIteration
+from torchcontain.irl.solvers import Adam, LeastSquares
 
 __all__ = ["LQSetup", "SolverSetup", "learn_lq", "lq_report", "lq_setups", "record_buffer"]
 

@@ -1,13 +1,15 @@
 """Off-policy integral reinforcement learning for one channel of the discounted H-infinity game.
 
 * :mod:`~torchcontain.irl.buffer` -- replay buffer of integration intervals (raw samples kept).
-* :mod:`~torchcontain.irl.bases` -- bases and the approximators ``J_hat, u_hat, Delta_hat``
-  of eq. (19).
-* :mod:`~torchcontain.irl.learner` -- the integral Bellman equation (18), its least-squares and
-  Adam solvers, and Algorithm 1 (:class:`PolicyIteration`).
+* :mod:`~torchcontain.irl.bases`, :mod:`~torchcontain.irl.approximators` -- bases and the
+  approximators ``J_hat, u_hat, Delta_hat`` of eq. (19).
+* :mod:`~torchcontain.irl.bellman` -- the integral Bellman equation (18) as a regression.
+* :mod:`~torchcontain.irl.solvers` -- its least-squares and Adam solvers.
+* :mod:`~torchcontain.irl.policy_iteration` -- Algorithm 1 (:class:`PolicyIteration`).
 * :mod:`~torchcontain.irl.initial` -- data-based initial admissible policies.
-* :mod:`~torchcontain.irl.experiments`, :mod:`~torchcontain.irl.bench` -- the LQ verification
-  (``train.lq``) and the learner benchmark.
+
+The LQ verification (``train.lq``) and the learner benchmark are experiments:
+:mod:`torchcontain.experiments.lq`, :mod:`torchcontain.experiments.learner_bench`.
 
 Plugging a channel in (``B`` learners = followers x worlds, flattened; the model is never used)::
 
@@ -27,25 +29,12 @@ subset/linear map of ``Z``, :class:`CallableFeatures` for user features, :class:
 for an MLP critic (with ``solver=Adam(...)``).
 """
 
-from torchcontain.irl.bases import (
-    BatchedMLP,
-    CallableFeatures,
-    Features,
-    LinearApproximator,
-    PolynomialFeatures,
-    value_gradient,
-)
+from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, value_gradient
+from torchcontain.irl.bases import CallableFeatures, Features, PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 from torchcontain.irl.initial import identify_linear, initial_gain_from_data
-from torchcontain.irl.learner import (
-    Adam,
-    IterationReport,
-    LeastSquares,
-    PIResult,
-    PolicyIteration,
-    PolicyIterationWarning,
-    RankDeficientError,
-)
+from torchcontain.irl.policy_iteration import IterationReport, PIResult, PolicyIteration, PolicyIterationWarning
+from torchcontain.irl.solvers import Adam, LeastSquares, RankDeficientError
 
 __all__ = [
     "Adam",

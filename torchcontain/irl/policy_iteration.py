@@ -1,5 +1,8 @@
 """Off-policy integral RL for one channel of the discounted H-infinity game (Algorithm 1).
 
+The equations are those of :mod:`~torchcontain.irl.bellman` (eq. (18)); the solvers are in
+:mod:`~torchcontain.irl.solvers`.
+
 The channel
 -----------
 State ``Z`` (``n_Z``), input ``u`` (``m``), disturbance ``Delta`` (``q``), tracking error
@@ -7,37 +10,6 @@ State ``Z`` (``n_Z``), input ``u`` (``m``), disturbance ``Delta`` (``q``), track
 gamma2 Delta^T Delta`` and the discount rate ``alpha`` (eqs. (10)-(12)). Nothing about the
 dynamics is used: only recorded samples of ``Z``, the applied ``u``, the measured ``Delta`` and
 ``delta`` (an :class:`~torchcontain.irl.buffer.IntervalBuffer`).
-
-The integral Bellman equation (18)
-----------------------------------
-For the current policies ``u^n`` and ``Delta^n`` (``u^0`` given and admissible, ``Delta^0 = 0``)
-and every recorded interval ``[t, t + delta_T]``, with ``e(tau) = exp(-alpha (tau - t))``:
-
-    exp(-alpha delta_T) J^n(Z(t + delta_T)) - J^n(Z(t)) - int e grad J^n . w
-      + 2 int e (u^{n+1})^T R (u - u^n) - 2 gamma2 int e (Delta^{n+1})^T (Delta - Delta^n)
-      = - int e r(delta, u^n, Delta^n)
-
-where ``w`` is the optional recorded ``drift`` (the paper's ``T_p eps_o`` term of (16)-(18):
-a known part of ``dZ/dt`` that the value's HJI equation excludes). With ``J^n = K1 sigma1``,
-``u^{n+1} = K2 sigma2``, ``Delta^{n+1} = K3 sigma3`` (eq. (19)) every interval gives one
-equation, linear in ``(K1, K2, K3)``: the regression matrix ``Theta`` ``(B, N, p1 + m p2 + q p3)``
-and the target ``y`` ``(B, N)`` (:meth:`PolicyIteration.regression`). Solving it is policy
-evaluation and improvement at once; repeating it is Algorithm 1. Derivation: differentiate
-``J^n`` along the recorded trajectory, use the policy-evaluation HJI equation of
-``(u^n, Delta^n)`` and the improvement rules of eq. (14), ``B^T grad J^n = -2 R u^{n+1}`` and
-``D^T grad J^n = 2 gamma2 Delta^{n+1}``; multiply by ``e`` and integrate. The integrals depend on
-``u^n`` and ``Delta^n`` and are re-evaluated at every iteration from the raw samples (composite
-Simpson times the discount; see ``PolicyIteration._precompute`` for how this is organised).
-
-Solvers
--------
-* :class:`LeastSquares` -- closed form, batched over learners: columns scaled to unit RMS,
-  optional ridge, Householder QR; rank and condition number from the singular values of the
-  triangular factor. Rank-deficient data raises :class:`RankDeficientError`.
-* :class:`Adam` -- gradient descent (Adam) on the mean squared residual of the same equations,
-  in the same column-normalised coordinates, warm-started from the previous iteration; for
-  linear-in-weights bases (closed-form gradient through the Gram matrix) and for
-  :class:`~torchcontain.irl.bases.BatchedMLP` critics (autograd).
 
 Convergence measure (a documented choice; the paper leaves the norm open)
 ------------------------------------------------------------------------
@@ -72,91 +44,16 @@ import torch
 from torch import nn
 
 from torchcontain.control.policies import LinearPolicy
-from torchcontain.irl.bases import BatchedMLP, LinearApproximator
-from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
+from torchcontain.irl.approximators import BatchedMLP, LinearApproximator
+from torchcontain.irl.bellman import BellmanRegression
+from torchcontain.irl.buffer import IntervalBuffer, IntervalData
+from torchcontain.irl.solvers import Adam, LeastSquares, _Adam, _cosine, _unit_columns, adam_quadratic, least_squares
 
-__all__ = [
-    "Adam",
-    "IterationReport",
-    "LeastSquares",
-    "PIResult",
-    "PolicyIteration",
-    "PolicyIterationWarning",
-    "RankDeficientError",
-]
-
-
-class RankDeficientError(ValueError):
-    """The Bellman regression matrix lacks full column rank: the data cannot fix the weights."""
+__all__ = ["IterationReport", "PIResult", "PolicyIteration", "PolicyIterationWarning"]
 
 
 class PolicyIterationWarning(UserWarning):
     """Policy iteration hit its iteration cap, or the initial policy looks inadmissible."""
-
-
-@dataclass
-class LeastSquares:
-    """Closed-form least squares per policy-iteration step.
-
-    Attributes
-    ----------
-    ridge : float
-        Tikhonov weight ``lambda`` in ``mean(res^2) + lambda |w_n|^2`` where ``w_n`` are the weights
-        of the unit-RMS columns against the unit-RMS target (dimensionless). 0: plain LS.
-    rcond : float or None
-        A singular value below ``rcond * s_max`` of the column-normalised matrix counts as zero
-        for the rank; ``None``: ``max(N, P) * eps`` of the dtype (the LAPACK/numpy default).
-    """
-
-    ridge: float = 0.0
-    rcond: float | None = None
-
-
-@dataclass
-class Adam:
-    """Gradient descent (Adam) on the mean squared Bellman residual, per policy-iteration step.
-
-    Every iteration starts from the previous weights with fresh Adam moments (the objective
-    changes with ``u^n``, ``Delta^n``) and a cosine learning-rate decay from ``lr`` to ``lr_final``
-    over ``steps``. Nothing of the optimizer outlives a step, so checkpoints between
-    iterations need no optimizer state.
-
-    Attributes
-    ----------
-    lr, lr_final : float
-        Learning rate at the start / end of each iteration (normalised weights, dimensionless).
-    steps : int
-        Adam steps per iteration (at most).
-    tol : float
-        Linear-in-weights bases: stop early once ``|grad| <= tol |grad at 0|`` for every learner
-        (``grad at 0`` is the gradient of the zero weights, the target's scale), checked every
-        ``check_every`` steps.
-    check_every : int
-    betas : (float, float)
-        Adam's moment decays; ``beta2 = 0.99`` (shorter than the usual 0.999) is measured to
-        converge much faster on these deterministic quadratic objectives.
-    warm_lr : bool
-        Linear-in-weights bases: start each learner's cosine decay at
-        ``min(lr, max(10 * max_i |grad_i| / 2, 100 lr_final))`` instead of ``lr``. Fresh Adam moves
-        every coordinate by ~``lr`` in its first steps, which would throw away a warm start that
-        is already close; ``|grad_i| / 2`` is the Jacobi estimate of the distance (unit-diagonal
-        Gram matrix) and the factor 10 leaves room for ill-conditioning. Accuracy is still
-        guarded by ``tol``.
-    freeze_rcond : float
-        Linear-in-weights bases: directions whose singular value (of the column-normalised
-        matrix) is below ``freeze_rcond * s_max`` stay at the warm start. The data barely
-        determine them (attitude channel: three directions at ~1e-6), and Adam's
-        per-coordinate normalisation would otherwise random-walk along them. 0 disables.
-    """
-
-    lr: float = 0.05
-    lr_final: float = 1e-6
-    steps: int = 2000
-    tol: float = 1e-10
-    check_every: int = 50
-    betas: tuple[float, float] = (0.95, 0.99)
-    freeze_rcond: float = 1e-4
-    warm_lr: bool = True
 
 
 @dataclass
@@ -221,39 +118,6 @@ class PIResult:
         return self.reports[-1] if self.reports else None
 
 
-class _Adam:
-    """Minimal Adam (Kingma & Ba 2015, bias-corrected) over a list of tensors.
-
-    Used instead of ``torch.optim.Adam``: that one imports ``torch._dynamo`` on first
-    construction (~1.4 s here, more than a whole 4-follower learning run) and adds per-step
-    overhead; the update rule is the same.
-    """
-
-    def __init__(self, params: list[torch.Tensor], betas: tuple[float, float], eps: float = 1e-8):
-        self.params, self.betas, self.eps, self.t = params, betas, eps, 0
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-
-    @torch.no_grad()
-    def step(self, grads: list[torch.Tensor], lr: float | torch.Tensor) -> None:
-        """One update; ``lr`` is a float or a tensor broadcasting against the parameters."""
-        self.t += 1
-        b1, b2 = self.betas
-        bc1, rbc2 = 1.0 - b1**self.t, 1.0 / math.sqrt(1.0 - b2**self.t)
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
-            m.lerp_(g, 1.0 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
-            denom = v.sqrt().mul_(rbc2).add_(self.eps)
-            if isinstance(lr, torch.Tensor):
-                p.addcdiv_(m * (lr / bc1), denom, value=-1.0)
-            else:
-                p.addcdiv_(m, denom, value=-lr / bc1)
-
-
-def _cosine(k: int, steps: int, lr: float, lr_final: float) -> float:
-    return lr_final + 0.5 * (lr - lr_final) * (1.0 + math.cos(math.pi * k / max(steps - 1, 1)))
-
-
 def _as_batched_matrix(name: str, M, B: int, n: int, dtype, device, definite: bool) -> torch.Tensor:
     M = torch.as_tensor(M, dtype=dtype, device=device)
     if M.ndim == 0 and n == 1:
@@ -300,16 +164,7 @@ def _as_batched_scalar(name: str, v, B: int, dtype, device, positive: bool) -> t
     return v.reshape(-1).expand(B).clone()
 
 
-def _unit_columns(Theta: torch.Tensor, y: torch.Tensor):
-    """Column RMS ``col`` (B, P), target RMS ``ys`` (B,), unit-RMS ``Theta / col``, ``y / ys``."""
-    col = Theta.pow(2).mean(1).sqrt()
-    col = torch.where(col > 0, col, torch.ones_like(col))
-    ys = y.pow(2).mean(1).sqrt()
-    ys = torch.where(ys > 0, ys, torch.ones_like(ys))
-    return col, ys, Theta / col[:, None, :], y / ys[:, None]
-
-
-class PolicyIteration:
+class PolicyIteration(BellmanRegression):
     """Algorithm 1: off-policy integral policy iteration for a batch of ``B`` channel learners.
 
     Parameters
@@ -483,268 +338,6 @@ class PolicyIteration:
         self._precompute()
 
     # ------------------------------------------------------------------ data-fixed quantities
-    @torch.no_grad()
-    def _precompute(self) -> None:
-        """Quantities fixed by the data and the bases, computed once from the raw samples.
-
-        For linear-in-weights policies ``u^n = W2 sigma2``, ``Delta^n = W3 sigma3`` every
-        integral of (18) is a fixed linear function of the per-interval discounted moments
-        ``int e sigma2 sigma2^T`` and ``int e u sigma2^T`` (the same with ``Delta``, ``sigma3``):
-        ``int e (u - u^n) (x) sigma2 = int e u sigma2^T - W2 int e sigma2 sigma2^T``. The moments
-        are formed once by Simpson's rule from the raw samples, so each iteration costs
-        ``O(N p^2)`` instead of ``O(N S p)``. It is the same quadrature summed in another order
-        (equal up to rounding; a test compares it with the sample-by-sample evaluation, which is
-        used for a callable ``u^0``).
-        """
-        d = self.data
-        Z = d.Z
-        self.c = simpson_discount_weights(
-            self.S, d.dt, self.alpha, dtype=Z.dtype, device=Z.device
-        )  # (B, S)
-        self.disc_end = torch.exp(-self.alpha * d.delta_T)  # (B,)
-        cS = self.c[:, None, :, None]
-        count = self.N * self.S
-        sig2 = self.actor.features(Z)  # (B, N, S, p2)
-        self.M22 = (sig2 * cS).transpose(-1, -2) @ sig2  # (B, N, p2, p2)
-        self.Mu2 = (d.u * cS).transpose(-1, -2) @ sig2  # (B, N, m, p2)
-        flat = sig2.reshape(self.B, count, -1)
-        self.Sig2 = flat.transpose(1, 2) @ flat / count  # (B, p2, p2) sample second moment
-        if self.disturbance.features.same_as(self.actor.features):
-            self.M33, self.Sig3, sig3 = self.M22, self.Sig2, sig2  # usual case: both linear in Z
-        else:
-            del sig2
-            sig3 = self.disturbance.features(Z)
-            self.M33 = (sig3 * cS).transpose(-1, -2) @ sig3
-            flat = sig3.reshape(self.B, count, -1)
-            self.Sig3 = flat.transpose(1, 2) @ flat / count
-        self.Md3 = (d.Delta * cS).transpose(-1, -2) @ sig3
-        del sig3, flat
-        self.rms_u_rec = d.u.pow(2).sum(-1).mean(dim=(1, 2)).sqrt()
-        self.rms_d_rec = d.Delta.pow(2).sum(-1).mean(dim=(1, 2)).sqrt()
-        e = d.error
-        qform = ((e @ self.Q[:, None]) * e).sum(-1)  # delta^T Q delta, (B, N, S)
-        self.cost_Q = self._integrate(qform)
-        self.value_cols = self._value_columns(self.value.features) if self.linear_value else None
-        self.names = self._column_names()
-        if not self.linear_value and self._fit_output_scale:
-            # Data-based output scale of an MLP critic: the RMS running cost times 1 s (a value
-            # is a cost rate times a closed-loop time), so that the network's outputs are O(1).
-            self._fit_output_scale = False
-            rate = (self.cost_Q / d.delta_T).pow(2).mean(1).sqrt()
-            self.value.set_output_scale(torch.where(rate > 0, rate, torch.ones_like(rate)))
-
-    def _integrate(self, f: torch.Tensor) -> torch.Tensor:
-        """Discounted Simpson integral over each interval: (B, N, S[, k]) -> (B, N[, k])."""
-        c = self.c[:, None, :]
-        if f.ndim == 3:
-            return (f * c).sum(-1)
-        return (f * c.unsqueeze(-1)).sum(-2)
-
-    def _integrate_outer(self, a: torch.Tensor, sig: torch.Tensor) -> torch.Tensor:
-        """``int e a sigma^T``: (B, N, S, k), (B, N, S, p) -> (B, N, k * p), row-major (k, p)."""
-        out = (a * self.c[:, None, :, None]).transpose(-1, -2) @ sig  # (B, N, k, p)
-        return out.reshape(*out.shape[:2], -1)
-
-    def _value_columns(self, features) -> torch.Tensor:
-        d = self.data
-        Z = d.Z
-        cols = self.disc_end[:, None, None] * features(Z[:, :, -1]) - features(Z[:, :, 0])
-        if d.drift is not None:
-            _, dphi = torch.func.jvp(features, (Z,), (d.drift,))
-            cols = cols - self._integrate(dphi)
-        return cols
-
-    def _column_names(self) -> list[str]:
-        names = []
-        if self.linear_value:
-            names += [f"J:{n}" for n in self.value.features.feature_names()]
-        for label, mod in (("u", self.actor), ("Delta", self.disturbance)):
-            fn = mod.features.feature_names()
-            names += [f"{label}[{i}]:{n}" for i in range(mod.n_out) for n in fn]
-        return names
-
-    # ------------------------------------------------------------------ current policies
-    def _apply(self, sig: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        B, N, S, p = sig.shape
-        return torch.bmm(sig.reshape(B, N * S, p), weight.transpose(1, 2)).reshape(B, N, S, -1)
-
-    @property
-    def _u_is_linear(self) -> bool:
-        """True when ``u^n`` is the actor's weights (always after the first step)."""
-        return self.started or self._u0_in_actor
-
-    @torch.no_grad()
-    def current_u(self) -> torch.Tensor:
-        """``u^n`` at every buffered sample, (B, N, S, m)."""
-        if not self._u_is_linear:
-            u = self._initial_policy(self.data.Z)
-            if u.shape != self.data.u.shape:
-                raise ValueError(
-                    f"initial_policy: expected output shape {tuple(self.data.u.shape)}, got "
-                    f"{tuple(u.shape)}"
-                )
-            return u
-        return self._apply(self.actor.features(self.data.Z), self.actor.weight.detach())
-
-    @torch.no_grad()
-    def current_delta(self) -> torch.Tensor:
-        """``Delta^n`` at every buffered sample, (B, N, S, q); ``Delta^0 = 0``."""
-        if not self.started:
-            return torch.zeros_like(self.data.Delta)
-        return self._apply(self.disturbance.features(self.data.Z), self.disturbance.weight.detach())
-
-    def _policy_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        W2 = self.actor.weight.detach()
-        W3 = (
-            self.disturbance.weight.detach()
-            if self.started
-            else torch.zeros_like(self.disturbance.weight)
-        )
-        return W2, W3
-
-    # ------------------------------------------------------------------ regression
-    @torch.no_grad()
-    def regression(self) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
-        """The Bellman equations of the current step: ``(value_cols, policy_cols, y)``.
-
-        ``value_cols`` (B, N, p1) (None for an MLP critic), ``policy_cols`` (B, N, m p2 + q p3)
-        and ``y`` (B, N), so that ``[value_cols, policy_cols] @ [K1; vec K2; vec K3] = y`` with the
-        weights flattened row-major.
-        """
-        if self._u_is_linear:
-            pcols, y = self._policy_regression_moments()
-        else:
-            pcols, y = self._policy_regression_samples(self.current_u(), self.current_delta())
-        return self.value_cols, pcols, y
-
-    def _policy_regression_moments(self) -> tuple[torch.Tensor, torch.Tensor]:
-        W2, W3 = self._policy_weights()
-        R = self.R.expand(self.B, -1, -1)
-        g2 = self.gamma2[:, None, None, None]
-        cols_u = 2.0 * (R[:, None] @ (self.Mu2 - W2[:, None] @ self.M22))  # (B, N, m, p2)
-        cols_d = -2.0 * g2 * (self.Md3 - W3[:, None] @ self.M33)  # (B, N, q, p3)
-        int_uRu = torch.einsum("bij,bnij->bn", W2.transpose(1, 2) @ R @ W2, self.M22)
-        int_dd = torch.einsum("bij,bnij->bn", W3.transpose(1, 2) @ W3, self.M33)
-        y = -(self.cost_Q + int_uRu - self.gamma2[:, None] * int_dd)
-        pcols = torch.cat(
-            [cols_u.reshape(self.B, self.N, -1), cols_d.reshape(self.B, self.N, -1)], -1
-        )
-        return pcols, y
-
-    def _policy_regression_samples(
-        self, u_n: torch.Tensor, D_n: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy columns and target integrated sample by sample (any ``u^n``, ``Delta^n``)."""
-        d = self.data
-        R = self.R.expand(self.B, -1, -1)
-        a = (d.u - u_n) @ R.transpose(1, 2)[:, None]  # R (u - u^n)
-        cols_u = 2.0 * self._integrate_outer(a, self.actor.features(d.Z))
-        g2 = self.gamma2[:, None, None, None]
-        cols_d = -2.0 * self._integrate_outer(g2 * (d.Delta - D_n), self.disturbance.features(d.Z))
-        r_n = ((u_n @ R[:, None]) * u_n).sum(-1) - self.gamma2[:, None, None] * D_n.pow(2).sum(-1)
-        y = -(self.cost_Q + self._integrate(r_n))
-        return torch.cat([cols_u, cols_d], -1), y
-
-    # ------------------------------------------------------------------ solvers
-    def _solve_lstsq(self, Theta: torch.Tensor, y: torch.Tensor):
-        B, N, P = Theta.shape
-        dtype = Theta.dtype
-        col, ys, Tn, yn = _unit_columns(Theta, y)
-        rows, rhs = [Tn], [yn]
-        if self.solver.ridge > 0:
-            rows.append(
-                math.sqrt(self.solver.ridge * N)
-                * torch.eye(P, dtype=dtype, device=Theta.device).expand(B, P, P)
-            )
-            rhs.append(torch.zeros(B, P, dtype=dtype, device=Theta.device))
-        M, r = torch.cat(rows, 1), torch.cat(rhs, 1)
-        # QR of [M | r] without forming Q: its triangular factor holds R_M and Q^T r.
-        Ra = torch.linalg.qr(torch.cat([M, r.unsqueeze(-1)], -1), mode="r")[1]
-        Rf, qty = Ra[:, :P, :P], Ra[:, :P, P:]
-        Rd = Rf if self.solver.ridge == 0 else torch.linalg.qr(Tn, mode="r")[1]
-        sv = torch.linalg.svdvals(Rd)  # singular values of Tn
-        rcond = (
-            self.solver.rcond
-            if self.solver.rcond is not None
-            else max(N, P) * torch.finfo(dtype).eps
-        )
-        rank = (sv > rcond * sv[:, :1]).sum(-1)
-        cond = sv[:, 0] / sv[:, -1]
-        if self.solver.ridge == 0 and bool((rank < P).any()):
-            self._raise_rank_deficient(rank, cond, Rd, P, N, rcond)
-        wn = torch.linalg.solve_triangular(Rf, qty, upper=True).squeeze(-1)
-        return wn * ys[:, None] / col, cond, rank
-
-    def _raise_rank_deficient(self, rank, cond, Rf, P, N, rcond):
-        bad = torch.nonzero(rank < P).flatten().tolist()
-        b = bad[0]
-        v = torch.linalg.svd(Rf[b])[2][-1].abs()
-        involved = ", ".join(
-            self.names[i] for i in v.argsort(descending=True)[:4].tolist() if v[i] > 0.1 * v.max()
-        )
-        raise RankDeficientError(
-            "the least-squares problem of the Bellman equation (18) is rank-deficient for "
-            f"{len(bad)} of {self.B} "
-            f"learner(s) (first: learner {b}, numerical rank {int(rank[b])} of {P} unknowns, "
-            "condition number "
-            f"{float(cond[b]):.3g} with rcond = {rcond:.3g}; {N} intervals). The recorded data do "
-            "not separate "
-            f"the weights of [{involved}]. Excite the channel more: add exploration on u AND on "
-            "Delta (sums of "
-            "sinusoids with several distinct frequencies per input coordinate; a measured "
-            "disturbance that is one "
-            "signal shared by several coordinates, like the paper's printed d_p, cannot separate "
-            "their Delta "
-            "weights), record more intervals, or remove basis functions. (A ridge > 0 "
-            "regularises but biases.)"
-        )
-
-    def _solve_adam_linear(self, Theta: torch.Tensor, y: torch.Tensor, w0: torch.Tensor):
-        B, N, P = Theta.shape
-        s = self.solver
-        tiny = torch.finfo(Theta.dtype).tiny
-        col, ys, Tn, yn = _unit_columns(Theta, y)
-        # The mean squared residual is theta^T G theta - 2 g^T theta + const: its gradient costs
-        # O(P^2) per learner and step, independent of the number of intervals.
-        G = Tn.transpose(1, 2) @ Tn / N  # (B, P, P), unit diagonal
-        g = (Tn.transpose(1, 2) @ yn.unsqueeze(-1)).squeeze(-1) / N
-        lam, U = torch.linalg.eigh(G)
-        sv = lam.clamp_min(0).sqrt()  # singular values of Tn / sqrt(N)
-        cond = sv[:, -1] / sv[:, 0].clamp_min(tiny)
-        # From the Gram matrix the rank test is on eigenvalues (~singular values squared), so it
-        # resolves singular values down to ~sqrt(eps) s_max only.
-        rank = (lam > max(N, P) * torch.finfo(Theta.dtype).eps * lam[:, -1:]).sum(-1)
-        keep = sv >= s.freeze_rcond * sv[:, -1:]
-        proj = None if bool(keep.all()) else (U * keep[:, None, :].to(U.dtype)) @ U.transpose(1, 2)
-        theta0 = w0 * col / ys[:, None]
-        theta = theta0.clone()
-        G2, mg2 = 2.0 * G, -2.0 * g.unsqueeze(-1)
-
-        def gradient() -> torch.Tensor:
-            gr = torch.baddbmm(mg2, G2, theta.unsqueeze(-1))
-            return (gr if proj is None else proj @ gr).squeeze(-1)
-
-        gscale = (2.0 * g).norm(dim=-1).clamp_min(tiny)
-        lr0 = torch.full((B, 1), s.lr, dtype=Theta.dtype, device=Theta.device)
-        if s.warm_lr:
-            jacobi = 0.5 * gradient().abs().amax(dim=-1, keepdim=True)
-            lr0 = torch.minimum(lr0, (10.0 * jacobi).clamp_min(100.0 * s.lr_final))
-        k = torch.arange(s.steps, dtype=Theta.dtype, device=Theta.device)
-        sched = (
-            s.lr_final
-            + 0.5
-            * (lr0 - s.lr_final)
-            * (1.0 + torch.cos(math.pi * k / max(s.steps - 1, 1)))[:, None, None]
-        )
-        opt = _Adam([theta], s.betas)
-        for k in range(s.steps):
-            grad = gradient()
-            if (k + 1) % s.check_every == 0 and bool((grad.norm(dim=-1) <= s.tol * gscale).all()):
-                break
-            opt.step([grad], sched[k])
-            if proj is not None:  # Adam's update is not in the kept subspace: project it back
-                theta.copy_(theta0 + (proj @ (theta - theta0).unsqueeze(-1)).squeeze(-1))
-        return theta * ys[:, None] / col, cond, rank
 
     def _solve_adam_mlp(self, cols: torch.Tensor, y: torch.Tensor, w0: torch.Tensor):
         """Adam on (MLP value parameters, normalised policy weights) with autograd."""
@@ -766,19 +359,6 @@ class PolicyIteration:
             opt.step(list(grads), _cosine(k, s.steps, s.lr, s.lr_final))
         nan = torch.full((B,), float("nan"), dtype=cols.dtype, device=cols.device)
         return theta.detach() * ys[:, None] / col, nan, torch.full((B,), -1, device=cols.device)
-
-    def _mlp_value_part(self) -> torch.Tensor:
-        """``exp(-alpha dT) J(Z_end) - J(Z_0) - int e grad J . w`` of an MLP critic (with graph)."""
-        d = self.data
-        v = (
-            self.disc_end[:, None] * self.value(d.Z[:, :, -1])[..., 0]
-            - self.value(d.Z[:, :, 0])[..., 0]
-        )
-        if d.drift is not None:
-            Zg = d.Z.detach().requires_grad_(True)
-            (gJ,) = torch.autograd.grad(self.value(Zg).sum(), Zg, create_graph=True)
-            v = v - self._integrate((gJ * d.drift).sum(-1))
-        return v
 
     # ------------------------------------------------------------------ the step
     def _change(
@@ -820,9 +400,9 @@ class PolicyIteration:
                 p1 = self.value_cols.shape[-1]
                 w_prev = torch.cat([self.value.weight.detach().reshape(B, -1), w_pol], -1)
                 if isinstance(self.solver, LeastSquares):
-                    w, cond, rank = self._solve_lstsq(Theta, y)
+                    w, cond, rank = least_squares(Theta, y, self.solver, self.names)
                 else:
-                    w, cond, rank = self._solve_adam_linear(Theta, y, w_prev)
+                    w, cond, rank = adam_quadratic(Theta, y, w_prev, self.solver)
                 self.value.weight.copy_(w[:, :p1].reshape_as(self.value.weight))
                 wp = w[:, p1:]
                 res_vec = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y
