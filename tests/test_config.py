@@ -331,14 +331,14 @@ def test_check_spd_forms():
     assert torch.equal(check_spd("M", full, 3), torch.tensor(full, dtype=torch.float64))
     out = check_spd("M", full, dtype=torch.float32)
     assert out.dtype == torch.float32
-    with pytest.raises(ConfigError, match=r"^M: expected a symmetric positive-definite \(3, 3\) "
-                                          r"matrix, got shape \(2, 2\)"):
+    with pytest.raises(ConfigError, match=r"^M: expected a symmetric positive-definite matrix of "
+                                          r"shape \(3, 3\), got shape \(2, 2\)"):
         check_spd("M", [1, 2], 3)
     with pytest.raises(ConfigError, match="needs the dimension"):
         check_spd("M", 1.0)
     with pytest.raises(ConfigError, match="NaN or Inf"):
         check_spd("M", [1.0, math.nan])
-    with pytest.raises(ConfigError, match="got an array of shape"):
+    with pytest.raises(ConfigError, match=r"got shape \(1, 1, 1\)"):
         check_spd("M", [[[1.0]]])
     # PSD accepts a zero eigenvalue that SPD rejects.
     assert torch.equal(check_psd("M", [1.0, 0.0]), torch.diag(torch.tensor([1.0, 0.0],
@@ -355,18 +355,18 @@ def test_non_symmetric_Q_names_field():
     with pytest.raises(ConfigError) as e:
         load_config(ExperimentConfig, None, [f"learner.position.Q={json.dumps(Q)}"])
     assert str(e.value).startswith("learner.position.Q: expected a symmetric positive-definite "
-                                   "(6, 6) matrix, got a non-symmetric one (M[0,1] = 0.3")
+                                   "matrix, got a non-symmetric one (learner.position.Q[0,1] = 0.3")
 
 
 def test_non_pd_R_names_field():
     with pytest.raises(ConfigError, match=r"^learner\.attitude\.R: expected a symmetric "
-                                          r"positive-definite \(3, 3\) matrix, got smallest "
+                                          r"positive-definite matrix, got smallest "
                                           r"eigenvalue -1"):
         load_config(ExperimentConfig, None, ["learner.attitude.R=[1, 0.5, -1]"])
     # Symmetric but indefinite full matrix: eigenvalues 3 and -1.
     with pytest.raises(ConfigError, match=r"^learner\.position\.R: .*smallest eigenvalue -1"):
         load_config(ExperimentConfig, None, ["learner.position.R=[[1, 2, 0], [2, 1, 0], [0, 0, 1]]"])
-    with pytest.raises(ConfigError, match=r"^learner\.position\.Q: expected .*\(6, 6\) matrix, "
+    with pytest.raises(ConfigError, match=r"^learner\.position\.Q: expected .* matrix of shape \(6, 6\), "
                                           r"got shape \(3, 3\)"):
         load_config(ExperimentConfig, None, ["learner.position.Q=[1, 1, 1]"])
 

@@ -10,6 +10,7 @@ import scipy.linalg
 import torch
 from torch.func import jacfwd
 
+from torchcontain import paper
 from torchcontain.control import (
     CascadeController,
     HoverAttitudeController,
@@ -26,9 +27,8 @@ from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.signals import SumOfSinusoids
 from torchcontain.sim.simulator import TeamSimulator, TeamState
 
-# Paper numbers (Section IV).
-J_PAPER = torch.tensor([0.013, 0.015, 0.0076], dtype=torch.float64) * 1e-3
-B_THETA = torch.tensor([43.65, 44.18, 118.54], dtype=torch.float64)
+J_PAPER = torch.tensor(paper.INERTIA, dtype=torch.float64)
+B_THETA = torch.tensor(paper.B_THETA, dtype=torch.float64)
 
 
 def rotation_zyx(phi, th, psi) -> np.ndarray:
@@ -308,8 +308,9 @@ def make_state(W, n_f, gen, n_c=0, attitude_scale=0.2):
                      torch.zeros(W, n_f, n_c, dtype=torch.float64))
 
 
-K_P = torch.as_tensor(game_gain(np.ones(3), 17.0, 2.0, 4.0, 0.04))
-K_TH = torch.as_tensor(game_gain((B_THETA / J_PAPER).numpy(), 90.0, 1.0, 6.0, 0.04))
+K_P = torch.as_tensor(game_gain(np.ones(3), paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA))
+K_TH = torch.as_tensor(game_gain((B_THETA / J_PAPER).numpy(), paper.ATTITUDE_Q, paper.ATTITUDE_R,
+                                 paper.ATTITUDE_GAMMA2, paper.ALPHA))
 
 
 def test_model_based_position_gain_is_the_lq_game_gain():
@@ -320,8 +321,9 @@ def test_model_based_position_gain_is_the_lq_game_gain():
 
 
 def cascade(prefilter=True, **kw):
-    # Hard limits and no thrust bound unless a test asks: these tests check the limit maths.
-    kw = {"limit_knee": None, "max_thrust": None, **kw}
+    # Hard limits, no thrust bound and no soft start unless a test asks: these tests check the
+    # limit maths.
+    kw = {"limit_knee": None, "max_thrust": None, "soft_start": None, **kw}
     return CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH),
                              oscillator_rate(0.5), 1.0, attitude_reference="prefilter" if prefilter else "raw",
                              prefilter=ReferencePrefilter() if prefilter else None, **kw)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from torchcontain import paper
 from torchcontain.control.game import GameSolution, GammaTooSmallError, minimum_gamma2, solve_game_are
 from torchcontain.control.linear import attitude_channel, f16_short_period, position_channel
 
@@ -140,7 +141,7 @@ def test_position_channel_numbers():
     torch.testing.assert_close(
         eig, torch.tensor([-4.8876] * 3 + [-0.8202] * 3, dtype=torch.float64), rtol=0, atol=1e-4
     )
-    p1, p2, p3 = _per_axis_game_are(1.0, 1.0, 17.0, 2.0, 4.0, 0.04)
+    p1, p2, p3 = _per_axis_game_are(1.0, 1.0, paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA)
     kp, kv = p2 / 2, p3 / 2
     roots = np.sort(np.roots([1.0, kv, kp]))
     np.testing.assert_allclose(roots, [-4.8876, -0.8202], rtol=0, atol=1e-4)
@@ -201,8 +202,8 @@ def test_f16_gamma_min_and_attitude_bound():
     # Attitude channel: B and D act on the same coordinates, so gamma2_min = r (J / b_Theta)^2
     # (cheap control).
     S = attitude_channel()
-    J = torch.tensor([0.013, 0.015, 0.0076]) * 1e-3
-    b = torch.tensor([43.65, 44.18, 118.54])
+    J = torch.tensor(paper.INERTIA)
+    b = torch.tensor(paper.B_THETA)
     assert minimum_gamma2(S.A, S.B, S.D, S.Q, S.R, S.alpha) == pytest.approx(
         float(((J / b) ** 2).max()), rel=1e-5
     )
@@ -231,10 +232,10 @@ def test_returns_inputs_dtype_and_device():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(Q=np.eye(3) + 0.5 * np.triu(np.ones((3, 3)), 1)), r"Q: expected a symmetric matrix"),
+        (dict(Q=np.eye(3) + 0.5 * np.triu(np.ones((3, 3)), 1)), r"Q: expected a symmetric positive-semidefinite matrix, got a non-symmetric one \(Q\[0,1\] = 0.5 != Q\[1,0\] = 0\)"),
         (
             dict(Q=-np.eye(3)),
-            r"Q: expected a symmetric positive-semidefinite matrix, got minimum eigenvalue -1",
+            r"Q: expected a symmetric positive-semidefinite matrix, got smallest eigenvalue -1",
         ),
         (
             dict(Q=np.eye(2)),
@@ -245,7 +246,7 @@ def test_returns_inputs_dtype_and_device():
         ),
         (
             dict(R=np.zeros((1, 1))),
-            r"R: expected a symmetric positive-definite matrix, got minimum eigenvalue 0",
+            r"R: expected a symmetric positive-definite matrix, got smallest eigenvalue 0",
         ),
         (
             dict(R=np.eye(2)),

@@ -13,13 +13,14 @@ import scipy.linalg as sla
 import torch
 from scipy.integrate import solve_ivp
 
+from torchcontain import paper
 from torchcontain.sim import integrators
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.simulator import NonFiniteStateError, TeamSimulator, TeamState
 
 D64 = torch.float64
-J_PAPER = np.array([0.013, 0.015, 0.0076]) * 1e-3
-B_PAPER = np.array([43.65, 44.18, 118.54])
+J_PAPER = np.array(paper.INERTIA)
+B_PAPER = np.array(paper.B_THETA)
 
 
 def attitude_game_gains(alpha=0.04, gamma2=6.0):
@@ -133,7 +134,7 @@ def _smooth_team(integrator, dt):
         # Gentle, smooth, time-varying attitude feedback (non-stiff): |lambda| ~ 10.
         u = hover.expand(f.shape[0], -1, -1) + torch.cat(
             [0.5 * torch.sin(3 * t) * torch.ones_like(f[..., :1]),
-             (-3e-5 * f[..., 6:9] - 6e-6 * f[..., 9:12]) / torch.tensor([43.65, 44.18, 118.54], dtype=D64)
+             (-3e-5 * f[..., 6:9] - 6e-6 * f[..., 9:12]) / torch.tensor(paper.B_THETA, dtype=D64)
              * 1e1], -1)
         return u
     return sim, sim.initial_state(lead, fol), ctrl

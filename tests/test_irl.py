@@ -432,7 +432,7 @@ def test_learner_input_checks(buffers):
         PolicyIteration(buf, v, a, d, **{**kw, "Q": torch.eye(2)})
     with pytest.raises(
         ValueError,
-        match=r"R: expected a symmetric positive-definite matrix, got minimum eigenvalue",
+        match=r"R: expected a symmetric positive-definite matrix, got smallest eigenvalue -1",
     ):
         PolicyIteration(buf, v, a, d, **{**kw, "R": -torch.eye(1)})
     with pytest.raises(ValueError, match=r"gamma2: expected finite values > 0"):

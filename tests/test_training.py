@@ -12,7 +12,8 @@ from torchcontain.workflow.config import ExperimentConfig
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
 from torchcontain.sim.graph import ObserverGainWarning
 from torchcontain.sim.observer import observer_error
-from torchcontain.experiments.scenarios import PAPER_OBSERVER_GAIN, paper_scenario
+from torchcontain import paper
+from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain import experiments as tr
 
 
@@ -26,10 +27,10 @@ def setup():
 def test_paper_graph_meets_the_observer_bound_and_gives_distinct_targets(setup):
     _, sc, _ = setup
     bound = sc.graph.observer_gain_lower_bound(sc.leader_lipschitz)
-    assert 0 < bound < PAPER_OBSERVER_GAIN
+    assert 0 < bound < paper.OBSERVER_GAIN
     with warnings.catch_warnings():
         warnings.simplefilter("error", ObserverGainWarning)
-        sc.graph.check_observer_gain(PAPER_OBSERVER_GAIN, sc.leader_lipschitz)
+        sc.graph.check_observer_gain(paper.OBSERVER_GAIN, sc.leader_lipschitz)
     with pytest.warns(ObserverGainWarning):
         sc.graph.check_observer_gain(0.5 * bound, sc.leader_lipschitz)
     # Containment targets: rows of M^-1 W are convex weights, all positive, pairwise distinct.

@@ -38,14 +38,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from torchcontain import paper
 from torchcontain.sim.disturbances import PaperDisturbance
 from torchcontain.sim.dynamics import follower_coefficients, follower_rk4_step
 from torchcontain.sim.params import GRAVITY, QuadrotorParams
 from torchcontain.sim.simulator import TeamSimulator, TeamState
 
 DT = 1e-3
-PAPER_LEADERS = [[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0], [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]]
-PAPER_FOLLOWERS = [[8.0, 5.0, 0.0], [-2.0, 3.0, -4.0], [1.0, 6.0, 2.0], [0.2, 8.4, 0.1]]
 
 
 @dataclass
@@ -177,9 +176,9 @@ def paper_team(dtype=torch.float64, device="cpu", W=1, **kw):
     sim = TeamSimulator(QuadrotorParams.paper(dtype=dtype, device=device), A, pin,
                         disturbance=PaperDisturbance(torque_scale=1e-5), dt=DT, **kw)
     lead = torch.zeros(5, 6, dtype=dtype, device=device)
-    lead[:, :3] = torch.tensor(PAPER_LEADERS, dtype=dtype, device=device)
+    lead[:, :3] = torch.tensor(paper.LEADER_POSITIONS, dtype=dtype, device=device)
     fol = torch.zeros(4, 12, dtype=dtype, device=device)
-    fol[:, :3] = torch.tensor(PAPER_FOLLOWERS, dtype=dtype, device=device)
+    fol[:, :3] = torch.tensor(paper.FOLLOWER_POSITIONS, dtype=dtype, device=device)
     s0 = sim.initial_state(lead, fol, n_worlds=W)
     if W > 1:
         g = torch.Generator(device=device).manual_seed(1)

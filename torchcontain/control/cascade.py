@@ -56,10 +56,19 @@ from torchcontain.control.reference import (
 )
 from torchcontain.sim.params import GRAVITY
 
-__all__ = ["ATTITUDE_REFERENCES", "CascadeController", "HoverAttitudeController", "smoothstep"]
+__all__ = [
+    "ATTITUDE_REFERENCES",
+    "DEFAULT_SOFT_START_S",
+    "CascadeController",
+    "HoverAttitudeController",
+    "smoothstep",
+]
 
 #: The references the attitude loop can track (see :class:`CascadeController`).
 ATTITUDE_REFERENCES = ("exact", "prefilter", "raw")
+
+#: Default soft-start time [s] (D5): the position command fades in from hover over 1 s.
+DEFAULT_SOFT_START_S = 1.0
 
 TimeSignal = Callable[[torch.Tensor | float], torch.Tensor]
 
@@ -205,7 +214,7 @@ class CascadeController(nn.Module):
         max_thrust: float | torch.Tensor | None | _Default = _DEFAULT,
         attitude_reference: str = "exact",
         prefilter: ReferencePrefilter | None = None,
-        soft_start: float | None = None,
+        soft_start: float | None = DEFAULT_SOFT_START_S,
         limit_knee: float | None = DEFAULT_LIMIT_KNEE,
         exploration_position: TimeSignal | None = None,
         exploration_attitude: TimeSignal | None = None,

@@ -43,6 +43,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from torchcontain.checks import check_symmetric
+
 __all__ = [
     "GameSolution",
     "GammaTooSmallError",
@@ -120,30 +122,9 @@ def check_weights(
     Returns float64 numpy copies. Raises ``ValueError`` naming the matrix, the expected shape
     or condition, and what was found.
     """
-    Qn = _as_numpy(name_Q, Q, 2)
-    Rn = _as_numpy(name_R, R, 2)
-    _check_shape(name_Q, Qn, (n, n), "symmetric positive-semidefinite matrix")
-    _check_shape(name_R, Rn, (m, m), "symmetric positive-definite matrix")
-    for name, M, definite in ((name_Q, Qn, False), (name_R, Rn, True)):
-        scale = max(np.abs(M).max(), 1e-300)
-        asym = np.abs(M - M.T).max() / scale
-        if asym > 1e-12:
-            raise ValueError(
-                f"{name}: expected a symmetric matrix, got max |{name} - {name}^T| / max |{name}| "
-                f"= {asym:.3g}"
-            )
-        eig_min = float(np.linalg.eigvalsh(0.5 * (M + M.T)).min())
-        if definite and eig_min <= 0:
-            raise ValueError(
-                f"{name}: expected a symmetric positive-definite matrix, got minimum eigenvalue "
-                f"{eig_min:.6g}"
-            )
-        if not definite and eig_min < -1e-12 * scale:
-            raise ValueError(
-                f"{name}: expected a symmetric positive-semidefinite matrix, got minimum "
-                f"eigenvalue {eig_min:.6g}"
-            )
-    return 0.5 * (Qn + Qn.T), 0.5 * (Rn + Rn.T)
+    Qn = check_symmetric(name_Q, Q, n, definite=False).numpy()
+    Rn = check_symmetric(name_R, R, m, definite=True).numpy()
+    return Qn, Rn
 
 
 def _validate(A, B, D, Q, R, gamma2, alpha):

@@ -13,12 +13,11 @@ from dataclasses import dataclass
 
 import torch
 
+from torchcontain import paper
 from torchcontain.sim.integrators import rk4_step
 from torchcontain.sim.signals import SumOfSinusoids
 
 __all__ = [
-    "PAPER_B_THETA",
-    "PAPER_J",
     "LQSystem",
     "LinearTrajectory",
     "attitude_channel",
@@ -239,10 +238,10 @@ def position_channel() -> LQSystem:
         A,
         B,
         D,
-        17 * torch.eye(6, dtype=torch.float64),
-        2 * I3,
-        4.0,
-        0.04,
+        paper.POSITION_Q * torch.eye(6, dtype=torch.float64),
+        paper.POSITION_R * I3,
+        paper.POSITION_GAMMA2,
+        paper.ALPHA,
         behaviour_gain=-torch.cat([I3, 2 * I3], 1),
         u_amplitude=torch.full((3,), 2.0, dtype=torch.float64),
         delta_amplitude=torch.full((3,), 1.0, dtype=torch.float64),
@@ -252,13 +251,9 @@ def position_channel() -> LQSystem:
     )
 
 
-PAPER_J = (0.013e-3, 0.015e-3, 0.0076e-3)
-"""The paper's inertia ``J`` [kg m^2] (Section IV)."""
-PAPER_B_THETA = (43.65, 44.18, 118.54)
-"""The paper's ``b_Theta`` (Section IV)."""
 
 
-def attitude_channel(J=PAPER_J, b_theta=PAPER_B_THETA) -> LQSystem:
+def attitude_channel(J=paper.INERTIA, b_theta=paper.B_THETA) -> LQSystem:
     """(ii) The attitude error channel: ``delta_ddot = J^-1 b_Theta u + Delta`` per axis.
 
     ``Q = 90 I6, R = I3, gamma2 = 6, alpha = 0.04``; ``D = [0; I3]`` (``Delta`` in rad/s^2,
@@ -282,10 +277,10 @@ def attitude_channel(J=PAPER_J, b_theta=PAPER_B_THETA) -> LQSystem:
         A,
         B,
         D,
-        90 * torch.eye(6, dtype=torch.float64),
-        torch.eye(3, dtype=torch.float64),
-        6.0,
-        0.04,
+        paper.ATTITUDE_Q * torch.eye(6, dtype=torch.float64),
+        paper.ATTITUDE_R * torch.eye(3, dtype=torch.float64),
+        paper.ATTITUDE_GAMMA2,
+        paper.ALPHA,
         behaviour_gain=Kb,
         u_amplitude=1e4 * Jt / bt,
         delta_amplitude=torch.full((3,), 1.0, dtype=torch.float64),

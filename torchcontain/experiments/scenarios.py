@@ -14,50 +14,13 @@ from typing import Callable
 
 import torch
 
+from torchcontain import paper
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
 from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
+from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.params import QuadrotorParams
 
-#: Leaders' initial positions p_lv(0) [m], Sec. IV.
-PAPER_LEADER_POSITIONS = (
-    (-0.5, -0.4, -8.7),
-    (-7.7, -4.8, -0.2),
-    (-0.1, 0.2, 0.0),
-    (-0.5, 9.0, -0.5),
-    (-7.3, 5.0, 1.0),
-)
-#: Followers' initial positions p_fi(0) [m], Sec. IV.
-PAPER_FOLLOWER_POSITIONS = (
-    (8.0, 5.0, 0.0),
-    (-2.0, 3.0, -4.0),
-    (1.0, 6.0, 2.0),
-    (0.2, 8.4, 0.1),
-)
-
-#: Follower graph (Fig. 1 is not legible in the text): a directed ring in which follower
-#: i listens to follower i-1 (A[i, i-1] = 1), strongly connected as the paper assumes.
-PAPER_A = (
-    (0.0, 0.0, 0.0, 1.0),
-    (1.0, 0.0, 0.0, 0.0),
-    (0.0, 1.0, 0.0, 0.0),
-    (0.0, 0.0, 1.0, 0.0),
-)
-#: Sparse leader->follower pinning (docs/paper-deviations.md, "Graph"; the paper's path
-#: indicators rho_i^v would all be 1 and every observer would converge to the leaders'
-#: centroid): follower i hears leaders i and i+1
-#: (follower 4 hears leaders 4 and 5), so the followers converge to distinct convex
-#: combinations of all five leaders (the ring spreads every leader to every follower).
-PAPER_PINNING = (
-    (1.0, 1.0, 0.0, 0.0, 0.0),
-    (0.0, 1.0, 1.0, 0.0, 0.0),
-    (0.0, 0.0, 1.0, 1.0, 0.0),
-    (0.0, 0.0, 0.0, 1.0, 1.0),
-)
-#: Observer gain rho_l (paper silent); checked against the bound of eq. (7) in the tests.
-PAPER_OBSERVER_GAIN = 10.0
-
-OBSERVER_INITS = ("target", "follower", "zero")
 
 
 @dataclass
@@ -106,7 +69,7 @@ class Scenario:
 def paper_scenario(
     observer_init: str = "follower",
     disturbance: str = "paper",
-    observer_gain: float = PAPER_OBSERVER_GAIN,
+    observer_gain: float = paper.OBSERVER_GAIN,
     leader_positions=None,
     leader_velocities=None,
     follower_positions=None,
@@ -150,12 +113,12 @@ def paper_scenario(
             raise ValueError(f"{name}: contains NaN or Inf")
         return t
 
-    p_l = arr("leader_positions", leader_positions, PAPER_LEADER_POSITIONS, (5, 3))
+    p_l = arr("leader_positions", leader_positions, paper.LEADER_POSITIONS, (5, 3))
     v_l = arr("leader_velocities", leader_velocities, torch.zeros(5, 3), (5, 3))
-    p_f = arr("follower_positions", follower_positions, PAPER_FOLLOWER_POSITIONS, (4, 3))
+    p_f = arr("follower_positions", follower_positions, paper.FOLLOWER_POSITIONS, (4, 3))
     leaders0 = torch.cat([p_l, v_l], -1)
     followers0 = torch.cat([p_f, torch.zeros(4, 9, **kw)], -1)
-    graph = CommunicationGraph(torch.tensor(PAPER_A, **kw), torch.tensor(PAPER_PINNING, **kw))
+    graph = CommunicationGraph(torch.tensor(paper.ADJACENCY, **kw), torch.tensor(paper.PINNING, **kw))
     if observer_init == "target":
         observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
     elif observer_init == "follower":

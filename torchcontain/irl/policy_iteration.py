@@ -43,6 +43,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
+from torchcontain.checks import check_symmetric
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator
 from torchcontain.irl.bellman import BellmanRegression
@@ -119,32 +120,8 @@ class PIResult:
 
 
 def _as_batched_matrix(name: str, M, B: int, n: int, dtype, device, definite: bool) -> torch.Tensor:
-    M = torch.as_tensor(M, dtype=dtype, device=device)
-    if M.ndim == 0 and n == 1:
-        M = M.reshape(1, 1)
-    if M.ndim == 2:
-        M = M.unsqueeze(0)
-    cond = "positive-definite" if definite else "positive-semidefinite"
-    if M.ndim != 3 or M.shape[-2:] != (n, n) or M.shape[0] not in (1, B):
-        raise ValueError(
-            f"{name}: expected a symmetric {cond} matrix of shape ({n}, {n}) or ({B}, {n}, {n}), "
-            f"got shape {tuple(M.shape)}"
-        )
-    if not torch.isfinite(M).all():
-        raise ValueError(f"{name}: contains NaN or Inf")
-    scale = M.abs().amax().clamp_min(torch.finfo(dtype).tiny)
-    asym = float((M - M.transpose(-1, -2)).abs().amax() / scale)
-    if asym > 100 * torch.finfo(dtype).eps:
-        raise ValueError(f"{name}: expected a symmetric matrix, got relative asymmetry {asym:.3g}")
-    M = 0.5 * (M + M.transpose(-1, -2))
-    emin = float(torch.linalg.eigvalsh(M).min())
-    if (definite and emin <= 0) or (
-        not definite and emin < -100 * torch.finfo(dtype).eps * float(scale)
-    ):
-        raise ValueError(
-            f"{name}: expected a symmetric {cond} matrix, got minimum eigenvalue {emin:.6g}"
-        )
-    return M
+    M = check_symmetric(name, M, n, definite=definite, batch=B, dtype=dtype, device=device)
+    return M if M.ndim == 3 else M.unsqueeze(0)
 
 
 def _as_batched_scalar(name: str, v, B: int, dtype, device, positive: bool) -> torch.Tensor:

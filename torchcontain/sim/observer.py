@@ -19,8 +19,12 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["graph_tensors", "observer_error", "observer_rhs"]
+__all__ = ["OBSERVER_INITS", "graph_tensors", "observer_error", "observer_rhs"]
 
+
+#: How a scenario may start the observers (D4): at their own follower (distributed, the
+#: default), at their containment target (centralised), or at the origin.
+OBSERVER_INITS = ("follower", "target", "zero")
 
 def graph_tensors(A, pinning=None, n_f: int | None = None, n_l: int | None = None, fn: str = "observer"):
     """``(A, pinning)`` as tensors from tensors or from a graph object.

@@ -11,6 +11,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from torchcontain import paper
+
 #: Gravitational acceleration [m/s^2]; the inertial z axis points up.
 GRAVITY = 9.81
 
@@ -123,9 +125,10 @@ class QuadrotorParams:
             raise ValueError(f"QuadrotorParams.paper: n_followers must be a positive int, got {n_followers!r}")
         kw = {"dtype": dtype, "device": device}
         ones = torch.ones(n_followers, **kw)
-        J = torch.tensor([0.013e-3, 0.015e-3, 0.0076e-3], **kw).expand(n_followers, 3)
-        l_t = torch.tensor([43.65, 44.18], **kw).expand(n_followers, 2)
-        return cls(m=ones, J=J, k_omega=ones.clone(), l_t=l_t, k_tau=torch.full((n_followers,), 118.54, **kw))
+        J = torch.tensor(paper.INERTIA, **kw).expand(n_followers, 3)
+        l_t = torch.tensor(paper.ARM, **kw).expand(n_followers, 2)
+        return cls(m=paper.MASS * ones, J=J, k_omega=paper.K_OMEGA * ones, l_t=l_t,
+                   k_tau=torch.full((n_followers,), paper.K_TAU, **kw))
 
     # ------------------------------------------------------------------ derived
     @property

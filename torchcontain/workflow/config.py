@@ -57,7 +57,18 @@ from typing import Any, Literal, Union
 import torch
 import yaml
 
-from torchcontain.control.reference import DEFAULT_LIMIT_KNEE, DEFAULT_MAX_THRUST_FRACTION
+from torchcontain import paper
+from torchcontain.checks import check_symmetric
+from torchcontain.control.cascade import ATTITUDE_REFERENCES, DEFAULT_SOFT_START_S
+from torchcontain.control.prefilter import DEFAULT_PREFILTER_OMEGA, DEFAULT_PREFILTER_ZETA
+from torchcontain.control.reference import (
+    DEFAULT_LIMIT_KNEE,
+    DEFAULT_MAX_THRUST_FRACTION,
+    DEFAULT_MIN_THRUST_FRACTION,
+    DEFAULT_TILT_MAX,
+)
+from torchcontain.sim.integrators import INTEGRATORS
+from torchcontain.sim.observer import OBSERVER_INITS
 
 __all__ = [
     "ChannelLearnerConfig",
@@ -516,80 +527,23 @@ def config_help(cls: type) -> str:
 # Validators
 # --------------------------------------------------------------------------------------
 
-def _as_matrix(name: str, M: Any, n: int | None, what: str) -> torch.Tensor:
-    """Scalar -> M*I_n; flat list -> diag; nested list / tensor -> full matrix (float64)."""
-    try:
-        A = torch.as_tensor(M, dtype=torch.float64).detach().cpu()
-    except (TypeError, ValueError, RuntimeError):
-        raise ConfigError(f"{name}: expected a {what} matrix given as a number, a list of "
-                          f"diagonal entries or a nested list, got {_short(M)}") from None
-    expect = f"({n}, {n})" if n is not None else "(n, n)"
-    if A.ndim == 0:
-        if n is None:
-            raise ConfigError(f"{name}: a scalar needs the dimension n to build M*I")
-        A = A * torch.eye(n, dtype=torch.float64)
-    elif A.ndim == 1:
-        A = torch.diag(A)
-    elif A.ndim != 2:
-        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got an array of "
-                          f"shape {tuple(A.shape)}")
-    if A.shape[0] != A.shape[1] or (n is not None and A.shape[0] != n):
-        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got shape "
-                          f"{tuple(A.shape)}")
-    if not torch.isfinite(A).all():
-        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got NaN or Inf entries")
-    asym = (A - A.T).abs().max().item()
-    if asym > 1e-12 * max(1.0, A.abs().max().item()):
-        i, j = divmod(int((A - A.T).abs().argmax()), A.shape[0])
-        raise ConfigError(f"{name}: expected a {what} {expect} matrix, got a non-symmetric "
-                          f"one (M[{i},{j}] = {A[i, j].item():g} != M[{j},{i}] = "
-                          f"{A[j, i].item():g})")
-    return A
-
-
 def check_spd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
               device: torch.device | str | None = None) -> torch.Tensor:
-    """Check that ``M`` is a symmetric positive-definite matrix and return it as a tensor.
+    """A config field that is a symmetric positive-definite matrix, as a tensor (n, n).
 
-    Parameters
-    ----------
-    name : str
-        Field name used in the error message (e.g. ``"learner.position.Q"``).
-    M : float, sequence of float, nested sequence or tensor
-        A number ``q`` means ``q * I_n``; a flat list means ``diag(list)``; a nested list
-        or 2-D tensor is the full matrix.
-    n : int, optional
-        Required dimension (needed for the scalar form).
-
-    Returns
-    -------
-    torch.Tensor, shape (n, n), of ``dtype`` on ``device``.
-
-    Raises
-    ------
-    ConfigError
-        Not square / wrong size, non-finite, not symmetric (tolerance 1e-12 relative to
-        the largest entry), or smallest eigenvalue <= 0 (the message gives it).
+    A number ``q`` means ``q * I_n``; a flat list ``diag(list)``; a nested list or 2-D tensor
+    is the full matrix. Raises :class:`ConfigError` naming the field (tolerances:
+    :mod:`torchcontain.checks`).
     """
-    A = _as_matrix(name, M, n, "symmetric positive-definite")
-    lam = torch.linalg.eigvalsh(A)
-    # Relative floor: an eigenvalue at rounding level of the largest one is numerically 0.
-    if lam.min().item() <= 1e-14 * max(lam.abs().max().item(), 1e-300):
-        raise ConfigError(f"{name}: expected a symmetric positive-definite ({A.shape[0]}, "
-                          f"{A.shape[0]}) matrix, got smallest eigenvalue {lam.min().item():.6g}")
-    return A.to(dtype=dtype, device=device)
+    return check_symmetric(name, M, n, definite=True, shorthand=True, dtype=dtype, device=device,
+                           error=ConfigError)
 
 
 def check_psd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
               device: torch.device | str | None = None) -> torch.Tensor:
-    """Like :func:`check_spd` for a symmetric positive *semi*-definite matrix
-    (smallest eigenvalue >= -1e-12 times the largest magnitude)."""
-    A = _as_matrix(name, M, n, "symmetric positive-semidefinite")
-    lam = torch.linalg.eigvalsh(A)
-    if lam.min().item() < -1e-12 * max(lam.abs().max().item(), 1.0):
-        raise ConfigError(f"{name}: expected a symmetric positive-semidefinite ({A.shape[0]}, "
-                          f"{A.shape[0]}) matrix, got smallest eigenvalue {lam.min().item():.6g}")
-    return A.to(dtype=dtype, device=device)
+    """Like :func:`check_spd` for a symmetric positive *semi*-definite matrix."""
+    return check_symmetric(name, M, n, definite=False, shorthand=True, dtype=dtype, device=device,
+                           error=ConfigError)
 
 
 def _values(name: str, x: Any) -> list[float]:
@@ -696,13 +650,13 @@ class ChannelLearnerConfig:
     entries or a full nested-list matrix.
     """
 
-    Q: Matrix = param([17.0] * 6, "state weight Q (6x6 SPD): number*I, diagonal list or matrix",
+    Q: Matrix = param([paper.POSITION_Q] * 6, "state weight Q (6x6 SPD): number*I, diagonal list or matrix",
                       "cost/error^2")
-    R: Matrix = param([2.0] * 3, "input weight R (3x3 SPD): number*I, diagonal list or matrix",
+    R: Matrix = param([paper.POSITION_R] * 3, "input weight R (3x3 SPD): number*I, diagonal list or matrix",
                       "cost/input^2")
-    gamma2: float = param(4.0, "disturbance attenuation level gamma^2 of the zero-sum game (> 0)",
+    gamma2: float = param(paper.POSITION_GAMMA2, "disturbance attenuation level gamma^2 of the zero-sum game (> 0)",
                           "")
-    alpha: float = param(0.04, "discount rate alpha of the cost (paper: alpha_i)", "1/s")
+    alpha: float = param(paper.ALPHA, "discount rate alpha of the cost (paper: alpha_i)", "1/s")
     delta_T: float = param(0.06, "integral-RL interval length delta_T; an integer multiple of "
                                  "the sample step sim.dt*sim.record_every", "s")
     n_intervals: int = param(300, "number of delta_T intervals of recorded data per follower "
@@ -820,7 +774,7 @@ def _attitude_channel() -> ChannelLearnerConfig:
     # rates. Measured (initial errors 0.02 rad, 0.05 rad/s, exploration 1e-4, and ten times
     # less, the default): gain error 7.4e-4 / 1.7e-4 (the commands are in D2). The
     # exploratory torque, 1e-5 N m, is ~1 rad/s^2 on the paper's J ~ 1.3e-5 kg m^2.
-    return ChannelLearnerConfig(Q=[90.0] * 6, R=[1.0] * 3, gamma2=6.0, n_intervals=96, episodes=16,
+    return ChannelLearnerConfig(Q=[paper.ATTITUDE_Q] * 6, R=[paper.ATTITUDE_R] * 3, gamma2=paper.ATTITUDE_GAMMA2, n_intervals=96, episodes=16,
                                 initial_offset=0.002, initial_rate=0.005, exploration_amplitude=1e-5,
                                 exploration_w_min=1.0, exploration_w_max=100.0,
                                 k0_pos=1e-3, k0_vel=3e-5, disturbance_exploration_amplitude=1e-5,
@@ -858,7 +812,7 @@ class SimConfig:
     attitude_dt: float = param(2.5e-4, "integration step (RK4) of the attitude-channel hover "
                                      "experiment, recorded at every step", "s")
     duration: float = param(20.0, "simulated time of an evaluation run", "s")
-    integrator: Literal["rk4", "ros2", "ros2w"] = param(
+    integrator: Literal[tuple(INTEGRATORS)] = param(
         "ros2w", "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
                  "per-vehicle Jacobian blocks, fast), 'ros2' (full exact Jacobian) or 'rk4' "
                  "(explicit: unstable with the learned attitude loop)", "")
@@ -902,10 +856,10 @@ class ControlConfig:
     """Cascade controller details outside the learned gains (``torchcontain.control``)."""
 
     tilt_max_deg: float | None = param(
-        45.0, "maximum angle between the thrust vector u_p and e3 in the reference extraction "
+        math.degrees(DEFAULT_TILT_MAX), "maximum angle between the thrust vector u_p and e3 in the reference extraction "
               "(prevents flips; null disables it, paper-literal)", "deg")
     min_thrust_fraction: float | None = param(
-        0.1, "lower bound of the vertical virtual input as a fraction of its (estimated) hover "
+        DEFAULT_MIN_THRUST_FRACTION, "lower bound of the vertical virtual input as a fraction of its (estimated) hover "
              "value (null disables it, paper-literal)", "")
     max_thrust_fraction: float | None = param(
         DEFAULT_MAX_THRUST_FRACTION, "upper bound of |u_p| as a fraction of its (estimated) hover value: the thrust-to-"
@@ -913,15 +867,15 @@ class ControlConfig:
     limit_knee: float | None = param(
         DEFAULT_LIMIT_KNEE, "the limits are C2-smooth, exact up to this fraction of each limit (null: hard "
              "limits; the exact reference rate needs smooth ones)", "")
-    attitude_reference: Literal["exact", "prefilter", "raw"] = param(
+    attitude_reference: Literal[ATTITUDE_REFERENCES] = param(
         "exact", "what the attitude loop tracks: 'exact' = Theta_r of eq. (20) with its exact rate "
                  "along the measured motion (accelerometer); 'prefilter' = a smoothed Theta_r from a "
                  "2nd-order prefilter; 'raw' = Theta_r with zero rate (paper-literal)", "")
     soft_start_s: float | None = param(
-        1.0, "the position command is faded in from hover over this time (C2 ramp), so that Theta_r "
+        DEFAULT_SOFT_START_S, "the position command is faded in from hover over this time (C2 ramp), so that Theta_r "
              "starts at the vehicle's level attitude (null: no ramp)", "s")
-    prefilter_omega: float = param(25.0, "prefilter natural frequency", "rad/s")
-    prefilter_zeta: float = param(1.0, "prefilter damping ratio", "")
+    prefilter_omega: float = param(DEFAULT_PREFILTER_OMEGA, "prefilter natural frequency", "rad/s")
+    prefilter_zeta: float = param(DEFAULT_PREFILTER_ZETA, "prefilter damping ratio", "")
     yaw_ref: float = param(0.0, "yaw reference psi_r (not given by the paper)", "rad")
 
     def validate(self, prefix: str = "") -> None:
@@ -958,12 +912,12 @@ class VehicleConfig:
     follower (``J`` and ``l_t``: a triple / pair, or a list of them). Default: the paper's vehicle.
     Only the simulator sees them; the learner and the learned cascade never do (D1)."""
 
-    m: float | list[float] = param(1.0, "mass", "kg")
-    J: list[float] | list[list[float]] = param([0.013e-3, 0.015e-3, 0.0076e-3],
+    m: float | list[float] = param(paper.MASS, "mass", "kg")
+    J: list[float] | list[list[float]] = param(list(paper.INERTIA),
                                                "principal moments of inertia (J_x, J_y, J_z)", "kg m^2")
-    k_omega: float | list[float] = param(1.0, "rotor thrust coefficient", "N/(rad/s)^2")
-    l_t: list[float] | list[list[float]] = param([43.65, 44.18], "rotor arm factors (l_x, l_y)", "m")
-    k_tau: float | list[float] = param(118.54, "rotor drag-torque factor", "m")
+    k_omega: float | list[float] = param(paper.K_OMEGA, "rotor thrust coefficient", "N/(rad/s)^2")
+    l_t: list[float] | list[list[float]] = param(list(paper.ARM), "rotor arm factors (l_x, l_y)", "m")
+    k_tau: float | list[float] = param(paper.K_TAU, "rotor drag-torque factor", "m")
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
@@ -988,8 +942,8 @@ class ScenarioConfig:
         "paper", "'paper': the paper's Section IV scenario with the documented choices "
                  "(docs/paper-deviations.md); the paper-literal variant is the config file "
                  "configs/paper_literal.yaml", "")
-    observer_gain: float = param(10.0, "containment-observer gain varrho_l of eq. (7)", "1/s")
-    observer_init: Literal["follower", "target", "zero"] = param(
+    observer_gain: float = param(paper.OBSERVER_GAIN, "containment-observer gain varrho_l of eq. (7)", "1/s")
+    observer_init: Literal[OBSERVER_INITS] = param(
         "follower", "initial observer states xi (paper silent): 'follower' = each at its own "
                     "follower's position and velocity (distributed: the follower's own information); "
                     "'target' = at its containment target (M^-1 W) zeta(0) (centralised: needs the "

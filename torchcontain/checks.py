@@ -1,0 +1,98 @@
+"""The one check of symmetric (semi)definite matrices, used by the config, the game and the
+learner. Imports nothing from the package.
+
+Tolerances (relative, so that units do not matter):
+
+* symmetric: ``max |M - M^T| <= 1e-12 max |M|`` (the matrix is then symmetrised);
+* positive-definite: smallest eigenvalue ``> 1e-14 max |lambda|`` (an eigenvalue at rounding
+  level of the largest one is numerically zero);
+* positive-semidefinite: smallest eigenvalue ``>= -1e-12 max |lambda|``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+__all__ = ["check_symmetric"]
+
+SYMMETRY_RTOL = 1e-12
+DEFINITE_RTOL = 1e-14
+SEMIDEFINITE_RTOL = 1e-12
+
+
+def check_symmetric(
+    name: str,
+    M: Any,
+    n: int | None = None,
+    *,
+    definite: bool = True,
+    batch: int | None = None,
+    shorthand: bool = False,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    error: type[Exception] = ValueError,
+) -> torch.Tensor:
+    """Check that ``M`` is a symmetric positive-(semi)definite matrix; return it as a tensor.
+
+    Parameters
+    ----------
+    name : str
+        The matrix's name in the error message (e.g. ``"learner.position.Q"``).
+    M : array-like or tensor, shape (n, n), or (batch, n, n) / (1, n, n) when ``batch`` is given
+        A 0-d value is accepted for ``n = 1``.
+    n : int, optional
+        Required size (needed for the ``shorthand`` scalar form).
+    definite : bool
+        Positive-definite (True) or positive-semidefinite (False).
+    batch : int, optional
+        Also accept a stack of ``batch`` matrices (one per learner); the result has shape
+        ``(1 or batch, n, n)``.
+    shorthand : bool
+        Configuration forms: a number ``q`` means ``q I_n``, a flat list ``diag(list)``.
+    dtype, device : optional
+        Of the returned tensor (the checks run in float64 on the CPU).
+    error : exception class
+        Raised on failure (e.g. ``ConfigError`` for configuration fields).
+
+    Returns
+    -------
+    torch.Tensor
+        The symmetrised matrix (or stack).
+    """
+    what = "symmetric positive-" + ("definite" if definite else "semidefinite")
+    size = f"({n}, {n})" if n is not None else "(n, n)"
+    expect = size if batch is None else f"{size} or ({batch}, {size[1:]}"
+    try:
+        A = torch.as_tensor(M.detach() if isinstance(M, torch.Tensor) else M, dtype=torch.float64).cpu()
+    except (TypeError, ValueError, RuntimeError):
+        raise error(f"{name}: expected a {what} matrix of shape {expect}, got {type(M).__name__} "
+                    f"{str(M)[:60]}") from None
+    if shorthand and A.ndim == 0:
+        if n is None:
+            raise error(f"{name}: a number needs the dimension n to mean number * I")
+        A = A * torch.eye(n, dtype=torch.float64)
+    elif shorthand and A.ndim == 1:
+        A = torch.diag(A)
+    elif A.ndim == 0 and n == 1:
+        A = A.reshape(1, 1)
+    ok_ndim = A.ndim == 2 or (batch is not None and A.ndim == 3 and A.shape[0] in (1, batch))
+    k = A.shape[-1] if A.ndim else 0
+    if not ok_ndim or A.shape[-2] != k or (n is not None and k != n):
+        raise error(f"{name}: expected a {what} matrix of shape {expect}, got shape {tuple(A.shape)}")
+    if not bool(torch.isfinite(A).all()):
+        raise error(f"{name}: expected a {what} matrix, got NaN or Inf entries")
+    D = (A - A.mT).abs()
+    if float(D.max()) > SYMMETRY_RTOL * max(float(A.abs().max()), 1e-300):
+        b = int(D.flatten(1).amax(1).argmax()) if A.ndim == 3 else None
+        B, Db = (A, D) if b is None else (A[b], D[b])
+        i, j = divmod(int(Db.argmax()), k)
+        raise error(f"{name}: expected a {what} matrix, got a non-symmetric one "
+                    f"({name}[{i},{j}] = {float(B[i, j]):g} != {name}[{j},{i}] = {float(B[j, i]):g})")
+    A = 0.5 * (A + A.mT)
+    lam = torch.linalg.eigvalsh(A)
+    lo, scale = float(lam.min()), max(float(lam.abs().max()), 1e-300)
+    if (definite and lo <= DEFINITE_RTOL * scale) or (not definite and lo < -SEMIDEFINITE_RTOL * scale):
+        raise error(f"{name}: expected a {what} matrix, got smallest eigenvalue {lo:.6g}")
+    return A.to(dtype=dtype, device=device)
