@@ -7,13 +7,32 @@ from train import bench
 
 def test_bench_writes_the_documented_json(tmp_path):
     out = tmp_path / "bench.json"
-    report = bench.main(["--out", str(out), "--quick", "--vehicles", "1,8", "--device", "cpu",
-                         "--sections", "vehicles,paper_team,baselines,roofline"])
+    report = bench.main(
+        [
+            "--out",
+            str(out),
+            "--quick",
+            "--vehicles",
+            "1,8",
+            "--device",
+            "cpu",
+            "--sections",
+            "vehicles,paper_team,baselines,roofline",
+        ]
+    )
     data = json.loads(out.read_text())
-    assert data.keys() >= {"results", "paper_team_step_us", "paper_team_ros2_step_us", "baselines", "roofline",
-                           "ratios", "machine"}
+    assert data.keys() >= {
+        "results",
+        "paper_team_step_us",
+        "paper_team_ros2_step_us",
+        "baselines",
+        "roofline",
+        "ratios",
+        "machine",
+    }
     assert {(r["vehicles"], r["dtype"], r["mode"]) for r in data["results"]} == {
-        (n, d, "eager") for n in (1, 8) for d in ("float32", "float64")}
+        (n, d, "eager") for n in (1, 8) for d in ("float32", "float64")
+    }
     for r in data["results"]:
         assert r.keys() >= {"vehicles", "dtype", "mode", "device", "vehicle_steps_per_s"}
         assert r["device"] == "cpu" and r["vehicle_steps_per_s"] > 0

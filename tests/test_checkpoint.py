@@ -40,14 +40,23 @@ def _payload():
     opt = torch.optim.Adam(pol.parameters(), lr=1e-2)
     pol(torch.randn(5, 6, dtype=torch.float64)).square().sum().backward()
     opt.step()
-    return pol, opt, {
-        "config": to_dict(ExperimentConfig()),
-        "counters": {"iteration": 3, "sim_steps": 12345, "converged": False},
-        "policies": {"position": {"follower_0": pol.state_dict()}},
-        "solver": {"optimizer": opt.state_dict(), "residuals": [1.0, 0.1, 1e-3],
-                   "P": torch.eye(6, dtype=torch.float64), "pair": (1, "a"), "none": None},
-        "rng": rng_state(),
-    }
+    return (
+        pol,
+        opt,
+        {
+            "config": to_dict(ExperimentConfig()),
+            "counters": {"iteration": 3, "sim_steps": 12345, "converged": False},
+            "policies": {"position": {"follower_0": pol.state_dict()}},
+            "solver": {
+                "optimizer": opt.state_dict(),
+                "residuals": [1.0, 0.1, 1e-3],
+                "P": torch.eye(6, dtype=torch.float64),
+                "pair": (1, "a"),
+                "none": None,
+            },
+            "rng": rng_state(),
+        },
+    )
 
 
 def _assert_same(a, b):
@@ -59,13 +68,14 @@ def _assert_same(a, b):
             _assert_same(a[k], b[k])
     elif isinstance(a, (list, tuple)):
         assert type(a) is type(b) and len(a) == len(b)
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=True):
             _assert_same(x, y)
     else:
         assert type(a) is type(b) and a == b
 
 
 # ---------------------------------------------------------------- format
+
 
 def test_round_trip_and_plain_weights_only_load(tmp_path):
     pol, opt, payload = _payload()
@@ -84,7 +94,7 @@ def test_round_trip_and_plain_weights_only_load(tmp_path):
     # Weights and optimizer state load into fresh objects.
     fresh = _policy(1)
     load_state_dict_strict(fresh, loaded["policies"]["position"]["follower_0"], "position")
-    for p, q in zip(pol.parameters(), fresh.parameters()):
+    for p, q in zip(pol.parameters(), fresh.parameters(), strict=True):
         assert torch.equal(p, q)
     opt2 = torch.optim.Adam(fresh.parameters(), lr=1e-2)
     opt2.load_state_dict(loaded["solver"]["optimizer"])
@@ -117,9 +127,14 @@ def test_views_do_not_drag_their_storage(tmp_path):
 
 def test_unloadable_payload_rejected_with_path(tmp_path):
     cases = [
-        ({"solver": {"arr": np.zeros(3)}},
-         r"payload\['solver'\]\['arr'\]: numpy.ndarray .*torch.as_tensor"),
-        ({"counters": {"best": np.float64(1.0)}}, r"payload\['counters'\]\['best'\]: numpy.float64"),
+        (
+            {"solver": {"arr": np.zeros(3)}},
+            r"payload\['solver'\]\['arr'\]: numpy.ndarray .*torch.as_tensor",
+        ),
+        (
+            {"counters": {"best": np.float64(1.0)}},
+            r"payload\['counters'\]\['best'\]: numpy.float64",
+        ),
         ({"f": [1, lambda x: x]}, r"payload\['f'\]\[1\]: .*function"),
         ({"s": {1.5: 1}}, r"payload\['s'\]: dict keys must be str or int"),
         ({"sp": torch.eye(3).to_sparse()}, r"payload\['sp'\]: only strided"),
@@ -137,6 +152,7 @@ def test_unloadable_payload_rejected_with_path(tmp_path):
 
 
 # ---------------------------------------------------------------- load errors
+
 
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointNotFoundError, match="does not exist") as e:
@@ -189,8 +205,11 @@ def test_garbage_and_foreign_files(tmp_path):
 def test_format_version_mismatch(tmp_path):
     newer = tmp_path / "newer.pt"
     torch.save({"format_version": FORMAT_VERSION + 1, "library_version": "9.9"}, newer)
-    with pytest.raises(CheckpointError, match=rf"format_version {FORMAT_VERSION + 1}, written by "
-                                              rf"torchcontain 9\.9.*upgrade"):
+    with pytest.raises(
+        CheckpointError,
+        match=rf"format_version {FORMAT_VERSION + 1}, written by "
+        rf"torchcontain 9\.9.*upgrade",
+    ):
         load_checkpoint(newer)
     bad = tmp_path / "bad.pt"
     torch.save({"format_version": "1"}, bad)
@@ -214,6 +233,7 @@ def test_changed_key_gives_clear_error(tmp_path):
 
 # ---------------------------------------------------------------- strict state-dict loading
 
+
 def test_load_state_dict_strict_shape_mismatch_leaves_module_untouched():
     src = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.Tanh(), torch.nn.Linear(8, 4))
     dst = _policy(3)
@@ -221,8 +241,11 @@ def test_load_state_dict_strict_shape_mismatch_leaves_module_untouched():
     sd = src.state_dict()
     # The first entries fit: a naive loader would copy them before failing.
     assert sd["0.weight"].shape == dst.state_dict()["0.weight"].shape
-    with pytest.raises(CheckpointError, match=r"^position: '2\.weight': expected shape \(3, 8\), "
-                                              r"found \(4, 8\)$"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"^position: '2\.weight': expected shape \(3, 8\), "
+        r"found \(4, 8\)$",
+    ):
         load_state_dict_strict(dst, sd, "position")
     for k, v in dst.state_dict().items():
         assert torch.equal(v, before[k])
@@ -243,8 +266,11 @@ def test_load_state_dict_strict_keys_values_dtypes():
     with pytest.raises(CheckpointError, match=r"'0\.bias' contains NaN or Inf"):
         load_state_dict_strict(dst, nan, "p")
     wrong = dict(sd, **{"0.bias": 3})
-    with pytest.raises(CheckpointError, match=r"'0\.bias': expected a tensor of shape \(8,\), "
-                                              r"found int"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"'0\.bias': expected a tensor of shape \(8,\), "
+        r"found int",
+    ):
         load_state_dict_strict(dst, wrong, "p")
     ints = dict(sd, **{"0.bias": torch.zeros(8, dtype=torch.int64)})
     with pytest.raises(CheckpointError, match=r"'0\.bias': expected dtype torch.float64"):
@@ -257,6 +283,7 @@ def test_load_state_dict_strict_keys_values_dtypes():
 
 
 # ---------------------------------------------------------------- atomicity and manager
+
 
 def test_crash_mid_write_keeps_old_latest(tmp_path, monkeypatch):
     mgr = CheckpointManager(tmp_path)
@@ -307,8 +334,12 @@ def test_manager_latest_best_steps_resume(tmp_path):
     mgr.save({"v": torch.tensor(3.0)}, step=10, is_best=True)
     mgr.save({"v": torch.tensor(4.0)}, step=11)
     assert load_checkpoint(mgr.best())["step"] == 10
-    assert [p.name for p in mgr.steps()] == ["step_000001.pt", "step_000002.pt",
-                                             "step_000010.pt", "step_000011.pt"]
+    assert [p.name for p in mgr.steps()] == [
+        "step_000001.pt",
+        "step_000002.pt",
+        "step_000010.pt",
+        "step_000011.pt",
+    ]
     res = mgr.resume_payload(map_location="cpu", expected_keys=["v"])
     assert res["step"] == 11 and res["v"].item() == 4.0
     # A damaged latest.pt is an error, not a silent fallback to an older file.
@@ -320,22 +351,29 @@ def test_manager_latest_best_steps_resume(tmp_path):
 
 # ---------------------------------------------------------------- RNG states
 
+
 def _draw():
-    return (torch.rand(5), torch.randn(3, dtype=torch.float64), np.random.rand(4),
-            np.random.normal(), random.random(), random.gauss(0.0, 1.0))
+    return (
+        torch.rand(5),
+        torch.randn(3, dtype=torch.float64),
+        np.random.rand(4),
+        np.random.normal(),
+        random.random(),
+        random.gauss(0.0, 1.0),
+    )
 
 
 def test_rng_state_round_trip_through_checkpoint(tmp_path):
     torch.manual_seed(123)
     np.random.seed(7)
     random.seed(9)
-    np.random.normal()   # leaves a cached Gaussian (has_gauss = 1) in numpy's state
-    random.gauss(0, 1)   # and in Python's (gauss_next)
+    np.random.normal()  # leaves a cached Gaussian (has_gauss = 1) in numpy's state
+    random.gauss(0, 1)  # and in Python's (gauss_next)
     path = save_checkpoint(tmp_path / "rng.pt", {"rng": rng_state()})
     first = _draw()
     set_rng_state(load_checkpoint(path)["rng"])
     second = _draw()
-    for a, b in zip(first, second):
+    for a, b in zip(first, second, strict=True):
         if isinstance(a, torch.Tensor):
             assert torch.equal(a, b)
         else:

@@ -54,11 +54,18 @@ def _all_config_classes():
 
 # ---------------------------------------------------------------- declarations, defaults
 
+
 def test_every_field_documented_with_unit():
     classes = _all_config_classes()
-    assert {c.__name__ for c in classes} >= {"ExperimentConfig", "ScenarioConfig", "SimConfig",
-                                             "ControlConfig", "LearnerConfig",
-                                             "ChannelLearnerConfig", "LogConfig"}
+    assert {c.__name__ for c in classes} >= {
+        "ExperimentConfig",
+        "ScenarioConfig",
+        "SimConfig",
+        "ControlConfig",
+        "LearnerConfig",
+        "ChannelLearnerConfig",
+        "LogConfig",
+    }
     for cls in classes:
         for f in dataclasses.fields(cls):
             assert f.metadata.get("doc", "").strip(), f"{cls.__name__}.{f.name} has no doc"
@@ -86,10 +93,17 @@ def test_mutable_defaults_not_shared():
 
 # ---------------------------------------------------------------- dict / file round trips
 
+
 def _nondefault() -> ExperimentConfig:
     cfg = ExperimentConfig()
-    cfg.learner.position.Q = [[2.0, 0.5, 0, 0, 0, 0], [0.5, 2.0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0],
-                              [0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 1]]
+    cfg.learner.position.Q = [
+        [2.0, 0.5, 0, 0, 0, 0],
+        [0.5, 2.0, 0, 0, 0, 0],
+        [0, 0, 1, 0, 0, 0],
+        [0, 0, 0, 1, 0, 0],
+        [0, 0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 0, 1],
+    ]
     cfg.learner.attitude.R = 3.0
     cfg.scenario.leader_positions = [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
     cfg.sim.dt = 5e-4
@@ -132,9 +146,11 @@ def test_partial_section_keeps_that_sections_defaults(tmp_path):
     # setting one attitude key must not reset the others to the class defaults.
     f = tmp_path / "c.yaml"
     f.write_text("learner:\n  attitude:\n    gamma2: 5\n")
-    for cfg in (load_config(ExperimentConfig, f),
-                load_config(ExperimentConfig, None, ["learner.attitude.gamma2=5"]),
-                from_dict(ExperimentConfig, {"learner": {"attitude": {"gamma2": 5}}})):
+    for cfg in (
+        load_config(ExperimentConfig, f),
+        load_config(ExperimentConfig, None, ["learner.attitude.gamma2=5"]),
+        from_dict(ExperimentConfig, {"learner": {"attitude": {"gamma2": 5}}}),
+    ):
         expect = ExperimentConfig()
         expect.learner.attitude.gamma2 = 5.0
         assert cfg == expect
@@ -150,23 +166,28 @@ def test_partial_section_keeps_that_sections_defaults(tmp_path):
 def test_overrides_parse_and_apply(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("learner: {position: {gamma2: 3.0}}\n")
-    cfg = load_config(ExperimentConfig, f, [
-        "learner.position.gamma2=4.5",           # overrides the file
-        "sim.dt=1e-3",                           # YAML 1.1 would read this as a string
-        "learner.attitude.Q=[1, 2, 3, 4, 5, 6]",
-        "scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
-        "log.quiet=true",
-        "log.name=my run",
-        "learner.seed=7",
-    ])
+    cfg = load_config(
+        ExperimentConfig,
+        f,
+        [
+            "learner.position.gamma2=4.5",  # overrides the file
+            "sim.dt=1e-3",  # YAML 1.1 would read this as a string
+            "learner.attitude.Q=[1, 2, 3, 4, 5, 6]",
+            "scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
+            "log.quiet=true",
+            "log.name=my run",
+            "learner.seed=7",
+        ],
+    )
     assert cfg.learner.position.gamma2 == 4.5
     assert cfg.sim.dt == 1e-3 and type(cfg.sim.dt) is float
     assert cfg.learner.attitude.Q == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
     assert cfg.scenario.leader_positions == [[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]]
     assert cfg.log.quiet is True and cfg.log.name == "my run" and cfg.learner.seed == 7
     # Later overrides win; null resets an Optional.
-    cfg2 = apply_overrides(cfg, ["learner.seed=8", "learner.seed=9",
-                                 "scenario.leader_positions=null"])
+    cfg2 = apply_overrides(
+        cfg, ["learner.seed=8", "learner.seed=9", "scenario.leader_positions=null"]
+    )
     assert cfg2.learner.seed == 9 and cfg2.scenario.leader_positions is None
     assert cfg.learner.seed == 7  # the original is untouched
     assert cfg2.scenario.leader_positions is None and cfg.scenario.leader_positions is not None
@@ -191,14 +212,18 @@ def test_parse_override_forms():
 
 # ---------------------------------------------------------------- strictness
 
+
 def test_unknown_key_names_dotted_key_and_valid_keys():
     with pytest.raises(ConfigError) as e:
         load_config(ExperimentConfig, None, ["learner.position.gama2=4"])
     msg = str(e.value)
     assert "'learner.position.gama2'" in msg and "did you mean 'learner.position.gamma2'" in msg
     assert "valid keys of learner.position" in msg and "delta_T" in msg and "k0_vel" in msg
-    with pytest.raises(ConfigError, match=r"unknown key 'simulation'.*valid keys of <top level>: "
-                                          r"scenario, sim, control, learner, log"):
+    with pytest.raises(
+        ConfigError,
+        match=r"unknown key 'simulation'.*valid keys of <top level>: "
+        r"scenario, sim, control, learner, log",
+    ):
         from_dict(ExperimentConfig, {"simulation": {}})
 
 
@@ -209,17 +234,29 @@ def test_unknown_key_in_file(tmp_path):
         load_config(ExperimentConfig, f)
 
 
-@pytest.mark.parametrize("override, field, expected, found", [
-    ("learner.position.n_intervals=abc", "learner.position.n_intervals", "int", "str"),
-    ("learner.position.n_intervals=300.5", "learner.position.n_intervals", "int", "float"),
-    ("learner.position.gamma2=true", "learner.position.gamma2", "float", "bool"),
-    ("log.quiet=1", "log.quiet", "bool", "int"),
-    ("log.name=3", "log.name", "str", "int"),
-    ("sim=3", "sim", "a mapping of SimConfig fields", "int"),
-    ("learner.position.Q=abc", "learner.position.Q", "float | list[float] | list[list[float]]",
-     "str"),
-    ("scenario.leader_positions=[[0, 0, x]]", "scenario.leader_positions[0][2]", "float", "str"),
-])
+@pytest.mark.parametrize(
+    "override, field, expected, found",
+    [
+        ("learner.position.n_intervals=abc", "learner.position.n_intervals", "int", "str"),
+        ("learner.position.n_intervals=300.5", "learner.position.n_intervals", "int", "float"),
+        ("learner.position.gamma2=true", "learner.position.gamma2", "float", "bool"),
+        ("log.quiet=1", "log.quiet", "bool", "int"),
+        ("log.name=3", "log.name", "str", "int"),
+        ("sim=3", "sim", "a mapping of SimConfig fields", "int"),
+        (
+            "learner.position.Q=abc",
+            "learner.position.Q",
+            "float | list[float] | list[list[float]]",
+            "str",
+        ),
+        (
+            "scenario.leader_positions=[[0, 0, x]]",
+            "scenario.leader_positions[0][2]",
+            "float",
+            "str",
+        ),
+    ],
+)
 def test_wrong_type_names_field_expected_and_found(override, field, expected, found):
     with pytest.raises(ConfigTypeError) as e:
         load_config(ExperimentConfig, None, [override])
@@ -230,8 +267,11 @@ def test_wrong_type_names_field_expected_and_found(override, field, expected, fo
 
 
 def test_literal_choice_error():
-    with pytest.raises(ConfigError, match=r"^sim\.integrator: expected one of 'rk4', 'ros2', "
-                                          r"'ros2w', got 'rk5'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^sim\.integrator: expected one of 'rk4', 'ros2', "
+        r"'ros2w', got 'rk5'",
+    ):
         load_config(ExperimentConfig, None, ["sim.integrator=rk5"])
 
 
@@ -267,6 +307,7 @@ def test_file_errors(tmp_path):
 
 # ---------------------------------------------------------------- generic machinery
 
+
 @dataclass
 class _Sub:
     k: int = param(1, "an int")
@@ -282,12 +323,26 @@ class _Generic:
 
 
 def test_generic_tuples_optional_sections_and_dicts():
-    g = from_dict(_Generic, {"pair": [2, 3.5], "many": [1, 2, 3], "mixed": [4, "b"],
-                             "sub": {"k": 5}, "table": {"a": 1}})
-    assert g == _Generic(pair=(2.0, 3.5), many=(1.0, 2.0, 3.0), mixed=(4, "b"), sub=_Sub(5),
-                         table={"a": 1.0})
-    assert to_dict(g) == {"pair": [2.0, 3.5], "many": [1.0, 2.0, 3.0], "mixed": [4, "b"],
-                          "sub": {"k": 5}, "table": {"a": 1.0}}
+    g = from_dict(
+        _Generic,
+        {
+            "pair": [2, 3.5],
+            "many": [1, 2, 3],
+            "mixed": [4, "b"],
+            "sub": {"k": 5},
+            "table": {"a": 1},
+        },
+    )
+    assert g == _Generic(
+        pair=(2.0, 3.5), many=(1.0, 2.0, 3.0), mixed=(4, "b"), sub=_Sub(5), table={"a": 1.0}
+    )
+    assert to_dict(g) == {
+        "pair": [2.0, 3.5],
+        "many": [1.0, 2.0, 3.0],
+        "mixed": [4, "b"],
+        "sub": {"k": 5},
+        "table": {"a": 1.0},
+    }
     assert from_dict(_Generic, to_dict(g)) == g
     with pytest.raises(ConfigError, match=r"^pair: expected 2 entries"):
         from_dict(_Generic, {"pair": [1, 2, 3]})
@@ -298,8 +353,12 @@ def test_generic_tuples_optional_sections_and_dicts():
     with pytest.raises(ConfigTypeError, match=r"^table\.a: expected float, got str"):
         from_dict(_Generic, {"table": {"a": "x"}})
     info = field_info(_Generic)
-    assert info["pair"] == {"type": "tuple[float, float]", "default": [0.0, 1.0], "unit": "m",
-                            "doc": "a pair"}
+    assert info["pair"] == {
+        "type": "tuple[float, float]",
+        "default": [0.0, 1.0],
+        "unit": "m",
+        "doc": "a pair",
+    }
 
 
 def test_config_table_and_help():
@@ -323,6 +382,7 @@ def test_config_table_and_help():
 
 # ---------------------------------------------------------------- validators
 
+
 def test_check_spd_forms():
     expect = torch.diag(torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
     assert torch.equal(check_spd("M", [1, 2, 3]), expect)
@@ -331,8 +391,11 @@ def test_check_spd_forms():
     assert torch.equal(check_spd("M", full, 3), torch.tensor(full, dtype=torch.float64))
     out = check_spd("M", full, dtype=torch.float32)
     assert out.dtype == torch.float32
-    with pytest.raises(ConfigError, match=r"^M: expected a symmetric positive-definite matrix of "
-                                          r"shape \(3, 3\), got shape \(2, 2\)"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^M: expected a symmetric positive-definite matrix of "
+        r"shape \(3, 3\), got shape \(2, 2\)",
+    ):
         check_spd("M", [1, 2], 3)
     with pytest.raises(ConfigError, match="needs the dimension"):
         check_spd("M", 1.0)
@@ -341,8 +404,9 @@ def test_check_spd_forms():
     with pytest.raises(ConfigError, match=r"got shape \(1, 1, 1\)"):
         check_spd("M", [[[1.0]]])
     # PSD accepts a zero eigenvalue that SPD rejects.
-    assert torch.equal(check_psd("M", [1.0, 0.0]), torch.diag(torch.tensor([1.0, 0.0],
-                                                                          dtype=torch.float64)))
+    assert torch.equal(
+        check_psd("M", [1.0, 0.0]), torch.diag(torch.tensor([1.0, 0.0], dtype=torch.float64))
+    )
     with pytest.raises(ConfigError, match="smallest eigenvalue 0"):
         check_spd("M", [1.0, 0.0])
     with pytest.raises(ConfigError, match="semidefinite.*smallest eigenvalue -1"):
@@ -354,27 +418,40 @@ def test_non_symmetric_Q_names_field():
     Q[0][1] = 0.3
     with pytest.raises(ConfigError) as e:
         load_config(ExperimentConfig, None, [f"learner.position.Q={json.dumps(Q)}"])
-    assert str(e.value).startswith("learner.position.Q: expected a symmetric positive-definite "
-                                   "matrix, got a non-symmetric one (learner.position.Q[0,1] = 0.3")
+    assert str(e.value).startswith(
+        "learner.position.Q: expected a symmetric positive-definite "
+        "matrix, got a non-symmetric one (learner.position.Q[0,1] = 0.3"
+    )
 
 
 def test_non_pd_R_names_field():
-    with pytest.raises(ConfigError, match=r"^learner\.attitude\.R: expected a symmetric "
-                                          r"positive-definite matrix, got smallest "
-                                          r"eigenvalue -1"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^learner\.attitude\.R: expected a symmetric "
+        r"positive-definite matrix, got smallest "
+        r"eigenvalue -1",
+    ):
         load_config(ExperimentConfig, None, ["learner.attitude.R=[1, 0.5, -1]"])
     # Symmetric but indefinite full matrix: eigenvalues 3 and -1.
     with pytest.raises(ConfigError, match=r"^learner\.position\.R: .*smallest eigenvalue -1"):
-        load_config(ExperimentConfig, None, ["learner.position.R=[[1, 2, 0], [2, 1, 0], [0, 0, 1]]"])
-    with pytest.raises(ConfigError, match=r"^learner\.position\.Q: expected .* matrix of shape \(6, 6\), "
-                                          r"got shape \(3, 3\)"):
+        load_config(
+            ExperimentConfig, None, ["learner.position.R=[[1, 2, 0], [2, 1, 0], [0, 0, 1]]"]
+        )
+    with pytest.raises(
+        ConfigError,
+        match=r"^learner\.position\.Q: expected .* matrix of shape \(6, 6\), "
+        r"got shape \(3, 3\)",
+    ):
         load_config(ExperimentConfig, None, ["learner.position.Q=[1, 1, 1]"])
 
 
 @pytest.mark.parametrize("value", ["0", "-1", ".nan", ".inf"])
 def test_gamma2_must_be_positive(value):
-    with pytest.raises(ConfigError, match=r"^learner\.attitude\.gamma2: expected a finite "
-                                          r"value > 0"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^learner\.attitude\.gamma2: expected a finite "
+        r"value > 0",
+    ):
         load_config(ExperimentConfig, None, [f"learner.attitude.gamma2={value}"])
 
 
@@ -383,16 +460,21 @@ def test_delta_T_must_be_multiple_of_sample_step():
     assert check_multiple("x", 0.06, 1e-3) == 60
     assert check_multiple("x", 0.06, 1e-4) == 600
     assert check_multiple("x", 0.06, 0.06) == 1
-    with pytest.raises(ConfigError, match=r"^learner\.position\.delta_T: expected an integer "
-                                          r"multiple of the sample step sim\.position_dt "
-                                          r"= 0\.002, got 0\.0605"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^learner\.position\.delta_T: expected an integer "
+        r"multiple of the sample step sim\.position_dt "
+        r"= 0\.002, got 0\.0605",
+    ):
         load_config(ExperimentConfig, None, ["learner.position.delta_T=0.0605"])
     # Each channel's data step: the attitude channel is recorded at sim.attitude_dt.
     with pytest.raises(ConfigError, match=r"^learner\.attitude\.delta_T: .* = 0\.007"):
         load_config(ExperimentConfig, None, ["sim.attitude_dt=0.007"])
     load_config(ExperimentConfig, None, ["sim.attitude_dt=0.005"])  # 0.06/0.005 = 12: fine
     # Simpson's rule needs an even number of steps per interval: 0.06/0.004 = 15.
-    with pytest.raises(ConfigError, match=r"^learner\.position\.delta_T: Simpson's rule needs an even"):
+    with pytest.raises(
+        ConfigError, match=r"^learner\.position\.delta_T: Simpson's rule needs an even"
+    ):
         load_config(ExperimentConfig, None, ["sim.position_dt=0.004"])
     with pytest.raises(ConfigError, match=r"^learner\.attitude\.delta_T: .*got 0\.0003"):
         load_config(ExperimentConfig, None, ["learner.attitude.delta_T=3e-4"])  # ratio 1.2
@@ -404,15 +486,15 @@ def test_other_field_rules_name_their_field():
         "sim.dt=30": r"^sim\.dt: expected dt <= sim\.duration",
         "sim.device=gpu0": r"^sim\.device: expected a torch device",
         "learner.position.exploration_w_max=0.1": r"^learner\.position\.exploration_w_max: "
-                                                  r"expected a value in \(0\.5, inf\)",
+        r"expected a value in \(0\.5, inf\)",
         "learner.position.exploration_w_max=4000": r"^learner\.position\.exploration_w_max: "
-                                                   r"expected < the Nyquist",
+        r"expected < the Nyquist",
         "learner.attitude.k0_vel=0": r"^learner\.attitude\.k0_vel: expected a finite value > 0",
         "learner.position.max_iterations=0": r"^learner\.position\.max_iterations: expected a "
-                                             r"value in \[1, inf\)",
+        r"value in \[1, inf\)",
         "control.tilt_max_deg=90": r"^control\.tilt_max_deg: expected a value in \(0, 90\)",
         "control.min_thrust_fraction=1": r"^control\.min_thrust_fraction: expected a value in "
-                                         r"\[0, 1\)",
+        r"\[0, 1\)",
         "log.name=a/b": r"^log\.name: expected a non-empty directory name",
         "learner.seed=-1": r"^learner\.seed: expected a value in \[0, inf\)",
     }
@@ -422,13 +504,25 @@ def test_other_field_rules_name_their_field():
 
 
 def test_scenario_point_lists():
-    with pytest.raises(ConfigError, match=r"^scenario\.follower_positions\[1\]: expected 3 "
-                                          r"entries, got 2"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^scenario\.follower_positions\[1\]: expected 3 "
+        r"entries, got 2",
+    ):
         load_config(ExperimentConfig, None, ["scenario.follower_positions=[[0, 0, 0], [1, 2]]"])
-    with pytest.raises(ConfigError, match=r"^scenario\.leader_velocities: expected 2 entries "
-                                          r"\(as scenario\.leader_positions\), got 1"):
-        load_config(ExperimentConfig, None, ["scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
-                                             "scenario.leader_velocities=[[0, 0, 0]]"])
+    with pytest.raises(
+        ConfigError,
+        match=r"^scenario\.leader_velocities: expected 2 entries "
+        r"\(as scenario\.leader_positions\), got 1",
+    ):
+        load_config(
+            ExperimentConfig,
+            None,
+            [
+                "scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
+                "scenario.leader_velocities=[[0, 0, 0]]",
+            ],
+        )
 
 
 def test_scalar_validators():
@@ -459,4 +553,4 @@ def test_thrust_bound_must_leave_hover_below_the_vertical_cap():
     # 1.3 * cos(45 deg) * 0.8 = 0.74 < 1: the vehicle could not hold altitude.
     with pytest.raises(ConfigError, match=r"^control\.max_thrust_fraction: the vertical cap"):
         load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.3"])
-    load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.8"])      # 1.02: fine
+    load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.8"])  # 1.02: fine

@@ -70,16 +70,23 @@ def test_attitude_reference_round_trip_inside_limits():
     u_p = random_u_p(4000, gen)
     psi = (2 * torch.rand(4000, generator=gen, dtype=torch.float64) - 1) * math.pi
     ref = attitude_reference(u_p, psi)
-    assert ref.theta_r.shape == (4000, 3) and ref.u_z.shape == (4000,) and ref.saturated.shape == (4000, 2)
-    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-12)
+    assert (
+        ref.theta_r.shape == (4000, 3)
+        and ref.u_z.shape == (4000,)
+        and ref.saturated.shape == (4000, 2)
+    )
+    torch.testing.assert_close(
+        ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-12
+    )
     torch.testing.assert_close(ref.theta_r[:, 2], psi, rtol=0, atol=0)
     torch.testing.assert_close(ref.u_p, u_p, rtol=0, atol=0)
     assert (ref.saturated == 0).all()
     # Independent check with explicit rotation matrices for a few samples.
     for k in range(5):
         phi, th, ps = ref.theta_r[k].tolist()
-        np.testing.assert_allclose(ref.u_z[k].item() * rotation_zyx(phi, th, ps)[:, 2], u_p[k].numpy(),
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            ref.u_z[k].item() * rotation_zyx(phi, th, ps)[:, 2], u_p[k].numpy(), rtol=0, atol=1e-12
+        )
 
 
 def test_attitude_reference_is_the_fixed_point_of_corrected_eq20():
@@ -90,8 +97,12 @@ def test_attitude_reference_is_the_fixed_point_of_corrected_eq20():
     ref = attitude_reference(u_p, psi)
     phi, th, ps = ref.theta_r.unbind(-1)
     u_z = u_p[:, 2] / (torch.cos(th) * torch.cos(phi))
-    phi20 = torch.asin((torch.sin(th) * torch.sin(ps) * torch.cos(phi) - u_p[:, 1] / u_z) / torch.cos(ps))
-    th20 = torch.asin((u_p[:, 0] / u_z - torch.sin(phi) * torch.sin(ps)) / (torch.cos(ps) * torch.cos(phi)))
+    phi20 = torch.asin(
+        (torch.sin(th) * torch.sin(ps) * torch.cos(phi) - u_p[:, 1] / u_z) / torch.cos(ps)
+    )
+    th20 = torch.asin(
+        (u_p[:, 0] / u_z - torch.sin(phi) * torch.sin(ps)) / (torch.cos(ps) * torch.cos(phi))
+    )
     torch.testing.assert_close(u_z, ref.u_z, rtol=1e-13, atol=0)
     torch.testing.assert_close(phi20, phi, rtol=0, atol=1e-12)
     torch.testing.assert_close(th20, th, rtol=0, atol=1e-12)
@@ -100,7 +111,9 @@ def test_attitude_reference_is_the_fixed_point_of_corrected_eq20():
 def test_attitude_reference_hover_and_yaw_only():
     u_p = torch.tensor([[0.0, 0.0, G]], dtype=torch.float64)
     ref = attitude_reference(u_p, 0.7)
-    torch.testing.assert_close(ref.theta_r, torch.tensor([[0.0, 0.0, 0.7]], dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(
+        ref.theta_r, torch.tensor([[0.0, 0.0, 0.7]], dtype=torch.float64), rtol=0, atol=0
+    )
     torch.testing.assert_close(ref.u_z, torch.tensor([G], dtype=torch.float64), rtol=0, atol=0)
 
 
@@ -110,35 +123,53 @@ def test_tilt_limit_scales_horizontal_keeps_vertical():
     tilt_max = math.radians(35.0)
     az = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
     uz = 1.0 + 20 * torch.rand(n, generator=gen, dtype=torch.float64)
-    tilt = tilt_max + (math.pi / 2 - tilt_max) * (0.001 + 0.998 * torch.rand(n, generator=gen, dtype=torch.float64))
+    tilt = tilt_max + (math.pi / 2 - tilt_max) * (
+        0.001 + 0.998 * torch.rand(n, generator=gen, dtype=torch.float64)
+    )
     h = uz * torch.tan(tilt)
     u_p = torch.stack((h * torch.cos(az), h * torch.sin(az), uz), -1)
     psi = (2 * torch.rand(n, generator=gen, dtype=torch.float64) - 1) * math.pi
     ref = attitude_reference(u_p, psi, tilt_max=tilt_max, min_thrust=0.5)
     # Vertical part kept, horizontal direction kept, tilt exactly at the limit.
     torch.testing.assert_close(ref.u_p[:, 2], uz, rtol=0, atol=0)
-    torch.testing.assert_close(torch.atan2(ref.u_p[:, 1], ref.u_p[:, 0]), torch.atan2(u_p[:, 1], u_p[:, 0]),
-                               rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        torch.atan2(ref.u_p[:, 1], ref.u_p[:, 0]),
+        torch.atan2(u_p[:, 1], u_p[:, 0]),
+        rtol=0,
+        atol=1e-12,
+    )
     tilt_out = torch.acos(ref.u_p[:, 2] / torch.linalg.vector_norm(ref.u_p, dim=-1))
     torch.testing.assert_close(tilt_out, torch.full_like(tilt_out, tilt_max), rtol=0, atol=1e-12)
     # The attitude reference realises the limited vector and its tilt.
-    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), ref.u_p, rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), ref.u_p, rtol=0, atol=1e-12
+    )
     tilt_att = torch.acos(torch.cos(ref.theta_r[:, 0]) * torch.cos(ref.theta_r[:, 1]))
     torch.testing.assert_close(tilt_att, torch.full_like(tilt_att, tilt_max), rtol=0, atol=1e-12)
     assert (ref.saturated[:, 1] == 1).all() and (ref.saturated[:, 0] == 0).all()
 
 
 def test_thrust_positivity_then_tilt():
-    u_p = torch.tensor([[0.0, 0.0, -5.0],      # pure downward: thrust-limited only
-                        [3.0, -4.0, -2.0],     # downward and sideways: both limits
-                        [0.1, 0.0, 0.5]],      # tiny vertical, small horizontal: thrust only
-                       dtype=torch.float64)
+    u_p = torch.tensor(
+        [
+            [0.0, 0.0, -5.0],  # pure downward: thrust-limited only
+            [3.0, -4.0, -2.0],  # downward and sideways: both limits
+            [0.1, 0.0, 0.5],
+        ],  # tiny vertical, small horizontal: thrust only
+        dtype=torch.float64,
+    )
     tilt_max, m = math.radians(45.0), 1.0
     ref = attitude_reference(u_p, 0.0, tilt_max=tilt_max, min_thrust=m)
-    expected = torch.tensor([[0.0, 0.0, 1.0], [0.6, -0.8, 1.0], [0.1, 0.0, 1.0]], dtype=torch.float64)
+    expected = torch.tensor(
+        [[0.0, 0.0, 1.0], [0.6, -0.8, 1.0], [0.1, 0.0, 1.0]], dtype=torch.float64
+    )
     torch.testing.assert_close(ref.u_p, expected, rtol=0, atol=1e-15)
-    torch.testing.assert_close(ref.saturated, torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.0, 0.0]],
-                                                           dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(
+        ref.saturated,
+        torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.0, 0.0]], dtype=torch.float64),
+        rtol=0,
+        atol=0,
+    )
     assert (thrust_dir(ref.theta_r)[:, 2] > 0).all()
 
 
@@ -148,7 +179,9 @@ def test_limits_disabled_is_paper_literal():
     u_p = torch.tensor([[1.0, 0.5, -3.0], [-2.0, 1.0, 4.0]], dtype=torch.float64)
     ref = attitude_reference(u_p, 0.3, tilt_max=None, min_thrust=None)
     torch.testing.assert_close(ref.u_p, u_p, rtol=0, atol=0)
-    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-14)
+    torch.testing.assert_close(
+        ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=1e-14
+    )
     assert ref.theta_r[0, 1].abs() > math.pi / 2
     assert (ref.saturated == 0).all()
 
@@ -158,21 +191,35 @@ def test_attitude_reference_gradient_finite_and_correct():
         r = attitude_reference(u, 0.4)
         return torch.cat((r.theta_r, r.u_z.unsqueeze(-1)))
 
-    points = [torch.tensor([0.0, 0.0, G]),           # hover: |h| = 0
-              torch.tensor([0.0, 0.0, -3.0]),        # thrust-limited with |h| = 0
-              torch.tensor([30.0, -20.0, 5.0]),      # tilt-limited
-              torch.tensor([1.0, -2.0, 8.0])]        # inside the limits
+    points = [
+        torch.tensor([0.0, 0.0, G]),  # hover: |h| = 0
+        torch.tensor([0.0, 0.0, -3.0]),  # thrust-limited with |h| = 0
+        torch.tensor([30.0, -20.0, 5.0]),  # tilt-limited
+        torch.tensor([1.0, -2.0, 8.0]),
+    ]  # inside the limits
     for u in points:
         Jf = jacfwd(f)(u.double())
         assert torch.isfinite(Jf).all(), u
     # Inside the limits: forward-mode Jacobian equals central finite differences.
     u0 = points[-1].double()
     eps = 1e-6
-    fd = torch.stack([(f(u0 + eps * e) - f(u0 - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], -1)
+    fd = torch.stack(
+        [
+            (f(u0 + eps * e) - f(u0 - eps * e)) / (2 * eps)
+            for e in torch.eye(3, dtype=torch.float64)
+        ],
+        -1,
+    )
     torch.testing.assert_close(jacfwd(f)(u0), fd, rtol=0, atol=1e-8)
     # Tilt-limited point: also matches finite differences (the limited map is smooth there).
     u1 = points[2].double()
-    fd = torch.stack([(f(u1 + eps * e) - f(u1 - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], -1)
+    fd = torch.stack(
+        [
+            (f(u1 + eps * e) - f(u1 - eps * e)) / (2 * eps)
+            for e in torch.eye(3, dtype=torch.float64)
+        ],
+        -1,
+    )
     torch.testing.assert_close(jacfwd(f)(u1), fd, rtol=0, atol=1e-8)
 
 
@@ -181,7 +228,9 @@ def test_attitude_reference_float32_and_batch_shape():
     u_p = random_u_p(24, gen).reshape(2, 3, 4, 3).float()
     ref = attitude_reference(u_p, torch.zeros(2, 3, 4))
     assert ref.theta_r.dtype == torch.float32 and ref.theta_r.shape == (2, 3, 4, 3)
-    torch.testing.assert_close(ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=2e-5)
+    torch.testing.assert_close(
+        ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), u_p, rtol=0, atol=2e-5
+    )
 
 
 def test_attitude_reference_bad_input():
@@ -225,8 +274,9 @@ def test_prefilter_matches_closed_form_and_rate_is_exact(zeta):
         A = np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]])
         x0 = np.array([theta0[0, k].item() - theta_r[0, k].item(), 0.0])
         xT = scipy.linalg.expm(A * T) @ x0
-        np.testing.assert_allclose(traj[-1, [k, k + 3]].numpy(), xT + [theta_r[0, k].item(), 0.0],
-                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            traj[-1, [k, k + 3]].numpy(), xT + [theta_r[0, k].item(), 0.0], rtol=0, atol=1e-9
+        )
     # The rate state is the time derivative of the reference state (central differences, O(h^2)).
     fd = (traj[2:, :3] - traj[:-2, :3]) / (2 * h)
     err = (fd - traj[1:-1, 3:]).abs().max().item()
@@ -269,8 +319,12 @@ def test_linear_policy_shared_and_per_follower():
     K = torch.randn(3, 6, generator=gen, dtype=torch.float64)
     Kf = torch.randn(4, 3, 6, generator=gen, dtype=torch.float64)
     delta = torch.randn(5, 4, 6, generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(LinearPolicy(K)(delta), torch.einsum("mn,wfn->wfm", K, delta), rtol=1e-14, atol=0)
-    torch.testing.assert_close(LinearPolicy(Kf)(delta), torch.einsum("fmn,wfn->wfm", Kf, delta), rtol=1e-14, atol=0)
+    torch.testing.assert_close(
+        LinearPolicy(K)(delta), torch.einsum("mn,wfn->wfm", K, delta), rtol=1e-14, atol=0
+    )
+    torch.testing.assert_close(
+        LinearPolicy(Kf)(delta), torch.einsum("fmn,wfn->wfm", Kf, delta), rtol=1e-14, atol=0
+    )
     pol = LinearPolicy(Kf)
     assert "K" in pol.state_dict() and pol.m == 3 and pol.n == 6
     assert pol(delta.float()).dtype == torch.float32
@@ -294,7 +348,7 @@ def oscillator_rate(omega_ref: float):
 
     def rate(state):
         xi = state.observers
-        return xi[..., :3], xi[..., 3:], -omega_ref ** 2 * xi[..., :3]
+        return xi[..., :3], xi[..., 3:], -(omega_ref**2) * xi[..., :3]
 
     return rate
 
@@ -304,13 +358,26 @@ def make_state(W, n_f, gen, n_c=0, attitude_scale=0.2):
     x[..., :6] = torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
     x[..., 6:] = attitude_scale * torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
     xi = torch.randn(W, n_f, 6, generator=gen, dtype=torch.float64)
-    return TeamState(torch.zeros(W, 5, 6, dtype=torch.float64), xi, x,
-                     torch.zeros(W, n_f, n_c, dtype=torch.float64))
+    return TeamState(
+        torch.zeros(W, 5, 6, dtype=torch.float64),
+        xi,
+        x,
+        torch.zeros(W, n_f, n_c, dtype=torch.float64),
+    )
 
 
-K_P = torch.as_tensor(game_gain(np.ones(3), paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA))
-K_TH = torch.as_tensor(game_gain((B_THETA / J_PAPER).numpy(), paper.ATTITUDE_Q, paper.ATTITUDE_R,
-                                 paper.ATTITUDE_GAMMA2, paper.ALPHA))
+K_P = torch.as_tensor(
+    game_gain(np.ones(3), paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA)
+)
+K_TH = torch.as_tensor(
+    game_gain(
+        (B_THETA / J_PAPER).numpy(),
+        paper.ATTITUDE_Q,
+        paper.ATTITUDE_R,
+        paper.ATTITUDE_GAMMA2,
+        paper.ALPHA,
+    )
+)
 
 
 def test_model_based_position_gain_is_the_lq_game_gain():
@@ -324,9 +391,15 @@ def cascade(prefilter=True, **kw):
     # Hard limits, no thrust bound and no soft start unless a test asks: these tests check the
     # limit maths.
     kw = {"limit_knee": None, "max_thrust": None, "soft_start": None, **kw}
-    return CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH),
-                             oscillator_rate(0.5), 1.0, attitude_reference="prefilter" if prefilter else "raw",
-                             prefilter=ReferencePrefilter() if prefilter else None, **kw)
+    return CascadeController(
+        LinearPolicy(K_P),
+        LinearPolicy(K_TH),
+        oscillator_rate(0.5),
+        1.0,
+        attitude_reference="prefilter" if prefilter else "raw",
+        prefilter=ReferencePrefilter() if prefilter else None,
+        **kw,
+    )
 
 
 def test_cascade_shapes_and_signals():
@@ -337,16 +410,37 @@ def test_cascade_shapes_and_signals():
     u, cdot, sig = ctl(0.0, state)
     assert ctl.n_states == 6
     assert u.shape == (3, 4, 4) and cdot.shape == (3, 4, 6)
-    widths = {"u_p": 3, "u_p_raw": 3, "u_ff": 3, "nu": 3, "p_ddot": 3, "u_z": 1, "theta_ref": 3, "theta_ref_dot": 3,
-              "theta_ref_raw": 3, "delta_p": 6, "delta_theta": 6, "u_theta": 3, "thrust_limited": 1,
-              "tilt_limited": 1}
+    widths = {
+        "u_p": 3,
+        "u_p_raw": 3,
+        "u_ff": 3,
+        "nu": 3,
+        "p_ddot": 3,
+        "u_z": 1,
+        "theta_ref": 3,
+        "theta_ref_dot": 3,
+        "theta_ref_raw": 3,
+        "delta_p": 6,
+        "delta_theta": 6,
+        "u_theta": 3,
+        "thrust_limited": 1,
+        "tilt_limited": 1,
+    }
     for k, w in widths.items():
         assert sig[k].shape == (3, 4, w), k
     # Initialised at the current attitude with zero rate: zero reference error in the angles.
-    torch.testing.assert_close(sig["delta_theta"][..., :3], torch.zeros(3, 4, 3, dtype=torch.float64), rtol=0, atol=0)
-    torch.testing.assert_close(sig["delta_theta"][..., 3:], state.followers[..., 9:], rtol=0, atol=0)
-    torch.testing.assert_close(u[..., 0:1], torch.linalg.vector_norm(sig["u_p"], dim=-1, keepdim=True), rtol=0, atol=0)
-    torch.testing.assert_close(u[..., 1:], LinearPolicy(K_TH)(sig["delta_theta"]), rtol=1e-14, atol=0)
+    torch.testing.assert_close(
+        sig["delta_theta"][..., :3], torch.zeros(3, 4, 3, dtype=torch.float64), rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        sig["delta_theta"][..., 3:], state.followers[..., 9:], rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        u[..., 0:1], torch.linalg.vector_norm(sig["u_p"], dim=-1, keepdim=True), rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        u[..., 1:], LinearPolicy(K_TH)(sig["delta_theta"]), rtol=1e-14, atol=0
+    )
     # float32 in, float32 out.
     s32 = TeamState(*(f.float() for f in state))
     u32, _, _ = ctl(0.0, s32)
@@ -362,8 +456,12 @@ def test_cascade_without_prefilter_is_paper_literal():
     torch.testing.assert_close(sig["theta_ref"], sig["theta_ref_raw"], rtol=0, atol=0)
     assert (sig["theta_ref_dot"] == 0).all()
     x = state.followers
-    torch.testing.assert_close(sig["delta_theta"], torch.cat((x[..., 6:9] - sig["theta_ref_raw"], x[..., 9:]), -1),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        sig["delta_theta"],
+        torch.cat((x[..., 6:9] - sig["theta_ref_raw"], x[..., 9:]), -1),
+        rtol=0,
+        atol=0,
+    )
 
 
 @pytest.mark.parametrize("b_true", [1.0, 1.3])
@@ -379,13 +477,19 @@ def test_position_channel_is_exactly_linear_under_ideal_attitude(b_true):
     state = state._replace(followers=x)
     _, _, sig = ctl(0.0, state)
     x = x.clone()
-    x[..., 6:9] = sig["theta_ref_raw"]            # ideal attitude
+    x[..., 6:9] = sig["theta_ref_raw"]  # ideal attitude
     state = state._replace(followers=x)
     u, _, sig = ctl(0.0, state)
-    acc = b_true * u[..., :1] * thrust_dir(x[..., 6:9]) - torch.tensor([0.0, 0.0, G], dtype=torch.float64)
-    xi_dot = torch.cat(oscillator_rate(0.5)(state)[1:], -1)  # the oscillator is its own [r_dot, r_ddot]
+    acc = b_true * u[..., :1] * thrust_dir(x[..., 6:9]) - torch.tensor(
+        [0.0, 0.0, G], dtype=torch.float64
+    )
+    xi_dot = torch.cat(
+        oscillator_rate(0.5)(state)[1:], -1
+    )  # the oscillator is its own [r_dot, r_ddot]
     delta_ddot = acc - xi_dot[..., 3:]
-    delta = torch.cat((x[..., :3] - state.observers[..., :3], x[..., 3:6] - state.observers[..., 3:]), -1)
+    delta = torch.cat(
+        (x[..., :3] - state.observers[..., :3], x[..., 3:6] - state.observers[..., 3:]), -1
+    )
     nu = delta @ K_P.T
     Delta = (b_true - 1.0) * (xi_dot[..., 3:] + torch.tensor([0.0, 0.0, G], dtype=torch.float64))
     torch.testing.assert_close(delta_ddot, b_true * nu + Delta, rtol=0, atol=1e-12)
@@ -407,7 +511,9 @@ def test_exploration_is_added():
     e_th = SumOfSinusoids.random((W, n_f, 3), 3, 0.01, 0.5, 5.0, generator=gen)
     state = make_state(W, n_f, gen, n_c=6)
     base = cascade(tilt_max=None, min_thrust=None)
-    expl = cascade(tilt_max=None, min_thrust=None, exploration_position=e_p, exploration_attitude=e_th)
+    expl = cascade(
+        tilt_max=None, min_thrust=None, exploration_position=e_p, exploration_attitude=e_th
+    )
     t = torch.tensor(0.37, dtype=torch.float64)
     u0, _, s0 = base(t, state)
     u1, c1, s1 = expl(t, state)
@@ -415,7 +521,9 @@ def test_exploration_is_added():
     torch.testing.assert_close(s1["u_p_raw"] - s0["u_p_raw"], e_p(t), rtol=0, atol=1e-14)
     # The attitude policy sees the same error (prefilter state is given), so u_Theta differs by e_th.
     torch.testing.assert_close(u1[..., 1:] - u0[..., 1:], e_th(t), rtol=0, atol=1e-9)
-    torch.testing.assert_close(s1["u_z"], torch.linalg.vector_norm(s1["u_p"], dim=-1, keepdim=True), rtol=0, atol=0)
+    torch.testing.assert_close(
+        s1["u_z"], torch.linalg.vector_norm(s1["u_p"], dim=-1, keepdim=True), rtol=0, atol=0
+    )
     # Position exploration changes Theta_r and hence the prefilter derivative.
     assert not torch.allclose(c1, base(t, state)[1])
 
@@ -433,9 +541,13 @@ def test_cascade_limits_reported():
     assert sig["thrust_limited"][0, 0, 0] == 0
     # Tilt-limited follower 1: the applied channel input is the limited one, at 45 deg tilt.
     up = sig["u_p"][0, 0]
-    torch.testing.assert_close(up[:2].norm(), up[2] * math.tan(DEFAULT_TILT_MAX), rtol=1e-14, atol=0)
+    torch.testing.assert_close(
+        up[:2].norm(), up[2] * math.tan(DEFAULT_TILT_MAX), rtol=1e-14, atol=0
+    )
     assert ((up - sig["u_ff"][0, 0]) - sig["nu"][0, 0]).abs().max() > 1.0
-    torch.testing.assert_close(sig["u_p"][0, 1, 2], torch.tensor(0.1 * G, dtype=torch.float64), rtol=1e-15, atol=0)
+    torch.testing.assert_close(
+        sig["u_p"][0, 1, 2], torch.tensor(0.1 * G, dtype=torch.float64), rtol=1e-15, atol=0
+    )
 
 
 def test_cascade_bad_input():
@@ -464,7 +576,9 @@ def test_hover_attitude_controller():
     x = state.followers
     delta = torch.cat((x[..., 6:9] - ref, x[..., 9:]), -1)
     assert cdot is None and ctl.n_states == 0 and u.shape == (2, 4, 4)
-    torch.testing.assert_close(u[..., 0], torch.full((2, 4), G, dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(
+        u[..., 0], torch.full((2, 4), G, dtype=torch.float64), rtol=0, atol=0
+    )
     torch.testing.assert_close(u[..., 1:], delta @ K_TH.T + e_th(0.5), rtol=1e-13, atol=1e-9)
     torch.testing.assert_close(sig["delta_theta"], delta, rtol=0, atol=0)
 
@@ -483,8 +597,12 @@ def mini_closed_loop(ctl, n_f, omega_ref=0.5):
     def unpack(y):
         xi, x, c = torch.split(y, sizes, dim=-1)
         B = y.shape[0]
-        return TeamState(y.new_zeros(B, 1, 6), xi.reshape(B, n_f, 6), x.reshape(B, n_f, 12),
-                         c.reshape(B, n_f, n_c))
+        return TeamState(
+            y.new_zeros(B, 1, 6),
+            xi.reshape(B, n_f, 6),
+            x.reshape(B, n_f, 12),
+            c.reshape(B, n_f, n_c),
+        )
 
     def rhs(t, y):
         s = unpack(y)
@@ -524,7 +642,9 @@ def test_stiff_closed_loop_tracks_with_model_based_gains():
     n_f = 2
     ctl = cascade()
     rhs, unpack = mini_closed_loop(ctl, n_f)
-    xi0 = torch.tensor([[2.0, 0.0, 1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, 0.0, 0.5, 0.0, 0.0]], dtype=torch.float64)
+    xi0 = torch.tensor(
+        [[2.0, 0.0, 1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, 0.0, 0.5, 0.0, 0.0]], dtype=torch.float64
+    )
     x0 = torch.zeros(n_f, 12, dtype=torch.float64)
     x0[:, :3] = torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
     c0 = ctl.initial_state(x0.unsqueeze(0))
@@ -549,9 +669,16 @@ def test_cascade_in_team_simulator_ros2():
     params = QuadrotorParams.paper(n_followers=2)
     assert torch.allclose(params.b_theta[0], B_THETA) and torch.allclose(params.J[0], J_PAPER)
     pinning = torch.ones(2, 3, dtype=torch.float64)
-    sim = TeamSimulator(params, torch.zeros(2, 2, dtype=torch.float64), pinning, integrator="ros2", dt=5e-3)
-    ctl = CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH), ObserverReference(sim), params.b_p,
-                            attitude_reference="prefilter")
+    sim = TeamSimulator(
+        params, torch.zeros(2, 2, dtype=torch.float64), pinning, integrator="ros2", dt=5e-3
+    )
+    ctl = CascadeController(
+        LinearPolicy(K_P),
+        LinearPolicy(K_TH),
+        ObserverReference(sim),
+        params.b_p,
+        attitude_reference="prefilter",
+    )
     leaders = torch.zeros(3, 6, dtype=torch.float64)
     leaders[:, :3] = torch.tensor([[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0]])
     followers = torch.zeros(2, 12, dtype=torch.float64)
@@ -572,6 +699,7 @@ def test_cascade_in_team_simulator_ros2():
 
 def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
     from torchcontain.control.reference import attitude_reference
+
     tilt, lo, hi, knee = math.radians(45), 0.1 * G, 2.0 * G, 0.8
     # Below every knee: identical to the hard limits (which are inactive there).
     u = torch.tensor([[1.0, -0.5, G], [0.0, 0.0, G]], dtype=torch.float64)
@@ -585,15 +713,17 @@ def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
     assert (r.u_z <= hi + 1e-12).all() and r.u_p[2, 2] >= lo - 1e-12
     # C1 across the tilt knee: the slope of theta_r(u_x) is continuous (one-sided differences).
     k = math.tan(knee * tilt) * G
-    f = lambda x: attitude_reference(torch.tensor([[x, 0.0, G]], dtype=torch.float64), 0.0, tilt, lo, hi,
-                                     knee=knee).theta_r[0, 1]
+    f = lambda x: attitude_reference(
+        torch.tensor([[x, 0.0, G]], dtype=torch.float64), 0.0, tilt, lo, hi, knee=knee
+    ).theta_r[0, 1]
     h = 1e-6
     left, right = (f(k) - f(k - h)) / h, (f(k + h) - f(k)) / h
     assert abs(float(left - right)) < 1e-5 * abs(float(left))
     # The hard limit has a kink there (slope 0 beyond the limit).
     kl = math.tan(tilt) * G
-    g = lambda x: attitude_reference(torch.tensor([[x, 0.0, G]], dtype=torch.float64), 0.0, tilt, lo,
-                                     hi).theta_r[0, 1]
+    g = lambda x: attitude_reference(
+        torch.tensor([[x, 0.0, G]], dtype=torch.float64), 0.0, tilt, lo, hi
+    ).theta_r[0, 1]
     assert float((g(kl + h) - g(kl)) / h) == 0.0 and float((g(kl) - g(kl - h)) / h) > 0.05
 
 
@@ -615,8 +745,9 @@ def test_soft_start_begins_at_hover():
     _, _, sig = ctl(0.0, state)
     hover = torch.tensor([0.0, 0.0, G], dtype=torch.float64).expand(2, 3, 3)
     torch.testing.assert_close(sig["u_p"], hover, rtol=0, atol=1e-14)
-    torch.testing.assert_close(sig["theta_ref_raw"][..., :2], torch.zeros(2, 3, 2, dtype=torch.float64),
-                               rtol=0, atol=1e-15)
+    torch.testing.assert_close(
+        sig["theta_ref_raw"][..., :2], torch.zeros(2, 3, 2, dtype=torch.float64), rtol=0, atol=1e-15
+    )
     _, _, sig1 = ctl(1.0, state)
     _, _, ref = cascade(prefilter=False)(1.0, state)
     torch.testing.assert_close(sig1["u_p"], ref["u_p"], rtol=0, atol=0)

@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from torchcontain import paper
-from torchcontain.control.game import GameSolution, GammaTooSmallError, minimum_gamma2, solve_game_are
+from torchcontain.control.game import (
+    GameSolution,
+    GammaTooSmallError,
+    minimum_gamma2,
+    solve_game_are,
+)
 from torchcontain.control.linear import attitude_channel, f16_short_period, position_channel
 
 SYSTEMS = [position_channel(), attitude_channel(), f16_short_period()]
@@ -141,7 +146,9 @@ def test_position_channel_numbers():
     torch.testing.assert_close(
         eig, torch.tensor([-4.8876] * 3 + [-0.8202] * 3, dtype=torch.float64), rtol=0, atol=1e-4
     )
-    p1, p2, p3 = _per_axis_game_are(1.0, 1.0, paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA)
+    p1, p2, p3 = _per_axis_game_are(
+        1.0, 1.0, paper.POSITION_Q, paper.POSITION_R, paper.POSITION_GAMMA2, paper.ALPHA
+    )
     kp, kv = p2 / 2, p3 / 2
     roots = np.sort(np.roots([1.0, kv, kp]))
     np.testing.assert_allclose(roots, [-4.8876, -0.8202], rtol=0, atol=1e-4)
@@ -232,7 +239,10 @@ def test_returns_inputs_dtype_and_device():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(Q=np.eye(3) + 0.5 * np.triu(np.ones((3, 3)), 1)), r"Q: expected a symmetric positive-semidefinite matrix, got a non-symmetric one \(Q\[0,1\] = 0.5 != Q\[1,0\] = 0\)"),
+        (
+            dict(Q=np.eye(3) + 0.5 * np.triu(np.ones((3, 3)), 1)),
+            r"Q: expected a symmetric positive-semidefinite matrix, got a non-symmetric one \(Q\[0,1\] = 0.5 != Q\[1,0\] = 0\)",
+        ),
         (
             dict(Q=-np.eye(3)),
             r"Q: expected a symmetric positive-semidefinite matrix, got smallest eigenvalue -1",

@@ -17,8 +17,14 @@ F64 = torch.float64
 
 def paper_f_l(z: torch.Tensor) -> torch.Tensor:
     return torch.stack(
-        [z[..., 3], z[..., 4], z[..., 5], 5 * torch.sin(0.8 * z[..., 1]),
-         0.5 * torch.cos(0.8 * z[..., 0]), 0 * z[..., 0]],
+        [
+            z[..., 3],
+            z[..., 4],
+            z[..., 5],
+            5 * torch.sin(0.8 * z[..., 1]),
+            0.5 * torch.cos(0.8 * z[..., 0]),
+            0 * z[..., 0],
+        ],
         -1,
     )
 
@@ -128,7 +134,8 @@ def test_Psi_Pi_positive_definite_and_bound(seed):
     )
     # The bound is invariant to scaling Psi.
     np.testing.assert_allclose(
-        g.observer_gain_lower_bound(chi, Psi=7.0 * g.Psi_f), g.observer_gain_lower_bound(chi),
+        g.observer_gain_lower_bound(chi, Psi=7.0 * g.Psi_f),
+        g.observer_gain_lower_bound(chi),
         rtol=1e-12,
     )
 
@@ -220,25 +227,61 @@ def test_dtype_device_preserved_and_to():
     "A, pin, exc, match",
     [
         (torch.zeros(3, 2), torch.ones(3, 1), ValueError, r"A: expected a square \(n_f, n_f\)"),
-        (torch.zeros(3, 3), torch.ones(2, 1), ValueError,
-         r"pinning: expected shape \(n_f, n_l\) = \(3, n_l\)"),
+        (
+            torch.zeros(3, 3),
+            torch.ones(2, 1),
+            ValueError,
+            r"pinning: expected shape \(n_f, n_l\) = \(3, n_l\)",
+        ),
         (torch.zeros(3, 3), torch.ones(3, 0), ValueError, r"pinning: expected shape"),
-        (torch.tensor([[0.0, float("nan")], [1.0, 0.0]]), torch.ones(2, 1), ValueError,
-         r"A: expected finite weights, found A\[0, 1\] = nan"),
-        (torch.zeros(2, 2), torch.tensor([[1.0], [float("inf")]]), ValueError,
-         r"pinning: expected finite weights, found pinning\[1, 0\] = inf"),
-        (torch.tensor([[0.0, 1.0], [-0.5, 0.0]]), torch.ones(2, 1), ValueError,
-         r"A: expected weights >= 0, found A\[1, 0\] = -0.5"),
-        (torch.tensor([[0.0, 1.0], [1.0, 0.0]]), torch.tensor([[1.0], [-2.0]]), ValueError,
-         r"pinning: expected weights >= 0, found pinning\[1, 0\] = -2"),
-        (torch.tensor([[0.0, 1.0], [1.0, 0.3]]), torch.ones(2, 1), ValueError,
-         r"A: expected a zero diagonal \(no self-loops\), found A\[1, 1\] = 0.3"),
-        (torch.tensor([[0.0, 1.0], [1.0, 0.0]]), torch.zeros(2, 1), ValueError,
-         r"follower\(s\) \[0, 1\] \(0-based\) are reached by no leader"),
-        (torch.zeros(2, 2, dtype=torch.int64), torch.ones(2, 1), TypeError,
-         r"A: expected a floating-point tensor"),
-        (torch.zeros(2, 2, dtype=F64), torch.ones(2, 1), TypeError,
-         r"A, pinning: expected the same dtype"),
+        (
+            torch.tensor([[0.0, float("nan")], [1.0, 0.0]]),
+            torch.ones(2, 1),
+            ValueError,
+            r"A: expected finite weights, found A\[0, 1\] = nan",
+        ),
+        (
+            torch.zeros(2, 2),
+            torch.tensor([[1.0], [float("inf")]]),
+            ValueError,
+            r"pinning: expected finite weights, found pinning\[1, 0\] = inf",
+        ),
+        (
+            torch.tensor([[0.0, 1.0], [-0.5, 0.0]]),
+            torch.ones(2, 1),
+            ValueError,
+            r"A: expected weights >= 0, found A\[1, 0\] = -0.5",
+        ),
+        (
+            torch.tensor([[0.0, 1.0], [1.0, 0.0]]),
+            torch.tensor([[1.0], [-2.0]]),
+            ValueError,
+            r"pinning: expected weights >= 0, found pinning\[1, 0\] = -2",
+        ),
+        (
+            torch.tensor([[0.0, 1.0], [1.0, 0.3]]),
+            torch.ones(2, 1),
+            ValueError,
+            r"A: expected a zero diagonal \(no self-loops\), found A\[1, 1\] = 0.3",
+        ),
+        (
+            torch.tensor([[0.0, 1.0], [1.0, 0.0]]),
+            torch.zeros(2, 1),
+            ValueError,
+            r"follower\(s\) \[0, 1\] \(0-based\) are reached by no leader",
+        ),
+        (
+            torch.zeros(2, 2, dtype=torch.int64),
+            torch.ones(2, 1),
+            TypeError,
+            r"A: expected a floating-point tensor",
+        ),
+        (
+            torch.zeros(2, 2, dtype=F64),
+            torch.ones(2, 1),
+            TypeError,
+            r"A, pinning: expected the same dtype",
+        ),
     ],
 )
 def test_bad_graphs(A, pin, exc, match):
@@ -256,8 +299,9 @@ def test_unreached_through_edges_and_strong_connectivity():
     assert torch.linalg.eigvalsh(g.Pi_f)[0] > 0
     # Pinning the tail instead: followers 0 and 1 hear nobody.
     with pytest.raises(ValueError, match=r"follower\(s\) \[0, 1\] \(0-based\)"):
-        CommunicationGraph(A, torch.tensor([[0.0], [0.0], [1.0]], dtype=F64),
-                           require_strongly_connected=False)
+        CommunicationGraph(
+            A, torch.tensor([[0.0], [0.0], [1.0]], dtype=F64), require_strongly_connected=False
+        )
     # Array-likes are converted to float64.
     g2 = CommunicationGraph([[0, 1], [1, 0]], [[1, 0], [0, 1]])
     assert g2.dtype == F64 and g2.n_f == 2 and g2.n_l == 2

@@ -90,10 +90,12 @@ def test_degenerate_vertex_sets(kind):
     else:  # a tetrahedron with its vertices listed twice
         V = rng.normal(size=(4, 3))
         V = np.vstack([V, V])
-    X = np.vstack([
-        rng.dirichlet(np.ones(len(V)), size=6) @ V,  # inside (relative interior)
-        2.0 * rng.normal(size=(10, 3)),  # anywhere
-    ])
+    X = np.vstack(
+        [
+            rng.dirichlet(np.ones(len(V)), size=6) @ V,  # inside (relative interior)
+            2.0 * rng.normal(size=(10, 3)),  # anywhere
+        ]
+    )
     ours = hull_distance(torch.from_numpy(X), torch.from_numpy(V)).numpy()
     ref = np.array([scipy_hull_distance(x, V) for x in X])
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9)
@@ -150,7 +152,7 @@ def test_single_vertex_and_two_vertices():
     # Segment [a, b]: clamp the line parameter.
     ab = torch.randn(5, 2, 3, dtype=F64, generator=g)
     a, b = ab[:, :1], ab[:, 1:]
-    t = (((X - a) * (b - a)).sum(-1, keepdim=True) / ((b - a) ** 2).sum(-1, keepdim=True))
+    t = ((X - a) * (b - a)).sum(-1, keepdim=True) / ((b - a) ** 2).sum(-1, keepdim=True)
     y = a + t.clamp(0, 1) * (b - a)
     torch.testing.assert_close(
         hull_distance(X, ab), torch.linalg.vector_norm(X - y, dim=-1), rtol=0, atol=1e-13

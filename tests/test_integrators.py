@@ -29,8 +29,9 @@ def attitude_game_gains(alpha=0.04, gamma2=6.0):
     B = np.vstack([np.zeros((3, 3)), np.diag(B_PAPER / J_PAPER)])
     D = np.vstack([np.zeros((3, 3)), np.eye(3)])
     Ad = A - 0.5 * alpha * np.eye(6)
-    P = sla.solve_continuous_are(Ad, np.hstack([B, D]), 90.0 * np.eye(6),
-                                 sla.block_diag(np.eye(3), -gamma2 * np.eye(3)))
+    P = sla.solve_continuous_are(
+        Ad, np.hstack([B, D]), 90.0 * np.eye(6), sla.block_diag(np.eye(3), -gamma2 * np.eye(3))
+    )
     K = -B.T @ P
     return A, B, K
 
@@ -51,10 +52,17 @@ def test_ros2_stable_and_accurate_where_rk4_diverges_on_the_linear_loop():
     x = x0
     for _ in range(round(T / h)):
         x = integrators.ros2_step(f, 0.0, x, h)
-    ref = solve_ivp(lambda t, y: Acl @ y, (0.0, T), x0[0].numpy(), method="Radau", rtol=1e-10, atol=1e-14,
-                    jac=lambda t, y: Acl).y[:, -1]
+    ref = solve_ivp(
+        lambda t, y: Acl @ y,
+        (0.0, T),
+        x0[0].numpy(),
+        method="Radau",
+        rtol=1e-10,
+        atol=1e-14,
+        jac=lambda t, y: Acl,
+    ).y[:, -1]
     exact = sla.expm(Acl * T) @ x0[0].numpy()
-    assert np.abs(ref - exact).max() <= 1e-8 * np.abs(exact).max()       # the reference is right
+    assert np.abs(ref - exact).max() <= 1e-8 * np.abs(exact).max()  # the reference is right
     assert np.abs(x[0].numpy() - ref).max() <= 1e-4 * np.abs(ref).max()
     # RK4 at the same step leaves its stability region (|h lambda| ~ 1e5) and blows up.
     y = x0
@@ -82,7 +90,9 @@ def stiff_team(integrator, dt=1e-3):
     sim = TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), integrator=integrator, dt=dt)
     fol = torch.zeros(2, 12, dtype=D64)
     fol[:, 6:9] = torch.tensor([[0.2, -0.1, 0.3], [-0.15, 0.25, 0.05]], dtype=D64)
-    fol[:, 9:] = torch.tensor([[-0.1, 0.2, -0.35], [0.3, 0.1, -0.4]], dtype=D64)   # no rotor saturates
+    fol[:, 9:] = torch.tensor(
+        [[-0.1, 0.2, -0.35], [0.3, 0.1, -0.4]], dtype=D64
+    )  # no rotor saturates
     lead = torch.tensor([[0.0, 0.0, 1.0, 0.5, 0.0, 0.0]], dtype=D64)
     return sim, sim.initial_state(lead, fol), AttitudeHold(P, attitude_game_gains()[2])
 
@@ -96,13 +106,14 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     x0 = s0.pack()[0].numpy()
     rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
     jac = lambda t, y: sim.jacobian(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0][0].numpy()
-    ref = solve_ivp(rhs, (0.0, T), x0, method="Radau", rtol=1e-10, atol=1e-12, jac=jac,
-                    t_eval=traj.t.numpy())
+    ref = solve_ivp(
+        rhs, (0.0, T), x0, method="Radau", rtol=1e-10, atol=1e-12, jac=jac, t_eval=traj.t.numpy()
+    )
     assert ref.success
     X = torch.stack([traj.state(k).pack()[0] for k in range(len(traj))]).numpy()
     err = np.abs(X - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
     assert err.max() <= 1e-4, err
-    assert not traj.saturated.any()     # the loop stayed linear in the commands (no clamped rotor)
+    assert not traj.saturated.any()  # the loop stayed linear in the commands (no clamped rotor)
     # The attitude error decayed along the slow mode (~ -0.98 1/s).
     Th = traj.followers[..., 6:9].abs().amax(dim=(1, 2, 3))
     assert Th[-1] < 0.7 * Th[0]
@@ -121,9 +132,14 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
 
 def _smooth_team(integrator, dt):
     P = QuadrotorParams.paper(n_followers=2)
-    sim = TeamSimulator(P, torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64),
-                        torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=D64), integrator=integrator, dt=dt,
-                        observer_gain=2.0)
+    sim = TeamSimulator(
+        P,
+        torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64),
+        torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=D64),
+        integrator=integrator,
+        dt=dt,
+        observer_gain=2.0,
+    )
     g = torch.Generator().manual_seed(3)
     fol = 0.1 * torch.randn(2, 12, generator=g, dtype=D64)
     lead = torch.randn(2, 6, generator=g, dtype=D64)
@@ -133,10 +149,16 @@ def _smooth_team(integrator, dt):
         f = s.followers
         # Gentle, smooth, time-varying attitude feedback (non-stiff): |lambda| ~ 10.
         u = hover.expand(f.shape[0], -1, -1) + torch.cat(
-            [0.5 * torch.sin(3 * t) * torch.ones_like(f[..., :1]),
-             (-3e-5 * f[..., 6:9] - 6e-6 * f[..., 9:12]) / torch.tensor(paper.B_THETA, dtype=D64)
-             * 1e1], -1)
+            [
+                0.5 * torch.sin(3 * t) * torch.ones_like(f[..., :1]),
+                (-3e-5 * f[..., 6:9] - 6e-6 * f[..., 9:12])
+                / torch.tensor(paper.B_THETA, dtype=D64)
+                * 1e1,
+            ],
+            -1,
+        )
         return u
+
     return sim, sim.initial_state(lead, fol), ctrl
 
 
@@ -161,4 +183,4 @@ def test_jacobian_matches_per_world_jacfwd():
     for w in range(2):
         Jw = torch.func.jacfwd(lambda y: sim.rhs(0.3, y.unsqueeze(0), ctrl)[0])(x[w])
         torch.testing.assert_close(J[w], Jw, rtol=1e-12, atol=1e-9)
-    assert f_t.abs().max() == 0            # nothing depends on t explicitly here
+    assert f_t.abs().max() == 0  # nothing depends on t explicitly here

@@ -13,7 +13,15 @@ import pytest
 import torch
 
 from torchcontain.control.game import solve_game_are
-from torchcontain.sim.integrators import rk4_step
+from torchcontain.control.linear import (
+    f16_short_period,
+    feedback_plus_signal,
+    position_channel,
+    record,
+    simulate_linear,
+)
+from torchcontain.experiments.learner_bench import bench_learner
+from torchcontain.experiments.lq import learn_lq, lq_setups, record_buffer
 from torchcontain.irl import (
     Adam,
     BatchedMLP,
@@ -28,16 +36,8 @@ from torchcontain.irl import (
     simpson_discount_weights,
     value_gradient,
 )
-from torchcontain.experiments.learner_bench import bench_learner
-from torchcontain.experiments.lq import learn_lq, lq_setups, record_buffer
 from torchcontain.irl.initial import identify_linear, initial_gain_from_data
-from torchcontain.control.linear import (
-    f16_short_period,
-    feedback_plus_signal,
-    position_channel,
-    record,
-    simulate_linear,
-)
+from torchcontain.sim.integrators import rk4_step
 from torchcontain.sim.signals import SumOfSinusoids
 
 F64 = torch.float64

@@ -18,20 +18,29 @@ from torchcontain.workflow.plotting import FIGURE_NAMES, make_paper_figures, plo
 
 # Decay rates and amplitudes of the synthetic errors (closed forms checked below).
 LAM_P, LAM_A, LAM_O = 0.8, 2.0, 1.5
-A_P = np.array([6.0, 4.0, 3.0, 5.0])          # initial position-error norms [m]
-A_A = np.radians([20.0, 10.0, 15.0, 5.0])     # initial attitude-error amplitudes [rad]
+A_P = np.array([6.0, 4.0, 3.0, 5.0])  # initial position-error norms [m]
+A_A = np.radians([20.0, 10.0, 15.0, 5.0])  # initial attitude-error amplitudes [rad]
 A_O = np.array([3.0, 2.0, 1.0, 4.0])
 # Targets of the followers as convex combinations of the 5 leaders (distinct, interior).
-WEIGHTS = np.array([[0.4, 0.2, 0.2, 0.1, 0.1], [0.1, 0.4, 0.2, 0.2, 0.1],
-                    [0.1, 0.1, 0.4, 0.2, 0.2], [0.2, 0.1, 0.1, 0.2, 0.4]])
-LEADER0 = np.array([[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0],
-                    [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]])  # the paper's initial leader positions
+WEIGHTS = np.array(
+    [
+        [0.4, 0.2, 0.2, 0.1, 0.1],
+        [0.1, 0.4, 0.2, 0.2, 0.1],
+        [0.1, 0.1, 0.4, 0.2, 0.2],
+        [0.2, 0.1, 0.1, 0.2, 0.4],
+    ]
+)
+LEADER0 = np.array(
+    [[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0], [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]]
+)  # the paper's initial leader positions
 
 
 def synthetic_traj(t_end: float = 20.0, dt: float = 0.01) -> dict[str, np.ndarray]:
     t = np.arange(round(t_end / dt) + 1) * dt
-    drift = np.stack((2.0 * t ** 1.5, 0.5 * np.sin(0.5 * t), 0.2 * t), -1)   # common leader motion
-    leader = LEADER0[None] + drift[:, None, :] + 0.3 * np.sin(t)[:, None, None] * LEADER0[None] / 9.0
+    drift = np.stack((2.0 * t**1.5, 0.5 * np.sin(0.5 * t), 0.2 * t), -1)  # common leader motion
+    leader = (
+        LEADER0[None] + drift[:, None, :] + 0.3 * np.sin(t)[:, None, None] * LEADER0[None] / 9.0
+    )
     ref = np.einsum("fl,tlk->tfk", WEIGHTS, leader)
     direction = np.array([[1.0, 0.0, 0.0], [0.0, 0.6, 0.8], [0.0, 0.0, -1.0], [0.6, -0.8, 0.0]])
     err = A_P[None, :, None] * np.exp(-LAM_P * t)[:, None, None] * direction[None]
@@ -39,26 +48,42 @@ def synthetic_traj(t_end: float = 20.0, dt: float = 0.01) -> dict[str, np.ndarra
     att_ref = 0.1 * np.stack((np.sin(t), np.cos(t), 0 * t), -1)[:, None, :].repeat(4, 1)
     att_err = A_A[None, :, None] * np.exp(-LAM_A * t)[:, None, None] * np.array([1.0, -0.5, 0.25])
     att = att_ref + att_err
-    att[:, 1, 2] += 2 * np.pi          # a yaw that went once around: the metric must wrap it
+    att[:, 1, 2] += 2 * np.pi  # a yaw that went once around: the metric must wrap it
     obs = A_O[None] * np.exp(-LAM_O * t)[:, None]
-    return {"t": t, "leader_pos": leader, "follower_pos": follower, "follower_ref_pos": ref,
-            "follower_att": att, "follower_att_ref": att_ref, "observer_error": obs}
+    return {
+        "t": t,
+        "leader_pos": leader,
+        "follower_pos": follower,
+        "follower_ref_pos": ref,
+        "follower_att": att,
+        "follower_att_ref": att_ref,
+        "observer_error": obs,
+    }
 
 
 def test_wrap_angle():
     a = np.array([0.0, np.pi, -np.pi, 3 * np.pi, 2 * np.pi + 0.1, -0.1 - 4 * np.pi])
-    np.testing.assert_allclose(wrap_angle(a), [0.0, np.pi, np.pi, np.pi, 0.1, -0.1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        wrap_angle(a), [0.0, np.pi, np.pi, np.pi, 0.1, -0.1], rtol=0, atol=1e-12
+    )
 
 
 def test_flight_metrics_closed_forms():
     traj = synthetic_traj()
     m = flight_metrics(traj)
-    np.testing.assert_allclose(m["position_error_max_m_after_7s"], A_P.max() * math.exp(-LAM_P * 7), rtol=1e-12)
+    np.testing.assert_allclose(
+        m["position_error_max_m_after_7s"], A_P.max() * math.exp(-LAM_P * 7), rtol=1e-12
+    )
     np.testing.assert_allclose(m["position_error_max_m"], A_P.max(), rtol=1e-12)
-    np.testing.assert_allclose(m["attitude_error_max_deg_after_3s"],
-                               math.degrees(A_A.max() * math.exp(-LAM_A * 3)), rtol=1e-9)
+    np.testing.assert_allclose(
+        m["attitude_error_max_deg_after_3s"],
+        math.degrees(A_A.max() * math.exp(-LAM_A * 3)),
+        rtol=1e-9,
+    )
     np.testing.assert_allclose(m["attitude_error_max_deg"], math.degrees(A_A.max()), rtol=1e-12)
-    np.testing.assert_allclose(m["observer_error_max_final"], A_O.max() * math.exp(-LAM_O * 20), rtol=1e-12)
+    np.testing.assert_allclose(
+        m["observer_error_max_final"], A_O.max() * math.exp(-LAM_O * 20), rtol=1e-12
+    )
     # Final separation of the targets (the position errors have decayed to ~1e-6 m by then).
     p = traj["follower_pos"][-1]
     sep = min(np.linalg.norm(p[i] - p[j]) for i in range(4) for j in range(i + 1, 4))
@@ -76,13 +101,22 @@ def test_flight_metrics_uses_given_hull_distance_and_thresholds():
     t = traj["t"]
     traj["hull_distance"] = np.stack([np.exp(-t) * (i + 1) for i in range(4)], -1)
     m = flight_metrics(traj, position_after=5.0, attitude_after=2.5, hull_after=11.0)
-    assert set(m) == {"position_error_max_m_after_5s", "attitude_error_max_deg_after_2.5s",
-                      "observer_error_max_final", "hull_distance_max_m_final", "hull_distance_max_m_after_11s",
-                      "min_follower_separation_m_final", "position_error_max_m", "attitude_error_max_deg",
-                      "t_final_s"}
+    assert set(m) == {
+        "position_error_max_m_after_5s",
+        "attitude_error_max_deg_after_2.5s",
+        "observer_error_max_final",
+        "hull_distance_max_m_final",
+        "hull_distance_max_m_after_11s",
+        "min_follower_separation_m_final",
+        "position_error_max_m",
+        "attitude_error_max_deg",
+        "t_final_s",
+    }
     np.testing.assert_allclose(m["hull_distance_max_m_after_11s"], 4 * math.exp(-11.0), rtol=1e-12)
     np.testing.assert_allclose(m["hull_distance_max_m_final"], 4 * math.exp(-12.0), rtol=1e-12)
-    np.testing.assert_allclose(m["position_error_max_m_after_5s"], A_P.max() * math.exp(-LAM_P * 5), rtol=1e-12)
+    np.testing.assert_allclose(
+        m["position_error_max_m_after_5s"], A_P.max() * math.exp(-LAM_P * 5), rtol=1e-12
+    )
 
 
 def test_flight_metrics_tracked_reference_optional():
@@ -92,11 +126,17 @@ def test_flight_metrics_tracked_reference_optional():
     m = flight_metrics(traj)
     # Error to the tracked (smoothed) reference = att_err - lag; its max after 3 s is at t = 3 s.
     t3 = 3.0
-    expected = max(abs(A_A[i] * math.exp(-LAM_A * t3) * w - math.radians(0.5) * math.exp(-t3))
-                   for i in range(4) for w in (1.0, -0.5, 0.25))
-    np.testing.assert_allclose(m["attitude_error_to_tracked_ref_max_deg_after_3s"], math.degrees(expected),
-                               rtol=1e-9)
-    assert "attitude_error_to_tracked_ref_max_deg_after_3s" not in flight_metrics(synthetic_traj(t_end=6.0))
+    expected = max(
+        abs(A_A[i] * math.exp(-LAM_A * t3) * w - math.radians(0.5) * math.exp(-t3))
+        for i in range(4)
+        for w in (1.0, -0.5, 0.25)
+    )
+    np.testing.assert_allclose(
+        m["attitude_error_to_tracked_ref_max_deg_after_3s"], math.degrees(expected), rtol=1e-9
+    )
+    assert "attitude_error_to_tracked_ref_max_deg_after_3s" not in flight_metrics(
+        synthetic_traj(t_end=6.0)
+    )
 
 
 def test_flight_metrics_nan_for_unflown_interval():
@@ -110,7 +150,9 @@ def test_follower_hull_distance_exact_outside_a_box():
     cube = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 2.0) for z in (0.0, 3.0)])
     pts = np.array([[0.5, 1.0, 1.5], [1.5, 1.0, 1.5], [2.0, 3.0, 3.0], [0.5, -0.25, 4.0]])
     d = follower_hull_distance(cube[None], pts[None])[0]
-    np.testing.assert_allclose(d, [0.0, 0.5, math.sqrt(2.0), math.hypot(0.25, 1.0)], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(
+        d, [0.0, 0.5, math.sqrt(2.0), math.hypot(0.25, 1.0)], rtol=0, atol=1e-13
+    )
 
 
 def test_validate_trajectory_errors():

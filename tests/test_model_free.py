@@ -18,9 +18,9 @@ import torch
 
 from torchcontain import experiments as tr
 from torchcontain.experiments import collection, evaluation
-from torchcontain.workflow.config import load_config, ExperimentConfig
-from torchcontain.sim.params import QuadrotorParams
 from torchcontain.experiments.scenarios import paper_scenario
+from torchcontain.sim.params import QuadrotorParams
+from torchcontain.workflow.config import ExperimentConfig, load_config
 
 pytestmark = pytest.mark.slow
 
@@ -46,13 +46,18 @@ def paper_run():
 # A plant that is not the paper's: b_Theta x2 (l_t, k_tau x2), J x4 (so the attitude input
 # gain b_Theta/J halves: the behaviour attitude loop stays within RK4's stability region at
 # sim.position_dt), m x1.3 (b_p = 1/1.3, D_p = I/1.3).
-OTHER = ["scenario.vehicle.m=1.3", "scenario.vehicle.J=[0.052e-3,0.060e-3,0.0304e-3]",
-         "scenario.vehicle.l_t=[87.3,88.36]", "scenario.vehicle.k_tau=237.08"]
+OTHER = [
+    "scenario.vehicle.m=1.3",
+    "scenario.vehicle.J=[0.052e-3,0.060e-3,0.0304e-3]",
+    "scenario.vehicle.l_t=[87.3,88.36]",
+    "scenario.vehicle.k_tau=237.08",
+]
 
 
 @pytest.fixture(scope="module")
 def other_run():
     from torchcontain.experiments.scenarios import scenario_from_config
+
     cfg = load_config(ExperimentConfig, None, OTHER)
     sc = scenario_from_config(cfg.scenario)
     return cfg, sc, _train(cfg, sc)
@@ -73,8 +78,7 @@ def test_another_plant_is_learned_from_its_own_data(paper_run, other_run):
     cfg_o, sc_o, run_o = other_run
     K_o = tr.model_based_gains(sc_o, cfg_o.learner)
     K_p = tr.model_based_gains(sc_p, cfg_p.learner)
-    learned = {"position": run_o.position_policy().K,
-               "attitude": run_o.attitude_policy().K}
+    learned = {"position": run_o.position_policy().K, "attitude": run_o.attitude_policy().K}
     for c in ("position", "attitude"):
         assert _rel(learned[c], K_o[c]) < 1e-2, c
     torch.testing.assert_close(run_o.b_p_hat(), sc_o.params.b_p, rtol=1e-9, atol=0)
@@ -94,17 +98,40 @@ def test_another_plant_is_learned_from_its_own_data(paper_run, other_run):
 def test_vehicle_numbers_do_not_leak(monkeypatch):
     """Bit-equal weights whether or not the code could read the true vehicle numbers (a small
     configuration: bit-equality does not need accuracy, >= 57 intervals per learner do)."""
-    cfg = load_config(ExperimentConfig, None, [
-        "learner.attitude.n_intervals=64", "learner.attitude.max_iterations=3",
-        "sim.position_dt=0.004", "learner.position.delta_T=0.064", "learner.position.n_intervals=60",
-        "learner.position.warmup_s=0.2", "learner.position.max_iterations=3"])
+    cfg = load_config(
+        ExperimentConfig,
+        None,
+        [
+            "learner.attitude.n_intervals=64",
+            "learner.attitude.max_iterations=3",
+            "sim.position_dt=0.004",
+            "learner.position.delta_T=0.064",
+            "learner.position.n_intervals=60",
+            "learner.position.warmup_s=0.2",
+            "learner.position.max_iterations=3",
+        ],
+    )
     sc = paper_scenario()
     truth = sc.params
-    wrong = QuadrotorParams(m=truth.m * 3.0, J=truth.J * 7.0, k_omega=truth.k_omega * 0.5,
-                            l_t=truth.l_t * 5.0, k_tau=truth.k_tau * 11.0)
+    wrong = QuadrotorParams(
+        m=truth.m * 3.0,
+        J=truth.J * 7.0,
+        k_omega=truth.k_omega * 0.5,
+        l_t=truth.l_t * 5.0,
+        k_tau=truth.k_tau * 11.0,
+    )
+
     def flight(trainer, scenario):
-        return tr.fly(scenario, trainer.position_policy(), trainer.attitude_policy(), cfg.control,
-                      trainer.b_p_hat(), 0.3, cfg.sim.dt, cfg.sim.integrator)[0]
+        return tr.fly(
+            scenario,
+            trainer.position_policy(),
+            trainer.attitude_policy(),
+            cfg.control,
+            trainer.b_p_hat(),
+            0.3,
+            cfg.sim.dt,
+            cfg.sim.integrator,
+        )[0]
 
     base_run = _train(cfg, sc)
     base, base_flight = base_run.payload(include_replay=False), flight(base_run, sc)

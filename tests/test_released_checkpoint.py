@@ -9,9 +9,15 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchcontain.experiments import (
+    CHECKPOINT_KEYS,
+    estimates_b_p_hat,
+    learned_gains,
+    load_policies,
+    model_based_gains,
+)
 from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.workflow.config import ExperimentConfig, from_dict
-from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, learned_gains, load_policies, model_based_gains
 
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
 
@@ -19,7 +25,7 @@ CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
 def test_released_checkpoint_loads_with_weights_only():
     payload = torch.load(CKPT, map_location="cpu", weights_only=True)
     assert set(CHECKPOINT_KEYS) <= set(payload)
-    assert payload["replay"] is None                      # policies only: small
+    assert payload["replay"] is None  # policies only: small
     assert CKPT.stat().st_size < 1_000_000
     assert payload["counters"]["stage"] == "done"
     K = learned_gains(load_policies(payload))
@@ -37,13 +43,18 @@ def test_released_policies_are_the_game_are_gains_of_the_paper_plant():
     for c, tol in (("position", 3e-4), ("attitude", 1e-3)):
         rel = (K[c] - K_mb[c]).abs().amax(dim=(1, 2)) / K_mb[c].abs().amax(dim=(1, 2))
         assert rel.max() < tol, c
-    torch.testing.assert_close(estimates_b_p_hat(payload["estimates"]), torch.ones(4, dtype=torch.float64),
-                               rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        estimates_b_p_hat(payload["estimates"]),
+        torch.ones(4, dtype=torch.float64),
+        rtol=1e-9,
+        atol=0,
+    )
 
 
 @pytest.mark.slow
 def test_released_checkpoint_meets_the_papers_claims(tmp_path):
     from train.evaluate import main
+
     metrics = main(["--checkpoint", str(CKPT), "--out", str(tmp_path / "eval"), "--quiet"])
     assert metrics["position_error_max_m_after_7s"] < 0.5
     assert metrics["attitude_error_max_deg_after_3s"] < 0.2
@@ -54,4 +65,6 @@ def test_released_checkpoint_meets_the_papers_claims(tmp_path):
     assert metrics["position_error_max_m_after_7s"] <= 1.1 * mb["position_error_max_m_after_7s"]
     assert metrics["attitude_error_max_deg_after_3s"] <= 1.1 * mb["attitude_error_max_deg_after_3s"]
     on_disk = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-    assert math.isclose(on_disk["position_error_max_m_after_7s"], metrics["position_error_max_m_after_7s"])
+    assert math.isclose(
+        on_disk["position_error_max_m_after_7s"], metrics["position_error_max_m_after_7s"]
+    )

@@ -20,11 +20,17 @@ from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_
 
 # The tags the training workflow must write (issue: TensorBoard monitoring).
 ISSUE_TAGS = [
-    "train/bellman_residual/position", "train/bellman_residual/attitude",
-    "train/policy_change_u/position", "train/policy_change_u/attitude",
-    "train/policy_change_delta/position", "train/policy_change_delta/attitude",
-    "train/condition_number/position", "train/condition_number/attitude",
-    "eval/position_error_max_m", "eval/attitude_error_max_deg", "eval/hull_distance_max_m",
+    "train/bellman_residual/position",
+    "train/bellman_residual/attitude",
+    "train/policy_change_u/position",
+    "train/policy_change_u/attitude",
+    "train/policy_change_delta/position",
+    "train/policy_change_delta/attitude",
+    "train/condition_number/position",
+    "train/condition_number/attitude",
+    "eval/position_error_max_m",
+    "eval/attitude_error_max_deg",
+    "eval/hull_distance_max_m",
     "time/sim_steps_per_s",
 ]
 
@@ -36,6 +42,7 @@ def _events(run_dir) -> EventAccumulator:
 
 
 # ---------------------------------------------------------------- run directories
+
 
 def test_make_run_dir_never_overwrites(tmp_path):
     a = make_run_dir(tmp_path / "runs", "paper")
@@ -61,13 +68,20 @@ def test_make_run_dir_never_overwrites(tmp_path):
 
 # ---------------------------------------------------------------- TensorBoard
 
+
 def test_events_contain_namespaced_tags_with_values(tmp_path):
     values = {tag: 0.5 + i for i, tag in enumerate(ISSUE_TAGS)}
     with RunLogger(tmp_path) as log:
         for step in range(3):
-            log.scalars({tag: torch.tensor(v * (step + 1)) if i % 3 == 0 else
-                         (np.float64(v * (step + 1)) if i % 3 == 1 else v * (step + 1))
-                         for i, (tag, v) in enumerate(values.items())}, step)
+            log.scalars(
+                {
+                    tag: torch.tensor(v * (step + 1))
+                    if i % 3 == 0
+                    else (np.float64(v * (step + 1)) if i % 3 == 1 else v * (step + 1))
+                    for i, (tag, v) in enumerate(values.items())
+                },
+                step,
+            )
         log.hparams_table(ExperimentConfig())
         log.text("config/notes", "**bold**")
         fig, ax = plt.subplots()
@@ -93,15 +107,14 @@ def test_events_contain_namespaced_tags_with_values(tmp_path):
 
 def test_resume_with_purge_step_continues_curves(tmp_path):
     with RunLogger(tmp_path) as log:
-        for step in range(7):        # checkpoint after step 4, killed after logging step 6
+        for step in range(7):  # checkpoint after step 4, killed after logging step 6
             log.scalar("train/bellman_residual/position", 10.0 + step, step)
     with RunLogger(tmp_path, purge_step=5) as log:
         for step in range(5, 10):
             log.scalar("train/bellman_residual/position", 100.0 + step, step)
     ev = _events(tmp_path).Scalars("train/bellman_residual/position")
     assert [e.step for e in ev] == list(range(10))
-    assert [e.value for e in ev] == [10.0 + s for s in range(5)] + [100.0 + s for s in
-                                                                    range(5, 10)]
+    assert [e.value for e in ev] == [10.0 + s for s in range(5)] + [100.0 + s for s in range(5, 10)]
 
 
 def test_tag_and_value_checks(tmp_path):
@@ -151,6 +164,7 @@ def test_disabled_logger_writes_nothing_but_checks(tmp_path):
 
 
 # ---------------------------------------------------------------- progress bars
+
 
 class _TTY(io.StringIO):
     def isatty(self):

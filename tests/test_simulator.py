@@ -1,6 +1,5 @@
 """The team simulator against scipy, batching, equilibria, diagnostics and bad input (float64)."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -15,7 +14,13 @@ from torchcontain.sim.params import GRAVITY, QuadrotorParams
 from torchcontain.sim.simulator import NonFiniteStateError, TeamSimulator, TeamState, Trajectory
 
 D64 = torch.float64
-LEADERS0 = [[-0.5, -0.4, -8.7], [-7.7, -4.8, -0.2], [-0.1, 0.2, 0.0], [-0.5, 9.0, -0.5], [-7.3, 5.0, 1.0]]
+LEADERS0 = [
+    [-0.5, -0.4, -8.7],
+    [-7.7, -4.8, -0.2],
+    [-0.1, 0.2, 0.0],
+    [-0.5, 9.0, -0.5],
+    [-7.3, 5.0, 1.0],
+]
 FOLLOWERS0 = [[8.0, 5.0, 0.0], [-2.0, 3.0, -4.0], [1.0, 6.0, 2.0], [0.2, 8.4, 0.1]]
 
 
@@ -70,9 +75,18 @@ class HoverPD:
 
 def scipy_reference(sim, state0, controller, t_eval, method="DOP853"):
     W = state0.followers.shape[0]
-    rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).reshape(W, -1), controller).reshape(-1).numpy()
-    sol = solve_ivp(rhs, (float(t_eval[0]), float(t_eval[-1])), state0.pack().reshape(-1).numpy(), method=method,
-                    rtol=1e-10, atol=1e-12, t_eval=t_eval)
+    rhs = lambda t, y: (
+        sim.rhs(t, torch.from_numpy(y).reshape(W, -1), controller).reshape(-1).numpy()
+    )
+    sol = solve_ivp(
+        rhs,
+        (float(t_eval[0]), float(t_eval[-1])),
+        state0.pack().reshape(-1).numpy(),
+        method=method,
+        rtol=1e-10,
+        atol=1e-12,
+        t_eval=t_eval,
+    )
     assert sol.success, sol.message
     return torch.from_numpy(sol.y.T.copy()).reshape(len(t_eval), W, -1)
 
@@ -92,21 +106,30 @@ def block_relative_error(traj: Trajectory, ref_flat, n_c=0):
 def test_open_loop_matches_dop853():
     sim = paper_sim()
     s0 = paper_state(sim)
-    u = QuadrotorParams.paper().hover_command() * 1.02 + torch.tensor([0.0, 2e-6, -1e-6, 1e-6], dtype=D64)
+    u = QuadrotorParams.paper().hover_command() * 1.02 + torch.tensor(
+        [0.0, 2e-6, -1e-6, 1e-6], dtype=D64
+    )
     ctrl = lambda t, s: u.expand(s.followers.shape[0], 4, 4)
     traj = sim.rollout(s0, ctrl, 2.0, record_every=100)
     ref = scipy_reference(sim, s0, ctrl, traj.t.numpy())
     err = block_relative_error(traj, ref)
     assert max(err.values()) <= 1e-8, err
-    assert traj.followers[-1, 0, :, 6:9].abs().max() > 0.05     # the vehicles really rotated
+    assert traj.followers[-1, 0, :, 6:9].abs().max() > 0.05  # the vehicles really rotated
 
 
 def test_closed_loop_matches_dop853():
     sim = paper_sim()
     s0 = paper_state(sim)
     # Observers start at the leaders' centroid, so the followers have somewhere to go.
-    s0 = s0._replace(observers=torch.cat([s0.leaders[..., :3].mean(1, keepdim=True).expand(1, 4, 3),
-                                          torch.zeros(1, 4, 3, dtype=D64)], -1))
+    s0 = s0._replace(
+        observers=torch.cat(
+            [
+                s0.leaders[..., :3].mean(1, keepdim=True).expand(1, 4, 3),
+                torch.zeros(1, 4, 3, dtype=D64),
+            ],
+            -1,
+        )
+    )
     ctrl = HoverPD(sim)
     traj = sim.rollout(s0, ctrl, 2.0, record_every=100)
     assert not traj.saturated.any()
@@ -117,8 +140,12 @@ def test_closed_loop_matches_dop853():
     k = 7
     rate, info = sim.evaluate(traj.t[k], traj.state(k), ctrl)
     torch.testing.assert_close(traj.u_cmd[k], info.u_cmd, rtol=0, atol=0)
-    torch.testing.assert_close(traj.accel[k], torch.cat([rate.followers[..., 3:6], rate.followers[..., 9:]], -1),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        traj.accel[k],
+        torch.cat([rate.followers[..., 3:6], rate.followers[..., 9:]], -1),
+        rtol=0,
+        atol=0,
+    )
     torch.testing.assert_close(traj.signals["Theta_r"][k], info.signals["Theta_r"], rtol=0, atol=0)
     torch.testing.assert_close(traj.xi_dot[k], rate.observers, rtol=0, atol=0)
     # The followers are pulled towards their references.
@@ -130,10 +157,12 @@ def test_closed_loop_matches_dop853():
 def random_team_states(sim, W, seed):
     g = torch.Generator().manual_seed(seed)
     s = paper_state(sim, W)
-    return TeamState(s.leaders + torch.randn(W, 5, 6, generator=g, dtype=D64),
-                     s.observers + torch.randn(W, 4, 6, generator=g, dtype=D64),
-                     s.followers + 0.1 * torch.randn(W, 4, 12, generator=g, dtype=D64),
-                     s.ctrl)
+    return TeamState(
+        s.leaders + torch.randn(W, 5, 6, generator=g, dtype=D64),
+        s.observers + torch.randn(W, 4, 6, generator=g, dtype=D64),
+        s.followers + 0.1 * torch.randn(W, 4, 12, generator=g, dtype=D64),
+        s.ctrl,
+    )
 
 
 def test_world_in_a_batch_of_1000_equals_world_alone():
@@ -142,9 +171,9 @@ def test_world_in_a_batch_of_1000_equals_world_alone():
     s0 = random_team_states(sim, 1000, seed=1)
     batch = sim.rollout(s0, ctrl, 0.02, record_every=10)
     for w in (0, 417, 999):
-        alone = sim.rollout(TeamState(*(v[w:w + 1] for v in s0)), ctrl, 0.02, record_every=10)
+        alone = sim.rollout(TeamState(*(v[w : w + 1] for v in s0)), ctrl, 0.02, record_every=10)
         for name in ("leaders", "observers", "followers", "u_applied", "accel", "xi_dot"):
-            a, b = getattr(batch, name)[:, w:w + 1], getattr(alone, name)
+            a, b = getattr(batch, name)[:, w : w + 1], getattr(alone, name)
             assert (a - b).abs().max() <= 1e-12 * b.abs().max(), name
 
 
@@ -152,8 +181,13 @@ def test_heterogeneous_worlds_with_per_world_params_rk4_and_ros2():
     W = 3
     g = torch.Generator().manual_seed(2)
     base = QuadrotorParams.paper()
-    P = QuadrotorParams(m=1.0 + 0.3 * torch.rand(W, 4, generator=g, dtype=D64), J=base.J, k_omega=base.k_omega,
-                        l_t=base.l_t, k_tau=base.k_tau)
+    P = QuadrotorParams(
+        m=1.0 + 0.3 * torch.rand(W, 4, generator=g, dtype=D64),
+        J=base.J,
+        k_omega=base.k_omega,
+        l_t=base.l_t,
+        k_tau=base.k_tau,
+    )
     A, pin = ring_graph()
     for integrator in ("rk4", "ros2"):
         sim = TeamSimulator(P, A, pin, integrator=integrator)
@@ -161,10 +195,16 @@ def test_heterogeneous_worlds_with_per_world_params_rk4_and_ros2():
         s0 = random_team_states(sim, W, seed=3)
         batch = sim.rollout(s0, ctrl, 0.02, record_every=20)
         for w in range(W):
-            Pw = QuadrotorParams(m=P.m[w], J=P.J[w], k_omega=P.k_omega[w], l_t=P.l_t[w], k_tau=P.k_tau[w])
+            Pw = QuadrotorParams(
+                m=P.m[w], J=P.J[w], k_omega=P.k_omega[w], l_t=P.l_t[w], k_tau=P.k_tau[w]
+            )
             sim_w = TeamSimulator(Pw, A, pin, integrator=integrator)
-            alone = sim_w.rollout(TeamState(*(v[w:w + 1] for v in s0)), HoverPD(sim_w), 0.02, record_every=20)
-            d = (batch.followers[:, w:w + 1] - alone.followers).abs().max() / alone.followers.abs().max()
+            alone = sim_w.rollout(
+                TeamState(*(v[w : w + 1] for v in s0)), HoverPD(sim_w), 0.02, record_every=20
+            )
+            d = (
+                batch.followers[:, w : w + 1] - alone.followers
+            ).abs().max() / alone.followers.abs().max()
             assert d <= 1e-12, (integrator, w, d)
 
 
@@ -173,9 +213,9 @@ def test_hover_is_an_equilibrium_of_the_team():
     s0 = paper_state(sim, 2)
     hover = sim.params.hover_command()
     traj = sim.rollout(s0, lambda t, s: hover.expand(2, 4, 4), 0.5, record_every=100)
-    assert torch.equal(traj.followers[-1], s0.followers)        # exactly: every rate is 0
+    assert torch.equal(traj.followers[-1], s0.followers)  # exactly: every rate is 0
     assert not traj.accel.any() and not traj.saturated.any()
-    assert (traj.leaders[-1] - s0.leaders).abs().max() > 0.1     # while the leaders fly
+    assert (traj.leaders[-1] - s0.leaders).abs().max() > 0.1  # while the leaders fly
 
 
 def test_step_is_rk4_on_rhs_and_observer_rate_is_eq7():
@@ -186,13 +226,20 @@ def test_step_is_rk4_on_rhs_and_observer_rate_is_eq7():
     ref = integrators.rk4_step(lambda tt, x: sim.rhs(tt, x, ctrl), t, s0.pack(), sim.dt)
     torch.testing.assert_close(sim.step(t, s0, ctrl).pack(), ref, rtol=0, atol=0)
     A, pin = ring_graph()
-    torch.testing.assert_close(sim.observer_rate(s0),
-                               observer_rhs(s0.observers, s0.leaders, A, pin, paper_leader_dynamics, 10.0),
-                               rtol=1e-15, atol=1e-14)
+    torch.testing.assert_close(
+        sim.observer_rate(s0),
+        observer_rhs(s0.observers, s0.leaders, A, pin, paper_leader_dynamics, 10.0),
+        rtol=1e-15,
+        atol=1e-14,
+    )
     rate, info = sim.evaluate(t, s0, ctrl)
     d_p, d_t = PaperDisturbance(torque_scale=1e-5)(t, 4, 4, D64, "cpu")
-    torch.testing.assert_close(rate.followers, follower_rhs(s0.followers, info.u_applied, d_p, d_t, sim.params),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        rate.followers,
+        follower_rhs(s0.followers, info.u_applied, d_p, d_t, sim.params),
+        rtol=0,
+        atol=0,
+    )
     torch.testing.assert_close(rate.leaders, paper_leader_dynamics(s0.leaders), rtol=0, atol=0)
     torch.testing.assert_close(info.d_theta, d_t, rtol=0, atol=0)
     adv = sim.advance(t, s0, ctrl, 3)
@@ -205,7 +252,9 @@ def test_step_is_rk4_on_rhs_and_observer_rate_is_eq7():
 def test_saturation_is_reported_and_applied_commands_are_feasible():
     sim = paper_sim(w2_max=4.0)
     s0 = paper_state(sim)
-    u = torch.tensor([[9.81, 0, 0, 0], [9.81, 5.0, 0, 0], [20.0, 0, 0, 0], [1.0, 0, 0, 0.5]], dtype=D64)
+    u = torch.tensor(
+        [[9.81, 0, 0, 0], [9.81, 5.0, 0, 0], [20.0, 0, 0, 0], [1.0, 0, 0, 0.5]], dtype=D64
+    )
     traj = sim.rollout(s0, lambda t, s: u.expand(1, 4, 4), 0.002)
     assert traj.saturated[0, 0].tolist() == [False, True, True, False]
     torch.testing.assert_close(traj.u_cmd[0, 0], u, rtol=0, atol=0)
@@ -224,8 +273,20 @@ def test_trajectory_records_and_npz(tmp_path):
     path = tmp_path / "traj.npz"
     traj.save_npz(path)
     data = np.load(path)
-    for key in ("t", "leaders", "observers", "followers", "u_cmd", "u_applied", "saturated", "d_p", "d_theta",
-                "accel", "xi_dot", "signals/Theta_r"):
+    for key in (
+        "t",
+        "leaders",
+        "observers",
+        "followers",
+        "u_cmd",
+        "u_applied",
+        "saturated",
+        "d_p",
+        "d_theta",
+        "accel",
+        "xi_dot",
+        "signals/Theta_r",
+    ):
         assert key in data.files
     np.testing.assert_array_equal(data["followers"], traj.followers.numpy())
     seen = []
@@ -235,6 +296,7 @@ def test_trajectory_records_and_npz(tmp_path):
 
 class Integrating:
     """A controller with its own state: a per-follower integrator of the height error."""
+
     n_states = 1
 
     def __init__(self, sim):
@@ -259,8 +321,12 @@ def test_float32_runs_and_tracks_float64():
     sim64 = paper_sim()
     s64 = paper_state(sim64)
     A, pin = ring_graph()
-    sim32 = TeamSimulator(QuadrotorParams.paper(dtype=torch.float32), A.float(), pin.float(),
-                          disturbance=PaperDisturbance(torque_scale=1e-5))
+    sim32 = TeamSimulator(
+        QuadrotorParams.paper(dtype=torch.float32),
+        A.float(),
+        pin.float(),
+        disturbance=PaperDisturbance(torque_scale=1e-5),
+    )
     s32 = TeamState(*(v.float() for v in s64))
     a = sim64.rollout(s64, HoverPD(sim64), 0.2, record_every=100)
     b = sim32.rollout(s32, HoverPD(sim32), 0.2, record_every=100)
@@ -270,6 +336,7 @@ def test_float32_runs_and_tracks_float64():
 
 def test_accepts_a_graph_object():
     from torchcontain.sim.graph import CommunicationGraph
+
     A, pin = ring_graph()
     graph = CommunicationGraph(A, pin)
     sim = TeamSimulator(QuadrotorParams.paper(), graph)
@@ -306,7 +373,9 @@ def test_nonfinite_initial_state_is_rejected_with_its_location():
     sim = paper_sim()
     s = paper_state(sim, 2)
     s.observers[1, 3, 4] = float("inf")
-    with pytest.raises(NonFiniteStateError, match=r"world 1, observer 3 \(component v_y\).*initial state"):
+    with pytest.raises(
+        NonFiniteStateError, match=r"world 1, observer 3 \(component v_y\).*initial state"
+    ):
         sim.rollout(s, HoverPD(sim), 0.01)
 
 
@@ -335,7 +404,9 @@ def test_bad_inputs_raise_clear_errors():
     sim = TeamSimulator(P, A, pin)
     s = paper_state(sim)
     ctrl = HoverPD(sim)
-    with pytest.raises(ValueError, match=r"state\.followers must have shape \(W, 4, 12\) with W = 1.*\(1, 4, 11\)"):
+    with pytest.raises(
+        ValueError, match=r"state\.followers must have shape \(W, 4, 12\) with W = 1.*\(1, 4, 11\)"
+    ):
         sim.rollout(s._replace(followers=s.followers[..., :11]), ctrl, 0.01)
     with pytest.raises(ValueError, match=r"state\.leaders must have shape \(W, 5, 6\)"):
         sim.step(0.0, s._replace(leaders=s.leaders[:, :4]), ctrl)
@@ -345,18 +416,30 @@ def test_bad_inputs_raise_clear_errors():
         sim.rollout(s, ctrl, 0.0105)
     with pytest.raises(ValueError, match="record_every must be a positive int"):
         sim.rollout(s, ctrl, 0.01, record_every=0)
-    with pytest.raises(ValueError, match=r"controller: u must have shape \(W, n_f, 4\) = \(1, 4, 4\), got \(4, 4\)"):
+    with pytest.raises(
+        ValueError, match=r"controller: u must have shape \(W, n_f, 4\) = \(1, 4, 4\), got \(4, 4\)"
+    ):
         sim.rollout(s, lambda t, st: P.hover_command(), 0.01)
     with pytest.raises(ValueError, match=r"ctrl_dot must have shape"):
-        sim.rollout(s, lambda t, st: (P.hover_command().expand(1, 4, 4), torch.zeros(1, 4, 2, dtype=D64), {}), 0.01)
-    with pytest.raises(ValueError, match=r"controller: u is not finite at t = 0 s for world 0, follower 2"):
+        sim.rollout(
+            s,
+            lambda t, st: (P.hover_command().expand(1, 4, 4), torch.zeros(1, 4, 2, dtype=D64), {}),
+            0.01,
+        )
+    with pytest.raises(
+        ValueError, match=r"controller: u is not finite at t = 0 s for world 0, follower 2"
+    ):
         bad = P.hover_command().clone()
         bad[2, 1] = float("nan")
         sim.rollout(s, lambda t, st: bad.expand(1, 4, 4), 0.01)
     with pytest.raises(ValueError, match=r"flat_x must have shape \(W, 102\)"):
         sim.rhs(0.0, s.pack()[:, :-1], ctrl)
-    with pytest.raises(ValueError, match="parameters/graph are given for 2 worlds, the state has 1"):
-        P2 = QuadrotorParams(m=torch.ones(2, 4, dtype=D64), J=P.J, k_omega=P.k_omega, l_t=P.l_t, k_tau=P.k_tau)
+    with pytest.raises(
+        ValueError, match="parameters/graph are given for 2 worlds, the state has 1"
+    ):
+        P2 = QuadrotorParams(
+            m=torch.ones(2, 4, dtype=D64), J=P.J, k_omega=P.k_omega, l_t=P.l_t, k_tau=P.k_tau
+        )
         TeamSimulator(P2, A, pin).rollout(s, ctrl, 0.01)
     with pytest.raises(TypeError, match="TeamState"):
         sim.step(0.0, s.followers, ctrl)

@@ -8,13 +8,13 @@ import warnings
 import pytest
 import torch
 
-from torchcontain.workflow.config import ExperimentConfig
+from torchcontain import experiments as tr
+from torchcontain import paper
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
+from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.sim.graph import ObserverGainWarning
 from torchcontain.sim.observer import observer_error
-from torchcontain import paper
-from torchcontain.experiments.scenarios import paper_scenario
-from torchcontain import experiments as tr
+from torchcontain.workflow.config import ExperimentConfig
 
 
 @pytest.fixture(scope="module")
@@ -54,17 +54,26 @@ def test_observer_initialisations(setup):
 def test_model_based_gains_of_the_paper_plant(setup):
     _, _, K = setup
     # m = 1, so D_p = [0; I]: the LQ special case, K = -[4.0090 I, 5.7078 I] (tests/test_game.py).
-    torch.testing.assert_close(K["position"][:, :, :3], -4.0090 * torch.eye(3, dtype=torch.float64).expand(4, 3, 3),
-                               rtol=0, atol=1e-4)
-    torch.testing.assert_close(K["position"][:, :, 3:], -5.7078 * torch.eye(3, dtype=torch.float64).expand(4, 3, 3),
-                               rtol=0, atol=1e-4)
+    torch.testing.assert_close(
+        K["position"][:, :, :3],
+        -4.0090 * torch.eye(3, dtype=torch.float64).expand(4, 3, 3),
+        rtol=0,
+        atol=1e-4,
+    )
+    torch.testing.assert_close(
+        K["position"][:, :, 3:],
+        -5.7078 * torch.eye(3, dtype=torch.float64).expand(4, 3, 3),
+        rtol=0,
+        atol=1e-4,
+    )
 
 
 def _cascade_sim(sc, K, integrator, dt):
     cfg = ExperimentConfig()
     sim = tr.make_simulator(sc, dt, integrator)
-    ctrl = tr.make_cascade(sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]), cfg.control,
-                           sc.params.b_p)
+    ctrl = tr.make_cascade(
+        sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]), cfg.control, sc.params.b_p
+    )
     return sim, ctrl, tr.initial_state(sim, sc, ctrl)
 
 
@@ -93,11 +102,20 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(setup):
     (h = 1e-4 s: error ~h^2), and the attitude follows Theta_r itself."""
     cfg, _, K = setup
     from torchcontain.sim.signals import SumOfSinusoids
+
     sc = paper_scenario(observer_init="target")
     sim = tr.make_simulator(sc, 1e-4, "ros2w")
-    e_p = SumOfSinusoids.random((1, 4, 3), 3, 0.5, 0.5, 5.0, generator=torch.Generator().manual_seed(0))
-    ctrl = tr.make_cascade(sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]), cfg.control,
-                           sc.params.b_p, exploration_position=e_p)
+    e_p = SumOfSinusoids.random(
+        (1, 4, 3), 3, 0.5, 0.5, 5.0, generator=torch.Generator().manual_seed(0)
+    )
+    ctrl = tr.make_cascade(
+        sim,
+        LinearPolicy(K["position"]),
+        LinearPolicy(K["attitude"]),
+        cfg.control,
+        sc.params.b_p,
+        exploration_position=e_p,
+    )
     assert ctrl.uses_accelerometer and ctrl.soft_start == 1.0
     with torch.no_grad():
         traj = sim.rollout(tr.initial_state(sim, sc, ctrl), ctrl, 0.1)
@@ -126,6 +144,7 @@ def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(set
     # The learned-size attitude loop (eigenvalues ~ -3e7 1/s) cannot be integrated explicitly.
     sim, ctrl, s0 = _cascade_sim(sc, K, "rk4", 2e-3)
     from torchcontain.sim.simulator import NonFiniteStateError
+
     with pytest.raises(NonFiniteStateError):
         sim.rollout(s0, ctrl, 0.1)
 
@@ -139,17 +158,32 @@ def test_position_data_satisfy_the_channel_dynamics(setup):
     c = cfg.learner.position
     c.n_intervals = 10
     behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, 4))
-    buf, traj = tr.collect_position_data(sc, c, cfg.control, behaviour, sc.params.b_p, cfg.sim.position_dt,
-                                         "rk4", torch.Generator().manual_seed(0))
+    buf, traj = tr.collect_position_data(
+        sc,
+        c,
+        cfg.control,
+        behaviour,
+        sc.params.b_p,
+        cfg.sim.position_dt,
+        "rk4",
+        torch.Generator().manual_seed(0),
+    )
     # The same flight identifies b_p and, its force being excited, 1/m (both 1 for the paper).
     b_hat, report = tr.estimate_thrust_gain(traj, c.delta_T)
     torch.testing.assert_close(b_hat, torch.ones(4, dtype=torch.float64), rtol=1e-6, atol=0)
-    torch.testing.assert_close(torch.tensor(report["inv_m_hat"], dtype=torch.float64),
-                               torch.ones(4, dtype=torch.float64), rtol=1e-6, atol=0)
+    torch.testing.assert_close(
+        torch.tensor(report["inv_m_hat"], dtype=torch.float64),
+        torch.ones(4, dtype=torch.float64),
+        rtol=1e-6,
+        atol=0,
+    )
     d = buf.data()
     A, B, D = tr.channel_matrices(sc, "position")
-    rhs = (d.Z @ A.transpose(-1, -2).unsqueeze(1) + d.u @ B.transpose(-1, -2).unsqueeze(1)
-           + d.Delta @ D.transpose(-1, -2).unsqueeze(1))
+    rhs = (
+        d.Z @ A.transpose(-1, -2).unsqueeze(1)
+        + d.u @ B.transpose(-1, -2).unsqueeze(1)
+        + d.Delta @ D.transpose(-1, -2).unsqueeze(1)
+    )
     w = torch.ones(d.Z.shape[2], dtype=torch.float64)
     w[1:-1:2], w[2:-1:2] = 4.0, 2.0
     integral = (rhs * (w * d.dt / 3)[None, None, :, None]).sum(2)
@@ -162,12 +196,16 @@ def test_attitude_channel_learned_from_data_matches_the_game_are(setup):
     """The hover experiment plus Algorithm 1 recovers the game-ARE attitude gain of the true model
     (measured 1.7e-4 relative, seed 0); Delta is the torque as applied [N m], D = [0; 1/J]."""
     cfg, sc, K = setup
-    buf, traj = tr.collect_attitude_data(sc, cfg.learner.attitude, cfg.sim.attitude_dt, torch.Generator().manual_seed(0))
+    buf, traj = tr.collect_attitude_data(
+        sc, cfg.learner.attitude, cfg.sim.attitude_dt, torch.Generator().manual_seed(0)
+    )
     assert not traj.saturated.any()
     pi = tr.make_learner(buf, cfg.learner.attitude, seed=0)
     res = pi.run(cfg.learner.attitude.max_iterations)
     assert res.converged
-    rel = (pi.actor.gain() - K["attitude"]).flatten(1).norm(dim=1) / K["attitude"].flatten(1).norm(dim=1)
+    rel = (pi.actor.gain() - K["attitude"]).flatten(1).norm(dim=1) / K["attitude"].flatten(1).norm(
+        dim=1
+    )
     assert rel.max() < 1e-3
 
 
@@ -178,12 +216,31 @@ def test_world_policies_fly_each_world_as_alone(setup):
     batch's rounding and move the result by ~1e-6 relative, with or without WorldPolicies)."""
     cfg, sc, K = setup
     other = {c: 0.9 * K[c] for c in K}
-    alone = [tr.fly(sc, LinearPolicy(k["position"]), LinearPolicy(k["attitude"]), cfg.control, sc.params.b_p,
-                    0.2, 5e-3, "ros2")[0] for k in (K, other)]
-    both = tr.fly(sc, WorldPolicies([LinearPolicy(K["position"]), LinearPolicy(other["position"])]),
-                  WorldPolicies([LinearPolicy(K["attitude"]), LinearPolicy(other["attitude"])]),
-                  cfg.control, sc.params.b_p, 0.2, 5e-3, "ros2", n_worlds=2)
-    for a, b in zip(alone, both):
+    alone = [
+        tr.fly(
+            sc,
+            LinearPolicy(k["position"]),
+            LinearPolicy(k["attitude"]),
+            cfg.control,
+            sc.params.b_p,
+            0.2,
+            5e-3,
+            "ros2",
+        )[0]
+        for k in (K, other)
+    ]
+    both = tr.fly(
+        sc,
+        WorldPolicies([LinearPolicy(K["position"]), LinearPolicy(other["position"])]),
+        WorldPolicies([LinearPolicy(K["attitude"]), LinearPolicy(other["attitude"])]),
+        cfg.control,
+        sc.params.b_p,
+        0.2,
+        5e-3,
+        "ros2",
+        n_worlds=2,
+    )
+    for a, b in zip(alone, both, strict=True):
         for key in ("follower_pos", "follower_att", "follower_att_ref"):
             assert abs(a[key] - b[key]).max() <= 1e-9 * max(1.0, abs(a[key]).max()), key
     assert abs(both[0]["follower_att"] - both[1]["follower_att"]).max() > 1e-6

@@ -31,7 +31,12 @@ import numpy as np
 import pytest
 import torch
 
-from torchcontain.workflow.checkpoint import METADATA_KEYS, CheckpointError, load_checkpoint, save_checkpoint
+from torchcontain.workflow.checkpoint import (
+    METADATA_KEYS,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -666,12 +671,22 @@ def test_best_checkpoint_holds_the_finished_policies(workflow):
     assert payload["counters"]["stage"] == "done"
     latest = load_checkpoint(_latest(workflow["A"]))
     for c in ("attitude", "position"):
-        assert torch.equal(payload["policies"][c]["actor"]["weight"], latest["policies"][c]["actor"]["weight"])
+        assert torch.equal(
+            payload["policies"][c]["actor"]["weight"], latest["policies"][c]["actor"]["weight"]
+        )
 
 
 def test_library_errors_are_one_line_and_exit_2(tmp_path):
     """A bad --set value: one line naming the field, exit status 2, no traceback."""
-    r = subprocess.run(PAPER + ["--out", str(tmp_path / "bad"), "--quiet", "--set", "learner.position.gamma2=-1"],
-                       cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S)
+    r = subprocess.run(
+        PAPER + ["--out", str(tmp_path / "bad"), "--quiet", "--set", "learner.position.gamma2=-1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
     assert r.returncode == 2, r.stderr[-2000:]
-    assert r.stderr.strip().startswith("error: learner.position.gamma2:") and "Traceback" not in r.stderr
+    assert (
+        r.stderr.strip().startswith("error: learner.position.gamma2:")
+        and "Traceback" not in r.stderr
+    )

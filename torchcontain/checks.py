@@ -65,10 +65,14 @@ def check_symmetric(
     size = f"({n}, {n})" if n is not None else "(n, n)"
     expect = size if batch is None else f"{size} or ({batch}, {size[1:]}"
     try:
-        A = torch.as_tensor(M.detach() if isinstance(M, torch.Tensor) else M, dtype=torch.float64).cpu()
+        A = torch.as_tensor(
+            M.detach() if isinstance(M, torch.Tensor) else M, dtype=torch.float64
+        ).cpu()
     except (TypeError, ValueError, RuntimeError):
-        raise error(f"{name}: expected a {what} matrix of shape {expect}, got {type(M).__name__} "
-                    f"{str(M)[:60]}") from None
+        raise error(
+            f"{name}: expected a {what} matrix of shape {expect}, got {type(M).__name__} "
+            f"{str(M)[:60]}"
+        ) from None
     if shorthand and A.ndim == 0:
         if n is None:
             raise error(f"{name}: a number needs the dimension n to mean number * I")
@@ -80,7 +84,9 @@ def check_symmetric(
     ok_ndim = A.ndim == 2 or (batch is not None and A.ndim == 3 and A.shape[0] in (1, batch))
     k = A.shape[-1] if A.ndim else 0
     if not ok_ndim or A.shape[-2] != k or (n is not None and k != n):
-        raise error(f"{name}: expected a {what} matrix of shape {expect}, got shape {tuple(A.shape)}")
+        raise error(
+            f"{name}: expected a {what} matrix of shape {expect}, got shape {tuple(A.shape)}"
+        )
     if not bool(torch.isfinite(A).all()):
         raise error(f"{name}: expected a {what} matrix, got NaN or Inf entries")
     D = (A - A.mT).abs()
@@ -88,11 +94,15 @@ def check_symmetric(
         b = int(D.flatten(1).amax(1).argmax()) if A.ndim == 3 else None
         B, Db = (A, D) if b is None else (A[b], D[b])
         i, j = divmod(int(Db.argmax()), k)
-        raise error(f"{name}: expected a {what} matrix, got a non-symmetric one "
-                    f"({name}[{i},{j}] = {float(B[i, j]):g} != {name}[{j},{i}] = {float(B[j, i]):g})")
+        raise error(
+            f"{name}: expected a {what} matrix, got a non-symmetric one "
+            f"({name}[{i},{j}] = {float(B[i, j]):g} != {name}[{j},{i}] = {float(B[j, i]):g})"
+        )
     A = 0.5 * (A + A.mT)
     lam = torch.linalg.eigvalsh(A)
     lo, scale = float(lam.min()), max(float(lam.abs().max()), 1e-300)
-    if (definite and lo <= DEFINITE_RTOL * scale) or (not definite and lo < -SEMIDEFINITE_RTOL * scale):
+    if (definite and lo <= DEFINITE_RTOL * scale) or (
+        not definite and lo < -SEMIDEFINITE_RTOL * scale
+    ):
         raise error(f"{name}: expected a {what} matrix, got smallest eigenvalue {lo:.6g}")
     return A.to(dtype=dtype, device=device)

@@ -53,11 +53,11 @@ class BenchConfig:
     dtypes: tuple = ("float32", "float64")
     modes: tuple = ("eager", "compiled")
     devices: tuple = ("cpu",)
-    threads: tuple = ()            # CPU thread counts to time; () = (default, 1)
-    min_time: float = 0.25         # seconds per timed repeat
+    threads: tuple = ()  # CPU thread counts to time; () = (default, 1)
+    min_time: float = 0.25  # seconds per timed repeat
     repeats: int = 3
     quick: bool = False
-    sections: tuple = ()           # () = all
+    sections: tuple = ()  # () = all
     notes: list = field(default_factory=list)
 
 
@@ -128,7 +128,9 @@ def bench_vehicles(cfg: BenchConfig, report: dict) -> dict:
                 coeffs = follower_coefficients(P)
                 g = torch.Generator(device=device).manual_seed(0)
                 x = (0.1 * torch.randn(12, N, generator=g, dtype=dtype, device=device)).T
-                u = P.hover_command() + 1e-3 * torch.randn(N, 4, generator=g, dtype=dtype, device=device)
+                u = P.hover_command() + 1e-3 * torch.randn(
+                    N, 4, generator=g, dtype=dtype, device=device
+                )
                 step = lambda y: follower_rk4_step(y, u, None, None, coeffs, DT)
                 for mode in cfg.modes:
                     fn = step if mode == "eager" else _compile(step, device)
@@ -136,8 +138,17 @@ def bench_vehicles(cfg: BenchConfig, report: dict) -> dict:
                         for nt in _thread_counts(cfg, device):
                             torch.set_num_threads(nt)
                             s = best_time(lambda: fn(x), device, cfg.min_time, cfg.repeats)
-                            results.append({"vehicles": N, "dtype": dtype_name, "mode": mode, "device": device,
-                                            "threads": nt, "vehicle_steps_per_s": N / s, "step_us": 1e6 * s})
+                            results.append(
+                                {
+                                    "vehicles": N,
+                                    "dtype": dtype_name,
+                                    "mode": mode,
+                                    "device": device,
+                                    "threads": nt,
+                                    "vehicle_steps_per_s": N / s,
+                                    "step_us": 1e6 * s,
+                                }
+                            )
                     finally:
                         torch.set_num_threads(default_threads)
     return {"results": results}
@@ -156,12 +167,22 @@ class CascadePD:
 
     def __call__(self, t, s: TeamState):
         f, ref = s.followers, s.observers
-        a = (self.kp * (ref[..., :3] - f[..., :3]) + self.kd * (ref[..., 3:] - f[..., 3:6])
-             + self.sim.observer_rate(s)[..., 3:6] + self.g)
+        a = (
+            self.kp * (ref[..., :3] - f[..., :3])
+            + self.kd * (ref[..., 3:] - f[..., 3:6])
+            + self.sim.observer_rate(s)[..., 3:6]
+            + self.g
+        )
         n = a.norm(dim=-1, keepdim=True)
         z = a / n
-        Th_r = torch.stack([torch.asin(-z[..., 1]), torch.atan2(z[..., 0], z[..., 2]), torch.zeros_like(n[..., 0])],
-                           -1)
+        Th_r = torch.stack(
+            [
+                torch.asin(-z[..., 1]),
+                torch.atan2(z[..., 0], z[..., 2]),
+                torch.zeros_like(n[..., 0]),
+            ],
+            -1,
+        )
         u_att = self.J_over_b * (self.ka * (Th_r - f[..., 6:9]) - self.kad * f[..., 9:12])
         return torch.cat([n / self.b_p, u_att], -1)
 
@@ -173,8 +194,14 @@ def paper_team(dtype=torch.float64, device="cpu", W=1, **kw):
     pin = torch.zeros(4, 5, dtype=dtype, device=device)
     for v in range(5):
         pin[v % 4, v] = 1.0
-    sim = TeamSimulator(QuadrotorParams.paper(dtype=dtype, device=device), A, pin,
-                        disturbance=PaperDisturbance(torque_scale=1e-5), dt=DT, **kw)
+    sim = TeamSimulator(
+        QuadrotorParams.paper(dtype=dtype, device=device),
+        A,
+        pin,
+        disturbance=PaperDisturbance(torque_scale=1e-5),
+        dt=DT,
+        **kw,
+    )
     lead = torch.zeros(5, 6, dtype=dtype, device=device)
     lead[:, :3] = torch.tensor(paper.LEADER_POSITIONS, dtype=dtype, device=device)
     fol = torch.zeros(4, 12, dtype=dtype, device=device)
@@ -182,8 +209,10 @@ def paper_team(dtype=torch.float64, device="cpu", W=1, **kw):
     s0 = sim.initial_state(lead, fol, n_worlds=W)
     if W > 1:
         g = torch.Generator(device=device).manual_seed(1)
-        s0 = s0._replace(followers=s0.followers + 0.1 * torch.randn(s0.followers.shape, generator=g, dtype=dtype,
-                                                                     device=device))
+        s0 = s0._replace(
+            followers=s0.followers
+            + 0.1 * torch.randn(s0.followers.shape, generator=g, dtype=dtype, device=device)
+        )
     return sim, s0, CascadePD(sim)
 
 
@@ -193,31 +222,51 @@ def bench_paper_team(cfg: BenchConfig, report: dict) -> dict:
     device = cfg.devices[0]
     t = 0.0
     sim, s0, ctrl = paper_team(device=device)
-    out["rk4_eager_step_call_us"] = 1e6 * best_time(lambda: sim.step(t, s0, ctrl), device, cfg.min_time, cfg.repeats)
+    out["rk4_eager_step_call_us"] = 1e6 * best_time(
+        lambda: sim.step(t, s0, ctrl), device, cfg.min_time, cfg.repeats
+    )
     K = 20 if cfg.quick else 100
-    out["rk4_eager_us"] = 1e6 * best_time(lambda: sim.advance(t, s0, ctrl, K), device, cfg.min_time, 1) / K
+    out["rk4_eager_us"] = (
+        1e6 * best_time(lambda: sim.advance(t, s0, ctrl, K), device, cfg.min_time, 1) / K
+    )
     for name in ("ros2", "ros2w"):
         simr, s0r, ctrlr = paper_team(device=device, integrator=name)
         k = 3 if cfg.quick else 10
-        out[f"{name}_eager_us"] = 1e6 * best_time(lambda: simr.advance(t, s0r, ctrlr, k), device,
-                                                  cfg.min_time, 1) / k
+        out[f"{name}_eager_us"] = (
+            1e6 * best_time(lambda: simr.advance(t, s0r, ctrlr, k), device, cfg.min_time, 1) / k
+        )
     if "compiled" in cfg.modes:
         simc, s0c, ctrlc = paper_team(device=device, compile=True)
-        out["rk4_compiled_step_call_us"] = 1e6 * best_time(lambda: simc.step(t, s0c, ctrlc), device,
-                                                           cfg.min_time, cfg.repeats)
+        out["rk4_compiled_step_call_us"] = 1e6 * best_time(
+            lambda: simc.step(t, s0c, ctrlc), device, cfg.min_time, cfg.repeats
+        )
         K = 1000
-        out["rk4_compiled_us"] = 1e6 * best_time(lambda: simc.advance(t, s0c, ctrlc, K), device,
-                                                 cfg.min_time, cfg.repeats) / K
+        out["rk4_compiled_us"] = (
+            1e6
+            * best_time(lambda: simc.advance(t, s0c, ctrlc, K), device, cfg.min_time, cfg.repeats)
+            / K
+        )
         out["rk4_compiled_steps_per_call"] = K
         for name in ("ros2", "ros2w"):
             simr, s0r, ctrlr = paper_team(device=device, integrator=name, compile=True)
             k = 20
-            out[f"{name}_compiled_us"] = 1e6 * best_time(lambda: simr.advance(t, s0r, ctrlr, k), device,
-                                                         cfg.min_time, cfg.repeats) / k
+            out[f"{name}_compiled_us"] = (
+                1e6
+                * best_time(
+                    lambda: simr.advance(t, s0r, ctrlr, k), device, cfg.min_time, cfg.repeats
+                )
+                / k
+            )
     best_rk4 = out.get("rk4_compiled_us", out["rk4_eager_us"])
-    best = lambda name: min(v for k, v in out.items() if k in (f"{name}_eager_us", f"{name}_compiled_us"))
-    return {"paper_team_step_us": best_rk4, "paper_team_ros2_step_us": best("ros2"),
-            "paper_team_ros2w_step_us": best("ros2w"), "paper_team": out}
+    best = lambda name: min(
+        v for k, v in out.items() if k in (f"{name}_eager_us", f"{name}_compiled_us")
+    )
+    return {
+        "paper_team_step_us": best_rk4,
+        "paper_team_ros2_step_us": best("ros2"),
+        "paper_team_ros2w_step_us": best("ros2w"),
+        "paper_team": out,
+    }
 
 
 def bench_teams(cfg: BenchConfig, report: dict) -> dict:
@@ -230,28 +279,60 @@ def bench_teams(cfg: BenchConfig, report: dict) -> dict:
     for dtype_name in ("float32",):
         dtype = getattr(torch, dtype_name)
         for mode in cfg.modes:
-            sim, s0, ctrl = paper_team(dtype=dtype, device=device, W=W, compile=(mode == "compiled"))
+            sim, s0, ctrl = paper_team(
+                dtype=dtype, device=device, W=W, compile=(mode == "compiled")
+            )
             K = 2 if mode == "eager" else 5
             s = best_time(lambda: sim.advance(0.0, s0, ctrl, K), device, cfg.min_time, 2) / K
-            res.append({"teams": W, "followers": 4 * W, "dtype": dtype_name, "mode": mode, "device": device,
-                        "threads": torch.get_num_threads(), "team_step_us": 1e6 * s,
-                        "follower_steps_per_s": 4 * W / s})
+            res.append(
+                {
+                    "teams": W,
+                    "followers": 4 * W,
+                    "dtype": dtype_name,
+                    "mode": mode,
+                    "device": device,
+                    "threads": torch.get_num_threads(),
+                    "team_step_us": 1e6 * s,
+                    "follower_steps_per_s": 4 * W / s,
+                }
+            )
     return {"team_results": res}
 
 
 def _numpy_rhs(x, u, b_p, gyro, b_over_J):
     """The follower model of eq. (1) in numpy, vectorised over the trailing axis."""
     _, _, _, vx, vy, vz, phi, th, psi, wp, wq, wr = x
-    sf, cf, st, ct, ss, cs = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th), np.sin(psi), np.cos(psi)
+    sf, cf, st, ct, ss, cs = (
+        np.sin(phi),
+        np.cos(phi),
+        np.sin(th),
+        np.cos(th),
+        np.sin(psi),
+        np.cos(psi),
+    )
     a = b_p * u[0]
-    return np.stack([vx, vy, vz, a * (cs * st * cf + ss * sf), a * (ss * st * cf - cs * sf), a * ct * cf - GRAVITY,
-                     wp, wq, wr, gyro[0] * wq * wr + b_over_J[0] * u[1], gyro[1] * wr * wp + b_over_J[1] * u[2],
-                     gyro[2] * wp * wq + b_over_J[2] * u[3]])
+    return np.stack(
+        [
+            vx,
+            vy,
+            vz,
+            a * (cs * st * cf + ss * sf),
+            a * (ss * st * cf - cs * sf),
+            a * ct * cf - GRAVITY,
+            wp,
+            wq,
+            wr,
+            gyro[0] * wq * wr + b_over_J[0] * u[1],
+            gyro[1] * wr * wp + b_over_J[1] * u[2],
+            gyro[2] * wp * wq + b_over_J[2] * u[3],
+        ]
+    )
 
 
 def bench_baselines(cfg: BenchConfig, report: dict) -> dict:
     """The same vehicle model in scipy's solve_ivp (per vehicle) and a numpy RK4 loop."""
     from scipy.integrate import solve_ivp
+
     P = QuadrotorParams.paper(1)
     J = P.J[0].numpy()
     gyro = np.array([(J[1] - J[2]) / J[0], (J[2] - J[0]) / J[1], (J[0] - J[1]) / J[2]])
@@ -268,7 +349,7 @@ def bench_baselines(cfg: BenchConfig, report: dict) -> dict:
     scipy_rate = (len(sol.t) - 1) / scipy_s
     # numpy: plain RK4 loop, vectorised over N vehicles.
     numpy_rates = {}
-    for N in ((1, 4096) if cfg.quick else (1, 4096, 65536)):
+    for N in (1, 4096) if cfg.quick else (1, 4096, 65536):
         x = np.tile(x0[:, None], (1, N))
         u = np.tile(u1[:, None], (1, N))
         fN = lambda y: _numpy_rhs(y, u, 1.0, gyro[:, None], b_over_J[:, None])
@@ -279,14 +360,17 @@ def bench_baselines(cfg: BenchConfig, report: dict) -> dict:
             k3 = fN(y + 0.5 * DT * k2)
             k4 = fN(y + DT * k3)
             return y + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
         numpy_rates[str(N)] = N / best_time(lambda: rk4(x), "cpu", cfg.min_time, cfg.repeats)
-    return {"baselines": {
-        "scipy_solve_ivp_vehicle_steps_per_s": scipy_rate,
-        "scipy_method": f"RK45, one vehicle, fixed step {DT} s ({len(sol.t) - 1} steps)",
-        "numpy_rk4_vehicle_steps_per_s": max(numpy_rates.values()),
-        "numpy_rk4_by_vehicles": numpy_rates,
-        "numpy_dtype": "float64",
-    }}
+    return {
+        "baselines": {
+            "scipy_solve_ivp_vehicle_steps_per_s": scipy_rate,
+            "scipy_method": f"RK45, one vehicle, fixed step {DT} s ({len(sol.t) - 1} steps)",
+            "numpy_rk4_vehicle_steps_per_s": max(numpy_rates.values()),
+            "numpy_rk4_by_vehicles": numpy_rates,
+            "numpy_dtype": "float64",
+        }
+    }
 
 
 # Operation counts of follower_rk4_step, read off torchcontain.dynamics (no disturbance):
@@ -294,7 +378,7 @@ def bench_baselines(cfg: BenchConfig, report: dict) -> dict:
 RHS_FLOPS, RHS_TRIG = 26, 6
 RK4_FLOPS = 4 * RHS_FLOPS + 3 * 12 * 2 + 12 * 7
 RK4_TRIG = 4 * RHS_TRIG
-RK4_WORDS = 12 + 4 + 12            # read x, u; write x_next
+RK4_WORDS = 12 + 4 + 12  # read x, u; write x_next
 
 
 def bench_roofline(cfg: BenchConfig, report: dict) -> dict:
@@ -307,9 +391,13 @@ def bench_roofline(cfg: BenchConfig, report: dict) -> dict:
     the RK4 vehicle step is ``1 / max(flops/peak + trig/peak_trig, bytes/bandwidth)``.
     """
     device = cfg.devices[0]
-    out = {"flops_per_vehicle_step": RK4_FLOPS, "sin_cos_per_vehicle_step": RK4_TRIG,
-           "bytes_per_vehicle_step": {"float32": 4 * RK4_WORDS, "float64": 8 * RK4_WORDS}, "device": device,
-           "op_counts": "per RHS 26 mul/add + 6 sin/cos; RK4 = 4 RHS + 72 stage + 84 final mul/add"}
+    out = {
+        "flops_per_vehicle_step": RK4_FLOPS,
+        "sin_cos_per_vehicle_step": RK4_TRIG,
+        "bytes_per_vehicle_step": {"float32": 4 * RK4_WORDS, "float64": 8 * RK4_WORDS},
+        "device": device,
+        "op_counts": "per RHS 26 mul/add + 6 sin/cos; RK4 = 4 RHS + 72 stage + 84 final mul/add",
+    }
     n_in_cache = 1 << 18
     # Bandwidth at the working set of the largest vehicle benchmark (x, u and x_next):
     # 65536 vehicles are 7-14 MB, i.e. cache-resident on most CPUs, not DRAM-bound.
@@ -327,6 +415,7 @@ def bench_roofline(cfg: BenchConfig, report: dict) -> dict:
                 y = y * 0.999 + 0.001
                 y = y * 1.001 - 0.001
             return y
+
         trig = lambda y: torch.sin(y) + torch.cos(y)
         copy = lambda y: y + 1.0
         if compiled:
@@ -335,27 +424,48 @@ def bench_roofline(cfg: BenchConfig, report: dict) -> dict:
         try:
             for nt in _thread_counts(cfg, device):
                 torch.set_num_threads(nt)
-                peak_flops = max(peak_flops, 128 * n_in_cache / best_time(lambda: fma_chain(x), device,
-                                                                            cfg.min_time, cfg.repeats))
-                peak_trig = max(peak_trig, 2 * n_in_cache / best_time(lambda: trig(x), device, cfg.min_time,
-                                                                      cfg.repeats))
-                bw = max(bw, 2 * xm.element_size() * n_mem / best_time(lambda: copy(xm), device, cfg.min_time,
-                                                                       cfg.repeats))
+                peak_flops = max(
+                    peak_flops,
+                    128
+                    * n_in_cache
+                    / best_time(lambda: fma_chain(x), device, cfg.min_time, cfg.repeats),
+                )
+                peak_trig = max(
+                    peak_trig,
+                    2 * n_in_cache / best_time(lambda: trig(x), device, cfg.min_time, cfg.repeats),
+                )
+                bw = max(
+                    bw,
+                    2
+                    * xm.element_size()
+                    * n_mem
+                    / best_time(lambda: copy(xm), device, cfg.min_time, cfg.repeats),
+                )
         finally:
             torch.set_num_threads(default_threads)
         t_compute = RK4_FLOPS / peak_flops + RK4_TRIG / peak_trig
         t_memory = out["bytes_per_vehicle_step"][dtype_name] / bw
         roof = 1.0 / max(t_compute, t_memory)
-        measured = [r["vehicle_steps_per_s"] for r in report.get("results", [])
-                    if r["dtype"] == dtype_name and r["device"] == device and r["vehicles"] == max(cfg.vehicles)]
+        measured = [
+            r["vehicle_steps_per_s"]
+            for r in report.get("results", [])
+            if r["dtype"] == dtype_name
+            and r["device"] == device
+            and r["vehicles"] == max(cfg.vehicles)
+        ]
         best = max(measured) if measured else None
-        out[dtype_name] = {"peak_fma_flops_per_s": peak_flops, "peak_sin_cos_per_s": peak_trig,
-                           "bandwidth_bytes_per_s": bw, "compute_s_per_vehicle_step": t_compute,
-                           "memory_s_per_vehicle_step": t_memory, "roof_vehicle_steps_per_s": roof,
-                           "bound": "compute" if t_compute >= t_memory else "memory",
-                           "best_measured_vehicle_steps_per_s": best,
-                           "fraction_of_roof": None if best is None else best / roof,
-                           "kernels": "compiled" if compiled else "eager"}
+        out[dtype_name] = {
+            "peak_fma_flops_per_s": peak_flops,
+            "peak_sin_cos_per_s": peak_trig,
+            "bandwidth_bytes_per_s": bw,
+            "compute_s_per_vehicle_step": t_compute,
+            "memory_s_per_vehicle_step": t_memory,
+            "roof_vehicle_steps_per_s": roof,
+            "bound": "compute" if t_compute >= t_memory else "memory",
+            "best_measured_vehicle_steps_per_s": best,
+            "fraction_of_roof": None if best is None else best / roof,
+            "kernels": "compiled" if compiled else "eager",
+        }
     return {"roofline": out}
 
 
@@ -364,6 +474,7 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
     least squares and Adam, wall time per iteration and to convergence (targets on this CPU:
     4 followers <= 0.5 s, 1024 followers <= 10 s)."""
     from torchcontain.experiments.learner_bench import bench_learner
+
     out = []
     sizes = (4, 64) if cfg.quick else (4, 1024)
     for device in cfg.devices:
@@ -373,8 +484,12 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
     for r in out:
         for e in r["results"]:
             limit = 0.5 if e["n_followers"] <= 4 else 10.0
-            targets[f"{r['device']}_{e['solver']}_{e['n_followers']}_to_convergence_s"] = e["to_convergence_s"]
-            targets[f"{r['device']}_{e['solver']}_{e['n_followers']}_target_met"] = e["to_convergence_s"] <= limit
+            targets[f"{r['device']}_{e['solver']}_{e['n_followers']}_to_convergence_s"] = e[
+                "to_convergence_s"
+            ]
+            targets[f"{r['device']}_{e['solver']}_{e['n_followers']}_target_met"] = (
+                e["to_convergence_s"] <= limit
+            )
     return {"learner": out, "learner_targets": targets}
 
 
@@ -391,13 +506,20 @@ SECTIONS = [
 
 def run(cfg: BenchConfig, log=print) -> dict:
     _allow_recompiles()
-    report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                          "cpu_count": os.cpu_count(), "torch": torch.__version__, "numpy": np.__version__,
-                          "torch_threads": torch.get_num_threads(),
-                          "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-                          "loadavg_start": os.getloadavg()},
-              "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-              "section_seconds": {}}
+    report = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "loadavg_start": os.getloadavg(),
+        },
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "section_seconds": {},
+    }
     for name, fn in SECTIONS:
         if cfg.sections and name not in cfg.sections:
             continue
@@ -426,7 +548,9 @@ def ratios(report: dict) -> dict:
             out[key] = best
             if base:
                 out[f"{key}_over_numpy_rk4"] = best / base["numpy_rk4_vehicle_steps_per_s"]
-                out[f"{key}_over_scipy_solve_ivp"] = best / base["scipy_solve_ivp_vehicle_steps_per_s"]
+                out[f"{key}_over_scipy_solve_ivp"] = (
+                    best / base["scipy_solve_ivp_vehicle_steps_per_s"]
+                )
     if "torch_compiled_float32_65536" in out:
         out["target_2e7_vehicle_steps_per_s_met"] = out["torch_compiled_float32_65536"] >= 2e7
     if "paper_team_step_us" in report:
@@ -436,28 +560,40 @@ def ratios(report: dict) -> dict:
 
 
 def _format(report: dict) -> str:
-    lines = [f"{'device':6} {'dtype':8} {'mode':9} {'thr':>3} {'vehicles':>8} {'vehicle-steps/s':>16} {'us/step':>10}"]
+    lines = [
+        f"{'device':6} {'dtype':8} {'mode':9} {'thr':>3} {'vehicles':>8} {'vehicle-steps/s':>16} {'us/step':>10}"
+    ]
     for r in report.get("results", []):
-        lines.append(f"{r['device']:6} {r['dtype']:8} {r['mode']:9} {r['threads']:>3} {r['vehicles']:>8} "
-                     f"{r['vehicle_steps_per_s']:>16.4g} {r['step_us']:>10.2f}")
+        lines.append(
+            f"{r['device']:6} {r['dtype']:8} {r['mode']:9} {r['threads']:>3} {r['vehicles']:>8} "
+            f"{r['vehicle_steps_per_s']:>16.4g} {r['step_us']:>10.2f}"
+        )
     if "paper_team" in report:
-        lines.append("paper team (4 followers, 5 leaders, observers, cascade PD), us per step: "
-                     + ", ".join(f"{k}={v:.1f}" for k, v in report["paper_team"].items()))
+        lines.append(
+            "paper team (4 followers, 5 leaders, observers, cascade PD), us per step: "
+            + ", ".join(f"{k}={v:.1f}" for k, v in report["paper_team"].items())
+        )
     for r in report.get("team_results", []):
-        lines.append(f"team simulator {r['teams']} teams {r['dtype']} {r['mode']}: "
-                     f"{r['follower_steps_per_s']:.4g} follower-steps/s ({r['team_step_us']:.0f} us/step)")
+        lines.append(
+            f"team simulator {r['teams']} teams {r['dtype']} {r['mode']}: "
+            f"{r['follower_steps_per_s']:.4g} follower-steps/s ({r['team_step_us']:.0f} us/step)"
+        )
     if "baselines" in report:
         b = report["baselines"]
-        lines.append(f"baselines: scipy solve_ivp {b['scipy_solve_ivp_vehicle_steps_per_s']:.4g}, "
-                     f"numpy RK4 {b['numpy_rk4_vehicle_steps_per_s']:.4g} vehicle-steps/s")
+        lines.append(
+            f"baselines: scipy solve_ivp {b['scipy_solve_ivp_vehicle_steps_per_s']:.4g}, "
+            f"numpy RK4 {b['numpy_rk4_vehicle_steps_per_s']:.4g} vehicle-steps/s"
+        )
     if "roofline" in report:
         for k, v in report["roofline"].items():
             if isinstance(v, dict) and "roof_vehicle_steps_per_s" in v:
                 frac = v["fraction_of_roof"]
-                lines.append(f"roofline {k}: roof {v['roof_vehicle_steps_per_s']:.3g} vehicle-steps/s "
-                             f"({v['bound']}-bound; peak {v['peak_fma_flops_per_s']:.3g} FLOP/s, "
-                             f"{v['peak_sin_cos_per_s']:.3g} sin/s, {v['bandwidth_bytes_per_s']:.3g} B/s)"
-                             + ("" if frac is None else f", best measured = {frac:.2f} of roof"))
+                lines.append(
+                    f"roofline {k}: roof {v['roof_vehicle_steps_per_s']:.3g} vehicle-steps/s "
+                    f"({v['bound']}-bound; peak {v['peak_fma_flops_per_s']:.3g} FLOP/s, "
+                    f"{v['peak_sin_cos_per_s']:.3g} sin/s, {v['bandwidth_bytes_per_s']:.3g} B/s)"
+                    + ("" if frac is None else f", best measured = {frac:.2f} of roof")
+                )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
     return "\n".join(lines)
@@ -467,10 +603,18 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="JSON file to write")
     ap.add_argument("--quick", action="store_true", help="eager only, short timings (< 30 s)")
-    ap.add_argument("--device", default=None, help="cpu, cuda or all (default: cpu, plus cuda when present)")
-    ap.add_argument("--vehicles", default=None, help="comma-separated vehicle counts (default 1,64,4096,65536)")
+    ap.add_argument(
+        "--device", default=None, help="cpu, cuda or all (default: cpu, plus cuda when present)"
+    )
+    ap.add_argument(
+        "--vehicles", default=None, help="comma-separated vehicle counts (default 1,64,4096,65536)"
+    )
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")
-    ap.add_argument("--sections", default=None, help="comma-separated subset of: " + ",".join(n for n, _ in SECTIONS))
+    ap.add_argument(
+        "--sections",
+        default=None,
+        help="comma-separated subset of: " + ",".join(n for n, _ in SECTIONS),
+    )
     args = ap.parse_args(argv)
     if args.device in (None, "all"):
         devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)

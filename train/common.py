@@ -14,11 +14,23 @@ from torchcontain.workflow.runlog import progress as progress_bar
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default=None, help="run directory (default: runs/<log.name>); never overwritten: "
-                                                 "an existing one gets a -1, -2, ... suffix unless --resume")
-    p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (sets sim.device)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --set learner.position.gamma2=5 (repeatable)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="run directory (default: runs/<log.name>); never overwritten: "
+        "an existing one gets a -1, -2, ... suffix unless --resume",
+    )
+    p.add_argument(
+        "--device", default=None, help="torch device, e.g. cpu or cuda (sets sim.device)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. --set learner.position.gamma2=5 (repeatable)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -28,8 +40,13 @@ def progress_factory(enabled: bool):
         return None
 
     def make(desc: str):
-        bar = progress_bar(100, desc=desc, enabled=True, leave=False,
-                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}")
+        bar = progress_bar(
+            100,
+            desc=desc,
+            enabled=True,
+            leave=False,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
+        )
         state = {"done": 0}
 
         def update(fraction: float) -> None:
@@ -39,18 +56,31 @@ def progress_factory(enabled: bool):
                 state["done"] = target
             if fraction >= 1.0:
                 bar.close()
+
         return update
+
     return make
 
 
-SUMMARY_KEYS = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s", "hull_distance_max_m_after_10s",
-                "min_follower_separation_m_final")
+SUMMARY_KEYS = (
+    "position_error_max_m_after_7s",
+    "attitude_error_max_deg_after_3s",
+    "hull_distance_max_m_after_10s",
+    "min_follower_separation_m_final",
+)
 
 
 def print_summary(metrics: dict) -> None:
     """The paper's claims, learned beside model-based."""
-    print(json.dumps({k: {"learned": metrics[k], "model_based": metrics["model_based"][k]} for k in SUMMARY_KEYS},
-                     indent=1))
+    print(
+        json.dumps(
+            {
+                k: {"learned": metrics[k], "model_based": metrics["model_based"][k]}
+                for k in SUMMARY_KEYS
+            },
+            indent=1,
+        )
+    )
 
 
 def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | None = None) -> dict:
@@ -67,11 +97,16 @@ def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | N
     save_figures(ev.figures, run_dir / "figures")
     metrics = {**ev.metrics, **(extra or {})}
     if logger is not None:
-        logger.scalars({"eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
-                        "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
-                        "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
-                        "eval/observer_error_max_final": metrics["observer_error_max_final"],
-                        "time/sim_steps_per_s": metrics["eval_sim_steps_per_s"]}, step)
+        logger.scalars(
+            {
+                "eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
+                "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
+                "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
+                "eval/observer_error_max_final": metrics["observer_error_max_final"],
+                "time/sim_steps_per_s": metrics["eval_sim_steps_per_s"],
+            },
+            step,
+        )
         for name, fig in ev.figures.items():
             logger.figure(f"eval/{name}", fig, step)
     with open(run_dir / "metrics.json", "w") as f:
@@ -88,13 +123,20 @@ def resolve_device(device: str) -> str:
 def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
     stderr and exit status 2 (argparse's status for bad usage), not a traceback."""
-    from torchcontain.workflow.checkpoint import CheckpointError
-    from torchcontain.workflow.config import ConfigError
     from torchcontain.control.game import GammaTooSmallError
     from torchcontain.irl.solvers import RankDeficientError
     from torchcontain.sim.simulator import NonFiniteStateError
+    from torchcontain.workflow.checkpoint import CheckpointError
+    from torchcontain.workflow.config import ConfigError
+
     try:
         return main(argv)
-    except (ConfigError, CheckpointError, GammaTooSmallError, RankDeficientError, NonFiniteStateError) as exc:
+    except (
+        ConfigError,
+        CheckpointError,
+        GammaTooSmallError,
+        RankDeficientError,
+        NonFiniteStateError,
+    ) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -18,22 +18,39 @@ from pathlib import Path
 
 import torch
 
+from torchcontain.experiments.evaluation import evaluate_cascades
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
 from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
 from torchcontain.workflow.runlog import make_run_dir, run_paths
-from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.evaluation import evaluate_cascades
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-
-from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main, write_evaluation
+from train.common import (
+    add_common_arguments,
+    print_summary,
+    progress_factory,
+    resolve_device,
+    run_main,
+    write_evaluation,
+)
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="checkpoint file (e.g. checkpoints/paper.pt)")
-    p.add_argument("--duration", type=float, default=None, help="flight time [s] (default: sim.duration)")
-    p.add_argument("--seed", type=int, default=0, help="seeds torch's global generator (the flight is "
-                                                          "deterministic; kept for scenarios that draw)")
+    p = argparse.ArgumentParser(
+        prog="python -m train.evaluate", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--checkpoint", required=True, help="checkpoint file (e.g. checkpoints/paper.pt)"
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, help="flight time [s] (default: sim.duration)"
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds torch's global generator (the flight is "
+        "deterministic; kept for scenarios that draw)",
+    )
     add_common_arguments(p)
     return p.parse_args(argv)
 
@@ -42,10 +59,12 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     device = resolve_device(args.device) if args.device else "cpu"
     try:
-        payload = load_checkpoint(args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
+        payload = load_checkpoint(
+            args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS
+        )
         cfg = from_dict(ExperimentConfig, payload["config"])
         policies = load_policies(payload, dtype=torch.float64, device=device)
-        estimates_b_p_hat(payload.get("estimates"))          # fail early, with a clear message
+        estimates_b_p_hat(payload.get("estimates"))  # fail early, with a clear message
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
     overrides = list(args.overrides) + [f"sim.device={device}"]
@@ -64,8 +83,13 @@ def main(argv=None) -> dict:
     scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
     if cfg.sim.torch_dtype != torch.float64:
         policies = load_policies(payload, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
-    ev = evaluate_cascades(cfg, scenario, policies, estimates=payload.get("estimates"),
-                           progress=progress_factory(cfg.log.progress and not cfg.log.quiet))
+    ev = evaluate_cascades(
+        cfg,
+        scenario,
+        policies,
+        estimates=payload.get("estimates"),
+        progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
+    )
     metrics = write_evaluation(ev, run_dir, extra={"checkpoint": str(args.checkpoint)})
     if not cfg.log.quiet:
         print_summary(metrics)

@@ -19,26 +19,46 @@ from pathlib import Path
 
 import torch
 
+from torchcontain.experiments.evaluation import evaluate_cascades
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer
 from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
-from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.evaluation import evaluate_cascades
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer
-
-from train.common import add_common_arguments, print_summary, progress_factory, resolve_device, run_main, write_evaluation
+from train.common import (
+    add_common_arguments,
+    print_summary,
+    progress_factory,
+    resolve_device,
+    run_main,
+    write_evaluation,
+)
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.paper", description=__doc__.split("\n\n")[0])
     add_common_arguments(p)
-    p.add_argument("--config", default=None, help="YAML or JSON config file (e.g. configs/paper_literal.yaml)")
+    p.add_argument(
+        "--config", default=None, help="YAML or JSON config file (e.g. configs/paper_literal.yaml)"
+    )
     p.add_argument("--seed", type=int, default=None, help="sets learner.seed")
-    p.add_argument("--solver", choices=("lstsq", "adam"), default=None, help="policy-evaluation solver of both channels")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out (or runs/<log.name>) from "
-                                                         "checkpoints/latest.pt")
-    p.add_argument("--export", default=None, metavar="PATH",
-                   help="also write a small policy-only checkpoint (no replay buffers) to PATH")
+    p.add_argument(
+        "--solver",
+        choices=("lstsq", "adam"),
+        default=None,
+        help="policy-evaluation solver of both channels",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out (or runs/<log.name>) from checkpoints/latest.pt",
+    )
+    p.add_argument(
+        "--export",
+        default=None,
+        metavar="PATH",
+        help="also write a small policy-only checkpoint (no replay buffers) to PATH",
+    )
     return p.parse_args(argv)
 
 
@@ -48,7 +68,10 @@ def main(argv=None) -> dict:
     if args.seed is not None:
         overrides.append(f"learner.seed={args.seed}")
     if args.solver is not None:
-        overrides += [f"learner.position.solver={args.solver}", f"learner.attitude.solver={args.solver}"]
+        overrides += [
+            f"learner.position.solver={args.solver}",
+            f"learner.attitude.solver={args.solver}",
+        ]
     if args.device is not None:
         overrides.append(f"sim.device={resolve_device(args.device)}")
     if args.quiet:
@@ -61,7 +84,11 @@ def main(argv=None) -> dict:
     paths = run_paths(run_dir)
     ckpt = CheckpointManager(run_dir, keep_steps=cfg.log.keep_step_checkpoints)
     try:
-        payload = ckpt.resume_payload(expected_keys=CHECKPOINT_KEYS) if args.resume and ckpt.latest() else None
+        payload = (
+            ckpt.resume_payload(expected_keys=CHECKPOINT_KEYS)
+            if args.resume and ckpt.latest()
+            else None
+        )
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
     save_config(cfg, paths.config)
@@ -74,21 +101,30 @@ def main(argv=None) -> dict:
     start_step = payload["counters"]["global_step"] if payload else 0
     # The checkpoint already holds iteration `start_step` (and its logged point): purge only
     # what a killed run logged after it.
-    logger = RunLogger(run_dir, enabled=cfg.log.tensorboard, purge_step=start_step + 1 if payload else None)
+    logger = RunLogger(
+        run_dir, enabled=cfg.log.tensorboard, purge_step=start_step + 1 if payload else None
+    )
     if not payload:
         logger.hparams_table(cfg)
     progress = progress_factory(cfg.log.progress and not cfg.log.quiet)
 
     def on_report(channel, rep, step):
-        logger.scalars({f"train/bellman_residual/{channel}": rep.bellman_residual,
-                        f"train/policy_change_u/{channel}": rep.policy_change_u,
-                        f"train/policy_change_delta/{channel}": rep.policy_change_delta,
-                        f"train/condition_number/{channel}": rep.condition_number,
-                        f"time/iteration_wall_s/{channel}": rep.wall_s}, step)
+        logger.scalars(
+            {
+                f"train/bellman_residual/{channel}": rep.bellman_residual,
+                f"train/policy_change_u/{channel}": rep.policy_change_u,
+                f"train/policy_change_delta/{channel}": rep.policy_change_delta,
+                f"train/condition_number/{channel}": rep.condition_number,
+                f"time/iteration_wall_s/{channel}": rep.wall_s,
+            },
+            step,
+        )
         if not cfg.log.quiet:
-            print(f"[{channel}] iteration {rep.iteration + 1}: residual {rep.bellman_residual:.2e}, "
-                  f"policy change u {rep.policy_change_u:.2e}, Delta {rep.policy_change_delta:.2e}, "
-                  f"cond {rep.condition_number:.1e}{'  converged' if rep.converged else ''}")
+            print(
+                f"[{channel}] iteration {rep.iteration + 1}: residual {rep.bellman_residual:.2e}, "
+                f"policy change u {rep.policy_change_u:.2e}, Delta {rep.policy_change_delta:.2e}, "
+                f"cond {rep.condition_number:.1e}{'  converged' if rep.converged else ''}"
+            )
 
     def save(pl, step):
         # best.pt: the finished policies of both channels (policy iteration has no better
@@ -100,7 +136,9 @@ def main(argv=None) -> dict:
     def on_data(channel, sps, step):
         logger.scalar(f"time/sim_steps_per_s/{channel}_data", sps, step)
 
-    trainer = CascadeTrainer(cfg, scenario, save=save, on_report=on_report, progress=progress, on_data=on_data)
+    trainer = CascadeTrainer(
+        cfg, scenario, save=save, on_report=on_report, progress=progress, on_data=on_data
+    )
     if payload:
         trainer.load_payload(payload)
     t0 = time.perf_counter()
@@ -108,26 +146,34 @@ def main(argv=None) -> dict:
     train_wall = time.perf_counter() - t0
     for channel, s in summary.items():
         if not s["converged"]:
-            print(f"warning: the {channel} policy iteration hit its cap "
-                  f"(learner.{channel}.max_iterations = {getattr(cfg.learner, channel).max_iterations}) "
-                  f"without converging")
+            print(
+                f"warning: the {channel} policy iteration hit its cap "
+                f"(learner.{channel}.max_iterations = {getattr(cfg.learner, channel).max_iterations}) "
+                f"without converging"
+            )
     ckpt.save(trainer.payload(), trainer.global_step, is_best=True)
     if args.export:
-        save_checkpoint(args.export, trainer.payload(include_replay=False), step=trainer.global_step)
+        save_checkpoint(
+            args.export, trainer.payload(include_replay=False), step=trainer.global_step
+        )
         print(f"exported policies to {args.export}")
 
     policies = {"position": trainer.position_policy(), "attitude": trainer.attitude_policy()}
-    extra = {"policy_iterations_position": summary["position"]["iterations"],
-             "policy_iterations_attitude": summary["attitude"]["iterations"],
-             "converged_position": summary["position"]["converged"],
-             "converged_attitude": summary["attitude"]["converged"],
-             "train_wall_s": train_wall}
+    extra = {
+        "policy_iterations_position": summary["position"]["iterations"],
+        "policy_iterations_attitude": summary["attitude"]["iterations"],
+        "converged_position": summary["position"]["converged"],
+        "converged_attitude": summary["attitude"]["converged"],
+        "train_wall_s": train_wall,
+    }
     ev = evaluate_cascades(cfg, scenario, policies, estimates=trainer.estimates, progress=progress)
     metrics = write_evaluation(ev, run_dir, logger=logger, step=trainer.global_step, extra=extra)
     logger.close()
     if not cfg.log.quiet:
         print_summary(metrics)
-        print(f"train {train_wall:.1f} s, eval {metrics['eval_wall_s']:.1f} s; outputs in {run_dir}")
+        print(
+            f"train {train_wall:.1f} s, eval {metrics['eval_wall_s']:.1f} s; outputs in {run_dir}"
+        )
     return metrics
 
 

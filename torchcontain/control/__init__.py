@@ -11,7 +11,12 @@
 """
 
 from torchcontain.control.cascade import CascadeController, HoverAttitudeController
-from torchcontain.control.game import GameSolution, GammaTooSmallError, minimum_gamma2, solve_game_are
+from torchcontain.control.game import (
+    GameSolution,
+    GammaTooSmallError,
+    minimum_gamma2,
+    solve_game_are,
+)
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
 from torchcontain.control.prefilter import ReferencePrefilter
 from torchcontain.control.reference import AttitudeReference, ObserverReference, attitude_reference

@@ -95,13 +95,19 @@ def _followers_of(state) -> torch.Tensor:
 def _check_team(state, n_c: int, where: str) -> None:
     x, xi = state.followers, state.observers
     if x.ndim != 3 or x.shape[-1] != 12:
-        raise ValueError(f"{where}: state.followers must have shape (W, n_f, 12), got {tuple(x.shape)}")
+        raise ValueError(
+            f"{where}: state.followers must have shape (W, n_f, 12), got {tuple(x.shape)}"
+        )
     if xi.shape != x.shape[:-1] + (6,):
-        raise ValueError(f"{where}: state.observers must have shape {tuple(x.shape[:-1]) + (6,)}, "
-                         f"got {tuple(xi.shape)}")
+        raise ValueError(
+            f"{where}: state.observers must have shape {tuple(x.shape[:-1]) + (6,)}, "
+            f"got {tuple(xi.shape)}"
+        )
     if n_c and state.ctrl.shape != x.shape[:-1] + (n_c,):
-        raise ValueError(f"{where}: state.ctrl must have shape {tuple(x.shape[:-1]) + (n_c,)}, "
-                         f"got {tuple(state.ctrl.shape)}")
+        raise ValueError(
+            f"{where}: state.ctrl must have shape {tuple(x.shape[:-1]) + (n_c,)}, "
+            f"got {tuple(state.ctrl.shape)}"
+        )
 
 
 def smoothstep(s: torch.Tensor) -> torch.Tensor:
@@ -228,44 +234,69 @@ class CascadeController(nn.Module):
         _check_callable("exploration_position", exploration_position, where)
         _check_callable("exploration_attitude", exploration_attitude, where)
         if attitude_reference not in ATTITUDE_REFERENCES:
-            raise ValueError(f"{where}: attitude_reference must be one of {ATTITUDE_REFERENCES}, "
-                             f"got {attitude_reference!r}")
+            raise ValueError(
+                f"{where}: attitude_reference must be one of {ATTITUDE_REFERENCES}, "
+                f"got {attitude_reference!r}"
+            )
         if prefilter is not None and not isinstance(prefilter, ReferencePrefilter):
-            raise TypeError(f"{where}: prefilter must be a ReferencePrefilter or None, "
-                            f"got {type(prefilter).__name__}")
+            raise TypeError(
+                f"{where}: prefilter must be a ReferencePrefilter or None, "
+                f"got {type(prefilter).__name__}"
+            )
         if prefilter is not None and attitude_reference != "prefilter":
-            raise ValueError(f"{where}: a prefilter was given but attitude_reference={attitude_reference!r}")
+            raise ValueError(
+                f"{where}: a prefilter was given but attitude_reference={attitude_reference!r}"
+            )
         if attitude_reference == "prefilter" and prefilter is None:
             prefilter = ReferencePrefilter()
-        if soft_start is not None and not (isinstance(soft_start, (int, float)) and math.isfinite(soft_start)
-                                           and soft_start > 0):
-            raise ValueError(f"{where}: soft_start must be a positive time in s or None, got {soft_start!r}")
-        b = torch.as_tensor(b_p_hat, dtype=torch.float64) if not isinstance(b_p_hat, torch.Tensor) \
+        if soft_start is not None and not (
+            isinstance(soft_start, (int, float)) and math.isfinite(soft_start) and soft_start > 0
+        ):
+            raise ValueError(
+                f"{where}: soft_start must be a positive time in s or None, got {soft_start!r}"
+            )
+        b = (
+            torch.as_tensor(b_p_hat, dtype=torch.float64)
+            if not isinstance(b_p_hat, torch.Tensor)
             else b_p_hat.detach().clone()
+        )
         if b.ndim > 1:
-            raise ValueError(f"{where}: b_p_hat must be a scalar or have shape (n_f,), "
-                             f"got shape {tuple(b.shape)}")
+            raise ValueError(
+                f"{where}: b_p_hat must be a scalar or have shape (n_f,), "
+                f"got shape {tuple(b.shape)}"
+            )
         if not bool(torch.isfinite(b).all()) or not bool((b > 0).all()):
             raise ValueError(f"{where}: b_p_hat must be finite and > 0, got {b_p_hat!r}")
         bounds = {}
-        for name, v, frac in (("min_thrust", min_thrust, DEFAULT_MIN_THRUST_FRACTION),
-                              ("max_thrust", max_thrust, DEFAULT_MAX_THRUST_FRACTION)):
+        for name, v, frac in (
+            ("min_thrust", min_thrust, DEFAULT_MIN_THRUST_FRACTION),
+            ("max_thrust", max_thrust, DEFAULT_MAX_THRUST_FRACTION),
+        ):
             if isinstance(v, _Default):
                 v = frac * GRAVITY / b
             elif v is not None:
                 v = torch.as_tensor(v, dtype=b.dtype)
                 if v.ndim > 1:
-                    raise ValueError(f"{where}: {name} must be a scalar or have shape (n_f,), "
-                                     f"got shape {tuple(v.shape)}")
+                    raise ValueError(
+                        f"{where}: {name} must be a scalar or have shape (n_f,), "
+                        f"got shape {tuple(v.shape)}"
+                    )
             bounds[name] = v
-        _check_limits(tilt_max, bounds["min_thrust"], where, bounds["max_thrust"], limit_knee, "limit_knee")
+        _check_limits(
+            tilt_max, bounds["min_thrust"], where, bounds["max_thrust"], limit_knee, "limit_knee"
+        )
         if not callable(yaw_ref):
-            y = torch.as_tensor(yaw_ref, dtype=torch.float64) if not isinstance(yaw_ref, torch.Tensor) \
+            y = (
+                torch.as_tensor(yaw_ref, dtype=torch.float64)
+                if not isinstance(yaw_ref, torch.Tensor)
                 else yaw_ref.detach().clone()
+            )
             if not bool(torch.isfinite(y).all()):
                 raise ValueError(f"{where}: yaw_ref contains NaN or Inf")
             if y.ndim > 2:
-                raise ValueError(f"{where}: yaw_ref must broadcast to (W, n_f), got shape {tuple(y.shape)}")
+                raise ValueError(
+                    f"{where}: yaw_ref must broadcast to (W, n_f), got shape {tuple(y.shape)}"
+                )
             self.register_buffer("yaw_ref", y)
         else:
             self.yaw_ref = yaw_ref
@@ -288,8 +319,10 @@ class CascadeController(nn.Module):
         self.n_states = 0 if prefilter is None else prefilter.n_states
         self.uses_accelerometer = attitude_reference == "exact"
         if self.uses_accelerometer and reference is None:
-            raise ValueError(f"{where}: attitude_reference='exact' needs a reference with exact rates "
-                             f"(r, r_dot, r_ddot, r_dddot), e.g. ObserverReference; got reference=None")
+            raise ValueError(
+                f"{where}: attitude_reference='exact' needs a reference with exact rates "
+                f"(r, r_dot, r_ddot, r_dddot), e.g. ObserverReference; got reference=None"
+            )
 
     def initial_state(self, state) -> torch.Tensor:
         """Controller state at the start of a flight, shape ``(W, n_f, n_states)``.
@@ -299,8 +332,10 @@ class CascadeController(nn.Module):
         """
         x = _followers_of(state)
         if x.ndim != 3 or x.shape[-1] != 12:
-            raise ValueError(f"CascadeController.initial_state: followers must have shape "
-                             f"(W, n_f, 12), got {tuple(x.shape)}")
+            raise ValueError(
+                f"CascadeController.initial_state: followers must have shape "
+                f"(W, n_f, 12), got {tuple(x.shape)}"
+            )
         if self.prefilter is None:
             return x.new_zeros(x.shape[:-1] + (0,))
         return self.prefilter.initial_state(x[..., 6:9])
@@ -338,7 +373,9 @@ class CascadeController(nn.Module):
     def _explore(self, t, like):
         if self.exploration_position is None:
             return None
-        return torch.as_tensor(self.exploration_position(t), dtype=like.dtype, device=like.device).expand_as(like)
+        return torch.as_tensor(
+            self.exploration_position(t), dtype=like.dtype, device=like.device
+        ).expand_as(like)
 
     def _reference_rate(self, t, delta_p, delta_p_dot, r_ddot, r_dddot, x):
         """``d Theta_r / dt`` along the motion: one central difference of the whole map
@@ -357,8 +394,14 @@ class CascadeController(nn.Module):
         xx = two(x, x)
         psi = two(self._psi_r(t + h, x), self._psi_r(t - h, x))
         u_p = self._command(tt, dp, rdd, ex)[0]
-        th = _attitude_reference(u_p, psi, self.tilt_max, self._bound("min_thrust", xx),
-                                 self._bound("max_thrust", xx), self.limit_knee).theta_r
+        th = _attitude_reference(
+            u_p,
+            psi,
+            self.tilt_max,
+            self._bound("min_thrust", xx),
+            self._bound("max_thrust", xx),
+            self.limit_knee,
+        ).theta_r
         return (th[:W] - th[W:]) / (2.0 * h)
 
     def forward(self, t, state, accelerometer=None):
@@ -377,21 +420,31 @@ class CascadeController(nn.Module):
             if len(out) > 3:
                 r_dddot = out[3]
             elif self.uses_accelerometer:
-                raise ValueError("CascadeController: attitude_reference='exact' needs the reference's "
-                                 "jerk: reference(state) must return (r, r_dot, r_ddot, r_dddot)")
+                raise ValueError(
+                    "CascadeController: attitude_reference='exact' needs the reference's "
+                    "jerk: reference(state) must return (r, r_dot, r_ddot, r_dddot)"
+                )
         delta_p = torch.cat((p - r, v - r_dot), dim=-1)
         u_p_raw, nu, u_ff = self._command(t, delta_p, r_ddot, self._explore(t, p))
 
         # Attitude reference (eq. (20) corrected) with limits.
-        ref = _attitude_reference(u_p_raw, self._psi_r(t, x), self.tilt_max, self._bound("min_thrust", x),
-                                  self._bound("max_thrust", x), self.limit_knee)
+        ref = _attitude_reference(
+            u_p_raw,
+            self._psi_r(t, x),
+            self.tilt_max,
+            self._bound("min_thrust", x),
+            self._bound("max_thrust", x),
+            self.limit_knee,
+        )
         u_z = ref.u_z.unsqueeze(-1)
         p_ddot = torch.zeros_like(p)
         ctrl_dot = None
         if self.attitude_reference == "exact":
             if accelerometer is None:
-                raise TypeError("CascadeController: attitude_reference='exact' needs the accelerometer "
-                                "argument (the simulator passes it to controllers with uses_accelerometer)")
+                raise TypeError(
+                    "CascadeController: attitude_reference='exact' needs the accelerometer "
+                    "argument (the simulator passes it to controllers with uses_accelerometer)"
+                )
             p_ddot = accelerometer(u_z)
             delta_p_dot = torch.cat((v - r_dot, p_ddot - r_ddot), dim=-1)
             th_ref = ref.theta_r
@@ -410,11 +463,23 @@ class CascadeController(nn.Module):
             u_th = u_th + self.exploration_attitude(t)
         u = torch.cat((u_z, u_th), dim=-1)
         signals = {
-            "r": r, "r_dot": r_dot, "r_ddot": r_ddot,
-            "u_p": ref.u_p, "u_p_raw": u_p_raw, "u_ff": u_ff, "nu": nu, "u_z": u_z, "p_ddot": p_ddot,
-            "theta_ref": th_ref, "theta_ref_dot": th_ref_dot, "theta_ref_raw": ref.theta_r,
-            "delta_p": delta_p, "delta_theta": delta_th, "u_theta": u_th,
-            "thrust_limited": ref.saturated[..., 0:1], "tilt_limited": ref.saturated[..., 1:2],
+            "r": r,
+            "r_dot": r_dot,
+            "r_ddot": r_ddot,
+            "u_p": ref.u_p,
+            "u_p_raw": u_p_raw,
+            "u_ff": u_ff,
+            "nu": nu,
+            "u_z": u_z,
+            "p_ddot": p_ddot,
+            "theta_ref": th_ref,
+            "theta_ref_dot": th_ref_dot,
+            "theta_ref_raw": ref.theta_r,
+            "delta_p": delta_p,
+            "delta_theta": delta_th,
+            "u_theta": u_th,
+            "thrust_limited": ref.saturated[..., 0:1],
+            "tilt_limited": ref.saturated[..., 1:2],
         }
         return u, ctrl_dot, signals
 
@@ -444,24 +509,44 @@ class HoverAttitudeController(nn.Module):
 
     n_states = 0
 
-    def __init__(self, attitude_policy: Callable[[torch.Tensor], torch.Tensor],
-                 u_z_hover: float | torch.Tensor, exploration_attitude: TimeSignal | None = None,
-                 attitude_ref: float | torch.Tensor = 0.0):
+    def __init__(
+        self,
+        attitude_policy: Callable[[torch.Tensor], torch.Tensor],
+        u_z_hover: float | torch.Tensor,
+        exploration_attitude: TimeSignal | None = None,
+        attitude_ref: float | torch.Tensor = 0.0,
+    ):
         super().__init__()
         where = "HoverAttitudeController"
         if not callable(attitude_policy):
-            raise TypeError(f"{where}: attitude_policy must be callable, got {type(attitude_policy).__name__}")
+            raise TypeError(
+                f"{where}: attitude_policy must be callable, got {type(attitude_policy).__name__}"
+            )
         _check_callable("exploration_attitude", exploration_attitude, where)
-        uz = torch.as_tensor(u_z_hover, dtype=torch.float64) if not isinstance(u_z_hover, torch.Tensor) \
+        uz = (
+            torch.as_tensor(u_z_hover, dtype=torch.float64)
+            if not isinstance(u_z_hover, torch.Tensor)
             else u_z_hover.detach().clone()
+        )
         if uz.ndim > 2 or not bool(torch.isfinite(uz).all()) or not bool((uz >= 0).all()):
-            raise ValueError(f"{where}: u_z_hover must be finite, >= 0 and broadcast to (W, n_f), "
-                             f"got {u_z_hover!r}")
-        ref = torch.as_tensor(attitude_ref, dtype=torch.float64) if not isinstance(attitude_ref, torch.Tensor) \
+            raise ValueError(
+                f"{where}: u_z_hover must be finite, >= 0 and broadcast to (W, n_f), "
+                f"got {u_z_hover!r}"
+            )
+        ref = (
+            torch.as_tensor(attitude_ref, dtype=torch.float64)
+            if not isinstance(attitude_ref, torch.Tensor)
             else attitude_ref.detach().clone()
-        if ref.ndim > 3 or (ref.ndim >= 1 and ref.shape[-1] not in (1, 3)) or not bool(torch.isfinite(ref).all()):
-            raise ValueError(f"{where}: attitude_ref must be finite and broadcast to (W, n_f, 3), "
-                             f"got shape {tuple(ref.shape)}")
+        )
+        if (
+            ref.ndim > 3
+            or (ref.ndim >= 1 and ref.shape[-1] not in (1, 3))
+            or not bool(torch.isfinite(ref).all())
+        ):
+            raise ValueError(
+                f"{where}: attitude_ref must be finite and broadcast to (W, n_f, 3), "
+                f"got shape {tuple(ref.shape)}"
+            )
         self.attitude_policy = attitude_policy
         self.exploration_attitude = exploration_attitude
         self.register_buffer("u_z_hover", uz)
@@ -475,8 +560,10 @@ class HoverAttitudeController(nn.Module):
     def forward(self, t, state):
         x = state.followers
         if x.ndim != 3 or x.shape[-1] != 12:
-            raise ValueError(f"HoverAttitudeController: state.followers must have shape (W, n_f, 12), "
-                             f"got {tuple(x.shape)}")
+            raise ValueError(
+                f"HoverAttitudeController: state.followers must have shape (W, n_f, 12), "
+                f"got {tuple(x.shape)}"
+            )
         th, th_dot = x[..., 6:9], x[..., 9:12]
         th_ref = self.attitude_ref.to(x.dtype).expand_as(th)
         delta_th = torch.cat((th - th_ref, th_dot), dim=-1)

@@ -206,8 +206,9 @@ class LQSystem:
         return self.A.shape[0], self.B.shape[1], self.D.shape[1]
 
 
-def double_integrator(gain: torch.Tensor, dist: torch.Tensor | None = None
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def double_integrator(
+    gain: torch.Tensor, dist: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(A, B, D)`` of a per-axis double-integrator error channel ``[e; e_dot]``.
 
     ``A = [[0, I], [0, 0]]``, ``B = [0; diag(gain)]``, ``D = [0; diag(dist)]`` (``dist``
@@ -249,8 +250,6 @@ def position_channel() -> LQSystem:
         dt=1e-3,
         x0_scale=torch.ones(6, dtype=torch.float64),
     )
-
-
 
 
 def attitude_channel(J=paper.INERTIA, b_theta=paper.B_THETA) -> LQSystem:

@@ -13,6 +13,7 @@ from torch import nn
 
 __all__ = ["LinearPolicy", "WorldPolicies"]
 
+
 class LinearPolicy(nn.Module):
     """Linear state feedback ``u = K delta``, batched.
 
@@ -33,8 +34,9 @@ class LinearPolicy(nn.Module):
         if not K.is_floating_point():
             raise TypeError(f"LinearPolicy: K must be floating point, got {K.dtype}")
         if K.ndim not in (2, 3):
-            raise ValueError(f"LinearPolicy: K must have shape (m, n) or (n_f, m, n), "
-                             f"got {tuple(K.shape)}")
+            raise ValueError(
+                f"LinearPolicy: K must have shape (m, n) or (n_f, m, n), got {tuple(K.shape)}"
+            )
         if not bool(torch.isfinite(K).all()):
             raise ValueError("LinearPolicy: K contains NaN or Inf")
         self.register_buffer("K", K.detach().clone())
@@ -52,13 +54,16 @@ class LinearPolicy(nn.Module):
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
         K = self.K.to(dtype=delta.dtype)
         if delta.shape[-1] != self.n:
-            raise ValueError(f"LinearPolicy: delta must have shape (..., {self.n}), "
-                             f"got {tuple(delta.shape)}")
+            raise ValueError(
+                f"LinearPolicy: delta must have shape (..., {self.n}), got {tuple(delta.shape)}"
+            )
         if K.ndim == 2:
             return delta @ K.mT
         if delta.ndim < 2 or delta.shape[-2] != K.shape[0]:
-            raise ValueError(f"LinearPolicy: per-follower K of shape {tuple(K.shape)} needs delta "
-                             f"of shape (..., {K.shape[0]}, {self.n}), got {tuple(delta.shape)}")
+            raise ValueError(
+                f"LinearPolicy: per-follower K of shape {tuple(K.shape)} needs delta "
+                f"of shape (..., {K.shape[0]}, {self.n}), got {tuple(delta.shape)}"
+            )
         return (K @ delta.unsqueeze(-1)).squeeze(-1)
 
     def extra_repr(self) -> str:
@@ -82,8 +87,10 @@ class WorldPolicies(nn.Module):
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
         W = len(self.policies)
         if delta.shape[0] % W:
-            raise ValueError(f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of the "
-                             f"{W} policies; fly a multiple of {W} worlds")
+            raise ValueError(
+                f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of the "
+                f"{W} policies; fly a multiple of {W} worlds"
+            )
         which = torch.arange(delta.shape[0], device=delta.device) % W
-        outs = torch.stack([p(delta) for p in self.policies])            # (W, B, n_f, m)
+        outs = torch.stack([p(delta) for p in self.policies])  # (W, B, n_f, m)
         return outs[which, torch.arange(delta.shape[0], device=delta.device)]

@@ -45,23 +45,32 @@ class ReferencePrefilter(nn.Module):
 
     n_states = 6
 
-    def __init__(self, omega: float | torch.Tensor = DEFAULT_PREFILTER_OMEGA,
-                 zeta: float | torch.Tensor = DEFAULT_PREFILTER_ZETA):
+    def __init__(
+        self,
+        omega: float | torch.Tensor = DEFAULT_PREFILTER_OMEGA,
+        zeta: float | torch.Tensor = DEFAULT_PREFILTER_ZETA,
+    ):
         super().__init__()
         for name, v in (("omega", omega), ("zeta", zeta)):
             t = torch.as_tensor(v, dtype=torch.float64)
             if t.ndim > 1 or (t.ndim == 1 and t.shape[0] != 3):
-                raise ValueError(f"ReferencePrefilter: {name} must be a scalar or have shape (3,), "
-                                 f"got shape {tuple(t.shape)}")
+                raise ValueError(
+                    f"ReferencePrefilter: {name} must be a scalar or have shape (3,), "
+                    f"got shape {tuple(t.shape)}"
+                )
             if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
                 raise ValueError(f"ReferencePrefilter: {name} must be finite and > 0, got {v!r}")
             self.register_buffer(name, t.expand(3).clone())
 
-    def initial_state(self, theta: torch.Tensor, theta_dot: torch.Tensor | None = None) -> torch.Tensor:
+    def initial_state(
+        self, theta: torch.Tensor, theta_dot: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``c(0) = [theta, theta_dot]``, ``theta_dot = 0`` unless given; shape ``(..., 6)``."""
         if theta.shape[-1:] != (3,):
-            raise ValueError(f"ReferencePrefilter.initial_state: theta must have shape (..., 3), "
-                             f"got {tuple(theta.shape)}")
+            raise ValueError(
+                f"ReferencePrefilter.initial_state: theta must have shape (..., 3), "
+                f"got {tuple(theta.shape)}"
+            )
         rate = torch.zeros_like(theta) if theta_dot is None else theta_dot.expand_as(theta)
         return torch.cat((theta, rate), dim=-1)
 

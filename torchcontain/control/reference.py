@@ -83,30 +83,44 @@ class AttitudeReference(NamedTuple):
     saturated: torch.Tensor
 
 
-def _check_limits(tilt_max, min_thrust, where: str, max_thrust=None, knee=None, knee_name: str = "knee") -> None:
+def _check_limits(
+    tilt_max, min_thrust, where: str, max_thrust=None, knee=None, knee_name: str = "knee"
+) -> None:
     if tilt_max is not None:
         if isinstance(tilt_max, torch.Tensor) or not isinstance(tilt_max, (int, float)):
-            raise TypeError(f"{where}: tilt_max must be a float in (0, pi/2) rad or None, "
-                            f"got {type(tilt_max).__name__}")
+            raise TypeError(
+                f"{where}: tilt_max must be a float in (0, pi/2) rad or None, "
+                f"got {type(tilt_max).__name__}"
+            )
         if not (0.0 < float(tilt_max) < math.pi / 2):
             raise ValueError(f"{where}: tilt_max must lie in (0, pi/2) rad, got {tilt_max!r}")
         if min_thrust is None:
-            raise ValueError(f"{where}: the tilt limit needs a positive min_thrust (the allowed "
-                             f"horizontal part is tan(tilt_max) * u_p,z), got min_thrust=None")
+            raise ValueError(
+                f"{where}: the tilt limit needs a positive min_thrust (the allowed "
+                f"horizontal part is tan(tilt_max) * u_p,z), got min_thrust=None"
+            )
     if min_thrust is not None:
         m = torch.as_tensor(min_thrust)
         if m.is_complex() or not (m.is_floating_point() or m.dtype in (torch.int32, torch.int64)):
             raise TypeError(f"{where}: min_thrust must be a real number or tensor, got {m.dtype}")
         if not bool(torch.isfinite(m).all()) or not bool((m > 0).all()):
-            raise ValueError(f"{where}: min_thrust must be finite and > 0 (or None to disable "
-                             f"thrust positivity), got {min_thrust!r}")
+            raise ValueError(
+                f"{where}: min_thrust must be finite and > 0 (or None to disable "
+                f"thrust positivity), got {min_thrust!r}"
+            )
     if max_thrust is not None:
         M = torch.as_tensor(max_thrust, dtype=torch.float64)
         if not bool(torch.isfinite(M).all()) or not bool((M > 0).all()):
-            raise ValueError(f"{where}: max_thrust must be finite and > 0 (or None), got {max_thrust!r}")
-        if min_thrust is not None and not bool((M > torch.as_tensor(min_thrust, dtype=torch.float64)).all()):
-            raise ValueError(f"{where}: max_thrust must exceed min_thrust, got max_thrust={max_thrust!r}, "
-                             f"min_thrust={min_thrust!r}")
+            raise ValueError(
+                f"{where}: max_thrust must be finite and > 0 (or None), got {max_thrust!r}"
+            )
+        if min_thrust is not None and not bool(
+            (M > torch.as_tensor(min_thrust, dtype=torch.float64)).all()
+        ):
+            raise ValueError(
+                f"{where}: max_thrust must exceed min_thrust, got max_thrust={max_thrust!r}, "
+                f"min_thrust={min_thrust!r}"
+            )
     if knee is not None and not (isinstance(knee, (int, float)) and 0.0 < knee < 1.0):
         raise ValueError(f"{where}: {knee_name} must lie in (0, 1) or be None, got {knee!r}")
 
@@ -132,8 +146,9 @@ def _lower(x: torch.Tensor, limit, knee: float | None):
     return torch.where(x < k, k - w * torch.tanh((k - x) / w), x), x < k
 
 
-def _attitude_reference(u_p: torch.Tensor, psi_r, tilt_max, min_thrust, max_thrust=None,
-                        knee: float | None = None) -> AttitudeReference:
+def _attitude_reference(
+    u_p: torch.Tensor, psi_r, tilt_max, min_thrust, max_thrust=None, knee: float | None = None
+) -> AttitudeReference:
     """:func:`attitude_reference` without argument validation (for the hot path)."""
     ux, uy, uz = u_p.unbind(-1)
     kw = dict(dtype=u_p.dtype, device=u_p.device)
@@ -162,8 +177,11 @@ def _attitude_reference(u_p: torch.Tensor, psi_r, tilt_max, min_thrust, max_thru
         h_max = torch.where(dpos, torch.sqrt(torch.where(dpos, d, torch.ones_like(d))), zero)
         over = h_norm > h_max
     if tilt_max is not None or max_thrust is not None:
-        scale = torch.where(over & pos, h_max / torch.where(pos, h_norm, torch.ones_like(h_norm)),
-                            torch.ones_like(h2))
+        scale = torch.where(
+            over & pos,
+            h_max / torch.where(pos, h_norm, torch.ones_like(h_norm)),
+            torch.ones_like(h2),
+        )
         ux, uy = ux * scale, uy * scale
         tilt_limited = over.to(u_p.dtype)
     else:
@@ -175,9 +193,9 @@ def _attitude_reference(u_p: torch.Tensor, psi_r, tilt_max, min_thrust, max_thru
     c_psi, s_psi = torch.cos(psi), torch.sin(psi)
     # n' = Rz(psi)^T u = u_z [c_phi s_theta, -s_phi, c_phi c_theta]; atan2 needs no
     # normalisation and is better conditioned than asin near |phi| = 90 deg.
-    a = c_psi * ux + s_psi * uy          # u_z c_phi s_theta
-    b = s_psi * ux - c_psi * uy          # u_z s_phi
-    phi = torch.atan2(b, torch.sqrt(a * a + uz * uz))   # c_phi >= 0 branch
+    a = c_psi * ux + s_psi * uy  # u_z c_phi s_theta
+    b = s_psi * ux - c_psi * uy  # u_z s_phi
+    phi = torch.atan2(b, torch.sqrt(a * a + uz * uz))  # c_phi >= 0 branch
     theta = torch.atan2(a, uz)
     theta_r = torch.stack((phi, theta, psi), dim=-1)
     return AttitudeReference(theta_r, u_z, u_lim, torch.stack((thrust_limited, tilt_limited), -1))
@@ -260,7 +278,9 @@ def attitude_reference(
     if not isinstance(u_p, torch.Tensor):
         raise TypeError(f"attitude_reference: u_p must be a torch.Tensor, got {type(u_p).__name__}")
     if u_p.ndim < 1 or u_p.shape[-1] != 3:
-        raise ValueError(f"attitude_reference: u_p must have shape (..., 3), got {tuple(u_p.shape)}")
+        raise ValueError(
+            f"attitude_reference: u_p must have shape (..., 3), got {tuple(u_p.shape)}"
+        )
     if not u_p.is_floating_point():
         raise TypeError(f"attitude_reference: u_p must be floating point, got {u_p.dtype}")
     _check_limits(tilt_max, min_thrust, "attitude_reference", max_thrust, knee)
@@ -268,11 +288,15 @@ def attitude_reference(
     try:
         torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1])
     except RuntimeError:
-        raise ValueError(f"attitude_reference: psi_r must broadcast to {tuple(u_p.shape[:-1])}, "
-                         f"got shape {tuple(psi_t.shape)}") from None
+        raise ValueError(
+            f"attitude_reference: psi_r must broadcast to {tuple(u_p.shape[:-1])}, "
+            f"got shape {tuple(psi_t.shape)}"
+        ) from None
     if torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1]) != u_p.shape[:-1]:
-        raise ValueError(f"attitude_reference: psi_r of shape {tuple(psi_t.shape)} would enlarge "
-                         f"the batch shape {tuple(u_p.shape[:-1])} of u_p")
+        raise ValueError(
+            f"attitude_reference: psi_r of shape {tuple(psi_t.shape)} would enlarge "
+            f"the batch shape {tuple(u_p.shape[:-1])} of u_p"
+        )
     return _attitude_reference(u_p, psi_t, tilt_max, min_thrust, max_thrust, knee)
 
 
@@ -329,7 +353,7 @@ class ObserverReference:
         z_dot = torch.cat((xi_dot, zeta_dot), dim=-2)
         h = time_step_fd(z.dtype)
         ends = f(torch.stack((z + h * z_dot, z - h * z_dot)))
-        df = (ends[0] - ends[1]) / (2.0 * h)                           # Df_l(z) z_dot
+        df = (ends[0] - ends[1]) / (2.0 * h)  # Df_l(z) z_dot
         e1 = eps(xi_dot, zeta_dot)
         xi_ddot = df[..., :n_f, :] + rho * e1
         zeta_ddot = df[..., n_f:, :]

@@ -17,55 +17,93 @@ from torchcontain.sim.simulator import TeamSimulator
 from torchcontain.sim.state import TeamState
 from torchcontain.workflow.config import ChannelLearnerConfig, ControlConfig
 
-
 #: Channel error dimension and input dimension (both channels).
 N_DELTA, N_INPUT = 6, 3
 
 
-def initial_gain(cfg: ChannelLearnerConfig, n_f: int, dtype=torch.float64, device=None) -> torch.Tensor:
+def initial_gain(
+    cfg: ChannelLearnerConfig, n_f: int, dtype=torch.float64, device=None
+) -> torch.Tensor:
     """Initial admissible policy ``u = -(k0_pos e + k0_vel e_dot)`` as gains (n_f, 3, 6)."""
     eye = torch.eye(3, dtype=dtype, device=device)
     K = -torch.cat([cfg.k0_pos * eye, cfg.k0_vel * eye], dim=1)
     return K.expand(n_f, 3, 6).clone()
 
 
-def make_simulator(scenario: Scenario, dt: float, integrator: str, disturbance=None) -> TeamSimulator:
+def make_simulator(
+    scenario: Scenario, dt: float, integrator: str, disturbance=None
+) -> TeamSimulator:
     """The environment: the only place (with :func:`model_based_gains`) that reads the plant."""
-    return TeamSimulator(scenario.params, scenario.graph, leader_dynamics=scenario.leader_dynamics,
-                         disturbance=scenario.disturbance if disturbance is None else disturbance,
-                         observer_gain=scenario.observer_gain, integrator=integrator, dt=dt)
+    return TeamSimulator(
+        scenario.params,
+        scenario.graph,
+        leader_dynamics=scenario.leader_dynamics,
+        disturbance=scenario.disturbance if disturbance is None else disturbance,
+        observer_gain=scenario.observer_gain,
+        integrator=integrator,
+        dt=dt,
+    )
 
 
-def make_cascade(sim: TeamSimulator, position_policy, attitude_policy, control: ControlConfig, b_p_hat,
-                 exploration_position=None) -> CascadeController:
+def make_cascade(
+    sim: TeamSimulator,
+    position_policy,
+    attitude_policy,
+    control: ControlConfig,
+    b_p_hat,
+    exploration_position=None,
+) -> CascadeController:
     """The cascade controller of the paper with the documented limits and reference scheme.
 
     ``b_p_hat`` (n_f,) is the estimated translational input gain (:func:`estimate_thrust_gain`);
     no vehicle number of ``sim`` is read.
     """
-    prefilter = (ReferencePrefilter(control.prefilter_omega, control.prefilter_zeta)
-                 if control.attitude_reference == "prefilter" else None)
+    prefilter = (
+        ReferencePrefilter(control.prefilter_omega, control.prefilter_zeta)
+        if control.attitude_reference == "prefilter"
+        else None
+    )
     b = torch.as_tensor(b_p_hat, dtype=sim.dtype, device=sim.device)
     bound = lambda frac: None if frac is None else frac * GRAVITY / b  # noqa: E731
     return CascadeController(
-        position_policy, attitude_policy, ObserverReference(sim), b,
+        position_policy,
+        attitude_policy,
+        ObserverReference(sim),
+        b,
         yaw_ref=control.yaw_ref,
         tilt_max=None if control.tilt_max_deg is None else math.radians(control.tilt_max_deg),
-        min_thrust=bound(control.min_thrust_fraction), max_thrust=bound(control.max_thrust_fraction),
-        attitude_reference=control.attitude_reference, prefilter=prefilter,
-        soft_start=control.soft_start_s, limit_knee=control.limit_knee,
-        exploration_position=exploration_position)
+        min_thrust=bound(control.min_thrust_fraction),
+        max_thrust=bound(control.max_thrust_fraction),
+        attitude_reference=control.attitude_reference,
+        prefilter=prefilter,
+        soft_start=control.soft_start_s,
+        limit_knee=control.limit_knee,
+        exploration_position=exploration_position,
+    )
 
 
-def initial_state(sim: TeamSimulator, scenario: Scenario, controller, n_worlds: int | None = None) -> TeamState:
+def initial_state(
+    sim: TeamSimulator, scenario: Scenario, controller, n_worlds: int | None = None
+) -> TeamState:
     n_c = getattr(controller, "n_states", 0)
-    s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_c=n_c, n_worlds=n_worlds)
+    s0 = sim.initial_state(
+        scenario.leaders0, scenario.followers0, scenario.observers0, n_c=n_c, n_worlds=n_worlds
+    )
     return s0._replace(ctrl=controller.initial_state(s0)) if n_c else s0
 
 
-def exploration_signal(shape, cfg: ChannelLearnerConfig, amplitude: float, generator: torch.Generator, dtype, device):
-    return SumOfSinusoids.random(shape, cfg.exploration_terms, amplitude, cfg.exploration_w_min,
-                                 cfg.exploration_w_max, generator=generator, dtype=dtype).to(device)
+def exploration_signal(
+    shape, cfg: ChannelLearnerConfig, amplitude: float, generator: torch.Generator, dtype, device
+):
+    return SumOfSinusoids.random(
+        shape,
+        cfg.exploration_terms,
+        amplitude,
+        cfg.exploration_w_min,
+        cfg.exploration_w_max,
+        generator=generator,
+        dtype=dtype,
+    ).to(device)
 
 
 def learner_layout(x: torch.Tensor) -> torch.Tensor:

@@ -18,9 +18,16 @@ from collections.abc import Callable
 
 import torch
 
-from torchcontain.experiments.builders import exploration_signal, initial_gain, initial_state, learner_layout, make_cascade, make_simulator
 from torchcontain.control.cascade import HoverAttitudeController
 from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.builders import (
+    exploration_signal,
+    initial_gain,
+    initial_state,
+    learner_layout,
+    make_cascade,
+    make_simulator,
+)
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.irl import IntervalBuffer
 from torchcontain.irl.buffer import simpson_discount_weights
@@ -50,18 +57,22 @@ def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor
     report : dict
         ``inv_m_hat`` (list, NaN where ``d_p`` was not excited), ``residual_rms`` [m/s].
     """
-    v, th = traj.followers[..., 3:6], traj.followers[..., 6:9]          # (T, W, n_f, 3)
+    v, th = traj.followers[..., 3:6], traj.followers[..., 6:9]  # (T, W, n_f, 3)
     dt = float(traj.t[1] - traj.t[0])
     n_per = round(delta_T / dt)
     n_int = (len(traj) - 1) // n_per
     if n_int < 1 or n_per % 2:
-        raise ValueError(f"estimate_thrust_gain: need >= 1 interval of an even number of samples, got "
-                         f"{len(traj)} samples at dt = {dt:g} s for delta_T = {delta_T:g} s")
+        raise ValueError(
+            f"estimate_thrust_gain: need >= 1 interval of an even number of samples, got "
+            f"{len(traj)} samples at dt = {dt:g} s for delta_T = {delta_T:g} s"
+        )
     w = simpson_discount_weights(n_per + 1, dt, 0.0, dtype=v.dtype, device=v.device)
-    thrust = traj.u_applied[..., :1] * thrust_direction(th)              # (T, W, n_f, 3)
-    idx = torch.arange(n_int, device=v.device).unsqueeze(1) * n_per + torch.arange(n_per + 1, device=v.device)
+    thrust = traj.u_applied[..., :1] * thrust_direction(th)  # (T, W, n_f, 3)
+    idx = torch.arange(n_int, device=v.device).unsqueeze(1) * n_per + torch.arange(
+        n_per + 1, device=v.device
+    )
 
-    def integral(x):                                                     # (n_int, W, n_f, 3)
+    def integral(x):  # (n_int, W, n_f, 3)
         return torch.einsum("s,ks...->k...", w, x[idx])
 
     g = torch.tensor((0.0, 0.0, GRAVITY), dtype=v.dtype, device=v.device)
@@ -80,8 +91,13 @@ def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor
 
 
 # --------------------------------------------------------------------------- data collection
-def collect_attitude_data(scenario: Scenario, cfg: ChannelLearnerConfig, dt: float, generator: torch.Generator,
-                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+def collect_attitude_data(
+    scenario: Scenario,
+    cfg: ChannelLearnerConfig,
+    dt: float,
+    generator: torch.Generator,
+    progress: Callable[[float], None] | None = None,
+) -> tuple[IntervalBuffer, Trajectory]:
     """Algorithm 1 step 1 for the attitude channel: a hover experiment (RK4, step ``dt``).
 
     ``cfg.episodes`` episodes are flown at once as parallel worlds, each from a random
@@ -101,19 +117,33 @@ def collect_attitude_data(scenario: Scenario, cfg: ChannelLearnerConfig, dt: flo
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
     E = cfg.episodes
     e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
-    e_d = exploration_signal((E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    e_d = exploration_signal(
+        (E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw
+    )
     torque = CallableDisturbance(lambda t: (0.0, e_d(t)))
     sim = make_simulator(scenario, dt, "rk4", disturbance=torque)
-    ctrl = HoverAttitudeController(LinearPolicy(initial_gain(cfg, n_f, **kw)), cfg.test_collective,
-                                   exploration_attitude=e_u)
+    ctrl = HoverAttitudeController(
+        LinearPolicy(initial_gain(cfg, n_f, **kw)), cfg.test_collective, exploration_attitude=e_u
+    )
     s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_worlds=E)
     x0 = s0.followers.clone()
-    x0[..., 6:9] = cfg.initial_offset * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1).to(kw["device"])
-    x0[..., 9:12] = cfg.initial_rate * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1).to(kw["device"])
+    x0[..., 6:9] = cfg.initial_offset * (
+        2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1
+    ).to(kw["device"])
+    x0[..., 9:12] = cfg.initial_rate * (
+        2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1
+    ).to(kw["device"])
     with torch.no_grad():
-        traj = sim.rollout(s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress)
+        traj = sim.rollout(
+            s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress
+        )
     buf = IntervalBuffer(dt, cfg.delta_T)
-    buf.append(*(learner_layout(v) for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)))
+    buf.append(
+        *(
+            learner_layout(v)
+            for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)
+        )
+    )
     return buf, traj
 
 
@@ -125,12 +155,22 @@ def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:
     recorded intervals then satisfy ``delta_p_dot = A delta_p + B nu_a + D d_p`` exactly
     (for ``b_p_hat = b_p``), whatever the attitude loop does.
     """
-    return traj.u_applied[..., :1] * thrust_direction(traj.followers[..., 6:9]) - traj.signals["u_ff"]
+    return (
+        traj.u_applied[..., :1] * thrust_direction(traj.followers[..., 6:9]) - traj.signals["u_ff"]
+    )
 
 
-def collect_position_data(scenario: Scenario, cfg: ChannelLearnerConfig, control: ControlConfig, attitude_policy,
-                          b_p_hat, dt: float, integrator: str, generator: torch.Generator,
-                          progress: Callable[[float], None] | None = None) -> tuple[IntervalBuffer, Trajectory]:
+def collect_position_data(
+    scenario: Scenario,
+    cfg: ChannelLearnerConfig,
+    control: ControlConfig,
+    attitude_policy,
+    b_p_hat,
+    dt: float,
+    integrator: str,
+    generator: torch.Generator,
+    progress: Callable[[float], None] | None = None,
+) -> tuple[IntervalBuffer, Trajectory]:
     """Algorithm 1 step 1 for the position channel: the scenario flown by the cascade.
 
     ``attitude_policy`` flies the attitude loop (the trainer passes the attitude channel's
@@ -147,14 +187,29 @@ def collect_position_data(scenario: Scenario, cfg: ChannelLearnerConfig, control
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
     E = cfg.episodes
     e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
-    e_d = exploration_signal((E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw)
+    e_d = exploration_signal(
+        (E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw
+    )
     force = CallableDisturbance(lambda t: (e_d(t), 0.0))
-    sim = make_simulator(scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force))
-    ctrl = make_cascade(sim, LinearPolicy(initial_gain(cfg, n_f, **kw)), attitude_policy, control, b_p_hat,
-                        exploration_position=e_u)
+    sim = make_simulator(
+        scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force)
+    )
+    ctrl = make_cascade(
+        sim,
+        LinearPolicy(initial_gain(cfg, n_f, **kw)),
+        attitude_policy,
+        control,
+        b_p_hat,
+        exploration_position=e_u,
+    )
     s0 = initial_state(sim, scenario, ctrl, n_worlds=E)
-    offset = torch.cat([a * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1)
-                        for a in (cfg.initial_offset, cfg.initial_rate)], dim=-1)
+    offset = torch.cat(
+        [
+            a * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1)
+            for a in (cfg.initial_offset, cfg.initial_rate)
+        ],
+        dim=-1,
+    )
     offset[0] = 0.0
     offset = offset.to(kw["device"])
     obs_at_followers = bool(torch.equal(scenario.observers0, scenario.followers0[:, :6]))
@@ -166,8 +221,12 @@ def collect_position_data(scenario: Scenario, cfg: ChannelLearnerConfig, control
     s0 = s0._replace(followers=fol, observers=obs)
     n_skip = round(cfg.warmup_s / dt)
     with torch.no_grad():
-        traj = sim.rollout(s0, ctrl, n_skip * dt + cfg.n_intervals // E * cfg.delta_T, progress=progress)
-    signals = [v[n_skip:] for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)]
+        traj = sim.rollout(
+            s0, ctrl, n_skip * dt + cfg.n_intervals // E * cfg.delta_T, progress=progress
+        )
+    signals = [
+        v[n_skip:] for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+    ]
     buf = IntervalBuffer(dt, cfg.delta_T)
     buf.append(*(learner_layout(v) for v in signals))
     return buf, traj

@@ -9,20 +9,30 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
-from torchcontain.experiments.gains import learned_gains, model_based_gains
-from torchcontain.experiments.builders import initial_state, make_cascade, make_simulator
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
+from torchcontain.experiments.builders import initial_state, make_cascade, make_simulator
+from torchcontain.experiments.gains import learned_gains, model_based_gains
 from torchcontain.experiments.scenarios import Scenario
+from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
 from torchcontain.sim.hull import hull_distance
 from torchcontain.sim.observer import observer_error
 from torchcontain.sim.params import GRAVITY
 from torchcontain.workflow.config import ControlConfig
 
 
-def fly(scenario: Scenario, position_policy, attitude_policy, control: ControlConfig, b_p_hat, duration: float,
-        dt: float, integrator: str, record_dt: float = 0.01, progress: Callable[[float], None] | None = None,
-        n_worlds: int = 1) -> list[dict[str, np.ndarray]]:
+def fly(
+    scenario: Scenario,
+    position_policy,
+    attitude_policy,
+    control: ControlConfig,
+    b_p_hat,
+    duration: float,
+    dt: float,
+    integrator: str,
+    record_dt: float = 0.01,
+    progress: Callable[[float], None] | None = None,
+    n_worlds: int = 1,
+) -> list[dict[str, np.ndarray]]:
     """Fly the scenario under a cascade; returns the arrays of ``trajectories.npz``, one dict
     per world (``n_worlds`` copies of the scenario in one batch; with :class:`WorldPolicies`
     each world flies its own policies).
@@ -41,16 +51,23 @@ def fly(scenario: Scenario, position_policy, attitude_policy, control: ControlCo
         if isinstance(pol, WorldPolicies) and n_worlds % len(pol.policies):
             # The batch copies (finite-difference worlds, the rate's two ends) repeat the
             # worlds as blocks: world w keeps policies[w % P] only if P divides n_worlds.
-            raise ValueError(f"fly: {name} has {len(pol.policies)} per-world policies, n_worlds = {n_worlds} "
-                             f"is not a multiple of it")
+            raise ValueError(
+                f"fly: {name} has {len(pol.policies)} per-world policies, n_worlds = {n_worlds} "
+                f"is not a multiple of it"
+            )
     record_every = round(record_dt / dt)
     if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
         raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
     sim = make_simulator(scenario, dt, integrator)
     ctrl = make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     with torch.no_grad():
-        traj = sim.rollout(initial_state(sim, scenario, ctrl, n_worlds=n_worlds), ctrl, duration,
-                           record_every=record_every, progress=progress)
+        traj = sim.rollout(
+            initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
+            ctrl,
+            duration,
+            record_every=record_every,
+            progress=progress,
+        )
     g = torch.tensor((0.0, 0.0, GRAVITY), dtype=sim.dtype, device=sim.device)
     b = ctrl.b_p_hat.to(sim.dtype).unsqueeze(-1)
     worlds = []
@@ -98,9 +115,16 @@ class Evaluation:
     figures: dict = field(default_factory=dict)
 
 
-def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, LinearPolicy], *,
-                      estimates: dict, duration: float | None = None, progress=None,
-                      figures: bool = True) -> Evaluation:
+def evaluate_cascades(
+    cfg,
+    scenario: Scenario,
+    policies: dict[str, LinearPolicy],
+    *,
+    estimates: dict,
+    duration: float | None = None,
+    progress=None,
+    figures: bool = True,
+) -> Evaluation:
     """Fly the learned and the model-based cascade (two worlds of one batch) and measure them.
 
     Both cascades use the same estimated input gain ``estimates["b_p_hat"]`` (like with
@@ -116,14 +140,27 @@ def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, LinearPolicy]
     duration = cfg.sim.duration if duration is None else float(duration)
     record_dt = cfg.sim.dt * cfg.sim.record_every
     mb = model_based_gains(scenario, cfg.learner)
-    b_hat = estimates_b_p_hat(estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    b_hat = estimates_b_p_hat(
+        estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device
+    )
     # World 0 flies the learned cascade, world 1 the model-based one, in one batch.
     pp = WorldPolicies([policies["position"], LinearPolicy(mb["position"])])
     pa = WorldPolicies([policies["attitude"], LinearPolicy(mb["attitude"])])
     cb = progress("flights (learned, model-based)") if progress else None
     t0 = time.perf_counter()
-    flown = fly(scenario, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
-                record_dt=record_dt, progress=cb, n_worlds=2)
+    flown = fly(
+        scenario,
+        pp,
+        pa,
+        cfg.control,
+        b_hat,
+        duration,
+        cfg.sim.dt,
+        cfg.sim.integrator,
+        record_dt=record_dt,
+        progress=cb,
+        n_worlds=2,
+    )
     wall = time.perf_counter() - t0
     trajs = {"learned": flown[0], "model_based": flown[1]}
     metrics = flight_metrics(trajs["learned"])
@@ -133,13 +170,18 @@ def evaluate_cascades(cfg, scenario: Scenario, policies: dict[str, LinearPolicy]
         rel = (K[c] - mb[c]).flatten(1).norm(dim=1) / mb[c].flatten(1).norm(dim=1)
         metrics[f"gain_rel_error_{c}_max"] = float(rel.max())
         # Entry by entry, relative to the largest entry of the follower's gain (every axis).
-        ent = ((K[c] - mb[c]).abs().amax(dim=(1, 2)) / mb[c].abs().amax(dim=(1, 2)))
+        ent = (K[c] - mb[c]).abs().amax(dim=(1, 2)) / mb[c].abs().amax(dim=(1, 2))
         metrics[f"gain_entry_rel_error_{c}_max"] = float(ent.max())
-    metrics["gains"] = {"learned": {c: K[c].tolist() for c in ("position", "attitude")},
-                        "model_based": {c: mb[c].tolist() for c in ("position", "attitude")}}
+    metrics["gains"] = {
+        "learned": {c: K[c].tolist() for c in ("position", "attitude")},
+        "model_based": {c: mb[c].tolist() for c in ("position", "attitude")},
+    }
     b_true = scenario.params.b_p.to(b_hat)
-    metrics["b_p_estimate"] = {"b_p_hat": b_hat.tolist(), "b_p_true": b_true.tolist(),
-                               "rel_error_max": float(((b_hat - b_true).abs() / b_true).max())}
+    metrics["b_p_estimate"] = {
+        "b_p_hat": b_hat.tolist(),
+        "b_p_true": b_true.tolist(),
+        "rel_error_max": float(((b_hat - b_true).abs() / b_true).max()),
+    }
     metrics["eval_wall_s"] = wall
     metrics["eval_sim_steps_per_s"] = duration / cfg.sim.dt / wall
     figs = make_paper_figures(trajs["learned"], label="learned cascade") if figures else {}

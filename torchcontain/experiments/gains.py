@@ -6,18 +6,18 @@ plant (``scenario.params``, D1): the learner never does.
 
 from __future__ import annotations
 
-
 import torch
 
 from torchcontain.control.game import solve_game_are
-from torchcontain.control.policies import LinearPolicy
 from torchcontain.control.linear import double_integrator
+from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.workflow.config import ChannelLearnerConfig, LearnerConfig
 
 
-
-def channel_matrices(scenario: Scenario, channel: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def channel_matrices(
+    scenario: Scenario, channel: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """True ``(A, B, D)`` of a channel's error dynamics per follower, shapes (n_f, 6, 6), (n_f, 6, 3), (n_f, 6, 3).
 
     ``delta_dot = A delta + B u + D Delta`` with ``A = [[0, I], [0, 0]]`` and, for ``Delta`` in
@@ -37,16 +37,24 @@ def channel_matrices(scenario: Scenario, channel: str) -> tuple[torch.Tensor, to
     return double_integrator(gain, dist)
 
 
-def model_based_solutions(scenario: Scenario, learner: LearnerConfig) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def model_based_solutions(
+    scenario: Scenario, learner: LearnerConfig
+) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Game-ARE ``(P (n_f, 6, 6), K (n_f, 3, 6))`` of both channels from the true model (eq. (14))."""
     out = {}
     for channel in ("position", "attitude"):
         cfg: ChannelLearnerConfig = getattr(learner, channel)
         A, B, D = channel_matrices(scenario, channel)
-        sols = [solve_game_are(A[i], B[i], D[i], cfg.Q_matrix(), cfg.R_matrix(), cfg.gamma2, cfg.alpha)
-                for i in range(A.shape[0])]
-        out[channel] = tuple(torch.stack([torch.as_tensor(getattr(s, name), dtype=A.dtype, device=A.device)
-                                          for s in sols]) for name in ("P", "K"))
+        sols = [
+            solve_game_are(A[i], B[i], D[i], cfg.Q_matrix(), cfg.R_matrix(), cfg.gamma2, cfg.alpha)
+            for i in range(A.shape[0])
+        ]
+        out[channel] = tuple(
+            torch.stack(
+                [torch.as_tensor(getattr(s, name), dtype=A.dtype, device=A.device) for s in sols]
+            )
+            for name in ("P", "K")
+        )
     return out
 
 

@@ -24,7 +24,13 @@ from dataclasses import dataclass, field
 import torch
 
 from torchcontain.control.game import solve_game_are
-from torchcontain.control.linear import LQSystem, attitude_channel, f16_short_period, position_channel, record
+from torchcontain.control.linear import (
+    LQSystem,
+    attitude_channel,
+    f16_short_period,
+    position_channel,
+    record,
+)
 from torchcontain.irl.approximators import LinearApproximator
 from torchcontain.irl.bases import PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer

@@ -9,8 +9,8 @@ controller: the cascade controller is built from learned or model-based policies
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 
@@ -20,7 +20,6 @@ from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
 from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.params import QuadrotorParams
-
 
 
 @dataclass
@@ -118,7 +117,9 @@ def paper_scenario(
     p_f = arr("follower_positions", follower_positions, paper.FOLLOWER_POSITIONS, (4, 3))
     leaders0 = torch.cat([p_l, v_l], -1)
     followers0 = torch.cat([p_f, torch.zeros(4, 9, **kw)], -1)
-    graph = CommunicationGraph(torch.tensor(paper.ADJACENCY, **kw), torch.tensor(paper.PINNING, **kw))
+    graph = CommunicationGraph(
+        torch.tensor(paper.ADJACENCY, **kw), torch.tensor(paper.PINNING, **kw)
+    )
     if observer_init == "target":
         observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
     elif observer_init == "follower":
@@ -126,7 +127,9 @@ def paper_scenario(
     else:
         observers0 = torch.zeros(4, 6, **kw)
     return Scenario(
-        params=QuadrotorParams.paper(4, dtype=dtype, device=device) if params is None else params.to(device, dtype),
+        params=QuadrotorParams.paper(4, dtype=dtype, device=device)
+        if params is None
+        else params.to(device, dtype),
         graph=graph,
         leader_dynamics=paper_leader_dynamics,
         leader_lipschitz=LIPSCHITZ_PAPER,
@@ -152,11 +155,26 @@ def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -
         if t.ndim == (1 if k else 0):
             t = t.expand(n_f, *t.shape)
         if tuple(t.shape) != ((n_f, k) if k else (n_f,)):
-            raise ValueError(f"scenario.vehicle: expected one value or one per follower ({n_f}), got {x!r}")
+            raise ValueError(
+                f"scenario.vehicle: expected one value or one per follower ({n_f}), got {x!r}"
+            )
         return t
-    params = QuadrotorParams(m=per_follower(v.m, 0), J=per_follower(v.J, 3), k_omega=per_follower(v.k_omega, 0),
-                             l_t=per_follower(v.l_t, 2), k_tau=per_follower(v.k_tau, 0))
-    return paper_scenario(observer_init=cfg.observer_init, disturbance=cfg.disturbance,
-                          observer_gain=cfg.observer_gain, leader_positions=cfg.leader_positions,
-                          leader_velocities=cfg.leader_velocities, follower_positions=cfg.follower_positions,
-                          params=params, dtype=dtype, device=device)
+
+    params = QuadrotorParams(
+        m=per_follower(v.m, 0),
+        J=per_follower(v.J, 3),
+        k_omega=per_follower(v.k_omega, 0),
+        l_t=per_follower(v.l_t, 2),
+        k_tau=per_follower(v.k_tau, 0),
+    )
+    return paper_scenario(
+        observer_init=cfg.observer_init,
+        disturbance=cfg.disturbance,
+        observer_gain=cfg.observer_gain,
+        leader_positions=cfg.leader_positions,
+        leader_velocities=cfg.leader_velocities,
+        follower_positions=cfg.follower_positions,
+        params=params,
+        dtype=dtype,
+        device=device,
+    )

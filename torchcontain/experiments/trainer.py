@@ -26,14 +26,24 @@ the metrics of :func:`evaluate_cascades` (the true ``b_p`` beside its estimate) 
 
 from __future__ import annotations
 
-
 import torch
 
-from torchcontain.experiments.collection import collect_attitude_data, collect_position_data, estimate_thrust_gain
-from torchcontain.experiments.builders import N_DELTA, N_INPUT, initial_gain
 from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.builders import N_DELTA, N_INPUT, initial_gain
+from torchcontain.experiments.collection import (
+    collect_attitude_data,
+    collect_position_data,
+    estimate_thrust_gain,
+)
 from torchcontain.experiments.scenarios import Scenario
-from torchcontain.irl import Adam, IntervalBuffer, LeastSquares, LinearApproximator, PolicyIteration, PolynomialFeatures
+from torchcontain.irl import (
+    Adam,
+    IntervalBuffer,
+    LeastSquares,
+    LinearApproximator,
+    PolicyIteration,
+    PolynomialFeatures,
+)
 from torchcontain.irl.initial import initial_gain_from_data
 from torchcontain.workflow.config import ChannelLearnerConfig
 
@@ -63,12 +73,26 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
         K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
     else:
         K0 = initial_gain(cfg, n_f, dtype=Z.dtype, device=Z.device)
-    solver = LeastSquares(ridge=cfg.ridge) if cfg.solver == "lstsq" else Adam(
-        lr=cfg.adam_lr, steps=cfg.adam_steps, freeze_rcond=cfg.adam_freeze_rcond)
-    return PolicyIteration(buffer, apx["value"], apx["actor"], apx["disturbance"],
-                           Q=Q, R=R,
-                           gamma2=cfg.gamma2, alpha=cfg.alpha, initial_policy=K0, solver=solver,
-                           eps_u=cfg.eps_u, eps_delta=cfg.eps_delta, seed=seed)
+    solver = (
+        LeastSquares(ridge=cfg.ridge)
+        if cfg.solver == "lstsq"
+        else Adam(lr=cfg.adam_lr, steps=cfg.adam_steps, freeze_rcond=cfg.adam_freeze_rcond)
+    )
+    return PolicyIteration(
+        buffer,
+        apx["value"],
+        apx["actor"],
+        apx["disturbance"],
+        Q=Q,
+        R=R,
+        gamma2=cfg.gamma2,
+        alpha=cfg.alpha,
+        initial_policy=K0,
+        solver=solver,
+        eps_u=cfg.eps_u,
+        eps_delta=cfg.eps_delta,
+        seed=seed,
+    )
 
 
 CHANNELS = ("attitude", "position")
@@ -101,11 +125,19 @@ class CascadeTrainer:
         Called after each data collection.
     """
 
-    def __init__(self, cfg, scenario: Scenario, save=None, on_report=None, progress=None, on_data=None):
+    def __init__(
+        self, cfg, scenario: Scenario, save=None, on_report=None, progress=None, on_data=None
+    ):
         from torchcontain.workflow.config import to_dict
+
         self.cfg, self.scenario = cfg, scenario
         self._config_dict = to_dict(cfg)
-        self.save_fn, self.on_report, self.progress, self.on_data = save, on_report, progress, on_data
+        self.save_fn, self.on_report, self.progress, self.on_data = (
+            save,
+            on_report,
+            progress,
+            on_data,
+        )
         self.stage = CHANNELS[0]
         self.buffers: dict[str, IntervalBuffer | None] = {c: None for c in CHANNELS}
         self.learners: dict[str, PolicyIteration | None] = {c: None for c in CHANNELS}
@@ -119,11 +151,15 @@ class CascadeTrainer:
     @property
     def global_step(self) -> int:
         return sum(pi.iteration for pi in self.learners.values() if pi is not None) + sum(
-            int(sd["iteration"]) for c, sd in self._pending.items() if sd is not None and self.learners[c] is None)
+            int(sd["iteration"])
+            for c, sd in self._pending.items()
+            if sd is not None and self.learners[c] is None
+        )
 
     def payload(self, include_replay: bool = True) -> dict:
         """Checkpoint payload: config, counters, learner states, replay buffers, RNG states."""
         from torchcontain.workflow.checkpoint import rng_state
+
         counters = {"stage": self.stage, "global_step": self.global_step}
         policies = {}
         for c in CHANNELS:
@@ -131,17 +167,29 @@ class CascadeTrainer:
             sd = pi.state_dict() if pi is not None else self._pending[c]
             counters[f"iterations_{c}"] = 0 if sd is None else int(sd["iteration"])
             policies[c] = sd
-        replay = ({c: (b.state_dict() if b is not None else None) for c, b in self.buffers.items()}
-                  if include_replay else None)
-        return {"config": self._config_dict, "counters": counters, "policies": policies,
-                "estimates": self.estimates, "replay": replay, "rng": rng_state()}
+        replay = (
+            {c: (b.state_dict() if b is not None else None) for c, b in self.buffers.items()}
+            if include_replay
+            else None
+        )
+        return {
+            "config": self._config_dict,
+            "counters": counters,
+            "policies": policies,
+            "estimates": self.estimates,
+            "replay": replay,
+            "rng": rng_state(),
+        }
 
     def load_payload(self, payload: dict) -> None:
         """Continue from a checkpoint written by :meth:`payload` (same config)."""
         from torchcontain.workflow.checkpoint import CheckpointError, set_rng_state
+
         if payload["config"] != self._config_dict:
-            raise CheckpointError("resume: the checkpoint was written with a different configuration; "
-                                  "resume with the same config, or start a new run")
+            raise CheckpointError(
+                "resume: the checkpoint was written with a different configuration; "
+                "resume with the same config, or start a new run"
+            )
         self.stage = payload["counters"]["stage"]
         replay = payload.get("replay") or {}
         for c in CHANNELS:
@@ -165,23 +213,40 @@ class CascadeTrainer:
 
     def _collect(self, channel: str) -> IntervalBuffer:
         import time
+
         cfg_c = getattr(self.cfg.learner, channel)
         gen = _generator(self.cfg.learner.seed, channel)
         cb = self.progress(f"{channel} data") if self.progress else None
         t0 = time.perf_counter()
         if channel == "attitude":
-            buf, traj = collect_attitude_data(self.scenario, cfg_c, self._dt(channel), gen, progress=cb)
+            buf, traj = collect_attitude_data(
+                self.scenario, cfg_c, self._dt(channel), gen, progress=cb
+            )
             b_hat, report = estimate_thrust_gain(traj, cfg_c.delta_T)
             self.estimates = {"b_p_hat": b_hat.detach().cpu(), **report}
         else:
             # The behaviour attitude loop (not the learned, stiff one) flies the position data:
             # the flight is then non-stiff and RK4 gives data that satisfy the dynamics to
             # ~1e-9, and the recorded nu_a makes the data exact whatever the attitude does (D7).
-            behaviour = LinearPolicy(initial_gain(self.cfg.learner.attitude, self.scenario.n_followers,
-                                                  dtype=self.scenario.followers0.dtype,
-                                                  device=self.scenario.followers0.device))
-            buf, traj = collect_position_data(self.scenario, cfg_c, self.cfg.control, behaviour,
-                                              self.b_p_hat(), self._dt(channel), "rk4", gen, progress=cb)
+            behaviour = LinearPolicy(
+                initial_gain(
+                    self.cfg.learner.attitude,
+                    self.scenario.n_followers,
+                    dtype=self.scenario.followers0.dtype,
+                    device=self.scenario.followers0.device,
+                )
+            )
+            buf, traj = collect_position_data(
+                self.scenario,
+                cfg_c,
+                self.cfg.control,
+                behaviour,
+                self.b_p_hat(),
+                self._dt(channel),
+                "rk4",
+                gen,
+                progress=cb,
+            )
         wall = time.perf_counter() - t0
         self.data_wall_s[channel] = wall
         self.sim_steps_per_s[channel] = (len(traj) - 1) / wall
@@ -217,9 +282,14 @@ class CascadeTrainer:
                 if self.on_report is not None:
                     self.on_report(channel, report, self.global_step)
                 self._save()
-            summary[channel] = {"iterations": pi.iteration, "converged": pi.converged,
-                                "hit_iteration_cap": not pi.converged}
-            self.stage = CHANNELS[CHANNELS.index(channel) + 1] if channel != CHANNELS[-1] else "done"
+            summary[channel] = {
+                "iterations": pi.iteration,
+                "converged": pi.converged,
+                "hit_iteration_cap": not pi.converged,
+            }
+            self.stage = (
+                CHANNELS[CHANNELS.index(channel) + 1] if channel != CHANNELS[-1] else "done"
+            )
             self._save()
         return summary
 
@@ -238,12 +308,15 @@ class CascadeTrainer:
 def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, LinearPolicy]:
     """The learned actors of a checkpoint as controller policies, checked key by key and shape by shape."""
     from torchcontain.workflow.checkpoint import CheckpointError, load_state_dict_strict
+
     pols = payload.get("policies") or {}
     out = {}
     for c in CHANNELS:
         sd = pols.get(c)
         if sd is None or "actor" not in sd:
-            raise CheckpointError(f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?")
+            raise CheckpointError(
+                f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?"
+            )
         n_f = sd["actor"]["weight"].shape[0]
         actor = make_approximators(n_f, dtype=dtype, device=device)["actor"]
         # Per-learner normalisation buffers get their (n_f, .) shape from a fit; the values
@@ -257,7 +330,10 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
 def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) -> torch.Tensor:
     """``b_p_hat`` (n_f,) of a checkpoint's ``estimates`` entry, with a clear error when absent."""
     from torchcontain.workflow.checkpoint import CheckpointError
+
     if not estimates or "b_p_hat" not in estimates:
-        raise CheckpointError("checkpoint: no estimated input gain (estimates.b_p_hat); it is written "
-                              "after the attitude data collection")
+        raise CheckpointError(
+            "checkpoint: no estimated input gain (estimates.b_p_hat); it is written "
+            "after the attitude data collection"
+        )
     return torch.as_tensor(estimates["b_p_hat"], dtype=dtype, device=device)

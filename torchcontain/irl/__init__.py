@@ -33,7 +33,12 @@ from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, value
 from torchcontain.irl.bases import CallableFeatures, Features, PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 from torchcontain.irl.initial import identify_linear, initial_gain_from_data
-from torchcontain.irl.policy_iteration import IterationReport, PIResult, PolicyIteration, PolicyIterationWarning
+from torchcontain.irl.policy_iteration import (
+    IterationReport,
+    PIResult,
+    PolicyIteration,
+    PolicyIterationWarning,
+)
 from torchcontain.irl.solvers import Adam, LeastSquares, RankDeficientError
 
 __all__ = [

@@ -225,7 +225,7 @@ class BatchedMLP(nn.Module):
         return self.weights[0].shape[0]
 
     def _net(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, M, in)
-        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+        for i, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(b.unsqueeze(1), x, W.transpose(1, 2))
             if i < len(self.weights) - 1:
                 x = self.activation(x)

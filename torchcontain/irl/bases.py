@@ -265,5 +265,3 @@ class CallableFeatures(Features):
 
     def feature_names(self) -> list[str]:
         return self._names or super().feature_names()
-
-

@@ -66,7 +66,9 @@ def identify_linear(
     # gelsd (SVD) on CPU: the default gelsy returns different bits for identical inputs from
     # call to call, which broke same-seed determinism of training. On CUDA only gels exists.
     driver = "gelsd" if Phi.device.type == "cpu" else None
-    sol = torch.linalg.lstsq(Phi / col, Y, driver=driver).solution / col.transpose(1, 2)  # (B, n + m + q, n)
+    sol = torch.linalg.lstsq(Phi / col, Y, driver=driver).solution / col.transpose(
+        1, 2
+    )  # (B, n + m + q, n)
     res = (Phi @ sol - Y).norm(dim=(1, 2)) / Y.norm(dim=(1, 2)).clamp_min(torch.finfo(Z.dtype).tiny)
     M = sol.transpose(1, 2)  # (B, n, n + m + q)
     return M[..., :n], M[..., n : n + m], M[..., n + m :], res

@@ -48,7 +48,15 @@ from torchcontain.control.policies import LinearPolicy
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator
 from torchcontain.irl.bellman import BellmanRegression
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData
-from torchcontain.irl.solvers import Adam, LeastSquares, _Adam, _cosine, _unit_columns, adam_quadratic, least_squares
+from torchcontain.irl.solvers import (
+    Adam,
+    LeastSquares,
+    _Adam,
+    _cosine,
+    _unit_columns,
+    adam_quadratic,
+    least_squares,
+)
 
 __all__ = ["IterationReport", "PIResult", "PolicyIteration", "PolicyIterationWarning"]
 

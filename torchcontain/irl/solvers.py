@@ -105,7 +105,7 @@ class _Adam:
         self.t += 1
         b1, b2 = self.betas
         bc1, rbc2 = 1.0 - b1**self.t, 1.0 / math.sqrt(1.0 - b2**self.t)
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+        for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
             m.lerp_(g, 1.0 - b1)
             v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
             denom = v.sqrt().mul_(rbc2).add_(self.eps)
@@ -150,11 +150,7 @@ def least_squares(Theta: torch.Tensor, y: torch.Tensor, solver: LeastSquares, na
     Rf, qty = Ra[:, :P, :P], Ra[:, :P, P:]
     Rd = Rf if solver.ridge == 0 else torch.linalg.qr(Tn, mode="r")[1]
     sv = torch.linalg.svdvals(Rd)  # singular values of Tn
-    rcond = (
-        solver.rcond
-        if solver.rcond is not None
-        else max(N, P) * torch.finfo(dtype).eps
-    )
+    rcond = solver.rcond if solver.rcond is not None else max(N, P) * torch.finfo(dtype).eps
     rank = (sv > rcond * sv[:, :1]).sum(-1)
     cond = sv[:, 0] / sv[:, -1]
     if solver.ridge == 0 and bool((rank < P).any()):

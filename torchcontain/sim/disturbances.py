@@ -29,21 +29,29 @@ __all__ = [
 ]
 
 
-def check_disturbance_output(out, W: int, n_f: int, dtype: torch.dtype, device, name: str = "disturbance"):
+def check_disturbance_output(
+    out, W: int, n_f: int, dtype: torch.dtype, device, name: str = "disturbance"
+):
     """Validate ``(d_p, d_theta)`` returned by a disturbance; raises with a precise message."""
     if not (isinstance(out, tuple) and len(out) == 2):
         raise TypeError(f"{name}: expected a tuple (d_p, d_theta), got {type(out).__name__}")
-    for label, d in zip(("d_p", "d_theta"), out):
+    for label, d in zip(("d_p", "d_theta"), out, strict=True):
         if not torch.is_tensor(d):
             raise TypeError(f"{name}: {label} must be a torch.Tensor, got {type(d).__name__}")
         if tuple(d.shape) != (W, n_f, 3):
-            raise ValueError(f"{name}: {label} must have shape (W, n_f, 3) = {(W, n_f, 3)}, got {tuple(d.shape)}")
+            raise ValueError(
+                f"{name}: {label} must have shape (W, n_f, 3) = {(W, n_f, 3)}, got {tuple(d.shape)}"
+            )
         if d.dtype != dtype or d.device != torch.device(device):
-            raise TypeError(f"{name}: {label} must be {dtype} on {torch.device(device)}, got {d.dtype} on {d.device}")
+            raise TypeError(
+                f"{name}: {label} must be {dtype} on {torch.device(device)}, got {d.dtype} on {d.device}"
+            )
         if not torch.isfinite(d).all():
             w, i, k = (int(j) for j in (~torch.isfinite(d)).nonzero()[0])
-            raise ValueError(f"{name}: {label} is not finite: {label}[{w}, {i}, {k}] = {d[w, i, k].item()} "
-                             f"(world {w}, follower {i})")
+            raise ValueError(
+                f"{name}: {label} is not finite: {label}[{w}, {i}, {k}] = {d[w, i, k].item()} "
+                f"(world {w}, follower {i})"
+            )
     return out
 
 
@@ -56,7 +64,9 @@ class Disturbance:
     #: True only for a disturbance that is identically zero (lets the simulator skip it).
     is_zero = False
 
-    def __call__(self, t: torch.Tensor, W: int, n_f: int, dtype: torch.dtype, device):  # pragma: no cover
+    def __call__(
+        self, t: torch.Tensor, W: int, n_f: int, dtype: torch.dtype, device
+    ):  # pragma: no cover
         raise NotImplementedError
 
     def __add__(self, other: Disturbance) -> SumDisturbance:
@@ -123,26 +133,34 @@ class SinusoidDisturbance(Disturbance):
     def __init__(self, force: SumOfSinusoids | None = None, torque: SumOfSinusoids | None = None):
         for name, s in (("force", force), ("torque", torque)):
             if s is not None and not isinstance(s, SumOfSinusoids):
-                raise TypeError(f"SinusoidDisturbance: {name} must be a SumOfSinusoids or None, "
-                                f"got {type(s).__name__}")
+                raise TypeError(
+                    f"SinusoidDisturbance: {name} must be a SumOfSinusoids or None, "
+                    f"got {type(s).__name__}"
+                )
         self.force, self.torque = force, torque
 
     def _eval(self, s, name, t, W, n_f, dtype, device):
         if s is None:
             return torch.zeros((W, n_f, 3), dtype=dtype, device=device)
         if s.amplitude.dtype != dtype or s.amplitude.device != torch.device(device):
-            raise TypeError(f"SinusoidDisturbance: {name} signal is {s.amplitude.dtype} on {s.amplitude.device}, "
-                            f"the simulation runs {dtype} on {torch.device(device)}; move it with .to()")
+            raise TypeError(
+                f"SinusoidDisturbance: {name} signal is {s.amplitude.dtype} on {s.amplitude.device}, "
+                f"the simulation runs {dtype} on {torch.device(device)}; move it with .to()"
+            )
         out = s(t)
         try:
             return out.expand(W, n_f, 3)
         except RuntimeError:
-            raise ValueError(f"SinusoidDisturbance: {name} signal has output shape {tuple(out.shape)}, "
-                             f"not broadcastable to (W, n_f, 3) = {(W, n_f, 3)}") from None
+            raise ValueError(
+                f"SinusoidDisturbance: {name} signal has output shape {tuple(out.shape)}, "
+                f"not broadcastable to (W, n_f, 3) = {(W, n_f, 3)}"
+            ) from None
 
     def __call__(self, t, W, n_f, dtype, device):
-        return (self._eval(self.force, "force", t, W, n_f, dtype, device),
-                self._eval(self.torque, "torque", t, W, n_f, dtype, device))
+        return (
+            self._eval(self.force, "force", t, W, n_f, dtype, device),
+            self._eval(self.torque, "torque", t, W, n_f, dtype, device),
+        )
 
 
 class CallableDisturbance(Disturbance):
@@ -160,15 +178,19 @@ class CallableDisturbance(Disturbance):
     def __call__(self, t, W, n_f, dtype, device):
         out = self.fn(t)
         if not (isinstance(out, (tuple, list)) and len(out) == 2):
-            raise TypeError(f"CallableDisturbance: fn(t) must return (d_p, d_theta), got {type(out).__name__}")
+            raise TypeError(
+                f"CallableDisturbance: fn(t) must return (d_p, d_theta), got {type(out).__name__}"
+            )
         res = []
-        for label, d in zip(("d_p", "d_theta"), out):
+        for label, d in zip(("d_p", "d_theta"), out, strict=True):
             d = torch.as_tensor(d, dtype=dtype, device=device)
             try:
                 res.append(d.expand(W, n_f, 3))
             except RuntimeError:
-                raise ValueError(f"CallableDisturbance: {label} has shape {tuple(d.shape)}, not broadcastable "
-                                 f"to (W, n_f, 3) = {(W, n_f, 3)}") from None
+                raise ValueError(
+                    f"CallableDisturbance: {label} has shape {tuple(d.shape)}, not broadcastable "
+                    f"to (W, n_f, 3) = {(W, n_f, 3)}"
+                ) from None
         return tuple(res)
 
 
@@ -178,7 +200,9 @@ class SumDisturbance(Disturbance):
     def __init__(self, *disturbances):
         for k, d in enumerate(disturbances):
             if not callable(d):
-                raise TypeError(f"SumDisturbance: argument {k} must be a disturbance callable, got {type(d).__name__}")
+                raise TypeError(
+                    f"SumDisturbance: argument {k} must be a disturbance callable, got {type(d).__name__}"
+                )
         # Flatten nested sums so a + b + c is one level.
         flat = []
         for d in disturbances:

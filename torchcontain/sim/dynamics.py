@@ -48,15 +48,20 @@ __all__ = [
 #: (the paper's definitions of the commands; its torque formulas swap the roll/pitch pairs,
 #: ``tau_x`` with ``w1 - w3``; we take the command definitions and ``tau = b_Theta u_Theta``,
 #: ``docs/paper-deviations.md``, "Rotor map").
-ALLOCATION = torch.tensor([[1.0, 1.0, 1.0, 1.0],
-                           [0.0, 1.0, 0.0, -1.0],
-                           [1.0, 0.0, -1.0, 0.0],
-                           [1.0, -1.0, 1.0, -1.0]], dtype=torch.float64)
+ALLOCATION = torch.tensor(
+    [[1.0, 1.0, 1.0, 1.0], [0.0, 1.0, 0.0, -1.0], [1.0, 0.0, -1.0, 0.0], [1.0, -1.0, 1.0, -1.0]],
+    dtype=torch.float64,
+)
 #: Exact inverse of :data:`ALLOCATION` (entries are multiples of 1/4).
-ALLOCATION_INV = torch.tensor([[0.25, 0.0, 0.5, 0.25],
-                               [0.25, 0.5, 0.0, -0.25],
-                               [0.25, 0.0, -0.5, 0.25],
-                               [0.25, -0.5, 0.0, -0.25]], dtype=torch.float64)
+ALLOCATION_INV = torch.tensor(
+    [
+        [0.25, 0.0, 0.5, 0.25],
+        [0.25, 0.5, 0.0, -0.25],
+        [0.25, 0.0, -0.5, 0.25],
+        [0.25, -0.5, 0.0, -0.25],
+    ],
+    dtype=torch.float64,
+)
 
 
 def _check_last(name: str, x: torch.Tensor, n: int, fn: str) -> None:
@@ -111,8 +116,10 @@ def skew(a: torch.Tensor) -> torch.Tensor:
     _check_last("a", a, 3, "skew")
     x, y, z = a.unbind(-1)
     o = torch.zeros_like(x)
-    return torch.stack((torch.stack((o, -z, y), -1), torch.stack((z, o, -x), -1),
-                        torch.stack((-y, x, o), -1)), dim=-2)
+    return torch.stack(
+        (torch.stack((o, -z, y), -1), torch.stack((z, o, -x), -1), torch.stack((-y, x, o), -1)),
+        dim=-2,
+    )
 
 
 def coriolis_matrix(Theta: torch.Tensor, Theta_dot: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
@@ -214,11 +221,11 @@ class FollowerCoefficients(NamedTuple):
     are (...), the rest are 3-tuples of (...) tensors (x, y, z axes).
     """
 
-    b_p: torch.Tensor           # k_omega / m
-    inv_m: torch.Tensor         # 1 / m
-    gyro: tuple                 # ((J_y - J_z)/J_x, (J_z - J_x)/J_y, (J_x - J_y)/J_z)
-    b_over_J: tuple             # b_Theta / J
-    inv_J: tuple                # 1 / J
+    b_p: torch.Tensor  # k_omega / m
+    inv_m: torch.Tensor  # 1 / m
+    gyro: tuple  # ((J_y - J_z)/J_x, (J_z - J_x)/J_y, (J_x - J_y)/J_z)
+    b_over_J: tuple  # b_Theta / J
+    inv_J: tuple  # 1 / J
 
 
 def follower_coefficients(params: QuadrotorParams) -> FollowerCoefficients:
@@ -229,16 +236,21 @@ def follower_coefficients(params: QuadrotorParams) -> FollowerCoefficients:
     b = params.b_theta.unbind(-1)
     J = (Jx, Jy, Jz)
     return FollowerCoefficients(
-        b_p=params.b_p, inv_m=1.0 / params.m,
+        b_p=params.b_p,
+        inv_m=1.0 / params.m,
         gyro=((Jy - Jz) / Jx, (Jz - Jx) / Jy, (Jx - Jy) / Jz),
-        b_over_J=tuple(bi / Ji for bi, Ji in zip(b, J)),
+        b_over_J=tuple(bi / Ji for bi, Ji in zip(b, J, strict=True)),
         inv_J=tuple(1.0 / Ji for Ji in J),
     )
 
 
-def follower_rhs_components(x: Sequence[torch.Tensor], u: Sequence[torch.Tensor],
-                            d_p: Sequence[torch.Tensor] | None, d_theta: Sequence[torch.Tensor] | None,
-                            coeffs: FollowerCoefficients) -> tuple:
+def follower_rhs_components(
+    x: Sequence[torch.Tensor],
+    u: Sequence[torch.Tensor],
+    d_p: Sequence[torch.Tensor] | None,
+    d_theta: Sequence[torch.Tensor] | None,
+    coeffs: FollowerCoefficients,
+) -> tuple:
     """:func:`follower_rhs` on unbound components: the fused hot path.
 
     ``x`` is a sequence of 12 tensors, ``u`` of 4, ``d_p``/``d_theta`` of 3 (or None for
@@ -250,7 +262,7 @@ def follower_rhs_components(x: Sequence[torch.Tensor], u: Sequence[torch.Tensor]
     sf, cf = torch.sin(phi), torch.cos(phi)
     st, ct = torch.sin(theta), torch.cos(theta)
     ss, cs = torch.sin(psi), torch.cos(psi)
-    a = coeffs.b_p * uz                       # thrust acceleration [m/s^2]
+    a = coeffs.b_p * uz  # thrust acceleration [m/s^2]
     ax = a * (cs * st * cf + ss * sf)
     ay = a * (ss * st * cf - cs * sf)
     az = a * (ct * cf) - GRAVITY
@@ -282,14 +294,24 @@ def _check_rhs_inputs(x, u_applied, d_p, d_theta, params, fn):
     try:
         torch.broadcast_shapes(*shapes)
     except RuntimeError:
-        raise ValueError(f"{fn}: batch shapes do not broadcast: x {tuple(x.shape)}, u_applied "
-                         f"{tuple(u_applied.shape)}, params batch {tuple(params.batch_shape)}"
-                         + "".join(f", {n} {tuple(d.shape)}" for n, d in (("d_p", d_p), ("d_theta", d_theta))
-                                   if d is not None)) from None
+        raise ValueError(
+            f"{fn}: batch shapes do not broadcast: x {tuple(x.shape)}, u_applied "
+            f"{tuple(u_applied.shape)}, params batch {tuple(params.batch_shape)}"
+            + "".join(
+                f", {n} {tuple(d.shape)}"
+                for n, d in (("d_p", d_p), ("d_theta", d_theta))
+                if d is not None
+            )
+        ) from None
 
 
-def follower_rhs(x: torch.Tensor, u_applied: torch.Tensor, d_p: torch.Tensor | None,
-                 d_theta: torch.Tensor | None, params: QuadrotorParams) -> torch.Tensor:
+def follower_rhs(
+    x: torch.Tensor,
+    u_applied: torch.Tensor,
+    d_p: torch.Tensor | None,
+    d_theta: torch.Tensor | None,
+    params: QuadrotorParams,
+) -> torch.Tensor:
     """Time derivative of the follower state, eq. (1).
 
     Parameters
@@ -311,23 +333,36 @@ def follower_rhs(x: torch.Tensor, u_applied: torch.Tensor, d_p: torch.Tensor | N
         ``[v, p_ddot, Theta_dot, Theta_ddot]``.
     """
     _check_rhs_inputs(x, u_applied, d_p, d_theta, params, "follower_rhs")
-    out = follower_rhs_components(x.unbind(-1), u_applied.unbind(-1),
-                                  None if d_p is None else d_p.unbind(-1),
-                                  None if d_theta is None else d_theta.unbind(-1),
-                                  follower_coefficients(params))
+    out = follower_rhs_components(
+        x.unbind(-1),
+        u_applied.unbind(-1),
+        None if d_p is None else d_p.unbind(-1),
+        None if d_theta is None else d_theta.unbind(-1),
+        follower_coefficients(params),
+    )
     return torch.stack(torch.broadcast_tensors(*out), dim=-1)
 
 
-def follower_accelerations(x: torch.Tensor, u_applied: torch.Tensor, d_p: torch.Tensor | None,
-                           d_theta: torch.Tensor | None, params: QuadrotorParams):
+def follower_accelerations(
+    x: torch.Tensor,
+    u_applied: torch.Tensor,
+    d_p: torch.Tensor | None,
+    d_theta: torch.Tensor | None,
+    params: QuadrotorParams,
+):
     """``(p_ddot [m/s^2], Theta_ddot [rad/s^2])``, each (..., 3); see :func:`follower_rhs`."""
     xd = follower_rhs(x, u_applied, d_p, d_theta, params)
     return xd[..., 3:6], xd[..., 9:12]
 
 
-def follower_rk4_step(x: torch.Tensor, u_applied: torch.Tensor, d_p: torch.Tensor | None,
-                      d_theta: torch.Tensor | None, params: QuadrotorParams | FollowerCoefficients,
-                      h: float) -> torch.Tensor:
+def follower_rk4_step(
+    x: torch.Tensor,
+    u_applied: torch.Tensor,
+    d_p: torch.Tensor | None,
+    d_theta: torch.Tensor | None,
+    params: QuadrotorParams | FollowerCoefficients,
+    h: float,
+) -> torch.Tensor:
     """One classical RK4 step of size ``h`` [s] of isolated followers under held inputs.
 
     ``u_applied``, ``d_p`` and ``d_theta`` are held constant over the step (zero-order
@@ -350,8 +385,11 @@ def follower_rk4_step(x: torch.Tensor, u_applied: torch.Tensor, d_p: torch.Tenso
     x0 = x.unbind(-1)
     f = lambda c: follower_rhs_components(c, u, dp, dt, coeffs)
     k1 = f(x0)
-    k2 = f(tuple(a + (0.5 * h) * b for a, b in zip(x0, k1)))
-    k3 = f(tuple(a + (0.5 * h) * b for a, b in zip(x0, k2)))
-    k4 = f(tuple(a + h * b for a, b in zip(x0, k3)))
-    out = [a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4)]
+    k2 = f(tuple(a + (0.5 * h) * b for a, b in zip(x0, k1, strict=True)))
+    k3 = f(tuple(a + (0.5 * h) * b for a, b in zip(x0, k2, strict=True)))
+    k4 = f(tuple(a + h * b for a, b in zip(x0, k3, strict=True)))
+    out = [
+        a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)
+    ]
     return torch.stack(torch.broadcast_tensors(*out), dim=0).movedim(0, -1)

@@ -125,8 +125,7 @@ class CommunicationGraph:
             )
         if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] < 1:
             raise ValueError(
-                f"A: expected a square (n_f, n_f) matrix with n_f >= 1, got shape "
-                f"{tuple(A.shape)}"
+                f"A: expected a square (n_f, n_f) matrix with n_f >= 1, got shape {tuple(A.shape)}"
             )
         n_f = A.shape[0]
         if pinning.ndim != 2 or pinning.shape[0] != n_f or pinning.shape[1] < 1:
@@ -151,8 +150,7 @@ class CommunicationGraph:
         if bool((diag != 0).any()):
             i = int(torch.nonzero(diag != 0)[0, 0])
             raise ValueError(
-                f"A: expected a zero diagonal (no self-loops), found A[{i}, {i}] = "
-                f"{A[i, i].item()}"
+                f"A: expected a zero diagonal (no self-loops), found A[{i}, {i}] = {A[i, i].item()}"
             )
         R = _reachability(A > 0)
         pinned = pinning.sum(1) > 0
@@ -369,8 +367,7 @@ class CommunicationGraph:
             if p.ndim < 2 or p.shape[-2] != n:
                 sym = "n_f" if name == "p_f" else "n_l"
                 raise ValueError(
-                    f"{name}: expected shape (..., {sym}, d) = (..., {n}, d), got "
-                    f"{tuple(p.shape)}"
+                    f"{name}: expected shape (..., {sym}, d) = (..., {n}, d), got {tuple(p.shape)}"
                 )
             if p.dtype != self.dtype:
                 raise TypeError(

@@ -93,8 +93,7 @@ def _validate(points: torch.Tensor, vertices: torch.Tensor, check_finite: bool) 
         )
     if points.device != vertices.device:
         raise ValueError(
-            f"points, vertices: expected the same device, got {points.device} and "
-            f"{vertices.device}"
+            f"points, vertices: expected the same device, got {points.device} and {vertices.device}"
         )
     if points.shape[-1] != vertices.shape[-1]:
         raise ValueError(
@@ -105,8 +104,7 @@ def _validate(points: torch.Tensor, vertices: torch.Tensor, check_finite: bool) 
         raise ValueError(f"points: expected d >= 1, got shape {tuple(points.shape)}")
     if vertices.shape[-2] < 1:
         raise ValueError(
-            f"vertices: expected at least one vertex (n_v >= 1), got shape "
-            f"{tuple(vertices.shape)}"
+            f"vertices: expected at least one vertex (n_v >= 1), got shape {tuple(vertices.shape)}"
         )
     try:
         torch.broadcast_shapes(points.shape[:-2], vertices.shape[:-2])

@@ -23,7 +23,7 @@ Python control flow). Time ``t`` is a 0-dim tensor or a float, in seconds.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch.func import jacfwd, jvp, vmap

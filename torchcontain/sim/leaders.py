@@ -48,5 +48,7 @@ def paper_leader_dynamics(zeta: torch.Tensor) -> torch.Tensor:
         got = tuple(zeta.shape) if torch.is_tensor(zeta) else type(zeta).__name__
         raise ValueError(f"paper_leader_dynamics: zeta must have shape (..., 6), got {got}")
     px, py, _, vx, vy, vz = zeta.unbind(-1)
-    return torch.stack((vx, vy, vz, 5.0 * torch.sin(0.8 * py), 0.5 * torch.cos(0.8 * px),
-                        torch.zeros_like(vz)), dim=-1)
+    return torch.stack(
+        (vx, vy, vz, 5.0 * torch.sin(0.8 * py), 0.5 * torch.cos(0.8 * px), torch.zeros_like(vz)),
+        dim=-1,
+    )

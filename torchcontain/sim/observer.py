@@ -26,7 +26,10 @@ __all__ = ["OBSERVER_INITS", "graph_tensors", "observer_error", "observer_rhs"]
 #: default), at their containment target (centralised), or at the origin.
 OBSERVER_INITS = ("follower", "target", "zero")
 
-def graph_tensors(A, pinning=None, n_f: int | None = None, n_l: int | None = None, fn: str = "observer"):
+
+def graph_tensors(
+    A, pinning=None, n_f: int | None = None, n_l: int | None = None, fn: str = "observer"
+):
     """``(A, pinning)`` as tensors from tensors or from a graph object.
 
     ``A`` may be a tensor (then ``pinning`` is required) or any object with ``.A`` and
@@ -36,23 +39,33 @@ def graph_tensors(A, pinning=None, n_f: int | None = None, n_l: int | None = Non
     """
     if not torch.is_tensor(A) and hasattr(A, "A") and hasattr(A, "pinning"):
         if pinning is not None:
-            raise ValueError(f"{fn}: pass either a graph object or the tensors (A, pinning), not both")
+            raise ValueError(
+                f"{fn}: pass either a graph object or the tensors (A, pinning), not both"
+            )
         A, pinning = A.A, A.pinning
     for name, v in (("A", A), ("pinning", pinning)):
         if not torch.is_tensor(v):
-            raise TypeError(f"{fn}: {name} must be a torch.Tensor (or pass a graph with .A and .pinning), "
-                            f"got {type(v).__name__}")
+            raise TypeError(
+                f"{fn}: {name} must be a torch.Tensor (or pass a graph with .A and .pinning), "
+                f"got {type(v).__name__}"
+            )
         if v.ndim < 2:
             raise ValueError(f"{fn}: {name} must be a matrix, got shape {tuple(v.shape)}")
     if A.shape[-1] != A.shape[-2]:
         raise ValueError(f"{fn}: A must have shape (n_f, n_f), got {tuple(A.shape)}")
     if pinning.shape[-2] != A.shape[-1]:
-        raise ValueError(f"{fn}: pinning must have shape (n_f, n_l) with n_f = {A.shape[-1]} (from A), "
-                         f"got {tuple(pinning.shape)}")
+        raise ValueError(
+            f"{fn}: pinning must have shape (n_f, n_l) with n_f = {A.shape[-1]} (from A), "
+            f"got {tuple(pinning.shape)}"
+        )
     if n_f is not None and A.shape[-1] != n_f:
-        raise ValueError(f"{fn}: A must be ({n_f}, {n_f}) for {n_f} followers, got {tuple(A.shape)}")
+        raise ValueError(
+            f"{fn}: A must be ({n_f}, {n_f}) for {n_f} followers, got {tuple(A.shape)}"
+        )
     if n_l is not None and pinning.shape[-1] != n_l:
-        raise ValueError(f"{fn}: pinning must be ({A.shape[-1]}, {n_l}) for {n_l} leaders, got {tuple(pinning.shape)}")
+        raise ValueError(
+            f"{fn}: pinning must be ({A.shape[-1]}, {n_l}) for {n_l} leaders, got {tuple(pinning.shape)}"
+        )
     return A, pinning
 
 
@@ -93,8 +106,14 @@ def observer_error(xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None) -> tor
     return _error(xi, zeta, A, pinning)
 
 
-def observer_rhs(xi: torch.Tensor, zeta: torch.Tensor, A, pinning, f_l: Callable[[torch.Tensor], torch.Tensor],
-                 gain: float | torch.Tensor) -> torch.Tensor:
+def observer_rhs(
+    xi: torch.Tensor,
+    zeta: torch.Tensor,
+    A,
+    pinning,
+    f_l: Callable[[torch.Tensor], torch.Tensor],
+    gain: float | torch.Tensor,
+) -> torch.Tensor:
     """Observer dynamics ``xi_dot = f_l(xi) + gain * eps``, eq. (7).
 
     Parameters

@@ -71,7 +71,9 @@ class QuadrotorParams:
     k_tau: torch.Tensor
 
     def __post_init__(self) -> None:
-        ref = next((getattr(self, n) for n, _, _ in _FIELDS if torch.is_tensor(getattr(self, n))), None)
+        ref = next(
+            (getattr(self, n) for n, _, _ in _FIELDS if torch.is_tensor(getattr(self, n))), None
+        )
         dtype = ref.dtype if ref is not None else torch.float64
         device = ref.device if ref is not None else None
         values = {}
@@ -79,26 +81,39 @@ class QuadrotorParams:
             v = getattr(self, name)
             if torch.is_tensor(v):
                 if not v.is_floating_point():
-                    raise TypeError(f"QuadrotorParams.{name}: expected a floating-point tensor ({meaning}), "
-                                    f"got dtype {v.dtype}")
+                    raise TypeError(
+                        f"QuadrotorParams.{name}: expected a floating-point tensor ({meaning}), "
+                        f"got dtype {v.dtype}"
+                    )
                 if v.dtype != dtype or v.device != ref.device:
-                    raise TypeError(f"QuadrotorParams.{name}: all fields must share dtype and device; "
-                                    f"expected {dtype} on {ref.device}, got {v.dtype} on {v.device}")
+                    raise TypeError(
+                        f"QuadrotorParams.{name}: all fields must share dtype and device; "
+                        f"expected {dtype} on {ref.device}, got {v.dtype} on {v.device}"
+                    )
             else:
                 v = torch.as_tensor(v, dtype=dtype, device=device)
             if trail and (v.ndim == 0 or v.shape[-1] != trail):
-                raise ValueError(f"QuadrotorParams.{name}: expected shape (..., {trail}) ({meaning}), "
-                                 f"got shape {tuple(v.shape)}")
+                raise ValueError(
+                    f"QuadrotorParams.{name}: expected shape (..., {trail}) ({meaning}), "
+                    f"got shape {tuple(v.shape)}"
+                )
             values[name] = v
-        batch_shapes = {n: tuple(v.shape[:-1] if t else v.shape) for (n, t, _), v in zip(_FIELDS, values.values())}
+        batch_shapes = {
+            n: tuple(v.shape[:-1] if t else v.shape)
+            for (n, t, _), v in zip(_FIELDS, values.values(), strict=True)
+        }
         try:
             batch = torch.broadcast_shapes(*batch_shapes.values())
         except RuntimeError:
-            raise ValueError("QuadrotorParams: batch shapes of the fields do not broadcast: "
-                             + ", ".join(f"{n}: {s}" for n, s in batch_shapes.items())) from None
+            raise ValueError(
+                "QuadrotorParams: batch shapes of the fields do not broadcast: "
+                + ", ".join(f"{n}: {s}" for n, s in batch_shapes.items())
+            ) from None
         if len(batch) not in (1, 2):
-            raise ValueError("QuadrotorParams: expected a batch shape (n_f,) or (W, n_f), got "
-                             f"{tuple(batch)} from " + ", ".join(f"{n}: {s}" for n, s in batch_shapes.items()))
+            raise ValueError(
+                "QuadrotorParams: expected a batch shape (n_f,) or (W, n_f), got "
+                f"{tuple(batch)} from " + ", ".join(f"{n}: {s}" for n, s in batch_shapes.items())
+            )
         for name, trail, meaning in _FIELDS:
             v = values[name].expand(*batch, *((trail,) if trail else ())).clone()
             bad = ~(torch.isfinite(v) & (v > 0))
@@ -106,14 +121,20 @@ class QuadrotorParams:
                 pos = tuple(int(i) for i in bad.nonzero()[0])
                 where = _index_name(pos[: len(batch)], len(batch))
                 comp = f"[{pos[len(batch)]}]" if trail else ""
-                raise ValueError(f"QuadrotorParams.{name}: expected finite positive values ({meaning}), got "
-                                 f"{name}{comp} = {v[pos].item()!r} for {where}")
+                raise ValueError(
+                    f"QuadrotorParams.{name}: expected finite positive values ({meaning}), got "
+                    f"{name}{comp} = {v[pos].item()!r} for {where}"
+                )
             object.__setattr__(self, name, v)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def paper(cls, n_followers: int = 4, dtype: torch.dtype = torch.float64,
-              device: torch.device | str | None = None) -> QuadrotorParams:
+    def paper(
+        cls,
+        n_followers: int = 4,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> QuadrotorParams:
         """The paper's Section IV vehicles, ``n_followers`` identical copies.
 
         ``m = k_omega = 1`` reproduce ``b_p = I``; ``J = diag(0.013, 0.015, 0.0076)e-3``;
@@ -122,13 +143,20 @@ class QuadrotorParams:
         ``b_p`` and ``b_Theta``, the split into ``m``, ``k_omega``, ``l_t`` is ours).
         """
         if not isinstance(n_followers, int) or n_followers < 1:
-            raise ValueError(f"QuadrotorParams.paper: n_followers must be a positive int, got {n_followers!r}")
+            raise ValueError(
+                f"QuadrotorParams.paper: n_followers must be a positive int, got {n_followers!r}"
+            )
         kw = {"dtype": dtype, "device": device}
         ones = torch.ones(n_followers, **kw)
         J = torch.tensor(paper.INERTIA, **kw).expand(n_followers, 3)
         l_t = torch.tensor(paper.ARM, **kw).expand(n_followers, 2)
-        return cls(m=paper.MASS * ones, J=J, k_omega=paper.K_OMEGA * ones, l_t=l_t,
-                   k_tau=torch.full((n_followers,), paper.K_TAU, **kw))
+        return cls(
+            m=paper.MASS * ones,
+            J=J,
+            k_omega=paper.K_OMEGA * ones,
+            l_t=l_t,
+            k_tau=torch.full((n_followers,), paper.K_TAU, **kw),
+        )
 
     # ------------------------------------------------------------------ derived
     @property
@@ -156,8 +184,14 @@ class QuadrotorParams:
     @property
     def b_theta(self) -> torch.Tensor:
         """Torque gains ``(l_x k_omega, l_y k_omega, k_tau k_omega)`` [N m per (rad/s)^2], shape (..., 3)."""
-        return torch.stack((self.l_t[..., 0] * self.k_omega, self.l_t[..., 1] * self.k_omega,
-                            self.k_tau * self.k_omega), dim=-1)
+        return torch.stack(
+            (
+                self.l_t[..., 0] * self.k_omega,
+                self.l_t[..., 1] * self.k_omega,
+                self.k_tau * self.k_omega,
+            ),
+            dim=-1,
+        )
 
     def hover_command(self) -> torch.Tensor:
         """Commands ``[m g / k_omega, 0, 0, 0]`` that hold a level vehicle still, shape (..., 4)."""
@@ -165,6 +199,10 @@ class QuadrotorParams:
         u[..., 0] = self.m * GRAVITY / self.k_omega
         return u
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> QuadrotorParams:
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> QuadrotorParams:
         """A copy on ``device`` and/or with floating ``dtype``."""
-        return QuadrotorParams(**{f.name: getattr(self, f.name).to(device=device, dtype=dtype) for f in fields(self)})
+        return QuadrotorParams(
+            **{f.name: getattr(self, f.name).to(device=device, dtype=dtype) for f in fields(self)}
+        )

@@ -19,15 +19,22 @@ class SumOfSinusoids(torch.nn.Module):
     ``.to(device, dtype)`` and is saved in ``state_dict``.
     """
 
-    def __init__(self, amplitude: torch.Tensor, frequency: torch.Tensor, phase: torch.Tensor | None = None):
+    def __init__(
+        self, amplitude: torch.Tensor, frequency: torch.Tensor, phase: torch.Tensor | None = None
+    ):
         super().__init__()
         amplitude = torch.as_tensor(amplitude)
         frequency = torch.as_tensor(frequency, dtype=amplitude.dtype, device=amplitude.device)
-        phase = torch.zeros_like(frequency) if phase is None else torch.as_tensor(
-            phase, dtype=amplitude.dtype, device=amplitude.device)
+        phase = (
+            torch.zeros_like(frequency)
+            if phase is None
+            else torch.as_tensor(phase, dtype=amplitude.dtype, device=amplitude.device)
+        )
         for name, v in (("amplitude", amplitude), ("frequency", frequency), ("phase", phase)):
             if v.ndim < 1:
-                raise ValueError(f"SumOfSinusoids: {name} needs a trailing n_terms axis, got a scalar")
+                raise ValueError(
+                    f"SumOfSinusoids: {name} needs a trailing n_terms axis, got a scalar"
+                )
             if not torch.isfinite(v).all():
                 raise ValueError(f"SumOfSinusoids: {name} contains NaN or Inf")
         a, w, ph = torch.broadcast_tensors(amplitude, frequency, phase)
@@ -36,18 +43,31 @@ class SumOfSinusoids(torch.nn.Module):
         self.register_buffer("phase", ph.clone())
 
     @classmethod
-    def random(cls, shape: tuple[int, ...], n_terms: int, amplitude: float, w_min: float, w_max: float,
-               generator: torch.Generator | None = None, dtype=torch.float64, device=None) -> "SumOfSinusoids":
+    def random(
+        cls,
+        shape: tuple[int, ...],
+        n_terms: int,
+        amplitude: float,
+        w_min: float,
+        w_max: float,
+        generator: torch.Generator | None = None,
+        dtype=torch.float64,
+        device=None,
+    ) -> SumOfSinusoids:
         """Random multisine: ``n_terms`` frequencies uniform in ``[w_min, w_max]`` rad/s and random
         phases per channel of ``shape``; each term has amplitude ``amplitude / sqrt(n_terms)`` so the
         RMS of the sum is ``amplitude / sqrt(2)`` whatever ``n_terms`` is."""
         if n_terms < 1 or not (0 <= w_min < w_max):
-            raise ValueError(f"SumOfSinusoids.random: need n_terms >= 1 and 0 <= w_min < w_max, "
-                             f"got n_terms={n_terms}, w_min={w_min}, w_max={w_max}")
+            raise ValueError(
+                f"SumOfSinusoids.random: need n_terms >= 1 and 0 <= w_min < w_max, "
+                f"got n_terms={n_terms}, w_min={w_min}, w_max={w_max}"
+            )
         full = (*shape, n_terms)
-        w = w_min + (w_max - w_min) * torch.rand(full, generator=generator, dtype=dtype, device=device)
+        w = w_min + (w_max - w_min) * torch.rand(
+            full, generator=generator, dtype=dtype, device=device
+        )
         ph = 2 * torch.pi * torch.rand(full, generator=generator, dtype=dtype, device=device)
-        a = torch.full(full, amplitude / n_terms ** 0.5, dtype=dtype, device=device)
+        a = torch.full(full, amplitude / n_terms**0.5, dtype=dtype, device=device)
         return cls(a, w, ph)
 
     def forward(self, t: torch.Tensor | float) -> torch.Tensor:

@@ -15,8 +15,20 @@ __all__ = ["NonFiniteStateError", "StepInfo", "TeamState", "Trajectory"]
 
 
 _LEADER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z")
-_FOLLOWER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "phi", "theta", "psi",
-                        "phi_dot", "theta_dot", "psi_dot")
+_FOLLOWER_COMPONENTS = (
+    "p_x",
+    "p_y",
+    "p_z",
+    "v_x",
+    "v_y",
+    "v_z",
+    "phi",
+    "theta",
+    "psi",
+    "phi_dot",
+    "theta_dot",
+    "psi_dot",
+)
 
 
 class NonFiniteStateError(FloatingPointError):
@@ -38,12 +50,22 @@ class NonFiniteStateError(FloatingPointError):
         Number of non-finite entries in the whole batch at that time.
     """
 
-    def __init__(self, world: int, kind: str, vehicle: int, component: str, time: float, n_bad: int,
-                 note: str = ""):
+    def __init__(
+        self,
+        world: int,
+        kind: str,
+        vehicle: int,
+        component: str,
+        time: float,
+        n_bad: int,
+        note: str = "",
+    ):
         self.world, self.kind, self.vehicle, self.component = world, kind, vehicle, component
         self.time, self.n_bad = time, n_bad
-        super().__init__(f"non-finite state at t = {time:.9g} s in world {world}, {kind} {vehicle} "
-                         f"(component {component}); {n_bad} non-finite entries in the batch{note}")
+        super().__init__(
+            f"non-finite state at t = {time:.9g} s in world {world}, {kind} {vehicle} "
+            f"(component {component}); {n_bad} non-finite entries in the batch{note}"
+        )
 
 
 class TeamState(NamedTuple):
@@ -86,25 +108,31 @@ class TeamState(NamedTuple):
         n = TeamState.size(n_l, n_f, n_c)
         if not torch.is_tensor(flat) or flat.ndim != 2 or flat.shape[1] != n:
             got = tuple(flat.shape) if torch.is_tensor(flat) else type(flat).__name__
-            raise ValueError(f"TeamState.unpack: flat must have shape (W, {n}) for n_l={n_l}, n_f={n_f}, "
-                             f"n_c={n_c}, got {got}")
+            raise ValueError(
+                f"TeamState.unpack: flat must have shape (W, {n}) for n_l={n_l}, n_f={n_f}, "
+                f"n_c={n_c}, got {got}"
+            )
         W = flat.shape[0]
         o1, o2, o3 = 6 * n_l, 6 * n_l + 6 * n_f, 6 * n_l + 18 * n_f
-        return TeamState(flat[:, :o1].reshape(W, n_l, 6), flat[:, o1:o2].reshape(W, n_f, 6),
-                         flat[:, o2:o3].reshape(W, n_f, 12), flat[:, o3:].reshape(W, n_f, n_c))
+        return TeamState(
+            flat[:, :o1].reshape(W, n_l, 6),
+            flat[:, o1:o2].reshape(W, n_f, 6),
+            flat[:, o2:o3].reshape(W, n_f, 12),
+            flat[:, o3:].reshape(W, n_f, n_c),
+        )
 
 
 class StepInfo(NamedTuple):
     """What happened at one evaluation of the team dynamics (all batch-first)."""
 
-    xi_dot: torch.Tensor      # (W, n_f, 6) observer rates
-    u_cmd: torch.Tensor       # (W, n_f, 4) commanded
-    u_applied: torch.Tensor   # (W, n_f, 4) after rotor limits
-    saturated: torch.Tensor   # (W, n_f) bool
-    d_p: torch.Tensor         # (W, n_f, 3) [N]
-    d_theta: torch.Tensor     # (W, n_f, 3) [N m]
-    accel: torch.Tensor       # (W, n_f, 6) [p_ddot, Theta_ddot]
-    signals: dict             # name -> (W, n_f, k)
+    xi_dot: torch.Tensor  # (W, n_f, 6) observer rates
+    u_cmd: torch.Tensor  # (W, n_f, 4) commanded
+    u_applied: torch.Tensor  # (W, n_f, 4) after rotor limits
+    saturated: torch.Tensor  # (W, n_f) bool
+    d_p: torch.Tensor  # (W, n_f, 3) [N]
+    d_theta: torch.Tensor  # (W, n_f, 3) [N m]
+    accel: torch.Tensor  # (W, n_f, 6) [p_ddot, Theta_ddot]
+    signals: dict  # name -> (W, n_f, k)
 
 
 @dataclass
@@ -116,18 +144,18 @@ class Trajectory:
     same ``(t, state)``. This is the form the off-policy learner's replay buffer takes.
     """
 
-    t: torch.Tensor           # (T,) [s]
-    leaders: torch.Tensor     # (T, W, n_l, 6)
-    observers: torch.Tensor   # (T, W, n_f, 6)
-    followers: torch.Tensor   # (T, W, n_f, 12)
-    ctrl: torch.Tensor        # (T, W, n_f, n_c)
-    xi_dot: torch.Tensor      # (T, W, n_f, 6)
-    u_cmd: torch.Tensor       # (T, W, n_f, 4)
-    u_applied: torch.Tensor   # (T, W, n_f, 4)
-    saturated: torch.Tensor   # (T, W, n_f) bool
-    d_p: torch.Tensor         # (T, W, n_f, 3)
-    d_theta: torch.Tensor     # (T, W, n_f, 3)
-    accel: torch.Tensor       # (T, W, n_f, 6)
+    t: torch.Tensor  # (T,) [s]
+    leaders: torch.Tensor  # (T, W, n_l, 6)
+    observers: torch.Tensor  # (T, W, n_f, 6)
+    followers: torch.Tensor  # (T, W, n_f, 12)
+    ctrl: torch.Tensor  # (T, W, n_f, n_c)
+    xi_dot: torch.Tensor  # (T, W, n_f, 6)
+    u_cmd: torch.Tensor  # (T, W, n_f, 4)
+    u_applied: torch.Tensor  # (T, W, n_f, 4)
+    saturated: torch.Tensor  # (T, W, n_f) bool
+    d_p: torch.Tensor  # (T, W, n_f, 3)
+    d_theta: torch.Tensor  # (T, W, n_f, 3)
+    accel: torch.Tensor  # (T, W, n_f, 6)
     signals: dict = field(default_factory=dict)  # name -> (T, W, n_f, k)
 
     def __len__(self) -> int:
@@ -139,7 +167,11 @@ class Trajectory:
 
     def to_numpy_dict(self) -> dict:
         """``{name: ndarray}``; signals are stored as ``"signals/<name>"``."""
-        out = {f.name: getattr(self, f.name).detach().cpu().numpy() for f in fields(self) if f.name != "signals"}
+        out = {
+            f.name: getattr(self, f.name).detach().cpu().numpy()
+            for f in fields(self)
+            if f.name != "signals"
+        }
         out.update({f"signals/{k}": v.detach().cpu().numpy() for k, v in self.signals.items()})
         return out
 

@@ -104,6 +104,7 @@ class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
 # Writing
 # --------------------------------------------------------------------------------------
 
+
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -153,12 +154,15 @@ def _sanitize(obj: Any, where: str) -> Any:
     """
     if isinstance(obj, torch.Tensor):
         if type(obj) not in (torch.Tensor, torch.nn.Parameter):
-            raise TypeError(f"{where}: tensor subclass {type(obj).__name__} is not supported; "
-                            f"store a plain tensor (t.as_subclass(torch.Tensor))")
+            raise TypeError(
+                f"{where}: tensor subclass {type(obj).__name__} is not supported; "
+                f"store a plain tensor (t.as_subclass(torch.Tensor))"
+            )
         t = obj.detach()
         if t.is_sparse or t.layout != torch.strided:
-            raise TypeError(f"{where}: only strided (dense) tensors are supported, got layout "
-                            f"{t.layout}")
+            raise TypeError(
+                f"{where}: only strided (dense) tensors are supported, got layout {t.layout}"
+            )
         t = t.cpu()
         # A view would drag its whole storage into the file (torch.save keeps storages).
         if t.untyped_storage().nbytes() != t.numel() * t.element_size():
@@ -170,8 +174,9 @@ def _sanitize(obj: Any, where: str) -> Any:
         out = type(obj)()
         for k, v in obj.items():
             if type(k) not in (str, int):
-                raise TypeError(f"{where}: dict keys must be str or int, got "
-                                f"{type(k).__name__} ({k!r})")
+                raise TypeError(
+                    f"{where}: dict keys must be str or int, got {type(k).__name__} ({k!r})"
+                )
             out[k] = _sanitize(v, f"{where}[{k!r}]")
         meta = getattr(obj, "_metadata", None)  # nn.Module.state_dict() version info
         if meta is not None:
@@ -184,8 +189,10 @@ def _sanitize(obj: Any, where: str) -> Any:
         hint = "; convert numpy data with torch.as_tensor(x) or x.item()"
     elif dataclasses.is_dataclass(obj):
         hint = "; store a config as torchcontain.config.to_dict(cfg)"
-    raise TypeError(f"{where}: {type(obj).__module__}.{type(obj).__qualname__} cannot be "
-                    f"loaded with torch.load(weights_only=True){hint}")
+    raise TypeError(
+        f"{where}: {type(obj).__module__}.{type(obj).__qualname__} cannot be "
+        f"loaded with torch.load(weights_only=True){hint}"
+    )
 
 
 def _serialize(payload: Mapping[str, Any], step: int | None) -> bytes:
@@ -193,8 +200,9 @@ def _serialize(payload: Mapping[str, Any], step: int | None) -> bytes:
         raise TypeError(f"payload: expected a dict, got {type(payload).__name__}")
     clash = [k for k in payload if k in METADATA_KEYS]
     if clash:
-        raise ValueError(f"payload: keys {clash} are reserved for checkpoint metadata "
-                         f"{list(METADATA_KEYS)}")
+        raise ValueError(
+            f"payload: keys {clash} are reserved for checkpoint metadata {list(METADATA_KEYS)}"
+        )
     if step is not None and (type(step) is not int or step < 0):
         raise ValueError(f"step: expected an int >= 0, got {step!r}")
     import torchcontain
@@ -219,13 +227,15 @@ def _serialize(payload: Mapping[str, Any], step: int | None) -> bytes:
         torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
     except Exception as e:  # pragma: no cover - _sanitize should have caught it
         detail = [ln for ln in str(e).splitlines() if "Unsupported global" in ln] or [str(e)]
-        raise TypeError(f"payload: does not load back with weights_only=True: "
-                        f"{detail[0].strip()}") from e
+        raise TypeError(
+            f"payload: does not load back with weights_only=True: {detail[0].strip()}"
+        ) from e
     return data
 
 
-def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any],
-                    step: int | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike, payload: Mapping[str, Any], step: int | None = None
+) -> Path:
     """Write ``payload`` plus metadata to ``path`` atomically (see the module docstring).
 
     Parameters
@@ -254,10 +264,12 @@ def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any],
 # Loading
 # --------------------------------------------------------------------------------------
 
-_BAD_FILE_ADVICE = ("The file is truncated or corrupted (an interrupted copy or download, a "
-                    "full disk, or a file that is not a checkpoint). Use another checkpoint "
-                    "of the run (checkpoints/latest.pt, best.pt or step_*.pt) or copy the "
-                    "file again.")
+_BAD_FILE_ADVICE = (
+    "The file is truncated or corrupted (an interrupted copy or download, a "
+    "full disk, or a file that is not a checkpoint). Use another checkpoint "
+    "of the run (checkpoints/latest.pt, best.pt or step_*.pt) or copy the "
+    "file again."
+)
 
 
 def _check_integrity(path: Path) -> None:
@@ -265,15 +277,19 @@ def _check_integrity(path: Path) -> None:
         with zipfile.ZipFile(path) as zf:
             bad = zf.testzip()
     except Exception as e:  # BadZipFile, EOFError, UnicodeDecodeError on a damaged directory...
-        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read as a torch.save zip "
-                              f"archive ({type(e).__name__}: {e}). {_BAD_FILE_ADVICE}") from e
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} cannot be read as a torch.save zip "
+            f"archive ({type(e).__name__}: {e}). {_BAD_FILE_ADVICE}"
+        ) from e
     if bad is not None:
-        raise CheckpointError(f"checkpoint {str(path)!r}: member {bad!r} fails its CRC check. "
-                              f"{_BAD_FILE_ADVICE}")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r}: member {bad!r} fails its CRC check. {_BAD_FILE_ADVICE}"
+        )
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: Any = None,
-                    expected_keys: Iterable[str] | None = None) -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike, map_location: Any = None, expected_keys: Iterable[str] | None = None
+) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint`, safely and with clear errors.
 
     Parameters
@@ -302,8 +318,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = None,
     path = Path(path)
     if not path.is_file():
         raise CheckpointNotFoundError(
-            f"checkpoint {str(path)!r} does not exist" + (" (it is a directory)" if path.is_dir()
-                                                          else ""))
+            f"checkpoint {str(path)!r} does not exist"
+            + (" (it is a directory)" if path.is_dir() else "")
+        )
     _check_integrity(path)
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
@@ -311,23 +328,31 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = None,
         raise CheckpointError(
             f"checkpoint {str(path)!r} contains objects that torch.load(weights_only=True) "
             f"refuses (it was not written by torchcontain.checkpoint.save_checkpoint, or it "
-            f"was tampered with): {str(e).splitlines()[0]}") from e
+            f"was tampered with): {str(e).splitlines()[0]}"
+        ) from e
     except Exception as e:
-        raise CheckpointError(f"checkpoint {str(path)!r} could not be loaded "
-                              f"({type(e).__name__}: {e}). {_BAD_FILE_ADVICE}") from e
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} could not be loaded "
+            f"({type(e).__name__}: {e}). {_BAD_FILE_ADVICE}"
+        ) from e
     if not isinstance(obj, dict) or "format_version" not in obj:
-        raise CheckpointError(f"checkpoint {str(path)!r} is not a torchcontain checkpoint: "
-                              f"expected a dict with a 'format_version' key, got "
-                              f"{type(obj).__name__}")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is not a torchcontain checkpoint: "
+            f"expected a dict with a 'format_version' key, got "
+            f"{type(obj).__name__}"
+        )
     version = obj["format_version"]
     if type(version) is not int:
-        raise CheckpointError(f"checkpoint {str(path)!r}: format_version must be an int, got "
-                              f"{version!r}")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r}: format_version must be an int, got {version!r}"
+        )
     if version > FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {str(path)!r} has format_version {version}, written "
-                              f"by torchcontain {obj.get('library_version', '?')}; this "
-                              f"torchcontain reads format_version <= {FORMAT_VERSION}: upgrade "
-                              f"torchcontain")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} has format_version {version}, written "
+            f"by torchcontain {obj.get('library_version', '?')}; this "
+            f"torchcontain reads format_version <= {FORMAT_VERSION}: upgrade "
+            f"torchcontain"
+        )
     if version < 1:
         raise CheckpointError(f"checkpoint {str(path)!r}: invalid format_version {version}")
     if expected_keys is not None:
@@ -353,14 +378,20 @@ def _check_keys(path: Path, obj: Mapping[str, Any], expected_keys: Iterable[str]
         if close:
             renames.append(f"{close[0]!r} -> {k!r}")
     hint = f" (renamed? {', '.join(renames)})" if renames else ""
-    raise CheckpointError(f"checkpoint {str(path)!r}: {'; '.join(parts)}{hint}. Expected "
-                          f"payload keys {expected}, found {found}. The file was written by "
-                          f"torchcontain {obj.get('library_version', '?')} with a different "
-                          f"layout; use a matching torchcontain version or retrain.")
+    raise CheckpointError(
+        f"checkpoint {str(path)!r}: {'; '.join(parts)}{hint}. Expected "
+        f"payload keys {expected}, found {found}. The file was written by "
+        f"torchcontain {obj.get('library_version', '?')} with a different "
+        f"layout; use a matching torchcontain version or retrain."
+    )
 
 
-def load_state_dict_strict(module: torch.nn.Module, state_dict: Mapping[str, Any],
-                           name: str = "module", check_finite: bool = True) -> None:
+def load_state_dict_strict(
+    module: torch.nn.Module,
+    state_dict: Mapping[str, Any],
+    name: str = "module",
+    check_finite: bool = True,
+) -> None:
     """Load ``state_dict`` into ``module`` only if every key, shape and value fits.
 
     All checks run before anything is copied, so on error the module is unchanged.
@@ -384,29 +415,40 @@ def load_state_dict_strict(module: torch.nn.Module, state_dict: Mapping[str, Any
         and found shapes), a non-tensor where a tensor belongs, non-finite values.
     """
     if not isinstance(state_dict, Mapping):
-        raise CheckpointError(f"{name}: expected a state dict (mapping), got "
-                              f"{type(state_dict).__name__}")
+        raise CheckpointError(
+            f"{name}: expected a state dict (mapping), got {type(state_dict).__name__}"
+        )
     own = module.state_dict()
     missing = [k for k in own if k not in state_dict]
     extra = [k for k in state_dict if k not in own]
     if missing or extra:
-        raise CheckpointError(f"{name}: state dict does not match {type(module).__name__}: "
-                              f"missing keys {missing}, unexpected keys {extra}")
+        raise CheckpointError(
+            f"{name}: state dict does not match {type(module).__name__}: "
+            f"missing keys {missing}, unexpected keys {extra}"
+        )
     for k, ref in own.items():
         v = state_dict[k]
         if isinstance(ref, torch.Tensor):
             if not isinstance(v, torch.Tensor):
-                raise CheckpointError(f"{name}: '{k}': expected a tensor of shape "
-                                      f"{tuple(ref.shape)}, found {type(v).__name__}")
+                raise CheckpointError(
+                    f"{name}: '{k}': expected a tensor of shape "
+                    f"{tuple(ref.shape)}, found {type(v).__name__}"
+                )
             if v.shape != ref.shape:
-                raise CheckpointError(f"{name}: '{k}': expected shape {tuple(ref.shape)}, found "
-                                      f"{tuple(v.shape)}")
-            if v.is_floating_point() != ref.is_floating_point() or \
-                    v.is_complex() != ref.is_complex():
-                raise CheckpointError(f"{name}: '{k}': expected dtype {ref.dtype}, found "
-                                      f"{v.dtype}")
-            if check_finite and (v.is_floating_point() or v.is_complex()) \
-                    and v.device.type != "meta" and not torch.isfinite(v).all():
+                raise CheckpointError(
+                    f"{name}: '{k}': expected shape {tuple(ref.shape)}, found {tuple(v.shape)}"
+                )
+            if (
+                v.is_floating_point() != ref.is_floating_point()
+                or v.is_complex() != ref.is_complex()
+            ):
+                raise CheckpointError(f"{name}: '{k}': expected dtype {ref.dtype}, found {v.dtype}")
+            if (
+                check_finite
+                and (v.is_floating_point() or v.is_complex())
+                and v.device.type != "meta"
+                and not torch.isfinite(v).all()
+            ):
                 raise CheckpointError(f"{name}: '{k}' contains NaN or Inf")
     # Every check passed; load_state_dict(strict=True) cannot fail on keys or shapes now.
     module.load_state_dict(state_dict, strict=True)
@@ -415,6 +457,7 @@ def load_state_dict_strict(module: torch.nn.Module, state_dict: Mapping[str, Any
 # --------------------------------------------------------------------------------------
 # Manager
 # --------------------------------------------------------------------------------------
+
 
 class CheckpointManager:
     """``latest.pt`` / ``best.pt`` (and optionally ``step_XXXXXX.pt``) in
@@ -472,8 +515,9 @@ class CheckpointManager:
         """The kept ``step_XXXXXX.pt`` files, oldest first."""
         return sorted(self.directory.glob("step_[0-9][0-9][0-9][0-9][0-9][0-9]*.pt"))
 
-    def resume_payload(self, map_location: Any = None,
-                       expected_keys: Iterable[str] | None = None) -> dict[str, Any] | None:
+    def resume_payload(
+        self, map_location: Any = None, expected_keys: Iterable[str] | None = None
+    ) -> dict[str, Any] | None:
         """Load ``latest.pt`` (see :func:`load_checkpoint`), or ``None`` if there is none.
 
         A damaged ``latest.pt`` raises :class:`CheckpointError`; it is never skipped
@@ -486,6 +530,7 @@ class CheckpointManager:
 # --------------------------------------------------------------------------------------
 # Random-number-generator states
 # --------------------------------------------------------------------------------------
+
 
 def rng_state() -> dict[str, Any]:
     """States of the global RNGs, in a checkpoint-safe form (tensors, ints, floats).
@@ -502,11 +547,18 @@ def rng_state() -> dict[str, Any]:
     version, internal, gauss_next = random.getstate()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        "numpy": {"bit_generator": str(name), "keys": torch.from_numpy(keys.astype(np.int64)),
-                  "pos": int(pos), "has_gauss": int(has_gauss),
-                  "cached_gaussian": float(cached)},
-        "python": {"version": int(version), "state": torch.tensor(internal, dtype=torch.int64),
-                   "gauss_next": None if gauss_next is None else float(gauss_next)},
+        "numpy": {
+            "bit_generator": str(name),
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {
+            "version": int(version),
+            "state": torch.tensor(internal, dtype=torch.int64),
+            "gauss_next": None if gauss_next is None else float(gauss_next),
+        },
     }
     if torch.cuda.is_available():
         state["cuda"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
@@ -522,33 +574,49 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
     """
     for key in ("torch", "numpy", "python"):
         if key not in state:
-            raise ValueError(f"state: missing key {key!r} (expected the output of rng_state(), "
-                             f"found keys {list(state)})")
+            raise ValueError(
+                f"state: missing key {key!r} (expected the output of rng_state(), "
+                f"found keys {list(state)})"
+            )
     try:
         torch.set_rng_state(torch.as_tensor(state["torch"], dtype=torch.uint8).cpu())
         npst = state["numpy"]
-        np.random.set_state((npst["bit_generator"],
-                             np.asarray(torch.as_tensor(npst["keys"]).cpu().numpy(),
-                                        dtype=np.uint32),
-                             int(npst["pos"]), int(npst["has_gauss"]),
-                             float(npst["cached_gaussian"])))
+        np.random.set_state(
+            (
+                npst["bit_generator"],
+                np.asarray(torch.as_tensor(npst["keys"]).cpu().numpy(), dtype=np.uint32),
+                int(npst["pos"]),
+                int(npst["has_gauss"]),
+                float(npst["cached_gaussian"]),
+            )
+        )
         py = state["python"]
-        random.setstate((int(py["version"]), tuple(int(v) for v in
-                                                   torch.as_tensor(py["state"]).tolist()),
-                         py["gauss_next"]))
+        random.setstate(
+            (
+                int(py["version"]),
+                tuple(int(v) for v in torch.as_tensor(py["state"]).tolist()),
+                py["gauss_next"],
+            )
+        )
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"state: not a valid rng_state() dict ({type(e).__name__}: {e})") from e
     cuda = state.get("cuda")
     if cuda:
         if not torch.cuda.is_available():
-            warnings.warn("rng state: CUDA generator states saved but CUDA is not available; "
-                          "they are not restored", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "rng state: CUDA generator states saved but CUDA is not available; "
+                "they are not restored",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             return
         n = torch.cuda.device_count()
         if n != len(cuda):
-            warnings.warn(f"rng state: {len(cuda)} CUDA generator states saved, {n} devices "
-                          f"visible; restoring the first {min(n, len(cuda))}", RuntimeWarning,
-                          stacklevel=2)
+            warnings.warn(
+                f"rng state: {len(cuda)} CUDA generator states saved, {n} devices "
+                f"visible; restoring the first {min(n, len(cuda))}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         for i, s in enumerate(cuda[:n]):
             torch.cuda.set_rng_state(torch.as_tensor(s, dtype=torch.uint8).cpu(), device=i)
-

@@ -163,16 +163,20 @@ def _set_dotted(d: dict, key: str, value: Any) -> None:
         if nxt is None:
             nxt = node[part] = {}
         elif not isinstance(nxt, dict):
-            raise ConfigError(f"override '{key}': '{'.'.join(parts[:i + 1])}' is a value, "
-                              f"not a section (found {_short(nxt)})")
+            raise ConfigError(
+                f"override '{key}': '{'.'.join(parts[: i + 1])}' is a value, "
+                f"not a section (found {_short(nxt)})"
+            )
         node = nxt
     node[parts[-1]] = value
 
 
 def _merge_overrides(d: dict, overrides: Iterable[str]) -> dict:
     if isinstance(overrides, str):
-        raise ConfigTypeError(f"overrides: expected a sequence of 'key=value' strings, got the "
-                              f"single string {overrides!r}")
+        raise ConfigTypeError(
+            f"overrides: expected a sequence of 'key=value' strings, got the "
+            f"single string {overrides!r}"
+        )
     for item in overrides:
         key, value = parse_override(item)
         _set_dotted(d, key, value)
@@ -185,8 +189,9 @@ def _maybe_validate(cfg: Any, validate: bool) -> Any:
     return cfg
 
 
-def load_config(cls: type, path: str | Path | None = None, overrides: Sequence[str] = (),
-                validate: bool = True) -> Any:
+def load_config(
+    cls: type, path: str | Path | None = None, overrides: Sequence[str] = (), validate: bool = True
+) -> Any:
     """Load a config from an optional YAML/JSON file plus dotted overrides.
 
     Parameters
@@ -217,11 +222,14 @@ def load_config(cls: type, path: str | Path | None = None, overrides: Sequence[s
             data = _yaml_load(text, str(path))
             data = {} if data is None else data
         else:
-            raise ConfigError(f"config file {str(path)!r}: expected a .yaml, .yml or .json "
-                              f"extension, got {suffix!r}")
+            raise ConfigError(
+                f"config file {str(path)!r}: expected a .yaml, .yml or .json "
+                f"extension, got {suffix!r}"
+            )
         if not isinstance(data, dict):
-            raise ConfigTypeError(f"{path}: expected a mapping at the top level, got "
-                                  f"{type(data).__name__}")
+            raise ConfigTypeError(
+                f"{path}: expected a mapping at the top level, got {type(data).__name__}"
+            )
     data = _merge_overrides(data, overrides)
     return _maybe_validate(from_dict(cls, data), validate)
 
@@ -235,7 +243,9 @@ def apply_overrides(cfg: Any, overrides: Sequence[str], validate: bool = True) -
 
 def save_config(cfg: Any, path: str | Path) -> Path:
     """Write ``to_dict(cfg)`` as indented JSON, atomically; returns the path."""
-    from torchcontain.workflow.checkpoint import atomic_write_bytes  # local: checkpoint does not import config
+    from torchcontain.workflow.checkpoint import (
+        atomic_write_bytes,  # local: checkpoint does not import config
+    )
 
     text = json.dumps(to_dict(cfg), indent=2, allow_nan=True) + "\n"
     path = Path(path)
@@ -260,8 +270,9 @@ def config_table(cfg: Any) -> str:
     lines = ["| field | value | unit | doc |", "|---|---|---|---|"]
     for key, meta in info.items():
         val = values.get(key, {})  # an empty nested mapping has no leaves
-        lines.append(f"| {esc(key)} | {esc(_fmt_value(val))} | {esc(meta['unit'])} | "
-                     f"{esc(meta['doc'])} |")
+        lines.append(
+            f"| {esc(key)} | {esc(_fmt_value(val))} | {esc(meta['unit'])} | {esc(meta['doc'])} |"
+        )
     return "\n".join(lines)
 
 
@@ -270,6 +281,7 @@ def config_help(cls: type) -> str:
     lines = []
     for key, meta in field_info(cls).items():
         unit = f", [{meta['unit']}]" if meta["unit"] else ""
-        lines.append(f"{key} ({meta['type']}, default {_fmt_value(meta['default'])}{unit}): "
-                     f"{meta['doc']}")
+        lines.append(
+            f"{key} ({meta['type']}, default {_fmt_value(meta['default'])}{unit}): {meta['doc']}"
+        )
     return "\n".join(lines)

@@ -38,7 +38,6 @@ from torchcontain.workflow.validators import (
     check_spd,
 )
 
-
 Matrix = float | list[float] | list[list[float]]
 
 #: Dimension of the learned channels' error state ``delta = [e; e_dot]`` and input.
@@ -55,63 +54,131 @@ class ChannelLearnerConfig:
     entries or a full nested-list matrix.
     """
 
-    Q: Matrix = param([paper.POSITION_Q] * 6, "state weight Q (6x6 SPD): number*I, diagonal list or matrix",
-                      "cost/error^2")
-    R: Matrix = param([paper.POSITION_R] * 3, "input weight R (3x3 SPD): number*I, diagonal list or matrix",
-                      "cost/input^2")
-    gamma2: float = param(paper.POSITION_GAMMA2, "disturbance attenuation level gamma^2 of the zero-sum game (> 0)",
-                          "")
+    Q: Matrix = param(
+        [paper.POSITION_Q] * 6,
+        "state weight Q (6x6 SPD): number*I, diagonal list or matrix",
+        "cost/error^2",
+    )
+    R: Matrix = param(
+        [paper.POSITION_R] * 3,
+        "input weight R (3x3 SPD): number*I, diagonal list or matrix",
+        "cost/input^2",
+    )
+    gamma2: float = param(
+        paper.POSITION_GAMMA2,
+        "disturbance attenuation level gamma^2 of the zero-sum game (> 0)",
+        "",
+    )
     alpha: float = param(paper.ALPHA, "discount rate alpha of the cost (paper: alpha_i)", "1/s")
-    delta_T: float = param(0.06, "integral-RL interval length delta_T; an integer multiple of "
-                                 "the sample step sim.dt*sim.record_every", "s")
-    n_intervals: int = param(300, "number of delta_T intervals of recorded data per follower "
-                                  "(rows of the least-squares problem)", "")
+    delta_T: float = param(
+        0.06,
+        "integral-RL interval length delta_T; an integer multiple of "
+        "the sample step sim.dt*sim.record_every",
+        "s",
+    )
+    n_intervals: int = param(
+        300,
+        "number of delta_T intervals of recorded data per follower "
+        "(rows of the least-squares problem)",
+        "",
+    )
     solver: Literal["lstsq", "adam"] = param(
-        "lstsq", "policy-evaluation solver: 'lstsq' (batch least squares) or 'adam' "
-                 "(gradient descent on the squared Bellman residual)", "")
-    ridge: float = param(0.0, "Tikhonov regularisation added to the normal equations, "
-                              "relative to their largest diagonal entry (0 = none)", "")
-    eps_u: float = param(1e-6, "stop when the change of the control policy between iterations "
-                               "is <= eps_u (Algorithm 1, step 3, epsilon^u)", "")
-    eps_delta: float = param(1e-6, "stop when the change of the disturbance policy between "
-                                   "iterations is <= eps_delta (Algorithm 1, epsilon^Delta)", "")
+        "lstsq",
+        "policy-evaluation solver: 'lstsq' (batch least squares) or 'adam' "
+        "(gradient descent on the squared Bellman residual)",
+        "",
+    )
+    ridge: float = param(
+        0.0,
+        "Tikhonov regularisation added to the normal equations, "
+        "relative to their largest diagonal entry (0 = none)",
+        "",
+    )
+    eps_u: float = param(
+        1e-6,
+        "stop when the change of the control policy between iterations "
+        "is <= eps_u (Algorithm 1, step 3, epsilon^u)",
+        "",
+    )
+    eps_delta: float = param(
+        1e-6,
+        "stop when the change of the disturbance policy between "
+        "iterations is <= eps_delta (Algorithm 1, epsilon^Delta)",
+        "",
+    )
     max_iterations: int = param(30, "maximum number of policy iterations", "")
     adam_lr: float = param(1e-2, "Adam learning rate (solver='adam' only)", "")
     adam_steps: int = param(2000, "Adam steps per policy evaluation (solver='adam' only)", "")
     adam_freeze_rcond: float = param(
-        1e-4, "Adam leaves directions whose singular value (column-normalised) is below "
-              "adam_freeze_rcond * s_max at their warm start (solver='adam' only)", "")
+        1e-4,
+        "Adam leaves directions whose singular value (column-normalised) is below "
+        "adam_freeze_rcond * s_max at their warm start (solver='adam' only)",
+        "",
+    )
     exploration_amplitude: float = param(
-        1.0, "amplitude of the sum-of-sinusoids exploration added to the behaviour input "
-             "(RMS = amplitude/sqrt(2))", "input units (m/s^2 or (rad/s)^2)")
+        1.0,
+        "amplitude of the sum-of-sinusoids exploration added to the behaviour input "
+        "(RMS = amplitude/sqrt(2))",
+        "input units (m/s^2 or (rad/s)^2)",
+    )
     exploration_terms: int = param(10, "number of sinusoids per input channel", "")
     exploration_w_min: float = param(0.5, "lowest exploration frequency", "rad/s")
-    exploration_w_max: float = param(20.0, "highest exploration frequency (below the Nyquist "
-                                           "frequency pi/(sim.dt*sim.record_every))", "rad/s")
+    exploration_w_max: float = param(
+        20.0,
+        "highest exploration frequency (below the Nyquist frequency pi/(sim.dt*sim.record_every))",
+        "rad/s",
+    )
     disturbance_exploration_amplitude: float = param(
-        1.0, "amplitude of the exploratory disturbance Delta injected while collecting data, "
-             "a force (position) or torque (attitude) as the environment applies it "
-             "(Algorithm 1, step 1; 0 = the scenario's disturbance only, which may leave the "
-             "least-squares problem rank-deficient)", "N or N m")
-    episodes: int = param(1, "independent episodes (parallel worlds) the n_intervals are recorded in, "
-                             "each from its own random initial state and exploration phases", "")
-    initial_offset: float = param(2.0, "random initial error per axis of the data episodes (position: "
-                                       "episodes after the first; attitude: every episode)", "m or rad")
-    initial_rate: float = param(0.0, "random initial error rate per axis of the data episodes",
-                                "m/s or rad/s")
-    warmup_s: float = param(0.0, "position channel: flown before recording starts (the observers' "
-                                 "start-up transient and the soft start are not recorded)", "s")
-    test_collective: float = param(10.0, "attitude channel: constant collective command of the hover "
-                                         "experiment (a test-stand setting, not a vehicle number; the "
-                                         "vertical motion it causes identifies b_p)", "(rad/s)^2")
+        1.0,
+        "amplitude of the exploratory disturbance Delta injected while collecting data, "
+        "a force (position) or torque (attitude) as the environment applies it "
+        "(Algorithm 1, step 1; 0 = the scenario's disturbance only, which may leave the "
+        "least-squares problem rank-deficient)",
+        "N or N m",
+    )
+    episodes: int = param(
+        1,
+        "independent episodes (parallel worlds) the n_intervals are recorded in, "
+        "each from its own random initial state and exploration phases",
+        "",
+    )
+    initial_offset: float = param(
+        2.0,
+        "random initial error per axis of the data episodes (position: "
+        "episodes after the first; attitude: every episode)",
+        "m or rad",
+    )
+    initial_rate: float = param(
+        0.0, "random initial error rate per axis of the data episodes", "m/s or rad/s"
+    )
+    warmup_s: float = param(
+        0.0,
+        "position channel: flown before recording starts (the observers' "
+        "start-up transient and the soft start are not recorded)",
+        "s",
+    )
+    test_collective: float = param(
+        10.0,
+        "attitude channel: constant collective command of the hover "
+        "experiment (a test-stand setting, not a vehicle number; the "
+        "vertical motion it causes identifies b_p)",
+        "(rad/s)^2",
+    )
     initial_policy: Literal["gains", "identified"] = param(
-        "gains", "u^0 of Algorithm 1: 'gains' = the behaviour gains k0_pos, k0_vel; 'identified' = the "
-                 "game-ARE gain of a linear model fitted to the recorded data (no prior model; it only "
-                 "shortens policy iteration, which then refines the gain model-free)", "")
-    k0_pos: float = param(1.0, "initial admissible policy u = -(k0_pos e + k0_vel e_dot) per "
-                               "axis: gain on the error", "input/(m or rad)")
-    k0_vel: float = param(2.0, "initial admissible policy: gain on the error rate",
-                          "input/(m/s or rad/s)")
+        "gains",
+        "u^0 of Algorithm 1: 'gains' = the behaviour gains k0_pos, k0_vel; 'identified' = the "
+        "game-ARE gain of a linear model fitted to the recorded data (no prior model; it only "
+        "shortens policy iteration, which then refines the gain model-free)",
+        "",
+    )
+    k0_pos: float = param(
+        1.0,
+        "initial admissible policy u = -(k0_pos e + k0_vel e_dot) per axis: gain on the error",
+        "input/(m or rad)",
+    )
+    k0_vel: float = param(
+        2.0, "initial admissible policy: gain on the error rate", "input/(m/s or rad/s)"
+    )
 
     def Q_matrix(self, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
         """``Q`` as a (6, 6) tensor (validated)."""
@@ -132,8 +199,10 @@ class ChannelLearnerConfig:
         check_range(prefix + "n_intervals", self.n_intervals, 1)
         check_range(prefix + "episodes", self.episodes, 1)
         if self.n_intervals % self.episodes:
-            raise ConfigError(f"{prefix}n_intervals: expected a multiple of {prefix}episodes = "
-                              f"{self.episodes}, got {self.n_intervals}")
+            raise ConfigError(
+                f"{prefix}n_intervals: expected a multiple of {prefix}episodes = "
+                f"{self.episodes}, got {self.n_intervals}"
+            )
         check_nonnegative(prefix + "ridge", self.ridge)
         check_nonnegative(prefix + "eps_u", self.eps_u)
         check_nonnegative(prefix + "eps_delta", self.eps_delta)
@@ -144,10 +213,15 @@ class ChannelLearnerConfig:
         check_nonnegative(prefix + "exploration_amplitude", self.exploration_amplitude)
         check_range(prefix + "exploration_terms", self.exploration_terms, 1)
         check_nonnegative(prefix + "exploration_w_min", self.exploration_w_min)
-        check_range(prefix + "exploration_w_max", self.exploration_w_max, self.exploration_w_min,
-                    lo_open=True)
-        check_nonnegative(prefix + "disturbance_exploration_amplitude",
-                          self.disturbance_exploration_amplitude)
+        check_range(
+            prefix + "exploration_w_max",
+            self.exploration_w_max,
+            self.exploration_w_min,
+            lo_open=True,
+        )
+        check_nonnegative(
+            prefix + "disturbance_exploration_amplitude", self.disturbance_exploration_amplitude
+        )
         check_nonnegative(prefix + "initial_offset", self.initial_offset)
         check_nonnegative(prefix + "initial_rate", self.initial_rate)
         check_nonnegative(prefix + "warmup_s", self.warmup_s)
@@ -163,8 +237,12 @@ def _position_channel() -> ChannelLearnerConfig:
     # 1.5 s warm-up that holds the observers' start-up transient). Exploration of 1 m/s^2 on
     # u_p and of 4 N on Delta_p (measured: condition number ~9e5, learned gain within 3.6e-5 at
     # sim.position_dt = 2e-3 s).
-    return ChannelLearnerConfig(n_intervals=80, exploration_amplitude=1.0, disturbance_exploration_amplitude=4.0,
-                                warmup_s=1.5)
+    return ChannelLearnerConfig(
+        n_intervals=80,
+        exploration_amplitude=1.0,
+        disturbance_exploration_amplitude=4.0,
+        warmup_s=1.5,
+    )
 
 
 def _attitude_channel() -> ChannelLearnerConfig:
@@ -179,24 +257,41 @@ def _attitude_channel() -> ChannelLearnerConfig:
     # rates. Measured (initial errors 0.02 rad, 0.05 rad/s, exploration 1e-4, and ten times
     # less, the default): gain error 7.4e-4 / 1.7e-4 (the commands are in D2). The
     # exploratory torque, 1e-5 N m, is ~1 rad/s^2 on the paper's J ~ 1.3e-5 kg m^2.
-    return ChannelLearnerConfig(Q=[paper.ATTITUDE_Q] * 6, R=[paper.ATTITUDE_R] * 3, gamma2=paper.ATTITUDE_GAMMA2, n_intervals=96, episodes=16,
-                                initial_offset=0.002, initial_rate=0.005, exploration_amplitude=1e-5,
-                                exploration_w_min=1.0, exploration_w_max=100.0,
-                                k0_pos=1e-3, k0_vel=3e-5, disturbance_exploration_amplitude=1e-5,
-                                initial_policy="identified", max_iterations=40)
+    return ChannelLearnerConfig(
+        Q=[paper.ATTITUDE_Q] * 6,
+        R=[paper.ATTITUDE_R] * 3,
+        gamma2=paper.ATTITUDE_GAMMA2,
+        n_intervals=96,
+        episodes=16,
+        initial_offset=0.002,
+        initial_rate=0.005,
+        exploration_amplitude=1e-5,
+        exploration_w_min=1.0,
+        exploration_w_max=100.0,
+        k0_pos=1e-3,
+        k0_vel=3e-5,
+        disturbance_exploration_amplitude=1e-5,
+        initial_policy="identified",
+        max_iterations=40,
+    )
 
 
 @dataclass
 class LearnerConfig:
     """Learning of both channels."""
 
-    position: ChannelLearnerConfig = param(_position_channel(),
-                                           "position channel (paper: Q_p, R_p, gamma_p^2)")
-    attitude: ChannelLearnerConfig = param(_attitude_channel(),
-                                           "attitude channel (paper: Q_Theta, R_Theta, "
-                                           "gamma_Theta^2)")
-    seed: int = param(0, "seed of every random generator (exploration signals, initial "
-                         "phases); same seed and device -> identical learned weights", "")
+    position: ChannelLearnerConfig = param(
+        _position_channel(), "position channel (paper: Q_p, R_p, gamma_p^2)"
+    )
+    attitude: ChannelLearnerConfig = param(
+        _attitude_channel(), "attitude channel (paper: Q_Theta, R_Theta, gamma_Theta^2)"
+    )
+    seed: int = param(
+        0,
+        "seed of every random generator (exploration signals, initial "
+        "phases); same seed and device -> identical learned weights",
+        "",
+    )
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
@@ -210,23 +305,41 @@ class SimConfig:
     """Time integration of the team."""
 
     dt: float = param(5e-3, "integration step of the evaluation flights", "s")
-    position_dt: float = param(2e-3, "integration step (RK4) of the position-channel data flight, "
-                                     "recorded at every step (the learner needs data that satisfy the "
-                                     "dynamics closely; measured gain error 3.6e-5 at 2e-3 s, 2.2e-6 at "
-                                     "1e-3 s; D7)", "s")
-    attitude_dt: float = param(2.5e-4, "integration step (RK4) of the attitude-channel hover "
-                                     "experiment, recorded at every step", "s")
+    position_dt: float = param(
+        2e-3,
+        "integration step (RK4) of the position-channel data flight, "
+        "recorded at every step (the learner needs data that satisfy the "
+        "dynamics closely; measured gain error 3.6e-5 at 2e-3 s, 2.2e-6 at "
+        "1e-3 s; D7)",
+        "s",
+    )
+    attitude_dt: float = param(
+        2.5e-4,
+        "integration step (RK4) of the attitude-channel hover experiment, recorded at every step",
+        "s",
+    )
     duration: float = param(20.0, "simulated time of an evaluation run", "s")
     integrator: Literal[tuple(INTEGRATORS)] = param(
-        "ros2w", "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
-                 "per-vehicle Jacobian blocks, fast), 'ros2' (full exact Jacobian) or 'rk4' "
-                 "(explicit: unstable with the learned attitude loop)", "")
-    record_every: int = param(2, "evaluation flights record one sample every record_every steps "
-                                 "(the figures' and metrics' sample step is dt*record_every)", "")
+        "ros2w",
+        "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
+        "per-vehicle Jacobian blocks, fast), 'ros2' (full exact Jacobian) or 'rk4' "
+        "(explicit: unstable with the learned attitude loop)",
+        "",
+    )
+    record_every: int = param(
+        2,
+        "evaluation flights record one sample every record_every steps "
+        "(the figures' and metrics' sample step is dt*record_every)",
+        "",
+    )
     dtype: Literal["float64", "float32"] = param("float64", "floating-point precision", "")
-    threads: int = param(1, "CPU threads for torch (0 = torch's default). A paper team's tensors are "
-                            "tiny, so one thread avoids OpenMP overhead (measured: 2.8 vs 5.2 ms per "
-                            "ROS2-W step on 2 cores); raise it for many worlds", "")
+    threads: int = param(
+        1,
+        "CPU threads for torch (0 = torch's default). A paper team's tensors are "
+        "tiny, so one thread avoids OpenMP overhead (measured: 2.8 vs 5.2 ms per "
+        "ROS2-W step on 2 cores); raise it for many worlds",
+        "",
+    )
     device: str = param("cpu", "torch device, e.g. 'cpu', 'cuda', 'cuda:1'", "")
 
     @property
@@ -247,13 +360,17 @@ class SimConfig:
         check_range(prefix + "record_every", self.record_every, 1)
         check_range(prefix + "threads", self.threads, 0)
         if self.dt > self.duration:
-            raise ConfigError(f"{prefix}dt: expected dt <= {prefix}duration = "
-                              f"{self.duration:g} s, got {self.dt:g} s")
+            raise ConfigError(
+                f"{prefix}dt: expected dt <= {prefix}duration = "
+                f"{self.duration:g} s, got {self.dt:g} s"
+            )
         try:
             torch.device(self.device)
         except (RuntimeError, ValueError):
-            raise ConfigError(f"{prefix}device: expected a torch device string such as 'cpu' "
-                              f"or 'cuda:0', got {self.device!r}") from None
+            raise ConfigError(
+                f"{prefix}device: expected a torch device string such as 'cpu' "
+                f"or 'cuda:0', got {self.device!r}"
+            ) from None
 
 
 @dataclass
@@ -261,24 +378,42 @@ class ControlConfig:
     """Cascade controller details outside the learned gains (``torchcontain.control``)."""
 
     tilt_max_deg: float | None = param(
-        math.degrees(DEFAULT_TILT_MAX), "maximum angle between the thrust vector u_p and e3 in the reference extraction "
-              "(prevents flips; null disables it, paper-literal)", "deg")
+        math.degrees(DEFAULT_TILT_MAX),
+        "maximum angle between the thrust vector u_p and e3 in the reference extraction "
+        "(prevents flips; null disables it, paper-literal)",
+        "deg",
+    )
     min_thrust_fraction: float | None = param(
-        DEFAULT_MIN_THRUST_FRACTION, "lower bound of the vertical virtual input as a fraction of its (estimated) hover "
-             "value (null disables it, paper-literal)", "")
+        DEFAULT_MIN_THRUST_FRACTION,
+        "lower bound of the vertical virtual input as a fraction of its (estimated) hover "
+        "value (null disables it, paper-literal)",
+        "",
+    )
     max_thrust_fraction: float | None = param(
-        DEFAULT_MAX_THRUST_FRACTION, "upper bound of |u_p| as a fraction of its (estimated) hover value: the thrust-to-"
-             "weight ratio (null: unbounded, paper-literal)", "")
+        DEFAULT_MAX_THRUST_FRACTION,
+        "upper bound of |u_p| as a fraction of its (estimated) hover value: the thrust-to-"
+        "weight ratio (null: unbounded, paper-literal)",
+        "",
+    )
     limit_knee: float | None = param(
-        DEFAULT_LIMIT_KNEE, "the limits are C2-smooth, exact up to this fraction of each limit (null: hard "
-             "limits; the exact reference rate needs smooth ones)", "")
+        DEFAULT_LIMIT_KNEE,
+        "the limits are C2-smooth, exact up to this fraction of each limit (null: hard "
+        "limits; the exact reference rate needs smooth ones)",
+        "",
+    )
     attitude_reference: Literal[ATTITUDE_REFERENCES] = param(
-        "exact", "what the attitude loop tracks: 'exact' = Theta_r of eq. (20) with its exact rate "
-                 "along the measured motion (accelerometer); 'prefilter' = a smoothed Theta_r from a "
-                 "2nd-order prefilter; 'raw' = Theta_r with zero rate (paper-literal)", "")
+        "exact",
+        "what the attitude loop tracks: 'exact' = Theta_r of eq. (20) with its exact rate "
+        "along the measured motion (accelerometer); 'prefilter' = a smoothed Theta_r from a "
+        "2nd-order prefilter; 'raw' = Theta_r with zero rate (paper-literal)",
+        "",
+    )
     soft_start_s: float | None = param(
-        DEFAULT_SOFT_START_S, "the position command is faded in from hover over this time (C2 ramp), so that Theta_r "
-             "starts at the vehicle's level attitude (null: no ramp)", "s")
+        DEFAULT_SOFT_START_S,
+        "the position command is faded in from hover over this time (C2 ramp), so that Theta_r "
+        "starts at the vehicle's level attitude (null: no ramp)",
+        "s",
+    )
     prefilter_omega: float = param(DEFAULT_PREFILTER_OMEGA, "prefilter natural frequency", "rad/s")
     prefilter_zeta: float = param(DEFAULT_PREFILTER_ZETA, "prefilter damping ratio", "")
     yaw_ref: float = param(0.0, "yaw reference psi_r (not given by the paper)", "rad")
@@ -286,24 +421,31 @@ class ControlConfig:
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
         if self.tilt_max_deg is not None:
-            check_range(prefix + "tilt_max_deg", self.tilt_max_deg, 0.0, 90.0, lo_open=True,
-                        hi_open=True)
+            check_range(
+                prefix + "tilt_max_deg", self.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True
+            )
         if self.min_thrust_fraction is not None:
-            check_range(prefix + "min_thrust_fraction", self.min_thrust_fraction, 0.0, 1.0,
-                        hi_open=True)
+            check_range(
+                prefix + "min_thrust_fraction", self.min_thrust_fraction, 0.0, 1.0, hi_open=True
+            )
         if self.max_thrust_fraction is not None:
             check_range(prefix + "max_thrust_fraction", self.max_thrust_fraction, 1.0, lo_open=True)
             # Hover must lie below the (soft) vertical cap max_thrust cos(tilt_max), or the
             # vehicle cannot hold altitude.
-            cap = self.max_thrust_fraction * (math.cos(math.radians(self.tilt_max_deg))
-                                              if self.tilt_max_deg is not None else 1.0)
+            cap = self.max_thrust_fraction * (
+                math.cos(math.radians(self.tilt_max_deg)) if self.tilt_max_deg is not None else 1.0
+            )
             cap *= self.limit_knee if self.limit_knee is not None else 1.0
             if cap < 1.0:
-                raise ConfigError(f"{prefix}max_thrust_fraction: the vertical cap max_thrust_fraction * "
-                                  f"cos(tilt_max_deg) * limit_knee = {cap:.3g} is below hover (1): the vehicle "
-                                  f"could not hold altitude; got max_thrust_fraction = {self.max_thrust_fraction}")
+                raise ConfigError(
+                    f"{prefix}max_thrust_fraction: the vertical cap max_thrust_fraction * "
+                    f"cos(tilt_max_deg) * limit_knee = {cap:.3g} is below hover (1): the vehicle "
+                    f"could not hold altitude; got max_thrust_fraction = {self.max_thrust_fraction}"
+                )
         if self.limit_knee is not None:
-            check_range(prefix + "limit_knee", self.limit_knee, 0.0, 1.0, lo_open=True, hi_open=True)
+            check_range(
+                prefix + "limit_knee", self.limit_knee, 0.0, 1.0, lo_open=True, hi_open=True
+            )
         if self.soft_start_s is not None:
             check_positive(prefix + "soft_start_s", self.soft_start_s)
         check_positive(prefix + "prefilter_omega", self.prefilter_omega)
@@ -318,10 +460,13 @@ class VehicleConfig:
     Only the simulator sees them; the learner and the learned cascade never do (D1)."""
 
     m: float | list[float] = param(paper.MASS, "mass", "kg")
-    J: list[float] | list[list[float]] = param(list(paper.INERTIA),
-                                               "principal moments of inertia (J_x, J_y, J_z)", "kg m^2")
+    J: list[float] | list[list[float]] = param(
+        list(paper.INERTIA), "principal moments of inertia (J_x, J_y, J_z)", "kg m^2"
+    )
     k_omega: float | list[float] = param(paper.K_OMEGA, "rotor thrust coefficient", "N/(rad/s)^2")
-    l_t: list[float] | list[list[float]] = param(list(paper.ARM), "rotor arm factors (l_x, l_y)", "m")
+    l_t: list[float] | list[list[float]] = param(
+        list(paper.ARM), "rotor arm factors (l_x, l_y)", "m"
+    )
     k_tau: float | list[float] = param(paper.K_TAU, "rotor drag-torque factor", "m")
 
     def validate(self, prefix: str = "") -> None:
@@ -330,11 +475,21 @@ class VehicleConfig:
             v = getattr(self, name)
             flat = [v] if k == 0 and not isinstance(v, list) else v
             vals = [x for row in flat for x in (row if isinstance(row, list) else [row])]
-            if k and not (len(flat) == k and not isinstance(flat[0], list) or
-                          all(isinstance(r, list) and len(r) == k for r in flat)):
-                raise ConfigError(f"{prefix}{name}: expected {k} numbers or a list of {k}-lists, got {v!r}")
-            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
-                       for x in vals):
+            if k and not (
+                len(flat) == k
+                and not isinstance(flat[0], list)
+                or all(isinstance(r, list) and len(r) == k for r in flat)
+            ):
+                raise ConfigError(
+                    f"{prefix}{name}: expected {k} numbers or a list of {k}-lists, got {v!r}"
+                )
+            if not all(
+                isinstance(x, (int, float))
+                and not isinstance(x, bool)
+                and math.isfinite(x)
+                and x > 0
+                for x in vals
+            ):
                 raise ConfigError(f"{prefix}{name}: expected finite positive numbers, got {v!r}")
 
 
@@ -344,27 +499,41 @@ class ScenarioConfig:
     initial states take the preset's."""
 
     preset: Literal["paper"] = param(
-        "paper", "'paper': the paper's Section IV scenario with the documented choices "
-                 "(docs/paper-deviations.md); the paper-literal variant is the config file "
-                 "configs/paper_literal.yaml", "")
-    observer_gain: float = param(paper.OBSERVER_GAIN, "containment-observer gain varrho_l of eq. (7)", "1/s")
+        "paper",
+        "'paper': the paper's Section IV scenario with the documented choices "
+        "(docs/paper-deviations.md); the paper-literal variant is the config file "
+        "configs/paper_literal.yaml",
+        "",
+    )
+    observer_gain: float = param(
+        paper.OBSERVER_GAIN, "containment-observer gain varrho_l of eq. (7)", "1/s"
+    )
     observer_init: Literal[OBSERVER_INITS] = param(
-        "follower", "initial observer states xi (paper silent): 'follower' = each at its own "
-                    "follower's position and velocity (distributed: the follower's own information); "
-                    "'target' = at its containment target (M^-1 W) zeta(0) (centralised: needs the "
-                    "whole graph and every leader's state); 'zero' = all at the origin", "")
-    disturbance: Literal["paper", "zero"] = param("paper", "disturbances d_p, d_Theta: the "
-                                                           "paper's, or none", "")
-    vehicle: VehicleConfig = param(VehicleConfig(), "the followers' true parameters (the plant; "
-                                                    "known to the simulator only)")
+        "follower",
+        "initial observer states xi (paper silent): 'follower' = each at its own "
+        "follower's position and velocity (distributed: the follower's own information); "
+        "'target' = at its containment target (M^-1 W) zeta(0) (centralised: needs the "
+        "whole graph and every leader's state); 'zero' = all at the origin",
+        "",
+    )
+    disturbance: Literal["paper", "zero"] = param(
+        "paper", "disturbances d_p, d_Theta: the paper's, or none", ""
+    )
+    vehicle: VehicleConfig = param(
+        VehicleConfig(), "the followers' true parameters (the plant; known to the simulator only)"
+    )
     leader_positions: list[list[float]] | None = param(
-        None, "initial leader positions, one [x, y, z] per leader (null: preset)", "m")
+        None, "initial leader positions, one [x, y, z] per leader (null: preset)", "m"
+    )
     leader_velocities: list[list[float]] | None = param(
-        None, "initial leader velocities, one [vx, vy, vz] per leader (null: preset, zero)",
-        "m/s")
+        None, "initial leader velocities, one [vx, vy, vz] per leader (null: preset, zero)", "m/s"
+    )
     follower_positions: list[list[float]] | None = param(
-        None, "initial follower positions, one [x, y, z] per follower (null: preset); "
-              "followers start at rest and level, as in the paper", "m")
+        None,
+        "initial follower positions, one [x, y, z] per follower (null: preset); "
+        "followers start at rest and level, as in the paper",
+        "m",
+    )
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
@@ -374,8 +543,10 @@ class ScenarioConfig:
         n_vel = _check_points(prefix + "leader_velocities", self.leader_velocities, 3)
         _check_points(prefix + "follower_positions", self.follower_positions, 3)
         if n_pos is not None and n_vel is not None and n_pos != n_vel:
-            raise ConfigError(f"{prefix}leader_velocities: expected {n_pos} entries (as "
-                              f"{prefix}leader_positions), got {n_vel}")
+            raise ConfigError(
+                f"{prefix}leader_velocities: expected {n_pos} entries (as "
+                f"{prefix}leader_positions), got {n_vel}"
+            )
 
 
 @dataclass
@@ -383,24 +554,33 @@ class LogConfig:
     """Run directory, monitoring and checkpoints."""
 
     run_dir: str = param("runs", "root directory of the runs; a run writes runs/<name>/", "")
-    name: str = param("paper", "run name; an existing runs/<name> is never overwritten "
-                               "(a suffix -1, -2, ... is added) unless resuming", "")
+    name: str = param(
+        "paper",
+        "run name; an existing runs/<name> is never overwritten "
+        "(a suffix -1, -2, ... is added) unless resuming",
+        "",
+    )
     quiet: bool = param(False, "no progress bars", "")
     tensorboard: bool = param(True, "write TensorBoard events into the run directory", "")
-    checkpoint_every: int = param(1, "write checkpoints/latest.pt every this many policy "
-                                     "iterations", "")
-    keep_step_checkpoints: bool = param(False, "also keep checkpoints/step_XXXXXX.pt for "
-                                               "every checkpoint written", "")
-    progress: bool = param(True, "progress bars on long loops (off anyway when quiet or "
-                                 "stderr is not a terminal)", "")
+    checkpoint_every: int = param(
+        1, "write checkpoints/latest.pt every this many policy iterations", ""
+    )
+    keep_step_checkpoints: bool = param(
+        False, "also keep checkpoints/step_XXXXXX.pt for every checkpoint written", ""
+    )
+    progress: bool = param(
+        True, "progress bars on long loops (off anyway when quiet or stderr is not a terminal)", ""
+    )
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
         if not self.run_dir:
             raise ConfigError(f"{prefix}run_dir: expected a non-empty path")
         if not self.name or self.name in (".", "..") or "/" in self.name or "\\" in self.name:
-            raise ConfigError(f"{prefix}name: expected a non-empty directory name without path "
-                              f"separators, got {self.name!r}")
+            raise ConfigError(
+                f"{prefix}name: expected a non-empty directory name without path "
+                f"separators, got {self.name!r}"
+            )
         check_range(prefix + "checkpoint_every", self.checkpoint_every, 1)
 
 
@@ -429,18 +609,24 @@ class ExperimentConfig:
         self.control.validate("control.")
         self.learner.validate("learner.")
         self.log.validate("log.")
-        steps = {"position": ("sim.position_dt", self.sim.position_dt),
-                 "attitude": ("sim.attitude_dt", self.sim.attitude_dt)}
+        steps = {
+            "position": ("sim.position_dt", self.sim.position_dt),
+            "attitude": ("sim.attitude_dt", self.sim.attitude_dt),
+        }
         for ch in ("position", "attitude"):
             c = getattr(self.learner, ch)
             name, h = steps[ch]
             k = check_multiple(f"learner.{ch}.delta_T", c.delta_T, h, f"the sample step {name}")
             if k % 2:
-                raise ConfigError(f"learner.{ch}.delta_T: Simpson's rule needs an even number of sample "
-                                  f"steps {name} per interval, got delta_T/{name} = {k}")
+                raise ConfigError(
+                    f"learner.{ch}.delta_T: Simpson's rule needs an even number of sample "
+                    f"steps {name} per interval, got delta_T/{name} = {k}"
+                )
             nyquist = math.pi / h
             if c.exploration_w_max >= nyquist:
-                raise ConfigError(f"learner.{ch}.exploration_w_max: expected < the Nyquist "
-                                  f"frequency pi/{name} = {nyquist:g} rad/s, "
-                                  f"got {c.exploration_w_max:g} rad/s")
+                raise ConfigError(
+                    f"learner.{ch}.exploration_w_max: expected < the Nyquist "
+                    f"frequency pi/{name} = {nyquist:g} rad/s, "
+                    f"got {c.exploration_w_max:g} rad/s"
+                )
         return self

@@ -37,8 +37,15 @@ __all__ = [
 ]
 
 #: Arrays required in a trajectory dictionary (``hull_distance`` is optional).
-TRAJECTORY_KEYS = ("t", "leader_pos", "follower_pos", "follower_ref_pos", "follower_att",
-                   "follower_att_ref", "observer_error")
+TRAJECTORY_KEYS = (
+    "t",
+    "leader_pos",
+    "follower_pos",
+    "follower_ref_pos",
+    "follower_att",
+    "follower_att_ref",
+    "observer_error",
+)
 
 
 def validate_trajectory(traj: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
@@ -67,8 +74,12 @@ def validate_trajectory(traj: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
     if fp.ndim != 3 or fp.shape[0] != T or fp.shape[2] != 3:
         raise ValueError(f"traj['follower_pos']: expected shape ({T}, n_f, 3), got {fp.shape}")
     n_l, n_f = lp.shape[1], fp.shape[1]
-    expected = {"follower_ref_pos": (T, n_f, 3), "follower_att": (T, n_f, 3),
-                "follower_att_ref": (T, n_f, 3), "observer_error": (T, n_f)}
+    expected = {
+        "follower_ref_pos": (T, n_f, 3),
+        "follower_att": (T, n_f, 3),
+        "follower_att_ref": (T, n_f, 3),
+        "observer_error": (T, n_f),
+    }
     for k, shape in (("hull_distance", (T, n_f)), ("follower_att_ref_tracked", (T, n_f, 3))):
         if k in traj:
             expected[k] = shape
@@ -81,8 +92,10 @@ def validate_trajectory(traj: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
         if not np.issubdtype(a.dtype, np.number):
             raise TypeError(f"traj[{k!r}]: expected a numeric array, got dtype {a.dtype}")
         if not np.isfinite(a).all():
-            raise ValueError(f"traj[{k!r}]: contains NaN or Inf (first at index "
-                             f"{np.argwhere(~np.isfinite(a))[0].tolist()})")
+            raise ValueError(
+                f"traj[{k!r}]: contains NaN or Inf (first at index "
+                f"{np.argwhere(~np.isfinite(a))[0].tolist()})"
+            )
     if T > 1 and not (np.diff(t) > 0).all():
         raise ValueError("traj['t']: must be strictly increasing")
     return T, n_l, n_f
@@ -102,20 +115,28 @@ def follower_hull_distance(leader_pos: np.ndarray, follower_pos: np.ndarray) -> 
 
     from torchcontain.sim.hull import hull_distance
 
-    d = hull_distance(torch.as_tensor(np.asarray(follower_pos, dtype=np.float64)),
-                      torch.as_tensor(np.asarray(leader_pos, dtype=np.float64)))
+    d = hull_distance(
+        torch.as_tensor(np.asarray(follower_pos, dtype=np.float64)),
+        torch.as_tensor(np.asarray(leader_pos, dtype=np.float64)),
+    )
     return d.numpy()
 
 
 def position_errors(traj: Mapping[str, np.ndarray]) -> np.ndarray:
     """``|p - p_ref|`` [m] per time and follower, shape ``(T, n_f)``."""
-    return np.linalg.norm(np.asarray(traj["follower_pos"], float) - np.asarray(traj["follower_ref_pos"], float),
-                          axis=-1)
+    return np.linalg.norm(
+        np.asarray(traj["follower_pos"], float) - np.asarray(traj["follower_ref_pos"], float),
+        axis=-1,
+    )
 
 
 def attitude_errors_deg(traj: Mapping[str, np.ndarray]) -> np.ndarray:
     """``Theta - Theta_ref`` wrapped to ``(-180, 180]`` deg, shape ``(T, n_f, 3)``."""
-    return np.degrees(wrap_angle(np.asarray(traj["follower_att"], float) - np.asarray(traj["follower_att_ref"], float)))
+    return np.degrees(
+        wrap_angle(
+            np.asarray(traj["follower_att"], float) - np.asarray(traj["follower_att_ref"], float)
+        )
+    )
 
 
 def _min_separation(p: np.ndarray) -> float:
@@ -130,8 +151,13 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def flight_metrics(traj: Mapping[str, np.ndarray], *, position_after: float = 7.0,
-                   attitude_after: float = 3.0, hull_after: float = 10.0) -> dict[str, float]:
+def flight_metrics(
+    traj: Mapping[str, np.ndarray],
+    *,
+    position_after: float = 7.0,
+    attitude_after: float = 3.0,
+    hull_after: float = 10.0,
+) -> dict[str, float]:
     """Scalar metrics of one flight (one world) for ``metrics.json``.
 
     Parameters
@@ -171,15 +197,21 @@ def flight_metrics(traj: Mapping[str, np.ndarray], *, position_after: float = 7.
         rounding.
     """
     validate_trajectory(traj)
-    for name, v in (("position_after", position_after), ("attitude_after", attitude_after),
-                    ("hull_after", hull_after)):
+    for name, v in (
+        ("position_after", position_after),
+        ("attitude_after", attitude_after),
+        ("hull_after", hull_after),
+    ):
         if not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"{name}: expected a finite time in s, got {v!r}")
     t = np.asarray(traj["t"], dtype=float)
-    e_p = position_errors(traj)                                  # (T, n_f)
-    e_att = np.abs(attitude_errors_deg(traj)).max(axis=-1)       # (T, n_f)
-    hull = (np.asarray(traj["hull_distance"], float) if "hull_distance" in traj
-            else follower_hull_distance(traj["leader_pos"], traj["follower_pos"]))
+    e_p = position_errors(traj)  # (T, n_f)
+    e_att = np.abs(attitude_errors_deg(traj)).max(axis=-1)  # (T, n_f)
+    hull = (
+        np.asarray(traj["hull_distance"], float)
+        if "hull_distance" in traj
+        else follower_hull_distance(traj["leader_pos"], traj["follower_pos"])
+    )
     obs = np.asarray(traj["observer_error"], float)
 
     def after(e: np.ndarray, t0: float) -> float:
@@ -194,13 +226,20 @@ def flight_metrics(traj: Mapping[str, np.ndarray], *, position_after: float = 7.
         "observer_error_max_final": float(obs[-1].max()),
         "hull_distance_max_m_final": float(hull[-1].max()),
         f"hull_distance_max_m_after_{_fmt(hull_after)}s": after(hull, hull_after),
-        "min_follower_separation_m_final": _min_separation(np.asarray(traj["follower_pos"], float)[-1]),
+        "min_follower_separation_m_final": _min_separation(
+            np.asarray(traj["follower_pos"], float)[-1]
+        ),
         "position_error_max_m": float(e_p.max()),
         "attitude_error_max_deg": float(e_att.max()),
         "t_final_s": float(t[-1]),
     }
     if "follower_att_ref_tracked" in traj:
-        trk = {"follower_att": traj["follower_att"], "follower_att_ref": traj["follower_att_ref_tracked"]}
+        trk = {
+            "follower_att": traj["follower_att"],
+            "follower_att_ref": traj["follower_att_ref_tracked"],
+        }
         e_trk = np.abs(attitude_errors_deg(trk)).max(axis=-1)
-        out[f"attitude_error_to_tracked_ref_max_deg_after_{_fmt(attitude_after)}s"] = after(e_trk, attitude_after)
+        out[f"attitude_error_to_tracked_ref_max_deg_after_{_fmt(attitude_after)}s"] = after(
+            e_trk, attitude_after
+        )
     return out

@@ -34,8 +34,13 @@ from torchcontain.workflow.metrics import (
 __all__ = ["FIGURE_NAMES", "make_paper_figures", "plot_paper_figures", "save_figures"]
 
 #: Names (and PNG file stems) of the figures, in order.
-FIGURE_NAMES = ("fig2_trajectories_3d", "fig3_observer_errors", "fig4_position_errors",
-                "fig5_attitude_errors", "containment")
+FIGURE_NAMES = (
+    "fig2_trajectories_3d",
+    "fig3_observer_errors",
+    "fig4_position_errors",
+    "fig5_attitude_errors",
+    "containment",
+)
 
 _AXES = ("x", "y", "z")
 _ANGLES = ("φ (roll)", "θ (pitch)", "ψ (yaw)")
@@ -66,8 +71,15 @@ def _claim(ax, t0: float, t_end: float, y: float, text: str) -> None:
     if hi < need:  # headroom for the label above the line
         ax.set_ylim(lo, need)
     ax.axvline(t0, color="0.5", linestyle=":", linewidth=1.0)
-    ax.annotate(text, xy=(t_end, y), xytext=(-4, 3), textcoords="offset points", ha="right",
-                va="bottom", fontsize=8)
+    ax.annotate(
+        text,
+        xy=(t_end, y),
+        xytext=(-4, 3),
+        textcoords="offset points",
+        ha="right",
+        va="bottom",
+        fontsize=8,
+    )
 
 
 def _log_positive(a: np.ndarray) -> np.ndarray:
@@ -112,8 +124,10 @@ def _fig_trajectories(traj, label, n_f, n_l) -> Figure:
     ax_zoom = fig.add_subplot(1, 2, 2, projection="3d")
     # Right panel: the last 10 % of the flight around the final hull, where containment is judged.
     k0 = int(0.9 * (t.shape[0] - 1))
-    for ax, sl, title in ((ax_full, slice(0, None, s), f"whole flight, 0–{t[-1]:.3g} s"),
-                          (ax_zoom, slice(k0, None, s), f"end of flight, {t[k0]:.3g}–{t[-1]:.3g} s")):
+    for ax, sl, title in (
+        (ax_full, slice(0, None, s), f"whole flight, 0–{t[-1]:.3g} s"),
+        (ax_zoom, slice(k0, None, s), f"end of flight, {t[k0]:.3g}–{t[-1]:.3g} s"),
+    ):
         for v in range(n_l):
             ax.plot(*lp[sl, v].T, color=lcols[v], linestyle="--", linewidth=1.2)
             ax.scatter(*lp[-1, v], color=lcols[v], marker="s", s=30)
@@ -121,8 +135,11 @@ def _fig_trajectories(traj, label, n_f, n_l) -> Figure:
             ax.plot(*fp[sl, i].T, color=cols[i], linewidth=1.6)
             ax.scatter(*fp[-1, i], color=cols[i], marker="*", s=90, edgecolors="k", linewidths=0.5)
         if faces is not None:
-            ax.add_collection3d(Poly3DCollection(faces, facecolors="tab:gray", alpha=0.18,
-                                                 edgecolors="0.35", linewidths=0.6))
+            ax.add_collection3d(
+                Poly3DCollection(
+                    faces, facecolors="tab:gray", alpha=0.18, edgecolors="0.35", linewidths=0.6
+                )
+            )
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
@@ -140,16 +157,28 @@ def _fig_trajectories(traj, label, n_f, n_l) -> Figure:
     ax_zoom.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
     ax_zoom.set_zlim(lo[2] - pad[2], hi[2] + pad[2])
 
-    handles = [Line2D([], [], color=cols[i], linewidth=1.6, label=f"follower {i + 1}") for i in range(n_f)]
-    handles += [Line2D([], [], color=lcols[v], linestyle="--", label=f"leader {v + 1}") for v in range(n_l)]
-    handles += [Line2D([], [], color="k", marker="o", linestyle="", label="start"),
-                Line2D([], [], color="k", marker="*", markersize=10, linestyle="", label="end (follower)"),
-                Line2D([], [], color="k", marker="s", linestyle="", label="end (leader)")]
+    handles = [
+        Line2D([], [], color=cols[i], linewidth=1.6, label=f"follower {i + 1}") for i in range(n_f)
+    ]
+    handles += [
+        Line2D([], [], color=lcols[v], linestyle="--", label=f"leader {v + 1}") for v in range(n_l)
+    ]
+    handles += [
+        Line2D([], [], color="k", marker="o", linestyle="", label="start"),
+        Line2D([], [], color="k", marker="*", markersize=10, linestyle="", label="end (follower)"),
+        Line2D([], [], color="k", marker="s", linestyle="", label="end (leader)"),
+    ]
     if faces is not None:
         from matplotlib.patches import Patch
 
-        handles.append(Patch(facecolor="tab:gray", alpha=0.3, edgecolor="0.35",
-                             label=f"leaders' convex hull at t = {t[-1]:.3g} s"))
+        handles.append(
+            Patch(
+                facecolor="tab:gray",
+                alpha=0.3,
+                edgecolor="0.35",
+                label=f"leaders' convex hull at t = {t[-1]:.3g} s",
+            )
+        )
     fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 7), fontsize=8)
     _suptitle(fig, "Fig. 2: trajectories of leaders and followers", label)
     return fig
@@ -173,12 +202,15 @@ def _fig_observer(traj, label, n_f) -> Figure:
     for ax in (ax1, ax2):
         ax.grid(True, which="both", alpha=0.3)
     ax1.legend(fontsize=8, ncols=min(n_f, 4))
-    _suptitle(fig, "Fig. 3: local estimation errors ‖ε_oi‖ of the containment observers, eq. (7)", label)
+    _suptitle(
+        fig, "Fig. 3: local estimation errors ‖ε_oi‖ of the containment observers, eq. (7)", label
+    )
     return fig
 
 
-def _fig_errors(t, per_axis, norm, label, n_f, threshold, t0, *, names, axis_ylabel, norm_ylabel, claim,
-                title) -> Figure:
+def _fig_errors(
+    t, per_axis, norm, label, n_f, threshold, t0, *, names, axis_ylabel, norm_ylabel, claim, title
+) -> Figure:
     """Per-follower panels of the per-axis errors over a log panel of their norm (Figs. 4, 5)."""
     s = _stride(t.shape[0])
     cols = _follower_colors(n_f)
@@ -208,26 +240,48 @@ def _fig_errors(t, per_axis, norm, label, n_f, threshold, t0, *, names, axis_yla
 def _fig_position(traj, label, n_f, threshold, t0) -> Figure:
     t = np.asarray(traj["t"], float)
     d = np.asarray(traj["follower_pos"], float) - np.asarray(traj["follower_ref_pos"], float)
-    return _fig_errors(t, d, position_errors(traj), label, n_f, threshold, t0,
-                       names=[f"δ_{a}" for a in _AXES], axis_ylabel="p − p̂_r per axis [m]",
-                       norm_ylabel="‖p − p̂_r‖ [m] (log)", claim=f"claim: < {threshold:g} m for t ≥ {t0:g} s",
-                       title="Fig. 4: position tracking errors δ_p = p − p̂_r")
+    return _fig_errors(
+        t,
+        d,
+        position_errors(traj),
+        label,
+        n_f,
+        threshold,
+        t0,
+        names=[f"δ_{a}" for a in _AXES],
+        axis_ylabel="p − p̂_r per axis [m]",
+        norm_ylabel="‖p − p̂_r‖ [m] (log)",
+        claim=f"claim: < {threshold:g} m for t ≥ {t0:g} s",
+        title="Fig. 4: position tracking errors δ_p = p − p̂_r",
+    )
 
 
 def _fig_attitude(traj, label, n_f, threshold, t0) -> Figure:
     t = np.asarray(traj["t"], float)
-    e = attitude_errors_deg(traj)               # (T, n_f, 3)
-    return _fig_errors(t, e, np.abs(e).max(-1), label, n_f, threshold, t0,
-                       names=_ANGLES, axis_ylabel="Θ − Θ_r per axis [deg]",
-                       norm_ylabel="max over axes |Θ − Θ_r| [deg] (log)",
-                       claim=f"claim: < {threshold:g}° for t ≥ {t0:g} s",
-                       title="Fig. 5: attitude tracking errors δ_Θ = Θ − Θ_r, Θ_r of eq. (20)")
+    e = attitude_errors_deg(traj)  # (T, n_f, 3)
+    return _fig_errors(
+        t,
+        e,
+        np.abs(e).max(-1),
+        label,
+        n_f,
+        threshold,
+        t0,
+        names=_ANGLES,
+        axis_ylabel="Θ − Θ_r per axis [deg]",
+        norm_ylabel="max over axes |Θ − Θ_r| [deg] (log)",
+        claim=f"claim: < {threshold:g}° for t ≥ {t0:g} s",
+        title="Fig. 5: attitude tracking errors δ_Θ = Θ − Θ_r, Θ_r of eq. (20)",
+    )
 
 
 def _fig_containment(traj, label, n_f, threshold, t0) -> Figure:
     t = np.asarray(traj["t"], float)
-    hd = (np.asarray(traj["hull_distance"], float) if "hull_distance" in traj
-          else follower_hull_distance(traj["leader_pos"], traj["follower_pos"]))
+    hd = (
+        np.asarray(traj["hull_distance"], float)
+        if "hull_distance" in traj
+        else follower_hull_distance(traj["leader_pos"], traj["follower_pos"])
+    )
     s = _stride(t.shape[0])
     cols = _follower_colors(n_f)
     fig = _new_figure(10.0, 5.0)
@@ -243,7 +297,9 @@ def _fig_containment(traj, label, n_f, threshold, t0) -> Figure:
     ax.set_ylabel(f"distance to leaders' hull [m]\n(symlog, linear below {lin:g} m; 0 = inside)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, ncols=min(n_f, 4))
-    _suptitle(fig, "Containment: distance of each follower to the convex hull of the leaders", label)
+    _suptitle(
+        fig, "Containment: distance of each follower to the convex hull of the leaders", label
+    )
     return fig
 
 
@@ -255,15 +311,28 @@ def _fig_thrust(traj, label, n_f, t_end: float = 4.0) -> Figure:
     fig = _new_figure(10.0, 4.5)
     ax = fig.subplots()
     for i in range(n_f):
-        ax.semilogy(t[k], _log_positive(np.asarray(traj["accel_demand"], float)[k, i]), color=cols[i], ls="--",
-                    label=f"follower {i + 1}: demanded ‖b̂_p u_p,raw − g e3‖")
-        ax.semilogy(t[k], _log_positive(np.asarray(traj["accel_measured"], float)[k, i]), color=cols[i],
-                    label=f"follower {i + 1}: measured ‖p̈‖")
+        ax.semilogy(
+            t[k],
+            _log_positive(np.asarray(traj["accel_demand"], float)[k, i]),
+            color=cols[i],
+            ls="--",
+            label=f"follower {i + 1}: demanded ‖b̂_p u_p,raw − g e3‖",
+        )
+        ax.semilogy(
+            t[k],
+            _log_positive(np.asarray(traj["accel_measured"], float)[k, i]),
+            color=cols[i],
+            label=f"follower {i + 1}: measured ‖p̈‖",
+        )
     ax.set_xlabel("time t [s]")
     ax.set_ylabel("acceleration [m/s²]")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncols=2)
-    _suptitle(fig, "Start-up: acceleration demanded by the cascade vs achieved under the limits (D4-D6)", label)
+    _suptitle(
+        fig,
+        "Start-up: acceleration demanded by the cascade vs achieved under the limits (D4-D6)",
+        label,
+    )
     return fig
 
 
@@ -303,8 +372,11 @@ def make_paper_figures(
     Log-scale panels leave gaps where an error is exactly 0.
     """
     _, n_l, n_f = validate_trajectory(traj)
-    for name, c in (("position_claim", position_claim), ("attitude_claim_deg", attitude_claim_deg),
-                    ("hull_claim", hull_claim)):
+    for name, c in (
+        ("position_claim", position_claim),
+        ("attitude_claim_deg", attitude_claim_deg),
+        ("hull_claim", hull_claim),
+    ):
         if len(c) != 2 or not (c[0] > 0) or not math.isfinite(c[1]):
             raise ValueError(f"{name}: expected (threshold > 0, finite time), got {c!r}")
     figs = {
@@ -319,22 +391,32 @@ def make_paper_figures(
     return figs
 
 
-def save_figures(figures: Mapping[str, Figure], out_dir: str | Path, *, dpi: int = 130) -> dict[str, Path]:
+def save_figures(
+    figures: Mapping[str, Figure], out_dir: str | Path, *, dpi: int = 130
+) -> dict[str, Path]:
     """Write ``out_dir/<name>.png`` for every figure (creating ``out_dir``); return the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, fig in figures.items():
         if not isinstance(fig, Figure):
-            raise TypeError(f"figures[{name!r}]: expected a matplotlib Figure, got {type(fig).__name__}")
+            raise TypeError(
+                f"figures[{name!r}]: expected a matplotlib Figure, got {type(fig).__name__}"
+            )
         p = out / f"{name}.png"
         fig.savefig(p, dpi=dpi)
         paths[name] = p
     return paths
 
 
-def plot_paper_figures(traj: Mapping[str, np.ndarray], out_dir: str | Path, *, subdir: str = "figures",
-                       dpi: int = 130, **kwargs) -> dict[str, Path]:
+def plot_paper_figures(
+    traj: Mapping[str, np.ndarray],
+    out_dir: str | Path,
+    *,
+    subdir: str = "figures",
+    dpi: int = 130,
+    **kwargs,
+) -> dict[str, Path]:
     """Make the figures of one flight and write them to ``out_dir/subdir/<name>.png``.
 
     ``kwargs`` go to :func:`make_paper_figures` (``label``, claim thresholds). Returns

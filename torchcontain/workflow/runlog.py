@@ -65,9 +65,14 @@ class RunPaths:
 def run_paths(run_dir: str | os.PathLike) -> RunPaths:
     """The standard file locations inside ``run_dir`` (nothing is created)."""
     root = Path(run_dir)
-    return RunPaths(root=root, config=root / "config.json", checkpoints=root / "checkpoints",
-                    metrics=root / "metrics.json", trajectories=root / "trajectories.npz",
-                    figures=root / "figures")
+    return RunPaths(
+        root=root,
+        config=root / "config.json",
+        checkpoints=root / "checkpoints",
+        metrics=root / "metrics.json",
+        trajectories=root / "trajectories.npz",
+        figures=root / "figures",
+    )
 
 
 def make_run_dir(root: str | os.PathLike, name: str, resume: bool = False) -> Path:
@@ -90,10 +95,18 @@ def make_run_dir(root: str | os.PathLike, name: str, resume: bool = False) -> Pa
     pathlib.Path
         The directory actually used; callers must use this path, not ``root/name``.
     """
-    if not isinstance(name, str) or not name or name in (".", "..") or "/" in name \
-            or "\\" in name or (os.sep in name) or (os.altsep and os.altsep in name):
-        raise ValueError(f"name: expected a non-empty directory name without path separators, "
-                         f"got {name!r}")
+    if (
+        not isinstance(name, str)
+        or not name
+        or name in (".", "..")
+        or "/" in name
+        or "\\" in name
+        or (os.sep in name)
+        or (os.altsep and os.altsep in name)
+    ):
+        raise ValueError(
+            f"name: expected a non-empty directory name without path separators, got {name!r}"
+        )
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     path = root / name
@@ -139,9 +152,14 @@ class RunLogger:
     (TensorBoard shows them) and warned about once per tag.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, enabled: bool = True,
-                 purge_step: int | None = None, namespaces: Iterable[str] = SCALAR_NAMESPACES,
-                 flush_secs: float = 10.0):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        enabled: bool = True,
+        purge_step: int | None = None,
+        namespaces: Iterable[str] = SCALAR_NAMESPACES,
+        flush_secs: float = 10.0,
+    ):
         self.run_dir = Path(run_dir)
         self.enabled = bool(enabled)
         self.namespaces = tuple(namespaces)
@@ -153,17 +171,22 @@ class RunLogger:
             from torch.utils.tensorboard import SummaryWriter
 
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            self._writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=purge_step,
-                                         flush_secs=flush_secs)
+            self._writer = SummaryWriter(
+                log_dir=str(self.run_dir), purge_step=purge_step, flush_secs=flush_secs
+            )
 
     # -- tags ------------------------------------------------------------------------
     def _check_tag(self, tag: Any, scalar: bool) -> str:
         if not isinstance(tag, str) or not _TAG.match(tag):
-            raise ValueError(f"tag: expected 'namespace/name' (letters, digits, _ . -, "
-                             f"components separated by '/'), got {tag!r}")
+            raise ValueError(
+                f"tag: expected 'namespace/name' (letters, digits, _ . -, "
+                f"components separated by '/'), got {tag!r}"
+            )
         if scalar and tag.split("/", 1)[0] not in self.namespaces:
-            raise ValueError(f"tag: scalar tags must start with one of "
-                             f"{', '.join(n + '/' for n in self.namespaces)}; got {tag!r}")
+            raise ValueError(
+                f"tag: scalar tags must start with one of "
+                f"{', '.join(n + '/' for n in self.namespaces)}; got {tag!r}"
+            )
         return tag
 
     # -- writing ---------------------------------------------------------------------
@@ -176,12 +199,17 @@ class RunLogger:
         try:
             v = float(value.item() if hasattr(value, "item") else value)
         except (TypeError, ValueError, RuntimeError):
-            raise TypeError(f"value of {tag!r}: expected a real number, got "
-                            f"{type(value).__name__} ({value!r:.60})") from None
+            raise TypeError(
+                f"value of {tag!r}: expected a real number, got "
+                f"{type(value).__name__} ({value!r:.60})"
+            ) from None
         if not math.isfinite(v) and tag not in self._warned:
             self._warned.add(tag)
-            warnings.warn(f"RunLogger: non-finite value {v} for {tag!r} at step {step}",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"RunLogger: non-finite value {v} for {tag!r} at step {step}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         if self._writer is not None:
             self._writer.add_scalar(tag, v, step)
 
@@ -243,8 +271,13 @@ def _stderr_is_tty() -> bool:
         return False
 
 
-def progress(iterable: Iterable | int | None = None, desc: str | None = None,
-             enabled: bool = True, total: int | None = None, **tqdm_kwargs: Any):
+def progress(
+    iterable: Iterable | int | None = None,
+    desc: str | None = None,
+    enabled: bool = True,
+    total: int | None = None,
+    **tqdm_kwargs: Any,
+):
     """A :class:`tqdm.tqdm` progress bar on stderr, disabled when ``enabled`` is False or
     stderr is not a terminal.
 
@@ -257,5 +290,12 @@ def progress(iterable: Iterable | int | None = None, desc: str | None = None,
     if isinstance(iterable, int) and not isinstance(iterable, bool):
         total, iterable = iterable, None
     disable = (not enabled) or not _stderr_is_tty()
-    return tqdm(iterable, desc=desc, total=total, disable=disable, file=sys.stderr,
-                dynamic_ncols=True, **tqdm_kwargs)
+    return tqdm(
+        iterable,
+        desc=desc,
+        total=total,
+        disable=disable,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        **tqdm_kwargs,
+    )

@@ -19,7 +19,6 @@ from dataclasses import MISSING, field
 from typing import Any, Literal, Union
 
 
-
 class ConfigError(ValueError):
     """A configuration value is invalid; the message starts with the dotted field name."""
 
@@ -31,6 +30,7 @@ class ConfigTypeError(ConfigError, TypeError):
 # --------------------------------------------------------------------------------------
 # Field declaration
 # --------------------------------------------------------------------------------------
+
 
 def param(default: Any, doc: str, unit: str = "") -> Any:
     """Declare a documented configuration field.
@@ -82,15 +82,19 @@ def field_info(cls_or_cfg: Any) -> dict[str, dict[str, Any]]:
                 for k, v in _flatten(to_dict(default)).items():
                     out[f"{f.name}.{k}"]["default"] = v
             continue
-        out[f.name] = {"type": _type_name(tp), "default": to_dict(default) if default is not MISSING
-                       else MISSING, "unit": f.metadata.get("unit", ""),
-                       "doc": f.metadata.get("doc", "")}
+        out[f.name] = {
+            "type": _type_name(tp),
+            "default": to_dict(default) if default is not MISSING else MISSING,
+            "unit": f.metadata.get("unit", ""),
+            "doc": f.metadata.get("doc", ""),
+        }
     return out
 
 
 # --------------------------------------------------------------------------------------
 # dict <-> dataclass
 # --------------------------------------------------------------------------------------
+
 
 def to_dict(cfg: Any) -> Any:
     """Recursively convert a config to plain dicts/lists/scalars (tuples become lists)."""
@@ -134,24 +138,28 @@ def from_dict(cls: type, d: Mapping[str, Any], prefix: str = "", base: Any = Non
     if dataclasses.is_dataclass(d) and isinstance(d, cls):
         d = to_dict(d)
     if not isinstance(d, Mapping):
-        raise ConfigTypeError(f"{where}: expected a mapping of {cls.__name__} fields, "
-                              f"got {type(d).__name__} ({_short(d)})")
+        raise ConfigTypeError(
+            f"{where}: expected a mapping of {cls.__name__} fields, "
+            f"got {type(d).__name__} ({_short(d)})"
+        )
     hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in d:
         if not isinstance(key, str) or key not in fields:
             close = difflib.get_close_matches(str(key), list(fields), n=1)
             hint = f" (did you mean '{prefix}{close[0]}'?)" if close else ""
-            raise ConfigError(f"unknown key '{prefix}{key}'{hint}; valid keys of {where}: "
-                              f"{', '.join(fields)}")
+            raise ConfigError(
+                f"unknown key '{prefix}{key}'{hint}; valid keys of {where}: {', '.join(fields)}"
+            )
     if base is not None and not isinstance(base, cls):
         raise TypeError(f"from_dict: base must be a {cls.__name__}, got {type(base).__name__}")
     kwargs = {}
     for name, f in fields.items():
         sub_base = getattr(base, name) if base is not None else _field_default(f)
         if name in d:
-            kwargs[name] = _coerce(d[name], hints[name], f"{prefix}{name}",
-                                   None if sub_base is MISSING else sub_base)
+            kwargs[name] = _coerce(
+                d[name], hints[name], f"{prefix}{name}", None if sub_base is MISSING else sub_base
+            )
         elif sub_base is MISSING:
             raise ConfigError(f"missing required key '{prefix}{name}' of {where}")
         else:
@@ -221,8 +229,9 @@ def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
         # A single non-None alternative: its own (more precise) message is the best one.
         if len([a for a in args if a is not _NoneType]) == 1:
             raise errors[0]
-        raise ConfigTypeError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} "
-                              f"({_short(value)})")
+        raise ConfigTypeError(
+            f"{key}: expected {_type_name(tp)}, got {type(value).__name__} ({_short(value)})"
+        )
     if origin is Literal:
         if any(value == a and type(value) is type(a) for a in args):
             return value
@@ -247,22 +256,28 @@ def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
         if isinstance(value, (list, tuple)):
             if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
                 if len(value) != len(args):
-                    raise ConfigError(f"{key}: expected {len(args)} entries ({_type_name(tp)}), "
-                                      f"got {len(value)}")
-                return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in
-                             enumerate(zip(value, args)))
+                    raise ConfigError(
+                        f"{key}: expected {len(args)} entries ({_type_name(tp)}), got {len(value)}"
+                    )
+                return tuple(
+                    _coerce(v, a, f"{key}[{i}]")
+                    for i, (v, a) in enumerate(zip(value, args, strict=True))
+                )
             elem = args[0] if args else Any
             items = [_coerce(v, elem, f"{key}[{i}]") for i, v in enumerate(value)]
             return tuple(items) if origin is tuple else items
     elif origin is dict:
         if isinstance(value, Mapping):
             kt, vt = args if args else (Any, Any)
-            return {_coerce(k, kt, f"{key} (key)"): _coerce(v, vt, f"{key}.{k}")
-                    for k, v in value.items()}
+            return {
+                _coerce(k, kt, f"{key} (key)"): _coerce(v, vt, f"{key}.{k}")
+                for k, v in value.items()
+            }
     else:
         raise TypeError(f"{key}: unsupported annotation {tp!r} in a config dataclass")
-    raise ConfigTypeError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} "
-                          f"({_short(value)})")
+    raise ConfigTypeError(
+        f"{key}: expected {_type_name(tp)}, got {type(value).__name__} ({_short(value)})"
+    )
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

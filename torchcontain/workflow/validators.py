@@ -13,23 +13,37 @@ from torchcontain.checks import check_symmetric
 from torchcontain.workflow.schema import ConfigError, ConfigTypeError, _short
 
 
-def check_spd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
-              device: torch.device | str | None = None) -> torch.Tensor:
+def check_spd(
+    name: str,
+    M: Any,
+    n: int | None = None,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
     """A config field that is a symmetric positive-definite matrix, as a tensor (n, n).
 
     A number ``q`` means ``q * I_n``; a flat list ``diag(list)``; a nested list or 2-D tensor
     is the full matrix. Raises :class:`ConfigError` naming the field (tolerances:
     :mod:`torchcontain.checks`).
     """
-    return check_symmetric(name, M, n, definite=True, shorthand=True, dtype=dtype, device=device,
-                           error=ConfigError)
+    return check_symmetric(
+        name, M, n, definite=True, shorthand=True, dtype=dtype, device=device, error=ConfigError
+    )
 
 
-def check_psd(name: str, M: Any, n: int | None = None, *, dtype: torch.dtype = torch.float64,
-              device: torch.device | str | None = None) -> torch.Tensor:
+def check_psd(
+    name: str,
+    M: Any,
+    n: int | None = None,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
     """Like :func:`check_spd` for a symmetric positive *semi*-definite matrix."""
-    return check_symmetric(name, M, n, definite=False, shorthand=True, dtype=dtype, device=device,
-                           error=ConfigError)
+    return check_symmetric(
+        name, M, n, definite=False, shorthand=True, dtype=dtype, device=device, error=ConfigError
+    )
 
 
 def _values(name: str, x: Any) -> list[float]:
@@ -44,8 +58,9 @@ def _values(name: str, x: Any) -> list[float]:
         for v in x:
             out.extend(_values(name, v))
         return out
-    raise ConfigTypeError(f"{name}: expected a number or a sequence of numbers, got "
-                          f"{type(x).__name__} ({_short(x)})")
+    raise ConfigTypeError(
+        f"{name}: expected a number or a sequence of numbers, got {type(x).__name__} ({_short(x)})"
+    )
 
 
 def check_positive(name: str, x: Any) -> None:
@@ -62,8 +77,15 @@ def check_nonnegative(name: str, x: Any) -> None:
             raise ConfigError(f"{name}: expected a finite value >= 0, got {_short(x)}")
 
 
-def check_range(name: str, x: float, lo: float | None = None, hi: float | None = None, *,
-                lo_open: bool = False, hi_open: bool = False) -> None:
+def check_range(
+    name: str,
+    x: float,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
     """``lo <= x <= hi`` (``<`` on a side marked open); ``None`` leaves a side unbounded."""
     v = _values(name, x)[0]
     ok = math.isfinite(v)
@@ -74,13 +96,16 @@ def check_range(name: str, x: float, lo: float | None = None, hi: float | None =
     if not ok:
         left = "-inf" if lo is None else f"{lo:g}"
         right = "inf" if hi is None else f"{hi:g}"
-        interval = f"{'(' if lo_open or lo is None else '['}{left}, {right}" \
-                   f"{')' if hi_open or hi is None else ']'}"
+        interval = (
+            f"{'(' if lo_open or lo is None else '['}{left}, {right}"
+            f"{')' if hi_open or hi is None else ']'}"
+        )
         raise ConfigError(f"{name}: expected a value in {interval}, got {_short(x)}")
 
 
-def check_multiple(name: str, value: float, step: float, step_name: str = "the step",
-                   rtol: float = 1e-9) -> int:
+def check_multiple(
+    name: str, value: float, step: float, step_name: str = "the step", rtol: float = 1e-9
+) -> int:
     """Check that ``value`` is a positive integer multiple of ``step`` and return the ratio.
 
     ``value / step`` must be within ``rtol`` (relative) of an integer >= 1, so that e.g.
@@ -91,15 +116,18 @@ def check_multiple(name: str, value: float, step: float, step_name: str = "the s
     ratio = value / step
     k = round(ratio)
     if k < 1 or abs(ratio - k) > rtol * max(1.0, abs(ratio)):
-        raise ConfigError(f"{name}: expected an integer multiple of {step_name} = {step:g}, "
-                          f"got {value:g} ({value:g} / {step:g} = {ratio:.6g})")
+        raise ConfigError(
+            f"{name}: expected an integer multiple of {step_name} = {step:g}, "
+            f"got {value:g} ({value:g} / {step:g} = {ratio:.6g})"
+        )
     return int(k)
 
 
 def _check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
     if value not in choices:
-        raise ConfigError(f"{name}: expected one of {', '.join(map(repr, choices))}, "
-                          f"got {_short(value)}")
+        raise ConfigError(
+            f"{name}: expected one of {', '.join(map(repr, choices))}, got {_short(value)}"
+        )
 
 
 def _check_points(name: str, pts: Any, dim: int) -> int | None:

@@ -1,0 +1,484 @@
+"""The closed-loop vector field of ``W`` quadrotor teams (the base of the simulator).
+
+Controller protocol
+-------------------
+A controller is a callable ``controller(t, state)`` with ``t`` a 0-dim tensor [s] and
+``state`` a :class:`TeamState`. It returns either the commands ``u`` of shape
+``(W, n_f, 4)`` (``[u_z, u_phi, u_theta, u_psi]`` in (rad/s)^2), or a tuple
+``(u, ctrl_dot, signals)``: ``ctrl_dot`` of shape ``(W, n_f, n_c)`` (or None) is the rate
+of the controller's own state ``state.ctrl`` and ``signals`` a dict of tensors of shape
+``(W, n_f, k)`` that are recorded in :class:`Trajectory`. ``n_c`` is read from the
+controller's attribute ``n_states`` (default 0). Controllers may call
+:meth:`TeamSimulator.observer_rate` for feed-forward. With ``integrator="ros2"`` the
+controller is differentiated by ``torch.func`` (forward mode, vmapped over tangents), so
+it must be pure tensor code: no ``.item()``, no in-place writes into the state, no
+Python branching on values. A controller with the attribute ``uses_accelerometer = True``
+is called as ``controller(t, state, accelerometer=f)`` with ``f(u_z (W, n_f, 1)) ->
+p_ddot (W, n_f, 3)`` [m/s^2], the followers' measured translational acceleration under
+that collective command (see :meth:`TeamSimulator._call`).
+
+Layout
+------
+The flat layout is ``(W, n)`` per world: leaders, observers, followers, controller
+states, each vehicle's components contiguous (:meth:`TeamState.pack`). Eager RK4 does its
+stage arithmetic on that flat tensor (fewest operator calls); compiled RK4 carries the
+followers as 12 component tensors ``(W, n_f)`` through the stages, which gives better
+fused kernels. Both do the same elementwise arithmetic and agree bit for bit. The
+:class:`TeamState` a controller sees may be a view into the flat state; treat it as
+read-only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch.func import jvp, vmap
+
+from torchcontain.sim import integrators
+from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
+from torchcontain.sim.dynamics import (
+    apply_rotor_limits,
+    follower_coefficients,
+    follower_rhs_components,
+)
+from torchcontain.sim.leaders import paper_leader_dynamics
+from torchcontain.sim.observer import _error, graph_tensors
+from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.state import (
+    _FOLLOWER_COMPONENTS,
+    _LEADER_COMPONENTS,
+    NonFiniteStateError,
+    StepInfo,
+    TeamState,
+)
+
+
+def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{fn}: {name} must be a finite positive number, got {v!r}")
+    return float(v)
+
+
+class TeamDynamics:
+    """Leaders, observers, followers and a controller as one vector field (layout, checks, the
+    controller protocol, evaluation and Jacobian). :class:`~torchcontain.sim.simulator.TeamSimulator`
+    adds the time stepping; its docstring lists the constructor's parameters."""
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        A,
+        pinning=None,
+        leader_dynamics: Callable = paper_leader_dynamics,
+        disturbance: Callable | None = None,
+        observer_gain: float = 10.0,
+        integrator: str = "rk4",
+        dt: float = 1e-3,
+        w2_max=None,
+        compile: bool | str = False,
+    ):
+        if not isinstance(params, QuadrotorParams):
+            raise TypeError(
+                f"TeamSimulator: params must be a QuadrotorParams, got {type(params).__name__}"
+            )
+        self.params = params
+        self.dtype, self.device = params.dtype, params.device
+        self.n_f = params.n_followers
+        A, pinning = graph_tensors(A, pinning, n_f=self.n_f, fn="TeamSimulator")
+        mats = []
+        for name, M in (("A", A), ("pinning", pinning)):
+            if M.device != self.device:
+                raise ValueError(f"TeamSimulator: {name} is on {M.device}, params on {self.device}")
+            if M.ndim not in (2, 3):
+                raise ValueError(
+                    f"TeamSimulator: {name} must be 2-D or (W, ., .), got shape {tuple(M.shape)}"
+                )
+            M = M.to(self.dtype)
+            if not torch.isfinite(M).all():
+                raise ValueError(f"TeamSimulator: {name} contains NaN or Inf")
+            if (M < 0).any():
+                idx = tuple(int(i) for i in (M < 0).nonzero()[0])
+                raise ValueError(
+                    f"TeamSimulator: {name} must be non-negative, got {name}{list(idx)} = {M[idx].item()}"
+                )
+            mats.append(M)
+        self.A, self.pinning = mats
+        self.n_l = self.pinning.shape[-1]
+        self._fixed_W = None
+        for name, batch in (
+            ("params", params.batch_shape[:-1]),
+            ("A", self.A.shape[:-2]),
+            ("pinning", self.pinning.shape[:-2]),
+        ):
+            if batch:
+                if self._fixed_W is not None and self._fixed_W != batch[0]:
+                    raise ValueError(
+                        f"TeamSimulator: {name} has {batch[0]} worlds, another input {self._fixed_W}"
+                    )
+                self._fixed_W = batch[0]
+        if not callable(leader_dynamics):
+            raise TypeError(
+                f"TeamSimulator: leader_dynamics must be callable, got {type(leader_dynamics).__name__}"
+            )
+        self.leader_dynamics = leader_dynamics
+        self.disturbance = ZeroDisturbance() if disturbance is None else disturbance
+        if not callable(self.disturbance):
+            raise TypeError(
+                f"TeamSimulator: disturbance must be callable, got {type(disturbance).__name__}"
+            )
+        self.observer_gain = _positive_float("observer_gain", observer_gain)
+        if integrator not in integrators.INTEGRATORS:
+            raise ValueError(
+                f"TeamSimulator: integrator must be one of {sorted(integrators.INTEGRATORS)}, "
+                f"got {integrator!r}"
+            )
+        self.integrator = integrator
+        self.dt = _positive_float("dt", dt)
+        if w2_max is not None:
+            w = torch.as_tensor(w2_max, dtype=self.dtype, device=self.device)
+            if not (torch.isfinite(w) & (w > 0)).all():
+                raise ValueError(
+                    f"TeamSimulator: w2_max must be finite and positive, got {w2_max!r}"
+                )
+            try:
+                torch.broadcast_shapes(w.shape, params.batch_shape)
+            except RuntimeError:
+                raise ValueError(
+                    f"TeamSimulator: w2_max of shape {tuple(w.shape)} does not broadcast to the "
+                    f"vehicles' batch shape {tuple(params.batch_shape)}"
+                ) from None
+            w2_max = w if w.ndim else float(w)
+        self.w2_max = w2_max
+        self._coeffs = follower_coefficients(params)  # batch (n_f,) or (W, n_f)
+        self._compile = compile
+        self._compiled = {}
+
+    # ------------------------------------------------------------------ layout
+    def _sizes(self, n_c: int):
+        n_l, n_f = self.n_l, self.n_f
+        return 6 * n_l, 6 * n_l + 6 * n_f, 6 * n_l + 18 * n_f, TeamState.size(n_l, n_f, n_c)
+
+    def _views(self, x: torch.Tensor, n_c: int) -> TeamState:
+        """TeamState views into a flat ``(W, n)`` state."""
+        o1, o2, o3, _ = self._sizes(n_c)
+        return TeamState(
+            x[:, :o1].unflatten(1, (self.n_l, 6)),
+            x[:, o1:o2].unflatten(1, (self.n_f, 6)),
+            x[:, o2:o3].unflatten(1, (self.n_f, 12)),
+            x[:, o3:].unflatten(1, (self.n_f, n_c)),
+        )
+
+    def _split(self, x: torch.Tensor, n_c: int):
+        """Flat state -> stage parts ``(leaders, observers, followers, follower components, ctrl)``."""
+        s = self._views(x, n_c)
+        return (s.leaders, s.observers, s.followers, s.followers.unbind(-1), s.ctrl)
+
+    @staticmethod
+    def _join(parts) -> torch.Tensor:
+        """Stage parts (followers as 12 components) -> flat ``(W, n)``."""
+        lead, obs, _, fc, ctrl = parts
+        W = lead.shape[0]
+        return torch.cat(
+            [
+                lead.reshape(W, -1),
+                obs.reshape(W, -1),
+                torch.stack(fc, -1).reshape(W, -1),
+                ctrl.reshape(W, -1),
+            ],
+            dim=1,
+        )
+
+    # ------------------------------------------------------------------ checks
+    def _check_state(self, state, n_c: int, fn: str, t: float | None = None) -> TeamState:
+        if not isinstance(state, tuple) or len(state) != 4:
+            raise TypeError(
+                f"{fn}: state must be a TeamState (leaders, observers, followers, ctrl), "
+                f"got {type(state).__name__}"
+            )
+        state = TeamState(*state)
+        W = (
+            state.followers.shape[0]
+            if torch.is_tensor(state.followers) and state.followers.ndim
+            else None
+        )
+        expect = {
+            "leaders": (self.n_l, 6),
+            "observers": (self.n_f, 6),
+            "followers": (self.n_f, 12),
+            "ctrl": (self.n_f, n_c),
+        }
+        for name, v in zip(TeamState._fields, state, strict=True):
+            if not torch.is_tensor(v):
+                raise TypeError(
+                    f"{fn}: state.{name} must be a torch.Tensor, got {type(v).__name__}"
+                )
+            if v.ndim != 3 or tuple(v.shape[1:]) != expect[name] or v.shape[0] != W:
+                raise ValueError(
+                    f"{fn}: state.{name} must have shape (W, {expect[name][0]}, {expect[name][1]}) "
+                    f"with W = {W} (from followers), got {tuple(v.shape)}"
+                )
+            if v.dtype != self.dtype or v.device != self.device:
+                raise TypeError(
+                    f"{fn}: state.{name} must be {self.dtype} on {self.device} (the params'), "
+                    f"got {v.dtype} on {v.device}"
+                )
+        if self._fixed_W is not None and W != self._fixed_W:
+            raise ValueError(
+                f"{fn}: the parameters/graph are given for {self._fixed_W} worlds, the state has {W}"
+            )
+        if W == 0:
+            raise ValueError(f"{fn}: the state has no worlds (W = 0)")
+        if t is not None:
+            x = state.pack()
+            if not torch.isfinite(x).all():
+                raise self._nonfinite_error(x, n_c, t, note=" (initial state)")
+        return state
+
+    def _nonfinite_error(
+        self, x: torch.Tensor, n_c: int, t: float, note: str = ""
+    ) -> NonFiniteStateError:
+        bad = ~torch.isfinite(x)  # (W, n)
+        w = int(bad.any(1).nonzero()[0])
+        col = int(bad[w].nonzero()[0])
+        o1, o2, o3, _ = self._sizes(n_c)
+        if col < o1:
+            kind, veh, comp = "leader", col // 6, _LEADER_COMPONENTS[col % 6]
+        elif col < o2:
+            kind, veh, comp = "observer", (col - o1) // 6, _LEADER_COMPONENTS[(col - o1) % 6]
+        elif col < o3:
+            kind, veh, comp = "follower", (col - o2) // 12, _FOLLOWER_COMPONENTS[(col - o2) % 12]
+        else:
+            kind, veh, comp = "controller", (col - o3) // n_c, f"c[{(col - o3) % n_c}]"
+        return NonFiniteStateError(w, kind, veh, comp, float(t), int(bad.sum()), note)
+
+    def _controller_outputs(self, out, W: int, n_c: int):
+        """Normalise and shape-check a controller's return value."""
+        if torch.is_tensor(out):
+            u, cdot, signals = out, None, {}
+        elif isinstance(out, tuple) and len(out) == 3:
+            u, cdot, signals = out
+            signals = {} if signals is None else signals
+        else:
+            raise TypeError(
+                "controller: must return a tensor u (W, n_f, 4) or a tuple (u, ctrl_dot, signals), "
+                f"got {type(out).__name__}"
+                + (f" of length {len(out)}" if isinstance(out, tuple) else "")
+            )
+        if not torch.is_tensor(u) or tuple(u.shape) != (W, self.n_f, 4):
+            raise ValueError(
+                f"controller: u must have shape (W, n_f, 4) = {(W, self.n_f, 4)}, got "
+                f"{tuple(u.shape) if torch.is_tensor(u) else type(u).__name__}"
+            )
+        if cdot is None:
+            cdot = u.new_zeros((W, self.n_f, n_c))
+        elif not torch.is_tensor(cdot) or tuple(cdot.shape) != (W, self.n_f, n_c):
+            raise ValueError(
+                f"controller: ctrl_dot must have shape (W, n_f, n_states) = {(W, self.n_f, n_c)}, got "
+                f"{tuple(cdot.shape) if torch.is_tensor(cdot) else type(cdot).__name__}"
+            )
+        if not isinstance(signals, dict):
+            raise TypeError(
+                f"controller: signals must be a dict of tensors, got {type(signals).__name__}"
+            )
+        for k, s in signals.items():
+            if not torch.is_tensor(s) or s.ndim != 3 or tuple(s.shape[:2]) != (W, self.n_f):
+                raise ValueError(
+                    f"controller: signal {k!r} must have shape (W, n_f, k) with (W, n_f) = "
+                    f"{(W, self.n_f)}, got {tuple(s.shape) if torch.is_tensor(s) else type(s).__name__}"
+                )
+        return u, cdot, signals
+
+    def _validate_controller(self, t, state: TeamState, controller):
+        """One checked call of the controller at the start of a run (dtype, device, finiteness)."""
+        n_c = self._n_c(controller)
+        W = state.followers.shape[0]
+        d_p = (
+            None
+            if getattr(self.disturbance, "is_zero", False)
+            else self.disturbance(self._time(t), W, self.n_f, self.dtype, self.device)[0]
+        )
+        u, cdot, signals = self._controller_outputs(
+            self._call(controller, self._time(t), state, None, d_p), W, n_c
+        )
+        for name, v in [("u", u), ("ctrl_dot", cdot)] + [
+            (f"signal {k!r}", s) for k, s in signals.items()
+        ]:
+            if v.device != self.device or (v.dtype != self.dtype and v.dtype != torch.bool):
+                raise TypeError(
+                    f"controller: {name} must be {self.dtype} on {self.device}, got {v.dtype} on {v.device}"
+                )
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                w, i = (int(j) for j in (~torch.isfinite(v)).nonzero()[0][:2])
+                raise ValueError(
+                    f"controller: {name} is not finite at t = {float(t):.9g} s for world {w}, follower {i}"
+                )
+        check_disturbance_output(
+            self.disturbance(self._time(t), W, self.n_f, self.dtype, self.device),
+            W,
+            self.n_f,
+            self.dtype,
+            self.device,
+        )
+
+    @staticmethod
+    def _n_c(controller) -> int:
+        n_c = getattr(controller, "n_states", 0)
+        if isinstance(n_c, bool) or not isinstance(n_c, int) or n_c < 0:
+            raise ValueError(f"controller.n_states must be a non-negative int, got {n_c!r}")
+        return n_c
+
+    def _time(self, t) -> torch.Tensor:
+        if torch.is_tensor(t):
+            return t.to(dtype=self.dtype, device=self.device)
+        return torch.tensor(float(t), dtype=self.dtype, device=self.device)
+
+    # ------------------------------------------------------------------ dynamics
+    def observer_rate(self, state: TeamState) -> torch.Tensor:
+        """``xi_dot = f_l(xi) + varrho_l eps`` of eq. (7) for ``state``, shape (W, n_f, 6).
+
+        This is the acceleration reference each follower knows locally (feed-forward).
+        """
+        xi, zeta = state.observers, state.leaders
+        return self.leader_dynamics(xi) + self.observer_gain * self._obs_error(xi, zeta)
+
+    def _obs_error(self, xi, zeta):
+        if self.n_f <= 16 and torch.compiler.is_compiling():
+            # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
+            # (a matmul is an opaque library call). Same sums as observer._error.
+            A, Pn = self.A, self.pinning
+            deg = (A.sum(-1) + Pn.sum(-1)).unsqueeze(-1)
+            return (
+                (A.unsqueeze(-1) * xi.unsqueeze(-3)).sum(-2)
+                + (Pn.unsqueeze(-1) * zeta.unsqueeze(-3)).sum(-2)
+                - deg * xi
+            )
+        return _error(xi, zeta, self.A, self.pinning)
+
+    def _stage(self, t, parts, controller, n_c: int, with_info: bool = False):
+        """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
+
+        The follower model is evaluated component by component and the stage
+        combinations of RK4 act on the components, so that under ``torch.compile`` the
+        follower arithmetic of a whole step fuses into vectorised loops (the flat
+        vehicle-major layout is only read at the start and written at the end of a step).
+        """
+        lead, obs, fol, fc, ctrl = parts
+        if fol is None:
+            fol = torch.stack(fc, -1)
+        W = lead.shape[0]
+        state = TeamState(lead, obs, fol, ctrl)
+        lead_dot = self.leader_dynamics(lead)
+        xi_dot = self.observer_rate(state)
+        if getattr(self.disturbance, "is_zero", False):
+            d_p = d_t = None
+        else:
+            d_p, d_t = self.disturbance(t, W, self.n_f, self.dtype, self.device)
+        u_cmd, cdot, signals = self._controller_outputs(
+            self._call(controller, t, state, fc, d_p), W, n_c
+        )
+        u_app, sat = apply_rotor_limits(u_cmd, self.w2_max)
+        fdot = follower_rhs_components(
+            fc,
+            u_app.unbind(-1),
+            None if d_p is None else d_p.unbind(-1),
+            None if d_t is None else d_t.unbind(-1),
+            self._coeffs,
+        )
+        fdot = tuple(torch.broadcast_tensors(*fdot))
+        rates = (lead_dot, xi_dot, None, fdot, cdot)
+        if not with_info:
+            return rates, None
+        if d_p is None:
+            d_p = d_t = u_app.new_zeros((W, self.n_f, 3))
+        accel = torch.stack([fdot[k] for k in (3, 4, 5, 9, 10, 11)], dim=-1)
+        return rates, StepInfo(xi_dot, u_cmd, u_app, sat, d_p, d_t, accel, dict(signals))
+
+    def _call(self, controller, t, state: TeamState, fc, d_p):
+        """Call the controller; one that sets ``uses_accelerometer`` also gets the sensor.
+
+        The accelerometer is ``u_z (W, n_f, 1) -> p_ddot (W, n_f, 3)`` [m/s^2]: the followers'
+        translational acceleration under the collective command ``u_z`` at the current state
+        and disturbance, as an ideal accelerometer (plus the known gravity) reports it once the
+        rotors produce ``u_z``. It is the plant's response, not a model handed to the
+        controller: the controller sees numbers only, never the vehicle parameters.
+        """
+        if not getattr(controller, "uses_accelerometer", False):
+            return controller(t, state)
+        if fc is None:
+            fc = state.followers.unbind(-1)
+
+        readings = []
+
+        def accelerometer(u_z: torch.Tensor) -> torch.Tensor:
+            # One reading per evaluation: the response to the command the controller gives,
+            # not a model it could query at other commands.
+            if readings:
+                raise RuntimeError("accelerometer: one reading per controller evaluation")
+            readings.append(True)
+            uz = u_z[..., 0]
+            zero = torch.zeros_like(uz)
+            out = follower_rhs_components(
+                fc,
+                (uz, zero, zero, zero),
+                None if d_p is None else d_p.unbind(-1),
+                None,
+                self._coeffs,
+            )
+            return torch.stack(torch.broadcast_tensors(*out[3:6]), dim=-1)
+
+        return controller(t, state, accelerometer=accelerometer)
+
+    def _derivative(self, t, x: torch.Tensor, controller, n_c: int, with_info: bool = False):
+        """Flat ``(W, n)`` state -> flat rate, and a StepInfo if ``with_info``."""
+        rates, info = self._stage(t, self._split(x, n_c), controller, n_c, with_info)
+        return self._join(rates), info
+
+    def evaluate(self, t, state: TeamState, controller):
+        """Rates and diagnostics at ``(t, state)``.
+
+        Returns
+        -------
+        rate : TeamState
+            Time derivative of every part of the state.
+        info : StepInfo
+        """
+        n_c = self._n_c(controller)
+        state = self._check_state(state, n_c, "TeamSimulator.evaluate")
+        xdot, info = self._derivative(self._time(t), state.pack(), controller, n_c, with_info=True)
+        return TeamState.unpack(xdot, self.n_l, self.n_f, n_c), info
+
+    def rhs(self, t, flat_x: torch.Tensor, controller) -> torch.Tensor:
+        """Closed-loop ``dx/dt`` in the flat layout of :meth:`TeamState.pack`: ``(W, n) -> (W, n)``.
+
+        Row-wise (worlds are independent) and composable with ``torch.func`` given a
+        pure controller, e.g. for Jacobians or for ``integrators.rk4_step``.
+        """
+        n_c = self._n_c(controller)
+        n = TeamState.size(self.n_l, self.n_f, n_c)
+        if not torch.is_tensor(flat_x) or flat_x.ndim != 2 or flat_x.shape[1] != n:
+            got = tuple(flat_x.shape) if torch.is_tensor(flat_x) else type(flat_x).__name__
+            raise ValueError(f"TeamSimulator.rhs: flat_x must have shape (W, {n}), got {got}")
+        return self._derivative(self._time(t), flat_x, controller, n_c)[0]
+
+    def jacobian(self, t, x: torch.Tensor, controller, n_c: int | None = None):
+        """Per-world Jacobian ``(W, n, n)`` and ``df/dt`` ``(W, n)`` of :meth:`rhs` at flat ``x``.
+
+        Worlds are independent, so pushing the tangent ``e_k`` for *all* worlds at once
+        gives column ``k`` of every world's Jacobian: ``n`` forward-mode JVPs (vmapped over
+        ``k``) of the full-batch RHS. Unlike vmapping over worlds, the controller and the
+        disturbance always see the whole batch, so per-world parameters work.
+        """
+        n_c = self._n_c(controller) if n_c is None else n_c
+        W, n = x.shape
+        t = self._time(t)
+        f = lambda y: self._derivative(t, y, controller, n_c)[0]
+        basis = (
+            torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, W, n).contiguous()
+        )
+        cols = vmap(lambda v: jvp(f, (x,), (v,))[1])(basis)  # (k, W, n_out)
+        _, f_t = jvp(
+            lambda tt: self._derivative(tt, x, controller, n_c)[0], (t,), (torch.ones_like(t),)
+        )
+        return cols.permute(1, 2, 0), f_t
