@@ -111,8 +111,7 @@ def test_map_location(tmp_path, map_location):
     assert w.dtype == torch.float64 and w.shape == (8, 6)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_tensors_are_stored_on_cpu(tmp_path):
+def test_cuda_tensors_are_stored_on_cpu(tmp_path, cuda_device):
     path = save_checkpoint(tmp_path / "c.pt", {"w": torch.ones(3, device="cuda")})
     assert torch.load(path, weights_only=True, map_location=None)["w"].device.type == "cpu"
     assert load_checkpoint(path, map_location="cuda")["w"].device.type == "cuda"

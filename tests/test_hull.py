@@ -234,8 +234,7 @@ def test_translation_and_scale_invariance():
     torch.testing.assert_close(hull_distance(1e3 * X, 1e3 * V), 1e3 * base, rtol=1e-12, atol=1e-10)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_matches_cpu():
+def test_cuda_matches_cpu(cuda_device):
     g = torch.Generator().manual_seed(9)
     V = torch.randn(50, 5, 3, dtype=F64, generator=g)
     X = 2 * torch.randn(50, 4, 3, dtype=F64, generator=g)

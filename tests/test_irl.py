@@ -43,13 +43,7 @@ from torchcontain.sim.signals import SumOfSinusoids
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: OpenMP threads only add overhead (and stall badly on a loaded 2-core box)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SETUPS = lq_setups()

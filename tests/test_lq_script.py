@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from torchcontain.control.game import solve_game_are
 
@@ -24,12 +23,7 @@ TOL = {
 MAX_ITER = {"position": 8, "f16": 8, "attitude": 30}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_lq_script_writes_the_documented_json(tmp_path):

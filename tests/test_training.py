@@ -17,15 +17,8 @@ from torchcontain.sim.observer import observer_error
 from torchcontain.workflow.config import ExperimentConfig
 
 
-@pytest.fixture(scope="module")
-def setup():
-    cfg = ExperimentConfig()
-    sc = paper_scenario()
-    return cfg, sc, tr.model_based_gains(sc, cfg.learner)
-
-
-def test_paper_graph_meets_the_observer_bound_and_gives_distinct_targets(setup):
-    _, sc, _ = setup
+def test_paper_graph_meets_the_observer_bound_and_gives_distinct_targets(paper_setup):
+    _, sc, _ = paper_setup
     bound = sc.graph.observer_gain_lower_bound(sc.leader_lipschitz)
     assert 0 < bound < paper.OBSERVER_GAIN
     with warnings.catch_warnings():
@@ -40,8 +33,8 @@ def test_paper_graph_meets_the_observer_bound_and_gives_distinct_targets(setup):
     assert torch.cdist(Wt, Wt)[~torch.eye(4, dtype=torch.bool)].min() > 0.05
 
 
-def test_observer_initialisations(setup):
-    _, sc, _ = setup
+def test_observer_initialisations(paper_setup):
+    _, sc, _ = paper_setup
     # Default, distributed: each observer at its own follower (D4).
     torch.testing.assert_close(sc.observers0, sc.followers0[:, :6], rtol=0, atol=0)
     # Centralised option: at the fixed point of eq. (7) for the initial leader states.
@@ -51,8 +44,8 @@ def test_observer_initialisations(setup):
     assert not torch.allclose(tgt.observers0, sc.observers0)
 
 
-def test_model_based_gains_of_the_paper_plant(setup):
-    _, _, K = setup
+def test_model_based_gains_of_the_paper_plant(paper_setup):
+    _, _, K = paper_setup
     # m = 1, so D_p = [0; I]: the LQ special case, K = -[4.0090 I, 5.7078 I] (tests/test_game.py).
     torch.testing.assert_close(
         K["position"][:, :, :3],
@@ -77,10 +70,10 @@ def _cascade_sim(sc, K, integrator, dt):
     return sim, ctrl, tr.initial_state(sim, sc, ctrl)
 
 
-def test_reference_rates_are_the_time_derivatives_of_the_reference(setup):
+def test_reference_rates_are_the_time_derivatives_of_the_reference(paper_setup):
     """r_dot, r_ddot, r_dddot of ObserverReference equal central differences of the recorded
     r, r_dot, r_ddot (target start: smooth references; h = 1e-3 s, errors ~h^2)."""
-    _, _, K = setup
+    _, _, K = paper_setup
     sc = paper_scenario(observer_init="target")
     sim, ctrl, s0 = _cascade_sim(sc, K, "ros2w", 1e-3)
     with torch.no_grad():
@@ -96,11 +89,11 @@ def test_reference_rates_are_the_time_derivatives_of_the_reference(setup):
     assert (traj.observers[:, 0, :, 3:] - rd).abs().max() > 1e-3
 
 
-def test_exact_reference_rate_is_the_time_derivative_of_theta_r(setup):
+def test_exact_reference_rate_is_the_time_derivative_of_theta_r(paper_setup):
     """In a flight (accelerometer, observers, soft start, smooth limits, exploration on the
     position command) the exact rate equals central differences of the recorded Theta_r
     (h = 1e-4 s: error ~h^2), and the attitude follows Theta_r itself."""
-    cfg, _, K = setup
+    cfg, _, K = paper_setup
     from torchcontain.sim.signals import SumOfSinusoids
 
     sc = paper_scenario(observer_init="target")
@@ -126,8 +119,8 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(setup):
     assert (traj.followers[:, 0, :, 6:9] - th).abs().max() < 1e-2 * th.abs().max()
 
 
-def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(setup):
-    _, _, K = setup
+def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(paper_setup):
+    _, _, K = paper_setup
     sc = paper_scenario(observer_init="target")
     finals = {}
     for integ in ("ros2w", "ros2"):
@@ -150,11 +143,11 @@ def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(set
 
 
 @pytest.mark.slow
-def test_position_data_satisfy_the_channel_dynamics(setup):
+def test_position_data_satisfy_the_channel_dynamics(paper_setup):
     """delta(t+dT) - delta(t) = int (A delta + B nu_a + D d_p) on the recorded intervals, with
     the recorded nu_a and d_p [N] and the plant's B, D (unknown to the learner): the identity
     the learner relies on, up to RK4's error at sim.position_dt (measured ~1e-8)."""
-    cfg, sc, K = setup
+    cfg, sc, K = paper_setup
     c = cfg.learner.position
     c.n_intervals = 10
     behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, 4))
@@ -192,10 +185,10 @@ def test_position_data_satisfy_the_channel_dynamics(setup):
 
 
 @pytest.mark.slow
-def test_attitude_channel_learned_from_data_matches_the_game_are(setup):
+def test_attitude_channel_learned_from_data_matches_the_game_are(paper_setup):
     """The hover experiment plus Algorithm 1 recovers the game-ARE attitude gain of the true model
     (measured 1.7e-4 relative, seed 0); Delta is the torque as applied [N m], D = [0; 1/J]."""
-    cfg, sc, K = setup
+    cfg, sc, K = paper_setup
     buf, traj = tr.collect_attitude_data(
         sc, cfg.learner.attitude, cfg.sim.attitude_dt, torch.Generator().manual_seed(0)
     )
@@ -209,12 +202,12 @@ def test_attitude_channel_learned_from_data_matches_the_game_are(setup):
     assert rel.max() < 1e-3
 
 
-def test_world_policies_fly_each_world_as_alone(setup):
+def test_world_policies_fly_each_world_as_alone(paper_setup):
     """Two cascades as two worlds of one batch (exact reference rate) equal each flown alone: the
     per-world dispatch survives the controller's batch copies and the Jacobian's tangents (ROS2
     with the exact Jacobian: equal to ~5e-14; ROS2-W's finite-difference blocks depend on the
     batch's rounding and move the result by ~1e-6 relative, with or without WorldPolicies)."""
-    cfg, sc, K = setup
+    cfg, sc, K = paper_setup
     other = {c: 0.9 * K[c] for c in K}
     alone = [
         tr.fly(
@@ -246,8 +239,8 @@ def test_world_policies_fly_each_world_as_alone(setup):
     assert abs(both[0]["follower_att"] - both[1]["follower_att"]).max() > 1e-6
 
 
-def test_world_policies_need_a_multiple_of_their_worlds(setup):
-    cfg, sc, K = setup
+def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
+    cfg, sc, K = paper_setup
     pp = WorldPolicies([LinearPolicy(K["position"])] * 2)
     pa = WorldPolicies([LinearPolicy(K["attitude"])] * 2)
     with pytest.raises(ValueError, match="multiple"):

@@ -637,8 +637,7 @@ def test_evaluate_device_cpu_explicit(workflow, evaluations):
     assert cfg["sim"]["device"] == "cpu"
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available")
-def test_evaluate_device_cuda(workflow, evaluations, tmp_path):
+def test_evaluate_device_cuda(workflow, evaluations, tmp_path, cuda_device):
     _require(workflow, "A")
     r = _run(
         EVALUATE

@@ -1,0 +1,47 @@
+"""Load the released policies (checkpoints/paper.pt) and fly them on the paper's scenario.
+
+python examples/03_fly_released_policy.py [--duration S] [--checkpoint PATH]
+"""
+
+import argparse
+from pathlib import Path
+
+from torchcontain import load_checkpoint, paper_scenario
+from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, fly, load_policies
+from torchcontain.workflow.config import ExperimentConfig, from_dict
+from torchcontain.workflow.metrics import position_errors
+
+CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=10.0, help="flight time [s]")
+    ap.add_argument("--checkpoint", default=str(CHECKPOINT))
+    args = ap.parse_args(argv)
+
+    payload = load_checkpoint(args.checkpoint, expected_keys=CHECKPOINT_KEYS)  # weights_only load
+    cfg = from_dict(ExperimentConfig, payload["config"])
+    policies = load_policies(payload)  # LinearPolicy per channel, gains (n_f, 3, 6)
+    b_p_hat = estimates_b_p_hat(payload["estimates"])  # estimated from data at training time
+    traj = fly(
+        paper_scenario(),
+        policies["position"],
+        policies["attitude"],
+        cfg.control,
+        b_p_hat,
+        args.duration,
+        cfg.sim.dt,
+        cfg.sim.integrator,
+        record_dt=0.01,
+    )[0]
+    err = position_errors(traj)  # (T, n_f) [m], |p - p_hat_r|
+    print(
+        f"flew {args.duration:g} s; position error at the end: {err[-1].max():.4f} m "
+        f"(max over followers)"
+    )
+    return {"position_error_end": float(err[-1].max())}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""Fixtures shared by the test modules."""
+
+import pytest
+import torch
+
+from torchcontain.experiments import model_based_gains, paper_scenario
+from torchcontain.workflow.config import ExperimentConfig
+
+
+@pytest.fixture
+def one_thread():
+    """Small tensors: OpenMP threads only add overhead (and stall badly on a loaded 2-core box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def paper_setup():
+    """The default config, the paper's scenario and its model-based gains (n_f, 3, 6)."""
+    cfg = ExperimentConfig()
+    sc = paper_scenario()
+    return cfg, sc, model_based_gains(sc, cfg.learner)
+
+
+@pytest.fixture
+def cuda_device():
+    """``"cuda"``; the test is skipped on a machine without CUDA."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    return "cuda"

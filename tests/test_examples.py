@@ -1,0 +1,38 @@
+"""The newcomer's examples run and do what they say."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _run(name: str, argv: list[str]) -> dict:
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(argv)
+
+
+def test_bare_simulator_rollout():
+    out = _run("01_simulate_team", ["--duration", "5"])
+    # The observers start at their followers, 35 m of eq.-(7) error away; after 5 s they are
+    # inside the hull (exactly, up to rounding).
+    assert out["observer_error_end"] < 1.0
+    assert out["hull_distance_end"] < 1e-9
+    # The vertical PD's double pole at -2 1/s leaves (1 + 2t) exp(-2t) = 5.0e-4 m at 5 s.
+    assert out["altitude_error_end"] == pytest.approx(5.0e-4, rel=0.2)
+
+
+def test_learn_one_channel_from_a_buffer():
+    out = _run("02_learn_one_channel", [])
+    assert out["converged"]
+    assert out["gain_error"] < 1e-9  # measured 2.6e-11
+
+
+@pytest.mark.slow
+def test_fly_the_released_policy():
+    # The paper's claim, position error <= 0.0785 m for t >= 7 s (README), holds at 8 s.
+    out = _run("03_fly_released_policy", ["--duration", "8"])
+    assert out["position_error_end"] < 0.0785
