@@ -1,5 +1,5 @@
 # The default `python -m train.paper` configuration, written out (every key is optional;
-# `python -c "from torchcontain.config import *; print(config_help(ExperimentConfig))"` lists them).
+# `python -c "from torchcontain.workflow.config import *; print(config_help(ExperimentConfig))"` lists them).
 scenario:
   observer_init: follower   # distributed start: each observer at its own follower (D4)
   observer_gain: 10.0

@@ -663,7 +663,7 @@ def test_stiff_closed_loop_tracks_with_model_based_gains():
 
 
 def test_cascade_in_team_simulator_ros2():
-    """The controller drives torchcontain.simulator's ROS2 loop (Jacobian through the controller,
+    """The controller drives torchcontain.sim.simulator's ROS2 loop (Jacobian through the controller,
     the simulator's own observer_rate as feedforward): finite, attitude error far below 0.2 deg,
     and the recorded signals have the protocol's shapes."""
     params = QuadrotorParams.paper(n_followers=2)

@@ -116,7 +116,7 @@ def test_attitude_channel_from_the_behaviour_policy_needs_the_overshoot_phase(bu
 
     Measured here (seed 0): 24 iterations, against <= 3 from the identified start. From a
     weak start Kleinman's iteration first overshoots by ~1e5, then halves per step:
-    ~log2(1e5) ~ 17 extra iterations (docs/paper-deviations.md, "Initial policy of the
+    ~log2(1e5) ~ 17 extra iterations (docs/paper-deviations.md, D19, "Initial policy of the
     attitude channel").
     """
     _, res, _ = learn_lq(SETUPS["attitude"], "lstsq", buffers["attitude"])
@@ -187,7 +187,7 @@ def test_mlp_critic_with_adam_learns_f16(buffers):
 def test_paper_disturbance_alone_is_rank_deficient():
     """With the printed d_p alone, Delta_x and Delta_z are one signal: a clear error.
 
-    Both are ``0.3 (-1)^i cos t`` (docs/paper-deviations.md, "Exploratory disturbance").
+    Both are ``0.3 (-1)^i cos t`` (docs/paper-deviations.md, D22).
     """
     S = position_channel()
     g = torch.Generator().manual_seed(0)

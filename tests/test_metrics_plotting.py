@@ -1,4 +1,4 @@
-"""Tests of torchcontain.metrics and torchcontain.plotting on synthetic trajectories with known errors."""
+"""Tests of torchcontain.workflow.metrics and torchcontain.workflow.plotting on synthetic trajectories with known errors."""
 
 from __future__ import annotations
 

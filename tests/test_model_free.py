@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from torchcontain import experiments as tr
-from torchcontain.experiments import collection, evaluation
+from torchcontain.experiments import builders
 from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.workflow.config import ExperimentConfig, load_config
@@ -144,9 +144,7 @@ def test_vehicle_numbers_do_not_leak(monkeypatch):
         sim.params = wrong
         return sim
 
-    # Every module that builds the environment binds make_simulator by name.
-    for module in (collection, evaluation):
-        monkeypatch.setattr(module, "make_simulator", environment)
+    monkeypatch.setattr(builders, "make_simulator", environment)  # every environment is built there
     leaky_sc = dataclasses.replace(sc, params=wrong)
     leaky_run = _train(cfg, leaky_sc)
     leaky, leaky_flight = leaky_run.payload(include_replay=False), flight(leaky_run, leaky_sc)

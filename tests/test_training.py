@@ -1,5 +1,5 @@
 """The paper scenario, the exact reference derivatives, the W-method integrator and the
-data-collection pipeline of torchcontain.training."""
+data-collection pipeline of torchcontain.experiments."""
 
 from __future__ import annotations
 

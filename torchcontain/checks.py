@@ -1,5 +1,6 @@
-"""The one check of symmetric (semi)definite matrices, used by the config, the game and the
-learner. Imports nothing from the package.
+"""Input checks shared across layers: symmetric (semi)definite matrices (the config, the game
+and the learner) and tensors that must share dtype and device. Imports nothing from the
+package.
 
 Tolerances (relative, so that units do not matter):
 
@@ -15,7 +16,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["check_symmetric"]
+__all__ = ["check_same_dtype_device", "check_symmetric"]
 
 SYMMETRY_RTOL = 1e-12
 DEFINITE_RTOL = 1e-14
@@ -106,3 +107,12 @@ def check_symmetric(
     ):
         raise error(f"{name}: expected a {what} matrix, got smallest eigenvalue {lo:.6g}")
     return A.to(dtype=dtype, device=device)
+
+
+def check_same_dtype_device(names: str, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``a`` and ``b`` share dtype (else ``TypeError``) and device (else ``ValueError``);
+    ``names`` is how the message calls them, e.g. ``"points, vertices"``."""
+    if a.dtype != b.dtype:
+        raise TypeError(f"{names}: expected the same dtype, got {a.dtype} and {b.dtype}")
+    if a.device != b.device:
+        raise ValueError(f"{names}: expected the same device, got {a.device} and {b.device}")

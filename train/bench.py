@@ -373,7 +373,7 @@ def bench_baselines(cfg: BenchConfig, report: dict) -> dict:
     }
 
 
-# Operation counts of follower_rk4_step, read off torchcontain.dynamics (no disturbance):
+# Operation counts of follower_rk4_step, read off torchcontain.sim.dynamics (no disturbance):
 # one RHS = 26 multiply/add + 6 sin/cos; RK4 = 4 RHS + 3 stage updates x 12 x 2 + final 12 x 7.
 RHS_FLOPS, RHS_TRIG = 26, 6
 RK4_FLOPS = 4 * RHS_FLOPS + 3 * 12 * 2 + 12 * 7

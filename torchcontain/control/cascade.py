@@ -20,7 +20,7 @@ The paper's controller (Section III) is a cascade per follower:
    ``Theta_r`` along the measured motion (D3; or a prefilter's smoothed reference, or,
    paper-literal, zero rate).
 
-Controller protocol (shared with :mod:`torchcontain.simulator`): a controller is called
+Controller protocol (shared with :mod:`torchcontain.sim.simulator`): a controller is called
 as ``controller(t, state)`` with a ``TeamState`` (fields ``leaders (W, n_l, 6)``,
 ``observers (W, n_f, 6)``, ``followers (W, n_f, 12)``, ``ctrl (W, n_f, n_c)``) and returns
 ``(u, ctrl_dot, signals)``: ``u (W, n_f, 4) = [u_z, u_phi, u_theta, u_psi]``,
@@ -32,7 +32,7 @@ Every function here is batched over ``(W, n_f)``, keeps the dtype and device of 
 inputs, and is composable with :mod:`torch.func` (``jacfwd``/``vmap``/``jvp``): no
 ``.item()``, no Python branching on tensor values (limits use ``torch.where`` and
 ``torch.maximum``), no in-place writes into inputs. This matters because the closed loop
-is integrated with the Rosenbrock scheme of :mod:`torchcontain.integrators`, whose
+is integrated with the Rosenbrock scheme of :mod:`torchcontain.sim.integrators`, whose
 Jacobian is taken through the controller with ``vmap(jacfwd(...))``.
 """
 
@@ -147,7 +147,7 @@ class CascadeController(nn.Module):
     8. ``u = [u_z, u_Theta]``.
 
     Model knowledge: none. ``b_p_hat`` is an *estimate* of the translational input gain
-    ``k_omega / m`` from recorded data (:func:`torchcontain.training.estimate_thrust_gain`);
+    ``k_omega / m`` from recorded data (:func:`torchcontain.experiments.collection.estimate_thrust_gain`);
     it sets the feedforward and the hover command. With ``b_p_hat = b_p`` the position
     channel is exactly ``delta_p_dot = A delta_p + B nu_a + D d_p`` with
     ``nu_a = u_z R(Theta) e3 - u_ff`` (the achieved virtual input), ``B = [0; b_p I]``,

@@ -1,7 +1,7 @@
 """Linear test systems ``x_dot = A x + B u + D Delta``: batched simulation with RK4.
 
 Used to generate learning data with known ground truth (the game ARE of
-:mod:`torchcontain.game`). The behaviour input and the disturbance are arbitrary callables of
+:mod:`torchcontain.control.game`). The behaviour input and the disturbance are arbitrary callables of
 ``(t, x)``; :func:`feedback_plus_signal` builds the usual ``u = K x + e(t)`` (admissible policy
 plus a sum-of-sinusoids exploration, Algorithm 1, step 1).
 """

@@ -18,16 +18,9 @@ from collections.abc import Callable
 
 import torch
 
+import torchcontain.experiments.builders as builders
 from torchcontain.control.cascade import HoverAttitudeController
 from torchcontain.control.policies import LinearPolicy
-from torchcontain.experiments.builders import (
-    exploration_signal,
-    initial_gain,
-    initial_state,
-    learner_layout,
-    make_cascade,
-    make_simulator,
-)
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.irl import IntervalBuffer
 from torchcontain.irl.buffer import simpson_discount_weights
@@ -36,6 +29,17 @@ from torchcontain.sim.dynamics import thrust_direction
 from torchcontain.sim.params import GRAVITY
 from torchcontain.sim.state import Trajectory
 from torchcontain.workflow.config import ChannelLearnerConfig, ControlConfig
+
+
+def _explorations(scenario: Scenario, cfg: ChannelLearnerConfig, generator: torch.Generator):
+    """The exploratory input and disturbance signals, one per episode, follower and axis."""
+    kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    shape = (cfg.episodes, scenario.n_followers, 3)
+    e_u = builders.exploration_signal(shape, cfg, cfg.exploration_amplitude, generator, **kw)
+    e_d = builders.exploration_signal(
+        shape, cfg, cfg.disturbance_exploration_amplitude, generator, **kw
+    )
+    return e_u, e_d
 
 
 def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor, dict]:
@@ -113,17 +117,15 @@ def collect_attitude_data(
     weak behaviour gains). Returns the buffer (``Z = delta_Theta``, ``u = u_Theta`` as
     applied, ``Delta = d_Theta`` as applied [N m], one learner per follower) and the trajectory.
     """
-    n_f = scenario.n_followers
+    n_f, E = scenario.n_followers, cfg.episodes
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
-    E = cfg.episodes
-    e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
-    e_d = exploration_signal(
-        (E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw
-    )
+    e_u, e_d = _explorations(scenario, cfg, generator)
     torque = CallableDisturbance(lambda t: (0.0, e_d(t)))
-    sim = make_simulator(scenario, dt, "rk4", disturbance=torque)
+    sim = builders.make_simulator(scenario, dt, "rk4", disturbance=torque)
     ctrl = HoverAttitudeController(
-        LinearPolicy(initial_gain(cfg, n_f, **kw)), cfg.test_collective, exploration_attitude=e_u
+        LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
+        cfg.test_collective,
+        exploration_attitude=e_u,
     )
     s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_worlds=E)
     x0 = s0.followers.clone()
@@ -140,7 +142,7 @@ def collect_attitude_data(
     buf = IntervalBuffer(dt, cfg.delta_T)
     buf.append(
         *(
-            learner_layout(v)
+            builders.learner_layout(v)
             for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)
         )
     )
@@ -183,26 +185,22 @@ def collect_position_data(
     applied [N]; recorded after the first ``cfg.warmup_s`` s, which hold the observers'
     start-up transient) and the raw trajectory.
     """
-    n_f = scenario.n_followers
+    n_f, E = scenario.n_followers, cfg.episodes
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
-    E = cfg.episodes
-    e_u = exploration_signal((E, n_f, 3), cfg, cfg.exploration_amplitude, generator, **kw)
-    e_d = exploration_signal(
-        (E, n_f, 3), cfg, cfg.disturbance_exploration_amplitude, generator, **kw
-    )
+    e_u, e_d = _explorations(scenario, cfg, generator)
     force = CallableDisturbance(lambda t: (e_d(t), 0.0))
-    sim = make_simulator(
+    sim = builders.make_simulator(
         scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force)
     )
-    ctrl = make_cascade(
+    ctrl = builders.make_cascade(
         sim,
-        LinearPolicy(initial_gain(cfg, n_f, **kw)),
+        LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
         attitude_policy,
         control,
         b_p_hat,
         exploration_position=e_u,
     )
-    s0 = initial_state(sim, scenario, ctrl, n_worlds=E)
+    s0 = builders.initial_state(sim, scenario, ctrl, n_worlds=E)
     offset = torch.cat(
         [
             a * (2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1)
@@ -228,5 +226,5 @@ def collect_position_data(
         v[n_skip:] for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
     ]
     buf = IntervalBuffer(dt, cfg.delta_T)
-    buf.append(*(learner_layout(v) for v in signals))
+    buf.append(*(builders.learner_layout(v) for v in signals))
     return buf, traj

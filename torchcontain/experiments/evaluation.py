@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+import torchcontain.experiments.builders as builders
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
-from torchcontain.experiments.builders import initial_state, make_cascade, make_simulator
 from torchcontain.experiments.gains import learned_gains, model_based_gains
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
@@ -58,11 +58,11 @@ def fly(
     record_every = round(record_dt / dt)
     if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
         raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
-    sim = make_simulator(scenario, dt, integrator)
-    ctrl = make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
+    sim = builders.make_simulator(scenario, dt, integrator)
+    ctrl = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     with torch.no_grad():
         traj = sim.rollout(
-            initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
+            builders.initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
             ctrl,
             duration,
             record_every=record_every,

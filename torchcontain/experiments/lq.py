@@ -1,7 +1,7 @@
 """The LQ verification experiments: learn systems (i)-(iii) and compare with the game ARE.
 
 Library side of ``python -m train.lq`` and of the acceptance tests. For each system of
-:mod:`torchcontain.linear` a :class:`LQSetup` fixes how data are recorded, which initial
+:mod:`torchcontain.control.linear` a :class:`LQSetup` fixes how data are recorded, which initial
 admissible policy each solver starts from, the tolerances and the iteration cap;
 :func:`learn_lq` runs one (system, solver) pair and :func:`lq_report` all of them, in the JSON
 layout of ``train.lq``.

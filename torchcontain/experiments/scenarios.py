@@ -4,7 +4,7 @@ the paper is silent (see ``docs/paper-deviations.md``).
 A :class:`Scenario` bundles what the simulator needs for one world: vehicle parameters,
 communication graph, leader dynamics, disturbances and initial states. It holds no
 controller: the cascade controller is built from learned or model-based policies by
-:mod:`torchcontain.training`.
+:mod:`torchcontain.experiments`.
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def paper_scenario(
 
 
 def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -> Scenario:
-    """Build the scenario described by a :class:`torchcontain.config.ScenarioConfig`."""
+    """Build the scenario described by a :class:`torchcontain.workflow.config.ScenarioConfig`."""
     if cfg.preset != "paper":
         raise ValueError(f"scenario.preset: expected 'paper', got {cfg.preset!r}")
     v = cfg.vehicle

@@ -92,7 +92,7 @@ class PaperDisturbance(Disturbance):
     ``d_Theta,i = [0.9 E_s,i, 0.8 E_c,i, 0.9 E_s,i]`` [N m] with
     ``E_c,i = (-1)^i cos t``, ``E_s,i = (-1)^i sin t`` and ``i = 1, 2, ...`` the 1-based
     follower number. The paper states them for ``i = 1, 2, 3`` only although it has four
-    followers (``docs/paper-deviations.md``, "Disturbances");
+    followers (``docs/paper-deviations.md``, D11);
     the same formula is applied to every follower, so follower 4 gets ``E_c,4 = +cos t``.
     Units follow eq. (1): a force and a torque. Taken literally, 0.9 N m on the paper's
     ``J_x = 1.3e-5 kg m^2`` is an angular acceleration of ~7e4 rad/s^2; ``torque_scale``

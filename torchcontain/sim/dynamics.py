@@ -47,7 +47,7 @@ __all__ = [
 #: ``u_z = w1+w2+w3+w4, u_phi = w2-w4, u_theta = w1-w3, u_psi = w1-w2+w3-w4``
 #: (the paper's definitions of the commands; its torque formulas swap the roll/pitch pairs,
 #: ``tau_x`` with ``w1 - w3``; we take the command definitions and ``tau = b_Theta u_Theta``,
-#: ``docs/paper-deviations.md``, "Rotor map").
+#: ``docs/paper-deviations.md``, D8).
 ALLOCATION = torch.tensor(
     [[1.0, 1.0, 1.0, 1.0], [0.0, 1.0, 0.0, -1.0], [1.0, 0.0, -1.0, 0.0], [1.0, -1.0, 1.0, -1.0]],
     dtype=torch.float64,

@@ -8,7 +8,7 @@ Conventions
 * ``pinning`` is the ``(n_f, n_l)`` matrix of leader->follower weights: ``pinning[i, v]``
   is the weight with which follower ``i`` receives leader ``v``.
 
-Deviation from the paper (``docs/paper-deviations.md``, "Graph"): the paper's ``rho_i^v`` is
+Deviation from the paper (``docs/paper-deviations.md``, D13): the paper's ``rho_i^v`` is
 defined as a *path* indicator ("1 if a path from leader v to follower i exists") but is used
 as an edge weight in (5) and (7). With "each leader has access to all followers" every
 ``rho`` is 1 and every follower's observer converges to the same point. We use direct
@@ -28,6 +28,8 @@ from collections.abc import Callable
 
 import torch
 from torch.func import jacfwd, vmap
+
+from torchcontain.checks import check_same_dtype_device
 
 __all__ = [
     "CommunicationGraph",
@@ -115,14 +117,7 @@ class CommunicationGraph:
         ref_device = ref.device if isinstance(ref, torch.Tensor) else None
         A = _as_matrix("A", A, ref_dtype, ref_device)
         pinning = _as_matrix("pinning", pinning, ref_dtype, ref_device)
-        if A.dtype != pinning.dtype:
-            raise TypeError(
-                f"A, pinning: expected the same dtype, got {A.dtype} and {pinning.dtype}"
-            )
-        if A.device != pinning.device:
-            raise ValueError(
-                f"A, pinning: expected the same device, got {A.device} and {pinning.device}"
-            )
+        check_same_dtype_device("A, pinning", A, pinning)
         if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] < 1:
             raise ValueError(
                 f"A: expected a square (n_f, n_f) matrix with n_f >= 1, got shape {tuple(A.shape)}"

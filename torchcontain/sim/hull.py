@@ -48,6 +48,8 @@ from typing import NamedTuple
 
 import torch
 
+from torchcontain.checks import check_same_dtype_device
+
 __all__ = ["HullProjection", "hull_distance", "hull_projection"]
 
 
@@ -87,14 +89,7 @@ def _validate(points: torch.Tensor, vertices: torch.Tensor, check_finite: bool) 
                 f"{name}: expected shape (..., n, d) with at least 2 dimensions, "
                 f"got shape {tuple(t.shape)}"
             )
-    if points.dtype != vertices.dtype:
-        raise TypeError(
-            f"points, vertices: expected the same dtype, got {points.dtype} and {vertices.dtype}"
-        )
-    if points.device != vertices.device:
-        raise ValueError(
-            f"points, vertices: expected the same device, got {points.device} and {vertices.device}"
-        )
+    check_same_dtype_device("points, vertices", points, vertices)
     if points.shape[-1] != vertices.shape[-1]:
         raise ValueError(
             f"points, vertices: expected the same last dimension d, got points "

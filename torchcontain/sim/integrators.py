@@ -9,7 +9,7 @@ Two schemes, one calling convention:
   Jacobian of ``f`` from :mod:`torch.func`. It is linearly implicit: each step solves two
   linear systems with ``I - gamma*h*J`` and needs no Newton iteration. It is meant for
   the learned attitude loop, whose optimal closed loop has eigenvalues near
-  -3e7 1/s (see ``docs/paper-deviations.md``): explicit schemes would need
+  -3e7 1/s (``docs/paper-deviations.md``, D25): explicit schemes would need
   ``h < 1e-7 s`` there, ROS2 is stable at any step and damps the fast modes (L-stable).
 
 Batch convention for :func:`ros2_step`: ``x`` has shape ``(B, n)`` (B independent

@@ -31,7 +31,7 @@ def paper_leader_dynamics(zeta: torch.Tensor) -> torch.Tensor:
 
     ``f_l(zeta) = [v_x, v_y, v_z, 5 sin(0.8 p_y), 0.5 cos(0.8 p_x), 0]`` (the paper's
     ``zeta(2) = p_y`` and ``zeta(1) = p_x``, 1-based). Note ``f_l(0) != 0`` although the
-    paper assumes it (``docs/paper-deviations.md``, "Leaders"); the observers do not need it:
+    paper assumes it (``docs/paper-deviations.md``, D12); the observers do not need it:
     their bound uses only the Lipschitz constant :data:`LIPSCHITZ_PAPER`.
 
     Parameters

@@ -9,8 +9,8 @@ Each follower ``i`` runs ``xi_i = [p_hat_r (3), v_hat_r (3)]`` with::
 ``pinning[i, v] > 0`` means it receives leader ``v``'s state. The paper writes the leader
 term with the path indicators ``rho_i^v``; we use direct pinning weights (with every
 ``rho`` equal to 1 all observers would converge to the same point;
-``docs/paper-deviations.md``, "Graph"). Graph validation (connectivity, gain bound) is in
-:mod:`torchcontain.graph`.
+``docs/paper-deviations.md``, D13). Graph validation (connectivity, gain bound) is in
+:mod:`torchcontain.sim.graph`.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def graph_tensors(
     """``(A, pinning)`` as tensors from tensors or from a graph object.
 
     ``A`` may be a tensor (then ``pinning`` is required) or any object with ``.A`` and
-    ``.pinning`` attributes (e.g. :class:`torchcontain.graph.CommunicationGraph`), in which
+    ``.pinning`` attributes (e.g. :class:`torchcontain.sim.graph.CommunicationGraph`), in which
     case ``pinning`` must be None. Checks shapes ``(..., n_f, n_f)`` and ``(..., n_f, n_l)``
     and, if given, the expected ``n_f`` and ``n_l``.
     """

@@ -72,7 +72,7 @@ class TeamSimulator(TeamDynamics):
     -----
     A and pinning are converted to the params' dtype (they are constants, not data) but
     must be on its device. The topology checks of eq. (7) (reachability, the gain bound)
-    live in :mod:`torchcontain.graph`; here only shapes, finiteness and signs are checked.
+    live in :mod:`torchcontain.sim.graph`; here only shapes, finiteness and signs are checked.
     """
 
     def _vehicle_index(self, n_c: int, device) -> torch.Tensor:

@@ -188,7 +188,7 @@ def _sanitize(obj: Any, where: str) -> Any:
     if isinstance(obj, (np.ndarray, np.generic)):
         hint = "; convert numpy data with torch.as_tensor(x) or x.item()"
     elif dataclasses.is_dataclass(obj):
-        hint = "; store a config as torchcontain.config.to_dict(cfg)"
+        hint = "; store a config as torchcontain.workflow.config.to_dict(cfg)"
     raise TypeError(
         f"{where}: {type(obj).__module__}.{type(obj).__qualname__} cannot be "
         f"loaded with torch.load(weights_only=True){hint}"
@@ -327,7 +327,7 @@ def load_checkpoint(
     except pickle.UnpicklingError as e:
         raise CheckpointError(
             f"checkpoint {str(path)!r} contains objects that torch.load(weights_only=True) "
-            f"refuses (it was not written by torchcontain.checkpoint.save_checkpoint, or it "
+            f"refuses (it was not written by torchcontain.workflow.checkpoint.save_checkpoint, or it "
             f"was tampered with): {str(e).splitlines()[0]}"
         ) from e
     except Exception as e:

@@ -495,7 +495,7 @@ class VehicleConfig:
 
 @dataclass
 class ScenarioConfig:
-    """Team, leaders, observers and disturbances (``torchcontain.scenario``). ``None``
+    """Team, leaders, observers and disturbances (``torchcontain.experiments.scenarios``). ``None``
     initial states take the preset's."""
 
     preset: Literal["paper"] = param(

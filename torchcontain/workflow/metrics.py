@@ -14,7 +14,7 @@ estimates, the position reference); ``follower_att`` (T, n_f, 3) and ``follower_
 attitude claim);
 ``observer_error`` (T, n_f) (norm of each observer's local estimation error
 ``eps_oi`` of eq. (7)); optional ``hull_distance`` (T, n_f) [m] (computed with
-:func:`torchcontain.hull.hull_distance` when absent); optional ``follower_att_ref_tracked``
+:func:`torchcontain.sim.hull.hull_distance` when absent); optional ``follower_att_ref_tracked``
 (T, n_f, 3) [rad], the smoothed reference the attitude loop tracks when it does not track
 ``Theta_r`` itself (the prefilter variant).
 """
@@ -109,7 +109,7 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 def follower_hull_distance(leader_pos: np.ndarray, follower_pos: np.ndarray) -> np.ndarray:
     """Distance [m] of each follower to the convex hull of the leaders, shape ``(T, n_f)``.
 
-    Exact (:func:`torchcontain.hull.hull_distance`, computed in float64); 0 inside.
+    Exact (:func:`torchcontain.sim.hull.hull_distance`, computed in float64); 0 inside.
     """
     import torch
 

@@ -1,6 +1,6 @@
 """The paper's figures (Figs. 2-5) and a containment plot, from the arrays of ``trajectories.npz``.
 
-Every figure is drawn from the trajectory dictionary alone (see :mod:`torchcontain.metrics`
+Every figure is drawn from the trajectory dictionary alone (see :mod:`torchcontain.workflow.metrics`
 for the arrays), so the figures of a run are reproducible from its ``trajectories.npz``.
 
 * :func:`make_paper_figures` returns ``{name: matplotlib.figure.Figure}`` (e.g. for
@@ -349,7 +349,7 @@ def make_paper_figures(
     Parameters
     ----------
     traj : mapping of numpy arrays
-        The arrays of ``trajectories.npz`` (see :mod:`torchcontain.metrics`).
+        The arrays of ``trajectories.npz`` (see :mod:`torchcontain.workflow.metrics`).
     label : str, optional
         Appended to every title (e.g. ``"learned cascade"``).
     position_claim : (threshold [m], from time [s])

@@ -3,7 +3,7 @@
 Run directory layout (:func:`run_paths`)::
 
     runs/<name>/
-        config.json           resolved configuration (torchcontain.config.save_config)
+        config.json           resolved configuration (torchcontain.workflow.config.save_config)
         events.out.tfevents.*  TensorBoard events (RunLogger), so that
                               ``tensorboard --logdir runs`` lists one run per directory
         checkpoints/          latest.pt, best.pt, step_XXXXXX.pt (CheckpointManager)
@@ -230,7 +230,7 @@ class RunLogger:
             self._writer.add_text(tag, markdown, step)
 
     def hparams_table(self, cfg: Any, tag: str = "config/hparams", step: int = 0) -> None:
-        """Log :func:`torchcontain.config.config_table` of ``cfg`` as text."""
+        """Log :func:`torchcontain.workflow.config.config_table` of ``cfg`` as text."""
         from torchcontain.workflow.config import config_table
 
         self.text(tag, config_table(cfg), step)
