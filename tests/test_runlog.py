@@ -18,7 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from torchcontain.workflow.config import ExperimentConfig, config_table
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
 
-# The tags the training workflow must write (issue: TensorBoard monitoring).
+# The tags the training workflow must write (TensorBoard monitoring, README).
 ISSUE_TAGS = [
     "train/bellman_residual/position",
     "train/bellman_residual/attitude",

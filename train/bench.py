@@ -31,7 +31,6 @@ import json
 import math
 import os
 import platform
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -43,6 +42,7 @@ from torchcontain.sim.disturbances import PaperDisturbance
 from torchcontain.sim.dynamics import follower_coefficients, follower_rk4_step
 from torchcontain.sim.params import GRAVITY, QuadrotorParams
 from torchcontain.sim.simulator import TeamSimulator, TeamState
+from train.common import run_main
 
 DT = 1e-3
 
@@ -641,4 +641,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

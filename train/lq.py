@@ -4,19 +4,19 @@
 
 Writes ``{"systems": [{"name", "A", "B", "D", "Q", "R", "gamma2", "alpha", "P_star", "results":
 {"lstsq": {"P", "K", "rel_error_P", "rel_error_K", "iterations", "condition_number", "wall_s", ...},
-"adam": {...}}}]}`` (see :func:`torchcontain.irl.experiments.lq_report`) and prints a summary.
+"adam": {...}}}]}`` (see :func:`torchcontain.experiments.lq.lq_report`) and prints a summary.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
 
 from torchcontain.experiments.lq import lq_report
+from train.common import run_main
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -57,4 +57,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

@@ -64,7 +64,7 @@ class LQSetup:
 
 
 def lq_setups() -> dict[str, LQSetup]:
-    """The three verification systems of the learner issue.
+    """The three verification systems of the learner.
 
     (ii), the attitude channel, starts least squares from the behaviour policy (model-free;
     ~24 iterations, the Kleinman overshoot-and-halve phase from a gain 3e-4 times the optimum)

@@ -165,7 +165,7 @@ def flight_metrics(
     traj : mapping of numpy arrays
         See the module docstring (the contents of ``trajectories.npz``).
     position_after, attitude_after, hull_after : float
-        Time thresholds [s] of the claims (defaults 7, 3, 10 as in the paper/issue). They
+        Time thresholds [s] of the claims (defaults 7, 3, 10 as in the paper). They
         appear in the key names (``..._after_{value:g}s``).
 
     Returns
