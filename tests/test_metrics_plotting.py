@@ -146,6 +146,19 @@ def test_flight_metrics_nan_for_unflown_interval():
     assert not math.isnan(m["attitude_error_max_deg_after_3s"])
 
 
+def test_a_nonfinite_world_reports_every_metric_as_nan():
+    from torchcontain.experiments.evaluation import world_metrics
+    from torchcontain.workflow.metrics import METRIC_KEYS
+
+    traj = synthetic_traj()
+    assert set(METRIC_KEYS) == set(flight_metrics(traj))  # the NaN report has every key
+    traj["follower_pos"][500:] = np.nan
+    traj["nonfinite"] = np.array("non-finite state at t = 5 s in world 0, follower 1")
+    m = world_metrics(traj)
+    assert all(math.isnan(m[k]) for k in METRIC_KEYS)
+    assert m["nonfinite"].startswith("non-finite state at t = 5 s")
+
+
 def test_follower_hull_distance_exact_outside_a_box():
     cube = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 2.0) for z in (0.0, 3.0)])
     pts = np.array([[0.5, 1.0, 1.5], [1.5, 1.0, 1.5], [2.0, 3.0, 3.0], [0.5, -0.25, 4.0]])

@@ -369,6 +369,23 @@ def test_nonfinite_state_error_names_world_vehicle_and_time(record_every):
     assert "world 2, follower 1" in str(e) and "t = 0.011 s" in str(e)
 
 
+@pytest.mark.parametrize("record_every", [1, 4])
+def test_a_nonfinite_world_does_not_stop_the_others(record_every):
+    sim = paper_sim()
+    s0 = paper_state(sim, 3)
+    traj = sim.rollout(s0, NaNAfter(sim), 0.05, record_every=record_every, strict=False)
+    (e,) = traj.nonfinite
+    assert (e.world, e.kind, e.vehicle) == (2, "follower", 1)
+    assert e.time == pytest.approx(0.011, abs=1e-12)
+    assert torch.isnan(traj.followers[-1, 2]).all()  # the lost world is NaN from then on
+    # The other worlds fly exactly as without the lost one.
+    alone = sim.rollout(
+        TeamState(*(v[:2] for v in s0)), HoverPD(sim), 0.05, record_every=record_every
+    )
+    torch.testing.assert_close(traj.followers[:, :2], alone.followers, rtol=1e-12, atol=1e-12)
+    assert alone.nonfinite == []
+
+
 def test_nonfinite_initial_state_is_rejected_with_its_location():
     sim = paper_sim()
     s = paper_state(sim, 2)

@@ -31,6 +31,12 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="config override, e.g. --set learner.position.gamma2=5 (repeatable)",
     )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="stop at the first non-finite state (default: a flight that goes non-finite gets "
+        "NaN metrics, is reported by world, vehicle and time, and the others fly on)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -109,6 +115,9 @@ def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | N
         )
         for name, fig in ev.figures.items():
             logger.figure(f"eval/{name}", fig, step)
+    for key, m in (("learned", metrics), ("model_based", metrics["model_based"])):
+        if "nonfinite" in m:
+            print(f"warning: the {key} flight went non-finite: {m['nonfinite']}", file=sys.stderr)
     with open(run_dir / "metrics.json", "w") as f:
         json.dump(metrics, f, indent=2, sort_keys=True)
     return metrics

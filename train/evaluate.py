@@ -89,6 +89,7 @@ def main(argv=None) -> dict:
         policies,
         estimates=payload.get("estimates"),
         progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
+        strict=args.strict,
     )
     metrics = write_evaluation(ev, run_dir, extra={"checkpoint": str(args.checkpoint)})
     if not cfg.log.quiet:

@@ -166,7 +166,9 @@ def main(argv=None) -> dict:
         "converged_attitude": summary["attitude"]["converged"],
         "train_wall_s": train_wall,
     }
-    ev = evaluate_cascades(cfg, scenario, policies, estimates=trainer.estimates, progress=progress)
+    ev = evaluate_cascades(
+        cfg, scenario, policies, estimates=trainer.estimates, progress=progress, strict=args.strict
+    )
     metrics = write_evaluation(ev, run_dir, logger=logger, step=trainer.global_step, extra=extra)
     logger.close()
     if not cfg.log.quiet:

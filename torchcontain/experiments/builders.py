@@ -31,9 +31,13 @@ def initial_gain(
 
 
 def make_simulator(
-    scenario: Scenario, dt: float, integrator: str, disturbance=None
+    scenario: Scenario, dt: float, integrator: str, disturbance=None, **options
 ) -> TeamSimulator:
-    """The environment: the only place (with :func:`model_based_gains`) that reads the plant."""
+    """The environment: the only place (with :func:`model_based_gains`) that reads the plant.
+
+    ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
+    ``jacobian_every``, ``compile``).
+    """
     return TeamSimulator(
         scenario.params,
         scenario.graph,
@@ -42,6 +46,7 @@ def make_simulator(
         observer_gain=scenario.observer_gain,
         integrator=integrator,
         dt=dt,
+        **options,
     )
 
 

@@ -32,6 +32,8 @@ def fly(
     record_dt: float = 0.01,
     progress: Callable[[float], None] | None = None,
     n_worlds: int = 1,
+    sim_options: dict | None = None,
+    strict: bool = True,
 ) -> list[dict[str, np.ndarray]]:
     """Fly the scenario under a cascade; returns the arrays of ``trajectories.npz``, one dict
     per world (``n_worlds`` copies of the scenario in one batch; with :class:`WorldPolicies`
@@ -45,7 +47,11 @@ def fly(
     ``hull_distance`` (T, n_f) [m], ``rotor_saturated``, ``tilt_limited``, ``thrust_limited``
     (T, n_f), ``accel_demand`` and ``accel_measured`` (T, n_f) [m/s^2] (norm of the
     acceleration the raw command asks for, ``b_p_hat u_p_raw - g e3``, and of the measured
-    one).
+    one). ``sim_options`` go to the simulator (e.g. ``{"compile": True}``).
+
+    ``strict=False``: a world whose state becomes non-finite does not stop the others; its
+    arrays are NaN from then on and its dict gets ``nonfinite`` (the message naming the
+    world, vehicle, component and time) and ``nonfinite_time`` [s].
     """
     for name, pol in (("position_policy", position_policy), ("attitude_policy", attitude_policy)):
         if isinstance(pol, WorldPolicies) and n_worlds % len(pol.policies):
@@ -58,7 +64,7 @@ def fly(
     record_every = round(record_dt / dt)
     if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
         raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
-    sim = builders.make_simulator(scenario, dt, integrator)
+    sim = builders.make_simulator(scenario, dt, integrator, **(sim_options or {}))
     ctrl = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     with torch.no_grad():
         traj = sim.rollout(
@@ -67,7 +73,9 @@ def fly(
             duration,
             record_every=record_every,
             progress=progress,
+            strict=strict,
         )
+    lost = {e.world: e for e in traj.nonfinite}
     g = torch.tensor((0.0, 0.0, GRAVITY), dtype=sim.dtype, device=sim.device)
     b = ctrl.b_p_hat.to(sim.dtype).unsqueeze(-1)
     worlds = []
@@ -82,7 +90,7 @@ def fly(
             "follower_att": fol[..., 6:9],
             "follower_att_ref": traj.signals["theta_ref_raw"][:, w],
             "observer_error": eps.norm(dim=-1),
-            "hull_distance": hull_distance(fol[..., :3], lead[..., :3]),
+            "hull_distance": hull_distance(fol[..., :3], lead[..., :3], check_finite=w not in lost),
             "rotor_saturated": traj.saturated[:, w],
             "tilt_limited": traj.signals["tilt_limited"][:, w, :, 0],
             "thrust_limited": traj.signals["thrust_limited"][:, w, :, 0],
@@ -91,8 +99,22 @@ def fly(
         }
         if control.attitude_reference == "prefilter":
             out["follower_att_ref_tracked"] = traj.signals["theta_ref"][:, w]
-        worlds.append({k: v.detach().cpu().numpy() for k, v in out.items()})
+        arrays = {k: v.detach().cpu().numpy() for k, v in out.items()}
+        if w in lost:
+            arrays["nonfinite"] = np.array(str(lost[w]))
+            arrays["nonfinite_time"] = np.array(lost[w].time)
+        worlds.append(arrays)
     return worlds
+
+
+def world_metrics(traj: dict) -> dict:
+    """:func:`~torchcontain.workflow.metrics.flight_metrics` of one world of :func:`fly`; a world
+    that went non-finite gets NaN metrics and its ``nonfinite`` message instead."""
+    from torchcontain.workflow.metrics import METRIC_KEYS, flight_metrics
+
+    if "nonfinite" not in traj:
+        return flight_metrics(traj)
+    return {**{k: float("nan") for k in METRIC_KEYS}, "nonfinite": str(traj["nonfinite"])}
 
 
 @dataclass
@@ -124,6 +146,7 @@ def evaluate_cascades(
     duration: float | None = None,
     progress=None,
     figures: bool = True,
+    strict: bool = False,
 ) -> Evaluation:
     """Fly the learned and the model-based cascade (two worlds of one batch) and measure them.
 
@@ -131,10 +154,12 @@ def evaluate_cascades(
     like); the model-based one has the game-ARE gains of the true plant (eq. (14)) with the
     ``D`` of the learner's ``Delta`` units (:func:`~torchcontain.experiments.gains.channel_matrices`).
     Nothing is written: the scripts write ``metrics.json``, the trajectories and the figures.
+    ``strict=False`` (default): a cascade whose flight goes non-finite gets NaN metrics and its
+    ``nonfinite`` message, counted in ``non_finite_worlds``, and the other flies on; ``True``
+    raises :class:`~torchcontain.sim.NonFiniteStateError`.
     """
     import time
 
-    from torchcontain.workflow.metrics import flight_metrics
     from torchcontain.workflow.plotting import make_paper_figures
 
     duration = cfg.sim.duration if duration is None else float(duration)
@@ -160,11 +185,13 @@ def evaluate_cascades(
         record_dt=record_dt,
         progress=cb,
         n_worlds=2,
+        strict=strict,
     )
     wall = time.perf_counter() - t0
     trajs = {"learned": flown[0], "model_based": flown[1]}
-    metrics = flight_metrics(trajs["learned"])
-    metrics["model_based"] = flight_metrics(trajs["model_based"])
+    metrics = world_metrics(trajs["learned"])
+    metrics["model_based"] = world_metrics(trajs["model_based"])
+    metrics["non_finite_worlds"] = sum("nonfinite" in tr for tr in flown)
     K = learned_gains(policies)
     for c in CHANNELS:
         rel = (K[c] - mb[c]).flatten(1).norm(dim=1) / mb[c].flatten(1).norm(dim=1)
@@ -184,5 +211,6 @@ def evaluate_cascades(
     }
     metrics["eval_wall_s"] = wall
     metrics["eval_sim_steps_per_s"] = duration / cfg.sim.dt / wall
-    figs = make_paper_figures(trajs["learned"], label="learned cascade") if figures else {}
+    draw = figures and "nonfinite" not in trajs["learned"]
+    figs = make_paper_figures(trajs["learned"], label="learned cascade") if draw else {}
     return Evaluation(metrics, trajs, figs)

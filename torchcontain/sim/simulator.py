@@ -282,6 +282,7 @@ class TeamSimulator(TeamDynamics):
         record_every: int = 1,
         progress: Callable[[float], None] | None = None,
         t0: float = 0.0,
+        strict: bool = True,
     ) -> Trajectory:
         """Simulate ``duration`` seconds from ``state0`` at time ``t0``.
 
@@ -298,6 +299,11 @@ class TeamSimulator(TeamDynamics):
             Called after each record with the fraction of steps done.
         t0 : float
             Initial time [s].
+        strict : bool
+            True: a non-finite state raises. False: a world whose state becomes non-finite is
+            recorded in ``Trajectory.nonfinite`` (world, vehicle, component, first time), its
+            state is set to NaN, and the other worlds fly on (worlds never mix: each has its
+            own Jacobian blocks and policies).
 
         Returns
         -------
@@ -333,6 +339,7 @@ class TeamSimulator(TeamDynamics):
         times = lambda k: self._time(t0 + k * self.dt)
         x = state0.pack()
         rec_t, rec_x, rec_i = [], [], []
+        lost: dict[int, NonFiniteStateError] = {}  # world -> what made it non-finite
         k = 0
         last_good = (0, x)
         while k < n_steps:
@@ -346,8 +353,17 @@ class TeamSimulator(TeamDynamics):
                 n_rest = torch.tensor(n_here - 1, dtype=torch.int64, device=self.device)
                 x = advance(times(k + 1), x, n_rest, controller, n_c)
             k += n_here
-            if not bool(torch.isfinite(x).all()):
-                raise self._locate_nonfinite(last_good, k, controller, n_c, t0)
+            ok = torch.isfinite(x).all(1)
+            new_bad = ok.logical_not() & torch.tensor(
+                [w not in lost for w in range(x.shape[0])], device=x.device
+            )
+            if bool(new_bad.any()):
+                if strict:
+                    raise self._locate_nonfinite(last_good, k, x, controller, n_c, t0)
+                for w in new_bad.nonzero().flatten().tolist():
+                    lost[w] = self._locate_nonfinite(last_good, k, x, controller, n_c, t0, world=w)
+                x = x.clone()
+                x[list(lost)] = float("nan")
             last_good = (k, x)
             if progress is not None:
                 progress(k / n_steps)
@@ -358,23 +374,32 @@ class TeamSimulator(TeamDynamics):
         rec_i.append(info)
         if progress is not None and n_steps == 0:
             progress(1.0)
-        return self._assemble(rec_t, rec_x, rec_i, n_c)
+        traj = self._assemble(rec_t, rec_x, rec_i, n_c)
+        traj.nonfinite = [lost[w] for w in sorted(lost)]
+        return traj
 
     def _locate_nonfinite(
-        self, last_good, k_bad: int, controller, n_c: int, t0: float
+        self, last_good, k_bad: int, x_bad, controller, n_c: int, t0: float, world=None
     ) -> NonFiniteStateError:
-        """Replay from the last finite state one step at a time to find the first bad step."""
+        """Replay from the last good state one step at a time to find the first bad step (of
+        any world not already lost, or of ``world``)."""
         k, x = last_good
+        watch = torch.isfinite(x).all(1) if world is None else None
         while k < k_bad:
             x, _ = self._step_T(self._time(t0 + k * self.dt), x, controller, n_c, False)
             k += 1
-            if not bool(torch.isfinite(x).all()):
-                return self._nonfinite_error(x, n_c, t0 + k * self.dt)
+            fin = torch.isfinite(x).all(1)
+            if world is None and bool((watch & ~fin).any()):
+                w = int((watch & ~fin).nonzero()[0])
+                return self._nonfinite_error(x, n_c, t0 + k * self.dt, world=w)
+            if world is not None and not bool(fin[world]):
+                return self._nonfinite_error(x, n_c, t0 + k * self.dt, world=world)
         return self._nonfinite_error(
-            x,
+            x_bad,
             n_c,
             t0 + k_bad * self.dt,
             note=" (replay did not reproduce it: time is that of detection)",
+            world=world,
         )
 
     def _assemble(self, rec_t, rec_x, rec_i, n_c: int) -> Trajectory:

@@ -157,6 +157,9 @@ class Trajectory:
     d_theta: torch.Tensor  # (T, W, n_f, 3)
     accel: torch.Tensor  # (T, W, n_f, 6)
     signals: dict = field(default_factory=dict)  # name -> (T, W, n_f, k)
+    #: Worlds that became non-finite in a non-strict rollout, one NonFiniteStateError each
+    #: (world, vehicle, component, first time); their states are NaN from then on.
+    nonfinite: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return self.t.shape[0]
@@ -170,7 +173,7 @@ class Trajectory:
         out = {
             f.name: getattr(self, f.name).detach().cpu().numpy()
             for f in fields(self)
-            if f.name != "signals"
+            if f.name not in ("signals", "nonfinite")
         }
         out.update({f"signals/{k}": v.detach().cpu().numpy() for k, v in self.signals.items()})
         return out

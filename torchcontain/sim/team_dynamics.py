@@ -237,10 +237,11 @@ class TeamDynamics:
         return state
 
     def _nonfinite_error(
-        self, x: torch.Tensor, n_c: int, t: float, note: str = ""
+        self, x: torch.Tensor, n_c: int, t: float, note: str = "", world: int | None = None
     ) -> NonFiniteStateError:
+        """Describe the first non-finite entry of ``x`` (W, n), or of world ``world``."""
         bad = ~torch.isfinite(x)  # (W, n)
-        w = int(bad.any(1).nonzero()[0])
+        w = int(bad.any(1).nonzero()[0]) if world is None else world
         col = int(bad[w].nonzero()[0])
         o1, o2, o3, _ = self._sizes(n_c)
         if col < o1:

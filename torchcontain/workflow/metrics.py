@@ -151,6 +151,21 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
+#: The keys of :func:`flight_metrics` with its default thresholds (a world that went
+#: non-finite reports each as NaN).
+METRIC_KEYS = (
+    "position_error_max_m_after_7s",
+    "attitude_error_max_deg_after_3s",
+    "observer_error_max_final",
+    "hull_distance_max_m_final",
+    "hull_distance_max_m_after_10s",
+    "min_follower_separation_m_final",
+    "position_error_max_m",
+    "attitude_error_max_deg",
+    "t_final_s",
+)
+
+
 def flight_metrics(
     traj: Mapping[str, np.ndarray],
     *,
