@@ -2,7 +2,7 @@
 
 import json
 
-from train import bench
+from train import bench  # the script; its sections live in torchcontain.experiments.bench
 
 
 def test_bench_writes_the_documented_json(tmp_path):
@@ -16,8 +16,10 @@ def test_bench_writes_the_documented_json(tmp_path):
             "1,8",
             "--device",
             "cpu",
+            "--worlds",
+            "1,2",
             "--sections",
-            "vehicles,paper_team,baselines,roofline",
+            "closed_loop,vehicles,paper_team,baselines,roofline",
         ]
     )
     data = json.loads(out.read_text())
@@ -41,4 +43,21 @@ def test_bench_writes_the_documented_json(tmp_path):
     assert data["paper_team_step_us"] > 0 and data["paper_team_ros2_step_us"] > 0
     assert data["roofline"]["float32"]["roof_vehicle_steps_per_s"] > 0
     assert report["ratios"] == data["ratios"]
-    assert [name for name, _ in bench.SECTIONS][:2] == ["vehicles", "paper_team"]
+    assert [name for name, _ in bench.SECTIONS][:3] == ["closed_loop", "vehicles", "paper_team"]
+    # The closed loop: the learned cascade of the released checkpoint, as users fly it.
+    keys = {
+        "worlds",
+        "dtype",
+        "mode",
+        "device",
+        "integrator",
+        "flight_wall_s",
+        "follower_steps_per_s",
+        "peak_rss_mb",
+    }
+    assert {(r["worlds"], r["dtype"]) for r in data["closed_loop"]} == {
+        (w, d) for w in (1, 2) for d in ("float64", "float32")
+    }
+    for r in data["closed_loop"]:
+        assert r.keys() >= keys and r["finite"] and r["integrator"] == "ros2w"
+        assert r["flight_wall_s"] > 0 and r["peak_rss_mb"] > 0
