@@ -186,6 +186,7 @@ def evaluate_cascades(
         progress=cb,
         n_worlds=2,
         strict=strict,
+        sim_options={"compile": cfg.sim.compile},
     )
     wall = time.perf_counter() - t0
     trajs = {"learned": flown[0], "model_based": flown[1]}

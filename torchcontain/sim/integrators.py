@@ -115,4 +115,5 @@ def ros2_step(
 
 #: Names accepted by the simulator. "ros2w" is ROS2 as a W-method with the exact Jacobian
 #: of each vehicle's own states only (block-diagonal): see ``TeamSimulator``.
-INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step, "ros2w": ros2_step}
+#: "exp2" is the exponential Rosenbrock-Euler method on the same blocks (``TeamSimulator``).
+INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step, "ros2w": ros2_step, "exp2": None}

@@ -61,6 +61,12 @@ class TeamSimulator(TeamDynamics):
         Step [s].
     w2_max : float or tensor broadcastable to (W, n_f), optional
         Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
+    exogenous_substeps : int
+        ``"ros2w"`` only: the leaders and the observers (an autonomous subsystem that no
+        follower feeds back into) are advanced by RK4 with this many substeps per step, and
+        the followers' Rosenbrock stages see them at the stage times (D26). The leaders'
+        dynamics amplify an integration error by up to ~1e8 over 20 s, so ROS2's explicit
+        second-order treatment of them (Heun) moved whole 20 s trajectories by metres.
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -82,6 +88,81 @@ class TeamSimulator(TeamDynamics):
         fol = o2 + 12 * i + torch.arange(12, device=device)
         ctl = o3 + n_c * i + torch.arange(n_c, device=device)
         return torch.cat([fol, ctl], dim=1)
+
+    def _exp2_step(self, t, x: torch.Tensor, controller, n_c: int) -> torch.Tensor:
+        """Exponential Rosenbrock-Euler step of the followers, RK4 substeps of the exogenous part.
+
+        Per follower (its own ``m = 12 + n_c`` states ``y``, rate ``F``, Jacobian block ``J``,
+        time derivative ``v = dF/dt`` along the leaders' and observers' motion):
+        ``y(t + h) = y + h phi1(h J) F + h^2 phi2(h J) v``, both phi terms read off one
+        ``matrix_exp`` of the ``(m + 2)``-square augmented matrix ``[[J, v, F], [0, 0, 1],
+        [0, 0, 0]]``. The linear part, which carries the stiff attitude loop (eigenvalues
+        near -3e7 1/s), is integrated exactly, so the stiff states follow their moving
+        quasi-steady state without the order reduction of Rosenbrock methods (D26); the
+        method is of order 2 with the exact Jacobian.
+        """
+        h = self.dt
+        W = x.shape[0]
+        o2 = 6 * (self.n_l + self.n_f)
+        blocks, rate = self._follower_blocks(t, x.transpose(0, 1), controller, n_c)
+        idx = self._vehicle_index(n_c, x.device)  # (n_f, m)
+        n_f, m = idx.shape
+        # dF/dt by a central difference in time, the exogenous states moved along their rate.
+        et = torch.finfo(x.dtype).eps ** (1.0 / 3.0)  # [s]: balances truncation and rounding
+        ends = []
+        for s in (et, -et):
+            xs = x.clone()
+            xs[:, :o2] = x[:, :o2] + s * rate.transpose(0, 1)[:, :o2]
+            ends.append(self._derivative(t + s, xs, controller, n_c)[0])
+        v = (ends[0] - ends[1]).transpose(0, 1)[idx] / (2.0 * et)  # (n_f, m, W)
+        F = rate[idx]  # (n_f, m, W)
+        M = x.new_zeros(W, n_f, m + 2, m + 2)
+        M[..., :m, :m] = blocks.permute(3, 0, 1, 2)
+        M[..., :m, m] = v.permute(2, 0, 1)
+        M[..., :m, m + 1] = F.permute(2, 0, 1)
+        M[..., m, m + 1] = 1.0
+        dy = torch.linalg.matrix_exp(h * M)[..., :m, m + 1]  # (W, n_f, m)
+        out = x.clone()
+        out[:, :o2] = self._exogenous_rk4(x[:, :o2], h)
+        cols = idx.reshape(-1)
+        out[:, cols] = x[:, cols] + dy.reshape(W, -1)
+        return out
+
+    def _exogenous_rk4(self, z: torch.Tensor, h: float) -> torch.Tensor:
+        """Leaders and observers ``z`` (W, 6 (n_l + n_f)) advanced by ``h`` (RK4 substeps)."""
+        W, o1 = z.shape[0], 6 * self.n_l
+
+        def rate(_t, z):
+            lead, obs = z[:, :o1].reshape(W, self.n_l, 6), z[:, o1:].reshape(W, self.n_f, 6)
+            xi_dot = self.leader_dynamics(obs) + self.observer_gain * self._obs_error(obs, lead)
+            return torch.cat([self.leader_dynamics(lead).reshape(W, -1), xi_dot.reshape(W, -1)], 1)
+
+        hs = h / self.exogenous_substeps
+        for _ in range(self.exogenous_substeps):
+            z = integrators.rk4_step(rate, 0.0, z, hs)
+        return z
+
+    def _follower_blocks(self, t, xT: torch.Tensor, controller, n_c: int):
+        """Each follower's Jacobian block of its own ``12 + n_c`` states by one-sided finite
+        differences in one evaluation on ``(13 + n_c) W`` worlds (see :meth:`block_solver`).
+        Returns ``(blocks (n_f, m, m, W), rate (n, W))``, the rate at ``xT`` itself."""
+        n, W = xT.shape
+        if self._fixed_W is not None and self._fixed_W != 1:
+            raise ValueError(
+                f'TeamSimulator: integrator "{self.integrator}" evaluates extra worlds and needs '
+                'parameters and graph shared by all worlds; use "ros2" for per-world parameters'
+            )
+        idx = self._vehicle_index(n_c, xT.device)  # (n_f, m)
+        n_f, m = idx.shape
+        eps = torch.finfo(xT.dtype).eps ** 0.5 * xT[idx].abs().clamp_min(1.0)  # (n_f, m, W)
+        X = xT.unsqueeze(0).repeat(m + 1, 1, 1)  # (m + 1, n, W)
+        cols = torch.arange(m, device=xT.device)
+        X[(cols + 1).unsqueeze(0).expand(n_f, m), idx] += eps
+        XT = X.permute(1, 0, 2).reshape(n, (m + 1) * W)
+        F = self._derivative(t, XT.transpose(0, 1), controller, n_c)[0].transpose(0, 1)
+        F = F.reshape(n, m + 1, W)
+        blocks = (F[idx][:, :, 1:] - F[idx][:, :, :1]) / eps.unsqueeze(1)  # (n_f, m, m, W)
+        return blocks, F[:, 0]
 
     def block_solver(self, t, xT: torch.Tensor, controller, n_c: int, h: float):
         """``r -> (I - gamma h W)^-1 r`` for the block-diagonal ``W`` of the "ros2w" integrator.
@@ -105,22 +186,9 @@ class TeamSimulator(TeamDynamics):
         (broadcasting their per-world tensors), and per-world parameters or graphs are not
         supported by "ros2w".
         """
-        n, W = xT.shape
-        if self._fixed_W is not None and self._fixed_W != 1:
-            raise ValueError(
-                'TeamSimulator: integrator "ros2w" evaluates extra worlds and needs parameters '
-                'and graph shared by all worlds; use "ros2" for per-world parameters'
-            )
-        idx = self._vehicle_index(n_c, xT.device)  # (n_f, m)
-        n_f, m = idx.shape
-        eps = torch.finfo(xT.dtype).eps ** 0.5 * xT[idx].abs().clamp_min(1.0)  # (n_f, m, W)
-        X = xT.unsqueeze(0).repeat(m + 1, 1, 1)  # (m + 1, n, W)
-        cols = torch.arange(m, device=xT.device)
-        X[(cols + 1).unsqueeze(0).expand(n_f, m), idx] += eps
-        XT = X.permute(1, 0, 2).reshape(n, (m + 1) * W)
-        F = self._derivative(t, XT.transpose(0, 1), controller, n_c)[0].transpose(0, 1)
-        F = F.reshape(n, m + 1, W)[idx]  # (n_f, m_row, m + 1, W)
-        blocks = (F[:, :, 1:] - F[:, :, :1]) / eps.unsqueeze(1)  # (n_f, m_row, m_col, W)
+        blocks, _ = self._follower_blocks(t, xT, controller, n_c)
+        idx = self._vehicle_index(n_c, xT.device)
+        m = blocks.shape[1]
         eye = torch.eye(m, dtype=xT.dtype, device=xT.device)
         lu, piv = torch.linalg.lu_factor(
             eye - (integrators.ROS2_GAMMA * h) * blocks.permute(3, 0, 1, 2)
@@ -183,11 +251,20 @@ class TeamSimulator(TeamDynamics):
             return self._rk4(t, x, controller, n_c, with_info)
         info = self._derivative(t, x, controller, n_c, True)[1] if with_info else None
         f = lambda tt, X: self._derivative(tt, X, controller, n_c)[0]
+        if self.integrator == "exp2":
+            return self._exp2_step(t, x, controller, n_c), info
         if self.integrator == "ros2w":
             xT = x.transpose(0, 1)
             solve_T = self.block_solver(t, xT, controller, n_c, h)
             solve = lambda r: solve_T(r.transpose(0, 1)).transpose(0, 1)
-            return integrators.ros2_step(f, t, x, h, solve=solve).contiguous(), info
+            # Leaders and observers: RK4 substeps; followers: ROS2 stages that see them at t
+            # and t + h (the exogenous part of each stage is the accurate value).
+            o2 = 6 * (self.n_l + self.n_f)
+            exo = self._exogenous_rk4(x[:, :o2], h)
+            k1 = solve(f(t, x))
+            k2 = solve(f(t + h, torch.cat([exo, (x + h * k1)[:, o2:]], 1)) - 2.0 * k1)
+            x_next = x[:, o2:] + (1.5 * h) * k1[:, o2:] + (0.5 * h) * k2[:, o2:]
+            return torch.cat([exo, x_next], 1), info
         J, f_t = self.jacobian(t, x, controller, n_c)
         return integrators.ros2_step(f, t, x, h, jac=(J, f_t)), info
 

@@ -78,6 +78,7 @@ class TeamDynamics:
         dt: float = 1e-3,
         w2_max=None,
         compile: bool | str = False,
+        exogenous_substeps: int = 4,
     ):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(
@@ -153,6 +154,16 @@ class TeamDynamics:
         self.w2_max = w2_max
         self._coeffs = follower_coefficients(params)  # batch (n_f,) or (W, n_f)
         self._compile = compile
+        if (
+            isinstance(exogenous_substeps, bool)
+            or not isinstance(exogenous_substeps, int)
+            or exogenous_substeps < 1
+        ):
+            raise ValueError(
+                "TeamSimulator: exogenous_substeps must be a positive int, got "
+                f"{exogenous_substeps!r}"
+            )
+        self.exogenous_substeps = exogenous_substeps
         self._compiled = {}
 
     # ------------------------------------------------------------------ layout

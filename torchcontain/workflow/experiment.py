@@ -333,6 +333,13 @@ class SimConfig:
         "",
     )
     dtype: Literal["float64", "float32"] = param("float64", "floating-point precision", "")
+    compile: bool = param(
+        False,
+        "torch.compile the evaluation flights' step: compiling costs minutes on 2 CPU cores, "
+        "then each step is many times faster (python -m train.bench, closed_loop records); "
+        "worth it for many or long flights, not for one",
+        "",
+    )
     threads: int = param(
         1,
         "CPU threads for torch (0 = torch's default). A paper team's tensors are "
