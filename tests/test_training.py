@@ -4,7 +4,9 @@ data-collection pipeline of torchcontain.experiments."""
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,6 +17,8 @@ from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.sim.graph import ObserverGainWarning
 from torchcontain.sim.observer import observer_error
 from torchcontain.workflow.config import ExperimentConfig
+
+CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
 
 
 def test_paper_graph_meets_the_observer_bound_and_gives_distinct_targets(paper_setup):
@@ -247,3 +251,41 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
         tr.fly(sc, pp, pa, cfg.control, sc.params.b_p, 0.1, 5e-3, "ros2w", n_worlds=3)
     with pytest.raises(ValueError, match="multiple"):
         pp(torch.zeros(3, 4, 6, dtype=torch.float64))
+
+
+@pytest.mark.slow
+def test_exp2_follows_the_cascade_transient_closer_than_ros2w():
+    """The released cascade's first 0.5 s (soft start, tilt-limited swings, observer start-up)
+    at the evaluation step 5 ms, against a 16x smaller step: the exponential integrator
+    (stiff linear part exact) is far closer than ROS2-W, whose stiff attitude lags its moving
+    quasi-steady state. Measured over 1 s: exp2 6.6e-4 m / 0.065 deg, ROS2-W 5.7e-2 m / 0.91 deg."""
+    from torchcontain.workflow.checkpoint import load_checkpoint
+
+    payload = load_checkpoint(CHECKPOINT, expected_keys=tr.CHECKPOINT_KEYS)
+    pol = tr.load_policies(payload)
+    b_hat = tr.estimates_b_p_hat(payload["estimates"])
+    cfg, sc = ExperimentConfig(), paper_scenario()
+
+    def flight(dt, integrator):
+        return tr.fly(
+            sc,
+            pol["position"],
+            pol["attitude"],
+            cfg.control,
+            b_hat,
+            0.5,
+            dt,
+            integrator,
+            record_dt=0.01,
+        )[0]
+
+    ref = flight(5e-3 / 16, "ros2w")
+    err = {}
+    for integ in ("exp2", "ros2w"):
+        f = flight(5e-3, integ)
+        err[integ] = (
+            np.abs(f["follower_pos"] - ref["follower_pos"]).max(),
+            np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max()),
+        )
+    assert err["exp2"][0] < 5e-3 and err["exp2"][1] < 0.5
+    assert err["exp2"][0] < 0.1 * err["ros2w"][0] and err["exp2"][1] < 0.3 * err["ros2w"][1]

@@ -13,7 +13,7 @@ import json
 
 import torch
 
-from torchcontain.experiments.bench import SECTIONS, BenchConfig, run
+from torchcontain.experiments.bench import OPT_IN_SECTIONS, SECTIONS, BenchConfig, run
 from train.common import run_main
 
 
@@ -61,6 +61,19 @@ def _format(report: dict) -> str:
                     f"{v['peak_sin_cos_per_s']:.3g} sin/s, {v['bandwidth_bytes_per_s']:.3g} B/s)"
                     + ("" if frac is None else f", best measured = {frac:.2f} of roof")
                 )
+    acc = report.get("accuracy")
+    if acc:
+        lines.append(
+            f"accuracy over {acc['duration_s']:g} s against ROS2-W at dt/8 "
+            f"(attitude claim {acc['reference']['attitude_error_max_deg_after_3s']:.4f} deg):"
+        )
+        for v in acc["variants"]:
+            lines.append(
+                f"  {v['integrator']:6} dt {v['dt']:g}: position diff {v['position_diff_max_m']:.2e} m "
+                f"({v['position_diff_max_m_after_3s']:.2e} after 3 s), attitude diff "
+                f"{v['attitude_diff_max_deg']:.2e} deg ({v['attitude_diff_max_deg_after_3s']:.2e}), "
+                f"attitude claim {v['attitude_error_max_deg_after_3s']:.4f} deg"
+            )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
     return "\n".join(lines)
@@ -85,7 +98,10 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--sections",
         default=None,
-        help="comma-separated subset of: " + ",".join(n for n, _ in SECTIONS),
+        help="comma-separated subset of: "
+        + ",".join(n for n, _ in SECTIONS)
+        + " (default: all of them), or the opt-in "
+        + ",".join(OPT_IN_SECTIONS),
     )
     args = ap.parse_args(argv)
     if args.device in (None, "all"):

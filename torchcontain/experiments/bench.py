@@ -609,6 +609,81 @@ def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
     return {"closed_loop": res}
 
 
+#: (integrator, step) pairs of the accuracy section, against ROS2-W at FLIGHT_DT / 8.
+ACCURACY_VARIANTS = (("ros2w", 5e-3), ("ros2w", 2.5e-3), ("exp2", 5e-3))
+
+
+def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
+    """Per-sample agreement of a 20 s flight of the released cascade with a small-step
+    reference (ROS2-W at ``FLIGHT_DT / 8``), and the claims each variant reports (D27).
+
+    Slow (the reference alone is 32000 steps, minutes on one CPU core): not in the default
+    sections; ``python -m train.bench --sections accuracy``.
+    """
+    from torchcontain.experiments import (
+        CHECKPOINT_KEYS,
+        estimates_b_p_hat,
+        fly,
+        load_policies,
+        paper_scenario,
+    )
+    from torchcontain.experiments.evaluation import world_metrics
+    from torchcontain.workflow.checkpoint import load_checkpoint
+    from torchcontain.workflow.config import ExperimentConfig, from_dict
+
+    payload = load_checkpoint(cfg.checkpoint, expected_keys=CHECKPOINT_KEYS)
+    c = from_dict(ExperimentConfig, payload["config"])
+    pol, b_hat = load_policies(payload), estimates_b_p_hat(payload["estimates"])
+    duration = 2.0 if cfg.quick else FLIGHT_S
+    claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
+
+    def flight(integrator, dt):
+        t0 = time.perf_counter()
+        tr = fly(
+            paper_scenario(),
+            pol["position"],
+            pol["attitude"],
+            c.control,
+            b_hat,
+            duration,
+            dt,
+            integrator,
+            record_dt=0.01,
+        )[0]
+        return tr, time.perf_counter() - t0
+
+    ref, wall = flight("ros2w", FLIGHT_DT / 8)
+    out = {
+        "duration_s": duration,
+        "reference": {
+            "integrator": "ros2w",
+            "dt": FLIGHT_DT / 8,
+            "wall_s": wall,
+            **{k: world_metrics(ref)[k] for k in claims},
+        },
+        "variants": [],
+    }
+    late = ref["t"] >= 3.0
+    for integrator, dt in ACCURACY_VARIANTS:
+        tr, wall = flight(integrator, dt)
+        dp = np.abs(tr["follower_pos"] - ref["follower_pos"]).max(axis=(1, 2))
+        da = np.degrees(np.abs(tr["follower_att"] - ref["follower_att"]).max(axis=(1, 2)))
+        m = world_metrics(tr)
+        out["variants"].append(
+            {
+                "integrator": integrator,
+                "dt": dt,
+                "wall_s": wall,
+                "position_diff_max_m": float(dp.max()),
+                "attitude_diff_max_deg": float(da.max()),
+                "position_diff_max_m_after_3s": float(dp[late].max()) if late.any() else math.nan,
+                "attitude_diff_max_deg_after_3s": float(da[late].max()) if late.any() else math.nan,
+                **{k: m[k] for k in claims},
+            }
+        )
+    return {"accuracy": out}
+
+
 #: (name, function) pairs run in order; each returns a dict merged into the report.
 SECTIONS = [
     ("closed_loop", bench_closed_loop),
@@ -619,6 +694,10 @@ SECTIONS = [
     ("roofline", bench_roofline),
     ("learner", bench_learner_section),
 ]
+
+
+#: Sections run only when asked for by name (``--sections``).
+OPT_IN_SECTIONS = {"accuracy": bench_accuracy}
 
 
 def run(cfg: BenchConfig, log=print) -> dict:
@@ -637,7 +716,8 @@ def run(cfg: BenchConfig, log=print) -> dict:
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "section_seconds": {},
     }
-    for name, fn in SECTIONS:
+    chosen = SECTIONS + [(n, f) for n, f in OPT_IN_SECTIONS.items() if n in cfg.sections]
+    for name, fn in chosen:
         if cfg.sections and name not in cfg.sections:
             continue
         t0 = time.perf_counter()

@@ -50,19 +50,20 @@ class TeamSimulator(TeamDynamics):
         ``d(t, W, n_f, dtype, device) -> (d_p [N], d_theta [N m])``, each (W, n_f, 3).
     observer_gain : float
         ``varrho_l`` of eq. (7) [1/s].
-    integrator : {"rk4", "ros2", "ros2w"}
+    integrator : {"rk4", "ros2", "ros2w", "exp2"}
         Explicit RK4; the L-stable Rosenbrock ROS2 with the exact per-world Jacobian
         of the whole closed loop (leaders, observers, followers, controller state); or
         ROS2 as a W-method with each follower's own Jacobian block only
         (:meth:`block_solver`, finite-difference blocks from one batched evaluation):
         still order 2 and stable on the stiff vehicle modes, and much cheaper than the
-        full forward-mode Jacobian (one JVP per team state).
+        full forward-mode Jacobian (one JVP per team state); or ``"exp2"``, the exponential
+        Rosenbrock-Euler method on the same blocks (:meth:`_exp2_step`, D27).
     dt : float
         Step [s].
     w2_max : float or tensor broadcastable to (W, n_f), optional
         Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
     exogenous_substeps : int
-        ``"ros2w"`` only: the leaders and the observers (an autonomous subsystem that no
+        ``"ros2w"`` and ``"exp2"``: the leaders and the observers (an autonomous subsystem that no
         follower feeds back into) are advanced by RK4 with this many substeps per step, and
         the followers' Rosenbrock stages see them at the stage times (D26). The leaders'
         dynamics amplify an integration error by up to ~1e8 over 20 s, so ROS2's explicit

@@ -322,8 +322,11 @@ class SimConfig:
     integrator: Literal[tuple(INTEGRATORS)] = param(
         "ros2w",
         "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
-        "per-vehicle Jacobian blocks, fast), 'ros2' (full exact Jacobian) or 'rk4' "
-        "(explicit: unstable with the learned attitude loop)",
+        "per-vehicle Jacobian blocks, robust), 'exp2' (exponential Rosenbrock-Euler on the same "
+        "blocks: the stiff attitude loop exact, ~80x closer to a small-step reference through "
+        "the paper's start-up transient at 5 ms, but less robust to abrupt stiff transients; "
+        "D27), 'ros2' (full exact Jacobian) or 'rk4' (explicit: unstable with the learned "
+        "attitude loop)",
         "",
     )
     record_every: int = param(
