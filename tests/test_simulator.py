@@ -481,15 +481,14 @@ def test_compiled_rollout_equals_eager():
 
 # ---------------------------------------------------------------------- ROS2-W's exogenous part
 def test_ros2w_integrates_leaders_and_observers_to_rk4_accuracy():
-    """ROS2-W advances the leaders and observers (no follower feeds back into them) by RK4
-    substeps: against Radau (rtol 1e-10) they are exact to rounding / RK4's error, while the
-    followers carry the Rosenbrock method's second-order error."""
+    """ROS2-W advances the leaders and observers (no follower feeds back into them) by RK4:
+    against Radau (rtol 1e-10) they carry RK4's fourth-order error only, while the followers
+    carry the Rosenbrock method's second-order error."""
     sim = paper_sim(integrator="ros2w", dt=5e-3)
     ctrl = HoverPD(sim)
     s0 = paper_state(sim, 1)
     traj = sim.rollout(s0, ctrl, 0.5, record_every=10)
     err = block_relative_error(traj, scipy_reference(sim, s0, ctrl, traj.t.numpy(), "Radau"))
-    # Measured: leaders 4.4e-15, observers 7.2e-9, followers 3.3e-3 (Heun on the exogenous part,
-    # as before: observers ~1e-3).
-    assert err["leaders"] < 5e-14 and err["observers"] < 5e-8
-    assert err["followers"] < 2e-2
+    # Measured (relative to each part's scale): leaders 1.1e-12, observers 2.0e-6, followers 3.3e-3.
+    assert err["leaders"] < 1e-11 and err["observers"] < 2e-5
+    assert err["followers"] < 3e-2

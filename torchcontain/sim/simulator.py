@@ -64,7 +64,8 @@ class TeamSimulator(TeamDynamics):
         Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
     exogenous_substeps : int
         ``"ros2w"`` and ``"exp2"``: the leaders and the observers (an autonomous subsystem that no
-        follower feeds back into) are advanced by RK4 with this many substeps per step, and
+        follower feeds back into) are advanced by RK4 with this many substeps per step (1:
+        RK4 at the step; on the paper team its error is ~1e-10 m of leader position at 3 s), and
         the followers' Rosenbrock stages see them at the stage times (D26). The leaders'
         dynamics amplify an integration error by up to ~1e8 over 20 s, so ROS2's explicit
         second-order treatment of them (Heun) moved whole 20 s trajectories by metres.

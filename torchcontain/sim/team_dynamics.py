@@ -78,7 +78,7 @@ class TeamDynamics:
         dt: float = 1e-3,
         w2_max=None,
         compile: bool | str = False,
-        exogenous_substeps: int = 4,
+        exogenous_substeps: int = 1,
     ):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(
