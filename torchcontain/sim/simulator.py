@@ -100,7 +100,7 @@ class TeamSimulator(TeamDynamics):
         ``matrix_exp`` of the ``(m + 2)``-square augmented matrix ``[[J, v, F], [0, 0, 1],
         [0, 0, 0]]``. The linear part, which carries the stiff attitude loop (eigenvalues
         near -3e7 1/s), is integrated exactly, so the stiff states follow their moving
-        quasi-steady state without the order reduction of Rosenbrock methods (D26); the
+        quasi-steady state without the order reduction of Rosenbrock methods (D27); the
         method is of order 2 with the exact Jacobian.
         """
         h = self.dt
@@ -419,6 +419,7 @@ class TeamSimulator(TeamDynamics):
         x = state0.pack()
         rec_t, rec_x, rec_i = [], [], []
         lost: dict[int, NonFiniteStateError] = {}  # world -> what made it non-finite
+        lost_mask = torch.zeros(state0.leaders.shape[0], dtype=torch.bool, device=self.device)
         k = 0
         last_good = (0, x)
         while k < n_steps:
@@ -433,14 +434,13 @@ class TeamSimulator(TeamDynamics):
                 x = advance(times(k + 1), x, n_rest, controller, n_c)
             k += n_here
             ok = torch.isfinite(x).all(1)
-            new_bad = ok.logical_not() & torch.tensor(
-                [w not in lost for w in range(x.shape[0])], device=x.device
-            )
+            new_bad = ok.logical_not() & ~lost_mask
             if bool(new_bad.any()):
                 if strict:
                     raise self._locate_nonfinite(last_good, k, x, controller, n_c, t0)
                 for w in new_bad.nonzero().flatten().tolist():
                     lost[w] = self._locate_nonfinite(last_good, k, x, controller, n_c, t0, world=w)
+                lost_mask |= new_bad
                 x = x.clone()
                 x[list(lost)] = float("nan")
             last_good = (k, x)
