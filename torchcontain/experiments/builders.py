@@ -36,7 +36,7 @@ def make_simulator(
     """The environment: the only place (with :func:`model_based_gains`) that reads the plant.
 
     ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
-    ``jacobian_every``, ``compile``).
+    ``exogenous_substeps``, ``compile``).
     """
     return TeamSimulator(
         scenario.params,

@@ -113,7 +113,7 @@ def ros2_step(
     return x + (1.5 * h) * k1 + (0.5 * h) * k2
 
 
-#: Names accepted by the simulator. "ros2w" is ROS2 as a W-method with the exact Jacobian
-#: of each vehicle's own states only (block-diagonal): see ``TeamSimulator``.
-#: "exp2" is the exponential Rosenbrock-Euler method on the same blocks (``TeamSimulator``).
-INTEGRATORS = {"rk4": rk4_step, "ros2": ros2_step, "ros2w": ros2_step, "exp2": None}
+#: Names accepted by the simulator: explicit RK4, ROS2 with the full Jacobian, ROS2 as a
+#: W-method with each follower's own Jacobian block ("ros2w"), and the exponential
+#: Rosenbrock-Euler method on the same blocks ("exp2"); see ``TeamSimulator``.
+INTEGRATORS = ("rk4", "ros2", "ros2w", "exp2")

@@ -319,7 +319,7 @@ class SimConfig:
         "s",
     )
     duration: float = param(20.0, "simulated time of an evaluation run", "s")
-    integrator: Literal[tuple(INTEGRATORS)] = param(
+    integrator: Literal[INTEGRATORS] = param(
         "ros2w",
         "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
         "per-vehicle Jacobian blocks, robust), 'exp2' (exponential Rosenbrock-Euler on the same "
