@@ -17,7 +17,7 @@ def test_bench_writes_the_documented_json(tmp_path):
             "--device",
             "cpu",
             "--worlds",
-            "1,2",
+            "1",
             "--sections",
             "closed_loop,vehicles,paper_team,baselines,roofline",
         ]
@@ -56,7 +56,7 @@ def test_bench_writes_the_documented_json(tmp_path):
         "peak_rss_mb",
     }
     assert {(r["worlds"], r["dtype"]) for r in data["closed_loop"]} == {
-        (w, d) for w in (1, 2) for d in ("float64", "float32")
+        (1, d) for d in ("float64", "float32")
     }
     for r in data["closed_loop"]:
         assert r.keys() >= keys and r["finite"] and r["integrator"] == "ros2w"

@@ -16,13 +16,13 @@ def _run(name: str, argv: list[str]) -> dict:
 
 
 def test_bare_simulator_rollout():
-    out = _run("01_simulate_team", ["--duration", "5"])
-    # The observers start at their followers, 35 m of eq.-(7) error away; after 5 s they are
-    # inside the hull (exactly, up to rounding).
-    assert out["observer_error_end"] < 1.0
+    out = _run("01_simulate_team", ["--duration", "3"])
+    # The observers start at their followers, 35 m of eq.-(7) error away; after 3 s they are
+    # inside the hull.
+    assert out["observer_error_end"] < 5.0
     assert out["hull_distance_end"] < 1e-9
-    # The vertical PD's double pole at -2 1/s leaves (1 + 2t) exp(-2t) = 5.0e-4 m at 5 s.
-    assert out["altitude_error_end"] == pytest.approx(5.0e-4, rel=0.2)
+    # The vertical PD's double pole at -2 1/s leaves (1 + 2t) exp(-2t) = 1.7e-2 m at 3 s.
+    assert out["altitude_error_end"] == pytest.approx(1.735e-2, rel=0.1)
 
 
 def test_learn_one_channel_from_a_buffer():

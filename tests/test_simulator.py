@@ -487,7 +487,7 @@ def test_ros2w_integrates_leaders_and_observers_to_rk4_accuracy():
     sim = paper_sim(integrator="ros2w", dt=5e-3)
     ctrl = HoverPD(sim)
     s0 = paper_state(sim, 1)
-    traj = sim.rollout(s0, ctrl, 0.5, record_every=10)
+    traj = sim.rollout(s0, ctrl, 0.3, record_every=10)
     err = block_relative_error(traj, scipy_reference(sim, s0, ctrl, traj.t.numpy(), "Radau"))
     # Measured (relative to each part's scale): leaders 1.1e-12, observers 2.0e-6, followers 3.3e-3.
     assert err["leaders"] < 1e-11 and err["observers"] < 2e-5

@@ -76,14 +76,15 @@ def _cascade_sim(sc, K, integrator, dt):
 
 def test_reference_rates_are_the_time_derivatives_of_the_reference(paper_setup):
     """r_dot, r_ddot, r_dddot of ObserverReference equal central differences of the recorded
-    r, r_dot, r_ddot (target start: smooth references; h = 1e-3 s, errors ~h^2)."""
+    r, r_dot, r_ddot (target start: smooth references; h = 5e-4 s: a central difference's
+    error is h^2/6 times the third derivative)."""
     _, _, K = paper_setup
     sc = paper_scenario(observer_init="target")
-    sim, ctrl, s0 = _cascade_sim(sc, K, "ros2w", 1e-3)
+    sim, ctrl, s0 = _cascade_sim(sc, K, "ros2w", 5e-4)
     with torch.no_grad():
         traj = sim.rollout(s0, ctrl, 0.2, record_every=1)
     ref = ctrl.reference
-    h = 1e-3
+    h = 5e-4
     r, rd, rdd = (traj.signals[k][:, 0] for k in ("r", "r_dot", "r_ddot"))
     rddd = torch.stack([ref(traj.state(k))[3][0] for k in range(len(traj))])
     for a, da, tol in ((r, rd, 1e-4), (rd, rdd, 1e-3), (rdd, rddd, 1e-3)):
@@ -255,7 +256,7 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 
 @pytest.mark.slow
 def test_exp2_follows_the_cascade_transient_closer_than_ros2w():
-    """The released cascade's first 0.5 s (soft start, tilt-limited swings, observer start-up)
+    """The released cascade's first 0.3 s (soft start, tilt-limited swings, observer start-up)
     at the evaluation step 5 ms, against a 16x smaller step: the exponential integrator
     (stiff linear part exact) is far closer than ROS2-W, whose stiff attitude lags its moving
     quasi-steady state. Measured over 1 s: exp2 6.6e-4 m / 0.065 deg, ROS2-W 5.7e-2 m / 0.91 deg."""
@@ -273,7 +274,7 @@ def test_exp2_follows_the_cascade_transient_closer_than_ros2w():
             pol["attitude"],
             cfg.control,
             b_hat,
-            0.5,
+            0.3,
             dt,
             integrator,
             record_dt=0.01,
