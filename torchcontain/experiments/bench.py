@@ -504,6 +504,18 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
 FLIGHT_DT, FLIGHT_S = 5e-3, 20.0
 
 
+def _released_cascade(checkpoint: str, dtype: torch.dtype = torch.float64, device="cpu"):
+    """``(config, policies, b_p_hat)`` of a training checkpoint, as ``train.evaluate`` loads them."""
+    from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
+    from torchcontain.workflow.checkpoint import load_checkpoint
+    from torchcontain.workflow.config import ExperimentConfig, from_dict
+
+    payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
+    cfg = from_dict(ExperimentConfig, payload["config"])
+    pol = load_policies(payload, dtype=dtype, device=device)
+    return cfg, pol, estimates_b_p_hat(payload["estimates"], dtype=dtype, device=device)
+
+
 def closed_loop_record(
     checkpoint: str,
     worlds: int,
@@ -524,26 +536,13 @@ def closed_loop_record(
     """
     import resource
 
-    from torchcontain.experiments import (
-        CHECKPOINT_KEYS,
-        estimates_b_p_hat,
-        initial_state,
-        load_policies,
-        make_cascade,
-        make_simulator,
-        paper_scenario,
-    )
-    from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, from_dict
+    from torchcontain.experiments import initial_state, make_cascade, make_simulator, paper_scenario
 
     if threads:
         torch.set_num_threads(threads)
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
-    payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
-    cfg = from_dict(ExperimentConfig, payload["config"])
-    pol = load_policies(payload, dtype=dt_, device=device)
-    b_hat = estimates_b_p_hat(payload["estimates"], dtype=dt_, device=device)
+    cfg, pol, b_hat = _released_cascade(checkpoint, dt_, device)
     sc = paper_scenario(dtype=dt_, device=device)
     sim = make_simulator(sc, FLIGHT_DT, "ros2w", compile=(mode == "compiled"))
     ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
@@ -620,20 +619,10 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     Slow (the reference alone is 32000 steps, minutes on one CPU core): not in the default
     sections; ``python -m train.bench --sections accuracy``.
     """
-    from torchcontain.experiments import (
-        CHECKPOINT_KEYS,
-        estimates_b_p_hat,
-        fly,
-        load_policies,
-        paper_scenario,
-    )
+    from torchcontain.experiments import fly, paper_scenario
     from torchcontain.experiments.evaluation import world_metrics
-    from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, from_dict
 
-    payload = load_checkpoint(cfg.checkpoint, expected_keys=CHECKPOINT_KEYS)
-    c = from_dict(ExperimentConfig, payload["config"])
-    pol, b_hat = load_policies(payload), estimates_b_p_hat(payload["estimates"])
+    c, pol, b_hat = _released_cascade(cfg.checkpoint)
     duration = 2.0 if cfg.quick else FLIGHT_S
     claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
 

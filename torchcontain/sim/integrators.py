@@ -67,6 +67,7 @@ def ros2_step(
     h: float,
     jac: tuple[torch.Tensor, torch.Tensor] | None = None,
     solve: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    stage: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """One step of the L-stable Rosenbrock method ROS2 (order 2).
 
@@ -88,6 +89,10 @@ def ros2_step(
         choice (e.g. a block-diagonal part of the Jacobian); then ``jac`` is ignored and
         ``f_t`` is taken as 0. ROS2 keeps order 2 for *any* ``W`` (it is a W-method: with
         ``W = 0`` it is Heun's method), and it is stable for stiff modes that ``W`` contains.
+    stage : callable, optional
+        Applied to the second stage's state ``x + h k1`` before ``f`` is evaluated there, e.g.
+        to put in components that another scheme advances more accurately (the simulator's
+        leaders and observers, D26).
 
     Returns
     -------
@@ -109,7 +114,8 @@ def ros2_step(
 
     # Autonomised form (t' = 1): the time column of the Jacobian adds +-gamma*h*f_t.
     k1 = solve(f(t, x) + gh * f_t)
-    k2 = solve(f(t + h, x + h * k1) - 2.0 * k1 - gh * f_t)
+    x2 = x + h * k1
+    k2 = solve(f(t + h, x2 if stage is None else stage(x2)) - 2.0 * k1 - gh * f_t)
     return x + (1.5 * h) * k1 + (0.5 * h) * k2
 
 

@@ -136,7 +136,7 @@ class TeamSimulator(TeamDynamics):
 
         def rate(_t, z):
             lead, obs = z[:, :o1].reshape(W, self.n_l, 6), z[:, o1:].reshape(W, self.n_f, 6)
-            xi_dot = self.leader_dynamics(obs) + self.observer_gain * self._obs_error(obs, lead)
+            xi_dot = self.observer_rate(TeamState(lead, obs, None, None))
             return torch.cat([self.leader_dynamics(lead).reshape(W, -1), xi_dot.reshape(W, -1)], 1)
 
         hs = h / self.exogenous_substeps
@@ -263,10 +263,8 @@ class TeamSimulator(TeamDynamics):
             # and t + h (the exogenous part of each stage is the accurate value).
             o2 = 6 * (self.n_l + self.n_f)
             exo = self._exogenous_rk4(x[:, :o2], h)
-            k1 = solve(f(t, x))
-            k2 = solve(f(t + h, torch.cat([exo, (x + h * k1)[:, o2:]], 1)) - 2.0 * k1)
-            x_next = x[:, o2:] + (1.5 * h) * k1[:, o2:] + (0.5 * h) * k2[:, o2:]
-            return torch.cat([exo, x_next], 1), info
+            with_exo = lambda y: torch.cat([exo, y[:, o2:]], 1)
+            return with_exo(integrators.ros2_step(f, t, x, h, solve=solve, stage=with_exo)), info
         J, f_t = self.jacobian(t, x, controller, n_c)
         return integrators.ros2_step(f, t, x, h, jac=(J, f_t)), info
 
