@@ -59,5 +59,5 @@ def test_bench_writes_the_documented_json(tmp_path):
         (1, d) for d in ("float64", "float32")
     }
     for r in data["closed_loop"]:
-        assert r.keys() >= keys and r["finite"] and r["integrator"] == "ros2w"
+        assert r.keys() >= keys and r["finite"] and r["integrator"] == "radau5"
         assert r["flight_wall_s"] > 0 and r["peak_rss_mb"] > 0

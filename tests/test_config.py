@@ -270,7 +270,7 @@ def test_literal_choice_error():
     with pytest.raises(
         ConfigError,
         match=r"^sim\.integrator: expected one of 'rk4', 'ros2', "
-        r"'ros2w', 'exp2', got 'rk5'",
+        r"'ros2w', 'exp2', 'radau5', got 'rk5'",
     ):
         load_config(ExperimentConfig, None, ["sim.integrator=rk5"])
 

@@ -697,6 +697,26 @@ def test_cascade_in_team_simulator_ros2():
 # --------------------------------------------------------------------------------------
 
 
+def test_knee_function_leaves_the_identity_with_six_continuous_derivatives():
+    """``_knee(s) = s (1 + s^6)^(-1/6) = s - s^7 / 6 + ...``: derivatives 1, 0, ..., 0 at
+    s = 0 (so the soft limit is C^6 at its knee), the seventh -7!/6 = -840 (so it is not C^7);
+    increasing and below 1 beyond."""
+    from torch.func import grad
+
+    from torchcontain.control.reference import _knee
+
+    f = lambda s: _knee(s)
+    derivs = []
+    for _ in range(7):
+        f = grad(f)
+        derivs.append(float(f(torch.tensor(0.0, dtype=torch.float64))))
+    assert derivs[:6] == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert derivs[6] == pytest.approx(-840.0, rel=1e-12)
+    s = torch.linspace(0.0, 50.0, 2001, dtype=torch.float64)
+    y = _knee(s)
+    assert (y.diff() > 0).all() and (y < 1.0).all() and y[-1] > 1.0 - 1e-10
+
+
 def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
     from torchcontain.control.reference import attitude_reference
 

@@ -184,3 +184,45 @@ def test_jacobian_matches_per_world_jacfwd():
         Jw = torch.func.jacfwd(lambda y: sim.rhs(0.3, y.unsqueeze(0), ctrl)[0])(x[w])
         torch.testing.assert_close(J[w], Jw, rtol=1e-12, atol=1e-9)
     assert f_t.abs().max() == 0  # nothing depends on t explicitly here
+
+
+def test_radau_tableau_has_order_five_and_stage_order_three():
+    """Radau IIA with s = 3: B(5) (weights = last row), C(3), and c = row sums of A."""
+    A = np.array(integrators.RADAU_A)
+    c = np.array(integrators.RADAU_C)
+    b = A[-1]
+    np.testing.assert_allclose(A.sum(1), c, rtol=0, atol=1e-15)
+    for k in range(1, 6):
+        assert abs(b @ c ** (k - 1) - 1.0 / k) < 1e-15, k
+    for k in range(1, 4):
+        np.testing.assert_allclose(A @ c ** (k - 1), c**k / k, rtol=0, atol=1e-15)
+    # The right Radau nodes: the roots of the Radau polynomial of degree 3 on [0, 1].
+    np.testing.assert_allclose(c[:2], [(4 - 6**0.5) / 10, (4 + 6**0.5) / 10], rtol=1e-15)
+
+
+def test_radau5_simulator_matches_scipy_radau_on_the_stiff_nonlinear_team():
+    """Radau IIA on the followers (simplified Newton, finite-difference blocks) at a 5x larger
+    step than ROS2's test above, against scipy's Radau (rtol 1e-12, exact Jacobian).
+    Measured: 6.5e-10 relative at dt = 5e-3 (ROS2-W: 9.1e-7 at dt = 1e-3)."""
+    sim, s0, ctrl = stiff_team("ros2")
+    T = 0.5
+    sim5, _, _ = stiff_team("radau5", dt=5e-3)
+    traj = sim5.rollout(s0, ctrl, T, record_every=25)
+    x0 = s0.pack()[0].numpy()
+    rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
+    jac = lambda t, y: sim.jacobian(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0][0].numpy()
+    ref = solve_ivp(
+        rhs, (0.0, T), x0, method="Radau", rtol=1e-12, atol=1e-14, jac=jac, t_eval=traj.t.numpy()
+    )
+    assert ref.success
+    X = torch.stack([traj.state(k).pack()[0] for k in range(len(traj))]).numpy()
+    err = np.abs(X - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
+    assert err.max() <= 5e-9, err
+
+
+def test_newton_iterations_are_checked():
+    P = QuadrotorParams.paper(n_followers=2)
+    A = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="newton_iterations must be a positive int"):
+            TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)

@@ -492,3 +492,15 @@ def test_ros2w_integrates_leaders_and_observers_to_rk4_accuracy():
     # Measured (relative to each part's scale): leaders 1.1e-12, observers 2.0e-6, followers 3.3e-3.
     assert err["leaders"] < 1e-11 and err["observers"] < 2e-5
     assert err["followers"] < 3e-2
+
+
+def test_radau5_integrates_the_paper_team_to_high_order():
+    """Radau IIA (order 5, stiffly accurate) at the same 5 ms: followers ~1e5 closer to
+    Radau than ROS2-W's above; the leaders and observers go by RK4 to the three nodes.
+    Measured: leaders 2.2e-14, observers 6.4e-8, followers 4.3e-8."""
+    sim = paper_sim(integrator="radau5", dt=5e-3)
+    ctrl = HoverPD(sim)
+    s0 = paper_state(sim, 1)
+    traj = sim.rollout(s0, ctrl, 0.3, record_every=10)
+    err = block_relative_error(traj, scipy_reference(sim, s0, ctrl, traj.t.numpy(), "Radau"))
+    assert err["leaders"] < 2e-13 and err["observers"] < 6e-7 and err["followers"] < 4e-7

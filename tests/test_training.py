@@ -255,38 +255,49 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 
 
 @pytest.mark.slow
-def test_exp2_follows_the_cascade_transient_closer_than_ros2w():
-    """The released cascade's first 0.3 s (soft start, tilt-limited swings, observer start-up)
-    at the evaluation step 5 ms, against a 16x smaller step: the exponential integrator
-    (stiff linear part exact) is far closer than ROS2-W, whose stiff attitude lags its moving
-    quasi-steady state. Measured over 1 s: exp2 6.6e-4 m / 0.065 deg, ROS2-W 5.7e-2 m / 0.91 deg."""
+def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
+    """The released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
+    limit entered at 0.29 s and left at 0.96 s) under Radau IIA at the evaluation step 5 ms
+    against 2.5 ms, at every 10 ms sample. Measured: 3.1e-7 m and 1.5e-5 deg; the 2.5 ms
+    flight is itself ~20x closer to a 1.25 ms one (1.7e-8 m, 8.3e-7 deg), so the difference
+    is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
+    accuracy (D27)."""
     from torchcontain.workflow.checkpoint import load_checkpoint
 
     payload = load_checkpoint(CHECKPOINT, expected_keys=tr.CHECKPOINT_KEYS)
     pol = tr.load_policies(payload)
     b_hat = tr.estimates_b_p_hat(payload["estimates"])
     cfg, sc = ExperimentConfig(), paper_scenario()
+    assert cfg.sim.integrator == "radau5" and cfg.sim.dt == 5e-3
 
-    def flight(dt, integrator):
-        return tr.fly(
-            sc,
-            pol["position"],
-            pol["attitude"],
+    def flight(dt):
+        pp, pa = pol["position"], pol["attitude"]
+        return tr.fly(sc, pp, pa, cfg.control, b_hat, 1.2, dt, "radau5")[0]
+
+    f, ref = flight(5e-3), flight(2.5e-3)
+    dp = np.abs(f["follower_pos"] - ref["follower_pos"]).max()
+    da = np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max())
+    assert f["tilt_limited"].any()  # the window holds the knee crossings
+    assert dp <= 3e-6 and da <= 1e-4, (dp, da)
+
+
+def test_radau5_stacked_stages_equal_stage_by_stage(paper_setup):
+    """The cascade accepts per-world times, so Radau's three stages are one evaluation on 3 W
+    worlds; turning that off (stage by stage, as for any other controller) gives the same
+    flight up to rounding (measured 2e-11 relative after 0.2 s)."""
+    cfg, sc, K = paper_setup
+    out = []
+    for stacked in (True, False):
+        sim = tr.make_simulator(sc, 5e-3, "radau5")
+        ctrl = tr.make_cascade(
+            sim,
+            LinearPolicy(K["position"]),
+            LinearPolicy(K["attitude"]),
             cfg.control,
-            b_hat,
-            0.3,
-            dt,
-            integrator,
-            record_dt=0.01,
-        )[0]
-
-    ref = flight(5e-3 / 16, "ros2w")
-    err = {}
-    for integ in ("exp2", "ros2w"):
-        f = flight(5e-3, integ)
-        err[integ] = (
-            np.abs(f["follower_pos"] - ref["follower_pos"]).max(),
-            np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max()),
+            sc.params.b_p,
         )
-    assert err["exp2"][0] < 5e-3 and err["exp2"][1] < 0.5
-    assert err["exp2"][0] < 0.1 * err["ros2w"][0] and err["exp2"][1] < 0.3 * err["ros2w"][1]
+        assert ctrl.accepts_world_time
+        ctrl.accepts_world_time = stacked
+        s = tr.initial_state(sim, sc, ctrl, n_worlds=2)
+        out.append(sim.advance(0.0, s, ctrl, 40).pack())
+    assert (out[0] - out[1]).abs().max() <= 1e-9 * out[1].abs().max()

@@ -318,6 +318,12 @@ class CascadeController(nn.Module):
         self.exploration_attitude = exploration_attitude
         self.n_states = 0 if prefilter is None else prefilter.n_states
         self.uses_accelerometer = attitude_reference == "exact"
+        # Per-world times ``t`` of shape (W, 1, 1) (the simulator stacks Radau stages as
+        # worlds) reach only the soft start and the reference rate; user time signals might
+        # not broadcast, so their presence turns the stacking off.
+        self.accepts_world_time = (
+            exploration_position is None and exploration_attitude is None and not callable(yaw_ref)
+        )
         if self.uses_accelerometer and reference is None:
             raise ValueError(
                 f"{where}: attitude_reference='exact' needs a reference with exact rates "
@@ -385,7 +391,7 @@ class CascadeController(nn.Module):
         against ~0.1 ms for the map itself (D3)."""
         h = time_step_fd(x.dtype)
         W = x.shape[0]
-        tt = torch.cat(((t + h).expand(W), (t - h).expand(W))).view(2 * W, 1, 1)
+        tt = torch.cat(((t + h).expand(W, 1, 1), (t - h).expand(W, 1, 1)))
         two = lambda a, b: torch.cat((a, b), dim=0)  # noqa: E731
         dp = two(delta_p + h * delta_p_dot, delta_p - h * delta_p_dot)
         rdd = two(r_ddot + h * r_dddot, r_ddot - h * r_dddot)

@@ -125,15 +125,28 @@ def _check_limits(
         raise ValueError(f"{where}: {knee_name} must lie in (0, 1) or be None, got {knee!r}")
 
 
+#: Order ``n`` of the soft limits' knee function ``s (1 + s^n)^(-1/n)``: C^n at the knee.
+KNEE_ORDER = 6
+
+
+def _knee(s: torch.Tensor) -> torch.Tensor:
+    """``s (1 + s^n)^(-1/n)`` for ``s >= 0``: ``s - s^(n+1) / n + ...``, so it leaves the identity
+    with its first ``n`` derivatives continuous, is increasing and tends to 1. (A tanh knee is
+    only C^2: its third derivative jumps, and a stiffly accurate integrator then drops to low
+    order at every knee crossing, D6.)"""
+    s = s.clamp_min(0.0)
+    return s * (1.0 + s.pow(KNEE_ORDER)).pow(-1.0 / KNEE_ORDER)
+
+
 def _upper(x: torch.Tensor, limit, knee: float | None):
-    """``min(x, limit)``, or with ``knee`` the C2 soft version: ``x`` up to ``knee * limit``,
-    then ``k + (limit - k) tanh((x - k) / (limit - k))`` (slope 1 and curvature 0 at the
-    knee ``k``; approaches ``limit`` from below). Returns ``(y, active)``."""
+    """``min(x, limit)``, or with ``knee`` the smooth version: ``x`` up to ``knee * limit``, then
+    ``k + (limit - k) _knee((x - k) / (limit - k))`` (C^6 at the knee ``k``; approaches
+    ``limit`` from below). Returns ``(y, active)``."""
     if knee is None:
         return torch.minimum(x, limit), x > limit
     k = knee * limit
     w = limit - k
-    return torch.where(x > k, k + w * torch.tanh((x - k) / w), x), x > k
+    return torch.where(x > k, k + w * _knee((x - k) / w), x), x > k
 
 
 def _lower(x: torch.Tensor, limit, knee: float | None):
@@ -143,7 +156,7 @@ def _lower(x: torch.Tensor, limit, knee: float | None):
         return torch.maximum(x, limit), x < limit
     k = limit / knee
     w = k - limit
-    return torch.where(x < k, k - w * torch.tanh((k - x) / w), x), x < k
+    return torch.where(x < k, k - w * _knee((k - x) / w), x), x < k
 
 
 def _attitude_reference(

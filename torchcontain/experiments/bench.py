@@ -528,8 +528,8 @@ def closed_loop_record(
     """Time the learned cascade of ``checkpoint`` on ``worlds`` copies of the paper's team.
 
     Builds exactly what ``train.evaluate`` flies (the checkpoint's policies and its estimated
-    ``b_p``, ``make_cascade`` with the config's limits and reference scheme, ROS2-W at
-    ``FLIGHT_DT``), steps it until ``min_time`` seconds have passed (at least 3 steps, after
+    ``b_p``, ``make_cascade`` with the config's limits and reference scheme, the config's
+    integrator at ``FLIGHT_DT``), steps it until ``min_time`` seconds have passed (at least 3 steps, after
     2 warm-up steps that include any compilation) and extrapolates to a ``FLIGHT_S`` flight.
     ``peak_rss_mb`` is this process's peak resident memory (run each record in a fresh
     process to attribute it, as :func:`bench_closed_loop` does).
@@ -543,8 +543,9 @@ def closed_loop_record(
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
     cfg, pol, b_hat = _released_cascade(checkpoint, dt_, device)
+    integrator = cfg.sim.integrator
     sc = paper_scenario(dtype=dt_, device=device)
-    sim = make_simulator(sc, FLIGHT_DT, "ros2w", compile=(mode == "compiled"))
+    sim = make_simulator(sc, FLIGHT_DT, integrator, compile=(mode == "compiled"))
     ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
     with torch.no_grad():
         s = initial_state(sim, sc, ctrl, n_worlds=worlds)
@@ -565,7 +566,7 @@ def closed_loop_record(
         "dtype": dtype,
         "mode": mode,
         "device": device,
-        "integrator": "ros2w",
+        "integrator": integrator,
         "dt": FLIGHT_DT,
         "timed_steps": n,
         "step_ms": 1e3 * per_step,
@@ -608,16 +609,24 @@ def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
     return {"closed_loop": res}
 
 
-#: (integrator, step) pairs of the accuracy section, against ROS2-W at FLIGHT_DT / 8.
-ACCURACY_VARIANTS = (("ros2w", 5e-3), ("ros2w", 2.5e-3), ("exp2", 5e-3))
+#: The accuracy section's reference: Radau IIA at FLIGHT_DT / 4 (its own error, measured from
+#: the 2.5 ms variant's order, is ~1e-8 m / 1e-7 deg; D27).
+ACCURACY_REFERENCE = ("radau5", FLIGHT_DT / 4)
+#: (integrator, step) pairs of the accuracy section, each against the reference.
+ACCURACY_VARIANTS = (
+    ("radau5", FLIGHT_DT),
+    ("radau5", FLIGHT_DT / 2),
+    ("ros2w", FLIGHT_DT),
+    ("exp2", FLIGHT_DT),
+)
 
 
 def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     """Per-sample agreement of a 20 s flight of the released cascade with a small-step
-    reference (ROS2-W at ``FLIGHT_DT / 8``), and the claims each variant reports (D27).
+    reference (:data:`ACCURACY_REFERENCE`), and the claims each variant reports (D27).
 
-    Slow (the reference alone is 32000 steps, minutes on one CPU core): not in the default
-    sections; ``python -m train.bench --sections accuracy``.
+    Slow (the reference alone is 16000 Radau steps, ~10 min on one CPU core): not in the
+    default sections; ``python -m train.bench --sections accuracy``.
     """
     from torchcontain.experiments import fly, paper_scenario
     from torchcontain.experiments.evaluation import world_metrics
@@ -628,25 +637,26 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
 
     def flight(integrator, dt):
         t0 = time.perf_counter()
-        tr = fly(
-            paper_scenario(),
-            pol["position"],
-            pol["attitude"],
-            c.control,
-            b_hat,
-            duration,
-            dt,
-            integrator,
-            record_dt=0.01,
-        )[0]
+        with torch.no_grad():
+            tr = fly(
+                paper_scenario(),
+                pol["position"],
+                pol["attitude"],
+                c.control,
+                b_hat,
+                duration,
+                dt,
+                integrator,
+                record_dt=0.01,
+            )[0]
         return tr, time.perf_counter() - t0
 
-    ref, wall = flight("ros2w", FLIGHT_DT / 8)
+    ref, wall = flight(*ACCURACY_REFERENCE)
     out = {
         "duration_s": duration,
         "reference": {
-            "integrator": "ros2w",
-            "dt": FLIGHT_DT / 8,
+            "integrator": ACCURACY_REFERENCE[0],
+            "dt": ACCURACY_REFERENCE[1],
             "wall_s": wall,
             **{k: world_metrics(ref)[k] for k in claims},
         },

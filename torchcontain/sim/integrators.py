@@ -119,7 +119,18 @@ def ros2_step(
     return x + (1.5 * h) * k1 + (0.5 * h) * k2
 
 
+#: Radau IIA of order 5 (Hairer & Wanner, Solving ODEs II, Table IV.5.6): nodes ``c`` and the
+#: coefficient matrix ``A`` (its last row is the weights: the method is stiffly accurate).
+_S6 = math.sqrt(6.0)
+RADAU_C = ((4.0 - _S6) / 10.0, (4.0 + _S6) / 10.0, 1.0)
+RADAU_A = (
+    ((88.0 - 7.0 * _S6) / 360.0, (296.0 - 169.0 * _S6) / 1800.0, (-2.0 + 3.0 * _S6) / 225.0),
+    ((296.0 + 169.0 * _S6) / 1800.0, (88.0 + 7.0 * _S6) / 360.0, (-2.0 - 3.0 * _S6) / 225.0),
+    ((16.0 - _S6) / 36.0, (16.0 + _S6) / 36.0, 1.0 / 9.0),
+)
+
 #: Names accepted by the simulator: explicit RK4, ROS2 with the full Jacobian, ROS2 as a
-#: W-method with each follower's own Jacobian block ("ros2w"), and the exponential
-#: Rosenbrock-Euler method on the same blocks ("exp2"); see ``TeamSimulator``.
-INTEGRATORS = ("rk4", "ros2", "ros2w", "exp2")
+#: W-method with each follower's own Jacobian block ("ros2w"), the exponential
+#: Rosenbrock-Euler method on the same blocks ("exp2") and Radau IIA on them ("radau5");
+#: see ``TeamSimulator``.
+INTEGRATORS = ("rk4", "ros2", "ros2w", "exp2", "radau5")

@@ -8,10 +8,12 @@ Integrators
 -----------
 ``"rk4"`` (explicit, fast), ``"ros2"`` (L-stable Rosenbrock with the exact per-world
 Jacobian of the whole closed loop by forward-mode autodiff: n JVPs per step, ~10-25 ms
-per step for one paper team in eager mode) and ``"ros2w"`` (ROS2 as a W-method with
-each follower's own Jacobian block by finite differences, ~2 ms per step). Use ROS2 for
-stiff closed loops (the learned attitude loop has eigenvalues near -3e7 1/s, where RK4
-needs dt < 1e-7 s).
+per step for one paper team in eager mode), ``"ros2w"`` (ROS2 as a W-method with
+each follower's own Jacobian block by finite differences, ~2 ms per step), ``"exp2"``
+(exponential Rosenbrock-Euler on the same blocks) and ``"radau5"`` (Radau IIA of order 5
+on the same blocks, the evaluation default: accurate to ~1e-5 deg at 5 ms through the
+paper's start-up; D27). Use an implicit scheme for stiff closed loops (the learned
+attitude loop has eigenvalues near -3e7 1/s, where RK4 needs dt < 1e-7 s).
 """
 
 from __future__ import annotations
@@ -50,25 +52,30 @@ class TeamSimulator(TeamDynamics):
         ``d(t, W, n_f, dtype, device) -> (d_p [N], d_theta [N m])``, each (W, n_f, 3).
     observer_gain : float
         ``varrho_l`` of eq. (7) [1/s].
-    integrator : {"rk4", "ros2", "ros2w", "exp2"}
+    integrator : {"rk4", "ros2", "ros2w", "exp2", "radau5"}
         Explicit RK4; the L-stable Rosenbrock ROS2 with the exact per-world Jacobian
         of the whole closed loop (leaders, observers, followers, controller state); or
         ROS2 as a W-method with each follower's own Jacobian block only
         (:meth:`block_solver`, finite-difference blocks from one batched evaluation):
         still order 2 and stable on the stiff vehicle modes, and much cheaper than the
-        full forward-mode Jacobian (one JVP per team state); or ``"exp2"``, the exponential
-        Rosenbrock-Euler method on the same blocks (:meth:`_exp2_step`, D27).
+        full forward-mode Jacobian (one JVP per team state); ``"exp2"``, the exponential
+        Rosenbrock-Euler method on the same blocks (:meth:`_exp2_step`); or ``"radau5"``,
+        Radau IIA on the same blocks (:meth:`_radau5_step`; D27).
     dt : float
         Step [s].
     w2_max : float or tensor broadcastable to (W, n_f), optional
         Upper limit of the squared rotor speeds [(rad/s)^2]; the lower limit is 0.
     exogenous_substeps : int
-        ``"ros2w"`` and ``"exp2"``: the leaders and the observers (an autonomous subsystem that no
+        ``"ros2w"``, ``"exp2"`` and ``"radau5"``: the leaders and the observers (an autonomous subsystem that no
         follower feeds back into) are advanced by RK4 with this many substeps per step (1:
         RK4 at the step; on the paper team its error is ~1e-10 m of leader position at 3 s), and
         the followers' Rosenbrock stages see them at the stage times (D26). The leaders'
         dynamics amplify an integration error by up to ~1e8 over 20 s, so ROS2's explicit
         second-order treatment of them (Heun) moved whole 20 s trajectories by metres.
+    newton_iterations : int
+        ``"radau5"``: simplified-Newton iterations per step (fixed, so that a compiled step
+        has no data-dependent control flow). 3 is measured converged on the paper's flight:
+        1.4e-7 deg from 4 iterations, where 2 leave 2.4e-3 deg (D27).
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -129,6 +136,88 @@ class TeamSimulator(TeamDynamics):
         cols = idx.reshape(-1)
         out[:, cols] = x[:, cols] + dy.reshape(W, -1)
         return out
+
+    def _radau5_step(self, t, x: torch.Tensor, controller, n_c: int) -> torch.Tensor:
+        """Radau IIA step (order 5, stiffly accurate, L-stable) of the followers.
+
+        Leaders and observers (autonomous: no follower feeds back into them) are advanced by
+        RK4 to the three nodes ``t + c_i h``; given them, every follower's own ``m = 12 + n_c``
+        states form an independent system. Its stage equations ``Z = h (A (x) I) F(y + Z)``
+        are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` with the
+        finite-difference Jacobian block at ``(t, y)`` (one LU of ``I - h A (x) J``, ``3m``
+        square, per follower and step). Stiffly accurate: the stiff attitude states land on
+        their quasi-steady state, with none of the order reduction of the Rosenbrock and
+        exponential-Euler schemes (D27).
+        """
+        h = self.dt
+        W = x.shape[0]
+        o2 = 6 * (self.n_l + self.n_f)
+        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c)
+        idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
+        n_f, m = idx.shape
+        cols = idx.reshape(-1)
+        A = torch.tensor(integrators.RADAU_A, dtype=x.dtype, device=x.device)
+        exo, z, prev = [], x[:, :o2], 0.0
+        for c in integrators.RADAU_C:
+            z = self._exogenous_rk4(z, (c - prev) * h)
+            exo.append(z)
+            prev = c
+        kron = torch.einsum("ij,fabw->wfiajb", A, blocks).reshape(W, n_f, 3 * m, 3 * m)
+        eye = torch.eye(3 * m, dtype=x.dtype, device=x.device)
+        lu, piv = torch.linalg.lu_factor(eye - h * kron)
+        y0 = x[:, cols].reshape(W, n_f, 1, m)
+        Z = x.new_zeros(W, n_f, 3, m)
+        stages = self._radau_stage_rates(t, x, exo, controller, n_c)
+        for _ in range(self.newton_iterations):
+            F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
+            G = Z - h * torch.einsum("ij,wfjb->wfib", A, F)
+            Z = Z - torch.linalg.lu_solve(lu, piv, G.reshape(W, n_f, 3 * m, 1)).reshape_as(Z)
+        out = torch.cat([exo[-1], x[:, o2:]], 1)
+        out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
+        return out
+
+    def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int):
+        """``Y (W, n_f, 3, m) -> (W, 3, n_f m)``: the followers' own rates at the three Radau
+        stages (stage ``i``: time ``t + c_i h``, exogenous part ``exo[i]``, own states ``Y[..., i, :]``).
+
+        A controller with ``accepts_world_time`` is evaluated once on the three stages stacked
+        as ``3 W`` worlds with per-world times ``(3 W, 1, 1)`` and the disturbance evaluated per
+        stage (one call instead of three: the eager cost is per operation, not per world).
+        """
+        h, W, o2 = self.dt, x.shape[0], 6 * (self.n_l + self.n_f)
+        cols = self._vehicle_index(n_c, x.device).reshape(-1)
+        times = [t + c * h for c in integrators.RADAU_C]
+        base = [torch.cat([z, x[:, o2:]], 1) for z in exo]
+
+        def fill(xi, Yi):
+            xi = xi.clone()
+            xi[:, cols] = Yi.reshape(W, -1)
+            return xi
+
+        if getattr(controller, "accepts_world_time", False):
+            X0 = torch.cat(base, 0)
+            T = torch.cat([ti.expand(W, 1, 1) for ti in times])
+            dist = None
+            if not getattr(self.disturbance, "is_zero", False):
+                parts = [self.disturbance(ti, W, self.n_f, self.dtype, self.device) for ti in times]
+                dist = tuple(torch.cat(d, 0) for d in zip(*parts, strict=True))
+
+            def rates(Y):
+                Xs = X0.clone()
+                Xs[:, cols] = Y.transpose(1, 2).transpose(0, 1).reshape(3 * W, -1)
+                F = self._derivative(T, Xs, controller, n_c, dist=dist)[0][:, cols]
+                return F.reshape(3, W, -1).transpose(0, 1)
+
+            return rates
+
+        def rates(Y):
+            F = [
+                self._derivative(ti, fill(xi, Y[:, :, i]), controller, n_c)[0][:, cols]
+                for i, (ti, xi) in enumerate(zip(times, base, strict=True))
+            ]
+            return torch.stack(F, 1)
+
+        return rates
 
     def _exogenous_rk4(self, z: torch.Tensor, h: float) -> torch.Tensor:
         """Leaders and observers ``z`` (W, 6 (n_l + n_f)) advanced by ``h`` (RK4 substeps)."""
@@ -255,6 +344,8 @@ class TeamSimulator(TeamDynamics):
         f = lambda tt, X: self._derivative(tt, X, controller, n_c)[0]
         if self.integrator == "exp2":
             return self._exp2_step(t, x, controller, n_c), info
+        if self.integrator == "radau5":
+            return self._radau5_step(t, x, controller, n_c), info
         if self.integrator == "ros2w":
             xT = x.transpose(0, 1)
             solve_T = self.block_solver(t, xT, controller, n_c, h)

@@ -79,6 +79,7 @@ class TeamDynamics:
         w2_max=None,
         compile: bool | str = False,
         exogenous_substeps: int = 1,
+        newton_iterations: int = 3,
     ):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(
@@ -164,6 +165,16 @@ class TeamDynamics:
                 f"{exogenous_substeps!r}"
             )
         self.exogenous_substeps = exogenous_substeps
+        if (
+            isinstance(newton_iterations, bool)
+            or not isinstance(newton_iterations, int)
+            or newton_iterations < 1
+        ):
+            raise ValueError(
+                "TeamSimulator: newton_iterations must be a positive int, got "
+                f"{newton_iterations!r}"
+            )
+        self.newton_iterations = newton_iterations
         self._compiled = {}
 
     # ------------------------------------------------------------------ layout
@@ -368,8 +379,11 @@ class TeamDynamics:
             )
         return _error(xi, zeta, self.A, self.pinning)
 
-    def _stage(self, t, parts, controller, n_c: int, with_info: bool = False):
+    def _stage(self, t, parts, controller, n_c: int, with_info: bool = False, dist=None):
         """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
+
+        ``dist``: the disturbance ``(d_p, d_theta)`` already evaluated (a stacked evaluation
+        with per-world times ``t`` of shape (W, 1, 1), see :meth:`_radau5_step`).
 
         The follower model is evaluated component by component and the stage
         combinations of RK4 act on the components, so that under ``torch.compile`` the
@@ -385,6 +399,8 @@ class TeamDynamics:
         xi_dot = self.observer_rate(state)
         if getattr(self.disturbance, "is_zero", False):
             d_p = d_t = None
+        elif dist is not None:
+            d_p, d_t = dist
         else:
             d_p, d_t = self.disturbance(t, W, self.n_f, self.dtype, self.device)
         u_cmd, cdot, signals = self._controller_outputs(
@@ -442,9 +458,11 @@ class TeamDynamics:
 
         return controller(t, state, accelerometer=accelerometer)
 
-    def _derivative(self, t, x: torch.Tensor, controller, n_c: int, with_info: bool = False):
+    def _derivative(
+        self, t, x: torch.Tensor, controller, n_c: int, with_info: bool = False, dist=None
+    ):
         """Flat ``(W, n)`` state -> flat rate, and a StepInfo if ``with_info``."""
-        rates, info = self._stage(t, self._split(x, n_c), controller, n_c, with_info)
+        rates, info = self._stage(t, self._split(x, n_c), controller, n_c, with_info, dist)
         return self._join(rates), info
 
     def evaluate(self, t, state: TeamState, controller):

@@ -320,13 +320,13 @@ class SimConfig:
     )
     duration: float = param(20.0, "simulated time of an evaluation run", "s")
     integrator: Literal[INTEGRATORS] = param(
-        "ros2w",
-        "integrator of the flights under the cascade: 'ros2w' (L-stable Rosenbrock with "
-        "per-vehicle Jacobian blocks, robust), 'exp2' (exponential Rosenbrock-Euler on the same "
-        "blocks: the stiff attitude loop exact, ~80x closer to a small-step reference through "
-        "the paper's start-up transient at 5 ms, but less robust to abrupt stiff transients; "
-        "D27), 'ros2' (full exact Jacobian) or 'rk4' (explicit: unstable with the learned "
-        "attitude loop)",
+        "radau5",
+        "integrator of the flights under the cascade: 'radau5' (Radau IIA, order 5, stiffly "
+        "accurate, on per-vehicle Jacobian blocks: a 20 s flight at 5 ms within 1e-4 m and "
+        "1e-4 deg of a 4x smaller step at every sample, ~4x the cost of ros2w per step; D27), "
+        "'ros2w' (L-stable Rosenbrock on the same blocks: fast, robust, its stiff attitude lags "
+        "by up to 0.9 deg in the start-up), 'exp2' (exponential Rosenbrock-Euler), 'ros2' "
+        "(full exact Jacobian) or 'rk4' (explicit: unstable with the learned attitude loop)",
         "",
     )
     record_every: int = param(
