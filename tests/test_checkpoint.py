@@ -230,6 +230,22 @@ def test_changed_key_gives_clear_error(tmp_path):
     assert "policy" in load_checkpoint(path)
 
 
+def test_config_of_an_earlier_version_loads_without_its_retired_learner_keys(tmp_path):
+    """A checkpoint written before the torch.optim gradient learner carries the hand-written
+    Adam's settings (learner.*.adam_lr, ...); its config still loads, without them."""
+    _, _, payload = _payload()
+    old = to_dict(ExperimentConfig())
+    for channel in old["learner"].values():
+        if isinstance(channel, dict):
+            channel.update(adam_lr=1e-2, adam_steps=2000, adam_freeze_rcond=1e-4)
+    payload["config"] = old
+    path = save_checkpoint(tmp_path / "old.pt", payload)
+    cfg = from_dict(ExperimentConfig, load_checkpoint(path)["config"])
+    assert cfg == ExperimentConfig()
+    with pytest.raises(Exception, match="unknown key 'learner.position.adam_lr'"):
+        from_dict(ExperimentConfig, old)  # only checkpoints are migrated, not user configs
+
+
 # ---------------------------------------------------------------- strict state-dict loading
 
 

@@ -266,6 +266,16 @@ def test_wrong_type_names_field_expected_and_found(override, field, expected, fo
     assert isinstance(e.value, TypeError)
 
 
+def test_wildcard_override_sets_every_channel():
+    cfg = load_config(ExperimentConfig, None, ["learner.*.value=mlp", "learner.*.solver=adam"])
+    for c in (cfg.learner.position, cfg.learner.attitude):
+        assert c.value == "mlp" and c.solver == "adam"
+    with pytest.raises(ConfigError, match=r"unknown key 'learner\.position\.valu'"):
+        load_config(ExperimentConfig, None, ["learner.*.valu=mlp"])
+    with pytest.raises(ConfigError, match=r"learner\.position\.value: 'mlp' is nonlinear"):
+        load_config(ExperimentConfig, None, ["learner.*.value=mlp"])  # least squares cannot
+
+
 def test_literal_choice_error():
     with pytest.raises(
         ConfigError,

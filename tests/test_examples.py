@@ -33,6 +33,7 @@ def test_learn_one_channel_from_a_buffer():
 
 @pytest.mark.slow
 def test_fly_the_released_policy():
-    # The paper's claim, position error <= 0.0785 m for t >= 7 s (README), holds at 8 s.
-    out = _run("03_fly_released_policy", ["--duration", "8"])
-    assert out["position_error_end"] < 0.0785
+    # 4 s into the flight the followers are still converging onto their references: measured
+    # 1.011 m (the paper's claim, <= 0.0786 m for t >= 7 s, is tests/test_released_checkpoint).
+    out = _run("03_fly_released_policy", ["--duration", "4"])
+    assert out["position_error_end"] < 1.1

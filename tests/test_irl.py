@@ -1,8 +1,8 @@
 """The off-policy integral RL learner (Algorithm 1) against the game ARE on LQ systems.
 
-Acceptance (float64, CPU): least squares matches P and K of the game ARE to 1e-7 relative
-(Frobenius) within 8 policy iterations on (i) position and (iii) F-16, to 1e-5 within 30 on
-(ii) attitude; Adam to 1e-3 on (i), (iii) and 1e-2 on (ii).
+Acceptance (float64, CPU): least squares and the gradient learner (Adam, whitened, from the
+same behaviour policy) match P and K of the game ARE to 1e-7 relative (Frobenius) within 8
+policy iterations on (i) position and (iii) F-16, to 1e-5 within 30 on (ii) attitude.
 """
 
 import dataclasses
@@ -23,9 +23,9 @@ from torchcontain.control.linear import (
 from torchcontain.experiments.learner_bench import bench_learner
 from torchcontain.experiments.lq import learn_lq, lq_setups, record_buffer
 from torchcontain.irl import (
-    Adam,
     BatchedMLP,
     CallableFeatures,
+    Gradient,
     IntervalBuffer,
     LeastSquares,
     LinearApproximator,
@@ -89,13 +89,15 @@ def make_pi(buf, S, **kw):
 @pytest.mark.parametrize(
     "name, solver, tol, max_iter",
     [
-        ("position", "lstsq", 1e-7, 8),
-        ("f16", "lstsq", 1e-7, 8),
-        ("attitude", "lstsq", 1e-5, 30),
-        ("attitude", "lstsq_identified_start", 1e-5, 30),
-        ("position", "adam", 1e-3, 8),
-        ("f16", "adam", 1e-3, 8),
-        ("attitude", "adam", 1e-2, 30),
+        # Measured (python -m train.lq): worst of P and K 2.7e-11, 9.7e-12, 1.9e-7, 1.9e-7 (least
+        # squares); 2.8e-9, 2.1e-9, 1.9e-7 (Adam, whitened, stopped at a 1e-8 weight bound).
+        ("position", "lstsq", 3e-10, 8),
+        ("f16", "lstsq", 1e-10, 8),
+        ("attitude", "lstsq", 2e-6, 30),
+        ("attitude", "lstsq_identified_start", 2e-6, 30),
+        ("position", "adam", 3e-8, 8),
+        ("f16", "adam", 3e-8, 8),
+        ("attitude", "adam", 2e-6, 30),
     ],
 )
 def test_learned_kernel_and_gain_match_game_are(buffers, name, solver, tol, max_iter):
@@ -109,6 +111,15 @@ def test_learned_kernel_and_gain_match_game_are(buffers, name, solver, tol, max_
     assert res.converged and not res.hit_iteration_cap and res.iterations <= max_iter
     assert rel(s["P"][0], sol.P) <= tol
     assert rel(s["K"][0], sol.K) <= tol
+    if solver == "adam":
+        # Whitening: every iteration's columns become orthonormal, whatever their conditioning
+        # (the attitude channel's overshoot phase passes condition numbers ~1e11), and the
+        # per-step curves are recorded.
+        assert max(r.condition_number_whitened for r in res.reports) < 1.0 + 1e-9
+        if name == "attitude":
+            assert max(r.condition_number for r in res.reports) > 1e10
+        h = res.reports[-1].history
+        assert len(h.loss) == len(h.lr) == len(h.grad_norm) > 0 and h.lr[0] > h.lr[-1] > 0
 
 
 def test_attitude_channel_from_the_behaviour_policy_needs_the_overshoot_phase(buffers):
@@ -152,7 +163,8 @@ def test_actor_and_disturbance_agree_with_value_gradient(buffers):
 
 
 def test_mlp_critic_with_adam_learns_f16(buffers):
-    """An MLP value (nonlinear in its weights) trained by Adam; linear actor and disturbance."""
+    """An MLP value (nonlinear in its weights) trained by Adam through autograd; linear actor
+    and disturbance (their columns whitened)."""
     setup = dataclasses.replace(SETUPS["f16"], episodes=1000)
     buf, _ = record_buffer(setup, 1, seed=1)
     S = setup.system
@@ -168,14 +180,14 @@ def test_mlp_critic_with_adam_learns_f16(buffers):
         gamma2=S.gamma2,
         alpha=S.alpha,
         initial_policy=S.behaviour_gain,
-        solver=Adam(steps=500, lr=0.02),
+        solver=Gradient(steps=500, lr=0.02, lr_final=1e-6),
         eps_u=1e-3,
         eps_delta=1e-3,
     )
     for _ in range(4):
         rep = pi.step()
     sol = star("f16")
-    assert math.isnan(rep.condition_number) and rep.rank == -1
+    assert rep.condition_number_whitened < 1.0 + 1e-9 and rep.rank == rep.n_unknowns == 6
     assert rel(pi.actor.gain()[0], sol.K) <= 2e-2
     assert rel(pi.disturbance.gain()[0], sol.L) <= 5e-2
     Z = buf.data().Z[:, :200, 0]
@@ -272,7 +284,7 @@ def test_inadmissible_initial_policy_warns(buffers):
 def test_state_dict_resume_is_exact(buffers, tmp_path):
     S = SETUPS["position"].system
     buf = buffers["position"]
-    for solver in (LeastSquares(), Adam(steps=300)):
+    for solver in (LeastSquares(), Gradient(batch_size=64, steps=300)):
         ref = make_pi(buf, S, solver=solver)
         for _ in range(4):
             ref.step()
@@ -294,7 +306,7 @@ def test_deterministic_given_seed(buffers):
     S = SETUPS["f16"].system
     runs = []
     for _ in range(2):
-        pi = make_pi(buffers["f16"], S, solver=Adam(steps=300), seed=3)
+        pi = make_pi(buffers["f16"], S, solver=Gradient(batch_size=64, steps=300), seed=3)
         for _ in range(3):
             pi.step()
         runs.append(pi.actor.weight.detach().clone())
@@ -436,7 +448,7 @@ def test_learner_input_checks(buffers):
     with pytest.raises(TypeError, match=r"BatchedMLP critic is nonlinear"):
         PolicyIteration(buf, BatchedMLP(3), a, d, **kw)
     with pytest.raises(ValueError, match=r"solver: expected 'lstsq', 'adam'"):
-        PolicyIteration(buf, v, a, d, solver="sgd", **kw)
+        PolicyIteration(buf, v, a, d, solver="rmsprop", **kw)
 
 
 # ---------------------------------------------------------------------------------------- buffer

@@ -12,15 +12,15 @@ from torchcontain.control.game import solve_game_are
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = {"P", "K", "rel_error_P", "rel_error_K", "iterations", "condition_number", "wall_s"}
+# Measured (python -m train.lq): P and K within 2.7e-11, 9.7e-12 (least squares) and 2.8e-9,
+# 2.1e-9 (Adam) of the game ARE.
 TOL = {
-    ("position", "lstsq"): 1e-7,
-    ("f16", "lstsq"): 1e-7,
-    ("attitude", "lstsq"): 1e-5,
-    ("position", "adam"): 1e-3,
-    ("f16", "adam"): 1e-3,
-    ("attitude", "adam"): 1e-2,
+    ("position", "lstsq"): 3e-10,
+    ("f16", "lstsq"): 1e-10,
+    ("position", "adam"): 3e-8,
+    ("f16", "adam"): 3e-8,
 }
-MAX_ITER = {"position": 8, "f16": 8, "attitude": 30}
+MAX_ITER = {"position": 8, "f16": 8}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -30,10 +30,11 @@ def test_lq_script_writes_the_documented_json(tmp_path):
     from train.lq import main
 
     out = tmp_path / "sub" / "lq.json"
-    main(["--out", str(out)])
+    # The attitude system (20 s of Adam) is learned by tests/test_irl.py.
+    main(["--out", str(out), "--systems", "position", "f16"])
     doc = json.loads(out.read_text())
     names = [s["name"] for s in doc["systems"]]
-    assert names == ["position", "attitude", "f16"]
+    assert names == ["position", "f16"]
     for s in doc["systems"]:
         assert {"name", "A", "B", "D", "Q", "R", "gamma2", "alpha", "P_star", "results"} <= set(s)
         A, B, D, Q, R = (np.array(s[k]) for k in "ABDQR")

@@ -19,12 +19,12 @@ from train.common import run_main
 
 def _format(report: dict) -> str:
     lines = [
-        "closed loop (learned cascade, paper team, ROS2-W at 5 ms): worlds dtype mode device: "
-        "20 s flight wall [s], follower-steps/s, peak RSS [MB]"
+        "closed loop (learned cascade, paper team, the checkpoint's integrator at 5 ms): worlds "
+        "dtype mode device integrator: 20 s flight wall [s], follower-steps/s, peak RSS [MB]"
     ]
     for r in report.get("closed_loop", []):
         lines.append(
-            f"  {r['worlds']:>6} {r['dtype']:8} {r['mode']:9} {r['device']:5} "
+            f"  {r['worlds']:>6} {r['dtype']:8} {r['mode']:9} {r['device']:5} {r['integrator']:6} "
             f"{r['flight_wall_s']:10.3g} {r['follower_steps_per_s']:10.3g} {r['peak_rss_mb']:8.0f}"
         )
     lines += [
@@ -64,7 +64,8 @@ def _format(report: dict) -> str:
     acc = report.get("accuracy")
     if acc:
         lines.append(
-            f"accuracy over {acc['duration_s']:g} s against ROS2-W at dt/8 "
+            f"accuracy over {acc['duration_s']:g} s against {acc['reference']['integrator']} at "
+            f"{acc['reference']['dt']:g} s "
             f"(attitude claim {acc['reference']['attitude_error_max_deg_after_3s']:.4f} deg):"
         )
         for v in acc["variants"]:

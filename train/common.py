@@ -133,6 +133,7 @@ def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
     stderr and exit status 2 (argparse's status for bad usage), not a traceback."""
     from torchcontain.control.game import GammaTooSmallError
+    from torchcontain.irl.gradient import NonFiniteLossError
     from torchcontain.irl.solvers import RankDeficientError
     from torchcontain.sim.simulator import NonFiniteStateError
     from torchcontain.workflow.checkpoint import CheckpointError
@@ -146,6 +147,7 @@ def run_main(main, argv=None):
         GammaTooSmallError,
         RankDeficientError,
         NonFiniteStateError,
+        NonFiniteLossError,
     ) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -44,9 +44,10 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=None, help="sets learner.seed")
     p.add_argument(
         "--solver",
-        choices=("lstsq", "adam"),
+        choices=("lstsq", "adam", "sgd", "lbfgs"),
         default=None,
-        help="policy-evaluation solver of both channels",
+        help="policy-evaluation solver of both channels: least squares, or the gradient learner "
+        "with that torch.optim optimizer",
     )
     p.add_argument(
         "--resume",
@@ -119,6 +120,23 @@ def main(argv=None) -> dict:
             },
             step,
         )
+        h = rep.history
+        if h is not None:
+            logger.scalar(
+                f"train/condition_number_whitened/{channel}", rep.condition_number_whitened, step
+            )
+            # Per-step curves on their own axis: iteration * steps budget + step (monotone,
+            # and unchanged by a resume).
+            base = step * getattr(cfg.learner, channel).gd_steps
+            for k, (loss, g, lr) in enumerate(zip(h.loss, h.grad_norm, h.lr, strict=True)):
+                logger.scalars(
+                    {
+                        f"train/bellman_loss/{channel}": loss,
+                        f"train/grad_norm/{channel}": g,
+                        f"train/lr/{channel}": lr,
+                    },
+                    base + k,
+                )
         if not cfg.log.quiet:
             print(
                 f"[{channel}] iteration {rep.iteration + 1}: residual {rep.bellman_residual:.2e}, "

@@ -8,7 +8,8 @@ new ones to :data:`SECTIONS`):
   eager/compiled, per device and CPU thread count: ``results``.
 * ``closed_loop`` -- what users run: the learned cascade of ``checkpoints/paper.pt`` (its
   observers, reference extraction with limits, exact reference rate) on the paper's team
-  built by ``paper_scenario()``, integrated by ROS2-W at the evaluation step, for 1, 64,
+  built by ``paper_scenario()``, integrated by the checkpoint's integrator (``radau5``) at
+  the evaluation step, for 1, 64,
   1024 and 16384 worlds, float64 and float32, eager and compiled, per device: wall time
   per 20 s flight, follower-steps/s and peak resident memory (each record in its own
   process): ``closed_loop``.
@@ -477,8 +478,8 @@ def bench_roofline(cfg: BenchConfig, report: dict) -> dict:
 
 
 def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
-    """Issue-3 targets: position-channel policy iteration for 4 and for 1024 followers at once,
-    least squares and Adam, wall time per iteration and to convergence (targets on this CPU:
+    """Position-channel policy iteration for 4 and for 1024 followers at once, least squares
+    and the gradient learner (Adam), wall time per iteration and to convergence (targets on this CPU:
     4 followers <= 0.5 s, 1024 followers <= 10 s)."""
     from torchcontain.experiments.learner_bench import bench_learner
 
@@ -555,7 +556,7 @@ def closed_loop_record(
         warmup = time.perf_counter() - t0
         n, t0 = 0, time.perf_counter()
         while n < 3 or time.perf_counter() - t0 < min_time:
-            s = sim.advance(0.0, s, ctrl, 1)
+            s = sim.advance((2 + n) * FLIGHT_DT, s, ctrl, 1)  # the flight's own clock
             n += 1
         _sync(device)
         per_step = (time.perf_counter() - t0) / n

@@ -18,8 +18,9 @@ from torchcontain.control.linear import position_channel, record
 from torchcontain.irl.approximators import LinearApproximator
 from torchcontain.irl.bases import PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer
+from torchcontain.irl.gradient import Gradient
 from torchcontain.irl.policy_iteration import PolicyIteration
-from torchcontain.irl.solvers import Adam, LeastSquares
+from torchcontain.irl.solvers import LeastSquares
 
 __all__ = ["bench_learner"]
 
@@ -38,7 +39,7 @@ def bench_learner(
     delta_T: float = 0.06,
     max_iter: int = 20,
     seed: int = 0,
-    adam: Adam | None = None,
+    adam: Gradient | None = None,
 ) -> dict:
     """Wall time of policy iteration for ``n`` followers learning the position channel at once.
 
@@ -55,8 +56,8 @@ def bench_learner(
         Sample step of the recorded data [s] (``delta_T / dt`` even).
     max_iter : int
         Iteration cap of each run.
-    adam : Adam, optional
-        Gradient-solver settings (default ``Adam()``).
+    adam : Gradient, optional
+        Gradient-learner settings (default ``Gradient()``: Adam, whitened).
 
     Returns
     -------
@@ -83,8 +84,8 @@ def bench_learner(
         device=device,
     )
     n, m, q = system.dims
-    adam = Adam() if adam is None else adam
-    solvers = {"lstsq": (LeastSquares(), 1e-6, 1e-6), "adam": (adam, 1e-3, 1e-3)}
+    adam = Gradient() if adam is None else adam
+    solvers = {"lstsq": (LeastSquares(), 1e-6, 1e-6), "adam": (adam, 1e-6, 1e-6)}
     out = {
         "system": "position channel (i): double integrator per axis, b_p = I, Q = 17 I6, R = 2 I3, "
         "gamma2 = 4, alpha = 0.04",

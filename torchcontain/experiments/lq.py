@@ -11,8 +11,6 @@ Initial policies (``LQSetup.initial``), all admissible and none from the true mo
 * ``"behaviour"`` -- the behaviour gain that recorded the data (model-free).
 * ``"identified"`` -- the game-ARE gain of a linear model identified from the same data
   (:func:`~torchcontain.irl.initial.initial_gain_from_data`).
-* ``"half_identified"`` -- half of that gain: deliberately sub-optimal, so that the learner has
-  to move the policy by 50 %.
 """
 
 from __future__ import annotations
@@ -34,9 +32,10 @@ from torchcontain.control.linear import (
 from torchcontain.irl.approximators import LinearApproximator
 from torchcontain.irl.bases import PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer
+from torchcontain.irl.gradient import Gradient
 from torchcontain.irl.initial import initial_gain_from_data
 from torchcontain.irl.policy_iteration import PIResult, PolicyIteration
-from torchcontain.irl.solvers import Adam, LeastSquares
+from torchcontain.irl.solvers import LeastSquares
 
 __all__ = ["LQSetup", "SolverSetup", "learn_lq", "lq_report", "lq_setups", "record_buffer"]
 
@@ -45,7 +44,7 @@ __all__ = ["LQSetup", "SolverSetup", "learn_lq", "lq_report", "lq_setups", "reco
 class SolverSetup:
     """How one solver is run on one system."""
 
-    solver: LeastSquares | Adam
+    solver: LeastSquares | Gradient
     initial: str = "behaviour"
     eps_u: float = 1e-8
     eps_delta: float = 1e-8
@@ -66,18 +65,18 @@ class LQSetup:
 def lq_setups() -> dict[str, LQSetup]:
     """The three verification systems of the learner.
 
-    (ii), the attitude channel, starts least squares from the behaviour policy (model-free;
-    ~24 iterations, the Kleinman overshoot-and-halve phase from a gain 3e-4 times the optimum)
-    and Adam from half the data-identified gain (Adam cannot pass through the overshoot phase,
-    whose equations have condition numbers up to ~1e11). Its ``eps_delta`` is looser because
-    the worst-case attitude disturbance is ~1e-6 of the recorded one (its changes are noise).
+    Both solvers start from the behaviour policy with the same tolerances. (ii), the attitude
+    channel, then needs ~24 iterations (the Kleinman overshoot-and-halve phase from a gain 3e-4
+    times the optimum, whose equations have condition numbers up to ~1e11: the gradient
+    learner's whitening is what lets it through, D28). Its ``eps_delta`` is looser because the
+    worst-case attitude disturbance is ~1e-6 of the recorded one (its changes are noise).
     """
     return {
         "position": LQSetup(
             position_channel(),
             solvers={
                 "lstsq": SolverSetup(LeastSquares(), "behaviour", 1e-8, 1e-8, 8),
-                "adam": SolverSetup(Adam(), "behaviour", 1e-4, 1e-4, 8),
+                "adam": SolverSetup(Gradient(), "behaviour", 1e-8, 1e-8, 8),
             },
         ),
         "attitude": LQSetup(
@@ -85,14 +84,14 @@ def lq_setups() -> dict[str, LQSetup]:
             solvers={
                 "lstsq": SolverSetup(LeastSquares(), "behaviour", 1e-8, 1e-6, 30),
                 "lstsq_identified_start": SolverSetup(LeastSquares(), "identified", 1e-8, 1e-6, 30),
-                "adam": SolverSetup(Adam(steps=5000), "half_identified", 1e-3, 1e-2, 30),
+                "adam": SolverSetup(Gradient(), "behaviour", 1e-8, 1e-6, 30),
             },
         ),
         "f16": LQSetup(
             f16_short_period(),
             solvers={
                 "lstsq": SolverSetup(LeastSquares(), "behaviour", 1e-8, 1e-8, 8),
-                "adam": SolverSetup(Adam(), "behaviour", 1e-4, 1e-4, 8),
+                "adam": SolverSetup(Gradient(), "behaviour", 1e-8, 1e-8, 8),
             },
         ),
     }
@@ -128,12 +127,9 @@ def _initial_gain(setup: LQSetup, how: str, buf: IntervalBuffer) -> torch.Tensor
     Z = buf.data().Z
     if how == "behaviour":
         return S.behaviour_gain.to(dtype=Z.dtype, device=Z.device)
-    if how in ("identified", "half_identified"):
-        K = initial_gain_from_data(buf, S.Q.to(Z.dtype), S.R.to(Z.dtype), S.gamma2, S.alpha)
-        return 0.5 * K if how == "half_identified" else K
-    raise ValueError(
-        f"initial: expected 'behaviour', 'identified' or 'half_identified', got {how!r}"
-    )
+    if how == "identified":
+        return initial_gain_from_data(buf, S.Q.to(Z.dtype), S.R.to(Z.dtype), S.gamma2, S.alpha)
+    raise ValueError(f"initial: expected 'behaviour' or 'identified', got {how!r}")
 
 
 def learn_lq(

@@ -37,27 +37,39 @@ from torchcontain.experiments.collection import (
 )
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.irl import (
-    Adam,
+    BatchedMLP,
+    Gradient,
     IntervalBuffer,
     LeastSquares,
     LinearApproximator,
     PolicyIteration,
     PolynomialFeatures,
 )
+from torchcontain.irl.gradient import NonFiniteLossError
 from torchcontain.irl.initial import initial_gain_from_data
 from torchcontain.workflow.config import ChannelLearnerConfig
 
 
-def make_approximators(n_f: int, dtype=torch.float64, device=None) -> dict[str, LinearApproximator]:
+def make_approximators(
+    n_f: int, dtype=torch.float64, device=None, value: str = "quadratic", mlp_width: int = 32
+) -> dict:
     """The approximators of eq. (19) for one channel of ``n_f`` followers.
 
-    Value: quadratic basis in ``delta`` (21 terms, the LQ value ``delta^T P delta``); actor and
-    disturbance: linear basis (``u = K delta``, ``Delta = L delta``).
+    Value: quadratic basis in ``delta`` (21 terms, the LQ value ``delta^T P delta``), or an MLP
+    (one tanh hidden layer of ``mlp_width``, ``output="square"``: non-negative, zero at 0,
+    Xavier initialisation seeded with 0); actor and disturbance: linear basis
+    (``u = K delta``, ``Delta = L delta``).
     """
     quad = PolynomialFeatures(N_DELTA, quadratic=True)
     lin = lambda: PolynomialFeatures(N_DELTA, quadratic=False, linear=True)  # noqa: E731
+    if value == "mlp":
+        gen = torch.Generator().manual_seed(0)
+        J = BatchedMLP(N_DELTA, (mlp_width,), 1, n_f, output="square", generator=gen, dtype=dtype)
+        J = J.to(device)
+    else:
+        J = LinearApproximator(quad, 1, n_f, dtype=dtype, device=device)
     return {
-        "value": LinearApproximator(quad, 1, n_f, dtype=dtype, device=device),
+        "value": J,
         "actor": LinearApproximator(lin(), N_INPUT, n_f, dtype=dtype, device=device),
         "disturbance": LinearApproximator(lin(), N_INPUT, n_f, dtype=dtype, device=device),
     }
@@ -67,7 +79,7 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
     """Algorithm 1 for one channel of every follower at once (batch = followers)."""
     Z = buffer.data().Z
     n_f = Z.shape[0]
-    apx = make_approximators(n_f, dtype=Z.dtype, device=Z.device)
+    apx = make_approximators(n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width)
     Q, R = cfg.Q_matrix(Z.dtype, Z.device), cfg.R_matrix(Z.dtype, Z.device)
     if cfg.initial_policy == "identified":
         K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
@@ -76,7 +88,15 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
     solver = (
         LeastSquares(ridge=cfg.ridge)
         if cfg.solver == "lstsq"
-        else Adam(lr=cfg.adam_lr, steps=cfg.adam_steps, freeze_rcond=cfg.adam_freeze_rcond)
+        else Gradient(
+            optimizer=cfg.solver,
+            lr=cfg.gd_lr,
+            lr_final=cfg.gd_lr_final,
+            schedule=cfg.gd_schedule,
+            steps=cfg.gd_steps,
+            batch_size=cfg.gd_batch_size or None,
+            precondition=cfg.gd_precondition,
+        )
     )
     return PolicyIteration(
         buffer,
@@ -278,7 +298,10 @@ class CascadeTrainer:
             pi = self._learner(channel)
             cfg_c = getattr(self.cfg.learner, channel)
             while not pi.converged and pi.iteration < cfg_c.max_iterations:
-                report = pi.step()
+                try:
+                    report = pi.step()
+                except NonFiniteLossError as e:  # the last saved checkpoint stays the good one
+                    raise NonFiniteLossError(e.learners, e.step, e.iteration, channel) from None
                 if self.on_report is not None:
                     self.on_report(channel, report, self.global_step)
                 self._save()

@@ -4,7 +4,8 @@
 * :mod:`~torchcontain.irl.bases`, :mod:`~torchcontain.irl.approximators` -- bases and the
   approximators ``J_hat, u_hat, Delta_hat`` of eq. (19).
 * :mod:`~torchcontain.irl.bellman` -- the integral Bellman equation (18) as a regression.
-* :mod:`~torchcontain.irl.solvers` -- its least-squares and Adam solvers.
+* :mod:`~torchcontain.irl.solvers` -- its closed-form least-squares solver.
+* :mod:`~torchcontain.irl.gradient` -- its gradient learner (autograd, ``torch.optim``).
 * :mod:`~torchcontain.irl.policy_iteration` -- Algorithm 1 (:class:`PolicyIteration`).
 * :mod:`~torchcontain.irl.initial` -- data-based initial admissible policies.
 
@@ -26,12 +27,13 @@ Plugging a channel in (``B`` learners = followers x worlds, flattened; the model
 
 ``Q`` weighs ``delta`` (defaults to ``Z`` when not recorded). Other bases: ``coords=`` for a
 subset/linear map of ``Z``, :class:`CallableFeatures` for user features, :class:`BatchedMLP`
-for an MLP critic (with ``solver=Adam(...)``).
+for an MLP critic (with a gradient solver, ``solver="adam"`` or ``Gradient(...)``).
 """
 
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, value_gradient
 from torchcontain.irl.bases import CallableFeatures, Features, PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
+from torchcontain.irl.gradient import Gradient, GradientHistory, NonFiniteLossError
 from torchcontain.irl.initial import identify_linear, initial_gain_from_data
 from torchcontain.irl.policy_iteration import (
     IterationReport,
@@ -39,18 +41,20 @@ from torchcontain.irl.policy_iteration import (
     PolicyIteration,
     PolicyIterationWarning,
 )
-from torchcontain.irl.solvers import Adam, LeastSquares, RankDeficientError
+from torchcontain.irl.solvers import LeastSquares, RankDeficientError
 
 __all__ = [
-    "Adam",
     "BatchedMLP",
     "CallableFeatures",
     "Features",
+    "Gradient",
+    "GradientHistory",
     "IntervalBuffer",
     "IntervalData",
     "IterationReport",
     "LeastSquares",
     "LinearApproximator",
+    "NonFiniteLossError",
     "PIResult",
     "PolicyIteration",
     "PolicyIterationWarning",

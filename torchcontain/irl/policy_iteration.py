@@ -48,15 +48,8 @@ from torchcontain.control.policies import LinearPolicy
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator
 from torchcontain.irl.bellman import BellmanRegression
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData
-from torchcontain.irl.solvers import (
-    Adam,
-    LeastSquares,
-    _Adam,
-    _cosine,
-    _unit_columns,
-    adam_quadratic,
-    least_squares,
-)
+from torchcontain.irl.gradient import Gradient, GradientHistory, gradient_solve
+from torchcontain.irl.solvers import LeastSquares, least_squares
 
 __all__ = ["IterationReport", "PIResult", "PolicyIteration", "PolicyIterationWarning"]
 
@@ -78,18 +71,21 @@ class IterationReport:
     policy_change_u, policy_change_delta : float
         See the module docstring (max over learners).
     condition_number : float
-        Of the column-normalised regression matrix (max over learners; NaN for MLP critics).
-        Least squares: from the triangular QR factor; Adam: from the Gram matrix, meaningful up
-        to ~1e8 in float64.
+        Of the column-normalised linear columns (max over learners; for an MLP value the
+        policy columns). Both solvers: from the singular values of the columns' triangular
+        QR factor.
+    condition_number_whitened : float
+        Gradient solver: the same after its whitening (NaN for least squares).
     rank : int
-        Numerical rank (min over learners; -1 for MLP critics). Least squares raises
-        :class:`RankDeficientError` below full rank; Adam reports it and leaves the directions
-        below ``freeze_rcond`` at the warm start.
+        Numerical rank (min over learners). Least squares raises
+        :class:`RankDeficientError` below full rank; the gradient solver reports it.
     n_unknowns : int
     converged : bool
         Every learner met both tolerances.
     wall_s : float
         Wall time of the step [s].
+    history : GradientHistory or None
+        Gradient solver: the per-step loss, gradient norm and learning rate.
     per_learner : dict of str -> tensor (B,)
         ``bellman_residual``, ``policy_change_u``, ``policy_change_delta``, ``condition_number``,
         ``rank``, ``converged``.
@@ -104,12 +100,15 @@ class IterationReport:
     n_unknowns: int
     converged: bool
     wall_s: float
+    condition_number_whitened: float = math.nan
+    history: GradientHistory | None = field(repr=False, default=None)
     per_learner: dict[str, torch.Tensor] = field(repr=False, default_factory=dict)
 
     def scalars(self) -> dict[str, float]:
         """The scalar fields (for logging, e.g. as ``train/<name>`` in TensorBoard)."""
         d = asdict(self)
         d.pop("per_learner")
+        d.pop("history")
         return d
 
 
@@ -159,7 +158,7 @@ class PolicyIteration(BellmanRegression):
         (pass ``buffer.sample(n, generator)`` for a random subset; intervals appended later need
         a new object).
     value : LinearApproximator (n_out = 1) or BatchedMLP (n_out = 1)
-        ``J_hat`` (an MLP needs the :class:`Adam` solver).
+        ``J_hat`` (an MLP needs the :class:`~torchcontain.irl.gradient.Gradient` solver).
     actor : LinearApproximator (n_out = m)
         ``u_hat``; after step ``n`` it holds ``u^{n+1}``.
     disturbance : LinearApproximator (n_out = q)
@@ -177,7 +176,8 @@ class PolicyIteration(BellmanRegression):
         behaviour policy that recorded the data. A gain the actor's basis can represent is
         written into the actor (which is then ``u^0``, and the gradient solver's warm start);
         ``None`` means the actor's current weights are ``u^0``.
-    solver : LeastSquares or Adam or "lstsq" or "adam"
+    solver : LeastSquares, Gradient, or "lstsq" / "adam" / "sgd" / "lbfgs"
+        The strings mean ``LeastSquares()`` and ``Gradient(optimizer=...)``.
     eps_u, eps_delta : float
         Convergence tolerances (see the module docstring).
     relative_change : bool
@@ -207,7 +207,7 @@ class PolicyIteration(BellmanRegression):
         gamma2,
         alpha=0.0,
         initial_policy=None,
-        solver: LeastSquares | Adam | str = "lstsq",
+        solver: LeastSquares | Gradient | str = "lstsq",
         eps_u: float = 1e-6,
         eps_delta: float = 1e-6,
         relative_change: bool = True,
@@ -221,14 +221,22 @@ class PolicyIteration(BellmanRegression):
                 f"data: expected an IntervalBuffer or IntervalData, got {type(data).__name__}"
             )
         if isinstance(solver, str):
-            if solver not in ("lstsq", "adam"):
+            if solver not in ("lstsq", "adam", "sgd", "lbfgs"):
                 raise ValueError(
-                    "solver: expected 'lstsq', 'adam', LeastSquares(...) or Adam(...), got "
-                    f"{solver!r}"
+                    "solver: expected 'lstsq', 'adam', 'sgd', 'lbfgs', LeastSquares(...) or "
+                    f"Gradient(...), got {solver!r}"
                 )
-            solver = LeastSquares() if solver == "lstsq" else Adam()
-        if not isinstance(solver, (LeastSquares, Adam)):
-            raise TypeError(f"solver: expected LeastSquares or Adam, got {type(solver).__name__}")
+            solver = LeastSquares() if solver == "lstsq" else Gradient(optimizer=solver)
+        if not isinstance(solver, (LeastSquares, Gradient)):
+            raise TypeError(
+                f"solver: expected LeastSquares or Gradient, got {type(solver).__name__}"
+            )
+        if isinstance(solver, Gradient) and solver.batch_size is not None:
+            if solver.batch_size > data.Z.shape[1]:
+                raise ValueError(
+                    f"solver.batch_size: {solver.batch_size} intervals per minibatch, the "
+                    f"buffer holds {data.Z.shape[1]}"
+                )
         self.data = data
         self.solver = solver
         Z = data.Z
@@ -259,7 +267,8 @@ class PolicyIteration(BellmanRegression):
         elif isinstance(value, BatchedMLP):
             if isinstance(solver, LeastSquares):
                 raise TypeError(
-                    "value: a BatchedMLP critic is nonlinear in its weights; use solver=Adam(...)"
+                    "value: a BatchedMLP critic is nonlinear in its weights; use a gradient "
+                    "solver (solver='adam' or Gradient(...))"
                 )
             if value.n_out != 1 or value.in_dim != nZ or value.batch_size != B:
                 raise ValueError(
@@ -289,7 +298,7 @@ class PolicyIteration(BellmanRegression):
         self.relative_change = bool(relative_change)
 
         # u^0 lives in the actor's weights whenever the basis can represent it: then every
-        # iteration uses the moment form of the integrals, and Adam starts from u^0.
+        # iteration uses the moment form of the integrals, and the gradient learner starts from u^0.
         self._u0_in_actor = False
         self._initial_policy: Callable | None = None
         if initial_policy is None:
@@ -324,27 +333,6 @@ class PolicyIteration(BellmanRegression):
 
     # ------------------------------------------------------------------ data-fixed quantities
 
-    def _solve_adam_mlp(self, cols: torch.Tensor, y: torch.Tensor, w0: torch.Tensor):
-        """Adam on (MLP value parameters, normalised policy weights) with autograd."""
-        B = cols.shape[0]
-        s = self.solver
-        col, ys, Tn, yn = _unit_columns(cols, y)
-        theta = (w0 * col / ys[:, None]).clone().requires_grad_(True)
-        params = [theta, *self.value.parameters()]
-        opt = _Adam(params, s.betas)
-        for k in range(s.steps):
-            with torch.enable_grad():
-                res = (
-                    (Tn @ theta.unsqueeze(-1)).squeeze(-1)
-                    + self._mlp_value_part() / ys[:, None]
-                    - yn
-                )
-                loss = res.pow(2).mean(1).sum()  # learners are independent: sum of their losses
-                grads = torch.autograd.grad(loss, params)
-            opt.step(list(grads), _cosine(k, s.steps, s.lr, s.lr_final))
-        nan = torch.full((B,), float("nan"), dtype=cols.dtype, device=cols.device)
-        return theta.detach() * ys[:, None] / col, nan, torch.full((B,), -1, device=cols.device)
-
     # ------------------------------------------------------------------ the step
     def _change(
         self, dW: torch.Tensor, W_new: torch.Tensor, Sig: torch.Tensor, rms_rec: torch.Tensor
@@ -365,6 +353,21 @@ class PolicyIteration(BellmanRegression):
         rms_new = new.pow(2).sum(-1).mean(dim=(1, 2)).sqrt()
         return diff / torch.maximum(rms_new, rms_rec).clamp_min(torch.finfo(new.dtype).tiny)
 
+    def _gradient(self, Theta, y, w0, value_part=None, value_params=None):
+        """:func:`gradient_solve`, its non-finite loss reported with the iteration."""
+        from torchcontain.irl.gradient import NonFiniteLossError
+
+        saved = [p.detach().clone() for p in value_params or []]
+        try:
+            return gradient_solve(
+                Theta, y, w0, self.solver, self.generator, value_part, value_params
+            )
+        except NonFiniteLossError as e:
+            with torch.no_grad():  # the MLP value keeps its last good weights
+                for p, s in zip(value_params or [], saved, strict=True):
+                    p.copy_(s)
+            raise NonFiniteLossError(e.learners, e.step, self.iteration) from None
+
     def step(self) -> IterationReport:
         """One policy iteration: solve (18) for ``(J^n, u^{n+1}, Delta^{n+1})``; update modules."""
         t0 = time.perf_counter()
@@ -379,21 +382,27 @@ class PolicyIteration(BellmanRegression):
                 pcols, y = self._policy_regression_samples(u_old, torch.zeros_like(self.data.Delta))
         n_u = W2_old[0].numel()
         w_pol = torch.cat([W2_old.reshape(B, -1), W3_old.reshape(B, -1)], -1)
+        hist, cond_w = None, torch.full((B,), math.nan, dtype=y.dtype, device=y.device)
         if self.linear_value:
             with torch.no_grad():
                 Theta = torch.cat([self.value_cols, pcols], -1)
                 p1 = self.value_cols.shape[-1]
                 w_prev = torch.cat([self.value.weight.detach().reshape(B, -1), w_pol], -1)
-                if isinstance(self.solver, LeastSquares):
-                    w, cond, rank = least_squares(Theta, y, self.solver, self.names)
-                else:
-                    w, cond, rank = adam_quadratic(Theta, y, w_prev, self.solver)
+            if isinstance(self.solver, LeastSquares):
+                w, cond, rank = least_squares(Theta, y, self.solver, self.names)
+            else:
+                w, hist = self._gradient(Theta, y, w_prev)
+                cond, rank, cond_w = hist.cond_before, hist.rank, hist.cond_after
+            with torch.no_grad():
                 self.value.weight.copy_(w[:, :p1].reshape_as(self.value.weight))
                 wp = w[:, p1:]
                 res_vec = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y
         else:
             w_prev = w_pol
-            wp, cond, rank = self._solve_adam_mlp(pcols, y, w_pol)
+            wp, hist = self._gradient(
+                pcols, y, w_pol, self._mlp_value_part, list(self.value.parameters())
+            )
+            cond, rank, cond_w = hist.cond_before, hist.rank, hist.cond_after
             with torch.no_grad():
                 res_vec = (
                     (pcols @ wp.unsqueeze(-1)).squeeze(-1) + self._mlp_value_part().detach() - y
@@ -423,11 +432,14 @@ class PolicyIteration(BellmanRegression):
             n_unknowns=int(w_prev.shape[-1]),
             converged=bool(conv.all()),
             wall_s=time.perf_counter() - t0,
+            condition_number_whitened=float(cond_w.max()),
+            history=hist,
             per_learner={
                 "bellman_residual": res,
                 "policy_change_u": du,
                 "policy_change_delta": dD,
                 "condition_number": cond,
+                "condition_number_whitened": cond_w,
                 "rank": rank,
                 "converged": conv,
             },
@@ -520,7 +532,8 @@ class PolicyIteration(BellmanRegression):
         """Weights (with normalisation), counters and generator state: tensors only.
 
         Loadable with ``torch.load(..., weights_only=True)``. Nothing of the optimizer outlives a
-        step (see :class:`Adam`), so this is the complete state between iterations.
+        step (see :class:`~torchcontain.irl.gradient.Gradient`), so this is the complete state
+        between iterations.
         """
         return {
             "iteration": torch.tensor(self.iteration),

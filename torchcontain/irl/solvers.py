@@ -1,10 +1,8 @@
-"""Solvers of the Bellman regression (18): closed-form least squares and Adam.
+"""Closed-form solver of the Bellman regression (18) (the gradient learner: ``irl.gradient``).
 
-* :class:`LeastSquares` -- closed form, batched over learners: columns scaled to unit RMS,
-  optional ridge, Householder QR; rank and condition number from the singular values of the
-  triangular factor. Rank-deficient data raises :class:`RankDeficientError`.
-* :class:`Adam` -- gradient descent (Adam) on the mean squared residual of the same equations,
-  in the same column-normalised coordinates, warm-started from the previous iteration.
+:class:`LeastSquares` -- batched over learners: columns scaled to unit RMS, optional ridge,
+Householder QR; rank and condition number from the singular values of the triangular factor.
+Rank-deficient data raises :class:`RankDeficientError`.
 """
 
 from __future__ import annotations
@@ -14,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Adam", "LeastSquares", "RankDeficientError", "adam_quadratic", "least_squares"]
+__all__ = ["LeastSquares", "RankDeficientError", "least_squares"]
 
 
 class RankDeficientError(ValueError):
@@ -37,86 +35,6 @@ class LeastSquares:
 
     ridge: float = 0.0
     rcond: float | None = None
-
-
-@dataclass
-class Adam:
-    """Gradient descent (Adam) on the mean squared Bellman residual, per policy-iteration step.
-
-    Every iteration starts from the previous weights with fresh Adam moments (the objective
-    changes with ``u^n``, ``Delta^n``) and a cosine learning-rate decay from ``lr`` to ``lr_final``
-    over ``steps``. Nothing of the optimizer outlives a step, so checkpoints between
-    iterations need no optimizer state.
-
-    Attributes
-    ----------
-    lr, lr_final : float
-        Learning rate at the start / end of each iteration (normalised weights, dimensionless).
-    steps : int
-        Adam steps per iteration (at most).
-    tol : float
-        Linear-in-weights bases: stop early once ``|grad| <= tol |grad at 0|`` for every learner
-        (``grad at 0`` is the gradient of the zero weights, the target's scale), checked every
-        ``check_every`` steps.
-    check_every : int
-    betas : (float, float)
-        Adam's moment decays; ``beta2 = 0.99`` (shorter than the usual 0.999) is measured to
-        converge much faster on these deterministic quadratic objectives.
-    warm_lr : bool
-        Linear-in-weights bases: start each learner's cosine decay at
-        ``min(lr, max(10 * max_i |grad_i| / 2, 100 lr_final))`` instead of ``lr``. Fresh Adam moves
-        every coordinate by ~``lr`` in its first steps, which would throw away a warm start that
-        is already close; ``|grad_i| / 2`` is the Jacobi estimate of the distance (unit-diagonal
-        Gram matrix) and the factor 10 leaves room for ill-conditioning. Accuracy is still
-        guarded by ``tol``.
-    freeze_rcond : float
-        Linear-in-weights bases: directions whose singular value (of the column-normalised
-        matrix) is below ``freeze_rcond * s_max`` stay at the warm start. The data barely
-        determine them (attitude channel: three directions at ~1e-6), and Adam's
-        per-coordinate normalisation would otherwise random-walk along them. 0 disables.
-    """
-
-    lr: float = 0.05
-    lr_final: float = 1e-6
-    steps: int = 2000
-    tol: float = 1e-10
-    check_every: int = 50
-    betas: tuple[float, float] = (0.95, 0.99)
-    freeze_rcond: float = 1e-4
-    warm_lr: bool = True
-
-
-class _Adam:
-    """Minimal Adam (Kingma & Ba 2015, bias-corrected) over a list of tensors.
-
-    Used instead of ``torch.optim.Adam``: that one imports ``torch._dynamo`` on first
-    construction (~1.4 s here, more than a whole 4-follower learning run) and adds per-step
-    overhead; the update rule is the same.
-    """
-
-    def __init__(self, params: list[torch.Tensor], betas: tuple[float, float], eps: float = 1e-8):
-        self.params, self.betas, self.eps, self.t = params, betas, eps, 0
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-
-    @torch.no_grad()
-    def step(self, grads: list[torch.Tensor], lr: float | torch.Tensor) -> None:
-        """One update; ``lr`` is a float or a tensor broadcasting against the parameters."""
-        self.t += 1
-        b1, b2 = self.betas
-        bc1, rbc2 = 1.0 - b1**self.t, 1.0 / math.sqrt(1.0 - b2**self.t)
-        for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
-            m.lerp_(g, 1.0 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
-            denom = v.sqrt().mul_(rbc2).add_(self.eps)
-            if isinstance(lr, torch.Tensor):
-                p.addcdiv_(m * (lr / bc1), denom, value=-1.0)
-            else:
-                p.addcdiv_(m, denom, value=-lr / bc1)
-
-
-def _cosine(k: int, steps: int, lr: float, lr_final: float) -> float:
-    return lr_final + 0.5 * (lr - lr_final) * (1.0 + math.cos(math.pi * k / max(steps - 1, 1)))
 
 
 def _unit_columns(Theta: torch.Tensor, y: torch.Tensor):
@@ -182,55 +100,3 @@ def _raise_rank_deficient(rank, cond, Rf, P, N, rcond, names):
         "weights), record more intervals, or remove basis functions. (A ridge > 0 "
         "regularises but biases.)"
     )
-
-
-def adam_quadratic(Theta: torch.Tensor, y: torch.Tensor, w0: torch.Tensor, solver: Adam):
-    """Adam on the mean squared residual of ``Theta w = y`` (linear in the weights), from ``w0``.
-
-    Returns the weights (B, P), the condition number (B,) and the numerical rank (B,).
-    """
-    B, N, P = Theta.shape
-    s = solver
-    tiny = torch.finfo(Theta.dtype).tiny
-    col, ys, Tn, yn = _unit_columns(Theta, y)
-    # The mean squared residual is theta^T G theta - 2 g^T theta + const: its gradient costs
-    # O(P^2) per learner and step, independent of the number of intervals.
-    G = Tn.transpose(1, 2) @ Tn / N  # (B, P, P), unit diagonal
-    g = (Tn.transpose(1, 2) @ yn.unsqueeze(-1)).squeeze(-1) / N
-    lam, U = torch.linalg.eigh(G)
-    sv = lam.clamp_min(0).sqrt()  # singular values of Tn / sqrt(N)
-    cond = sv[:, -1] / sv[:, 0].clamp_min(tiny)
-    # From the Gram matrix the rank test is on eigenvalues (~singular values squared), so it
-    # resolves singular values down to ~sqrt(eps) s_max only.
-    rank = (lam > max(N, P) * torch.finfo(Theta.dtype).eps * lam[:, -1:]).sum(-1)
-    keep = sv >= s.freeze_rcond * sv[:, -1:]
-    proj = None if bool(keep.all()) else (U * keep[:, None, :].to(U.dtype)) @ U.transpose(1, 2)
-    theta0 = w0 * col / ys[:, None]
-    theta = theta0.clone()
-    G2, mg2 = 2.0 * G, -2.0 * g.unsqueeze(-1)
-
-    def gradient() -> torch.Tensor:
-        gr = torch.baddbmm(mg2, G2, theta.unsqueeze(-1))
-        return (gr if proj is None else proj @ gr).squeeze(-1)
-
-    gscale = (2.0 * g).norm(dim=-1).clamp_min(tiny)
-    lr0 = torch.full((B, 1), s.lr, dtype=Theta.dtype, device=Theta.device)
-    if s.warm_lr:
-        jacobi = 0.5 * gradient().abs().amax(dim=-1, keepdim=True)
-        lr0 = torch.minimum(lr0, (10.0 * jacobi).clamp_min(100.0 * s.lr_final))
-    k = torch.arange(s.steps, dtype=Theta.dtype, device=Theta.device)
-    sched = (
-        s.lr_final
-        + 0.5
-        * (lr0 - s.lr_final)
-        * (1.0 + torch.cos(math.pi * k / max(s.steps - 1, 1)))[:, None, None]
-    )
-    opt = _Adam([theta], s.betas)
-    for k in range(s.steps):
-        grad = gradient()
-        if (k + 1) % s.check_every == 0 and bool((grad.norm(dim=-1) <= s.tol * gscale).all()):
-            break
-        opt.step([grad], sched[k])
-        if proj is not None:  # Adam's update is not in the kept subspace: project it back
-            theta.copy_(theta0 + (proj @ (theta - theta0).unsqueeze(-1)).squeeze(-1))
-    return theta * ys[:, None] / col, cond, rank

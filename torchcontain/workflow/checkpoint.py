@@ -357,7 +357,23 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {str(path)!r}: invalid format_version {version}")
     if expected_keys is not None:
         _check_keys(path, obj, expected_keys)
+    _drop_retired_config_keys(obj)
     return obj
+
+
+#: Per-channel learner settings of earlier versions that no longer mean anything: the
+#: hand-written Adam's (the gradient learner is ``torch.optim`` on whitened coordinates, D28,
+#: configured by ``gd_*``). A checkpoint's config loads with them dropped.
+RETIRED_LEARNER_KEYS = ("adam_lr", "adam_steps", "adam_freeze_rcond")
+
+
+def _drop_retired_config_keys(obj: dict) -> None:
+    learner = obj.get("config", {}).get("learner") if isinstance(obj.get("config"), dict) else None
+    if isinstance(learner, dict):
+        for channel in learner.values():
+            if isinstance(channel, dict):
+                for key in RETIRED_LEARNER_KEYS:
+                    channel.pop(key, None)
 
 
 def _check_keys(path: Path, obj: Mapping[str, Any], expected_keys: Iterable[str]) -> None:

@@ -17,7 +17,8 @@ Generic machinery (works for any such dataclass, nested to any depth):
 * :func:`load_config` -- YAML (``.yaml``/``.yml``) or JSON (``.json``) file plus dotted
   overrides ``"learner.position.gamma2=4"``, ``"sim.dt=1e-3"`` (values parsed as YAML,
   so ``[1, 2, 3]``, ``null``, ``true`` and ``1e-3`` work; quote strings that YAML would
-  read otherwise, e.g. ``log.name='no'``), then ``validate()``.
+  read otherwise, e.g. ``log.name='no'``), then ``validate()``. A ``*`` segment stands for
+  every nested config at that level: ``learner.*.solver=adam`` sets both channels.
 * :func:`apply_overrides` -- the same overrides applied to an existing config (e.g. the
   one stored in a checkpoint).
 * :func:`save_config` -- JSON, written atomically.
@@ -171,7 +172,31 @@ def _set_dotted(d: dict, key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-def _merge_overrides(d: dict, overrides: Iterable[str]) -> dict:
+def _expand_wildcard(cls: type, key: str) -> list[str]:
+    """``a.*.b`` -> ``a.x.b`` for every nested-config field ``x`` of ``a`` (e.g.
+    ``learner.*.solver`` sets both channels); keys without ``*`` are returned as they are."""
+    import dataclasses
+    import typing
+
+    if "*" not in key.split("."):
+        return [key]
+    out, parts = [], key.split(".")
+    i = parts.index("*")
+    tp = cls
+    for name in parts[:i]:
+        hints = typing.get_type_hints(tp) if dataclasses.is_dataclass(tp) else {}
+        tp = hints.get(name)
+        if tp is None:
+            return [key]  # unknown path: from_dict names the bad key
+    if not dataclasses.is_dataclass(tp):
+        return [key]
+    for name, sub_tp in typing.get_type_hints(tp).items():
+        if isinstance(sub_tp, type) and dataclasses.is_dataclass(sub_tp):
+            out += _expand_wildcard(cls, ".".join([*parts[:i], name, *parts[i + 1 :]]))
+    return out
+
+
+def _merge_overrides(d: dict, overrides: Iterable[str], cls: type | None = None) -> dict:
     if isinstance(overrides, str):
         raise ConfigTypeError(
             f"overrides: expected a sequence of 'key=value' strings, got the "
@@ -179,7 +204,8 @@ def _merge_overrides(d: dict, overrides: Iterable[str]) -> dict:
         )
     for item in overrides:
         key, value = parse_override(item)
-        _set_dotted(d, key, value)
+        for k in [key] if cls is None else _expand_wildcard(cls, key):
+            _set_dotted(d, k, value)
     return d
 
 
@@ -230,14 +256,14 @@ def load_config(
             raise ConfigTypeError(
                 f"{path}: expected a mapping at the top level, got {type(data).__name__}"
             )
-    data = _merge_overrides(data, overrides)
+    data = _merge_overrides(data, overrides, cls)
     return _maybe_validate(from_dict(cls, data), validate)
 
 
 def apply_overrides(cfg: Any, overrides: Sequence[str], validate: bool = True) -> Any:
     """Return a new config equal to ``cfg`` with the dotted ``overrides`` applied
     (``cfg`` itself is not modified)."""
-    data = _merge_overrides({}, overrides)
+    data = _merge_overrides({}, overrides, type(cfg))
     return _maybe_validate(from_dict(type(cfg), data, base=cfg), validate)
 
 

@@ -82,12 +82,20 @@ class ChannelLearnerConfig:
         "(rows of the least-squares problem)",
         "",
     )
-    solver: Literal["lstsq", "adam"] = param(
+    solver: Literal["lstsq", "adam", "sgd", "lbfgs"] = param(
         "lstsq",
-        "policy-evaluation solver: 'lstsq' (batch least squares) or 'adam' "
-        "(gradient descent on the squared Bellman residual)",
+        "policy-evaluation solver: 'lstsq' (closed-form least squares) or the gradient learner "
+        "with that torch.optim optimizer ('adam', 'sgd', 'lbfgs': the mean squared Bellman "
+        "residual by autograd, whitened; D28)",
         "",
     )
+    value: Literal["quadratic", "mlp"] = param(
+        "quadratic",
+        "value approximator: 'quadratic' (J = delta^T P delta, 21 weights) or 'mlp' (an MLP "
+        "critic, needs a gradient solver)",
+        "",
+    )
+    mlp_width: int = param(32, "value='mlp': hidden width (one hidden layer, tanh)", "")
     ridge: float = param(
         0.0,
         "Tikhonov regularisation added to the normal equations, "
@@ -107,13 +115,17 @@ class ChannelLearnerConfig:
         "",
     )
     max_iterations: int = param(30, "maximum number of policy iterations", "")
-    adam_lr: float = param(1e-2, "Adam learning rate (solver='adam' only)", "")
-    adam_steps: int = param(2000, "Adam steps per policy evaluation (solver='adam' only)", "")
-    adam_freeze_rcond: float = param(
-        1e-4,
-        "Adam leaves directions whose singular value (column-normalised) is below "
-        "adam_freeze_rcond * s_max at their warm start (solver='adam' only)",
-        "",
+    gd_lr: float = param(0.1, "gradient learner: initial learning rate (whitened coordinates)", "")
+    gd_lr_final: float = param(1e-10, "gradient learner: learning rate at the last step", "")
+    gd_schedule: Literal["cosine", "exponential", "constant"] = param(
+        "cosine", "gradient learner: torch.optim.lr_scheduler schedule per iteration", ""
+    )
+    gd_steps: int = param(1000, "gradient learner: optimizer steps per policy iteration", "")
+    gd_batch_size: int = param(
+        0, "gradient learner: intervals per minibatch (0 = the whole buffer)", ""
+    )
+    gd_precondition: Literal["whiten", "none"] = param(
+        "whiten", "gradient learner: whiten the regression columns (Gauss-Newton, D28)", ""
     )
     exploration_amplitude: float = param(
         1.0,
@@ -207,9 +219,21 @@ class ChannelLearnerConfig:
         check_nonnegative(prefix + "eps_u", self.eps_u)
         check_nonnegative(prefix + "eps_delta", self.eps_delta)
         check_range(prefix + "max_iterations", self.max_iterations, 1)
-        check_positive(prefix + "adam_lr", self.adam_lr)
-        check_range(prefix + "adam_steps", self.adam_steps, 1)
-        check_nonnegative(prefix + "adam_freeze_rcond", self.adam_freeze_rcond)
+        check_positive(prefix + "gd_lr", self.gd_lr)
+        check_positive(prefix + "gd_lr_final", self.gd_lr_final)
+        check_range(prefix + "gd_steps", self.gd_steps, 1)
+        check_range(prefix + "gd_batch_size", self.gd_batch_size, 0)
+        check_range(prefix + "mlp_width", self.mlp_width, 1)
+        if self.gd_batch_size > self.n_intervals:
+            raise ConfigError(
+                f"{prefix}gd_batch_size: {self.gd_batch_size} intervals per minibatch, "
+                f"{prefix}n_intervals = {self.n_intervals}"
+            )
+        if self.value == "mlp" and self.solver == "lstsq":
+            raise ConfigError(
+                f"{prefix}value: 'mlp' is nonlinear in its weights and needs a gradient solver "
+                f"({prefix}solver = 'adam', 'sgd' or 'lbfgs'), got {prefix}solver = 'lstsq'"
+            )
         check_nonnegative(prefix + "exploration_amplitude", self.exploration_amplitude)
         check_range(prefix + "exploration_terms", self.exploration_terms, 1)
         check_nonnegative(prefix + "exploration_w_min", self.exploration_w_min)

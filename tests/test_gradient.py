@@ -1,0 +1,190 @@
+"""The gradient learner (irl.gradient): autograd on the Bellman residual, torch.optim, whitening."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchcontain.control.game import solve_game_are
+from torchcontain.experiments.lq import lq_setups, record_buffer
+from torchcontain.irl import (
+    BatchedMLP,
+    Gradient,
+    LinearApproximator,
+    NonFiniteLossError,
+    PolicyIteration,
+    PolynomialFeatures,
+)
+
+F64 = torch.float64
+SETUPS = lq_setups()
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def position_buffer():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return record_buffer(SETUPS["position"], 1, seed=0)[0]
+    finally:
+        torch.set_num_threads(n)
+
+
+def star(name):
+    S = SETUPS[name].system
+    return solve_game_are(S.A, S.B, S.D, S.Q, S.R, S.gamma2, S.alpha)
+
+
+def rel(a, b):
+    return float((a - b).detach().norm() / b.detach().norm())
+
+
+def make_pi(buf, value=None, **kw):
+    S = SETUPS["position"].system
+    n, m, q = S.dims
+    lin = lambda: PolynomialFeatures(n, quadratic=False, linear=True)  # noqa: E731
+    value = LinearApproximator(PolynomialFeatures(n), 1, 1, dtype=F64) if value is None else value
+    return PolicyIteration(
+        buf,
+        value,
+        LinearApproximator(lin(), m, 1, dtype=F64),
+        LinearApproximator(lin(), q, 1, dtype=F64),
+        Q=S.Q,
+        R=S.R,
+        gamma2=S.gamma2,
+        alpha=S.alpha,
+        initial_policy=S.behaviour_gain,
+        **kw,
+    )
+
+
+def test_residual_from_forward_passes_equals_the_row_form_with_its_autograd_gradient(
+    position_buffer,
+):
+    """The loss the learner minimises is defined by the modules' forward passes at every sample
+    (BellmanRegression.residual); the learner evaluates it as rows Theta w - y of the moment
+    form. Same residual and same autograd gradient to 1e-10 (measured ~1e-13), at random
+    weights, both before the first step (u^0, Delta^0 = 0) and after one."""
+    gen = torch.Generator().manual_seed(1)
+    for started in (False, True):
+        pi = make_pi(position_buffer)
+        if started:
+            pi.step()
+        u_n, D_n = pi.current_u(), pi.current_delta()
+        vcols, pcols, y = pi.regression()
+        mods = (pi.value, pi.actor, pi.disturbance)
+        with torch.no_grad():
+            for mod in mods:
+                mod.weight.copy_(torch.randn(mod.weight.shape, generator=gen, dtype=F64))
+        idx = torch.arange(0, pi.N, 3)
+        res = pi.residual(idx, u_n=u_n, D_n=D_n)
+        w = torch.cat([mod.weight.reshape(1, -1) for mod in mods], -1)
+        Theta = torch.cat([vcols, pcols], -1)[:, idx]
+        rows = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y[:, idx]
+        assert rel(res, rows) <= 1e-10
+        g_res = torch.autograd.grad(res.pow(2).mean(), [mod.weight for mod in mods])
+        w_leaf = w.detach().requires_grad_(True)
+        loss = ((Theta @ w_leaf.unsqueeze(-1)).squeeze(-1) - y[:, idx]).pow(2).mean()
+        (g_rows,) = torch.autograd.grad(loss, w_leaf)
+        assert rel(torch.cat([g.reshape(1, -1) for g in g_res], -1), g_rows) <= 1e-10
+
+
+def test_full_batch_gram_form_equals_the_rows():
+    """The full-batch loop evaluates the loss from X^T X (O(P^2)); same loss and autograd
+    gradient as the rows (measured ~1e-15)."""
+    from torchcontain.irl.gradient import _gram_loss, _rows_loss
+
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(3, 200, 12, generator=gen, dtype=F64)
+    r0 = torch.randn(3, 200, generator=gen, dtype=F64)
+    phi = torch.randn(3, 12, generator=gen, dtype=F64, requires_grad=True)
+    rows = _rows_loss(phi, X, r0)
+    H, b = X.transpose(1, 2) @ X / 200, (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / 200
+    gram = _gram_loss(phi, H, b, r0.pow(2).mean(1))
+    assert rel(gram, rows) <= 1e-10
+    (g1,) = torch.autograd.grad(rows.sum(), phi)
+    (g2,) = torch.autograd.grad(gram.sum(), phi)
+    assert rel(g2, g1) <= 1e-10
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [
+        Gradient(optimizer="sgd", lr=0.5, schedule="constant", steps=400),
+        Gradient(optimizer="lbfgs", lr=1.0, schedule="constant", steps=5),
+        Gradient(batch_size=64, steps=3000, lr=0.05),
+    ],
+    ids=["sgd", "lbfgs", "adam-minibatch"],
+)
+def test_other_optimizers_and_minibatches_reach_the_least_squares_solution(position_buffer, solver):
+    ls = make_pi(position_buffer)
+    gd = make_pi(position_buffer, solver=solver)
+    for _ in range(3):
+        ls.step()
+        gd.step()
+    assert rel(gd.actor.gain()[0], ls.actor.gain()[0]) <= 1e-6
+
+
+def test_mlp_value_learns_the_position_channel(position_buffer):
+    """An MLP value (``output="square"``) with linear actor and disturbance, Adam with autograd
+    through the network: the greedy gain and the value's Hessian at 0 against the game ARE."""
+    setup = dataclasses.replace(SETUPS["position"], episodes=600)
+    buf, _ = record_buffer(setup, 1, seed=2)
+    value = BatchedMLP(6, (32,), output="square", generator=torch.Generator().manual_seed(0))
+    pi = make_pi(buf, value=value, solver=Gradient(steps=1500, lr=0.02, lr_final=1e-6))
+    for _ in range(5):
+        pi.step()
+    sol = star("position")
+    H = torch.func.hessian(lambda z: pi.value(z.reshape(1, 6))[0, 0])(torch.zeros(6, dtype=F64))
+    err_K, err_P = rel(pi.actor.gain()[0], sol.K), rel(0.5 * H, sol.P)
+    # Measured: gain 3.2e-2, Hessian 8.2e-2 (the fit is worst near 0, where data are sparse).
+    assert err_K <= 5e-2 and err_P <= 0.2, (err_K, err_P)
+
+
+def test_bad_input_is_named():
+    for kw, match in (
+        ({"lr": 0.0}, r"Gradient\.lr: expected a finite number > 0"),
+        ({"lr": -1.0}, r"Gradient\.lr"),
+        ({"optimizer": "rmsprop"}, r"Gradient\.optimizer: expected one of"),
+        ({"batch_size": 0}, r"Gradient\.batch_size"),
+        ({"steps": 0}, r"Gradient\.steps"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            Gradient(**kw)
+
+
+def test_minibatch_larger_than_the_buffer_and_non_finite_loss(position_buffer):
+    with pytest.raises(ValueError, match=r"batch_size: 100000 intervals per minibatch, the buffer"):
+        make_pi(position_buffer, solver=Gradient(batch_size=100000))
+    pi = make_pi(position_buffer, solver="adam")
+    pi.step()
+    good = pi.actor.weight.detach().clone()
+    pi.solver = Gradient(optimizer="sgd", lr=1e6, schedule="constant")
+    with pytest.raises(NonFiniteLossError, match=r"at gradient step \d+ of policy iteration 1"):
+        pi.step()
+    assert torch.equal(pi.actor.weight, good)  # the modules keep the last good iteration
+
+
+def test_trainer_names_the_channel_and_keeps_the_last_good_checkpoint():
+    from torchcontain import experiments as tr
+    from torchcontain.experiments.scenarios import paper_scenario
+    from torchcontain.workflow.config import ExperimentConfig, load_config
+
+    cfg = load_config(
+        ExperimentConfig,
+        None,
+        [
+            "learner.attitude.n_intervals=64",
+            "learner.attitude.solver=sgd",
+            "learner.attitude.gd_lr=1e6",
+            "learner.attitude.gd_schedule=constant",
+        ],
+    )
+    saved = []
+    trainer = tr.CascadeTrainer(cfg, paper_scenario(), save=lambda pl, step: saved.append(pl))
+    with pytest.raises(NonFiniteLossError, match=r"attitude channel, follower\(s\) \[0, 1, 2, 3\]"):
+        trainer.run()
+    assert saved and saved[-1]["counters"]["stage"] == "attitude"
+    assert saved[-1]["replay"]["attitude"] is not None  # the collected data are kept

@@ -1,0 +1,344 @@
+"""Gradient learning of eq. (18): the mean squared integral Bellman residual, autograd, ``torch.optim``.
+
+For a minibatch ``b`` of the buffered intervals and every learner (``y_rms`` its RMS target):
+
+    loss_b = mean_{k in b} (res_k / y_rms)^2,
+    res_k  = exp(-alpha dT) J(Z_k(t + dT)) - J(Z_k(t)) - int e grad J . w
+             + 2 int e u_hat(Z)^T R (u - u^n) - 2 gamma2 int e Delta_hat(Z)^T (Delta - Delta^n)
+             + int e r(delta, u^n, Delta^n),
+
+summed over the learners (their parameters are separate, so the sum's gradient is each
+learner's own). ``res_k`` is what :meth:`BellmanRegression.residual` computes from the
+approximators' forward passes. The actor and the disturbance are linear in their weights, so
+their part of ``res_k`` is the row ``Theta_k w`` of the regression (the same numbers to
+rounding, residual and autograd gradient tested to 1e-10): the loop uses the rows (``O(P)`` per interval instead of ``O(S P)``) and keeps the
+value's forward pass when the value is an MLP. Autograd differentiates either; ``torch.optim``
+steps (:class:`Gradient`).
+
+Conditioning by design (D28). The columns of the position channel's regression have a
+condition number of ~1e6 (column-normalised): plain gradient descent needs ~1e12 steps there.
+``precondition="whiten"`` optimises whitened coordinates ``phi``, ``w = w^n + T phi`` with
+``T = V S^-1 sqrt(N)`` from the singular values ``S`` and right singular vectors ``V`` of the
+buffer's linear columns (after unit-RMS scaling; via their QR factor): a Gauss-Newton
+preconditioner fixed for the iteration, under which the full-batch Hessian is ``2 I``.
+``phi = 0`` is the previous iteration's solution (warm start). Singular values below
+``whiten_floor * s_max`` (numerically zero directions) are floored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+__all__ = ["Gradient", "GradientHistory", "NonFiniteLossError", "gradient_solve"]
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The Bellman loss of some learner became NaN or Inf.
+
+    ``learners`` (the followers, for a cascade channel), ``step`` (gradient step),
+    ``iteration`` (policy iteration) and ``channel`` as far as known where it is raised.
+    """
+
+    def __init__(
+        self,
+        learners: list[int],
+        step: int,
+        iteration: int | None = None,
+        channel: str | None = None,
+    ):
+        self.learners, self.step, self.iteration, self.channel = learners, step, iteration, channel
+        where = "" if iteration is None else f" of policy iteration {iteration}"
+        who = "learner(s)" if channel is None else f"{channel} channel, follower(s)"
+        super().__init__(
+            f"the Bellman loss is not finite for {who} {learners[:8]} at gradient step "
+            f"{step}{where}: lower the learning rate (learner.<channel>.gd_lr) or check the data "
+            "for NaN/Inf"
+        )
+
+
+@dataclass
+class Gradient:
+    """Gradient descent on the mean squared integral Bellman residual, per policy iteration.
+
+    Every iteration starts from the previous weights (``phi = 0``) with a fresh optimizer and
+    schedule (the objective changes with ``u^n``, ``Delta^n``); nothing of the optimizer outlives
+    an iteration, so checkpoints between iterations need no optimizer state.
+
+    Attributes
+    ----------
+    optimizer : {"adam", "sgd", "lbfgs"}
+        ``torch.optim.Adam``, ``torch.optim.SGD`` (momentum ``momentum``) or
+        ``torch.optim.LBFGS`` (strong-Wolfe line search; one ``step`` runs up to 20 inner
+        iterations).
+    lr : float
+        Initial learning rate (dimensionless: whitened, normalised coordinates). > 0.
+    lr_final : float
+        ``schedule="cosine"``: the rate at the last step; ``"exponential"``: reached at the last
+        step by a constant decay factor. > 0.
+    schedule : {"cosine", "exponential", "constant"}
+        ``torch.optim.lr_scheduler.CosineAnnealingLR``, ``ExponentialLR`` or none.
+    steps : int
+        Optimizer steps per iteration (at most).
+    batch_size : int or None
+        Intervals per minibatch, drawn without replacement (a new permutation every epoch)
+        from the learner's generator; ``None``: the whole buffer (full batch).
+    tol : float
+        Linear value, whitened: stop once the bound ``|T| |grad_phi| / 2`` on the remaining
+        error of the (normalised) weights is at most ``tol |w|`` for every learner (the
+        full-batch Hessian in ``phi`` is ``2 I``), checked every ``check_every`` steps; so an
+        ill-conditioned iteration runs longer. Otherwise (MLP value, no whitening) all
+        ``steps`` run.
+    check_every : int
+    betas : (float, float)
+        Adam's moment decays.
+    eps : float or None
+        Adam's denominator offset. ``None``: ``eps(dtype)^2``. torch's default 1e-8 puts a
+        floor of ``|grad| ~ 1e-8`` under these normalised coordinates (below it Adam turns into
+        SGD with rate ``lr / eps``), and the whitening multiplies the floor by the condition
+        number in the weights (D28).
+    momentum : float
+        SGD's momentum.
+    precondition : {"whiten", "none"}
+        See the module docstring.
+    whiten_floor : float
+        Singular values below ``whiten_floor * s_max`` are whitened as if they were that
+        large (numerically zero directions stay bounded).
+    """
+
+    optimizer: Literal["adam", "sgd", "lbfgs"] = "adam"
+    lr: float = 0.03
+    lr_final: float = 1e-10
+    schedule: Literal["cosine", "exponential", "constant"] = "cosine"
+    steps: int = 3000
+    batch_size: int | None = None
+    tol: float = 1e-8
+    check_every: int = 25
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float | None = None
+    momentum: float = 0.9
+    precondition: Literal["whiten", "none"] = "whiten"
+    whiten_floor: float = 1e-13
+
+    def __post_init__(self):
+        choices = {
+            "optimizer": ("adam", "sgd", "lbfgs"),
+            "schedule": ("cosine", "exponential", "constant"),
+            "precondition": ("whiten", "none"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"Gradient.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
+                )
+        for name in ("lr", "lr_final"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Gradient.{name}: expected a finite number > 0, got {v!r}")
+        for name in ("steps", "check_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"Gradient.{name}: expected a positive integer, got {v!r}")
+        b = self.batch_size
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int) or b < 1):
+            raise ValueError(f"Gradient.batch_size: expected a positive integer or None, got {b!r}")
+        if not (self.tol >= 0 and 0 <= self.whiten_floor < 1 and 0 <= self.momentum < 1):
+            raise ValueError(
+                "Gradient: expected tol >= 0, 0 <= whiten_floor < 1, 0 <= momentum < 1, got "
+                f"{self.tol!r}, {self.whiten_floor!r}, {self.momentum!r}"
+            )
+
+
+@dataclass
+class GradientHistory:
+    """Per-step curves of one iteration (worst learner per step) and the conditioning.
+
+    ``loss`` is the minibatch loss, ``grad_norm`` the norm of the gradient in the optimised
+    coordinates, ``lr`` the rate used; ``cond_before``/``cond_after`` (B,) are the condition
+    numbers of the linear columns before and after whitening.
+    """
+
+    loss: list[float] = field(default_factory=list)
+    grad_norm: list[float] = field(default_factory=list)
+    lr: list[float] = field(default_factory=list)
+    cond_before: torch.Tensor | None = None
+    cond_after: torch.Tensor | None = None
+    rank: torch.Tensor | None = None
+
+
+def _optimizer(params: list[torch.Tensor], s: Gradient) -> torch.optim.Optimizer:
+    if s.optimizer == "adam":
+        eps = torch.finfo(params[0].dtype).eps ** 2 if s.eps is None else s.eps
+        # fused: one kernel per step instead of a dozen (measured 18 % less wall time here).
+        return torch.optim.Adam(params, lr=s.lr, betas=s.betas, eps=eps, fused=True)
+    if s.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=s.lr, momentum=s.momentum)
+    return torch.optim.LBFGS(params, lr=s.lr, line_search_fn="strong_wolfe")
+
+
+def _scheduler(opt: torch.optim.Optimizer, s: Gradient):
+    if s.schedule == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=s.steps, eta_min=s.lr_final)
+    if s.schedule == "exponential":
+        gamma = (s.lr_final / s.lr) ** (1.0 / max(s.steps - 1, 1))
+        return torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
+    return None
+
+
+def _rows_loss(phi: torch.Tensor, X: torch.Tensor, r0: torch.Tensor) -> torch.Tensor:
+    """Per-learner mean squared residual ``mean_k (X_k phi + r0_k)^2`` (B,)."""
+    return ((X @ phi.unsqueeze(-1)).squeeze(-1) + r0).pow(2).mean(1)
+
+
+def _gram_loss(phi, H, b, c) -> torch.Tensor:
+    """The same for the full batch from ``H = X^T X / N``, ``b = X^T r0 / N``, ``c = mean r0^2``:
+    ``phi^T H phi + 2 b^T phi + c``, ``O(P^2)`` per learner instead of ``O(N P)`` (tests: same
+    loss and autograd gradient to 1e-10)."""
+    return (phi * (H @ phi.unsqueeze(-1)).squeeze(-1)).sum(-1) + 2.0 * (b * phi).sum(-1) + c
+
+
+def _whitening(Tn: torch.Tensor, s: Gradient):
+    """``T`` (B, P, P), the condition numbers before and after, and the numerical rank.
+
+    From the singular values of the triangular QR factor of the columns (``Tn = Q R``,
+    ``R = U S V^T``, ``T = V S^-1``): they resolve condition numbers up to ~1/eps, where the
+    Gram matrix's eigenvalues would stop at ~1/sqrt(eps) (the attitude channel passes 1e11).
+    """
+    B, N, P = Tn.shape
+    R = torch.linalg.qr(Tn, mode="r")[1]
+    _, S, Vh = torch.linalg.svd(R)
+    tiny = torch.finfo(Tn.dtype).tiny
+    cond_before = S[:, 0] / S[:, -1].clamp_min(tiny)
+    rank = (S > max(N, P) * torch.finfo(Tn.dtype).eps * S[:, :1]).sum(-1)
+    if s.precondition == "none":
+        eye = torch.eye(P, dtype=Tn.dtype, device=Tn.device).expand(B, P, P)
+        return eye, cond_before, cond_before, rank, None
+    floored = torch.maximum(S, s.whiten_floor * S[:, :1]).clamp_min(tiny)
+    T = Vh.transpose(1, 2) * (math.sqrt(N) / floored).unsqueeze(1)  # X = Tn T has X^T X = N I
+    after = S / floored
+    cond_after = after.amax(-1) / after.amin(-1).clamp_min(tiny)
+    return T, cond_before, cond_after, rank, math.sqrt(N) / floored.amin(-1)
+
+
+def gradient_solve(
+    Theta: torch.Tensor,
+    y: torch.Tensor,
+    w0: torch.Tensor,
+    solver: Gradient,
+    generator: torch.Generator,
+    value_part: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    value_params: list[torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, GradientHistory]:
+    """Minimise the Bellman loss over ``w`` (the weights of the linear columns ``Theta``).
+
+    Parameters
+    ----------
+    Theta : (B, N, P)
+        Linear columns of (18) (value and policy columns for a linear value; policy columns for
+        an MLP value), so that ``res = Theta w [+ value_part] - y``.
+    y : (B, N)
+        Target of (18).
+    w0 : (B, P)
+        Warm start (the previous iteration's weights).
+    value_part : callable ``idx -> (B, n)``, optional
+        The MLP value's part of the residual on intervals ``idx`` (an index tensor, or None for
+        all), with autograd graph.
+    value_params : list of tensors
+        The MLP value's parameters (optimised together with ``w``).
+
+    Returns
+    -------
+    w : (B, P) and the :class:`GradientHistory`.
+    """
+    B, N, P = Theta.shape
+    s = solver
+    if s.batch_size is not None and s.batch_size > N:
+        raise ValueError(
+            f"Gradient.batch_size: {s.batch_size} intervals per minibatch, the buffer holds {N}"
+        )
+    from torchcontain.irl.solvers import _unit_columns
+
+    bad = ~(torch.isfinite(Theta).all(dim=(1, 2)) & torch.isfinite(y).all(dim=1))
+    if bool(bad.any()):  # the previous iteration's policies made the equations non-finite
+        raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), 0)
+    col, ys, Tn, yn = _unit_columns(Theta, y)
+    T, cond_before, cond_after, rank, T_norm = _whitening(Tn, s)
+    X = Tn @ T  # whitened columns (B, N, P)
+    theta0 = w0 * col / ys[:, None]
+    r0 = (Tn @ theta0.unsqueeze(-1)).squeeze(-1) - yn  # residual of the warm start
+    phi = torch.zeros(B, P, dtype=Theta.dtype, device=Theta.device, requires_grad=True)
+    params = [phi, *(value_params or [])]
+    opt, hist = (
+        _optimizer(params, s),
+        GradientHistory(cond_before=cond_before, cond_after=cond_after, rank=rank),
+    )
+    sched = _scheduler(opt, s)
+    n_b = N if s.batch_size is None else s.batch_size
+    order, pos, curves = None, N, []
+    gram = n_b == N and value_part is None
+    if gram:
+        H = X.transpose(1, 2) @ X / N
+        bvec = (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / N
+        c0 = r0.pow(2).mean(1)
+    for k in range(s.steps):
+        if n_b == N:
+            idx, Xb, rb = None, X, r0
+        else:
+            if pos + n_b > N:  # a new epoch: a new permutation
+                order = torch.randperm(N, generator=generator, device="cpu").to(Theta.device)
+                pos = 0
+            idx = order[pos : pos + n_b]
+            pos += n_b
+            Xb, rb = X[:, idx], r0[:, idx]
+        per = []
+
+        def closure(idx=idx, Xb=Xb, rb=rb, per=per):
+            opt.zero_grad()
+            with torch.enable_grad():
+                if gram:
+                    lb = _gram_loss(phi, H, bvec, c0)
+                elif value_part is None:
+                    lb = _rows_loss(phi, Xb, rb)
+                else:
+                    res = (Xb @ phi.unsqueeze(-1)).squeeze(-1) + rb + value_part(idx) / ys[:, None]
+                    lb = res.pow(2).mean(1)
+                lb.sum().backward()
+            per.append(lb.detach())
+            return lb.sum()
+
+        lr = opt.param_groups[0]["lr"]
+        opt.step(closure)
+        lb = per[0]
+        if not bool(torch.isfinite(lb).all()):
+            raise NonFiniteLossError(torch.nonzero(~torch.isfinite(lb)).flatten().tolist(), k)
+        curves.append(torch.stack([lb.max(), phi.grad.norm(dim=-1).max()]))
+        hist.lr.append(lr)
+        if sched is not None:
+            sched.step()
+        if value_part is None and T_norm is not None and (k + 1) % s.check_every == 0:
+            with torch.no_grad():
+                if gram:
+                    g = 2.0 * ((H @ phi.unsqueeze(-1)).squeeze(-1) + bvec).norm(dim=-1)
+                else:
+                    r = (X @ phi.unsqueeze(-1)).squeeze(-1) + r0
+                    g = (X.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1).norm(dim=-1) * (2.0 / N)
+                theta = theta0 + (T @ phi.unsqueeze(-1)).squeeze(-1)
+                # |w - w*| <= |T| |phi - phi*| = |T| |grad| / 2 (full-batch Hessian 2 I).
+                bound = T_norm * g / 2.0
+                size = theta.norm(dim=-1)
+            bad = ~(torch.isfinite(bound) & torch.isfinite(size))
+            if bool(bad.any()):  # overflowing weights: the loss would follow
+                raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), k)
+            if bool((bound <= s.tol * size).all()):
+                break
+    if curves:  # one conversion at the end: no host sync per step
+        hist.loss, hist.grad_norm = (
+            list(v) for v in zip(*torch.stack(curves).tolist(), strict=True)
+        )
+    with torch.no_grad():
+        theta = theta0 + (T @ phi.detach().unsqueeze(-1)).squeeze(-1)
+    return theta * ys[:, None] / col, hist
