@@ -4,8 +4,8 @@ import dataclasses
 
 import pytest
 import torch
+from test_irl import rel, star  # the LQ systems' game ARE and the relative error
 
-from torchcontain.control.game import solve_game_are
 from torchcontain.experiments.lq import lq_setups, record_buffer
 from torchcontain.irl import (
     BatchedMLP,
@@ -30,15 +30,6 @@ def position_buffer():
         return record_buffer(SETUPS["position"], 1, seed=0)[0]
     finally:
         torch.set_num_threads(n)
-
-
-def star(name):
-    S = SETUPS[name].system
-    return solve_game_are(S.A, S.B, S.D, S.Q, S.R, S.gamma2, S.alpha)
-
-
-def rel(a, b):
-    return float((a - b).detach().norm() / b.detach().norm())
 
 
 def make_pi(buf, value=None, **kw):

@@ -99,7 +99,9 @@ def stiff_team(integrator, dt=1e-3):
 
 def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     """The full nonlinear team (gyroscopic coupling, observers, leaders) under the stiff
-    attitude loop: ROS2 at dt = 1e-3 vs Radau (rtol 1e-10, exact Jacobian)."""
+    attitude loop: ROS2 and ROS2-W at dt = 1e-3, and Radau IIA on the followers (simplified
+    Newton, finite-difference blocks) at 5e-3, vs scipy's Radau (rtol 1e-12, exact Jacobian).
+    Measured: Radau IIA 6.5e-10 relative, ROS2-W 9.1e-7."""
     sim, s0, ctrl = stiff_team("ros2")
     T = 0.5
     traj = sim.rollout(s0, ctrl, T, record_every=125)
@@ -107,7 +109,7 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
     jac = lambda t, y: sim.jacobian(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0][0].numpy()
     ref = solve_ivp(
-        rhs, (0.0, T), x0, method="Radau", rtol=1e-10, atol=1e-12, jac=jac, t_eval=traj.t.numpy()
+        rhs, (0.0, T), x0, method="Radau", rtol=1e-12, atol=1e-14, jac=jac, t_eval=traj.t.numpy()
     )
     assert ref.success
     X = torch.stack([traj.state(k).pack()[0] for k in range(len(traj))]).numpy()
@@ -122,7 +124,13 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     traj_w = sim_w.rollout(s0, ctrl, T, record_every=125)
     Xw = torch.stack([traj_w.state(k).pack()[0] for k in range(len(traj_w))]).numpy()
     err_w = np.abs(Xw - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
-    assert err_w.max() <= 1e-4, err_w
+    assert err_w.max() <= 1e-5, err_w
+    # Radau IIA at a 5x larger step, same record times.
+    sim5, _, _ = stiff_team("radau5", dt=5e-3)
+    traj5 = sim5.rollout(s0, ctrl, T, record_every=25)
+    X5 = torch.stack([traj5.state(k).pack()[0] for k in range(len(traj5))]).numpy()
+    err5 = np.abs(X5 - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
+    assert err5.max() <= 5e-9, err5
     # RK4 in the same simulator, same step: the state blows up and the error says where.
     sim_rk4, s0, ctrl = stiff_team("rk4")
     with pytest.raises(NonFiniteStateError) as info:
@@ -198,26 +206,6 @@ def test_radau_tableau_has_order_five_and_stage_order_three():
         np.testing.assert_allclose(A @ c ** (k - 1), c**k / k, rtol=0, atol=1e-15)
     # The right Radau nodes: the roots of the Radau polynomial of degree 3 on [0, 1].
     np.testing.assert_allclose(c[:2], [(4 - 6**0.5) / 10, (4 + 6**0.5) / 10], rtol=1e-15)
-
-
-def test_radau5_simulator_matches_scipy_radau_on_the_stiff_nonlinear_team():
-    """Radau IIA on the followers (simplified Newton, finite-difference blocks) at a 5x larger
-    step than ROS2's test above, against scipy's Radau (rtol 1e-12, exact Jacobian).
-    Measured: 6.5e-10 relative at dt = 5e-3 (ROS2-W: 9.1e-7 at dt = 1e-3)."""
-    sim, s0, ctrl = stiff_team("ros2")
-    T = 0.5
-    sim5, _, _ = stiff_team("radau5", dt=5e-3)
-    traj = sim5.rollout(s0, ctrl, T, record_every=25)
-    x0 = s0.pack()[0].numpy()
-    rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
-    jac = lambda t, y: sim.jacobian(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0][0].numpy()
-    ref = solve_ivp(
-        rhs, (0.0, T), x0, method="Radau", rtol=1e-12, atol=1e-14, jac=jac, t_eval=traj.t.numpy()
-    )
-    assert ref.success
-    X = torch.stack([traj.state(k).pack()[0] for k in range(len(traj))]).numpy()
-    err = np.abs(X - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
-    assert err.max() <= 5e-9, err
 
 
 def test_newton_iterations_are_checked():

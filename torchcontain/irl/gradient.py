@@ -34,6 +34,8 @@ from typing import Literal
 
 import torch
 
+from torchcontain.irl.solvers import _unit_columns
+
 __all__ = ["Gradient", "GradientHistory", "NonFiniteLossError", "gradient_solve"]
 
 
@@ -260,8 +262,6 @@ def gradient_solve(
         raise ValueError(
             f"Gradient.batch_size: {s.batch_size} intervals per minibatch, the buffer holds {N}"
         )
-    from torchcontain.irl.solvers import _unit_columns
-
     bad = ~(torch.isfinite(Theta).all(dim=(1, 2)) & torch.isfinite(y).all(dim=1))
     if bool(bad.any()):  # the previous iteration's policies made the equations non-finite
         raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), 0)
@@ -289,7 +289,8 @@ def gradient_solve(
             idx, Xb, rb = None, X, r0
         else:
             if pos + n_b > N:  # a new epoch: a new permutation
-                order = torch.randperm(N, generator=generator, device="cpu").to(Theta.device)
+                order = torch.randperm(N, generator=generator, device=generator.device)
+                order = order.to(Theta.device)
                 pos = 0
             idx = order[pos : pos + n_b]
             pos += n_b

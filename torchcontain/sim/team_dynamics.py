@@ -61,6 +61,12 @@ def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
     return float(v)
 
 
+def _positive_int(name: str, v, fn: str = "TeamSimulator") -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"{fn}: {name} must be a positive int, got {v!r}")
+    return v
+
+
 class TeamDynamics:
     """Leaders, observers, followers and a controller as one vector field (layout, checks, the
     controller protocol, evaluation and Jacobian). :class:`~torchcontain.sim.simulator.TeamSimulator`
@@ -155,26 +161,8 @@ class TeamDynamics:
         self.w2_max = w2_max
         self._coeffs = follower_coefficients(params)  # batch (n_f,) or (W, n_f)
         self._compile = compile
-        if (
-            isinstance(exogenous_substeps, bool)
-            or not isinstance(exogenous_substeps, int)
-            or exogenous_substeps < 1
-        ):
-            raise ValueError(
-                "TeamSimulator: exogenous_substeps must be a positive int, got "
-                f"{exogenous_substeps!r}"
-            )
-        self.exogenous_substeps = exogenous_substeps
-        if (
-            isinstance(newton_iterations, bool)
-            or not isinstance(newton_iterations, int)
-            or newton_iterations < 1
-        ):
-            raise ValueError(
-                "TeamSimulator: newton_iterations must be a positive int, got "
-                f"{newton_iterations!r}"
-            )
-        self.newton_iterations = newton_iterations
+        self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
+        self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
         self._compiled = {}
 
     # ------------------------------------------------------------------ layout
