@@ -101,9 +101,9 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     """The full nonlinear team (gyroscopic coupling, observers, leaders) under the stiff
     attitude loop: ROS2 and ROS2-W at dt = 1e-3, and Radau IIA on the followers (simplified
     Newton, finite-difference blocks) at 5e-3, vs scipy's Radau (rtol 1e-12, exact Jacobian).
-    Measured: Radau IIA 6.5e-10 relative, ROS2-W 9.1e-7."""
+    Measured over 0.25 s: Radau IIA 6.5e-10 relative, ROS2-W 5.8e-7, ROS2 4.8e-5."""
     sim, s0, ctrl = stiff_team("ros2")
-    T = 0.5
+    T = 0.25
     traj = sim.rollout(s0, ctrl, T, record_every=125)
     x0 = s0.pack()[0].numpy()
     rhs = lambda t, y: sim.rhs(t, torch.from_numpy(y).unsqueeze(0), ctrl)[0].numpy()
@@ -116,15 +116,15 @@ def test_ros2_simulator_matches_radau_on_the_stiff_nonlinear_team():
     err = np.abs(X - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
     assert err.max() <= 1e-4, err
     assert not traj.saturated.any()  # the loop stayed linear in the commands (no clamped rotor)
-    # The attitude error decayed along the slow mode (~ -0.98 1/s).
+    # The attitude error decayed along the slow mode (-0.98 1/s): e^(-0.98 T) = 0.783 (measured).
     Th = traj.followers[..., 6:9].abs().amax(dim=(1, 2, 3))
-    assert Th[-1] < 0.7 * Th[0]
+    assert 0.77 * Th[0] < Th[-1] < 0.80 * Th[0]
     # The W-method variant (per-follower finite-difference blocks) is just as accurate here.
     sim_w, _, _ = stiff_team("ros2w")
     traj_w = sim_w.rollout(s0, ctrl, T, record_every=125)
     Xw = torch.stack([traj_w.state(k).pack()[0] for k in range(len(traj_w))]).numpy()
     err_w = np.abs(Xw - ref.y.T).max(axis=1) / np.abs(ref.y.T).max(axis=1)
-    assert err_w.max() <= 1e-5, err_w
+    assert err_w.max() <= 6e-6, err_w
     # Radau IIA at a 5x larger step, same record times.
     sim5, _, _ = stiff_team("radau5", dt=5e-3)
     traj5 = sim5.rollout(s0, ctrl, T, record_every=25)

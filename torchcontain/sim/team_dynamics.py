@@ -15,7 +15,10 @@ it must be pure tensor code: no ``.item()``, no in-place writes into the state, 
 Python branching on values. A controller with the attribute ``uses_accelerometer = True``
 is called as ``controller(t, state, accelerometer=f)`` with ``f(u_z (W, n_f, 1)) ->
 p_ddot (W, n_f, 3)`` [m/s^2], the followers' measured translational acceleration under
-that collective command (see :meth:`TeamSimulator._call`).
+that collective command (see :meth:`TeamSimulator._call`). A controller with
+``accepts_world_time = True`` may also be called with per-world times ``t`` of shape
+``(W, 1, 1)``: ``"radau5"`` then evaluates its three stages as one batch of ``3 W`` worlds
+(otherwise stage by stage).
 
 Layout
 ------
