@@ -316,7 +316,8 @@ def gradient_solve(
         lb = per[0]
         if not bool(torch.isfinite(lb).all()):
             raise NonFiniteLossError(torch.nonzero(~torch.isfinite(lb)).flatten().tolist(), k)
-        curves.append(torch.stack([lb.max(), phi.grad.norm(dim=-1).max()]))
+        # The Gram form can round a ~0 loss to a tiny negative number: report it as 0.
+        curves.append(torch.stack([lb.clamp_min(0).max(), phi.grad.norm(dim=-1).max()]))
         hist.lr.append(lr)
         if sched is not None:
             sched.step()
