@@ -204,9 +204,9 @@ class BellmanRegression:
         y = -(self.cost_Q + self._integrate(r_n))
         return torch.cat([cols_u, cols_d], -1), y
 
-    def _mlp_value_part(self, idx: torch.Tensor | None = None) -> torch.Tensor:
-        """``exp(-alpha dT) J(Z_end) - J(Z_0) - int e grad J . w`` of an MLP critic (with graph),
-        on the intervals ``idx`` (all: None), (B, n)."""
+    def _value_part(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """``exp(-alpha dT) J(Z_end) - J(Z_0) - int e grad J . w`` from the value module's forward
+        pass (with graph), on the intervals ``idx`` (all: None), (B, n)."""
         d = self.data
         Z = d.Z if idx is None else d.Z[:, idx]
         v = (
@@ -216,7 +216,8 @@ class BellmanRegression:
         if d.drift is not None:
             drift = d.drift if idx is None else d.drift[:, idx]
             Zg = Z.detach().requires_grad_(True)
-            (gJ,) = torch.autograd.grad(self.value(Zg).sum(), Zg, create_graph=True)
+            with torch.enable_grad():
+                (gJ,) = torch.autograd.grad(self.value(Zg).sum(), Zg, create_graph=True)
             v = v - self._integrate((gJ * drift).sum(-1))
         return v
 
@@ -229,24 +230,13 @@ class BellmanRegression:
         the modules themselves give ``J^n``, ``u^{n+1}`` and ``Delta^{n+1}``.
 
         The definition the gradient learner minimises; for linear-in-weights approximators it
-        equals the row form ``Theta w - y`` of :meth:`regression` (tests/test_irl.py), which the
+        equals the row form ``Theta w - y`` of :meth:`regression` (tests/test_gradient.py), which the
         learner uses because it costs ``O(P)`` per interval instead of ``O(S P)``.
         """
         d = self.data
         sel = (lambda a: a) if idx is None else (lambda a: a[:, idx])
         Z, u, Delta = sel(d.Z), sel(d.u), sel(d.Delta)
-        if self.linear_value:
-            v = (
-                self.disc_end[:, None] * self.value(Z[:, :, -1])[..., 0]
-                - self.value(Z[:, :, 0])[..., 0]
-            )
-            if d.drift is not None:
-                Zg = Z.detach().requires_grad_(True)
-                with torch.enable_grad():
-                    (gJ,) = torch.autograd.grad(self.value(Zg).sum(), Zg, create_graph=True)
-                v = v - self._integrate((gJ * sel(d.drift)).sum(-1))
-        else:
-            v = self._mlp_value_part(idx)
+        v = self._value_part(idx)
         u_n = sel(self.current_u() if u_n is None else u_n)
         D_n = sel(self.current_delta() if D_n is None else D_n)
         R = self.R.expand(self.B, -1, -1)
@@ -256,5 +246,4 @@ class BellmanRegression:
             self.disturbance(Z) * (Delta - D_n)
         ).sum(-1)
         r_n = ((u_n @ R[:, None]) * u_n).sum(-1) - g2 * D_n.pow(2).sum(-1)
-        cost_Q = self.cost_Q if idx is None else self.cost_Q[:, idx]
-        return v + (pol * c).sum(-1) + cost_Q + (r_n * c).sum(-1)
+        return v + (pol * c).sum(-1) + sel(self.cost_Q) + (r_n * c).sum(-1)

@@ -400,13 +400,11 @@ class PolicyIteration(BellmanRegression):
         else:
             w_prev = w_pol
             wp, hist = self._gradient(
-                pcols, y, w_pol, self._mlp_value_part, list(self.value.parameters())
+                pcols, y, w_pol, self._value_part, list(self.value.parameters())
             )
             cond, rank, cond_w = hist.cond_before, hist.rank, hist.cond_after
             with torch.no_grad():
-                res_vec = (
-                    (pcols @ wp.unsqueeze(-1)).squeeze(-1) + self._mlp_value_part().detach() - y
-                )
+                res_vec = (pcols @ wp.unsqueeze(-1)).squeeze(-1) + self._value_part().detach() - y
         with torch.no_grad():
             res = res_vec.norm(dim=-1) / y.norm(dim=-1).clamp_min(torch.finfo(y.dtype).tiny)
             self.actor.weight.copy_(wp[:, :n_u].reshape_as(self.actor.weight))
