@@ -105,7 +105,9 @@ def _nondefault() -> ExperimentConfig:
         [0, 0, 0, 0, 0, 1],
     ]
     cfg.learner.attitude.R = 3.0
+    cfg.scenario.preset, cfg.scenario.n_leaders, cfg.scenario.graph = "random", 2, "complete"
     cfg.scenario.leader_positions = [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+    cfg.scenario.vehicle.preset, cfg.scenario.vehicle.m = "crazyflie", [0.03, 0.031, 0.029, 0.03]
     cfg.sim.dt = 5e-4
     cfg.sim.integrator = "rk4"
     cfg.log.quiet = True
@@ -173,6 +175,8 @@ def test_overrides_parse_and_apply(tmp_path):
             "learner.position.gamma2=4.5",  # overrides the file
             "sim.dt=1e-3",  # YAML 1.1 would read this as a string
             "learner.attitude.Q=[1, 2, 3, 4, 5, 6]",
+            "scenario.preset=random",
+            "scenario.n_leaders=2",
             "scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
             "log.quiet=true",
             "log.name=my run",
@@ -522,17 +526,22 @@ def test_scenario_point_lists():
         load_config(ExperimentConfig, None, ["scenario.follower_positions=[[0, 0, 0], [1, 2]]"])
     with pytest.raises(
         ConfigError,
-        match=r"^scenario\.leader_velocities: expected 2 entries "
-        r"\(as scenario\.leader_positions\), got 1",
+        match=r"^scenario\.leader_velocities: expected 2 entries \(2 leaders\), got 1",
     ):
         load_config(
             ExperimentConfig,
             None,
             [
+                "scenario.preset=random",
+                "scenario.n_leaders=2",
                 "scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]",
                 "scenario.leader_velocities=[[0, 0, 0]]",
             ],
         )
+    with pytest.raises(
+        ConfigError, match=r"^scenario\.leader_positions: expected 5 entries \(5 leaders\), got 2"
+    ):
+        load_config(ExperimentConfig, None, ["scenario.leader_positions=[[0, 0, 0], [1, 2, 3]]"])
 
 
 def test_scalar_validators():

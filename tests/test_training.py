@@ -301,3 +301,32 @@ def test_radau5_stacked_stages_equal_stage_by_stage(paper_setup):
         s = tr.initial_state(sim, sc, ctrl, n_worlds=2)
         out.append(sim.advance(0.0, s, ctrl, 40).pack())
     assert (out[0] - out[1]).abs().max() <= 1e-9 * out[1].abs().max()
+
+
+@pytest.mark.slow
+def test_radau5_halves_a_step_whose_newton_iteration_does_not_converge(monkeypatch):
+    """Follower 9 of configs/team_16x6.yaml starts 16 m from its target and turns at its tilt
+    limit within 0.3 s: the frozen-Jacobian Newton iteration of a 5 ms step does not converge
+    there. Without the halving (D29) the flight diverges (measured |Theta| ~ 6e17 deg at
+    0.45 s); with it, it agrees with a 2.5 ms flight (measured 4.3e-7 m, 4.5e-5 deg; 2.5 ms
+    against 1.25 ms: 7.9e-8 m, 7.9e-6 deg, so the difference is the 5 ms flight's error)."""
+    from torchcontain.experiments.gains import model_based_gains
+    from torchcontain.experiments.scenarios import scenario_from_config
+    from torchcontain.sim.simulator import TeamSimulator
+    from torchcontain.workflow.config import load_config
+
+    cfg = load_config(ExperimentConfig, Path(__file__).parents[1] / "configs" / "team_16x6.yaml")
+    sc = scenario_from_config(cfg.scenario)
+    K = model_based_gains(sc, cfg.learner)
+
+    def flight(dt):
+        pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+        return tr.fly(sc, pp, pa, cfg.control, sc.params.b_p, 0.45, dt, "radau5", strict=False)[0]
+
+    f, ref = flight(5e-3), flight(2.5e-3)
+    dp = np.abs(f["follower_pos"] - ref["follower_pos"]).max()
+    da = np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max())
+    assert dp <= 3e-6 and da <= 3e-4, (dp, da)
+    monkeypatch.setattr(TeamSimulator, "RADAU_MAX_HALVINGS", 0)
+    bad = flight(5e-3)
+    assert "nonfinite" in bad or np.abs(bad["follower_att"]).max() > 1e3

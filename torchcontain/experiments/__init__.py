@@ -1,6 +1,7 @@
 """Experiments: the paper's scenario, data collection, training, flights and evaluation.
 
-* :mod:`~torchcontain.experiments.scenarios` -- the paper's Section IV world and its config.
+* :mod:`~torchcontain.experiments.scenarios` -- worlds as data: the paper's Section IV world, teams
+  of any size (:func:`team_scenario`, :func:`random_scenario`) and their config.
 * :mod:`~torchcontain.experiments.builders` -- the environment, the cascade, initial states.
 * :mod:`~torchcontain.experiments.collection` -- the data of Algorithm 1 and the ``b_p``
   estimate (model-free, D1).
@@ -34,7 +35,13 @@ from torchcontain.experiments.gains import (
     model_based_gains,
     model_based_solutions,
 )
-from torchcontain.experiments.scenarios import Scenario, paper_scenario, scenario_from_config
+from torchcontain.experiments.scenarios import (
+    Scenario,
+    paper_scenario,
+    random_scenario,
+    scenario_from_config,
+    team_scenario,
+)
 from torchcontain.experiments.trainer import (
     CHANNELS,
     CHECKPOINT_KEYS,
@@ -74,5 +81,7 @@ __all__ = [
     "model_based_gains",
     "model_based_solutions",
     "paper_scenario",
+    "random_scenario",
     "scenario_from_config",
+    "team_scenario",
 ]

@@ -1,5 +1,9 @@
-"""The paper's Section IV scenario: every printed number, and a documented choice where
-the paper is silent (see ``docs/paper-deviations.md``).
+"""Worlds as data: the paper's Section IV scenario (every printed number, and a documented
+choice where the paper is silent, ``docs/paper-deviations.md``) and teams of any size.
+
+:func:`team_scenario` builds and checks a world from its parts; :func:`paper_scenario` and
+:func:`random_scenario` are presets on top of it; :func:`scenario_from_config` builds the
+world a :class:`~torchcontain.workflow.config.ScenarioConfig` describes.
 
 A :class:`Scenario` bundles what the simulator needs for one world: vehicle parameters,
 communication graph, leader dynamics, disturbances and initial states. It holds no
@@ -9,6 +13,7 @@ controller: the cascade controller is built from learned or model-based policies
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -16,10 +21,16 @@ import torch
 
 from torchcontain import paper
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
-from torchcontain.sim.graph import CommunicationGraph
-from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
+from torchcontain.sim.graph import CommunicationGraph, ObserverGainWarning
+from torchcontain.sim.leaders import LIPSCHITZ_PAPER, LinearLeaderDynamics, paper_leader_dynamics
 from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.topology import make_graph
+
+#: Named disturbances: the paper's d_p, d_Theta on every follower, or none.
+DISTURBANCES = ("paper", "zero")
+#: What :func:`team_scenario` does when the observer gain is below the eq.-(7) bound.
+GAIN_CHECKS = ("error", "warn")
 
 
 @dataclass
@@ -65,6 +76,108 @@ class Scenario:
         return self.leaders0.shape[0]
 
 
+def _points(name, value, default, shape, kw):
+    t = torch.as_tensor(default if value is None else value, **kw)
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return t
+
+
+def team_scenario(
+    graph: CommunicationGraph,
+    leaders0: torch.Tensor,
+    follower_positions: torch.Tensor,
+    *,
+    params: QuadrotorParams | None = None,
+    leader_dynamics: Callable[[torch.Tensor], torch.Tensor] = paper_leader_dynamics,
+    leader_lipschitz: float = LIPSCHITZ_PAPER,
+    observer_gain: float = paper.OBSERVER_GAIN,
+    observer_init: str = "follower",
+    disturbance="paper",
+    gain_check: str = "error",
+    name: str = "custom",
+) -> Scenario:
+    """A checked world of ``graph.n_l`` leaders and ``graph.n_f`` followers.
+
+    Parameters
+    ----------
+    graph : CommunicationGraph
+        Follower graph and pinning (validated: every follower reached by a leader).
+    leaders0 : tensor (n_l, 6)
+        Initial leader states ``[p (m), v (m/s)]``.
+    follower_positions : tensor (n_f, 3)
+        Initial follower positions [m]; followers start at rest and level.
+    params : QuadrotorParams, optional
+        The followers' true parameters, batch ``(n_f,)``; default the paper's vehicle.
+    leader_dynamics, leader_lipschitz
+        ``f_l`` on ``(..., 6)`` and its Lipschitz constant [1/s] (for eq. (7)).
+    observer_gain : float
+        ``varrho_l`` [1/s].
+    observer_init : {"follower", "target", "zero"}
+        Initial observer states (D4; see :func:`paper_scenario`).
+    disturbance : {"paper", "zero"} or callable
+        ``d(t, W, n_f, dtype, device) -> (d_p, d_Theta)``.
+    gain_check : {"error", "warn"}
+        An observer gain below the sufficient bound of eq. (7) raises ``ValueError``
+        (default) or warns with :class:`~torchcontain.sim.graph.ObserverGainWarning`.
+    """
+    if observer_init not in OBSERVER_INITS:
+        raise ValueError(f"observer_init: expected one of {OBSERVER_INITS}, got {observer_init!r}")
+    if isinstance(disturbance, str) and disturbance not in DISTURBANCES:
+        raise ValueError(f"disturbance: expected one of {DISTURBANCES}, got {disturbance!r}")
+    if gain_check not in GAIN_CHECKS:
+        raise ValueError(f"gain_check: expected one of {GAIN_CHECKS}, got {gain_check!r}")
+    n_f, n_l = graph.n_f, graph.n_l
+    kw = dict(dtype=graph.dtype, device=graph.device)
+    leaders0 = _points("leaders0", leaders0, None, (n_l, 6), kw)
+    p_f = _points("follower_positions", follower_positions, None, (n_f, 3), kw)
+    if params is None:
+        params = QuadrotorParams.paper(n_f, **kw)
+    if tuple(params.batch_shape) != (n_f,):
+        raise ValueError(
+            f"params: expected the batch shape ({n_f},) of {n_f} followers, got "
+            f"{tuple(params.batch_shape)}"
+        )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ObserverGainWarning)
+        bound = graph.check_observer_gain(observer_gain, leader_lipschitz)
+    if caught and gain_check == "error":
+        raise ValueError(
+            f"observer_gain: varrho_l = {observer_gain:g} 1/s is below the sufficient bound "
+            f"{bound:.4g} 1/s of eq. (7) for this graph (Lipschitz constant "
+            f"{leader_lipschitz:g}); raise the gain, pin more followers, or accept the "
+            f"risk (observer_gain_check / gain_check = 'warn')"
+        )
+    for w in caught:
+        warnings.warn(w.message, ObserverGainWarning, stacklevel=2)
+    followers0 = torch.cat([p_f, torch.zeros(n_f, 9, **kw)], -1)
+    if observer_init == "target":
+        observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
+    elif observer_init == "follower":
+        observers0 = followers0[:, :6].clone()
+    else:
+        observers0 = torch.zeros(n_f, 6, **kw)
+    if disturbance == "paper":
+        disturbance = PaperDisturbance()
+    elif disturbance == "zero":
+        disturbance = ZeroDisturbance()
+    return Scenario(
+        params=params.to(graph.device, graph.dtype),
+        graph=graph,
+        leader_dynamics=leader_dynamics,
+        leader_lipschitz=float(leader_lipschitz),
+        observer_gain=float(observer_gain),
+        disturbance=disturbance,
+        leaders0=leaders0,
+        followers0=followers0,
+        observers0=observers0,
+        name=name,
+        notes={"observer_init": observer_init, "observer_gain_bound": bound},
+    )
+
+
 def paper_scenario(
     observer_init: str = "follower",
     disturbance: str = "paper",
@@ -75,6 +188,7 @@ def paper_scenario(
     params: QuadrotorParams | None = None,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
+    graph: CommunicationGraph | None = None,
 ) -> Scenario:
     """Build the Section IV scenario.
 
@@ -97,84 +211,166 @@ def paper_scenario(
         velocities default to zero (paper silent).
     params : QuadrotorParams, optional
         The followers' true parameters (batch (4,)); default the paper's vehicle.
+    graph : CommunicationGraph, optional
+        Another graph of 4 followers and 5 leaders; default the paper's (D13).
     """
-    if observer_init not in OBSERVER_INITS:
-        raise ValueError(f"observer_init: expected one of {OBSERVER_INITS}, got {observer_init!r}")
-    if disturbance not in ("paper", "zero"):
-        raise ValueError(f"disturbance: expected 'paper' or 'zero', got {disturbance!r}")
     kw = dict(dtype=dtype, device=device)
-
-    def arr(name, value, default, shape):
-        t = torch.as_tensor(default if value is None else value, **kw)
-        if tuple(t.shape) != shape:
-            raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name}: contains NaN or Inf")
-        return t
-
-    p_l = arr("leader_positions", leader_positions, paper.LEADER_POSITIONS, (5, 3))
-    v_l = arr("leader_velocities", leader_velocities, torch.zeros(5, 3), (5, 3))
-    p_f = arr("follower_positions", follower_positions, paper.FOLLOWER_POSITIONS, (4, 3))
-    leaders0 = torch.cat([p_l, v_l], -1)
-    followers0 = torch.cat([p_f, torch.zeros(4, 9, **kw)], -1)
-    graph = CommunicationGraph(
-        torch.tensor(paper.ADJACENCY, **kw), torch.tensor(paper.PINNING, **kw)
-    )
-    if observer_init == "target":
-        observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
-    elif observer_init == "follower":
-        observers0 = followers0[:, :6].clone()
-    else:
-        observers0 = torch.zeros(4, 6, **kw)
-    return Scenario(
-        params=QuadrotorParams.paper(4, dtype=dtype, device=device)
-        if params is None
-        else params.to(device, dtype),
-        graph=graph,
-        leader_dynamics=paper_leader_dynamics,
-        leader_lipschitz=LIPSCHITZ_PAPER,
-        observer_gain=float(observer_gain),
-        disturbance=PaperDisturbance() if disturbance == "paper" else ZeroDisturbance(),
-        leaders0=leaders0,
-        followers0=followers0,
-        observers0=observers0,
+    p_l = _points("leader_positions", leader_positions, paper.LEADER_POSITIONS, (5, 3), kw)
+    v_l = _points("leader_velocities", leader_velocities, torch.zeros(5, 3), (5, 3), kw)
+    p_f = _points("follower_positions", follower_positions, paper.FOLLOWER_POSITIONS, (4, 3), kw)
+    if graph is None:
+        graph = CommunicationGraph(
+            torch.tensor(paper.ADJACENCY, **kw), torch.tensor(paper.PINNING, **kw)
+        )
+    sc = team_scenario(
+        graph.to(device, dtype),
+        torch.cat([p_l, v_l], -1),
+        p_f,
+        params=params,
+        observer_gain=observer_gain,
+        observer_init=observer_init,
+        disturbance=disturbance,
         name="paper",
-        notes={"observer_init": observer_init, "disturbance": disturbance},
     )
+    sc.notes["disturbance"] = disturbance
+    return sc
 
 
-def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -> Scenario:
-    """Build the scenario described by a :class:`torchcontain.workflow.config.ScenarioConfig`."""
-    if cfg.preset != "paper":
-        raise ValueError(f"scenario.preset: expected 'paper', got {cfg.preset!r}")
-    v = cfg.vehicle
-    n_f = 4
+def random_team(
+    n_followers: int,
+    n_leaders: int,
+    *,
+    graph: str = "random",
+    pinning: str = "sparse",
+    mean_degree: float = 2.0,
+    seed: int = 0,
+    spread: float = 20.0,
+) -> tuple[CommunicationGraph, torch.Tensor, torch.Tensor]:
+    """A seeded graph and starts: ``(graph, leader_positions (n_l, 3), follower_positions
+    (n_f, 3))``, float64 on the CPU.
 
-    def per_follower(x, k):
+    The graph (:func:`~torchcontain.sim.topology.make_graph`), then the leaders' and the
+    followers' positions (uniform in the cube of side ``spread`` [m] centred at the origin)
+    are drawn in that order from a ``torch.Generator`` seeded with ``seed``.
+    """
+    if not (isinstance(spread, (int, float)) and spread > 0):
+        raise ValueError(f"spread: expected a positive side length [m], got {spread!r}")
+    gen = torch.Generator().manual_seed(int(seed))
+    g = make_graph(graph, pinning, n_followers, n_leaders, mean_degree=mean_degree, generator=gen)
+    box = lambda n: spread * (torch.rand(n, 3, generator=gen, dtype=torch.float64) - 0.5)  # noqa: E731
+    return g, box(n_leaders), box(n_followers)
+
+
+def random_scenario(
+    n_followers: int,
+    n_leaders: int,
+    *,
+    graph: str = "random",
+    pinning: str = "sparse",
+    mean_degree: float = 2.0,
+    seed: int = 0,
+    spread: float = 20.0,
+    dtype: torch.dtype = torch.float64,
+    device=None,
+    **options,
+) -> Scenario:
+    """A random team (:func:`random_team`), leaders and followers at rest; ``options`` go to
+    :func:`team_scenario`."""
+    g, p_l, p_f = random_team(
+        n_followers,
+        n_leaders,
+        graph=graph,
+        pinning=pinning,
+        mean_degree=mean_degree,
+        seed=seed,
+        spread=spread,
+    )
+    kw = dict(dtype=dtype, device=device)
+    leaders0 = torch.cat([p_l, torch.zeros_like(p_l)], -1).to(**kw)
+    return team_scenario(g.to(device, dtype), leaders0, p_f.to(**kw), name="random", **options)
+
+
+def _vehicle_params(v, n_f: int, dtype) -> QuadrotorParams:
+    """The config's vehicle: its preset, with every field that is not None overriding it."""
+    base = QuadrotorParams.preset(v.preset, n_f, dtype=dtype)
+
+    def per_follower(name, k):
+        x = getattr(v, name)
+        if x is None:
+            return getattr(base, name)
         t = torch.as_tensor(x, dtype=dtype)
         if t.ndim == (1 if k else 0):
             t = t.expand(n_f, *t.shape)
         if tuple(t.shape) != ((n_f, k) if k else (n_f,)):
             raise ValueError(
-                f"scenario.vehicle: expected one value or one per follower ({n_f}), got {x!r}"
+                f"scenario.vehicle.{name}: expected one value or one per follower ({n_f}), "
+                f"got {x!r}"
             )
         return t
 
-    params = QuadrotorParams(
-        m=per_follower(v.m, 0),
-        J=per_follower(v.J, 3),
-        k_omega=per_follower(v.k_omega, 0),
-        l_t=per_follower(v.l_t, 2),
-        k_tau=per_follower(v.k_tau, 0),
+    return QuadrotorParams(
+        **{
+            n: per_follower(n, k)
+            for n, k in (("m", 0), ("J", 3), ("k_omega", 0), ("l_t", 2), ("k_tau", 0))
+        }
     )
-    return paper_scenario(
-        observer_init=cfg.observer_init,
-        disturbance=cfg.disturbance,
-        observer_gain=cfg.observer_gain,
-        leader_positions=cfg.leader_positions,
-        leader_velocities=cfg.leader_velocities,
-        follower_positions=cfg.follower_positions,
-        params=params,
-        dtype=dtype,
-        device=device,
-    )
+
+
+def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -> Scenario:
+    """Build the scenario described by a :class:`torchcontain.workflow.config.ScenarioConfig`.
+
+    Every check runs here, before any flight: a graph that fails (a follower no leader
+    reaches, a follower graph that is not strongly connected, an impossible mean degree), an
+    observer gain below the eq.-(7) bound (unless ``observer_gain_check='warn'``), shapes of
+    the initial states and of per-follower vehicle numbers. Errors name the field.
+    """
+    from torchcontain.workflow.schema import ConfigError
+
+    n_f, n_l = cfg.team_size()
+    kw = dict(dtype=dtype, device=device)
+    try:
+        lead = {}
+        if cfg.leader_dynamics == "linear":
+            f_l = LinearLeaderDynamics(cfg.leader_matrix)
+            lead = dict(leader_dynamics=f_l, leader_lipschitz=f_l.lipschitz)
+        if cfg.preset == "paper":
+            gen = torch.Generator().manual_seed(cfg.seed)
+            graph = make_graph(
+                cfg.graph or "ring",
+                cfg.pinning or "sparse",
+                n_f,
+                n_l,
+                mean_degree=cfg.mean_degree,
+                generator=gen,
+            )
+            p_l0, p_f0 = paper.LEADER_POSITIONS, paper.FOLLOWER_POSITIONS
+        else:
+            graph, p_l0, p_f0 = random_team(
+                n_f,
+                n_l,
+                graph=cfg.graph or "random",
+                pinning=cfg.pinning or "sparse",
+                mean_degree=cfg.mean_degree,
+                seed=cfg.seed,
+                spread=cfg.spread,
+            )
+        p_l = _points("leader_positions", cfg.leader_positions, p_l0, (n_l, 3), kw)
+        v_l = _points("leader_velocities", cfg.leader_velocities, torch.zeros(n_l, 3), (n_l, 3), kw)
+        p_f = _points("follower_positions", cfg.follower_positions, p_f0, (n_f, 3), kw)
+        sc = team_scenario(
+            graph.to(device, dtype),
+            torch.cat([p_l, v_l], -1),
+            p_f,
+            params=_vehicle_params(cfg.vehicle, n_f, dtype),
+            observer_gain=cfg.observer_gain,
+            observer_init=cfg.observer_init,
+            disturbance=cfg.disturbance,
+            gain_check=cfg.observer_gain_check,
+            name=cfg.preset,
+            **lead,
+        )
+    except ValueError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("scenario.") else f"scenario.{msg}") from None
+    sc.notes["disturbance"] = cfg.disturbance
+    return sc

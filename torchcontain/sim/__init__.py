@@ -3,13 +3,14 @@
 Imports nothing from the controller or the learner. See ``docs/conventions.md`` for units,
 frames and array layouts.
 
-* :mod:`~torchcontain.sim.params` -- vehicle parameters (eq. (1)) with units.
+* :mod:`~torchcontain.sim.params`, :mod:`~torchcontain.sim.vehicles` -- vehicle parameters
+  (eq. (1)) with units; named vehicles (the paper's, a Crazyflie 2.x).
 * :mod:`~torchcontain.sim.dynamics` -- follower dynamics, rotor map and limits.
 * :mod:`~torchcontain.sim.leaders`, :mod:`~torchcontain.sim.disturbances`,
   :mod:`~torchcontain.sim.signals` -- exogenous motion and forces.
-* :mod:`~torchcontain.sim.graph`, :mod:`~torchcontain.sim.observer`,
+* :mod:`~torchcontain.sim.graph`, :mod:`~torchcontain.sim.topology`, :mod:`~torchcontain.sim.observer`,
   :mod:`~torchcontain.sim.hull` -- communication graph, containment observers (eq. (7)),
-  the leaders' convex hull.
+  the leaders' convex hull; graph generators for any team.
 * :mod:`~torchcontain.sim.integrators`, :mod:`~torchcontain.sim.state`,
   :mod:`~torchcontain.sim.simulator` -- time stepping, the state and trajectory records,
   :class:`TeamSimulator`.

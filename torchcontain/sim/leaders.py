@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["LIPSCHITZ_PAPER", "paper_leader_dynamics"]
+__all__ = ["LEADER_DYNAMICS", "LIPSCHITZ_PAPER", "LinearLeaderDynamics", "paper_leader_dynamics"]
+
+#: Named leader dynamics a scenario may use: the paper's, or linear ``zeta_dot = F zeta``.
+LEADER_DYNAMICS = ("paper", "linear")
 
 #: Global Lipschitz constant (Euclidean norm) of :func:`paper_leader_dynamics`.
 #:
@@ -52,3 +55,33 @@ def paper_leader_dynamics(zeta: torch.Tensor) -> torch.Tensor:
         (vx, vy, vz, 5.0 * torch.sin(0.8 * py), 0.5 * torch.cos(0.8 * px), torch.zeros_like(vz)),
         dim=-1,
     )
+
+
+class LinearLeaderDynamics:
+    """Linear leaders ``zeta_dot = F zeta``; default ``F = [[0, I], [0, 0]]`` (constant velocity).
+
+    Parameters
+    ----------
+    F : array-like, shape (6, 6), optional
+        System matrix [1/s] acting on ``zeta = [p (m), v (m/s)]``.
+
+    Attributes
+    ----------
+    lipschitz : float
+        Its Lipschitz constant, the spectral norm ``||F||_2`` [1/s] (exact for a linear map).
+    """
+
+    def __init__(self, F=None):
+        if F is None:
+            F = torch.zeros(6, 6, dtype=torch.float64)
+            F[:3, 3:] = torch.eye(3, dtype=torch.float64)
+        F = torch.as_tensor(F, dtype=torch.float64)
+        if tuple(F.shape) != (6, 6):
+            raise ValueError(f"leader_matrix F: expected shape (6, 6), got {tuple(F.shape)}")
+        if not torch.isfinite(F).all():
+            raise ValueError("leader_matrix F: contains NaN or Inf")
+        self.F = F
+        self.lipschitz = float(torch.linalg.matrix_norm(F, ord=2))
+
+    def __call__(self, zeta: torch.Tensor) -> torch.Tensor:
+        return zeta @ self.F.to(zeta).T

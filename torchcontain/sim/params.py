@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from torchcontain import paper
+from torchcontain.sim.vehicles import VEHICLES
 
 #: Gravitational acceleration [m/s^2]; the inertial z axis points up.
 GRAVITY = 9.81
@@ -129,6 +129,32 @@ class QuadrotorParams:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
+    def preset(
+        cls,
+        name: str,
+        n_followers: int = 4,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> QuadrotorParams:
+        """``n_followers`` identical copies of a vehicle of :data:`torchcontain.sim.vehicles.VEHICLES`
+        (``"paper"`` or ``"crazyflie"``; sources and units there)."""
+        if name not in VEHICLES:
+            raise ValueError(f"vehicle preset: expected one of {tuple(VEHICLES)}, got {name!r}")
+        if isinstance(n_followers, bool) or not isinstance(n_followers, int) or n_followers < 1:
+            raise ValueError(
+                f"QuadrotorParams.preset: n_followers must be a positive int, got {n_followers!r}"
+            )
+        kw = {"dtype": dtype, "device": device}
+        return cls(
+            **{
+                k: torch.tensor(v, **kw).expand(
+                    n_followers, *((len(v),) if isinstance(v, tuple) else ())
+                )
+                for k, v in VEHICLES[name].items()
+            }
+        )
+
+    @classmethod
     def paper(
         cls,
         n_followers: int = 4,
@@ -142,21 +168,7 @@ class QuadrotorParams:
         ``b_Theta = diag(43.65, 44.18, 118.54)`` (conventions.md; the paper gives only
         ``b_p`` and ``b_Theta``, the split into ``m``, ``k_omega``, ``l_t`` is ours).
         """
-        if not isinstance(n_followers, int) or n_followers < 1:
-            raise ValueError(
-                f"QuadrotorParams.paper: n_followers must be a positive int, got {n_followers!r}"
-            )
-        kw = {"dtype": dtype, "device": device}
-        ones = torch.ones(n_followers, **kw)
-        J = torch.tensor(paper.INERTIA, **kw).expand(n_followers, 3)
-        l_t = torch.tensor(paper.ARM, **kw).expand(n_followers, 2)
-        return cls(
-            m=paper.MASS * ones,
-            J=J,
-            k_omega=paper.K_OMEGA * ones,
-            l_t=l_t,
-            k_tau=torch.full((n_followers,), paper.K_TAU, **kw),
-        )
+        return cls.preset("paper", n_followers, dtype, device)
 
     # ------------------------------------------------------------------ derived
     @property

@@ -137,7 +137,14 @@ class TeamSimulator(TeamDynamics):
         out[:, cols] = x[:, cols] + dy.reshape(W, -1)
         return out
 
-    def _radau5_step(self, t, x: torch.Tensor, controller, n_c: int) -> torch.Tensor:
+    #: Radau: a step whose last simplified-Newton increment exceeds this, relative to
+    #: ``1 + |y|`` per state, is redone as two half steps (up to :attr:`RADAU_MAX_HALVINGS`).
+    RADAU_NEWTON_TOL = 1e-6
+    RADAU_MAX_HALVINGS = 6
+
+    def _radau5_step(
+        self, t, x: torch.Tensor, controller, n_c: int, h: float | None = None, depth: int = 0
+    ) -> torch.Tensor:
         """Radau IIA step (order 5, stiffly accurate, L-stable) of the followers.
 
         Leaders and observers (autonomous: no follower feeds back into them) are advanced by
@@ -148,8 +155,14 @@ class TeamSimulator(TeamDynamics):
         square, per follower and step). Stiffly accurate: the stiff attitude states land on
         their quasi-steady state, with none of the order reduction of the Rosenbrock and
         exponential-Euler schemes (D27).
+
+        Eager steps check the last Newton increment: where the frozen Jacobian does not
+        describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
+        within it) the iteration has not converged, and the step is redone as two half steps
+        with fresh Jacobians (D29). A compiled step skips the check (no data-dependent
+        control flow).
         """
-        h = self.dt
+        h = self.dt if h is None else h
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
         blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c)
@@ -167,16 +180,23 @@ class TeamSimulator(TeamDynamics):
         lu, piv = torch.linalg.lu_factor(eye - h * kron)
         y0 = x[:, cols].reshape(W, n_f, 1, m)
         Z = x.new_zeros(W, n_f, 3, m)
-        stages = self._radau_stage_rates(t, x, exo, controller, n_c)
+        stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
         for _ in range(self.newton_iterations):
             F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
             G = Z - h * torch.einsum("ij,wfjb->wfib", A, F)
-            Z = Z - torch.linalg.lu_solve(lu, piv, G.reshape(W, n_f, 3 * m, 1)).reshape_as(Z)
+            dZ = torch.linalg.lu_solve(lu, piv, G.reshape(W, n_f, 3 * m, 1)).reshape_as(Z)
+            Z = Z - dZ
+        if depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling():
+            err = (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax()
+            if not bool(err <= self.RADAU_NEWTON_TOL):  # also catches NaN
+                half = 0.5 * h
+                x = self._radau5_step(t, x, controller, n_c, half, depth + 1)
+                return self._radau5_step(t + half, x, controller, n_c, half, depth + 1)
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
         return out
 
-    def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int):
+    def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
         """``Y (W, n_f, 3, m) -> (W, 3, n_f m)``: the followers' own rates at the three Radau
         stages (stage ``i``: time ``t + c_i h``, exogenous part ``exo[i]``, own states ``Y[..., i, :]``).
 
@@ -184,7 +204,7 @@ class TeamSimulator(TeamDynamics):
         as ``3 W`` worlds with per-world times ``(3 W, 1, 1)`` and the disturbance evaluated per
         stage (one call instead of three: the eager cost is per operation, not per world).
         """
-        h, W, o2 = self.dt, x.shape[0], 6 * (self.n_l + self.n_f)
+        W, o2 = x.shape[0], 6 * (self.n_l + self.n_f)
         cols = self._vehicle_index(n_c, x.device).reshape(-1)
         times = [t + c * h for c in integrators.RADAU_C]
         base = [torch.cat([z, x[:, o2:]], 1) for z in exo]

@@ -27,7 +27,9 @@ from torchcontain.control.reference import (
     DEFAULT_TILT_MAX,
 )
 from torchcontain.sim.integrators import INTEGRATORS
+from torchcontain.sim.leaders import LEADER_DYNAMICS
 from torchcontain.sim.observer import OBSERVER_INITS
+from torchcontain.sim.topology import GRAPHS, PINNINGS
 from torchcontain.workflow.schema import ConfigError, check_types, param
 from torchcontain.workflow.validators import (
     _check_points,
@@ -489,24 +491,37 @@ class ControlConfig:
 
 @dataclass
 class VehicleConfig:
-    """The plant's true numbers (eq. (1)); each one value for all followers or a list of one per
-    follower (``J`` and ``l_t``: a triple / pair, or a list of them). Default: the paper's vehicle.
-    Only the simulator sees them; the learner and the learned cascade never do (D1)."""
+    """The plant's true numbers (eq. (1)): a preset (``torchcontain.sim.vehicles``) and, per field,
+    null (the preset's) or one value for all followers or a list of one per follower (``J`` and
+    ``l_t``: a triple / pair, or a list of them). Only the simulator sees them; the learner and
+    the learned cascade never do (D1)."""
 
-    m: float | list[float] = param(paper.MASS, "mass", "kg")
-    J: list[float] | list[list[float]] = param(
-        list(paper.INERTIA), "principal moments of inertia (J_x, J_y, J_z)", "kg m^2"
+    preset: Literal["paper", "crazyflie"] = param(
+        "paper",
+        "'paper': Section IV's numbers (no real vehicle); 'crazyflie': a Crazyflie 2.x "
+        "(RotorPy's parameters from Foerster 2015; torchcontain/sim/vehicles.py)",
+        "",
     )
-    k_omega: float | list[float] = param(paper.K_OMEGA, "rotor thrust coefficient", "N/(rad/s)^2")
-    l_t: list[float] | list[list[float]] = param(
-        list(paper.ARM), "rotor arm factors (l_x, l_y)", "m"
+    m: float | list[float] | None = param(None, "mass (null: the preset's)", "kg")
+    J: list[float] | list[list[float]] | None = param(
+        None, "principal moments of inertia (J_x, J_y, J_z) (null: the preset's)", "kg m^2"
     )
-    k_tau: float | list[float] = param(paper.K_TAU, "rotor drag-torque factor", "m")
+    k_omega: float | list[float] | None = param(
+        None, "rotor thrust coefficient (null: the preset's)", "N/(rad/s)^2"
+    )
+    l_t: list[float] | list[list[float]] | None = param(
+        None, "rotor arm factors (l_x, l_y) (null: the preset's)", "m"
+    )
+    k_tau: float | list[float] | None = param(
+        None, "rotor drag-torque factor (null: the preset's)", "m"
+    )
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
         for name, k in (("m", 0), ("J", 3), ("k_omega", 0), ("l_t", 2), ("k_tau", 0)):
             v = getattr(self, name)
+            if v is None:
+                continue
             flat = [v] if k == 0 and not isinstance(v, list) else v
             vals = [x for row in flat for x in (row if isinstance(row, list) else [row])]
             if k and not (
@@ -527,20 +542,66 @@ class VehicleConfig:
                 raise ConfigError(f"{prefix}{name}: expected finite positive numbers, got {v!r}")
 
 
+#: Team sizes of the presets (followers, leaders).
+_PRESET_TEAM = {"paper": (4, 5), "random": (4, 5)}
+
+
 @dataclass
 class ScenarioConfig:
-    """Team, leaders, observers and disturbances (``torchcontain.experiments.scenarios``). ``None``
-    initial states take the preset's."""
+    """Team, graph, leaders, observers and disturbances (``torchcontain.experiments.scenarios``).
+    ``None`` fields take the preset's."""
 
-    preset: Literal["paper"] = param(
+    preset: Literal["paper", "random"] = param(
         "paper",
-        "'paper': the paper's Section IV scenario with the documented choices "
-        "(docs/paper-deviations.md); the paper-literal variant is the config file "
-        "configs/paper_literal.yaml",
+        "'paper': the paper's Section IV world with the documented choices "
+        "(docs/paper-deviations.md; the paper-literal variant is configs/paper_literal.yaml); "
+        "'random': a team of scenario.n_followers and scenario.n_leaders on a seeded graph, "
+        "starting uniformly in a cube of side scenario.spread",
         "",
+    )
+    n_followers: int | None = param(
+        None, "number of followers n_f (null: the preset's, 4; the paper preset has 4)", ""
+    )
+    n_leaders: int | None = param(
+        None, "number of leaders n_l (null: the preset's, 5; the paper preset has 5)", ""
+    )
+    graph: Literal[GRAPHS] | None = param(
+        None,
+        "follower topology: 'ring' (i hears i-1), 'random' (strongly connected, mean in-degree "
+        "scenario.mean_degree), 'complete' (null: paper -> ring, random -> random)",
+        "",
+    )
+    mean_degree: float = param(2.0, "graph='random': mean in-degree, in [1, n_f - 1]", "")
+    pinning: Literal[PINNINGS] | None = param(
+        None,
+        "leader->follower pinning: 'sparse' (i hears leaders i and i+1 mod n_l; every leader "
+        "heard), 'single' (follower 0 hears all), 'random' (null: sparse, the paper's)",
+        "",
+    )
+    seed: int = param(0, "seed of the random graph, pinning and starts", "")
+    spread: float = param(
+        20.0, "preset 'random': side of the cube (centred at 0) the starts are drawn in", "m"
+    )
+    leader_dynamics: Literal[LEADER_DYNAMICS] = param(
+        "paper",
+        "leader dynamics f_l: 'paper' (Section IV) or 'linear' (zeta_dot = F zeta, "
+        "F = scenario.leader_matrix)",
+        "",
+    )
+    leader_matrix: list[list[float]] | None = param(
+        None,
+        "leader_dynamics='linear': F (6x6) on zeta = [p, v] (null: constant velocity, "
+        "F = [[0, I], [0, 0]])",
+        "1/s",
     )
     observer_gain: float = param(
         paper.OBSERVER_GAIN, "containment-observer gain varrho_l of eq. (7)", "1/s"
+    )
+    observer_gain_check: Literal["error", "warn"] = param(
+        "error",
+        "a gain below the sufficient bound of eq. (7) for the graph is an error, or a warning "
+        "(the bound is sufficient, not necessary)",
+        "",
     )
     observer_init: Literal[OBSERVER_INITS] = param(
         "follower",
@@ -551,7 +612,7 @@ class ScenarioConfig:
         "",
     )
     disturbance: Literal["paper", "zero"] = param(
-        "paper", "disturbances d_p, d_Theta: the paper's, or none", ""
+        "paper", "disturbances d_p, d_Theta: the paper's (on every follower), or none", ""
     )
     vehicle: VehicleConfig = param(
         VehicleConfig(), "the followers' true parameters (the plant; known to the simulator only)"
@@ -569,18 +630,42 @@ class ScenarioConfig:
         "m",
     )
 
+    def team_size(self) -> tuple[int, int]:
+        """``(n_f, n_l)``: the fields, or the preset's where they are null."""
+        d_f, d_l = _PRESET_TEAM[self.preset]
+        return (
+            d_f if self.n_followers is None else self.n_followers,
+            d_l if self.n_leaders is None else self.n_leaders,
+        )
+
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
-        check_positive(prefix + "observer_gain", self.observer_gain)
-        self.vehicle.validate(prefix + "vehicle.")
-        n_pos = _check_points(prefix + "leader_positions", self.leader_positions, 3)
-        n_vel = _check_points(prefix + "leader_velocities", self.leader_velocities, 3)
-        _check_points(prefix + "follower_positions", self.follower_positions, 3)
-        if n_pos is not None and n_vel is not None and n_pos != n_vel:
+        for name in ("n_followers", "n_leaders"):
+            if getattr(self, name) is not None:
+                check_range(prefix + name, getattr(self, name), 1)
+        n_f, n_l = self.team_size()
+        if self.preset == "paper" and (n_f, n_l) != _PRESET_TEAM["paper"]:
             raise ConfigError(
-                f"{prefix}leader_velocities: expected {n_pos} entries (as "
-                f"{prefix}leader_positions), got {n_vel}"
+                f"{prefix}n_followers, {prefix}n_leaders: the paper preset has 4 followers and "
+                f"5 leaders, got {n_f} and {n_l}; use {prefix}preset=random for other teams"
             )
+        check_positive(prefix + "mean_degree", self.mean_degree)
+        check_positive(prefix + "spread", self.spread)
+        check_positive(prefix + "observer_gain", self.observer_gain)
+        if self.leader_matrix is not None and self.leader_dynamics != "linear":
+            raise ConfigError(
+                f"{prefix}leader_matrix: only used with {prefix}leader_dynamics=linear, "
+                f"got leader_dynamics={self.leader_dynamics!r}"
+            )
+        self.vehicle.validate(prefix + "vehicle.")
+        for name, n, what in (
+            ("leader_positions", n_l, "leaders"),
+            ("leader_velocities", n_l, "leaders"),
+            ("follower_positions", n_f, "followers"),
+        ):
+            k = _check_points(prefix + name, getattr(self, name), 3)
+            if k is not None and k != n:
+                raise ConfigError(f"{prefix}{name}: expected {n} entries ({n} {what}), got {k}")
 
 
 @dataclass
