@@ -2,11 +2,13 @@
 
 (a) A plant whose true numbers differ from the paper's is learned from its own data: the
     learned gains are that plant's game-ARE gains, and they (and the attitude value matrix P,
-    whose rate entries scale with 1/B) differ measurably from the paper plant's.
+    whose rate entries scale with 1/B) differ measurably from the paper plant's. One team of
+    8 followers holds both plants (one training, each follower from its own data).
 (b) The pipeline run with the paper's vehicle numbers, and again with wrong numbers put
     wherever they could leak (``scenario.params``, which only the simulator may read), learns
     bit-identical weights.
-(c) Learning quality on the paper's own data, both channels, against the game ARE.
+(c) Learning quality for the paper's vehicle, both channels, against the game ARE (the
+    paper's own world: tests/test_released_checkpoint.py and README's train.paper run).
 """
 
 from __future__ import annotations
@@ -36,63 +38,57 @@ def _rel(K, K_ref):
     return float(((K - K_ref).abs().amax(dim=(-2, -1)) / K_ref.abs().amax(dim=(-2, -1))).max())
 
 
-@pytest.fixture(scope="module")
-def paper_run():
-    cfg = load_config(ExperimentConfig, None, [])
-    sc = paper_scenario()
-    return cfg, sc, _train(cfg, sc)
-
-
 # A plant that is not the paper's: b_Theta x2 (l_t, k_tau x2), J x4 (so the attitude input
 # gain b_Theta/J halves: the behaviour attitude loop stays within RK4's stability region at
 # sim.position_dt), m x1.3 (b_p = 1/1.3, D_p = I/1.3).
-OTHER = [
-    "scenario.vehicle.m=1.3",
-    "scenario.vehicle.J=[0.052e-3,0.060e-3,0.0304e-3]",
-    "scenario.vehicle.l_t=[87.3,88.36]",
-    "scenario.vehicle.k_tau=237.08",
+PAPER_VEHICLE = dict(m=1.0, J=[0.013e-3, 0.015e-3, 0.0076e-3], l_t=[43.65, 44.18], k_tau=118.54)
+OTHER_VEHICLE = dict(m=1.3, J=[0.052e-3, 0.060e-3, 0.0304e-3], l_t=[87.3, 88.36], k_tau=237.08)
+#: One team of 8 followers: 0-3 fly the paper's vehicle, 4-7 the other plant (one training
+#: learns both, each follower from its own data; the paper's weights and learner).
+MIXED = ["scenario.preset=random", "scenario.n_followers=8", "scenario.n_leaders=5"] + [
+    f"scenario.vehicle.{k}={[PAPER_VEHICLE[k]] * 4 + [OTHER_VEHICLE[k]] * 4}" for k in PAPER_VEHICLE
 ]
+PAPER_F, OTHER_F = slice(0, 4), slice(4, 8)
 
 
 @pytest.fixture(scope="module")
-def other_run():
+def mixed_run():
     from torchcontain.experiments.scenarios import scenario_from_config
 
-    cfg = load_config(ExperimentConfig, None, OTHER)
+    cfg = load_config(ExperimentConfig, None, MIXED)
     sc = scenario_from_config(cfg.scenario)
     return cfg, sc, _train(cfg, sc)
 
 
-def test_paper_data_learn_the_game_are_gains(paper_run):
-    """Measured (seed 0): position 3.6e-5, attitude 1.6e-4 (entry-wise, relative)."""
-    cfg, sc, trainer = paper_run
+def test_paper_vehicles_learn_their_game_are_gains(mixed_run):
+    """Measured (seed 0): position <= 7.4e-5, attitude <= 1.9e-4 (entry-wise, relative)."""
+    cfg, sc, trainer = mixed_run
     K_mb = tr.model_based_gains(sc, cfg.learner)
-    assert _rel(trainer.position_policy().K, K_mb["position"]) < 3e-4
-    assert _rel(trainer.attitude_policy().K, K_mb["attitude"]) < 1e-3
-    # b_p from the hover experiment's velocities, without the model (residual ~1e-12 m/s).
+    assert _rel(trainer.position_policy().K[PAPER_F], K_mb["position"][PAPER_F]) < 3e-4
+    assert _rel(trainer.attitude_policy().K[PAPER_F], K_mb["attitude"][PAPER_F]) < 1e-3
+    # b_p from the hover experiment's velocities, without the model (measured ~7e-15).
     torch.testing.assert_close(trainer.b_p_hat(), sc.params.b_p, rtol=1e-9, atol=0)
 
 
-def test_another_plant_is_learned_from_its_own_data(paper_run, other_run):
-    cfg_p, sc_p, _ = paper_run
-    cfg_o, sc_o, run_o = other_run
-    K_o = tr.model_based_gains(sc_o, cfg_o.learner)
-    K_p = tr.model_based_gains(sc_p, cfg_p.learner)
-    learned = {"position": run_o.position_policy().K, "attitude": run_o.attitude_policy().K}
-    for c in ("position", "attitude"):
-        assert _rel(learned[c], K_o[c]) < 1e-2, c
-    torch.testing.assert_close(run_o.b_p_hat(), sc_o.params.b_p, rtol=1e-9, atol=0)
+def test_another_plant_is_learned_from_its_own_data(mixed_run):
+    """Measured (seed 0): position <= 3.6e-5, attitude <= 1.6e-4 from the other plant's own
+    game-ARE gains."""
+    cfg, sc, run = mixed_run
+    K = tr.model_based_gains(sc, cfg.learner)
+    learned = {"position": run.position_policy().K, "attitude": run.attitude_policy().K}
+    for c, tol in (("position", 3e-4), ("attitude", 1e-3)):
+        assert _rel(learned[c][OTHER_F], K[c][OTHER_F]) < tol, c
     # The position gain follows the plant: the two plants' game gains differ by ~10 %, far
     # more than the learning error.
-    assert _rel(K_o["position"], K_p["position"]) > 0.05
-    assert _rel(learned["position"], K_p["position"]) > 0.05
+    K_o, K_p = K["position"][OTHER_F], K["position"][PAPER_F]
+    assert _rel(K_o, K_p) > 0.05
+    assert _rel(learned["position"][OTHER_F], K_p) > 0.05
     # The attitude gain hardly depends on B for these weights, but P does (rate entries ~1/B).
-    P_learned = run_o.learners["attitude"].value.kernel()
-    P_other = tr.model_based_solutions(sc_o, cfg_o.learner)["attitude"][0]
-    P_paper = tr.model_based_solutions(sc_p, cfg_p.learner)["attitude"][0]
+    P_learned = run.learners["attitude"].value.kernel()
+    P_true = tr.model_based_solutions(sc, cfg.learner)["attitude"][0]
     rate = (slice(None), slice(3, 6), slice(3, 6))
-    assert _rel(P_learned[rate], P_other[rate]) < 1e-2
-    assert _rel(P_learned[rate], P_paper[rate]) > 0.5
+    assert _rel(P_learned[OTHER_F][rate], P_true[OTHER_F][rate]) < 1e-2
+    assert _rel(P_learned[OTHER_F][rate], P_true[PAPER_F][rate]) > 0.5
 
 
 def test_vehicle_numbers_do_not_leak(monkeypatch):

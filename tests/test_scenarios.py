@@ -194,3 +194,15 @@ def test_a_random_team_of_16_flies_into_the_hull_under_the_model_based_cascade()
     )[0]
     assert tr["hull_distance"][-1].max() < 1e-12  # inside: zero up to the QP's rounding
     assert tr["hull_distance"][0].max() > 1.0  # some follower started outside
+
+
+def test_a_checkpoint_flies_only_the_team_it_was_learned_for():
+    from torchcontain.experiments import CHECKPOINT_KEYS, load_policies
+    from torchcontain.experiments.evaluation import check_team
+    from torchcontain.workflow.checkpoint import load_checkpoint
+
+    ckpt = Path(__file__).parents[1] / "checkpoints" / "paper.pt"
+    policies = load_policies(load_checkpoint(ckpt, expected_keys=CHECKPOINT_KEYS))
+    check_team(policies, _scenario())
+    with pytest.raises(ConfigError, match=r"^scenario\.n_followers: the \w+ policy is for 4 "):
+        check_team(policies, _scenario("scenario.preset=random", "scenario.n_followers=8"))

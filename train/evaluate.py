@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from torchcontain.experiments.evaluation import evaluate_cascades
+from torchcontain.experiments.evaluation import check_team, evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
 from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
@@ -77,10 +77,14 @@ def main(argv=None) -> dict:
         torch.set_num_threads(cfg.sim.threads)
     torch.manual_seed(args.seed)
 
+    # The world and its checks first: nothing is written for a scenario that cannot fly.
+    scenario = scenario_from_config(
+        cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device, plant=cfg.plant
+    )
+    check_team(policies, scenario)
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "eval"
     run_dir = make_run_dir(out.parent, out.name)
     save_config(cfg, run_paths(run_dir).config)
-    scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
     if cfg.sim.torch_dtype != torch.float64:
         policies = load_policies(payload, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
     ev = evaluate_cascades(

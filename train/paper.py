@@ -98,7 +98,9 @@ def main(argv=None) -> dict:
     if cfg.sim.threads:
         torch.set_num_threads(cfg.sim.threads)
     torch.manual_seed(cfg.learner.seed)
-    scenario = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)
+    scenario = scenario_from_config(
+        cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device, plant=cfg.plant
+    )
     start_step = payload["counters"]["global_step"] if payload else 0
     # The checkpoint already holds iteration `start_step` (and its logged point): purge only
     # what a killed run logged after it.

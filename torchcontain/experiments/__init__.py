@@ -1,7 +1,8 @@
 """Experiments: the paper's scenario, data collection, training, flights and evaluation.
 
 * :mod:`~torchcontain.experiments.scenarios` -- worlds as data: the paper's Section IV world, teams
-  of any size (:func:`team_scenario`, :func:`random_scenario`) and their config.
+  of any size (:func:`team_scenario`, :func:`random_scenario`) and their config;
+  :mod:`~torchcontain.experiments.randomize` -- batches of randomised worlds (:func:`draw_worlds`).
 * :mod:`~torchcontain.experiments.builders` -- the environment, the cascade, initial states.
 * :mod:`~torchcontain.experiments.collection` -- the data of Algorithm 1 and the ``b_p``
   estimate (model-free, D1).
@@ -35,6 +36,7 @@ from torchcontain.experiments.gains import (
     model_based_gains,
     model_based_solutions,
 )
+from torchcontain.experiments.randomize import draw_worlds, world_draws
 from torchcontain.experiments.scenarios import (
     Scenario,
     paper_scenario,
@@ -80,8 +82,10 @@ __all__ = [
     "make_simulator",
     "model_based_gains",
     "model_based_solutions",
+    "draw_worlds",
     "paper_scenario",
     "random_scenario",
     "scenario_from_config",
     "team_scenario",
+    "world_draws",
 ]

@@ -11,6 +11,7 @@ from torchcontain.control.cascade import CascadeController
 from torchcontain.control.prefilter import ReferencePrefilter
 from torchcontain.control.reference import ObserverReference
 from torchcontain.experiments.scenarios import Scenario
+from torchcontain.sim.actuators import RotorLag
 from torchcontain.sim.params import GRAVITY
 from torchcontain.sim.signals import SumOfSinusoids
 from torchcontain.sim.simulator import TeamSimulator
@@ -30,14 +31,24 @@ def initial_gain(
     return K.expand(n_f, 3, 6).clone()
 
 
+def hover_w2(scenario: Scenario) -> torch.Tensor:
+    """Each rotor's squared speed in hover, ``m g / (4 k_omega)`` [(rad/s)^2], batch of the params."""
+    p = scenario.params
+    return p.m * GRAVITY / (4.0 * p.k_omega)
+
+
 def make_simulator(
     scenario: Scenario, dt: float, integrator: str, disturbance=None, **options
 ) -> TeamSimulator:
-    """The environment: the only place (with :func:`model_based_gains`) that reads the plant.
+    """The environment: the only place (with :func:`plant_controller` and
+    :func:`model_based_gains`) that reads the plant.
 
     ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
-    ``exogenous_substeps``, ``compile``).
+    ``exogenous_substeps``, ``compile``). The rotor limit is ``scenario.w2_max_ratio`` times
+    the hover value, per rotor.
     """
+    if scenario.w2_max_ratio is not None:
+        options.setdefault("w2_max", scenario.w2_max_ratio * hover_w2(scenario))
     return TeamSimulator(
         scenario.params,
         scenario.graph,
@@ -85,6 +96,16 @@ def make_cascade(
         limit_knee=control.limit_knee,
         exploration_position=exploration_position,
     )
+
+
+def plant_controller(scenario: Scenario, controller):
+    """``controller`` as the world flies it: through the scenario's rotor dynamics
+    (:class:`~torchcontain.sim.actuators.RotorLag`, starting at hover) when it has them."""
+    if scenario.rotor_tau is None:
+        return controller
+    hover = hover_w2(scenario)
+    w2_max = None if scenario.w2_max_ratio is None else scenario.w2_max_ratio * hover.unsqueeze(-1)
+    return RotorLag(controller, scenario.rotor_tau, hover, w2_max)
 
 
 def initial_state(

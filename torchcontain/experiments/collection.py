@@ -122,12 +122,15 @@ def collect_attitude_data(
     e_u, e_d = _explorations(scenario, cfg, generator)
     torque = CallableDisturbance(lambda t: (0.0, e_d(t)))
     sim = builders.make_simulator(scenario, dt, "rk4", disturbance=torque)
-    ctrl = HoverAttitudeController(
-        LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
-        cfg.test_collective,
-        exploration_attitude=e_u,
+    ctrl = builders.plant_controller(
+        scenario,
+        HoverAttitudeController(
+            LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
+            cfg.test_collective,
+            exploration_attitude=e_u,
+        ),
     )
-    s0 = sim.initial_state(scenario.leaders0, scenario.followers0, scenario.observers0, n_worlds=E)
+    s0 = builders.initial_state(sim, scenario, ctrl, n_worlds=E)
     x0 = s0.followers.clone()
     x0[..., 6:9] = cfg.initial_offset * (
         2 * torch.rand((E, n_f, 3), generator=generator, dtype=kw["dtype"]) - 1
@@ -192,13 +195,16 @@ def collect_position_data(
     sim = builders.make_simulator(
         scenario, dt, integrator, disturbance=SumDisturbance(scenario.disturbance, force)
     )
-    ctrl = builders.make_cascade(
-        sim,
-        LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
-        attitude_policy,
-        control,
-        b_p_hat,
-        exploration_position=e_u,
+    ctrl = builders.plant_controller(
+        scenario,
+        builders.make_cascade(
+            sim,
+            LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
+            attitude_policy,
+            control,
+            b_p_hat,
+            exploration_position=e_u,
+        ),
     )
     s0 = builders.initial_state(sim, scenario, ctrl, n_worlds=E)
     offset = torch.cat(

@@ -65,7 +65,8 @@ def fly(
     if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
         raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
     sim = builders.make_simulator(scenario, dt, integrator, **(sim_options or {}))
-    ctrl = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
+    cascade = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
+    ctrl = builders.plant_controller(scenario, cascade)
     with torch.no_grad():
         traj = sim.rollout(
             builders.initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
@@ -77,7 +78,7 @@ def fly(
         )
     lost = {e.world: e for e in traj.nonfinite}
     g = torch.tensor((0.0, 0.0, GRAVITY), dtype=sim.dtype, device=sim.device)
-    b = ctrl.b_p_hat.to(sim.dtype).unsqueeze(-1)
+    b = cascade.b_p_hat.to(sim.dtype).unsqueeze(-1)
     worlds = []
     for w in range(n_worlds):
         lead, fol = traj.leaders[:, w], traj.followers[:, w]
@@ -115,6 +116,20 @@ def world_metrics(traj: dict) -> dict:
     if "nonfinite" not in traj:
         return flight_metrics(traj)
     return {**{k: float("nan") for k in METRIC_KEYS}, "nonfinite": str(traj["nonfinite"])}
+
+
+def check_team(policies: dict, scenario: Scenario) -> None:
+    """Raise :class:`~torchcontain.workflow.config.ConfigError` unless every policy is for the
+    scenario's number of followers (a checkpoint flies the team it was learned for)."""
+    from torchcontain.workflow.config import ConfigError
+
+    for c in CHANNELS:
+        n = policies[c].K.shape[0]
+        if n != scenario.n_followers:
+            raise ConfigError(
+                f"scenario.n_followers: the {c} policy is for {n} followers, the scenario has "
+                f"{scenario.n_followers}; a checkpoint flies the team it was learned for"
+            )
 
 
 @dataclass
@@ -164,6 +179,7 @@ def evaluate_cascades(
 
     duration = cfg.sim.duration if duration is None else float(duration)
     record_dt = cfg.sim.dt * cfg.sim.record_every
+    check_team(policies, scenario)
     mb = model_based_gains(scenario, cfg.learner)
     b_hat = estimates_b_p_hat(
         estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device

@@ -52,7 +52,13 @@ class Scenario:
     disturbance : callable
         ``d(t, W, n_f, dtype, device) -> (d_p [N], d_Theta [N m])``.
     leaders0, followers0, observers0 : torch.Tensor
-        Initial states ``(n_l, 6)``, ``(n_f, 12)``, ``(n_f, 6)``.
+        Initial states ``(n_l, 6)``, ``(n_f, 12)``, ``(n_f, 6)``; a batch of randomised worlds
+        has ``(W, n_l, 6)``, ... and ``params`` of batch ``(W, n_f)``.
+    rotor_tau : float, optional
+        First-order rotor time constant [s] (:class:`~torchcontain.sim.actuators.RotorLag`);
+        None: the rotors follow their commands at once (the paper's model).
+    w2_max_ratio : float, optional
+        Upper limit of each rotor's squared speed over its hover value (None: no upper limit).
     """
 
     params: QuadrotorParams
@@ -66,14 +72,22 @@ class Scenario:
     observers0: torch.Tensor
     name: str = "custom"
     notes: dict = field(default_factory=dict)
+    rotor_tau: float | None = None
+    w2_max_ratio: float | None = None
 
     @property
     def n_followers(self) -> int:
-        return self.followers0.shape[0]
+        return self.followers0.shape[-2]
 
     @property
     def n_leaders(self) -> int:
-        return self.leaders0.shape[0]
+        return self.leaders0.shape[-2]
+
+    @property
+    def n_worlds(self) -> int | None:
+        """None for one world; ``W`` for a batch of randomised worlds (states ``(W, ., .)``,
+        parameters ``(W, n_f)``; :func:`torchcontain.experiments.randomize.draw_worlds`)."""
+        return None if self.followers0.ndim == 2 else self.followers0.shape[0]
 
 
 def _points(name, value, default, shape, kw):
@@ -316,8 +330,12 @@ def _vehicle_params(v, n_f: int, dtype) -> QuadrotorParams:
     )
 
 
-def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -> Scenario:
-    """Build the scenario described by a :class:`torchcontain.workflow.config.ScenarioConfig`.
+def scenario_from_config(
+    cfg, dtype: torch.dtype = torch.float64, device=None, plant=None
+) -> Scenario:
+    """Build the scenario described by a :class:`torchcontain.workflow.config.ScenarioConfig`
+    (and, optionally, a :class:`~torchcontain.workflow.config.PlantConfig`: rotor dynamics and
+    limits).
 
     Every check runs here, before any flight: a graph that fails (a follower no leader
     reaches, a follower graph that is not strongly connected, an impossible mean degree), an
@@ -373,4 +391,6 @@ def scenario_from_config(cfg, dtype: torch.dtype = torch.float64, device=None) -
         msg = str(e)
         raise ConfigError(msg if msg.startswith("scenario.") else f"scenario.{msg}") from None
     sc.notes["disturbance"] = cfg.disturbance
+    if plant is not None:
+        sc.rotor_tau, sc.w2_max_ratio = plant.rotor_tau, plant.w2_max_ratio
     return sc

@@ -97,22 +97,47 @@ class PaperDisturbance(Disturbance):
     Units follow eq. (1): a force and a torque. Taken literally, 0.9 N m on the paper's
     ``J_x = 1.3e-5 kg m^2`` is an angular acceleration of ~7e4 rad/s^2; ``torque_scale``
     and ``force_scale`` let a study scale them.
+
+    Randomised worlds: ``force_scale``, ``torque_scale`` may be tensors (P,) or (P, n_f) and
+    ``phase`` [rad] (P, n_f), added to ``t`` in ``E_c``, ``E_s``, one row per world.
     """
 
-    def __init__(self, force_scale: float = 1.0, torque_scale: float = 1.0):
-        for name, v in (("force_scale", force_scale), ("torque_scale", torque_scale)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"PaperDisturbance: {name} must be a finite number, got {v!r}")
-        self.force_scale = float(force_scale)
-        self.torque_scale = float(torque_scale)
+    def __init__(self, force_scale=1.0, torque_scale=1.0, phase=None):
+        self.force_scale = self._checked("force_scale", force_scale)
+        self.torque_scale = self._checked("torque_scale", torque_scale)
+        self.phase = None if phase is None else self._checked("phase", phase)
+
+    @staticmethod
+    def _checked(name, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float, torch.Tensor)):
+            raise ValueError(f"PaperDisturbance: {name} must be a number or a tensor, got {v!r}")
+        if torch.is_tensor(v):
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"PaperDisturbance: {name} must be finite")
+            return v
+        if not math.isfinite(v):
+            raise ValueError(f"PaperDisturbance: {name} must be a finite number, got {v!r}")
+        return float(v)
+
+    @staticmethod
+    def _per_world(v, W, n_f, dtype, device):
+        """A number, or a per-world tensor (P,) / (P, n_f) as (W, n_f); tiled when the
+        integrator evaluates W = k P copies of the P worlds (``TeamSimulator._per_world``)."""
+        if not torch.is_tensor(v):
+            return v
+        v = v.to(dtype=dtype, device=device)
+        v = v.reshape(v.shape[0], -1).expand(v.shape[0], n_f)
+        return v.repeat(W // v.shape[0], 1) if W != v.shape[0] else v
 
     def __call__(self, t, W, n_f, dtype, device):
         t = torch.as_tensor(t, dtype=dtype, device=device)
         # (-1)^i for i = 1..n_f  ->  -1, +1, -1, ...
         i = torch.arange(1, n_f + 1, dtype=dtype, device=device)
         sign = 1.0 - 2.0 * torch.remainder(i, 2.0)
-        ec, es = sign * torch.cos(t), sign * torch.sin(t)
-        fp, ft = self.force_scale, self.torque_scale
+        arg = t if self.phase is None else t + self._per_world(self.phase, W, n_f, dtype, device)
+        ec, es = sign * torch.cos(arg), sign * torch.sin(arg)
+        fp = self._per_world(self.force_scale, W, n_f, dtype, device)
+        ft = self._per_world(self.torque_scale, W, n_f, dtype, device)
         d_p = torch.stack((0.3 * fp * ec, 0.2 * fp * es, 0.3 * fp * ec), dim=-1)
         d_t = torch.stack((0.9 * ft * es, 0.8 * ft * ec, 0.9 * ft * es), dim=-1)
         return d_p.expand(W, n_f, 3), d_t.expand(W, n_f, 3)

@@ -159,8 +159,8 @@ class TeamSimulator(TeamDynamics):
         Eager steps check the last Newton increment: where the frozen Jacobian does not
         describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
         within it) the iteration has not converged, and the step is redone as two half steps
-        with fresh Jacobians (D29). A compiled step skips the check (no data-dependent
-        control flow).
+        with fresh Jacobians (D29), in the worlds that need it. A compiled step skips the check
+        (no data-dependent control flow).
         """
         h = self.dt if h is None else h
         W = x.shape[0]
@@ -186,14 +186,18 @@ class TeamSimulator(TeamDynamics):
             G = Z - h * torch.einsum("ij,wfjb->wfib", A, F)
             dZ = torch.linalg.lu_solve(lu, piv, G.reshape(W, n_f, 3 * m, 1)).reshape_as(Z)
             Z = Z - dZ
-        if depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling():
-            err = (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax()
-            if not bool(err <= self.RADAU_NEWTON_TOL):  # also catches NaN
-                half = 0.5 * h
-                x = self._radau5_step(t, x, controller, n_c, half, depth + 1)
-                return self._radau5_step(t + half, x, controller, n_c, half, depth + 1)
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
+        if depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling():
+            err = (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax(dim=(1, 2, 3))  # (W,)
+            redo = ~(err <= self.RADAU_NEWTON_TOL)  # also catches NaN
+            if bool(redo.any()):
+                # The batch takes the half steps, each world keeps its own verdict's result:
+                # a world's flight does not depend on the other worlds of its batch.
+                half = 0.5 * h
+                xh = self._radau5_step(t, x, controller, n_c, half, depth + 1)
+                xh = self._radau5_step(t + half, xh, controller, n_c, half, depth + 1)
+                out = torch.where(redo.unsqueeze(1), xh, out)
         return out
 
     def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
@@ -258,11 +262,6 @@ class TeamSimulator(TeamDynamics):
         differences in one evaluation on ``(13 + n_c) W`` worlds (see :meth:`block_solver`).
         Returns ``(blocks (n_f, m, m, W), rate (n, W))``, the rate at ``xT`` itself."""
         n, W = xT.shape
-        if self._fixed_W is not None and self._fixed_W != 1:
-            raise ValueError(
-                f'TeamSimulator: integrator "{self.integrator}" evaluates extra worlds and needs '
-                'parameters and graph shared by all worlds; use "ros2" for per-world parameters'
-            )
         idx = self._vehicle_index(n_c, xT.device)  # (n_f, m)
         n_f, m = idx.shape
         eps = torch.finfo(xT.dtype).eps ** 0.5 * xT[idx].abs().clamp_min(1.0)  # (n_f, m, W)
@@ -293,9 +292,9 @@ class TeamSimulator(TeamDynamics):
         Python decompositions), and exactness is not needed: ROS2 keeps order 2 for any
         ``W``, and its stability only needs ``W`` to carry the stiff eigenvalues, which a
         relative perturbation of ~1.5e-8 reproduces to ~1e-7 relative. Consequence: the
-        controller and disturbance must accept a batch of any number of worlds
-        (broadcasting their per-world tensors), and per-world parameters or graphs are not
-        supported by "ros2w".
+        controller and disturbance must accept a batch of ``k W`` worlds laid out as ``k``
+        copies of the ``W`` worlds (tiling their per-world tensors, as the simulator tiles
+        per-world parameters and graphs: ``_per_world``).
         """
         blocks, _ = self._follower_blocks(t, xT, controller, n_c)
         idx = self._vehicle_index(n_c, xT.device)

@@ -167,6 +167,41 @@ class TeamDynamics:
         self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
         self._compiled = {}
+        self._tiles = {}
+
+    def _per_world(self, W: int):
+        """``(coefficients, w2_max, A, pinning)`` for a batch of ``W`` worlds.
+
+        Per-world values (given for ``P`` worlds) are tiled when an integrator evaluates
+        ``W = k P`` copies of the batch (its finite-difference and stacked-stage batches are laid
+        out as blocks: copy 0 of worlds ``0..P-1``, then copy 1, ...), so that every copy of a
+        world sees that world's own vehicle and graph.
+        """
+        P = self._fixed_W
+        if P is None or W == P:
+            return self._coeffs, self.w2_max, self.A, self.pinning
+        if W % P:
+            raise ValueError(
+                f"TeamSimulator: the parameters/graph are given for {P} worlds, a batch has {W}"
+            )
+        if W not in self._tiles:
+            k = W // P
+
+            def tile(v, ndim):
+                return (
+                    v.repeat(k, *([1] * (v.ndim - 1)))
+                    if torch.is_tensor(v) and v.ndim == ndim
+                    else v
+                )
+
+            c = self._coeffs
+            coeffs = type(c)(
+                *(tuple(tile(x, 2) for x in f) if isinstance(f, tuple) else tile(f, 2) for f in c)
+            )
+            self._tiles = {
+                W: (coeffs, tile(self.w2_max, 2), tile(self.A, 3), tile(self.pinning, 3))
+            }
+        return self._tiles[W]
 
     # ------------------------------------------------------------------ layout
     def _sizes(self, n_c: int):
@@ -358,17 +393,17 @@ class TeamDynamics:
         return self.leader_dynamics(xi) + self.observer_gain * self._obs_error(xi, zeta)
 
     def _obs_error(self, xi, zeta):
+        _, _, A, Pn = self._per_world(xi.shape[0])
         if self.n_f <= 16 and torch.compiler.is_compiling():
             # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
             # (a matmul is an opaque library call). Same sums as observer._error.
-            A, Pn = self.A, self.pinning
             deg = (A.sum(-1) + Pn.sum(-1)).unsqueeze(-1)
             return (
                 (A.unsqueeze(-1) * xi.unsqueeze(-3)).sum(-2)
                 + (Pn.unsqueeze(-1) * zeta.unsqueeze(-3)).sum(-2)
                 - deg * xi
             )
-        return _error(xi, zeta, self.A, self.pinning)
+        return _error(xi, zeta, A, Pn)
 
     def _stage(self, t, parts, controller, n_c: int, with_info: bool = False, dist=None):
         """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
@@ -397,13 +432,14 @@ class TeamDynamics:
         u_cmd, cdot, signals = self._controller_outputs(
             self._call(controller, t, state, fc, d_p), W, n_c
         )
-        u_app, sat = apply_rotor_limits(u_cmd, self.w2_max)
+        coeffs, w2_max, _, _ = self._per_world(W)
+        u_app, sat = apply_rotor_limits(u_cmd, w2_max)
         fdot = follower_rhs_components(
             fc,
             u_app.unbind(-1),
             None if d_p is None else d_p.unbind(-1),
             None if d_t is None else d_t.unbind(-1),
-            self._coeffs,
+            coeffs,
         )
         fdot = tuple(torch.broadcast_tensors(*fdot))
         rates = (lead_dot, xi_dot, None, fdot, cdot)
@@ -443,7 +479,7 @@ class TeamDynamics:
                 (uz, zero, zero, zero),
                 None if d_p is None else d_p.unbind(-1),
                 None,
-                self._coeffs,
+                self._per_world(state.leaders.shape[0])[0],
             )
             return torch.stack(torch.broadcast_tensors(*out[3:6]), dim=-1)
 

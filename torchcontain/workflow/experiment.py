@@ -542,6 +542,66 @@ class VehicleConfig:
                 raise ConfigError(f"{prefix}{name}: expected finite positive numbers, got {v!r}")
 
 
+_RANGE_UNITS = {
+    "mass_scale": ("multiplier of each follower's mass m", "", True),
+    "inertia_scale": ("multiplier of each moment of inertia J_x, J_y, J_z (per axis)", "", True),
+    "k_omega_scale": ("multiplier of the rotor thrust coefficient k_omega", "", True),
+    "arm_scale": ("multiplier of the arm factors l_x, l_y (per axis)", "", True),
+    "k_tau_scale": ("multiplier of the drag-torque factor k_tau", "", True),
+    "follower_offset": ("offset of each follower's start, per axis", "m", False),
+    "leader_offset": ("offset of each leader's start, per axis", "m", False),
+    "leader_velocity": ("each leader's initial velocity, per axis (added)", "m/s", False),
+    "disturbance_scale": ("multiplier of the paper disturbance's amplitudes, per world", "", False),
+    "disturbance_phase": ("phase added to the paper disturbance, per follower", "rad", False),
+}
+
+
+@dataclass
+class RangesConfig:
+    """Ranges of randomised worlds (``torchcontain.experiments.randomize.draw_worlds``): each
+    ``[lo, hi]`` (uniform, or a truncated normal for the names in ``normal``) or null (not
+    varied). World k of seed s is drawn from its own generator (s, k)."""
+
+    mass_scale: list[float] | None = param(None, _RANGE_UNITS["mass_scale"][0])
+    inertia_scale: list[float] | None = param(None, _RANGE_UNITS["inertia_scale"][0])
+    k_omega_scale: list[float] | None = param(None, _RANGE_UNITS["k_omega_scale"][0])
+    arm_scale: list[float] | None = param(None, _RANGE_UNITS["arm_scale"][0])
+    k_tau_scale: list[float] | None = param(None, _RANGE_UNITS["k_tau_scale"][0])
+    follower_offset: list[float] | None = param(None, _RANGE_UNITS["follower_offset"][0], "m")
+    leader_offset: list[float] | None = param(None, _RANGE_UNITS["leader_offset"][0], "m")
+    leader_velocity: list[float] | None = param(None, _RANGE_UNITS["leader_velocity"][0], "m/s")
+    disturbance_scale: list[float] | None = param(None, _RANGE_UNITS["disturbance_scale"][0])
+    disturbance_phase: list[float] | None = param(None, _RANGE_UNITS["disturbance_phase"][0], "rad")
+    normal: list[str] = param(
+        [],
+        "names drawn from a normal of mean (lo+hi)/2 and std (hi-lo)/4, truncated to [lo, hi]",
+    )
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        for name, (_, _, positive) in _RANGE_UNITS.items():
+            r = getattr(self, name)
+            if r is None:
+                continue
+            if len(r) != 2 or not all(math.isfinite(x) for x in r):
+                raise ConfigError(f"{prefix}{name}: expected [lo, hi] (finite numbers), got {r!r}")
+            if r[0] > r[1]:
+                raise ConfigError(f"{prefix}{name}: expected lo <= hi, got [{r[0]}, {r[1]}]")
+            if positive and r[0] <= 0:
+                raise ConfigError(
+                    f"{prefix}{name}: expected lo > 0 (a scale of a physical parameter must keep "
+                    f"it positive), got [{r[0]}, {r[1]}]"
+                )
+            if name == "disturbance_scale" and r[0] < 0:
+                raise ConfigError(f"{prefix}{name}: expected lo >= 0, got [{r[0]}, {r[1]}]")
+        bad = [n for n in self.normal if n not in _RANGE_UNITS]
+        if bad:
+            raise ConfigError(f"{prefix}normal: unknown names {bad}; valid: {list(_RANGE_UNITS)}")
+        unset = [n for n in self.normal if getattr(self, n) is None]
+        if unset:
+            raise ConfigError(f"{prefix}normal: {unset} have no range")
+
+
 #: Team sizes of the presets (followers, leaders).
 _PRESET_TEAM = {"paper": (4, 5), "random": (4, 5)}
 
@@ -629,6 +689,10 @@ class ScenarioConfig:
         "followers start at rest and level, as in the paper",
         "m",
     )
+    ranges: RangesConfig = param(
+        RangesConfig(),
+        "ranges of randomised evaluation worlds around this scenario (draw_worlds; null: fixed)",
+    )
 
     def team_size(self) -> tuple[int, int]:
         """``(n_f, n_l)``: the fields, or the preset's where they are null."""
@@ -658,6 +722,7 @@ class ScenarioConfig:
                 f"got leader_dynamics={self.leader_dynamics!r}"
             )
         self.vehicle.validate(prefix + "vehicle.")
+        self.ranges.validate(prefix + "ranges.")
         for name, n, what in (
             ("leader_positions", n_l, "leaders"),
             ("leader_velocities", n_l, "leaders"),
@@ -666,6 +731,29 @@ class ScenarioConfig:
             k = _check_points(prefix + name, getattr(self, name), 3)
             if k is not None and k != n:
                 raise ConfigError(f"{prefix}{name}: expected {n} entries ({n} {what}), got {k}")
+
+
+@dataclass
+class PlantConfig:
+    """What the paper's rigid-body model leaves out (D33), each part optional; the simulator's
+    only: the learner and the learned cascade never see these numbers."""
+
+    rotor_tau: float | None = param(
+        None, "first-order rotor time constant (null: rotors follow their commands at once)", "s"
+    )
+    w2_max_ratio: float | None = param(
+        None,
+        "upper limit of each rotor's squared speed over its hover value (null: no upper limit; "
+        "the lower limit 0 always holds)",
+        "",
+    )
+
+    def validate(self, prefix: str = "") -> None:
+        check_types(self, prefix)
+        if self.rotor_tau is not None:
+            check_positive(prefix + "rotor_tau", self.rotor_tau)
+        if self.w2_max_ratio is not None:
+            check_range(prefix + "w2_max_ratio", self.w2_max_ratio, 1.0, lo_open=True)
 
 
 @dataclass
@@ -709,6 +797,7 @@ class ExperimentConfig:
     every checkpoint (``to_dict``)."""
 
     scenario: ScenarioConfig = param(ScenarioConfig(), "team, leaders, observers, disturbances")
+    plant: PlantConfig = param(PlantConfig(), "rotor dynamics and limits beyond the paper's model")
     sim: SimConfig = param(SimConfig(), "time integration")
     control: ControlConfig = param(ControlConfig(), "cascade controller")
     learner: LearnerConfig = param(LearnerConfig(), "reinforcement learning of both channels")
@@ -724,6 +813,7 @@ class ExperimentConfig:
         """
         check_types(self)
         self.scenario.validate("scenario.")
+        self.plant.validate("plant.")
         self.sim.validate("sim.")
         self.control.validate("control.")
         self.learner.validate("learner.")

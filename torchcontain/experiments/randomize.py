@@ -1,0 +1,129 @@
+"""Randomised worlds: a batch of ``W`` variations of a scenario, drawn from ranges, built in
+one call and flown in one batched rollout.
+
+World ``k`` of seed ``s`` is drawn from its own ``torch.Generator``, seeded by
+``numpy.random.SeedSequence([s, k])``: one vector of uniforms per world, mapped to every
+parameter in a fixed order (:data:`DRAWN`), so a world is the same whether it is drawn alone or
+in a batch of any size, in any chunk. A range ``[lo, hi]`` is uniform, or, for a name listed
+in ``ranges.normal``, a normal of mean ``(lo + hi) / 2`` and standard deviation
+``(hi - lo) / 4`` clamped to ``[lo, hi]`` (the 4.6 % beyond 2 sigma lands on the bounds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from torchcontain.experiments.scenarios import Scenario
+from torchcontain.sim.disturbances import PaperDisturbance
+from torchcontain.sim.params import QuadrotorParams
+
+__all__ = ["DRAWN", "draw_worlds", "world_draws"]
+
+#: (name, per-world shape as a function of (n_f, n_l)) in the order the uniforms are used.
+DRAWN = (
+    ("mass_scale", lambda f, l: (f,)),
+    ("inertia_scale", lambda f, l: (f, 3)),
+    ("k_omega_scale", lambda f, l: (f,)),
+    ("arm_scale", lambda f, l: (f, 2)),
+    ("k_tau_scale", lambda f, l: (f,)),
+    ("follower_offset", lambda f, l: (f, 3)),
+    ("leader_offset", lambda f, l: (l, 3)),
+    ("leader_velocity", lambda f, l: (l, 3)),
+    ("disturbance_scale", lambda f, l: ()),
+    ("disturbance_phase", lambda f, l: (f,)),
+)
+#: The neutral value of a parameter whose range is null (not randomised).
+_NEUTRAL = {"mass_scale": 1.0, "inertia_scale": 1.0, "k_omega_scale": 1.0, "arm_scale": 1.0,
+            "k_tau_scale": 1.0, "disturbance_scale": 1.0}  # fmt: skip
+
+
+def _generator(seed: int, world: int) -> torch.Generator:
+    state = np.random.SeedSequence([int(seed), int(world)]).generate_state(2, dtype=np.uint32)
+    return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
+def world_draws(ranges, n_f: int, n_l: int, worlds, seed: int = 0) -> dict[str, torch.Tensor]:
+    """The drawn values of ``worlds`` (an iterable of world indices): ``name -> (W, *shape)``
+    float64 tensors, every name of :data:`DRAWN` (neutral where the range is null)."""
+    shapes = [(name, shape(n_f, n_l)) for name, shape in DRAWN]
+    sizes = [int(np.prod(sh, dtype=np.int64)) for _, sh in shapes]
+    normal = set(ranges.normal)
+    out: dict[str, list] = {name: [] for name, _ in shapes}
+    for k in worlds:
+        u = torch.rand(sum(sizes), generator=_generator(seed, k), dtype=torch.float64)
+        for (name, sh), part in zip(shapes, u.split(sizes), strict=True):
+            rng = getattr(ranges, name)
+            if rng is None:
+                v = torch.full(sh, _NEUTRAL.get(name, 0.0), dtype=torch.float64)
+            else:
+                lo, hi = rng
+                if name in normal:
+                    q = torch.special.ndtri(part)
+                    v = (0.5 * (lo + hi) + 0.25 * (hi - lo) * q).clamp(lo, hi).reshape(sh)
+                else:
+                    v = (lo + (hi - lo) * part).reshape(sh)
+            out[name].append(v)
+    return {name: torch.stack(v) for name, v in out.items()}
+
+
+def draw_worlds(
+    scenario: Scenario, ranges, n_worlds: int, seed: int = 0, start: int = 0
+) -> Scenario:
+    """Worlds ``start .. start + n_worlds - 1`` of ``scenario`` varied by ``ranges``
+    (a :class:`~torchcontain.workflow.experiment.RangesConfig`), as one batched scenario.
+
+    Vehicle numbers are the scenario's times the drawn scales (per follower; inertia and arm per
+    axis); follower and leader starts are offset [m], leaders get the drawn initial velocities
+    [m/s]; the paper disturbance's amplitudes are scaled per world and its phase shifted per
+    follower [rad]. Observers start at their own follower, or (``observer_init='target'``) at
+    the drawn world's target. The graph and the leader dynamics are the scenario's.
+    """
+    if scenario.n_worlds is not None:
+        raise ValueError("draw_worlds: scenario is already a batch of worlds")
+    if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
+        raise ValueError(f"n_worlds: expected an integer >= 1, got {n_worlds!r}")
+    n_f, n_l = scenario.n_followers, scenario.n_leaders
+    kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
+    d = {
+        k: v.to(**kw)
+        for k, v in world_draws(ranges, n_f, n_l, range(start, start + n_worlds), seed).items()
+    }
+    p = scenario.params
+    params = QuadrotorParams(
+        m=p.m * d["mass_scale"],
+        J=p.J * d["inertia_scale"],
+        k_omega=p.k_omega * d["k_omega_scale"],
+        l_t=p.l_t * d["arm_scale"],
+        k_tau=p.k_tau * d["k_tau_scale"],
+    )
+    leaders0 = scenario.leaders0.expand(n_worlds, n_l, 6).clone()
+    leaders0[..., :3] += d["leader_offset"]
+    leaders0[..., 3:] += d["leader_velocity"]
+    followers0 = scenario.followers0.expand(n_worlds, n_f, 12).clone()
+    followers0[..., :3] += d["follower_offset"]
+    if scenario.notes.get("observer_init") == "target":
+        observers0 = torch.linalg.solve(scenario.graph.M, scenario.graph.pinning) @ leaders0
+    elif scenario.notes.get("observer_init") == "zero":
+        observers0 = torch.zeros(n_worlds, n_f, 6, **kw)
+    else:
+        observers0 = followers0[..., :6].clone()
+    dist = scenario.disturbance
+    if isinstance(dist, PaperDisturbance):
+        scale = d["disturbance_scale"]
+        phase = (
+            d["disturbance_phase"] if dist.phase is None else dist.phase + d["disturbance_phase"]
+        )
+        dist = PaperDisturbance(dist.force_scale * scale, dist.torque_scale * scale, phase)
+    elif ranges.disturbance_scale is not None or ranges.disturbance_phase is not None:
+        raise ValueError(
+            "ranges.disturbance_scale, ranges.disturbance_phase: only the paper disturbance is "
+            f"randomised, the scenario has {type(dist).__name__}"
+        )
+    notes = {**scenario.notes, "seed": seed, "worlds": (start, start + n_worlds)}
+    return dataclasses.replace(
+        scenario, params=params, leaders0=leaders0, followers0=followers0,
+        observers0=observers0, disturbance=dist, notes=notes,
+    )  # fmt: skip
