@@ -135,3 +135,68 @@ def test_a_batch_of_randomised_worlds_flies_as_each_world_alone():
         for key in ("follower_pos", "follower_att"):
             assert np.abs(alone[key] - batch[k][key]).max() < 1e-5, (k, key)
     assert np.abs(batch[0]["follower_pos"] - batch[1]["follower_pos"]).max() > 0.1
+
+
+def test_graphs_drawn_per_world_are_checked_and_the_same_alone_or_in_a_batch():
+    topo = ("random", "random", 2.0)
+    r = _ranges("scenario.ranges.graph=true")
+    batch = world_draws(r, 8, 4, range(50), seed=2, topology=topo)
+    alone = world_draws(r, 8, 4, [37], seed=2, topology=topo)
+    assert torch.equal(alone["A"][0], batch["A"][37])
+    assert torch.equal(alone["pinning"][0], batch["pinning"][37])
+    assert len({tuple(a.flatten().tolist()) for a in batch["A"]}) > 40  # the graphs differ
+    cfg = load_config(
+        ExperimentConfig,
+        None,
+        ["scenario.preset=random", "scenario.n_followers=8", "scenario.n_leaders=4",
+         "scenario.ranges.graph=true"],
+    )  # fmt: skip
+    sc = scenario_from_config(cfg.scenario)
+    b = draw_worlds(sc, cfg.scenario.ranges, 5, seed=2)
+    assert b.graph.A.shape == (5, 8, 8) and b.graph.pinning.shape == (5, 8, 4)
+    assert not torch.equal(b.graph.A[0], b.graph.A[1])
+    # Random pinning of 16 followers: the nominal graph's eq.-(7) bound is 27.6, the 64 worlds'
+    # range to 79.1 (world 19): the first world above the gain is named.
+    cfg = load_config(
+        ExperimentConfig,
+        None,
+        ["scenario.preset=random", "scenario.n_followers=16", "scenario.n_leaders=6",
+         "scenario.pinning=random", "scenario.ranges.graph=true", "scenario.observer_gain=30"],
+    )  # fmt: skip
+    sc = scenario_from_config(cfg.scenario)
+    with pytest.raises(
+        ValueError, match=r"^ranges\.graph: world \d+ \(seed 0\): observer gain 30 1/s is below"
+    ):
+        draw_worlds(sc, cfg.scenario.ranges, 64, seed=0)
+
+
+@pytest.mark.slow
+def test_worlds_with_their_own_graphs_fly_in_one_batch_as_each_alone():
+    """Two worlds of a random 4-follower team, each with its own random graph, 0.3 s.
+    Measured: the observers bit-identical (their RK4 never halves), the followers 2.5e-9 m
+    apart (batched rounding, amplified by the stiff loop until a halving decision flips;
+    D32)."""
+    from torchcontain.control.policies import LinearPolicy
+    from torchcontain.experiments.evaluation import fly
+    from torchcontain.experiments.gains import model_based_gains
+
+    cfg = load_config(
+        ExperimentConfig, None, ["scenario.preset=random", "scenario.ranges.graph=true"]
+    )
+    sc = scenario_from_config(cfg.scenario)
+    K = model_based_gains(sc, cfg.learner)
+
+    def flight(s):
+        pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+        return fly(s, pp, pa, cfg.control, sc.params.b_p, 0.3, cfg.sim.dt, cfg.sim.integrator,
+                   n_worlds=s.n_worlds)  # fmt: skip
+
+    worlds = draw_worlds(sc, cfg.scenario.ranges, 2, seed=1)
+    assert not torch.equal(worlds.graph.A[0], worlds.graph.A[1])
+    batch = flight(worlds)
+    for k in range(2):
+        alone = flight(draw_worlds(sc, cfg.scenario.ranges, 1, seed=1, start=k))[0]
+        for key in ("follower_ref_pos", "observer_error"):
+            assert np.array_equal(alone[key], batch[k][key]), (k, key)
+        assert np.abs(alone["follower_pos"] - batch[k]["follower_pos"]).max() < 3e-8
+    assert np.abs(batch[0]["follower_ref_pos"] - batch[1]["follower_ref_pos"]).max() > 1e-3

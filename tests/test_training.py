@@ -258,9 +258,9 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
     """The released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
     limit entered at 0.29 s and left at 0.96 s) under Radau IIA at the evaluation step 5 ms
-    against 2.5 ms, at every 10 ms sample. Measured: 3.1e-7 m and 1.5e-5 deg; the 2.5 ms
-    flight is itself ~20x closer to a 1.25 ms one (1.7e-8 m, 8.3e-7 deg), so the difference
-    is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
+    against 2.5 ms, at every 10 ms sample. Measured: 2.4e-7 m and 1.2e-5 deg (with the step
+    halving of D29); the 2.5 ms flight is itself ~11x closer to a 1.25 ms one (2.1e-8 m,
+    1.1e-6 deg), so the difference is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
     accuracy (D27)."""
     from torchcontain.workflow.checkpoint import load_checkpoint
 
@@ -278,7 +278,7 @@ def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
     dp = np.abs(f["follower_pos"] - ref["follower_pos"]).max()
     da = np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max())
     assert f["tilt_limited"].any()  # the window holds the knee crossings
-    assert dp <= 3e-6 and da <= 1e-4, (dp, da)
+    assert dp <= 2e-6 and da <= 1e-4, (dp, da)
 
 
 def test_radau5_stacked_stages_equal_stage_by_stage(paper_setup):

@@ -347,7 +347,7 @@ class ObserverReference:
     Parameters
     ----------
     sim : TeamSimulator (or any object with ``leader_dynamics``, ``A``, ``pinning`` and
-        ``observer_gain``)
+        ``observer_gain``; a simulator's ``graph_for(W)`` gives per-world graphs)
     """
 
     def __init__(self, sim):
@@ -357,8 +357,9 @@ class ObserverReference:
         """``(r, r_dot, r_ddot, r_dddot)``, each ``(W, n_f, 3)`` [m, m/s, m/s^2, m/s^3]."""
         sim = self.sim
         f, rho = sim.leader_dynamics, sim.observer_gain
-        eps = lambda a, b: observer_error(a, b, sim.A, sim.pinning)  # noqa: E731
         xi, zeta = state.observers, state.leaders
+        A, P = sim.graph_for(xi.shape[0]) if hasattr(sim, "graph_for") else (sim.A, sim.pinning)
+        eps = lambda a, b: observer_error(a, b, A, P)  # noqa: E731
         n_f = xi.shape[-2]
         z = torch.cat((xi, zeta), dim=-2)
         fz = f(z)

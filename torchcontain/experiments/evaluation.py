@@ -82,7 +82,8 @@ def fly(
     worlds = []
     for w in range(n_worlds):
         lead, fol = traj.leaders[:, w], traj.followers[:, w]
-        eps = observer_error(traj.observers[:, w], lead, sim.A, sim.pinning)
+        A, P = (m[w] if m.ndim == 3 else m for m in (sim.A, sim.pinning))  # per-world graphs
+        eps = observer_error(traj.observers[:, w], lead, A, P)
         out = {
             "t": traj.t,
             "leader_pos": lead[..., :3],

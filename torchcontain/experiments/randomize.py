@@ -18,7 +18,9 @@ import torch
 
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.sim.disturbances import PaperDisturbance
+from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.topology import GraphBatch, follower_adjacency, pinning_pattern
 
 __all__ = ["DRAWN", "draw_worlds", "world_draws"]
 
@@ -45,15 +47,22 @@ def _generator(seed: int, world: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 
 
-def world_draws(ranges, n_f: int, n_l: int, worlds, seed: int = 0) -> dict[str, torch.Tensor]:
+def world_draws(
+    ranges, n_f: int, n_l: int, worlds, seed: int = 0, topology=None
+) -> dict[str, torch.Tensor]:
     """The drawn values of ``worlds`` (an iterable of world indices): ``name -> (W, *shape)``
-    float64 tensors, every name of :data:`DRAWN` (neutral where the range is null)."""
+    float64 tensors, every name of :data:`DRAWN` (neutral where the range is null), and, with
+    ``topology = (graph, pinning, mean_degree)`` (:func:`~torchcontain.sim.topology.make_graph`'s
+    kinds), each world's ``A`` (W, n_f, n_f) and ``pinning`` (W, n_f, n_l)."""
     shapes = [(name, shape(n_f, n_l)) for name, shape in DRAWN]
     sizes = [int(np.prod(sh, dtype=np.int64)) for _, sh in shapes]
     normal = set(ranges.normal)
     out: dict[str, list] = {name: [] for name, _ in shapes}
+    if topology:
+        out["A"], out["pinning"] = [], []
     for k in worlds:
-        u = torch.rand(sum(sizes), generator=_generator(seed, k), dtype=torch.float64)
+        gen = _generator(seed, k)
+        u = torch.rand(sum(sizes), generator=gen, dtype=torch.float64)
         for (name, sh), part in zip(shapes, u.split(sizes), strict=True):
             rng = getattr(ranges, name)
             if rng is None:
@@ -66,6 +75,12 @@ def world_draws(ranges, n_f: int, n_l: int, worlds, seed: int = 0) -> dict[str, 
                 else:
                     v = (lo + (hi - lo) * part).reshape(sh)
             out[name].append(v)
+        if topology:
+            # After the uniforms, from the same generator: the world's own graph.
+            kind, pin, degree = topology
+            A = follower_adjacency(kind, n_f, mean_degree=degree, generator=gen)
+            out["A"].append(A)
+            out["pinning"].append(pinning_pattern(pin, n_f, n_l, generator=gen))
     return {name: torch.stack(v) for name, v in out.items()}
 
 
@@ -79,7 +94,10 @@ def draw_worlds(
     axis); follower and leader starts are offset [m], leaders get the drawn initial velocities
     [m/s]; the paper disturbance's amplitudes are scaled per world and its phase shifted per
     follower [rad]. Observers start at their own follower, or (``observer_init='target'``) at
-    the drawn world's target. The graph and the leader dynamics are the scenario's.
+    the drawn world's target. With ``ranges.graph`` every world redraws the scenario's generated
+    graph (its topology, pinning pattern and mean degree) and is checked (reachability, strong
+    connectivity, the eq.-(7) gain bound), an error naming the world; otherwise the graph is the
+    scenario's. The leader dynamics are the scenario's.
     """
     if scenario.n_worlds is not None:
         raise ValueError("draw_worlds: scenario is already a batch of worlds")
@@ -87,10 +105,33 @@ def draw_worlds(
         raise ValueError(f"n_worlds: expected an integer >= 1, got {n_worlds!r}")
     n_f, n_l = scenario.n_followers, scenario.n_leaders
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
-    d = {
-        k: v.to(**kw)
-        for k, v in world_draws(ranges, n_f, n_l, range(start, start + n_worlds), seed).items()
-    }
+    topology = None
+    if ranges.graph:
+        topology = scenario.notes.get("topology")
+        if topology is None:
+            raise ValueError(
+                "ranges.graph: the scenario has no generated graph to redraw (build it with "
+                "scenario_from_config or random_scenario)"
+            )
+    ids = range(start, start + n_worlds)
+    draws = world_draws(ranges, n_f, n_l, ids, seed, topology)
+    d = {k: v.to(**kw) for k, v in draws.items()}
+    graph = scenario.graph
+    if topology:
+        graphs = []
+        for w, k in enumerate(ids):
+            try:
+                g = CommunicationGraph(d["A"][w], d["pinning"][w])
+                bound = g.observer_gain_lower_bound(scenario.leader_lipschitz)
+            except ValueError as e:
+                raise ValueError(f"ranges.graph: world {k} (seed {seed}): {e}") from None
+            if scenario.observer_gain < bound and scenario.notes.get("gain_check") != "warn":
+                raise ValueError(
+                    f"ranges.graph: world {k} (seed {seed}): observer gain "
+                    f"{scenario.observer_gain:g} 1/s is below its eq.-(7) bound {bound:.4g} 1/s"
+                )
+            graphs.append(g)
+        graph = GraphBatch(graphs)
     p = scenario.params
     params = QuadrotorParams(
         m=p.m * d["mass_scale"],
@@ -105,7 +146,7 @@ def draw_worlds(
     followers0 = scenario.followers0.expand(n_worlds, n_f, 12).clone()
     followers0[..., :3] += d["follower_offset"]
     if scenario.notes.get("observer_init") == "target":
-        observers0 = torch.linalg.solve(scenario.graph.M, scenario.graph.pinning) @ leaders0
+        observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0
     elif scenario.notes.get("observer_init") == "zero":
         observers0 = torch.zeros(n_worlds, n_f, 6, **kw)
     else:
@@ -124,6 +165,6 @@ def draw_worlds(
         )
     notes = {**scenario.notes, "seed": seed, "worlds": (start, start + n_worlds)}
     return dataclasses.replace(
-        scenario, params=params, leaders0=leaders0, followers0=followers0,
+        scenario, params=params, graph=graph, leaders0=leaders0, followers0=followers0,
         observers0=observers0, disturbance=dist, notes=notes,
     )  # fmt: skip

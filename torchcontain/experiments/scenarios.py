@@ -188,7 +188,11 @@ def team_scenario(
         followers0=followers0,
         observers0=observers0,
         name=name,
-        notes={"observer_init": observer_init, "observer_gain_bound": bound},
+        notes={
+            "observer_init": observer_init,
+            "observer_gain_bound": bound,
+            "gain_check": gain_check,
+        },
     )
 
 
@@ -301,7 +305,9 @@ def random_scenario(
     )
     kw = dict(dtype=dtype, device=device)
     leaders0 = torch.cat([p_l, torch.zeros_like(p_l)], -1).to(**kw)
-    return team_scenario(g.to(device, dtype), leaders0, p_f.to(**kw), name="random", **options)
+    sc = team_scenario(g.to(device, dtype), leaders0, p_f.to(**kw), name="random", **options)
+    sc.notes["topology"] = (graph, pinning, float(mean_degree))
+    return sc
 
 
 def _vehicle_params(v, n_f: int, dtype) -> QuadrotorParams:
@@ -391,6 +397,11 @@ def scenario_from_config(
         msg = str(e)
         raise ConfigError(msg if msg.startswith("scenario.") else f"scenario.{msg}") from None
     sc.notes["disturbance"] = cfg.disturbance
+    sc.notes["topology"] = (
+        cfg.graph or ("ring" if cfg.preset == "paper" else "random"),
+        cfg.pinning or "sparse",
+        float(cfg.mean_degree),
+    )
     if plant is not None:
         sc.rotor_tau, sc.w2_max_ratio = plant.rotor_tau, plant.w2_max_ratio
     return sc

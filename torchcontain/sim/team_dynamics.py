@@ -203,6 +203,10 @@ class TeamDynamics:
             }
         return self._tiles[W]
 
+    def graph_for(self, W: int):
+        """``(A, pinning)`` for a batch of ``W`` worlds (per-world graphs tiled, :meth:`_per_world`)."""
+        return self._per_world(W)[2:]
+
     # ------------------------------------------------------------------ layout
     def _sizes(self, n_c: int):
         n_l, n_f = self.n_l, self.n_f

@@ -16,7 +16,14 @@ import torch
 
 from torchcontain.sim.graph import CommunicationGraph
 
-__all__ = ["GRAPHS", "PINNINGS", "follower_adjacency", "make_graph", "pinning_pattern"]
+__all__ = [
+    "GRAPHS",
+    "PINNINGS",
+    "GraphBatch",
+    "follower_adjacency",
+    "make_graph",
+    "pinning_pattern",
+]
 
 #: Follower topologies: directed ring (``i`` hears ``i - 1``), random strongly connected
 #: digraph of a given mean in-degree, complete graph.
@@ -127,3 +134,26 @@ def make_graph(
     kw = dict(generator=generator, dtype=dtype, device=device)
     A = follower_adjacency(graph, n_f, mean_degree=mean_degree, **kw)
     return CommunicationGraph(A, pinning_pattern(pinning, n_f, n_l, **kw))
+
+
+class GraphBatch:
+    """One validated :class:`CommunicationGraph` per world, stacked: ``A`` (W, n_f, n_f),
+    ``pinning`` (W, n_f, n_l), ``M`` (W, n_f, n_f). The simulator takes it like one graph."""
+
+    def __init__(self, graphs: list[CommunicationGraph]):
+        if not graphs:
+            raise ValueError("GraphBatch: expected at least one graph")
+        shapes = {(g.n_f, g.n_l) for g in graphs}
+        if len(shapes) != 1:
+            raise ValueError(
+                f"GraphBatch: every world needs the same team, got (n_f, n_l) {shapes}"
+            )
+        self.graphs = list(graphs)
+        self.A = torch.stack([g.A for g in graphs])
+        self.pinning = torch.stack([g.pinning for g in graphs])
+        self.M = torch.stack([g.M for g in graphs])
+        self.n_f, self.n_l = graphs[0].n_f, graphs[0].n_l
+        self.dtype, self.device = self.A.dtype, self.A.device
+
+    def to(self, device=None, dtype: torch.dtype | None = None) -> GraphBatch:
+        return GraphBatch([g.to(device, dtype) for g in self.graphs])

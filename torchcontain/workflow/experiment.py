@@ -572,9 +572,14 @@ class RangesConfig:
     leader_velocity: list[float] | None = param(None, _RANGE_UNITS["leader_velocity"][0], "m/s")
     disturbance_scale: list[float] | None = param(None, _RANGE_UNITS["disturbance_scale"][0])
     disturbance_phase: list[float] | None = param(None, _RANGE_UNITS["disturbance_phase"][0], "rad")
+    graph: bool = param(
+        False,
+        "redraw the follower graph and pinning per world (the scenario's scenario.graph, "
+        "scenario.pinning and scenario.mean_degree), each checked",
+    )
     normal: list[str] = param(
         [],
-        "names drawn from a normal of mean (lo+hi)/2 and std (hi-lo)/4, truncated to [lo, hi]",
+        "names drawn from a normal of mean (lo+hi)/2 and std (hi-lo)/4, clamped to [lo, hi]",
     )
 
     def validate(self, prefix: str = "") -> None:
