@@ -99,10 +99,12 @@ def test_vehicle_numbers_do_not_leak(monkeypatch):
         None,
         [
             "learner.attitude.n_intervals=64",
+            "learner.attitude.episodes=16",
             "learner.attitude.max_iterations=3",
             "sim.position_dt=0.004",
             "learner.position.delta_T=0.064",
             "learner.position.n_intervals=60",
+            "learner.position.episodes=4",
             "learner.position.warmup_s=0.2",
             "learner.position.max_iterations=3",
         ],

@@ -173,7 +173,7 @@ def test_crazyflie_preset():
 @pytest.mark.slow
 def test_a_random_team_of_16_flies_into_the_hull_under_the_model_based_cascade():
     """16 followers, 6 leaders, a random strongly connected graph: the model-based cascade
-    brings every follower into the leaders' hull (measured 4.0e-15 m at 5 s)."""
+    brings every follower into the leaders' hull (the last one enters at 3.81 s)."""
     from torchcontain.control.policies import LinearPolicy
     from torchcontain.experiments.evaluation import fly
     from torchcontain.experiments.gains import model_based_gains

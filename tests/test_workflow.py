@@ -47,13 +47,14 @@ EVALUATE = [sys.executable, "-m", "train.evaluate"]
 #: Position iterations of the tiny config; the kill must land strictly before the last one.
 POSITION_ITERATIONS = 8
 #: Tiny configuration: 60 position intervals and 64 attitude intervals (>= 57 unknowns per
-#: learner), position data at 4 ms steps (960 ROS2 steps), a 1 s evaluation flight sampled
+#: learner), position data at 4 ms steps in 4 parallel episodes (290 steps), a 1 s evaluation flight sampled
 #: every 0.01 s. eps = 0 so that the position channel always runs POSITION_ITERATIONS
 #: iterations (a wide window for the kill, independent of how fast it converges).
 _TINY_SETTINGS = (
     "sim.position_dt=0.004",
     "learner.position.delta_T=0.064",
     "learner.position.n_intervals=60",
+    "learner.position.episodes=4",
     "learner.position.warmup_s=0.2",
     f"learner.position.max_iterations={POSITION_ITERATIONS}",
     "learner.position.eps_u=0",

@@ -198,9 +198,6 @@ class TeamSimulator(TeamDynamics):
                 xh = self._radau5_step(t, x, controller, n_c, half, depth + 1)
                 xh = self._radau5_step(t + half, xh, controller, n_c, half, depth + 1)
                 out = torch.where(redo.unsqueeze(1), xh, out)
-                # Leaders and observers keep the full step's RK4 (no follower feeds back into
-                # them): their trajectory does not depend on where the followers' steps halve.
-                out[:, :o2] = exo[-1]
         return out
 
     def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
