@@ -219,6 +219,32 @@ def _maybe_validate(cfg: Any, validate: bool) -> Any:
     return cfg
 
 
+def _read_file(path: str | Path) -> dict:
+    """The nested mapping of a ``.yaml``/``.yml``/``.json`` config file (checked)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    text = path.read_text()
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}: not valid JSON: {e}") from None
+    elif suffix in (".yaml", ".yml"):
+        data = _yaml_load(text, str(path))
+        data = {} if data is None else data
+    else:
+        raise ConfigError(
+            f"config file {str(path)!r}: expected a .yaml, .yml or .json extension, got {suffix!r}"
+        )
+    if not isinstance(data, dict):
+        raise ConfigTypeError(
+            f"{path}: expected a mapping at the top level, got {type(data).__name__}"
+        )
+    return data
+
+
 def load_config(
     cls: type, path: str | Path | None = None, overrides: Sequence[str] = (), validate: bool = True
 ) -> Any:
@@ -236,38 +262,17 @@ def load_config(
     validate : bool
         Call ``cfg.validate()`` when the class defines it (default True).
     """
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file {str(path)!r} does not exist")
-        text = path.read_text()
-        suffix = path.suffix.lower()
-        if suffix == ".json":
-            try:
-                data = json.loads(text)
-            except json.JSONDecodeError as e:
-                raise ConfigError(f"{path}: not valid JSON: {e}") from None
-        elif suffix in (".yaml", ".yml"):
-            data = _yaml_load(text, str(path))
-            data = {} if data is None else data
-        else:
-            raise ConfigError(
-                f"config file {str(path)!r}: expected a .yaml, .yml or .json "
-                f"extension, got {suffix!r}"
-            )
-        if not isinstance(data, dict):
-            raise ConfigTypeError(
-                f"{path}: expected a mapping at the top level, got {type(data).__name__}"
-            )
+    data: dict = {} if path is None else _read_file(path)
     data = _merge_overrides(data, overrides, cls)
     return _maybe_validate(from_dict(cls, data), validate)
 
 
-def apply_overrides(cfg: Any, overrides: Sequence[str], validate: bool = True) -> Any:
-    """Return a new config equal to ``cfg`` with the dotted ``overrides`` applied
-    (``cfg`` itself is not modified)."""
-    data = _merge_overrides({}, overrides, type(cfg))
+def apply_overrides(
+    cfg: Any, overrides: Sequence[str], validate: bool = True, path: str | Path | None = None
+) -> Any:
+    """Return a new config equal to ``cfg`` with the (partial) file ``path``, then the dotted
+    ``overrides`` applied (``cfg`` itself is not modified)."""
+    data = _merge_overrides({} if path is None else _read_file(path), overrides, type(cfg))
     return _maybe_validate(from_dict(type(cfg), data, base=cfg), validate)
 
 

@@ -27,6 +27,7 @@ from collections.abc import Mapping
 import numpy as np
 
 __all__ = [
+    "CLAIMS",
     "TRAJECTORY_KEYS",
     "attitude_errors_deg",
     "flight_metrics",
@@ -149,6 +150,15 @@ def _min_separation(p: np.ndarray) -> float:
 
 def _fmt(x: float) -> str:
     return f"{x:g}"
+
+
+#: The pass criteria of a flight: the paper's two claims and ending inside the leaders' hull
+#: (metric key -> the value it must stay strictly below).
+CLAIMS = {
+    "position_error_max_m_after_7s": 0.5,
+    "attitude_error_max_deg_after_3s": 0.2,
+    "hull_distance_max_m_after_10s": 1e-3,
+}
 
 
 #: The keys of :func:`flight_metrics` with its default thresholds (a world that went

@@ -424,3 +424,34 @@ def plot_paper_figures(
     """
     figs = make_paper_figures(traj, **kwargs)
     return save_figures(figs, Path(out_dir) / subdir, dpi=dpi)
+
+
+def make_montecarlo_figures(rows: list[dict], worst=None) -> dict[str, Figure]:
+    """The Monte Carlo figures: ``claims_ecdf`` (the empirical CDF of every claim metric over
+    the worlds, learned against model-based, the claim's limit dashed; a failed flight counts
+    as beyond every value) and, when ``worst = (cascade, world, traj)`` is given, the paper's
+    figures of that flight, names prefixed ``worst_``."""
+    from torchcontain.workflow.metrics import CLAIMS
+
+    fig = _new_figure(4.2 * len(CLAIMS), 3.6)
+    axes = fig.subplots(1, len(CLAIMS))
+    n = len(rows)
+    for ax, (key, limit) in zip(axes, CLAIMS.items(), strict=True):
+        for c, style in (("learned", "-"), ("model_based", "--")):
+            v = np.array([r[f"{c}/{key}"] for r in rows], dtype=float)
+            v = np.sort(np.where(np.isfinite(v), v, np.inf))
+            ax.step(v, np.arange(1, n + 1) / n, style, where="post", label=c.replace("_", "-"))
+        ax.axvline(limit, color="k", lw=0.8, ls=":", label=f"claim < {limit:g}")
+        ax.set_xscale("log")
+        ax.set_xlabel(key)
+        ax.set_ylabel("fraction of worlds")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"Claim metrics over {n} randomised worlds (empirical CDF)")
+    figs = {"claims_ecdf": fig}
+    if worst is not None:
+        cascade, world, traj = worst
+        label = f"{cascade.replace('_', '-')} cascade, world {world} (largest position error)"
+        figs.update({f"worst_{k}": f for k, f in make_paper_figures(traj, label=label).items()})
+    return figs

@@ -1,0 +1,86 @@
+"""train.montecarlo: randomised worlds under both cascades, pass rates with Wilson intervals."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from torchcontain.experiments.montecarlo import summarize, wilson_interval
+
+CKPT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt")
+Z = 1.959963984540054
+
+
+def test_wilson_interval():
+    # All passed: the lower bound is n / (n + z^2); none passed: the upper is z^2 / (n + z^2).
+    assert wilson_interval(10, 10)[0] == pytest.approx(10 / (10 + Z * Z), rel=1e-12)
+    assert wilson_interval(0, 10)[1] == pytest.approx(Z * Z / (10 + Z * Z), rel=1e-12)
+    # 50 of 100: centre 0.5, half width z sqrt(0.25/100 + z^2/4e4) / (1 + z^2/100) = 0.0962.
+    lo, hi = wilson_interval(50, 100)
+    assert (lo + hi) / 2 == pytest.approx(0.5, abs=1e-12) and hi - lo == pytest.approx(
+        2 * 0.09617, abs=1e-4
+    )
+
+
+def _row(k, pos, att, hull, failure=""):
+    r = {"world": k}
+    for c in ("learned", "model_based"):
+        r |= {f"{c}/position_error_max_m_after_7s": pos, f"{c}/attitude_error_max_deg_after_3s": att,
+              f"{c}/hull_distance_max_m_after_10s": hull, f"{c}/failure": failure}  # fmt: skip
+    return r
+
+
+def test_summary_counts_a_failed_flight_as_the_worst():
+    rows = [_row(k, 0.1 * (k + 1), 0.05, 0.0) for k in range(4)]
+    rows.append(_row(4, math.nan, math.nan, math.nan, "non_finite"))
+    s = summarize(rows)["learned"]
+    p = s["position_error_max_m_after_7s"]
+    assert p["pass_fraction"] == 0.8  # 0.1 .. 0.4 pass, the NaN world fails
+    assert p["p50"] == pytest.approx(0.3) and p["max"] == math.inf and p["p99"] == math.inf
+    assert s["all_claims"]["pass_fraction"] == 0.8
+    assert summarize(rows)["failures"]["learned"] == {
+        "non_finite": 1,
+        "flipped": 0,
+        "outside_hull": 0,
+    }
+
+
+@pytest.mark.slow
+def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_path, capsys):
+    from train.montecarlo import main
+
+    def run(name, chunk):
+        out = tmp_path / name
+        s = main(["--checkpoint", CKPT, "--worlds", "2", "--chunk", str(chunk), "--duration", "0.3",
+                  "--out", str(out), "--seed", "4", "--quiet"])  # fmt: skip
+        with open(out / "worlds.csv") as f:
+            return s, list(csv.DictReader(f)), out
+
+    s2, rows2, out = run("chunk1", 1)
+    s3, rows3, _ = run("chunk2", 2)
+    assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
+    assert json.loads((out / "summary.json").read_text())["seed"] == 4
+    assert (out / "figures" / "claims_ecdf.png").stat().st_size > 10_000
+    assert (out / "figures" / "worst_fig4_position_errors.png").is_file()
+    for a, b in zip(rows2, rows3, strict=True):
+        for key in a:
+            if key.endswith("failure"):
+                assert a[key] == b[key]
+            elif "/" not in key:  # the draws: exact
+                assert a[key] == b[key], key
+            else:  # the flights: to the integrator's accuracy (D32)
+                x, y = float(a[key]), float(b[key])
+                assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= 1e-6 * max(1.0, abs(x)), (
+                    key
+                )
+    assert float(rows2[0]["mass_scale[0]"]) != float(rows2[1]["mass_scale[0]"])
+    with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
+        main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
+    with pytest.raises(ValueError, match=r"^scenario\.n_followers: the \w+ policy is for 4"):
+        main(["--checkpoint", CKPT, "--worlds", "2", "--out", str(tmp_path / "bad2"),
+              "--set", "scenario.preset=random", "--set", "scenario.n_followers=8"])  # fmt: skip
+    assert not (tmp_path / "bad2").exists()

@@ -1,0 +1,190 @@
+"""Monte Carlo over randomised worlds: the learned and the model-based cascade on ``N`` worlds
+drawn from ``scenario.ranges`` (:func:`~torchcontain.experiments.randomize.draw_worlds`), flown
+in chunks of batched rollouts, with per-world metrics and pass rates with Wilson intervals.
+
+Both cascades use the nominal design: the learned policies of the checkpoint and the game-ARE
+gains of the nominal plant, with the checkpoint's estimated ``b_p``; neither knows a world's
+drawn plant. Nothing is written here (``train.montecarlo`` writes the files).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.evaluation import check_team, fly, world_metrics
+from torchcontain.experiments.gains import model_based_gains
+from torchcontain.experiments.randomize import draw_worlds, world_draws
+from torchcontain.experiments.scenarios import Scenario
+from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
+
+__all__ = ["CASCADES", "MonteCarloResult", "monte_carlo", "summarize", "wilson_interval"]
+
+CASCADES = ("learned", "model_based")
+
+
+def wilson_interval(passed: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for the default ``z``)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = passed / n
+    d = 1.0 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+@dataclass
+class MonteCarloResult:
+    """``rows``: one dict per world (its index, drawn values, both cascades' metrics and
+    failure kinds); ``summary``: :func:`summarize`; ``worst``: ``(cascade, world, trajectory)``
+    of the largest position error among the learned flights (None if every flight failed)."""
+
+    rows: list[dict]
+    summary: dict
+    worst: tuple | None
+
+
+def _failure(traj: dict, metrics: dict) -> str:
+    """``non_finite``, ``flipped`` (|roll| or |pitch| beyond 90 deg), ``outside_hull`` (farther
+    than the claim's 1e-3 m from the hull after 10 s), or ``""``."""
+    if "nonfinite" in traj:
+        return "non_finite"
+    att = np.asarray(traj["follower_att"])[..., :2]
+    if np.abs(att).max() > math.pi / 2:
+        return "flipped"
+    # A NaN metric of a finite flight is an interval the flight did not reach: not a failure
+    # kind (the claim still counts as not met).
+    if metrics["hull_distance_max_m_after_10s"] >= CLAIMS["hull_distance_max_m_after_10s"]:
+        return "outside_hull"
+    return ""
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Pass fractions (95 % Wilson), percentiles and maxima of every claim metric, per cascade."""
+    n = len(rows)
+    out: dict = {"worlds": n}
+    for c in CASCADES:
+        part = {}
+        ok_all = np.ones(n, dtype=bool)
+        for key, limit in CLAIMS.items():
+            v = np.array([r[f"{c}/{key}"] for r in rows], dtype=float)
+            ok = v < limit  # NaN (a failed flight) fails
+            ok_all &= ok
+            lo, hi = wilson_interval(int(ok.sum()), n)
+            worst_first = np.where(np.isfinite(v), v, np.inf)  # a failed flight is the worst
+            pct = np.percentile(worst_first, [50, 90, 99], method="higher")
+            part[key] = {
+                "pass_fraction": float(ok.mean()), "wilson_low": lo, "wilson_high": hi,
+                "p50": float(pct[0]), "p90": float(pct[1]), "p99": float(pct[2]),
+                "max": float(worst_first.max()),
+            }  # fmt: skip
+        lo, hi = wilson_interval(int(ok_all.sum()), n)
+        part["all_claims"] = {
+            "pass_fraction": float(ok_all.mean()),
+            "wilson_low": lo,
+            "wilson_high": hi,
+        }
+        out[c] = part
+    out["failures"] = {
+        c: {
+            k: sum(r[f"{c}/failure"] == k for r in rows)
+            for k in ("non_finite", "flipped", "outside_hull")
+        }
+        for c in CASCADES
+    }
+    return out
+
+
+def monte_carlo(
+    cfg,
+    nominal: Scenario,
+    policies: dict,
+    estimates: dict,
+    n_worlds: int,
+    *,
+    seed: int = 0,
+    chunk: int = 64,
+    duration: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> MonteCarloResult:
+    """Fly worlds ``0 .. n_worlds - 1`` of ``seed`` under both cascades.
+
+    Parameters
+    ----------
+    cfg : ExperimentConfig
+        ``scenario.ranges`` (the draws), ``control``, ``sim`` (step, integrator, duration).
+    nominal : Scenario
+        The scenario the ranges vary (and the model-based design's plant).
+    policies, estimates
+        The checkpoint's learned policies and its ``estimates`` (``b_p_hat``).
+    chunk : int
+        Worlds per batched rollout (memory); a world's result does not depend on its chunk
+        beyond the integrator's accuracy (D32).
+    progress : callable, optional
+        ``progress(done, total)`` after every chunk.
+    """
+    from torchcontain.experiments.trainer import estimates_b_p_hat
+
+    for name, v in (("n_worlds", n_worlds), ("chunk", chunk)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    check_team(policies, nominal)
+    duration = cfg.sim.duration if duration is None else float(duration)
+    kw = dict(dtype=nominal.followers0.dtype, device=nominal.followers0.device)
+    b_hat = estimates_b_p_hat(estimates, **kw)
+    K = model_based_gains(nominal, cfg.learner)
+    designs = {
+        "learned": (policies["position"], policies["attitude"]),
+        "model_based": (LinearPolicy(K["position"]), LinearPolicy(K["attitude"])),
+    }
+    rows, worst, worst_err = [], None, -math.inf
+    topology = nominal.notes.get("topology") if cfg.scenario.ranges.graph else None
+    n_f, n_l = nominal.n_followers, nominal.n_leaders
+    for start in range(0, n_worlds, chunk):
+        c = min(chunk, n_worlds - start)
+        worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
+        draws = world_draws(cfg.scenario.ranges, n_f, n_l, range(start, start + c), seed, topology)
+        flown = {
+            name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
+                      record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False)
+            for name, (pp, pa) in designs.items()
+        }  # fmt: skip
+        for w in range(c):
+            row = {"world": start + w}
+            for name, d in draws.items():
+                if name in ("A", "pinning"):
+                    continue
+                v = d[w].cpu().numpy()
+                if v.ndim == 0:
+                    row[name] = float(v)
+                else:  # e.g. inertia_scale[2,1]: follower 2, axis y
+                    row.update(
+                        {
+                            f"{name}[{','.join(map(str, i))}]": float(v[i])
+                            for i in np.ndindex(v.shape)
+                        }
+                    )
+            for name in CASCADES:
+                traj = flown[name][w]
+                m = world_metrics(traj)
+                row.update({f"{name}/{k}": m[k] for k in METRIC_KEYS})
+                row[f"{name}/failure"] = _failure(traj, m)
+                err = m["position_error_max_m_after_7s"]
+                if (
+                    name == "learned"
+                    and (not np.isfinite(err) or err > worst_err)
+                    and "nonfinite" not in traj
+                ):
+                    worst_err, worst = (
+                        (err if np.isfinite(err) else math.inf),
+                        (name, start + w, traj),
+                    )
+            rows.append(row)
+        if progress:
+            progress(start + c, n_worlds)
+    return MonteCarloResult(rows, summarize(rows), worst)

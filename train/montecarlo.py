@@ -1,0 +1,131 @@
+"""Fly a checkpoint's learned cascade and the model-based one on N randomised worlds.
+
+    python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
+                               [--out DIR] [--seed S] [--chunk C] [--duration S] [--device D]
+                               [--quiet]
+
+The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
+``configs/montecarlo.yaml``: mass +-20 %, inertia +-30 %, starts in a 20 m cube, disturbance
+x[0, 3] with random phases); both cascades keep their nominal design. Writes ``worlds.csv``
+(one row a world: its draws and both cascades' metrics), ``summary.json`` (pass fractions with
+95 % Wilson intervals, percentiles, failures by kind), ``figures/`` (the claim metrics'
+empirical CDFs, the worst learned world's flight) and TensorBoard scalars.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torchcontain.experiments.evaluation import check_team
+from torchcontain.experiments.montecarlo import monte_carlo
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
+from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
+from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
+from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
+from train.common import resolve_device, run_main
+
+DEFAULT_RANGES = Path(__file__).resolve().parents[1] / "configs" / "montecarlo.yaml"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        prog="python -m train.montecarlo", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--checkpoint", required=True, help="checkpoint file (e.g. checkpoints/paper.pt)"
+    )
+    p.add_argument("--worlds", type=int, required=True, help="number of worlds N (>= 1)")
+    p.add_argument(
+        "--config",
+        default=str(DEFAULT_RANGES),
+        help="ranges file applied to the checkpoint's config",
+    )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override after --config, e.g. --set scenario.ranges.mass_scale=[0.9,1.1]")  # fmt: skip
+    p.add_argument(
+        "--out", default=None, help="run directory (default runs/montecarlo; never overwritten)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="world seed: world k of seed S is always the same"
+    )
+    p.add_argument("--chunk", type=int, default=64, help="worlds per batched rollout (memory)")
+    p.add_argument(
+        "--duration", type=float, default=None, help="flight time [s] (default sim.duration)"
+    )
+    p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    return p.parse_args(argv)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.worlds < 1:
+        sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
+    if args.chunk < 1:
+        sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
+    device = resolve_device(args.device) if args.device else "cpu"
+    try:
+        payload = load_checkpoint(
+            args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS
+        )
+        cfg = from_dict(ExperimentConfig, payload["config"])
+        policies = load_policies(payload, dtype=torch.float64, device=device)
+        estimates_b_p_hat(payload.get("estimates"))
+    except CheckpointError as exc:
+        sys.exit(f"error: {exc}")
+    cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
+    nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
+    check_team(policies, nominal)  # before anything is written or flown
+    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
+    run_dir = make_run_dir(out.parent, out.name)
+    save_config(cfg, run_paths(run_dir).config)
+    bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
+    t0 = time.perf_counter()
+    res = monte_carlo(
+        cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
+        chunk=args.chunk, duration=args.duration,
+        progress=lambda done, total: bar.update(done - bar.n),
+    )  # fmt: skip
+    bar.close()
+    summary = {**res.summary, "seed": args.seed, "wall_s": time.perf_counter() - t0,
+               "checkpoint": str(args.checkpoint)}  # fmt: skip
+    write_csv(run_dir / "worlds.csv", res.rows)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    from torchcontain.workflow.plotting import make_montecarlo_figures
+
+    figs = make_montecarlo_figures(res.rows, res.worst)
+    (run_dir / "figures").mkdir(exist_ok=True)
+    for name, fig in figs.items():
+        fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
+    logger = RunLogger(run_dir)
+    for c in ("learned", "model_based"):
+        for key, s in summary[c].items():
+            logger.scalar(f"eval/pass_fraction/{key}/{c}", s["pass_fraction"], 0)
+    logger.scalar("time/montecarlo_wall_s", summary["wall_s"], 0)
+    logger.close()
+    if not args.quiet:
+        for c in ("learned", "model_based"):
+            a = summary[c]["all_claims"]
+            print(f"{c}: all claims in {a['pass_fraction']:.1%} of {args.worlds} worlds "
+                  f"(95 % Wilson [{a['wilson_low']:.3f}, {a['wilson_high']:.3f}])")  # fmt: skip
+        print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    run_main(main)
