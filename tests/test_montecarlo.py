@@ -84,3 +84,17 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_p
         main(["--checkpoint", CKPT, "--worlds", "2", "--out", str(tmp_path / "bad2"),
               "--set", "scenario.preset=random", "--set", "scenario.n_followers=8"])  # fmt: skip
     assert not (tmp_path / "bad2").exists()
+
+
+def test_sensitivity_names_the_parameter_that_drives_a_metric():
+    rows = []
+    for k, (m, d) in enumerate([(0.8, 0.0), (0.9, 3.0), (1.0, 1.0), (1.1, 2.0), (1.2, 0.5)]):
+        r = _row(k, 0.1 + abs(m - 1), 0.05 * d, 0.0)
+        rows.append(r | {"mass_scale[0]": m, "disturbance_scale": d, "leader_velocity[0,0]": 0.0})
+    s = summarize(rows)["sensitivity"]
+    # Position error = 0.1 + |m - 1| exactly; attitude = 0.05 * disturbance scale exactly.
+    assert s["position_error_max_m_after_7s"]["mass_scale"] == pytest.approx(1.0, abs=1e-12)
+    assert s["attitude_error_max_deg_after_3s"]["disturbance_scale"] == pytest.approx(
+        1.0, abs=1e-12
+    )
+    assert math.isnan(s["position_error_max_m_after_7s"]["leader_velocity"])  # not varied

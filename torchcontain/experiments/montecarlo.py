@@ -25,6 +25,7 @@ from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 __all__ = ["CASCADES", "MonteCarloResult", "monte_carlo", "summarize", "wilson_interval"]
 
 CASCADES = ("learned", "model_based")
+_VEHICLE_SCALES = ("mass_scale", "inertia_scale", "k_omega_scale", "arm_scale", "k_tau_scale")
 
 
 def wilson_interval(passed: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -64,8 +65,32 @@ def _failure(traj: dict, metrics: dict) -> str:
     return ""
 
 
+def _sensitivity(rows: list[dict]) -> dict:
+    """Pearson correlation, over the worlds, of each learned claim metric with each drawn
+    parameter's largest deviation from nominal (``max |x - 1|`` for a vehicle scale, ``max |x|``
+    otherwise, e.g. the disturbance's amplitude scale; NaN where the parameter is not varied;
+    failed flights left out)."""
+    draws: dict[str, list[str]] = {}
+    for key in rows[0] if rows else ():
+        if "/" not in key and key != "world":
+            draws.setdefault(key.split("[")[0], []).append(key)
+    out = {}
+    for metric in CLAIMS:
+        y = np.array([r[f"learned/{metric}"] for r in rows], dtype=float)
+        part = {}
+        for name, cols in draws.items():
+            neutral = 1.0 if name in _VEHICLE_SCALES else 0.0
+            x = np.array([max(abs(float(r[c]) - neutral) for c in cols) for r in rows])
+            ok = np.isfinite(y)
+            valid = ok.sum() > 2 and np.ptp(x[ok]) > 0 and np.ptp(y[ok]) > 0
+            part[name] = float(np.corrcoef(x[ok], y[ok])[0, 1]) if valid else math.nan
+        out[metric] = part
+    return out
+
+
 def summarize(rows: list[dict]) -> dict:
-    """Pass fractions (95 % Wilson), percentiles and maxima of every claim metric, per cascade."""
+    """Pass fractions (95 % Wilson), percentiles and maxima of every claim metric, per cascade;
+    ``sensitivity`` (:func:`_sensitivity`); ``failures`` by kind."""
     n = len(rows)
     out: dict = {"worlds": n}
     for c in CASCADES:
@@ -90,6 +115,7 @@ def summarize(rows: list[dict]) -> dict:
             "wilson_high": hi,
         }
         out[c] = part
+    out["sensitivity"] = _sensitivity(rows)
     out["failures"] = {
         c: {
             k: sum(r[f"{c}/failure"] == k for r in rows)
