@@ -226,7 +226,7 @@ def test_unknown_key_names_dotted_key_and_valid_keys():
     with pytest.raises(
         ConfigError,
         match=r"unknown key 'simulation'.*valid keys of <top level>: "
-        r"scenario, sim, control, learner, log",
+        r"scenario, plant, sim, control, learner, log",
     ):
         from_dict(ExperimentConfig, {"simulation": {}})
 
