@@ -129,6 +129,23 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def load_policy_checkpoint(path, device: str):
+    """``(payload, cfg, policies)`` of a checkpoint (float64 policies on ``device``); a bad file
+    exits with one line ``error: ...``."""
+    from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
+    from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
+    from torchcontain.workflow.config import ExperimentConfig, from_dict
+
+    try:
+        payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
+        cfg = from_dict(ExperimentConfig, payload["config"])
+        policies = load_policies(payload, dtype=torch.float64, device=device)
+        estimates_b_p_hat(payload.get("estimates"))  # fail early, with a clear message
+    except CheckpointError as exc:
+        sys.exit(f"error: {exc}")
+    return payload, cfg, policies
+
+
 def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
     stderr and exit status 2 (argparse's status for bad usage), not a traceback."""

@@ -13,19 +13,18 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import torch
 
 from torchcontain.experiments.evaluation import check_team, evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
-from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
+from torchcontain.experiments.trainer import load_policies
+from torchcontain.workflow.config import apply_overrides, save_config
 from torchcontain.workflow.runlog import make_run_dir, run_paths
 from train.common import (
     add_common_arguments,
+    load_policy_checkpoint,
     print_summary,
     progress_factory,
     resolve_device,
@@ -58,15 +57,7 @@ def parse_args(argv=None):
 def main(argv=None) -> dict:
     args = parse_args(argv)
     device = resolve_device(args.device) if args.device else "cpu"
-    try:
-        payload = load_checkpoint(
-            args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS
-        )
-        cfg = from_dict(ExperimentConfig, payload["config"])
-        policies = load_policies(payload, dtype=torch.float64, device=device)
-        estimates_b_p_hat(payload.get("estimates"))  # fail early, with a clear message
-    except CheckpointError as exc:
-        sys.exit(f"error: {exc}")
+    payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     overrides = list(args.overrides) + [f"sim.device={device}"]
     if args.duration is not None:
         overrides.append(f"sim.duration={args.duration}")

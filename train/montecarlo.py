@@ -21,16 +21,12 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 from torchcontain.experiments.evaluation import check_team
 from torchcontain.experiments.montecarlo import monte_carlo
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
-from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict, save_config
+from torchcontain.workflow.config import apply_overrides, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
-from train.common import resolve_device, run_main
+from train.common import load_policy_checkpoint, resolve_device, run_main
 
 DEFAULT_RANGES = Path(__file__).resolve().parents[1] / "configs" / "montecarlo.yaml"
 
@@ -79,15 +75,7 @@ def main(argv=None) -> dict:
     if args.chunk < 1:
         sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
     device = resolve_device(args.device) if args.device else "cpu"
-    try:
-        payload = load_checkpoint(
-            args.checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS
-        )
-        cfg = from_dict(ExperimentConfig, payload["config"])
-        policies = load_policies(payload, dtype=torch.float64, device=device)
-        estimates_b_p_hat(payload.get("estimates"))
-    except CheckpointError as exc:
-        sys.exit(f"error: {exc}")
+    payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
