@@ -87,3 +87,31 @@ def test_a_vanishing_rotor_lag_reproduces_the_plant_without_lag():
 def test_bad_plant_values_name_the_field(override, match):
     with pytest.raises(ConfigError, match=match):
         load_config(ExperimentConfig, None, [override])
+
+
+def test_rotors_of_randomised_worlds_start_at_their_own_hover():
+    from torchcontain.experiments.randomize import draw_worlds
+
+    cfg, sc = _setup(
+        "scenario.ranges.mass_scale=[0.8, 1.2]", "plant.rotor_tau=0.02", "plant.w2_max_ratio=2.0"
+    )
+    worlds = draw_worlds(sc, cfg.scenario.ranges, 2, seed=0)
+    K = model_based_gains(sc, cfg.learner)
+    sim = builders.make_simulator(worlds, cfg.sim.dt, cfg.sim.integrator)
+    ctrl = builders.plant_controller(
+        worlds,
+        builders.make_cascade(
+            sim,
+            LinearPolicy(K["position"]),
+            LinearPolicy(K["attitude"]),
+            cfg.control,
+            sc.params.b_p,
+        ),
+    )
+    s0 = builders.initial_state(sim, worlds, ctrl, n_worlds=2)
+    hover = worlds.params.m * GRAVITY / (4 * worlds.params.k_omega)  # (2, 4): per world
+    assert torch.equal(s0.ctrl[..., -4:], hover.unsqueeze(-1).expand(2, 4, 4))
+    # Radau evaluates 13 and 3 copies of the worlds: each copy keeps its world's limits.
+    traj = sim.rollout(s0, ctrl, 0.1, record_every=10)
+    assert bool(torch.isfinite(traj.followers).all())
+    assert bool((traj.ctrl[..., -4:] <= 2.0 * hover[None, :, :, None] * (1 + 1e-12)).all())

@@ -70,7 +70,11 @@ class RotorLag:
         u_cmd, cdot, signals = out
         w_cmd = (u_cmd @ ALLOCATION_INV.to(w).T).clamp_min(0.0)
         if self.w2_max is not None:
-            w_cmd = torch.minimum(w_cmd, torch.as_tensor(self.w2_max).to(w))
+            w_max = torch.as_tensor(self.w2_max).to(w)
+            if w_max.ndim == 3 and w_max.shape[0] not in (1, w.shape[0]):
+                # Per-world limits, tiled for an integrator's k copies of the worlds.
+                w_max = w_max.repeat(w.shape[0] // w_max.shape[0], 1, 1)
+            w_cmd = torch.minimum(w_cmd, w_max)
         tau = torch.as_tensor(self.tau).to(w)
         w_dot = (w_cmd - w) / tau
         cdot = w_dot if cdot is None else torch.cat([cdot, w_dot], -1)
