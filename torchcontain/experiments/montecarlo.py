@@ -18,7 +18,7 @@ import numpy as np
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.evaluation import check_team, fly, world_metrics
 from torchcontain.experiments.gains import model_based_gains
-from torchcontain.experiments.randomize import draw_worlds, world_draws
+from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 
@@ -169,12 +169,10 @@ def monte_carlo(
         "model_based": (LinearPolicy(K["position"]), LinearPolicy(K["attitude"])),
     }
     rows, worst, worst_err = [], None, -math.inf
-    topology = nominal.notes.get("topology") if cfg.scenario.ranges.graph else None
-    n_f, n_l = nominal.n_followers, nominal.n_leaders
     for start in range(0, n_worlds, chunk):
         c = min(chunk, n_worlds - start)
         worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
-        draws = world_draws(cfg.scenario.ranges, n_f, n_l, range(start, start + c), seed, topology)
+        draws = worlds.notes["draws"]
         flown = {
             name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
                       record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False)

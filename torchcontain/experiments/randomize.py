@@ -97,7 +97,8 @@ def draw_worlds(
     the drawn world's target. With ``ranges.graph`` every world redraws the scenario's generated
     graph (its topology, pinning pattern and mean degree) and is checked (reachability, strong
     connectivity, the eq.-(7) gain bound), an error naming the world; otherwise the graph is the
-    scenario's. The leader dynamics are the scenario's.
+    scenario's. The leader dynamics are the scenario's. ``notes["draws"]`` holds
+    :func:`world_draws` of these worlds.
     """
     if scenario.n_worlds is not None:
         raise ValueError("draw_worlds: scenario is already a batch of worlds")
@@ -163,7 +164,7 @@ def draw_worlds(
             "ranges.disturbance_scale, ranges.disturbance_phase: only the paper disturbance is "
             f"randomised, the scenario has {type(dist).__name__}"
         )
-    notes = {**scenario.notes, "seed": seed, "worlds": (start, start + n_worlds)}
+    notes = {**scenario.notes, "seed": seed, "worlds": (start, start + n_worlds), "draws": draws}
     return dataclasses.replace(
         scenario, params=params, graph=graph, leaders0=leaders0, followers0=followers0,
         observers0=observers0, disturbance=dist, notes=notes,

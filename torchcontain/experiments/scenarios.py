@@ -13,7 +13,6 @@ controller: the cascade controller is built from learned or model-based policies
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -21,7 +20,7 @@ import torch
 
 from torchcontain import paper
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
-from torchcontain.sim.graph import CommunicationGraph, ObserverGainWarning
+from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, LinearLeaderDynamics, paper_leader_dynamics
 from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.params import QuadrotorParams
@@ -154,18 +153,15 @@ def team_scenario(
             f"params: expected the batch shape ({n_f},) of {n_f} followers, got "
             f"{tuple(params.batch_shape)}"
         )
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ObserverGainWarning)
-        bound = graph.check_observer_gain(observer_gain, leader_lipschitz)
-    if caught and gain_check == "error":
+    bound = graph.observer_gain_lower_bound(leader_lipschitz)
+    if gain_check == "error" and 0 < observer_gain < bound:
         raise ValueError(
             f"observer_gain: varrho_l = {observer_gain:g} 1/s is below the sufficient bound "
             f"{bound:.4g} 1/s of eq. (7) for this graph (Lipschitz constant "
             f"{leader_lipschitz:g}); raise the gain, pin more followers, or accept the "
             f"risk (observer_gain_check / gain_check = 'warn')"
         )
-    for w in caught:
-        warnings.warn(w.message, ObserverGainWarning, stacklevel=2)
+    graph.check_observer_gain(observer_gain, leader_lipschitz)  # checks the gain; warns below
     followers0 = torch.cat([p_f, torch.zeros(n_f, 9, **kw)], -1)
     if observer_init == "target":
         observers0 = torch.linalg.solve(graph.M, graph.pinning) @ leaders0

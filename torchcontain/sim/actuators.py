@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from torchcontain.sim.dynamics import ALLOCATION, ALLOCATION_INV
+from torchcontain.sim.state import tile_worlds
 
 __all__ = ["RotorLag"]
 
@@ -71,9 +72,8 @@ class RotorLag:
         w_cmd = (u_cmd @ ALLOCATION_INV.to(w).T).clamp_min(0.0)
         if self.w2_max is not None:
             w_max = torch.as_tensor(self.w2_max).to(w)
-            if w_max.ndim == 3 and w_max.shape[0] not in (1, w.shape[0]):
-                # Per-world limits, tiled for an integrator's k copies of the worlds.
-                w_max = w_max.repeat(w.shape[0] // w_max.shape[0], 1, 1)
+            if w_max.ndim == 3:  # per-world limits, tiled for an integrator's copies
+                w_max = tile_worlds(w_max, w.shape[0])
             w_cmd = torch.minimum(w_cmd, w_max)
         tau = torch.as_tensor(self.tau).to(w)
         w_dot = (w_cmd - w) / tau

@@ -17,6 +17,7 @@ from collections.abc import Callable
 import torch
 
 from torchcontain.sim.signals import SumOfSinusoids
+from torchcontain.sim.state import tile_worlds
 
 __all__ = [
     "CallableDisturbance",
@@ -126,8 +127,7 @@ class PaperDisturbance(Disturbance):
         if not torch.is_tensor(v):
             return v
         v = v.to(dtype=dtype, device=device)
-        v = v.reshape(v.shape[0], -1).expand(v.shape[0], n_f)
-        return v.repeat(W // v.shape[0], 1) if W != v.shape[0] else v
+        return tile_worlds(v.reshape(v.shape[0], -1).expand(v.shape[0], n_f), W)
 
     def __call__(self, t, W, n_f, dtype, device):
         t = torch.as_tensor(t, dtype=dtype, device=device)

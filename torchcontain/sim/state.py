@@ -11,7 +11,19 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["NonFiniteStateError", "StepInfo", "TeamState", "Trajectory"]
+__all__ = ["NonFiniteStateError", "StepInfo", "TeamState", "Trajectory", "tile_worlds"]
+
+
+def tile_worlds(v: torch.Tensor, W: int) -> torch.Tensor:
+    """A per-world tensor ``(P, ...)`` for a batch of ``W = k P`` worlds laid out as ``k``
+    copies of the ``P`` worlds (the integrators' finite-difference and stacked-stage batches):
+    copy ``j`` of world ``w`` is row ``j P + w``. ``P`` equal to ``W`` or 1 is returned as is."""
+    P = v.shape[0]
+    if P in (1, W):
+        return v
+    if W % P:
+        raise ValueError(f"tile_worlds: a batch of {W} worlds is not a multiple of the {P} given")
+    return v.repeat(W // P, *([1] * (v.ndim - 1)))
 
 
 _LEADER_COMPONENTS = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z")

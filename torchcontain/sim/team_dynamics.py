@@ -55,6 +55,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     StepInfo,
     TeamState,
+    tile_worlds,
 )
 
 
@@ -184,15 +185,10 @@ class TeamDynamics:
             raise ValueError(
                 f"TeamSimulator: the parameters/graph are given for {P} worlds, a batch has {W}"
             )
-        if W not in self._tiles:
-            k = W // P
+        if W not in self._tiles:  # one entry: a run evaluates one k per integrator
 
-            def tile(v, ndim):
-                return (
-                    v.repeat(k, *([1] * (v.ndim - 1)))
-                    if torch.is_tensor(v) and v.ndim == ndim
-                    else v
-                )
+            def tile(v, ndim):  # only the per-world tensors: (P, n_f) or (P, n, n)
+                return tile_worlds(v, W) if torch.is_tensor(v) and v.ndim == ndim else v
 
             c = self._coeffs
             coeffs = type(c)(

@@ -562,16 +562,16 @@ class RangesConfig:
     ``[lo, hi]`` (uniform, or a truncated normal for the names in ``normal``) or null (not
     varied). World k of seed s is drawn from its own generator (s, k)."""
 
-    mass_scale: list[float] | None = param(None, _RANGE_UNITS["mass_scale"][0])
-    inertia_scale: list[float] | None = param(None, _RANGE_UNITS["inertia_scale"][0])
-    k_omega_scale: list[float] | None = param(None, _RANGE_UNITS["k_omega_scale"][0])
-    arm_scale: list[float] | None = param(None, _RANGE_UNITS["arm_scale"][0])
-    k_tau_scale: list[float] | None = param(None, _RANGE_UNITS["k_tau_scale"][0])
-    follower_offset: list[float] | None = param(None, _RANGE_UNITS["follower_offset"][0], "m")
-    leader_offset: list[float] | None = param(None, _RANGE_UNITS["leader_offset"][0], "m")
-    leader_velocity: list[float] | None = param(None, _RANGE_UNITS["leader_velocity"][0], "m/s")
-    disturbance_scale: list[float] | None = param(None, _RANGE_UNITS["disturbance_scale"][0])
-    disturbance_phase: list[float] | None = param(None, _RANGE_UNITS["disturbance_phase"][0], "rad")
+    mass_scale: list[float] | None = param(None, *_RANGE_UNITS["mass_scale"][:2])
+    inertia_scale: list[float] | None = param(None, *_RANGE_UNITS["inertia_scale"][:2])
+    k_omega_scale: list[float] | None = param(None, *_RANGE_UNITS["k_omega_scale"][:2])
+    arm_scale: list[float] | None = param(None, *_RANGE_UNITS["arm_scale"][:2])
+    k_tau_scale: list[float] | None = param(None, *_RANGE_UNITS["k_tau_scale"][:2])
+    follower_offset: list[float] | None = param(None, *_RANGE_UNITS["follower_offset"][:2])
+    leader_offset: list[float] | None = param(None, *_RANGE_UNITS["leader_offset"][:2])
+    leader_velocity: list[float] | None = param(None, *_RANGE_UNITS["leader_velocity"][:2])
+    disturbance_scale: list[float] | None = param(None, *_RANGE_UNITS["disturbance_scale"][:2])
+    disturbance_phase: list[float] | None = param(None, *_RANGE_UNITS["disturbance_phase"][:2])
     graph: bool = param(
         False,
         "redraw the follower graph and pinning per world (the scenario's scenario.graph, "
