@@ -358,12 +358,16 @@ class ObserverReference:
         sim = self.sim
         f, rho = sim.leader_dynamics, sim.observer_gain
         xi, zeta = state.observers, state.leaders
-        A, P = sim.graph_for(xi.shape[0]) if hasattr(sim, "graph_for") else (sim.A, sim.pinning)
-        eps = lambda a, b: observer_error(a, b, A, P)  # noqa: E731
+        W = xi.shape[0]
+        A, P = sim.graph_for(W) if hasattr(sim, "graph_for") else (sim.A, sim.pinning)
+        # Packet loss: held values are constant over the step, so only eps itself has them.
+        deg, held = sim.link_terms(W) if hasattr(sim, "link_terms") else (None, None)
+        eps = lambda a, b: observer_error(a, b, A, P, deg)  # noqa: E731
+        e0 = eps(xi, zeta) if held is None else eps(xi, zeta) + held
         n_f = xi.shape[-2]
         z = torch.cat((xi, zeta), dim=-2)
         fz = f(z)
-        xi_dot, zeta_dot = fz[..., :n_f, :] + rho * eps(xi, zeta), fz[..., n_f:, :]
+        xi_dot, zeta_dot = fz[..., :n_f, :] + rho * e0, fz[..., n_f:, :]
         z_dot = torch.cat((xi_dot, zeta_dot), dim=-2)
         h = time_step_fd(z.dtype)
         ends = f(torch.stack((z + h * z_dot, z - h * z_dot)))

@@ -12,6 +12,7 @@ from torchcontain.control.prefilter import ReferencePrefilter
 from torchcontain.control.reference import ObserverReference
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.sim.actuators import RotorLag
+from torchcontain.sim.noise import bind_worlds
 from torchcontain.sim.params import GRAVITY
 from torchcontain.sim.signals import SumOfSinusoids
 from torchcontain.sim.simulator import TeamSimulator
@@ -49,11 +50,14 @@ def make_simulator(
     """
     if scenario.w2_max_ratio is not None:
         options.setdefault("w2_max", scenario.w2_max_ratio * hover_w2(scenario))
+    # Each simulator samples its own copies of the world's random processes (bind_worlds).
+    options.setdefault("links", bind_worlds(scenario.links))
+    options.setdefault("sensors", bind_worlds(scenario.sensors))
     return TeamSimulator(
         scenario.params,
         scenario.graph,
         leader_dynamics=scenario.leader_dynamics,
-        disturbance=scenario.disturbance if disturbance is None else disturbance,
+        disturbance=bind_worlds(scenario.disturbance if disturbance is None else disturbance),
         observer_gain=scenario.observer_gain,
         integrator=integrator,
         dt=dt,

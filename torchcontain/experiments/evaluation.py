@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -15,6 +16,7 @@ from torchcontain.experiments.gains import learned_gains, model_based_gains
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
 from torchcontain.sim.hull import hull_distance
+from torchcontain.sim.noise import bind_worlds
 from torchcontain.sim.observer import observer_error
 from torchcontain.sim.params import GRAVITY
 from torchcontain.workflow.config import ControlConfig
@@ -34,6 +36,7 @@ def fly(
     n_worlds: int = 1,
     sim_options: dict | None = None,
     strict: bool = True,
+    plant_worlds=None,
 ) -> list[dict[str, np.ndarray]]:
     """Fly the scenario under a cascade; returns the arrays of ``trajectories.npz``, one dict
     per world (``n_worlds`` copies of the scenario in one batch; with :class:`WorldPolicies`
@@ -48,6 +51,10 @@ def fly(
     (T, n_f), ``accel_demand`` and ``accel_measured`` (T, n_f) [m/s^2] (norm of the
     acceleration the raw command asks for, ``b_p_hat u_p_raw - g e3``, and of the measured
     one). ``sim_options`` go to the simulator (e.g. ``{"compile": True}``).
+
+    ``plant_worlds``: the world indices whose wind, sensor noise and packet loss each world of
+    the batch flies (:func:`~torchcontain.sim.noise.bind_worlds`), e.g. ``[0, 0]`` for two
+    cascades in the same realisation; default the scenario's own binding.
 
     ``strict=False``: a world whose state becomes non-finite does not stop the others; its
     arrays are NaN from then on and its dict gets ``nonfinite`` (the message naming the
@@ -64,6 +71,13 @@ def fly(
     record_every = round(record_dt / dt)
     if record_every < 1 or abs(record_every * dt - record_dt) > 1e-9 * record_dt:
         raise ValueError(f"record_dt: expected a multiple of dt = {dt} s, got {record_dt} s")
+    if plant_worlds is not None:
+        scenario = dataclasses.replace(
+            scenario,
+            disturbance=bind_worlds(scenario.disturbance, plant_worlds),
+            links=bind_worlds(scenario.links, plant_worlds),
+            sensors=bind_worlds(scenario.sensors, plant_worlds),
+        )
     sim = builders.make_simulator(scenario, dt, integrator, **(sim_options or {}))
     cascade = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     ctrl = builders.plant_controller(scenario, cascade)
@@ -203,6 +217,7 @@ def evaluate_cascades(
         progress=cb,
         n_worlds=2,
         strict=strict,
+        plant_worlds=[0, 0],  # both cascades in the same wind, noise and packet losses
         sim_options={"compile": cfg.sim.compile},
     )
     wall = time.perf_counter() - t0

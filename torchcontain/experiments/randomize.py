@@ -17,8 +17,9 @@ import numpy as np
 import torch
 
 from torchcontain.experiments.scenarios import Scenario
-from torchcontain.sim.disturbances import PaperDisturbance
+from torchcontain.sim.disturbances import PaperDisturbance, SumDisturbance
 from torchcontain.sim.graph import CommunicationGraph
+from torchcontain.sim.noise import bind_worlds
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.topology import GraphBatch, follower_adjacency, pinning_pattern
 
@@ -153,19 +154,28 @@ def draw_worlds(
     else:
         observers0 = followers0[..., :6].clone()
     dist = scenario.disturbance
-    if isinstance(dist, PaperDisturbance):
-        scale = d["disturbance_scale"]
-        phase = (
-            d["disturbance_phase"] if dist.phase is None else dist.phase + d["disturbance_phase"]
-        )
-        dist = PaperDisturbance(dist.force_scale * scale, dist.torque_scale * scale, phase)
-    elif ranges.disturbance_scale is not None or ranges.disturbance_phase is not None:
+    terms = dist.terms if isinstance(dist, SumDisturbance) else (dist,)
+    if not any(isinstance(d, PaperDisturbance) for d in terms) and (
+        ranges.disturbance_scale is not None or ranges.disturbance_phase is not None
+    ):
         raise ValueError(
             "ranges.disturbance_scale, ranges.disturbance_phase: only the paper disturbance is "
             f"randomised, the scenario has {type(dist).__name__}"
         )
+    scale = d["disturbance_scale"]
+
+    def vary(p):
+        if not isinstance(p, PaperDisturbance):
+            return p
+        shift = d["disturbance_phase"] if p.phase is None else p.phase + d["disturbance_phase"]
+        return PaperDisturbance(p.force_scale * scale, p.torque_scale * scale, shift)
+
+    terms = [vary(p) for p in terms]
+    # The world's random processes (wind, sensors, links) follow the worlds' indices.
+    dist = bind_worlds(SumDisturbance(*terms) if len(terms) > 1 else terms[0], ids)
     notes = {**scenario.notes, "seed": seed, "worlds": (start, start + n_worlds), "draws": draws}
     return dataclasses.replace(
         scenario, params=params, graph=graph, leaders0=leaders0, followers0=followers0,
         observers0=observers0, disturbance=dist, notes=notes,
+        links=bind_worlds(scenario.links, ids), sensors=bind_worlds(scenario.sensors, ids),
     )  # fmt: skip

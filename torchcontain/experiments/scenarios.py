@@ -13,6 +13,7 @@ controller: the cascade controller is built from learned or model-based policies
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -22,9 +23,12 @@ from torchcontain import paper
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
 from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, LinearLeaderDynamics, paper_leader_dynamics
+from torchcontain.sim.links import LinkLoss
 from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.params import QuadrotorParams
+from torchcontain.sim.sensors import Sensors
 from torchcontain.sim.topology import make_graph
+from torchcontain.sim.wind import WindDisturbance
 
 #: Named disturbances: the paper's d_p, d_Theta on every follower, or none.
 DISTURBANCES = ("paper", "zero")
@@ -58,6 +62,10 @@ class Scenario:
         None: the rotors follow their commands at once (the paper's model).
     w2_max_ratio : float, optional
         Upper limit of each rotor's squared speed over its hover value (None: no upper limit).
+    links : LinkLoss, optional
+        Packet loss on the graph's links (:class:`~torchcontain.sim.links.LinkLoss`).
+    sensors : Sensors, optional
+        Measurement noise and delay (:class:`~torchcontain.sim.sensors.Sensors`).
     """
 
     params: QuadrotorParams
@@ -73,6 +81,8 @@ class Scenario:
     notes: dict = field(default_factory=dict)
     rotor_tau: float | None = None
     w2_max_ratio: float | None = None
+    links: LinkLoss | None = None
+    sensors: Sensors | None = None
 
     @property
     def n_followers(self) -> int:
@@ -399,5 +409,26 @@ def scenario_from_config(
         float(cfg.mean_degree),
     )
     if plant is not None:
-        sc.rotor_tau, sc.w2_max_ratio = plant.rotor_tau, plant.w2_max_ratio
+        apply_plant(sc, plant)
+    return sc
+
+
+def apply_plant(sc: Scenario, plant) -> Scenario:
+    """Give ``sc`` (in place) the parts of a :class:`~torchcontain.workflow.config.PlantConfig`:
+    rotor dynamics and limits, wind (added to the scenario's disturbance), sensors, packet loss."""
+    sc.rotor_tau, sc.w2_max_ratio = plant.rotor_tau, plant.w2_max_ratio
+    if plant.wind != "none":
+        wind = WindDisturbance(
+            plant.wind, plant.wind_speed, math.radians(plant.wind_direction), plant.wind_drag,
+            plant.wind_altitude, plant.gust_start, plant.gust_duration, seed=plant.seed,
+        )  # fmt: skip
+        sc.disturbance = (
+            wind if getattr(sc.disturbance, "is_zero", False) else sc.disturbance + wind
+        )
+    if plant.position_noise_std or plant.attitude_noise_std or plant.delay:
+        sc.sensors = Sensors(
+            plant.position_noise_std, plant.attitude_noise_std, plant.delay, seed=plant.seed
+        )
+    if plant.packet_loss is not None:
+        sc.links = LinkLoss(plant.packet_loss, plant.packet_period, seed=plant.seed)
     return sc

@@ -69,9 +69,11 @@ def graph_tensors(
     return A, pinning
 
 
-def _error(xi, zeta, A, pinning):
-    # sum_j a_ij (xi_j - xi_i) = (A xi)_i - deg_i xi_i, same for the leader term.
-    deg = (A.sum(-1) + pinning.sum(-1)).unsqueeze(-1)
+def _error(xi, zeta, A, pinning, degree=None):
+    # sum_j a_ij (xi_j - xi_i) = (A xi)_i - deg_i xi_i, same for the leader term. ``degree``
+    # (W, n_f, 1): the full in-degree where A, pinning hold only the links that are up
+    # (packet loss, :class:`~torchcontain.sim.links.LinkLoss`).
+    deg = (A.sum(-1) + pinning.sum(-1)).unsqueeze(-1) if degree is None else degree
     return torch.matmul(A, xi) + torch.matmul(pinning, zeta) - deg * xi
 
 
@@ -83,7 +85,9 @@ def _check_states(xi, zeta, fn):
             raise ValueError(f"{fn}: {name} must have shape (W, {rows}, 6), got {tuple(v.shape)}")
 
 
-def observer_error(xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None) -> torch.Tensor:
+def observer_error(
+    xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None, degree=None
+) -> torch.Tensor:
     """Local estimation errors ``eps_i`` of eq. (7).
 
     Parameters
@@ -96,6 +100,9 @@ def observer_error(xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None) -> tor
         Follower adjacency weights (or a graph with ``.A`` and ``.pinning``).
     pinning : torch.Tensor (n_f, n_l), optional
         Leader-to-follower weights (omit when ``A`` is a graph object).
+    degree : torch.Tensor (W, n_f, 1), optional
+        In-degree ``sum_j a_ij + sum_k w_ik`` when ``A``, ``pinning`` hold only the links that
+        are up (default: their row sums).
 
     Returns
     -------
@@ -103,7 +110,7 @@ def observer_error(xi: torch.Tensor, zeta: torch.Tensor, A, pinning=None) -> tor
     """
     _check_states(xi, zeta, "observer_error")
     A, pinning = graph_tensors(A, pinning, xi.shape[-2], zeta.shape[-2], "observer_error")
-    return _error(xi, zeta, A, pinning)
+    return _error(xi, zeta, A, pinning, degree)
 
 
 def observer_rhs(

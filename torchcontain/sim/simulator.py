@@ -357,6 +357,7 @@ class TeamSimulator(TeamDynamics):
     def _step_T(self, t: torch.Tensor, x: torch.Tensor, controller, n_c: int, with_info: bool):
         """One step of the flat ``(W, n)`` state; returns (x_next, info at (t, x) or None)."""
         h = self.dt
+        self._begin_step(t, x)
         if self.integrator == "rk4":
             return self._rk4(t, x, controller, n_c, with_info)
         info = self._derivative(t, x, controller, n_c, True)[1] if with_info else None
@@ -519,6 +520,7 @@ class TeamSimulator(TeamDynamics):
                 f"rollout: duration {duration} s is not a whole number of steps dt = {self.dt} s"
             )
         state0 = self._check_state(state0, n_c, "rollout", t=t0)
+        self._begin_step(self._time(t0), state0.pack())
         self._validate_controller(t0, state0, controller)
 
         step = self._stepper(True)
@@ -555,6 +557,7 @@ class TeamSimulator(TeamDynamics):
             if progress is not None:
                 progress(k / n_steps)
         # Final record.
+        self._begin_step(times(n_steps), x)
         _, info = self._derivative(times(n_steps), x, controller, n_c, with_info=True)
         rec_t.append(t0 + n_steps * self.dt)
         rec_x.append(x)

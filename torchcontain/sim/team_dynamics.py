@@ -90,6 +90,8 @@ class TeamDynamics:
         compile: bool | str = False,
         exogenous_substeps: int = 1,
         newton_iterations: int = 3,
+        links=None,
+        sensors=None,
     ):
         if not isinstance(params, QuadrotorParams):
             raise TypeError(
@@ -169,6 +171,19 @@ class TeamDynamics:
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
         self._compiled = {}
         self._tiles = {}
+        # The world's step-synchronous parts: sampled at the start of every step (_begin_step).
+        self.links, self.sensors = links, sensors
+        self._step_graph = None
+        # A delay or packet period that is not a whole number of steps raises now.
+        if sensors is not None:
+            sensors.delay_steps(self.dt)
+        if links is not None:
+            links.period_steps(self.dt)
+        if compile and (links is not None or sensors is not None):
+            raise ValueError(
+                "TeamSimulator: packet loss and sensors are sampled per step in Python; "
+                "they do not run with compile"
+            )
 
     def _per_world(self, W: int):
         """``(coefficients, w2_max, A, pinning)`` for a batch of ``W`` worlds.
@@ -178,6 +193,20 @@ class TeamDynamics:
         out as blocks: copy 0 of worlds ``0..P-1``, then copy 1, ...), so that every copy of a
         world sees that world's own vehicle and graph.
         """
+        if self._step_graph is not None:  # packet loss: the links up in this step, tiled for W
+            A, Pn = (tile_worlds(m, W) for m in self._step_graph[:2])
+            return (*self._per_world_fixed(W)[:2], A, Pn)
+        return self._per_world_fixed(W)
+
+    def link_terms(self, W: int):
+        """``(degree (W, n_f, 1), held (W, n_f, 6))`` of this step's packet loss
+        (:meth:`~torchcontain.sim.links.LinkLoss.begin_step`), or ``(None, None)``: the observer
+        error is ``observer_error(xi, zeta, *graph_for(W), degree) + held``."""
+        if self._step_graph is None:
+            return None, None
+        return tuple(tile_worlds(m, W) for m in self._step_graph[2:])
+
+    def _per_world_fixed(self, W: int):
         P = self._fixed_W
         if P is None or W == P:
             return self._coeffs, self.w2_max, self.A, self.pinning
@@ -198,6 +227,26 @@ class TeamDynamics:
                 W: (coeffs, tile(self.w2_max, 2), tile(self.A, 3), tile(self.pinning, 3))
             }
         return self._tiles[W]
+
+    def _begin_step(self, t, x: torch.Tensor) -> None:
+        """Sample what the world holds over the step that starts at ``(t, x)`` (flat, the true
+        batch): the links that carry data (packet loss) and the sensors' readings."""
+        if self.links is None and self.sensors is None:
+            return
+        k = math.floor(float(t) / self.dt + 1e-6)
+        W = x.shape[0]
+        if self.links is not None:
+            self._step_graph = None
+            A, P = self._per_world(W)[2:]
+            o1, o2 = 6 * self.n_l, 6 * (self.n_l + self.n_f)
+            zeta, xi = (
+                x[:, :o1].unflatten(1, (self.n_l, 6)),
+                x[:, o1:o2].unflatten(1, (self.n_f, 6)),
+            )
+            self._step_graph = self.links.begin_step(k, self.dt, A, P, xi, zeta)
+        if self.sensors is not None:
+            fol = x[:, 6 * (self.n_l + self.n_f) : 18 * self.n_f + 6 * self.n_l]
+            self.sensors.begin_step(k, fol.unflatten(1, (self.n_f, 12)), self.dt)
 
     def graph_for(self, W: int):
         """``(A, pinning)`` for a batch of ``W`` worlds (per-world graphs tiled, :meth:`_per_world`)."""
@@ -403,7 +452,10 @@ class TeamDynamics:
                 + (Pn.unsqueeze(-1) * zeta.unsqueeze(-3)).sum(-2)
                 - deg * xi
             )
-        return _error(xi, zeta, A, Pn)
+        degree, held = self.link_terms(xi.shape[0])
+        if held is None:
+            return _error(xi, zeta, A, Pn)
+        return _error(xi, zeta, A, Pn, degree) + held
 
     def _stage(self, t, parts, controller, n_c: int, with_info: bool = False, dist=None):
         """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
@@ -459,6 +511,8 @@ class TeamDynamics:
         rotors produce ``u_z``. It is the plant's response, not a model handed to the
         controller: the controller sees numbers only, never the vehicle parameters.
         """
+        if self.sensors is not None:  # the controller sees its measurements
+            state = state._replace(followers=self.sensors.measure(state.followers))
         if not getattr(controller, "uses_accelerometer", False):
             return controller(t, state)
         if fc is None:

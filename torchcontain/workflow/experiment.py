@@ -740,8 +740,9 @@ class ScenarioConfig:
 
 @dataclass
 class PlantConfig:
-    """What the paper's rigid-body model leaves out (D33), each part optional; the simulator's
-    only: the learner and the learned cascade never see these numbers."""
+    """What the paper's rigid-body model leaves out (D33, D35, D36), each part optional; the
+    simulator's only: the learner and the learned cascade never see these numbers (the wind's
+    force is recorded as the disturbance it applies, like the paper's)."""
 
     rotor_tau: float | None = param(
         None, "first-order rotor time constant (null: rotors follow their commands at once)", "s"
@@ -753,12 +754,58 @@ class PlantConfig:
         "",
     )
 
+    wind: Literal["none", "steady", "gust", "dryden"] = param(
+        "none",
+        "wind as a drag force (D35): steady, a 1-cosine gust, or Dryden turbulence (MIL-F-8785C, "
+        "low altitude) around a steady mean",
+    )
+    wind_speed: float = param(
+        5.0, "mean wind speed (steady, Dryden: also sets sigma_w = 0.1 x it) or gust peak", "m/s"
+    )
+    wind_direction: float = param(0.0, "heading the mean wind blows toward, from +x to +y", "deg")
+    wind_drag: float = param(
+        0.1, "linear drag coefficient: the wind's force is wind_drag x wind velocity", "N s/m"
+    )
+    wind_altitude: float = param(10.0, "height for the Dryden scales (0 < h < 304.8 m)", "m")
+    gust_start: float = param(5.0, "start of the 1-cosine gust", "s")
+    gust_duration: float = param(2.0, "duration of the 1-cosine gust", "s")
+    position_noise_std: float = param(
+        0.0, "standard deviation of the measured position's noise, per axis (D36)", "m"
+    )
+    attitude_noise_std: float = param(
+        0.0, "standard deviation of the measured Euler angles' noise, per angle (D36)", "rad"
+    )
+    delay: float = param(
+        0.0,
+        "delay of the measured vehicle state, a whole number of every simulator step (D36)",
+        "s",
+    )
+    packet_loss: float | None = param(
+        None, "probability that a graph link drops in one step (null: no loss model)", ""
+    )
+    packet_period: float = param(
+        0.01, "packet period: links go down and up per period (a multiple of every step)", "s"
+    )
+    seed: int = param(0, "seed of the wind turbulence, sensor noise and packet loss streams", "")
+
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
         if self.rotor_tau is not None:
             check_positive(prefix + "rotor_tau", self.rotor_tau)
         if self.w2_max_ratio is not None:
             check_range(prefix + "w2_max_ratio", self.w2_max_ratio, 1.0, lo_open=True)
+        for name in ("wind_speed", "wind_drag", "gust_start", "position_noise_std",
+                     "attitude_noise_std", "delay"):  # fmt: skip
+            check_nonnegative(prefix + name, getattr(self, name))
+        check_range(prefix + "wind_direction", self.wind_direction)
+        check_positive(prefix + "gust_duration", self.gust_duration)
+        check_range(prefix + "wind_altitude", self.wind_altitude, 0.0, 304.8, lo_open=True,
+                    hi_open=True)  # fmt: skip
+        if self.wind == "dryden" and not self.wind_speed > 0:
+            raise ConfigError(f"{prefix}wind_speed: Dryden turbulence needs a mean wind > 0 m/s")
+        if self.packet_loss is not None:
+            check_range(prefix + "packet_loss", self.packet_loss, 0.0, 1.0)
+        check_positive(prefix + "packet_period", self.packet_period)
 
 
 @dataclass
@@ -802,7 +849,9 @@ class ExperimentConfig:
     every checkpoint (``to_dict``)."""
 
     scenario: ScenarioConfig = param(ScenarioConfig(), "team, leaders, observers, disturbances")
-    plant: PlantConfig = param(PlantConfig(), "rotor dynamics and limits beyond the paper's model")
+    plant: PlantConfig = param(
+        PlantConfig(), "rotors, wind, sensors and links beyond the paper's model"
+    )
     sim: SimConfig = param(SimConfig(), "time integration")
     control: ControlConfig = param(ControlConfig(), "cascade controller")
     learner: LearnerConfig = param(LearnerConfig(), "reinforcement learning of both channels")
@@ -827,6 +876,13 @@ class ExperimentConfig:
             "position": ("sim.position_dt", self.sim.position_dt),
             "attitude": ("sim.attitude_dt", self.sim.attitude_dt),
         }
+        for key, on in (
+            ("delay", self.plant.delay > 0),
+            ("packet_period", self.plant.packet_loss is not None),
+        ):
+            for name, h in [("sim.dt", self.sim.dt), *steps.values()] if on else ():
+                v = getattr(self.plant, key)
+                check_multiple(f"plant.{key}", v, h, f"the simulator step {name}")
         for ch in ("position", "attitude"):
             c = getattr(self.learner, ch)
             name, h = steps[ch]
