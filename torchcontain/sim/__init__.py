@@ -7,7 +7,10 @@ frames and array layouts.
   (eq. (1)) with units; named vehicles (the paper's, a Crazyflie 2.x).
 * :mod:`~torchcontain.sim.dynamics` -- follower dynamics, rotor map and limits.
 * :mod:`~torchcontain.sim.leaders`, :mod:`~torchcontain.sim.disturbances`,
-  :mod:`~torchcontain.sim.signals` -- exogenous motion and forces.
+  :mod:`~torchcontain.sim.signals`, :mod:`~torchcontain.sim.wind` -- exogenous motion and forces.
+* :mod:`~torchcontain.sim.actuators`, :mod:`~torchcontain.sim.sensors`,
+  :mod:`~torchcontain.sim.links`, :mod:`~torchcontain.sim.noise` -- rotor lag, measurement noise
+  and delay, packet loss, and the seeded per-world streams they draw from.
 * :mod:`~torchcontain.sim.graph`, :mod:`~torchcontain.sim.topology`, :mod:`~torchcontain.sim.observer`,
   :mod:`~torchcontain.sim.hull` -- communication graph, containment observers (eq. (7)),
   the leaders' convex hull; graph generators for any team.
