@@ -236,8 +236,7 @@ class TeamDynamics:
         k = math.floor(float(t) / self.dt + 1e-6)
         W = x.shape[0]
         if self.links is not None:
-            self._step_graph = None
-            A, P = self._per_world(W)[2:]
+            A, P = self._per_world_fixed(W)[2:]  # the full graph, not the last step's
             o1, o2 = 6 * self.n_l, 6 * (self.n_l + self.n_f)
             zeta, xi = (
                 x[:, :o1].unflatten(1, (self.n_l, 6)),
