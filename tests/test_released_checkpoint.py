@@ -1,4 +1,6 @@
-"""checkpoints/paper.pt: loadable with weights_only, and its policies meet the paper's claims."""
+"""checkpoints/paper.pt and checkpoints/robust.pt (integral action, D38): loadable with
+weights_only, their policies the game-ARE gains of their channels; paper.pt meets the paper's
+claims (robust.pt's flights: README, train.evaluate and train.montecarlo)."""
 
 from __future__ import annotations
 
@@ -19,24 +21,31 @@ from torchcontain.experiments import (
 from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.workflow.config import ExperimentConfig, from_dict
 
-CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+CKPT = CHECKPOINTS / "paper.pt"
+#: Released checkpoint -> its channels' state dimension.
+RELEASED = {"paper.pt": 6, "robust.pt": 9}
 
 
-def test_released_checkpoint_loads_with_weights_only():
-    payload = torch.load(CKPT, map_location="cpu", weights_only=True)
+@pytest.mark.parametrize("name", RELEASED)
+def test_released_checkpoint_loads_with_weights_only(name):
+    path = CHECKPOINTS / name
+    payload = torch.load(path, map_location="cpu", weights_only=True)
     assert set(CHECKPOINT_KEYS) <= set(payload)
     assert payload["replay"] is None  # policies only: small
-    assert CKPT.stat().st_size < 1_000_000
+    assert path.stat().st_size < 1_000_000
     assert payload["counters"]["stage"] == "done"
     K = learned_gains(load_policies(payload))
     for c in ("attitude", "position"):
-        assert K[c].shape == (4, 3, 6) and torch.isfinite(K[c]).all()
+        assert K[c].shape == (4, 3, RELEASED[name]) and torch.isfinite(K[c]).all()
 
 
-def test_released_policies_are_the_game_are_gains_of_the_paper_plant():
-    """Learning quality of the released policies (measured: position 3.6e-5, attitude 1.6e-4,
-    entry-wise relative to the largest entry; b_p estimated to ~1e-14)."""
-    payload = torch.load(CKPT, map_location="cpu", weights_only=True)
+@pytest.mark.parametrize("name", RELEASED)
+def test_released_policies_are_the_game_are_gains_of_the_paper_plant(name):
+    """Learning quality of the released policies, entry-wise relative to the largest entry
+    (measured: paper.pt position 3.6e-5, attitude 1.6e-4; robust.pt 2.7e-5, 1.2e-4; b_p
+    estimated to ~1e-14)."""
+    payload = torch.load(CHECKPOINTS / name, map_location="cpu", weights_only=True)
     cfg = from_dict(ExperimentConfig, payload["config"])
     K = learned_gains(load_policies(payload))
     K_mb = model_based_gains(paper_scenario(), cfg.learner)

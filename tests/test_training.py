@@ -16,7 +16,7 @@ from torchcontain.control.policies import LinearPolicy, WorldPolicies
 from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.sim.graph import ObserverGainWarning
 from torchcontain.sim.observer import observer_error
-from torchcontain.workflow.config import ExperimentConfig
+from torchcontain.workflow.config import ExperimentConfig, load_config
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
 
@@ -94,13 +94,20 @@ def test_reference_rates_are_the_time_derivatives_of_the_reference(paper_setup):
     assert (traj.observers[:, 0, :, 3:] - rd).abs().max() > 1e-3
 
 
-def test_exact_reference_rate_is_the_time_derivative_of_theta_r(paper_setup):
+@pytest.mark.parametrize("integral", [False, True])
+def test_exact_reference_rate_is_the_time_derivative_of_theta_r(paper_setup, integral):
     """In a flight (accelerometer, observers, soft start, smooth limits, exploration on the
     position command) the exact rate equals central differences of the recorded Theta_r
-    (h = 1e-4 s: error ~h^2), and the attitude follows Theta_r itself."""
-    cfg, _, K = paper_setup
+    (h = 1e-4 s: error ~h^2), and the attitude follows Theta_r itself. With integral action
+    (D38, eta_dot = e: the observers start 10 m off, so eta_dot is large) the rate's direction
+    includes eta_dot: measured 3.9e-6 relative over 0.03 s, 4.6e-3 without it."""
+    cfg, sc, K = paper_setup
     from torchcontain.sim.signals import SumOfSinusoids
 
+    if integral:
+        over = ["learner.position.integral_weight=17", "learner.attitude.integral_weight=900"]
+        cfg = load_config(ExperimentConfig, None, over)
+        K = tr.model_based_gains(sc, cfg.learner)
     sc = paper_scenario(observer_init="target")
     sim = tr.make_simulator(sc, 1e-4, "ros2w")
     e_p = SumOfSinusoids.random(
@@ -113,15 +120,17 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(paper_setup):
         cfg.control,
         sc.params.b_p,
         exploration_position=e_p,
+        anti_windup=False,
     )
     assert ctrl.uses_accelerometer and ctrl.soft_start == 1.0
     with torch.no_grad():
-        traj = sim.rollout(tr.initial_state(sim, sc, ctrl), ctrl, 0.1)
+        traj = sim.rollout(tr.initial_state(sim, sc, ctrl), ctrl, 0.03 if integral else 0.1)
     th, rate = traj.signals["theta_ref_raw"][:, 0], traj.signals["theta_ref_dot"][:, 0]
     fd = (th[2:] - th[:-2]) / 2e-4
     assert rate.abs().max() > 0.1
     assert (fd - rate[1:-1]).abs().max() / rate.abs().max() < 1e-4
-    assert (traj.followers[:, 0, :, 6:9] - th).abs().max() < 1e-2 * th.abs().max()
+    if not integral:  # 30 ms are too short for this check (2 % there)
+        assert (traj.followers[:, 0, :, 6:9] - th).abs().max() < 1e-2 * th.abs().max()
 
 
 def test_ros2w_agrees_with_full_jacobian_ros2_and_is_stable_where_rk4_is_not(paper_setup):

@@ -186,6 +186,16 @@ class CascadeController(nn.Module):
         None: hard limits. With the exact reference rate the limits must be smooth: a kink
         makes ``Theta_r_dot`` jump, and the attitude loop (rate mode ~3e7 1/s) answers a jump
         with rotor commands that saturate the rotors (D6).
+    position_integral, attitude_integral : bool
+        Integral action (D38): the channel's state gets ``eta = int e dt`` appended,
+        ``delta = [e; e_dot; eta]`` (9), and the policy must take that state. ``eta`` rides as
+        3 controller states per follower and channel, starting at 0.
+    integral_band : float or None
+        Anti-windup of the position integral by conditional integration [m]:
+        ``eta_dot = e / (1 + |e|^2 / integral_band^2)``, which is ``e`` near the target and
+        fades out during large transients, where integrating the error of the approach would
+        wind the integral up and overshoot (D38). ``None``: ``eta_dot = e`` (what data
+        collection flies, so that the recorded ``eta`` obeys the learner's linear channel).
     exploration_position, exploration_attitude : callable or None
         ``t -> (W, n_f, 3)`` (or broadcastable) signals added to ``nu`` / ``u_Theta``
         (behaviour policy for off-policy learning), e.g. :class:`~torchcontain.signals.SumOfSinusoids`.
@@ -195,14 +205,15 @@ class CascadeController(nn.Module):
     Attributes
     ----------
     n_states : int
-        Controller states per follower: 6 with the prefilter, else 0.
+        Controller states per follower: the prefilter's 6 (if any), then 3 per channel with
+        integral action (``eta_p``, then ``eta_Theta``).
     uses_accelerometer : bool
         True for ``attitude_reference="exact"``.
 
     Signals (all ``(W, n_f, k)``): ``r``, ``r_dot``, ``r_ddot``, ``u_p`` (after limits),
     ``u_p_raw``, ``u_ff``, ``nu`` (policy + exploration, before limits), ``u_z`` (1),
     ``theta_ref`` and ``theta_ref_dot`` (tracked by the attitude loop), ``theta_ref_raw``
-    (``Theta_r`` of eq. (20)), ``delta_p`` (6), ``delta_theta`` (6), ``u_theta``,
+    (``Theta_r`` of eq. (20)), ``delta_p`` (6 or 9), ``delta_theta`` (6 or 9), ``u_theta``,
     ``p_ddot`` (accelerometer, exact mode only; else zeros), ``thrust_limited`` (1),
     ``tilt_limited`` (1).
     """
@@ -224,9 +235,20 @@ class CascadeController(nn.Module):
         limit_knee: float | None = DEFAULT_LIMIT_KNEE,
         exploration_position: TimeSignal | None = None,
         exploration_attitude: TimeSignal | None = None,
+        position_integral: bool = False,
+        attitude_integral: bool = False,
+        integral_band: float | None = None,
     ):
         super().__init__()
         where = "CascadeController"
+        if integral_band is not None:
+            if not position_integral:
+                raise ValueError(f"{where}: integral_band needs position_integral=True")
+            if not (math.isfinite(integral_band) and integral_band > 0):
+                raise ValueError(
+                    f"{where}: integral_band must be a positive distance in m or None, "
+                    f"got {integral_band!r}"
+                )
         for name, v in (("position_policy", position_policy), ("attitude_policy", attitude_policy)):
             if not callable(v):
                 raise TypeError(f"{where}: {name} must be callable, got {type(v).__name__}")
@@ -316,7 +338,11 @@ class CascadeController(nn.Module):
         self.limit_knee = None if limit_knee is None else float(limit_knee)
         self.exploration_position = exploration_position
         self.exploration_attitude = exploration_attitude
-        self.n_states = 0 if prefilter is None else prefilter.n_states
+        self.position_integral = bool(position_integral)
+        self.attitude_integral = bool(attitude_integral)
+        self.integral_band = None if integral_band is None else float(integral_band)
+        self._n_prefilter = 0 if prefilter is None else prefilter.n_states
+        self.n_states = self._n_prefilter + 3 * (self.position_integral + self.attitude_integral)
         self.uses_accelerometer = attitude_reference == "exact"
         # Per-world times ``t`` of shape (W, 1, 1) (the simulator stacks Radau stages as
         # worlds) reach only the soft start and the reference rate; user time signals might
@@ -342,9 +368,18 @@ class CascadeController(nn.Module):
                 f"CascadeController.initial_state: followers must have shape "
                 f"(W, n_f, 12), got {tuple(x.shape)}"
             )
-        if self.prefilter is None:
-            return x.new_zeros(x.shape[:-1] + (0,))
-        return self.prefilter.initial_state(x[..., 6:9])
+        c = x.new_zeros(x.shape[:-1] + (self.n_states,))
+        if self.prefilter is not None:
+            c[..., : self._n_prefilter] = self.prefilter.initial_state(x[..., 6:9])
+        return c
+
+    def _integrals(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(eta_p, eta_Theta)`` of the controller state (None where off)."""
+        i = self._n_prefilter
+        eta_p = c[..., i : i + 3] if self.position_integral else None
+        i += 3 * self.position_integral
+        eta_th = c[..., i : i + 3] if self.attitude_integral else None
+        return eta_p, eta_th
 
     def _psi_r(self, t, like: torch.Tensor) -> torch.Tensor:
         y = self.yaw_ref(t) if callable(self.yaw_ref) else self.yaw_ref
@@ -430,7 +465,9 @@ class CascadeController(nn.Module):
                     "CascadeController: attitude_reference='exact' needs the reference's "
                     "jerk: reference(state) must return (r, r_dot, r_ddot, r_dddot)"
                 )
-        delta_p = torch.cat((p - r, v - r_dot), dim=-1)
+        eta_p, eta_th = self._integrals(state.ctrl) if self.n_states else (None, None)
+        parts_p = (p - r, v - r_dot) if eta_p is None else (p - r, v - r_dot, eta_p)
+        delta_p = torch.cat(parts_p, dim=-1)
         u_p_raw, nu, u_ff = self._command(t, delta_p, r_ddot, self._explore(t, p))
 
         # Attitude reference (eq. (20) corrected) with limits.
@@ -444,7 +481,13 @@ class CascadeController(nn.Module):
         )
         u_z = ref.u_z.unsqueeze(-1)
         p_ddot = torch.zeros_like(p)
-        ctrl_dot = None
+        ctrl_dot = []
+        eta_p_dot = None
+        if eta_p is not None:
+            e = p - r
+            if self.integral_band is not None:
+                e = e / (1.0 + e.pow(2).sum(-1, keepdim=True) / self.integral_band**2)
+            eta_p_dot = e
         if self.attitude_reference == "exact":
             if accelerometer is None:
                 raise TypeError(
@@ -452,18 +495,26 @@ class CascadeController(nn.Module):
                     "argument (the simulator passes it to controllers with uses_accelerometer)"
                 )
             p_ddot = accelerometer(u_z)
-            delta_p_dot = torch.cat((v - r_dot, p_ddot - r_ddot), dim=-1)
+            parts = (v - r_dot, p_ddot - r_ddot)
+            delta_p_dot = torch.cat(parts if eta_p_dot is None else (*parts, eta_p_dot), dim=-1)
             th_ref = ref.theta_r
             th_ref_dot = self._reference_rate(t, delta_p, delta_p_dot, r_ddot, r_dddot, x)
         elif self.attitude_reference == "prefilter":
-            c = state.ctrl
+            c = state.ctrl[..., : self._n_prefilter]
             th_ref, th_ref_dot = self.prefilter.output(c)
-            ctrl_dot = self.prefilter.derivative(c, ref.theta_r)
+            ctrl_dot.append(self.prefilter.derivative(c, ref.theta_r))
         else:
             th_ref, th_ref_dot = ref.theta_r, torch.zeros_like(ref.theta_r)
+        if eta_p_dot is not None:
+            ctrl_dot.append(eta_p_dot)
 
         # Attitude channel.
-        delta_th = torch.cat((th - th_ref, th_dot - th_ref_dot), dim=-1)
+        parts_th = (th - th_ref, th_dot - th_ref_dot)
+        if eta_th is not None:
+            parts_th = (*parts_th, eta_th)
+            ctrl_dot.append(th - th_ref)
+        delta_th = torch.cat(parts_th, dim=-1)
+        ctrl_dot = torch.cat(ctrl_dot, dim=-1) if ctrl_dot else None
         u_th = self.attitude_policy(delta_th)
         if self.exploration_attitude is not None:
             u_th = u_th + self.exploration_attitude(t)
@@ -509,11 +560,12 @@ class HoverAttitudeController(nn.Module):
     attitude_ref : float or torch.Tensor broadcastable to (W, n_f, 3)
         Constant attitude reference [rad]; default 0.
 
-    ``n_states = 0``. Signals: ``delta_theta`` (6), ``u_theta`` (3), ``theta_ref`` (3),
-    ``u_z`` (1).
-    """
+    integral : bool
+        Integral action (D38): ``delta_Theta = [Theta - Theta_ref; Theta_dot; eta]`` with
+        ``eta = int (Theta - Theta_ref) dt`` as 3 controller states (``n_states = 3``; else 0).
 
-    n_states = 0
+    Signals: ``delta_theta`` (6 or 9), ``u_theta`` (3), ``theta_ref`` (3), ``u_z`` (1).
+    """
 
     def __init__(
         self,
@@ -521,6 +573,7 @@ class HoverAttitudeController(nn.Module):
         u_z_hover: float | torch.Tensor,
         exploration_attitude: TimeSignal | None = None,
         attitude_ref: float | torch.Tensor = 0.0,
+        integral: bool = False,
     ):
         super().__init__()
         where = "HoverAttitudeController"
@@ -557,11 +610,12 @@ class HoverAttitudeController(nn.Module):
         self.exploration_attitude = exploration_attitude
         self.register_buffer("u_z_hover", uz)
         self.register_buffer("attitude_ref", ref)
+        self.n_states = 3 if integral else 0
 
     def initial_state(self, state) -> torch.Tensor:
-        """Empty controller state, shape ``(W, n_f, 0)``."""
+        """Controller state at the start, zeros of shape ``(W, n_f, n_states)``."""
         x = _followers_of(state)
-        return x.new_zeros(x.shape[:-1] + (0,))
+        return x.new_zeros(x.shape[:-1] + (self.n_states,))
 
     def forward(self, t, state):
         x = state.followers
@@ -572,10 +626,16 @@ class HoverAttitudeController(nn.Module):
             )
         th, th_dot = x[..., 6:9], x[..., 9:12]
         th_ref = self.attitude_ref.to(x.dtype).expand_as(th)
-        delta_th = torch.cat((th - th_ref, th_dot), dim=-1)
+        parts = (th - th_ref, th_dot) if not self.n_states else (th - th_ref, th_dot, state.ctrl)
+        delta_th = torch.cat(parts, dim=-1)
         u_th = self.attitude_policy(delta_th)
         if self.exploration_attitude is not None:
             u_th = u_th + self.exploration_attitude(t)
         u_z = self.u_z_hover.to(x.dtype).expand(x.shape[:-1]).unsqueeze(-1)
         u = torch.cat((u_z, u_th), dim=-1)
-        return u, None, {"delta_theta": delta_th, "u_theta": u_th, "theta_ref": th_ref, "u_z": u_z}
+        ctrl_dot = th - th_ref if self.n_states else None
+        return (
+            u,
+            ctrl_dot,
+            {"delta_theta": delta_th, "u_theta": u_th, "theta_ref": th_ref, "u_z": u_z},
+        )

@@ -207,23 +207,27 @@ class LQSystem:
 
 
 def double_integrator(
-    gain: torch.Tensor, dist: torch.Tensor | None = None
+    gain: torch.Tensor, dist: torch.Tensor | None = None, integral: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(A, B, D)`` of a per-axis double-integrator error channel ``[e; e_dot]``.
 
     ``A = [[0, I], [0, 0]]``, ``B = [0; diag(gain)]``, ``D = [0; diag(dist)]`` (``dist``
     default ones: ``D = [0; I]``); ``gain`` of shape ``(..., 3)`` gives batched matrices
     ``(..., 6, 6)``, ``(..., 6, 3)``, ``(..., 6, 3)`` on its dtype and device (both learned
-    channels of the quadrotor have this form).
+    channels of the quadrotor have this form). ``integral=True`` appends ``eta = int e dt``:
+    the state ``[e; e_dot; eta]`` (9) with ``eta_dot = e`` (integral action, D38).
     """
     batch, kw = gain.shape[:-1], dict(dtype=gain.dtype, device=gain.device)
+    n = 9 if integral else 6
     eye = torch.eye(3, **kw)
-    A = torch.zeros(*batch, 6, 6, **kw)
-    A[..., :3, 3:] = eye
-    B = torch.zeros(*batch, 6, 3, **kw)
-    B[..., 3:, :] = torch.diag_embed(gain)
-    D = torch.zeros(*batch, 6, 3, **kw)
-    D[..., 3:, :] = eye if dist is None else torch.diag_embed(dist.expand_as(gain))
+    A = torch.zeros(*batch, n, n, **kw)
+    A[..., :3, 3:6] = eye
+    if integral:
+        A[..., 6:, :3] = eye
+    B = torch.zeros(*batch, n, 3, **kw)
+    B[..., 3:6, :] = torch.diag_embed(gain)
+    D = torch.zeros(*batch, n, 3, **kw)
+    D[..., 3:6, :] = eye if dist is None else torch.diag_embed(dist.expand_as(gain))
     return A, B, D
 
 

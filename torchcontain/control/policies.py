@@ -83,6 +83,14 @@ class WorldPolicies(nn.Module):
     def __init__(self, policies):
         super().__init__()
         self.policies = nn.ModuleList(policies)
+        dims = {getattr(p, "n", None) for p in self.policies}
+        if len(dims) > 1:
+            raise ValueError(f"WorldPolicies: the policies take states of different sizes {dims}")
+
+    @property
+    def n(self) -> int | None:
+        """State (error) dimension of the policies (None when they do not say)."""
+        return getattr(self.policies[0], "n", None)
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
         W = len(self.policies)

@@ -26,10 +26,12 @@ N_DELTA, N_INPUT = 6, 3
 def initial_gain(
     cfg: ChannelLearnerConfig, n_f: int, dtype=torch.float64, device=None
 ) -> torch.Tensor:
-    """Initial admissible policy ``u = -(k0_pos e + k0_vel e_dot)`` as gains (n_f, 3, 6)."""
+    """Initial admissible policy ``u = -(k0_pos e + k0_vel e_dot [+ k0_int eta])`` as gains
+    (n_f, 3, cfg.n_state)."""
     eye = torch.eye(3, dtype=dtype, device=device)
-    K = -torch.cat([cfg.k0_pos * eye, cfg.k0_vel * eye], dim=1)
-    return K.expand(n_f, 3, 6).clone()
+    k = (cfg.k0_pos, cfg.k0_vel) + ((cfg.k0_int,) if cfg.integral_weight is not None else ())
+    K = -torch.cat([ki * eye for ki in k], dim=1)
+    return K.expand(n_f, 3, cfg.n_state).clone()
 
 
 def hover_w2(scenario: Scenario) -> torch.Tensor:
@@ -72,12 +74,22 @@ def make_cascade(
     control: ControlConfig,
     b_p_hat,
     exploration_position=None,
+    anti_windup: bool = True,
 ) -> CascadeController:
     """The cascade controller of the paper with the documented limits and reference scheme.
 
     ``b_p_hat`` (n_f,) is the estimated translational input gain (:func:`estimate_thrust_gain`);
-    no vehicle number of ``sim`` is read.
+    no vehicle number of ``sim`` is read. A channel whose policy takes 9 states flies with
+    integral action (D38); the position integral is conditional (``control.integral_band_m``)
+    unless ``anti_windup=False`` (data collection, where ``eta_dot = e`` must hold exactly).
     """
+    integral = [
+        _takes_integral(name, pol)
+        for name, pol in (
+            ("position_policy", position_policy),
+            ("attitude_policy", attitude_policy),
+        )
+    ]
     prefilter = (
         ReferencePrefilter(control.prefilter_omega, control.prefilter_zeta)
         if control.attitude_reference == "prefilter"
@@ -99,7 +111,20 @@ def make_cascade(
         soft_start=control.soft_start_s,
         limit_knee=control.limit_knee,
         exploration_position=exploration_position,
+        position_integral=integral[0],
+        attitude_integral=integral[1],
+        integral_band=control.integral_band_m if integral[0] and anti_windup else None,
     )
+
+
+def _takes_integral(name: str, policy) -> bool:
+    n = getattr(policy, "n", N_DELTA)
+    if n not in (N_DELTA, N_DELTA + 3):
+        raise ValueError(
+            f"make_cascade: {name} takes {n} states, expected {N_DELTA} ([e; e_dot]) or "
+            f"{N_DELTA + 3} ([e; e_dot; eta], integral action)"
+        )
+    return n == N_DELTA + 3
 
 
 def plant_controller(scenario: Scenario, controller):

@@ -128,6 +128,7 @@ def collect_attitude_data(
             LinearPolicy(builders.initial_gain(cfg, n_f, **kw)),
             cfg.test_collective,
             exploration_attitude=e_u,
+            integral=cfg.integral_weight is not None,
         ),
     )
     s0 = builders.initial_state(sim, scenario, ctrl, n_worlds=E)
@@ -204,6 +205,7 @@ def collect_position_data(
             control,
             b_p_hat,
             exploration_position=e_u,
+            anti_windup=False,  # the recorded eta must obey eta_dot = e exactly (D38)
         ),
     )
     s0 = builders.initial_state(sim, scenario, ctrl, n_worlds=E)

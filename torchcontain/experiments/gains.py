@@ -16,9 +16,10 @@ from torchcontain.workflow.config import ChannelLearnerConfig, LearnerConfig
 
 
 def channel_matrices(
-    scenario: Scenario, channel: str
+    scenario: Scenario, channel: str, integral: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """True ``(A, B, D)`` of a channel's error dynamics per follower, shapes (n_f, 6, 6), (n_f, 6, 3), (n_f, 6, 3).
+    """True ``(A, B, D)`` of a channel's error dynamics per follower, shapes (n_f, 6, 6), (n_f, 6, 3), (n_f, 6, 3)
+    (9 states with ``integral``: ``[e; e_dot; eta]``, D38).
 
     ``delta_dot = A delta + B u + D Delta`` with ``A = [[0, I], [0, 0]]`` and, for ``Delta`` in
     the physical units the learner records it in (D1), ``B = [0; b_p I]``, ``D = [0; I / m]``
@@ -34,17 +35,18 @@ def channel_matrices(
         gain, dist = p.b_theta / p.J, 1.0 / p.J
     else:
         raise ValueError(f"channel: expected 'position' or 'attitude', got {channel!r}")
-    return double_integrator(gain, dist)
+    return double_integrator(gain, dist, integral)
 
 
 def model_based_solutions(
     scenario: Scenario, learner: LearnerConfig
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """Game-ARE ``(P (n_f, 6, 6), K (n_f, 3, 6))`` of both channels from the true model (eq. (14))."""
+    """Game-ARE ``(P (n_f, n, n), K (n_f, 3, n))`` of both channels from the true model
+    (eq. (14)); ``n = 6``, or 9 with integral action."""
     out = {}
     for channel in ("position", "attitude"):
         cfg: ChannelLearnerConfig = getattr(learner, channel)
-        A, B, D = channel_matrices(scenario, channel)
+        A, B, D = channel_matrices(scenario, channel, cfg.integral_weight is not None)
         sols = [
             solve_game_are(A[i], B[i], D[i], cfg.Q_matrix(), cfg.R_matrix(), cfg.gamma2, cfg.alpha)
             for i in range(A.shape[0])
@@ -59,7 +61,7 @@ def model_based_solutions(
 
 
 def model_based_gains(scenario: Scenario, learner: LearnerConfig) -> dict[str, torch.Tensor]:
-    """Game-ARE gains ``K`` (n_f, 3, 6) of both channels from the true model (eq. (14))."""
+    """Game-ARE gains ``K`` (n_f, 3, n) of both channels from the true model (eq. (14))."""
     return {c: K for c, (_, K) in model_based_solutions(scenario, learner).items()}
 
 

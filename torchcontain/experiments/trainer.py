@@ -51,20 +51,26 @@ from torchcontain.workflow.config import ChannelLearnerConfig
 
 
 def make_approximators(
-    n_f: int, dtype=torch.float64, device=None, value: str = "quadratic", mlp_width: int = 32
+    n_f: int,
+    dtype=torch.float64,
+    device=None,
+    value: str = "quadratic",
+    mlp_width: int = 32,
+    n_state: int = N_DELTA,
 ) -> dict:
-    """The approximators of eq. (19) for one channel of ``n_f`` followers.
+    """The approximators of eq. (19) for one channel of ``n_f`` followers on a state of
+    ``n_state`` (6, or 9 with integral action).
 
-    Value: quadratic basis in ``delta`` (21 terms, the LQ value ``delta^T P delta``), or an MLP
+    Value: quadratic basis in ``delta`` (21 terms for 6 states, the LQ value ``delta^T P delta``), or an MLP
     (one tanh hidden layer of ``mlp_width``, ``output="square"``: non-negative, zero at 0,
     Xavier initialisation seeded with 0); actor and disturbance: linear basis
     (``u = K delta``, ``Delta = L delta``).
     """
-    quad = PolynomialFeatures(N_DELTA, quadratic=True)
-    lin = lambda: PolynomialFeatures(N_DELTA, quadratic=False, linear=True)  # noqa: E731
+    quad = PolynomialFeatures(n_state, quadratic=True)
+    lin = lambda: PolynomialFeatures(n_state, quadratic=False, linear=True)  # noqa: E731
     if value == "mlp":
         gen = torch.Generator().manual_seed(0)
-        J = BatchedMLP(N_DELTA, (mlp_width,), 1, n_f, output="square", generator=gen, dtype=dtype)
+        J = BatchedMLP(n_state, (mlp_width,), 1, n_f, output="square", generator=gen, dtype=dtype)
         J = J.to(device)
     else:
         J = LinearApproximator(quad, 1, n_f, dtype=dtype, device=device)
@@ -79,7 +85,12 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
     """Algorithm 1 for one channel of every follower at once (batch = followers)."""
     Z = buffer.data().Z
     n_f = Z.shape[0]
-    apx = make_approximators(n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width)
+    if Z.shape[-1] != cfg.n_state:
+        raise ValueError(
+            f"make_learner: the buffer holds states of {Z.shape[-1]}, the channel's config "
+            f"{cfg.n_state} (integral_weight = {cfg.integral_weight})"
+        )
+    apx = make_approximators(n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width, cfg.n_state)
     Q, R = cfg.Q_matrix(Z.dtype, Z.device), cfg.R_matrix(Z.dtype, Z.device)
     if cfg.initial_policy == "identified":
         K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
@@ -340,11 +351,16 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
             raise CheckpointError(
                 f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?"
             )
-        n_f = sd["actor"]["weight"].shape[0]
-        actor = make_approximators(n_f, dtype=dtype, device=device)["actor"]
+        n_f, n = sd["actor"]["weight"].shape[0], sd["actor"]["weight"].shape[-1]
+        if n not in (N_DELTA, N_DELTA + 3):
+            raise CheckpointError(
+                f"checkpoint: policies.{c}.actor takes {n} states, expected {N_DELTA} or "
+                f"{N_DELTA + 3} (integral action)"
+            )
+        actor = make_approximators(n_f, dtype=dtype, device=device, n_state=n)["actor"]
         # Per-learner normalisation buffers get their (n_f, .) shape from a fit; the values
         # are then overwritten by the checkpoint's.
-        actor.fit_normalization(torch.ones(n_f, 1, N_DELTA, dtype=dtype, device=device))
+        actor.fit_normalization(torch.ones(n_f, 1, n, dtype=dtype, device=device))
         load_state_dict_strict(actor, sd["actor"], name=f"policies.{c}.actor")
         out[c] = LinearPolicy(actor.gain().detach())
     return out

@@ -139,8 +139,8 @@ class TeamSimulator(TeamDynamics):
 
     #: Radau: a step whose last simplified-Newton increment exceeds this, relative to
     #: ``1 + |y|`` per state, is redone as two half steps (up to :attr:`RADAU_MAX_HALVINGS`).
-    RADAU_NEWTON_TOL = 1e-6
-    RADAU_MAX_HALVINGS = 6
+    RADAU_NEWTON_TOL = 1e-5
+    RADAU_MAX_HALVINGS = 10
 
     def _radau5_step(
         self, t, x: torch.Tensor, controller, n_c: int, h: float | None = None, depth: int = 0

@@ -42,7 +42,8 @@ from torchcontain.workflow.validators import (
 
 Matrix = float | list[float] | list[list[float]]
 
-#: Dimension of the learned channels' error state ``delta = [e; e_dot]`` and input.
+#: Dimension of the learned channels' error state ``delta = [e; e_dot]`` and input; with
+#: integral action the state is ``[e; e_dot; eta]``, ``eta = int e dt`` (3 more).
 _N_STATE, _N_INPUT = 6, 3
 
 
@@ -53,7 +54,9 @@ class ChannelLearnerConfig:
     Cost ``J = int e^{-alpha (tau - t)} (delta^T Q delta + u^T R u - gamma2 Delta^T Delta)``
     (paper eq. (11)); error state ``delta = [e; e_dot]`` (6), input ``u`` (3), see
     ``docs/conventions.md``. ``Q`` and ``R`` accept a number (times I), a list of diagonal
-    entries or a full nested-list matrix.
+    entries or a full nested-list matrix. With ``integral_weight`` set, the channel's state
+    is ``[e; e_dot; eta]`` (9) with ``eta = int e dt`` and the cost's state weight is
+    ``blockdiag(Q, integral_weight I_3)`` (integral action, D38).
     """
 
     Q: Matrix = param(
@@ -193,10 +196,33 @@ class ChannelLearnerConfig:
     k0_vel: float = param(
         2.0, "initial admissible policy: gain on the error rate", "input/(m/s or rad/s)"
     )
+    integral_weight: float | None = param(
+        None,
+        "integral action (D38): weight of eta = int e dt in the cost, the channel's state "
+        "becoming [e; e_dot; eta] (9), learned by the same off-policy IRL (null: the paper's "
+        "channel [e; e_dot])",
+        "cost/(m s or rad s)^2",
+    )
+    k0_int: float = param(
+        0.0,
+        "integral action: behaviour and initial gain on eta (u = -(... + k0_int eta)); 0 "
+        "keeps the eta mode at 0, admissible for the discounted cost when alpha > 0",
+        "input/(m s or rad s)",
+    )
+
+    @property
+    def n_state(self) -> int:
+        """Dimension of the channel's state: 6, or 9 with integral action."""
+        return _N_STATE + (3 if self.integral_weight is not None else 0)
 
     def Q_matrix(self, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
-        """``Q`` as a (6, 6) tensor (validated)."""
-        return check_spd("Q", self.Q, _N_STATE, dtype=dtype, device=device)
+        """The state weight of the cost, (n_state, n_state): ``Q`` (validated), with the
+        integral block ``integral_weight I_3`` appended when integral action is on."""
+        Q = check_spd("Q", self.Q, _N_STATE, dtype=dtype, device=device)
+        if self.integral_weight is None:
+            return Q
+        eye = torch.eye(3, dtype=dtype, device=device)
+        return torch.block_diag(Q, self.integral_weight * eye)
 
     def R_matrix(self, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
         """``R`` as a (3, 3) tensor (validated)."""
@@ -256,6 +282,19 @@ class ChannelLearnerConfig:
         # input gain) Hurwitz: the policy iteration needs an admissible start.
         check_positive(prefix + "k0_pos", self.k0_pos)
         check_positive(prefix + "k0_vel", self.k0_vel)
+        if self.integral_weight is not None:
+            check_positive(prefix + "integral_weight", self.integral_weight)
+        check_nonnegative(prefix + "k0_int", self.k0_int)
+        if self.k0_int > 0 and self.integral_weight is None:
+            raise ConfigError(
+                f"{prefix}k0_int: a gain on the integral needs integral action "
+                f"({prefix}integral_weight), got k0_int = {self.k0_int} with integral_weight = null"
+            )
+        if self.k0_int == 0 and self.integral_weight is not None and self.alpha == 0:
+            raise ConfigError(
+                f"{prefix}k0_int: with alpha = 0 the initial policy must also stabilise the "
+                f"integral (k0_int > 0); got k0_int = 0"
+            )
 
 
 def _position_channel() -> ChannelLearnerConfig:
@@ -450,12 +489,21 @@ class ControlConfig:
         "starts at the vehicle's level attitude (null: no ramp)",
         "s",
     )
+    integral_band_m: float | None = param(
+        1.0,
+        "with integral action in the position channel: anti-windup by conditional "
+        "integration, eta_dot = e / (1 + |e|^2 / band^2), so that the approach to the target "
+        "does not wind the integral up (D38; null: eta_dot = e)",
+        "m",
+    )
     prefilter_omega: float = param(DEFAULT_PREFILTER_OMEGA, "prefilter natural frequency", "rad/s")
     prefilter_zeta: float = param(DEFAULT_PREFILTER_ZETA, "prefilter damping ratio", "")
     yaw_ref: float = param(0.0, "yaw reference psi_r (not given by the paper)", "rad")
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
+        if self.integral_band_m is not None:
+            check_positive(prefix + "integral_band_m", self.integral_band_m)
         if self.tilt_max_deg is not None:
             check_range(
                 prefix + "tilt_max_deg", self.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True
