@@ -48,7 +48,15 @@ def test_integral_channels_have_nine_states_and_their_block_weight():
     K = _gains(sc, cfg)
     A, B, _ = tr.channel_matrices(sc, "position", integral=True)
     eig = torch.linalg.eigvals(A[0] + B[0] @ K["position"][0])
-    assert eig.real.max() < -0.1
+    # Per axis: the LQ poles -5.735 and -0.677 +- 0.480j (scipy's care on the same matrices).
+    slow = eig[eig.real > -1.0]
+    assert slow.numel() == 6
+    torch.testing.assert_close(
+        slow.real, torch.full((6,), -0.677, dtype=slow.real.dtype), atol=1e-3, rtol=0
+    )
+    torch.testing.assert_close(
+        slow.imag.abs(), torch.full((6,), 0.480, dtype=slow.real.dtype), atol=1e-3, rtol=0
+    )
     assert K["position"][0, :, 6:].abs().min() < 1e-9 < K["position"][0, :, 6:].abs().max()
 
 
@@ -73,9 +81,16 @@ def test_the_integrals_are_the_controller_states_and_their_rates_the_errors():
     K = _gains(sc, cfg)
     sim = tr.make_simulator(sc, 5e-3, "radau5")
     pols = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
-    for anti_windup, band in ((False, None), (True, cfg.control.integral_band_m)):
-        ctrl = tr.make_cascade(sim, *pols, cfg.control, sc.params.b_p, anti_windup=anti_windup)
-        assert ctrl.n_states == 6 and ctrl.integral_band == band
+    prefilter = dataclasses.replace(cfg.control, attitude_reference="prefilter")
+    cases = (
+        (cfg.control, False, None),
+        (cfg.control, True, cfg.control.integral_band_m),
+        (prefilter, True, cfg.control.integral_band_m),  # states [prefilter 6 | eta_p | eta_Theta]
+    )
+    for control, anti_windup, band in cases:
+        ctrl = tr.make_cascade(sim, *pols, control, sc.params.b_p, anti_windup=anti_windup)
+        off = 6 if control is prefilter else 0
+        assert ctrl.n_states == off + 6 and ctrl.integral_band == band
         s0 = tr.initial_state(sim, sc, ctrl)
         eta = torch.randn(
             s0.ctrl.shape, generator=torch.Generator().manual_seed(0), dtype=s0.ctrl.dtype
@@ -84,17 +99,17 @@ def test_the_integrals_are_the_controller_states_and_their_rates_the_errors():
         _, ctrl_dot, sig = ctrl(0.5, s, accelerometer=_no_acceleration)
         e = s.followers[..., :3] - sig["r"]
         expect = e if band is None else e / (1 + e.pow(2).sum(-1, keepdim=True) / band**2)
-        torch.testing.assert_close(ctrl_dot[..., :3], expect, rtol=1e-15, atol=0)
+        torch.testing.assert_close(ctrl_dot[..., off : off + 3], expect, rtol=1e-15, atol=0)
         dth = s.followers[..., 6:9] - sig["theta_ref"]
-        torch.testing.assert_close(ctrl_dot[..., 3:], dth, rtol=1e-15, atol=0)
-        assert torch.equal(sig["delta_p"][..., 6:], eta[..., :3])
-        assert torch.equal(sig["delta_theta"][..., 6:], eta[..., 3:])
+        torch.testing.assert_close(ctrl_dot[..., off + 3 :], dth, rtol=1e-15, atol=0)
+        assert torch.equal(sig["delta_p"][..., 6:], eta[..., off : off + 3])
+        assert torch.equal(sig["delta_theta"][..., 6:], eta[..., off + 3 :])
     hover = HoverAttitudeController(pols[1], 10.0, integral=True)
     x = s0.followers.clone()
     x[..., 6:9] = 0.01
-    u, ctrl_dot, sig = hover(0.0, s0._replace(followers=x, ctrl=eta[..., 3:]))
+    u, ctrl_dot, sig = hover(0.0, s0._replace(followers=x, ctrl=eta[..., -3:]))
     assert hover.n_states == 3 and torch.equal(ctrl_dot, x[..., 6:9])
-    assert torch.equal(sig["delta_theta"][..., 6:], eta[..., 3:])
+    assert torch.equal(sig["delta_theta"][..., 6:], eta[..., -3:])
 
 
 def test_a_policy_of_the_wrong_size_is_refused():
@@ -211,3 +226,16 @@ def test_monte_carlo_world_22_flies_through_its_rotor_chatter():
     )[0]
     assert "nonfinite" not in fl
     assert np.degrees(np.abs(fl["follower_att"][..., :2]).max()) < 46
+
+
+def test_a_checkpoint_whose_channels_differ_from_the_config_is_refused():
+    """robust.pt's 9-state policies with a config of the paper's 6-state channels: the
+    model-based comparison would be designed for other states, so evaluation refuses it."""
+    from torchcontain.experiments.evaluation import check_team
+
+    root = Path(__file__).resolve().parents[1]
+    payload = torch.load(root / "checkpoints" / "robust.pt", weights_only=True)
+    policies = tr.load_policies(payload)
+    check_team(policies, paper_scenario(), _cfg().learner)
+    with pytest.raises(ConfigError, match=r"learner\.attitude\.integral_weight: .* takes 9 states"):
+        check_team(policies, paper_scenario(), ExperimentConfig().learner)

@@ -128,7 +128,7 @@ def test_exact_reference_rate_is_the_time_derivative_of_theta_r(paper_setup, int
     th, rate = traj.signals["theta_ref_raw"][:, 0], traj.signals["theta_ref_dot"][:, 0]
     fd = (th[2:] - th[:-2]) / 2e-4
     assert rate.abs().max() > 0.1
-    assert (fd - rate[1:-1]).abs().max() / rate.abs().max() < 1e-4
+    assert (fd - rate[1:-1]).abs().max() / rate.abs().max() < (4e-5 if integral else 1e-4)
     if not integral:  # 30 ms are too short for this check (2 % there)
         assert (traj.followers[:, 0, :, 6:9] - th).abs().max() < 1e-2 * th.abs().max()
 
@@ -267,9 +267,9 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
     """The released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
     limit entered at 0.29 s and left at 0.96 s) under Radau IIA at the evaluation step 5 ms
-    against 2.5 ms, at every 10 ms sample. Measured: 2.4e-7 m and 1.2e-5 deg (with the step
-    halving of D29); the 2.5 ms flight is itself ~11x closer to a 1.25 ms one (2.1e-8 m,
-    1.1e-6 deg), so the difference is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
+    against 2.5 ms, at every 10 ms sample. Measured: 4.0e-7 m and 2.5e-5 deg (with the step
+    halving of D29 at its 1e-5 check); the 2.5 ms flight is itself ~20x closer to a 1.25 ms
+    one (2.1e-8 m, 1.0e-6 deg), so the difference is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
     accuracy (D27)."""
     from torchcontain.workflow.checkpoint import load_checkpoint
 

@@ -156,9 +156,10 @@ class CascadeController(nn.Module):
     Parameters
     ----------
     position_policy : callable
-        ``delta_p (W, n_f, 6) -> nu (W, n_f, 3)``, e.g. :class:`LinearPolicy`.
+        ``delta_p (W, n_f, 6) -> nu (W, n_f, 3)`` (9 states with ``position_integral``), e.g.
+        :class:`LinearPolicy`.
     attitude_policy : callable
-        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)``.
+        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)`` (9 with ``attitude_integral``).
     reference : callable or None
         ``state -> (r, r_dot, r_ddot, r_dddot)``, each (W, n_f, 3), e.g.
         :class:`ObserverReference` (outside the exact mode a 3-tuple will do). ``None`` (not
@@ -552,7 +553,7 @@ class HoverAttitudeController(nn.Module):
     Parameters
     ----------
     attitude_policy : callable
-        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)``.
+        ``delta_Theta (W, n_f, 6) -> u_Theta (W, n_f, 3)`` (9 with ``integral``).
     u_z_hover : float or torch.Tensor broadcastable to (W, n_f)
         Constant collective command (e.g. ``g / b_p``, units of ``u_z``).
     exploration_attitude : callable or None
@@ -623,6 +624,12 @@ class HoverAttitudeController(nn.Module):
             raise ValueError(
                 f"HoverAttitudeController: state.followers must have shape (W, n_f, 12), "
                 f"got {tuple(x.shape)}"
+            )
+        if self.n_states and state.ctrl.shape != x.shape[:-1] + (3,):
+            raise ValueError(
+                f"HoverAttitudeController: state.ctrl must have shape "
+                f"{tuple(x.shape[:-1]) + (3,)} (the attitude integral), got "
+                f"{tuple(state.ctrl.shape)}"
             )
         th, th_dot = x[..., 6:9], x[..., 9:12]
         th_ref = self.attitude_ref.to(x.dtype).expand_as(th)

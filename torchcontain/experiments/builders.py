@@ -118,7 +118,12 @@ def make_cascade(
 
 
 def _takes_integral(name: str, policy) -> bool:
-    n = getattr(policy, "n", N_DELTA)
+    n = getattr(policy, "n", None)
+    if n is None:
+        raise ValueError(
+            f"make_cascade: {name} must say the size of the state it takes (an attribute n, "
+            f"as LinearPolicy and WorldPolicies have)"
+        )
     if n not in (N_DELTA, N_DELTA + 3):
         raise ValueError(
             f"make_cascade: {name} takes {n} states, expected {N_DELTA} ([e; e_dot]) or "

@@ -133,9 +133,11 @@ def world_metrics(traj: dict) -> dict:
     return {**{k: float("nan") for k in METRIC_KEYS}, "nonfinite": str(traj["nonfinite"])}
 
 
-def check_team(policies: dict, scenario: Scenario) -> None:
+def check_team(policies: dict, scenario: Scenario, learner=None) -> None:
     """Raise :class:`~torchcontain.workflow.config.ConfigError` unless every policy is for the
-    scenario's number of followers (a checkpoint flies the team it was learned for)."""
+    scenario's number of followers (a checkpoint flies the team it was learned for) and, with
+    ``learner`` (a ``LearnerConfig``), takes the state its channel's config says (6, or 9 with
+    integral action: the model-based comparison is designed from the config)."""
     from torchcontain.workflow.config import ConfigError
 
     for c in CHANNELS:
@@ -144,6 +146,12 @@ def check_team(policies: dict, scenario: Scenario) -> None:
             raise ConfigError(
                 f"scenario.n_followers: the {c} policy is for {n} followers, the scenario has "
                 f"{scenario.n_followers}; a checkpoint flies the team it was learned for"
+            )
+        if learner is not None and policies[c].n != getattr(learner, c).n_state:
+            raise ConfigError(
+                f"learner.{c}.integral_weight: the {c} policy takes {policies[c].n} states, "
+                f"the config's channel {getattr(learner, c).n_state} "
+                f"(integral_weight = {getattr(learner, c).integral_weight})"
             )
 
 
@@ -194,7 +202,7 @@ def evaluate_cascades(
 
     duration = cfg.sim.duration if duration is None else float(duration)
     record_dt = cfg.sim.dt * cfg.sim.record_every
-    check_team(policies, scenario)
+    check_team(policies, scenario, cfg.learner)
     mb = model_based_gains(scenario, cfg.learner)
     b_hat = estimates_b_p_hat(
         estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device

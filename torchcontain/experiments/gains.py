@@ -66,5 +66,5 @@ def model_based_gains(scenario: Scenario, learner: LearnerConfig) -> dict[str, t
 
 
 def learned_gains(policies: dict[str, LinearPolicy]) -> dict[str, torch.Tensor]:
-    """``K`` (n_f, 3, 6) of each learned actor, ``u = K delta``."""
+    """``K`` (n_f, 3, n) of each learned actor, ``u = K delta`` (n = 6, or 9 with integral action)."""
     return {c: p.K.detach() for c, p in policies.items()}

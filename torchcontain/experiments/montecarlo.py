@@ -159,7 +159,7 @@ def monte_carlo(
     for name, v in (("n_worlds", n_worlds), ("chunk", chunk)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-    check_team(policies, nominal)
+    check_team(policies, nominal, cfg.learner)
     duration = cfg.sim.duration if duration is None else float(duration)
     kw = dict(dtype=nominal.followers0.dtype, device=nominal.followers0.device)
     b_hat = estimates_b_p_hat(estimates, **kw)

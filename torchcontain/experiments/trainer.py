@@ -86,9 +86,11 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
     Z = buffer.data().Z
     n_f = Z.shape[0]
     if Z.shape[-1] != cfg.n_state:
-        raise ValueError(
-            f"make_learner: the buffer holds states of {Z.shape[-1]}, the channel's config "
-            f"{cfg.n_state} (integral_weight = {cfg.integral_weight})"
+        from torchcontain.workflow.config import ConfigError
+
+        raise ConfigError(
+            f"learner.<channel>.integral_weight: the buffer holds states of {Z.shape[-1]}, "
+            f"the channel's config {cfg.n_state} (integral_weight = {cfg.integral_weight})"
         )
     apx = make_approximators(n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width, cfg.n_state)
     Q, R = cfg.Q_matrix(Z.dtype, Z.device), cfg.R_matrix(Z.dtype, Z.device)

@@ -96,7 +96,8 @@ class ChannelLearnerConfig:
     )
     value: Literal["quadratic", "mlp"] = param(
         "quadratic",
-        "value approximator: 'quadratic' (J = delta^T P delta, 21 weights) or 'mlp' (an MLP "
+        "value approximator: 'quadratic' (J = delta^T P delta, 21 weights; 45 with integral "
+        "action) or 'mlp' (an MLP "
         "critic, needs a gradient solver)",
         "",
     )
@@ -205,8 +206,10 @@ class ChannelLearnerConfig:
     )
     k0_int: float = param(
         0.0,
-        "integral action: behaviour and initial gain on eta (u = -(... + k0_int eta)); 0 "
-        "keeps the eta mode at 0, admissible for the discounted cost when alpha > 0",
+        "integral action: behaviour gain on eta (u = -(... + k0_int eta)), also the initial "
+        "policy's with initial_policy='gains'; 0 keeps the eta mode at 0, admissible for the "
+        "discounted cost when alpha > 0; a positive one needs b k0_pos k0_vel > k0_int "
+        "(Routh, b the channel's input gain) to be admissible",
         "input/(m s or rad s)",
     )
 
@@ -290,10 +293,15 @@ class ChannelLearnerConfig:
                 f"{prefix}k0_int: a gain on the integral needs integral action "
                 f"({prefix}integral_weight), got k0_int = {self.k0_int} with integral_weight = null"
             )
-        if self.k0_int == 0 and self.integral_weight is not None and self.alpha == 0:
+        if (
+            self.k0_int == 0
+            and self.integral_weight is not None
+            and self.alpha == 0
+            and self.initial_policy == "gains"
+        ):
             raise ConfigError(
-                f"{prefix}k0_int: with alpha = 0 the initial policy must also stabilise the "
-                f"integral (k0_int > 0); got k0_int = 0"
+                f"{prefix}k0_int: with alpha = 0 the initial policy (initial_policy = 'gains') "
+                f"must also stabilise the integral (k0_int > 0); got k0_int = 0"
             )
 
 
