@@ -35,6 +35,15 @@ def _gains(sc, cfg):
     return tr.model_based_gains(sc, cfg.learner)
 
 
+def _fly_nominal_design(world, cfg, duration, dt, integrator="radau5", **kw):
+    """World 0 of ``world`` flown by the game-ARE design of the paper's nominal plant
+    (``b_p_hat`` the nominal one): what an engineer without the world's numbers flies."""
+    nominal = paper_scenario()
+    K = _gains(nominal, cfg)
+    pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+    return tr.fly(world, pp, pa, cfg.control, nominal.params.b_p, duration, dt, integrator, **kw)[0]
+
+
 def test_integral_channels_have_nine_states_and_their_block_weight():
     cfg = _cfg()
     Q = cfg.learner.position.Q_matrix()
@@ -158,21 +167,9 @@ def test_integral_action_removes_the_offset_of_a_lighter_vehicle():
     prediction) and 4.0e-4 m (integral). An equilibrium does not depend on the step, so Radau
     at 20 ms resolves it."""
     sc = _static_team(0.8)
-    nominal = paper_scenario()
     out = {}
     for name, cfg in (("paper", ExperimentConfig()), ("integral", _cfg())):
-        K = _gains(nominal, cfg)
-        fl = tr.fly(
-            sc,
-            LinearPolicy(K["position"]),
-            LinearPolicy(K["attitude"]),
-            cfg.control,
-            nominal.params.b_p,
-            10.0,
-            0.02,
-            "radau5",
-            record_dt=0.02,
-        )[0]
+        fl = _fly_nominal_design(sc, cfg, 10.0, 0.02, record_dt=0.02)
         out[name] = np.linalg.norm(fl["follower_pos"][-1] - fl["follower_ref_pos"][-1], axis=-1)
     np.testing.assert_allclose(out["paper"], 0.2 * 9.81 / 4.009, rtol=3e-4)
     assert out["integral"].max() < 4e-3
@@ -211,19 +208,8 @@ def test_monte_carlo_world_22_flies_through_its_rotor_chatter():
     root = Path(__file__).resolve().parents[1] / "configs"
     cfg = load_config(ExperimentConfig, root / "robust.yaml", [])
     ranges = load_config(ExperimentConfig, root / "montecarlo.yaml", []).scenario.ranges
-    nominal = paper_scenario()
-    K = _gains(nominal, cfg)
-    fl = tr.fly(
-        draw_worlds(nominal, ranges, 1, seed=0, start=22),
-        LinearPolicy(K["position"]),
-        LinearPolicy(K["attitude"]),
-        cfg.control,
-        nominal.params.b_p,
-        0.28,
-        cfg.sim.dt,
-        cfg.sim.integrator,
-        strict=False,
-    )[0]
+    world = draw_worlds(paper_scenario(), ranges, 1, seed=0, start=22)
+    fl = _fly_nominal_design(world, cfg, 0.28, cfg.sim.dt, cfg.sim.integrator, strict=False)
     assert "nonfinite" not in fl
     assert np.degrees(np.abs(fl["follower_att"][..., :2]).max()) < 46
 

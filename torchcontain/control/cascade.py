@@ -466,7 +466,7 @@ class CascadeController(nn.Module):
                     "CascadeController: attitude_reference='exact' needs the reference's "
                     "jerk: reference(state) must return (r, r_dot, r_ddot, r_dddot)"
                 )
-        eta_p, eta_th = self._integrals(state.ctrl) if self.n_states else (None, None)
+        eta_p, eta_th = self._integrals(state.ctrl)
         parts_p = (p - r, v - r_dot) if eta_p is None else (p - r, v - r_dot, eta_p)
         delta_p = torch.cat(parts_p, dim=-1)
         u_p_raw, nu, u_ff = self._command(t, delta_p, r_ddot, self._explore(t, p))
