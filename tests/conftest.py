@@ -1,7 +1,15 @@
 """Fixtures shared by the test modules."""
 
+import os
+
 import pytest
 import torch
+
+# Under pytest-xdist (the README's test command runs two workers) each worker gets its share
+# of the cores: two workers with two OpenMP threads each on a 2-core machine would fight.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    _share = (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])
+    torch.set_num_threads(max(1, _share))
 
 from torchcontain.experiments import model_based_gains, paper_scenario
 from torchcontain.workflow.config import ExperimentConfig

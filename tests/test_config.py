@@ -569,7 +569,8 @@ def test_check_types_and_learner_nested_defaults():
 
 
 def test_thrust_bound_must_leave_hover_below_the_vertical_cap():
-    # 1.3 * cos(45 deg) * 0.8 = 0.74 < 1: the vehicle could not hold altitude.
+    # The soft vertical cap starts at max_thrust_fraction * limit_knee: 1.2 * 0.8 = 0.96 < 1,
+    # the vehicle could not hold altitude; 1.3 * 0.8 = 1.04 is fine.
     with pytest.raises(ConfigError, match=r"^control\.max_thrust_fraction: the vertical cap"):
-        load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.3"])
-    load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.8"])  # 1.02: fine
+        load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.2"])
+    load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.3"])

@@ -747,6 +747,43 @@ def test_smooth_limits_are_exact_below_the_knee_and_c1_across_it():
     assert float((g(kl + h) - g(kl)) / h) == 0.0 and float((g(kl) - g(kl - h)) / h) > 0.05
 
 
+def test_thrust_bound_gives_the_vertical_part_priority():
+    from torchcontain.control.reference import attitude_reference
+
+    tilt, lo, M = math.radians(45), 0.1 * G, 2.0 * G
+    u = torch.tensor(
+        [[0.0, 0.0, 1.8 * G], [5.0 * G, 0.0, 1.9 * G], [0.5 * G, 0.0, 1.2 * G]],
+        dtype=torch.float64,
+    )
+    r = attitude_reference(u, 0.0, tilt, lo, M)
+    # A vertical demand up to M flies as asked (a heavy follower braking a fall needs it; the
+    # earlier cap M cos(tilt_max) = 1.41 g left it 0.41 g of braking at most).
+    torch.testing.assert_close(r.u_p[0], u[0], rtol=0, atol=0)
+    # Beyond tan(tilt) u_z the horizontal part gets what |u_p| <= M leaves: sqrt(M^2 - u_z^2).
+    torch.testing.assert_close(r.u_p[1, 2], u[1, 2], rtol=0, atol=0)
+    torch.testing.assert_close(
+        r.u_p[1, 0],
+        torch.tensor(G * math.sqrt(4 - 1.9**2), dtype=torch.float64),
+        rtol=1e-14,
+        atol=0,
+    )
+    # Inside both limits: untouched.
+    torch.testing.assert_close(r.u_p[2], u[2], rtol=0, atol=0)
+    gen = torch.Generator().manual_seed(3)
+    w = torch.randn(4096, 3, generator=gen, dtype=torch.float64) * 3 * G
+    for knee in (None, 0.8):
+        r = attitude_reference(w, 0.0, tilt, lo, M, knee=knee)
+        assert torch.isfinite(r.theta_r).all(), knee
+        assert (r.u_z <= M * (1 + 1e-12)).all(), knee
+        tilt_of = torch.atan2(r.u_p[:, :2].norm(dim=-1), r.u_p[:, 2])
+        assert (tilt_of <= tilt + 1e-12).all(), knee
+    # At u_z = M (soft limit in rounding) no room is left and nothing is NaN.
+    r = attitude_reference(
+        torch.tensor([[1e3, 0.0, 1e12]], dtype=torch.float64), 0.0, tilt, lo, M, knee=0.8
+    )
+    assert torch.isfinite(r.u_p).all() and float(r.u_p[0, 0]) == 0.0
+
+
 def test_thrust_bound_caps_the_demand():
     ctl = cascade(prefilter=False, max_thrust=2.0 * G)
     gen = torch.Generator().manual_seed(13)

@@ -19,7 +19,7 @@ from torchcontain.irl import (
 F64 = torch.float64
 SETUPS = lq_setups()
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.xdist_group("gradient")]
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,7 @@ from torchcontain.sim.signals import SumOfSinusoids
 F64 = torch.float64
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.xdist_group("irl")]
 
 
 SETUPS = lq_setups()

@@ -24,7 +24,7 @@ from torchcontain.experiments.scenarios import paper_scenario
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.workflow.config import ExperimentConfig, load_config
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("model_free")]
 
 
 def _train(cfg, scenario):

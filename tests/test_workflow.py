@@ -38,7 +38,7 @@ from torchcontain.workflow.checkpoint import (
     save_checkpoint,
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("workflow")]
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = [sys.executable, "-m", "train.paper"]
@@ -555,6 +555,11 @@ def test_figures(workflow):
         img = matplotlib.image.imread(p)
         assert img.ndim == 3 and img.shape[0] > 50 and img.shape[1] > 50, (p, img.shape)
         assert np.ptp(img) > 0, f"{p} is blank"
+    # log.animation (default on): the learned flight, 1 s at 2x speed and 10 fps = 6 frames.
+    from PIL import Image
+
+    with Image.open(workflow["A"] / "figures" / "animation.gif") as gif:
+        assert gif.n_frames == 6
 
 
 # --------------------------------------------------------------------------- 5. errors, run dirs

@@ -89,11 +89,14 @@ def print_summary(metrics: dict) -> None:
     )
 
 
-def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | None = None) -> dict:
+def write_evaluation(
+    ev, run_dir, *, logger=None, step: int = 0, extra: dict | None = None, animation: bool = False
+) -> dict:
     """Write an :class:`~torchcontain.experiments.evaluation.Evaluation` into ``run_dir``:
     ``trajectories.npz`` (learned; every figure is drawn from it), ``trajectories_model_based.npz``,
-    ``figures/*.png`` and ``metrics.json`` (with ``extra`` merged in); logs ``eval/*`` scalars and
-    the figures when a logger is given. Returns the metrics written."""
+    ``figures/*.png`` (with ``animation``: ``figures/animation.gif`` of the learned flight too)
+    and ``metrics.json`` (with ``extra`` merged in); logs ``eval/*`` scalars and the figures when
+    a logger is given. Returns the metrics written."""
     from torchcontain.workflow.plotting import save_figures
 
     run_dir = Path(run_dir)
@@ -101,6 +104,9 @@ def write_evaluation(ev, run_dir, *, logger=None, step: int = 0, extra: dict | N
     np.savez_compressed(run_dir / "trajectories.npz", **ev.trajectories["learned"])
     np.savez_compressed(run_dir / "trajectories_model_based.npz", **ev.trajectories["model_based"])
     save_figures(ev.figures, run_dir / "figures")
+    if animation:
+        write_animation(ev.trajectories["learned"], run_dir / "figures" / "animation.gif",
+                        label="learned cascade")  # fmt: skip
     metrics = {**ev.metrics, **(extra or {})}
     if logger is not None:
         logger.scalars(
@@ -150,11 +156,13 @@ def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
     stderr and exit status 2 (argparse's status for bad usage), not a traceback."""
     from torchcontain.control.game import GammaTooSmallError
+    from torchcontain.experiments.cluster import ClusterError
     from torchcontain.irl.gradient import NonFiniteLossError
     from torchcontain.irl.solvers import RankDeficientError
     from torchcontain.sim.simulator import NonFiniteStateError
     from torchcontain.workflow.checkpoint import CheckpointError
     from torchcontain.workflow.config import ConfigError
+    from torchcontain.workflow.export import ExportError
 
     try:
         return main(argv)
@@ -165,6 +173,20 @@ def run_main(main, argv=None):
         RankDeficientError,
         NonFiniteStateError,
         NonFiniteLossError,
+        ExportError,
+        ClusterError,
     ) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def write_animation(traj, out, *, label: str, fps: float = 10.0, speed: float = 2.0):
+    """Render a flight (the arrays of ``trajectories.npz``) to ``out``; with no encoder for its
+    format, say so on stderr and return None (the scripts that fly write one by default)."""
+    from torchcontain.workflow.animation import animate, encoder_available, save_animation
+
+    if not encoder_available(out):
+        print(f"animation skipped: no encoder for {Path(out).suffix} on this machine "
+              f"(GIF needs Pillow, MP4 ffmpeg)", file=sys.stderr)  # fmt: skip
+        return None
+    return save_animation(animate(traj, fps=fps, speed=speed, label=label), out)

@@ -86,7 +86,9 @@ def main(argv=None) -> dict:
         progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
         strict=args.strict,
     )
-    metrics = write_evaluation(ev, run_dir, extra={"checkpoint": str(args.checkpoint)})
+    metrics = write_evaluation(
+        ev, run_dir, extra={"checkpoint": str(args.checkpoint)}, animation=cfg.log.animation
+    )
     if not cfg.log.quiet:
         print_summary(metrics)
         print(f"outputs in {run_dir}")

@@ -2,14 +2,16 @@
 
     python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
                                [--out DIR] [--seed S] [--chunk C] [--duration S] [--device D]
-                               [--quiet]
+                               [--ray [ADDRESS]] [--quiet]
 
 The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
 ``configs/montecarlo.yaml``: mass +-20 %, inertia +-30 %, starts in a 20 m cube, disturbance
 x[0, 3] with random phases); both cascades keep their nominal design. Writes ``worlds.csv``
 (one row a world: its draws and both cascades' metrics), ``summary.json`` (pass fractions with
 95 % Wilson intervals, percentiles, failures by kind), ``figures/`` (the claim metrics'
-empirical CDFs, the worst learned world's flight) and TensorBoard scalars.
+empirical CDFs, the worst learned world's flight and ``worst_world.gif``) and TensorBoard
+scalars. ``--ray`` flies the chunks on a Ray cluster's workers (one task a chunk) and merges
+them: the same rows as one process.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from torchcontain.experiments.montecarlo import monte_carlo
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.config import apply_overrides, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
-from train.common import load_policy_checkpoint, resolve_device, run_main
+from train.common import load_policy_checkpoint, resolve_device, run_main, write_animation
 
 DEFAULT_RANGES = Path(__file__).resolve().parents[1] / "configs" / "montecarlo.yaml"
 
@@ -57,6 +59,9 @@ def parse_args(argv=None):
         "--duration", type=float, default=None, help="flight time [s] (default sim.duration)"
     )
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="fly the chunks on Ray workers: a local instance (no ADDRESS), 'auto' "
+                        "or HOST:PORT of a running cluster (needs the ray extra)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     return p.parse_args(argv)
 
@@ -79,18 +84,29 @@ def main(argv=None) -> dict:
     cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
+    backend = None
+    if args.ray is not None:  # connect before anything is written or flown
+        from torchcontain.experiments.cluster import RayBackend
+
+        backend = RayBackend(None if args.ray == "local" else args.ray)
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
     run_dir = make_run_dir(out.parent, out.name)
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
-    res = monte_carlo(
-        cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
-        chunk=args.chunk, duration=args.duration,
-        progress=lambda done, total: bar.update(done - bar.n),
-    )  # fmt: skip
+    try:
+        res = monte_carlo(
+            cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
+            chunk=args.chunk, duration=args.duration,
+            progress=lambda done, total: bar.update(done - bar.n),
+            map_chunks=backend.map if backend else None,
+        )  # fmt: skip
+    finally:
+        if backend:
+            backend.close()
     bar.close()
     summary = {**res.summary, "seed": args.seed, "wall_s": time.perf_counter() - t0,
+               "backend": "ray" if backend else "process",
                "checkpoint": str(args.checkpoint)}  # fmt: skip
     write_csv(run_dir / "worlds.csv", res.rows)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -100,6 +116,10 @@ def main(argv=None) -> dict:
     (run_dir / "figures").mkdir(exist_ok=True)
     for name, fig in figs.items():
         fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
+    if cfg.log.animation and res.worst is not None:
+        cascade, world, traj = res.worst
+        write_animation(traj, run_dir / "figures" / "worst_world.gif",
+                        label=f"world {world}, {cascade} cascade")  # fmt: skip
     logger = RunLogger(run_dir)
     for c in ("learned", "model_based"):
         for key, s in summary[c].items():

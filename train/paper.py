@@ -189,7 +189,10 @@ def main(argv=None) -> dict:
     ev = evaluate_cascades(
         cfg, scenario, policies, estimates=trainer.estimates, progress=progress, strict=args.strict
     )
-    metrics = write_evaluation(ev, run_dir, logger=logger, step=trainer.global_step, extra=extra)
+    metrics = write_evaluation(
+        ev, run_dir, logger=logger, step=trainer.global_step, extra=extra,
+        animation=cfg.log.animation,
+    )  # fmt: skip
     logger.close()
     if not cfg.log.quiet:
         print_summary(metrics)

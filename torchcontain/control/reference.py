@@ -170,29 +170,35 @@ def _attitude_reference(
     if min_thrust is not None:
         uz, thrust_limited = _lower(uz, torch.as_tensor(min_thrust, **kw), knee)
     if max_thrust is not None:
-        # Vertical cap M cos(tilt_max): then the tilt limit alone keeps |u_p| <= M, and the
-        # horizontal authority at the cap is still tan(tilt_max) times the vertical part.
+        # Vertical priority: the vertical part may use the whole bound M (a follower that
+        # must brake a fall or carry more mass than nominal needs it); the horizontal part
+        # gets what the tilt limit and |u_p| <= M leave (D6).
         M = torch.as_tensor(max_thrust, **kw)
-        uz, hi = _upper(uz, M * math.cos(tilt_max) if tilt_max is not None else M, knee)
+        uz, hi = _upper(uz, M, knee)
         thrust_limited = thrust_limited | hi
     h2 = ux * ux + uy * uy
     pos = h2 > 0
     # Double-where: the sqrt is only differentiated where |h| > 0, so hover has finite rates.
     h_norm = torch.where(pos, torch.sqrt(torch.where(pos, h2, torch.ones_like(h2))), zero)
+    h_lim, over = h_norm, torch.zeros_like(pos)
     if tilt_max is not None:
         # The tilt angle (between u_p and e3) of the (limited) vertical part, limited.
         tau = torch.atan2(h_norm, uz)
         tau_lim, over = _upper(tau, torch.as_tensor(tilt_max, **kw), knee)
-        h_max = torch.tan(tau_lim) * uz
-    elif max_thrust is not None:
+        h_lim = torch.where(over, torch.tan(tau_lim) * uz, h_norm)
+    if max_thrust is not None:
         d = M * M - uz * uz
         dpos = d > 0
-        h_max = torch.where(dpos, torch.sqrt(torch.where(dpos, d, torch.ones_like(d))), zero)
-        over = h_norm > h_max
+        # At uz = M (a hard bound, or a soft one in rounding) no room is left: h = 0 there,
+        # and the soft limit is evaluated on a safe placeholder so no NaN is formed.
+        room = torch.sqrt(torch.where(dpos, d, torch.ones_like(d)))
+        h_soft, over_m = _upper(h_lim, room, knee)
+        h_lim = torch.where(dpos, h_soft, zero)
+        over = over | over_m | ~dpos
     if tilt_max is not None or max_thrust is not None:
         scale = torch.where(
             over & pos,
-            h_max / torch.where(pos, h_norm, torch.ones_like(h_norm)),
+            h_lim / torch.where(pos, h_norm, torch.ones_like(h_norm)),
             torch.ones_like(h2),
         )
         ux, uy = ux * scale, uy * scale
@@ -248,11 +254,12 @@ def attitude_reference(
     the four followers flip at the paper's initial conditions):
 
     1. thrust positivity: ``u_p,z <- max(u_p,z, min_thrust)``;
-    2. thrust bound (optional): ``u_p,z <- min(u_p,z, max_thrust cos(tilt_max))``;
+    2. thrust bound (optional): ``u_p,z <- min(u_p,z, max_thrust)``;
     3. tilt limit: if the angle between ``u_p`` and ``e3`` exceeds ``tilt_max``, the
-       horizontal part is scaled down to ``tan(tilt_max) u_p,z`` (without a tilt limit but
-       with a thrust bound: to ``sqrt(max_thrust^2 - u_p,z^2)``); the vertical part is kept
-       (altitude control has priority over horizontal motion). So ``|u_p| <= max_thrust``.
+       horizontal part is scaled down to ``tan(tilt_max) u_p,z``;
+    4. with a thrust bound, the horizontal part is further scaled down to
+       ``sqrt(max_thrust^2 - u_p,z^2)``. The vertical part is kept (altitude control has
+       priority over horizontal motion), and ``|u_p| <= max_thrust``.
 
     Parameters
     ----------
@@ -270,8 +277,7 @@ def attitude_reference(
         ``u_p = 0`` gives NaN).
     max_thrust : float, torch.Tensor or None
         Upper bound on ``|u_p|`` (units of ``u_p``), > ``min_thrust``; ``None`` (default): none.
-        The vertical part is capped at ``max_thrust cos(tilt_max)``; without a tilt limit the
-        horizontal cap ``sqrt(max_thrust^2 - u_p,z^2)`` is a hard one even with ``knee``.
+        The vertical part may use all of it; the horizontal part gets the rest (step 4).
     knee : float in (0, 1) or None
         ``None`` (default): hard limits (``min``/``max``, kinks at the limits). A number: each
         limit is C2-smooth, exact below ``knee`` times an upper limit (above ``limit / knee``

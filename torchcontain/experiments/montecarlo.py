@@ -9,6 +9,7 @@ drawn plant. Nothing is written here (``train.montecarlo`` writes the files).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,7 +23,14 @@ from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 
-__all__ = ["CASCADES", "MonteCarloResult", "monte_carlo", "summarize", "wilson_interval"]
+__all__ = [
+    "CASCADES",
+    "MonteCarloResult",
+    "monte_carlo",
+    "serial_map",
+    "summarize",
+    "wilson_interval",
+]
 
 CASCADES = ("learned", "model_based")
 _VEHICLE_SCALES = ("mass_scale", "inertia_scale", "k_omega_scale", "arm_scale", "k_tau_scale")
@@ -126,6 +134,49 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
+def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
+    """Worlds ``start .. start + c - 1`` under every design: ``(rows, worst)``, ``worst`` the
+    ``(position error, (cascade, world, trajectory))`` of the chunk's worst learned flight or
+    None. A module-level function of plain arguments, so a cluster worker can run it."""
+    worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
+    draws = worlds.notes["draws"]
+    flown = {
+        name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
+                  record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False)
+        for name, (pp, pa) in designs.items()
+    }  # fmt: skip
+    rows, worst = [], None
+    for w in range(c):
+        row = {"world": start + w}
+        for name, d in draws.items():
+            if name in ("A", "pinning"):
+                continue
+            v = d[w].cpu().numpy()
+            if v.ndim == 0:
+                row[name] = float(v)
+            else:  # e.g. inertia_scale[2,1]: follower 2, axis y
+                row.update(
+                    {f"{name}[{','.join(map(str, i))}]": float(v[i]) for i in np.ndindex(v.shape)}
+                )
+        for name in CASCADES:
+            traj = flown[name][w]
+            m = world_metrics(traj)
+            row.update({f"{name}/{k}": m[k] for k in METRIC_KEYS})
+            row[f"{name}/failure"] = _failure(traj, m)
+            err = m["position_error_max_m_after_7s"]
+            err = err if np.isfinite(err) else math.inf
+            if name == "learned" and "nonfinite" not in traj and (worst is None or err > worst[0]):
+                worst = (err, (name, start + w, traj))
+        rows.append(row)
+    return rows, worst
+
+
+def serial_map(fn, tasks):
+    """``fn(*task)`` for every task, in order, in this process (the default chunk map)."""
+    for task in tasks:
+        yield fn(*task)
+
+
 def monte_carlo(
     cfg,
     nominal: Scenario,
@@ -137,6 +188,7 @@ def monte_carlo(
     chunk: int = 64,
     duration: float | None = None,
     progress: Callable[[int, int], None] | None = None,
+    map_chunks: Callable | None = None,
 ) -> MonteCarloResult:
     """Fly worlds ``0 .. n_worlds - 1`` of ``seed`` under both cascades.
 
@@ -153,6 +205,11 @@ def monte_carlo(
         beyond the integrator's accuracy (D32).
     progress : callable, optional
         ``progress(done, total)`` after every chunk.
+    map_chunks : callable, optional
+        ``map_chunks(fn, tasks)`` yields ``fn(*task)`` for every task in order; default
+        :func:`serial_map` (this process). :class:`~torchcontain.experiments.cluster.RayBackend`
+        runs the chunks on a Ray cluster's workers. The chunks and their seeds are the same
+        either way, so the rows are too.
     """
     from torchcontain.experiments.trainer import estimates_b_p_hat
 
@@ -168,47 +225,13 @@ def monte_carlo(
         "learned": (policies["position"], policies["attitude"]),
         "model_based": (LinearPolicy(K["position"]), LinearPolicy(K["attitude"])),
     }
-    rows, worst, worst_err = [], None, -math.inf
-    for start in range(0, n_worlds, chunk):
-        c = min(chunk, n_worlds - start)
-        worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
-        draws = worlds.notes["draws"]
-        flown = {
-            name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
-                      record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False)
-            for name, (pp, pa) in designs.items()
-        }  # fmt: skip
-        for w in range(c):
-            row = {"world": start + w}
-            for name, d in draws.items():
-                if name in ("A", "pinning"):
-                    continue
-                v = d[w].cpu().numpy()
-                if v.ndim == 0:
-                    row[name] = float(v)
-                else:  # e.g. inertia_scale[2,1]: follower 2, axis y
-                    row.update(
-                        {
-                            f"{name}[{','.join(map(str, i))}]": float(v[i])
-                            for i in np.ndindex(v.shape)
-                        }
-                    )
-            for name in CASCADES:
-                traj = flown[name][w]
-                m = world_metrics(traj)
-                row.update({f"{name}/{k}": m[k] for k in METRIC_KEYS})
-                row[f"{name}/failure"] = _failure(traj, m)
-                err = m["position_error_max_m_after_7s"]
-                if (
-                    name == "learned"
-                    and (not np.isfinite(err) or err > worst_err)
-                    and "nonfinite" not in traj
-                ):
-                    worst_err, worst = (
-                        (err if np.isfinite(err) else math.inf),
-                        (name, start + w, traj),
-                    )
-            rows.append(row)
+    tasks = [(start, min(chunk, n_worlds - start)) for start in range(0, n_worlds, chunk)]
+    fn = functools.partial(_fly_chunk, cfg, nominal, designs, b_hat, seed, duration)
+    rows, worst = [], None
+    for part, part_worst in (map_chunks or serial_map)(fn, tasks):
+        rows.extend(part)
+        if part_worst is not None and (worst is None or part_worst[0] > worst[0]):
+            worst = part_worst
         if progress:
-            progress(start + c, n_worlds)
-    return MonteCarloResult(rows, summarize(rows), worst)
+            progress(len(rows), n_worlds)
+    return MonteCarloResult(rows, summarize(rows), None if worst is None else worst[1])

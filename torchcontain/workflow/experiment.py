@@ -522,17 +522,16 @@ class ControlConfig:
             )
         if self.max_thrust_fraction is not None:
             check_range(prefix + "max_thrust_fraction", self.max_thrust_fraction, 1.0, lo_open=True)
-            # Hover must lie below the (soft) vertical cap max_thrust cos(tilt_max), or the
-            # vehicle cannot hold altitude.
+            # Hover must lie below where the (soft) vertical cap starts, or the vehicle
+            # cannot hold altitude.
             cap = self.max_thrust_fraction * (
-                math.cos(math.radians(self.tilt_max_deg)) if self.tilt_max_deg is not None else 1.0
+                self.limit_knee if self.limit_knee is not None else 1.0
             )
-            cap *= self.limit_knee if self.limit_knee is not None else 1.0
             if cap < 1.0:
                 raise ConfigError(
                     f"{prefix}max_thrust_fraction: the vertical cap max_thrust_fraction * "
-                    f"cos(tilt_max_deg) * limit_knee = {cap:.3g} is below hover (1): the vehicle "
-                    f"could not hold altitude; got max_thrust_fraction = {self.max_thrust_fraction}"
+                    f"limit_knee = {cap:.3g} is below hover (1): the vehicle could not hold "
+                    f"altitude; got max_thrust_fraction = {self.max_thrust_fraction}"
                 )
         if self.limit_knee is not None:
             check_range(
@@ -885,6 +884,12 @@ class LogConfig:
     )
     progress: bool = param(
         True, "progress bars on long loops (off anyway when quiet or stderr is not a terminal)", ""
+    )
+    animation: bool = param(
+        True,
+        "write figures/animation.gif of the learned flight (train.paper, train.evaluate; "
+        "train.montecarlo: its worst world); skipped with a message when no encoder is found",
+        "",
     )
 
     def validate(self, prefix: str = "") -> None:

@@ -1,0 +1,80 @@
+"""The Ray backend of the Monte Carlo: a local instance with 2 workers gives the single-process
+rows; a missing extra or a cluster address that does not answer is a clear error before any
+flight."""
+
+from __future__ import annotations
+
+import builtins
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchcontain.experiments.cluster import ClusterError, RayBackend
+from torchcontain.experiments.montecarlo import monte_carlo
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.workflow.config import apply_overrides
+from train.common import load_policy_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+CKPT = str(ROOT / "checkpoints" / "paper.pt")
+
+pytestmark = pytest.mark.xdist_group("ray")
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b, equal_nan=True)
+    return a == b
+
+
+@pytest.mark.slow
+def test_ray_workers_give_the_single_process_rows():
+    pytest.importorskip("ray")
+    payload, cfg, policies = load_policy_checkpoint(CKPT, "cpu")
+    cfg = apply_overrides(cfg, [], path=ROOT / "configs" / "montecarlo.yaml")
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    kw = dict(seed=3, chunk=2, duration=0.2)
+    alone = monte_carlo(cfg, nominal, policies, payload["estimates"], 4, **kw)
+    seen = []
+    with RayBackend(None, num_cpus=2) as ray_backend:
+        merged = monte_carlo(
+            cfg, nominal, policies, payload["estimates"], 4, **kw,
+            map_chunks=ray_backend.map, progress=lambda done, total: seen.append(done),
+        )  # fmt: skip
+    assert seen == [2, 4]
+    assert [r["world"] for r in merged.rows] == [0, 1, 2, 3]
+    # The same chunks fly the same worlds with the same code: equal rows, bit for bit.
+    for a, b in zip(alone.rows, merged.rows, strict=True):
+        assert a.keys() == b.keys()
+        bad = [k for k in a if not _same(a[k], b[k])]
+        assert not bad, {k: (a[k], b[k]) for k in bad}
+    assert merged.worst[1] == alone.worst[1]
+
+
+def test_an_address_that_does_not_answer_fails_before_any_flight(tmp_path):
+    pytest.importorskip("ray")
+    from train.montecarlo import main
+
+    out = tmp_path / "mc"
+    with pytest.raises(ClusterError, match=r"Ray address 127\.0\.0\.1:9 does not answer within"):
+        main(["--checkpoint", CKPT, "--worlds", "2", "--out", str(out), "--ray", "127.0.0.1:9"])
+    assert not out.exists()
+    with pytest.raises(ClusterError, match="expected HOST:PORT"):
+        RayBackend("nowhere")
+
+
+def test_without_the_extra_the_backend_says_how_to_install_it(monkeypatch):
+    real = builtins.__import__
+
+    def no_ray(name, *a, **k):
+        if name == "ray":
+            raise ImportError("No module named 'ray'")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(ClusterError, match=r"pip install -e '\.\[ray\]'"):
+        RayBackend()

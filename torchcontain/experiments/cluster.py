@@ -1,0 +1,96 @@
+"""Run a Monte Carlo's chunks on a Ray cluster (the ``ray`` extra: ``pip install -e '.[ray]'``).
+
+:class:`RayBackend` connects to a running cluster (``address="auto"`` or ``"HOST:PORT"``) or
+starts a local instance (``address=None``), and its :meth:`~RayBackend.map` is the
+``map_chunks`` of :func:`~torchcontain.experiments.montecarlo.monte_carlo`: every chunk is one
+Ray task (one CPU, so torch runs one thread in it), the chunk function and its arguments go to
+the object store once, and the results come back in chunk order. Each chunk draws and flies
+the same worlds as in a single process, so the merged rows are the same.
+"""
+
+from __future__ import annotations
+
+import socket
+
+__all__ = ["ClusterError", "RayBackend"]
+
+#: Seconds to wait for a cluster address to accept a connection before giving up.
+CONNECT_TIMEOUT_S = 5.0
+
+
+class ClusterError(RuntimeError):
+    """Ray missing, or a cluster address that does not answer."""
+
+
+def _probe(address: str, timeout: float) -> None:
+    """Fail fast on an address nothing listens on (``ray.init`` itself retries for minutes)."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ClusterError(f"Ray address {address!r}: expected HOST:PORT, 'auto' or none (local)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ClusterError(
+            f"Ray address {address} does not answer within {timeout:g} s ({e}); is the "
+            f"cluster up (`ray start --head`)?"
+        ) from None
+
+
+class RayBackend:
+    """A Ray connection whose :meth:`map` runs tasks on the cluster's workers.
+
+    Parameters
+    ----------
+    address : str or None
+        ``None``: start a local Ray instance (``num_cpus`` workers, default every core);
+        ``"auto"``: the cluster this machine is part of; ``"HOST:PORT"``: that cluster's head
+        (checked to answer within :data:`CONNECT_TIMEOUT_S` before Ray is asked).
+    num_cpus : int, optional
+        CPUs of a local instance (ignored when connecting to a cluster).
+
+    Use as a context manager: the connection (and a local instance) ends on exit.
+    """
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise ClusterError(
+                "the Ray backend needs the ray extra: pip install -e '.[ray]'"
+            ) from None
+        if address not in (None, "auto"):
+            _probe(address, CONNECT_TIMEOUT_S)
+        self._ray = ray
+        kw = {"num_cpus": num_cpus} if address is None else {}
+        try:
+            ray.init(
+                address=address,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+                **kw,
+            )
+        except ConnectionError as e:
+            raise ClusterError(f"Ray address {address!r}: {e}") from None
+
+    def map(self, fn, tasks):
+        """``fn(*task)`` for every task on the cluster, yielded in task order."""
+        ray = self._ray
+        fn_ref = ray.put(fn)
+        run = ray.remote(num_cpus=1)(_call)
+        refs = [run.remote(fn_ref, *task) for task in tasks]
+        for ref in refs:
+            yield ray.get(ref)
+
+    def close(self) -> None:
+        self._ray.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _call(fn, *args):
+    return fn(*args)

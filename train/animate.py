@@ -1,0 +1,67 @@
+"""Animate a run's flight: the 3D team, the leaders' hull, the observers' references, trails.
+
+    python -m train.animate RUN_DIR [--out FILE.gif|FILE.mp4] [--fps F] [--speed S]
+                            [--model-based]
+
+Reads ``RUN_DIR/trajectories.npz`` (``--model-based``: ``trajectories_model_based.npz``), as
+written by ``train.paper`` and ``train.evaluate`` (which also write the learned flight's
+animation by default, ``log.animation``), and writes ``RUN_DIR/figures/animation.gif`` unless ``--out`` says otherwise (``.mp4`` needs
+ffmpeg). An existing file is never overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from torchcontain.workflow.animation import (
+    AnimationError,
+    animate,
+    encoder_available,
+    save_animation,
+)
+from train.common import run_main
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        prog="python -m train.animate", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("run_dir", help="run directory holding trajectories.npz")
+    p.add_argument(
+        "--out", default=None, help="output file (default RUN_DIR/figures/animation.gif)"
+    )
+    p.add_argument("--fps", type=float, default=10.0, help="frames per second of the file")
+    p.add_argument("--speed", type=float, default=2.0, help="seconds of flight per second shown")
+    p.add_argument("--model-based", action="store_true", help="the model-based cascade's flight")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> Path:
+    args = parse_args(argv)
+    run_dir = Path(args.run_dir)
+    src = run_dir / ("trajectories_model_based.npz" if args.model_based else "trajectories.npz")
+    out = Path(args.out) if args.out else run_dir / "figures" / "animation.gif"
+    if not src.is_file():
+        sys.exit(f"error: {src}: no such file (a run directory of train.paper or train.evaluate?)")
+    if out.exists():
+        sys.exit(f"error: --out: {out} exists; choose another name (nothing is overwritten)")
+    if not encoder_available(out):
+        sys.exit(f"error: --out: no encoder for {out.suffix!r} here (.gif: Pillow, .mp4: ffmpeg)")
+    with np.load(src) as z:
+        traj = {k: z[k] for k in z.files}
+    label = "model-based cascade" if args.model_based else "learned cascade"
+    try:
+        anim = animate(traj, fps=args.fps, speed=args.speed, label=label)
+        save_animation(anim, out)
+    except AnimationError as e:
+        sys.exit(f"error: {e}")
+    print(f"wrote {out}")
+    return out
+
+
+if __name__ == "__main__":
+    run_main(main)
