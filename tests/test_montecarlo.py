@@ -53,15 +53,18 @@ def test_summary_counts_a_failed_flight_as_the_worst():
 def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_path, capsys):
     from train.montecarlo import main
 
-    def run(name, chunk):
+    def run(name, chunk, first=0):
         out = tmp_path / name
-        s = main(["--checkpoint", CKPT, "--worlds", "2", "--chunk", str(chunk), "--duration", "0.3",
-                  "--out", str(out), "--seed", "4", "--quiet"])  # fmt: skip
+        s = main(["--checkpoint", CKPT, "--worlds", str(2 - first), "--chunk", str(chunk),
+                  "--duration", "0.3", "--out", str(out), "--seed", "4", "--quiet",
+                  "--first", str(first)])  # fmt: skip
         with open(out / "worlds.csv") as f:
             return s, list(csv.DictReader(f)), out
 
     s2, rows2, out = run("chunk1", 1)
     s3, rows3, _ = run("chunk2", 2)
+    _, rows_first, _ = run("first1", 1, first=1)  # world 1 alone: the same world
+    assert rows_first == rows2[1:]
     assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
     assert json.loads((out / "summary.json").read_text())["seed"] == 4
     assert (out / "figures" / "claims_ecdf.png").stat().st_size > 10_000
@@ -78,6 +81,8 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_p
                     key
                 )
     assert float(rows2[0]["mass_scale[0]"]) != float(rows2[1]["mass_scale[0]"])
+    with pytest.raises(SystemExit, match="--first: expected an integer >= 0"):
+        main(["--checkpoint", CKPT, "--worlds", "1", "--first", "-1", "--out", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
         main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
     with pytest.raises(ValueError, match=r"^scenario\.n_followers: the \w+ policy is for 4"):

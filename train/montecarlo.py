@@ -1,8 +1,8 @@
 """Fly a checkpoint's learned cascade and the model-based one on N randomised worlds.
 
     python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
-                               [--out DIR] [--seed S] [--chunk C] [--duration S] [--device D]
-                               [--ray [ADDRESS]] [--quiet]
+                               [--out DIR] [--seed S] [--first K] [--chunk C] [--duration S]
+                               [--device D] [--ray [ADDRESS]] [--quiet]
 
 The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
 ``configs/montecarlo.yaml``: mass +-20 %, inertia +-30 %, starts in a 20 m cube, disturbance
@@ -54,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument(
         "--seed", type=int, default=0, help="world seed: world k of seed S is always the same"
     )
+    p.add_argument("--first", type=int, default=0,
+                   help="index of the first world: worlds FIRST .. FIRST+N-1 (default 0)")  # fmt: skip
     p.add_argument("--chunk", type=int, default=64, help="worlds per batched rollout (memory)")
     p.add_argument(
         "--duration", type=float, default=None, help="flight time [s] (default sim.duration)"
@@ -77,6 +79,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.worlds < 1:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
+    if args.first < 0:
+        sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
     if args.chunk < 1:
         sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
     device = resolve_device(args.device) if args.device else "cpu"
@@ -99,13 +103,13 @@ def main(argv=None) -> dict:
             cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
             chunk=args.chunk, duration=args.duration,
             progress=lambda done, total: bar.update(done - bar.n),
-            map_chunks=backend.map if backend else None,
+            map_chunks=backend.map if backend else None, first=args.first,
         )  # fmt: skip
     finally:
         if backend:
             backend.close()
     bar.close()
-    summary = {**res.summary, "seed": args.seed, "wall_s": time.perf_counter() - t0,
+    summary = {**res.summary, "seed": args.seed, "first": args.first, "wall_s": time.perf_counter() - t0,
                "backend": "ray" if backend else "process",
                "checkpoint": str(args.checkpoint)}  # fmt: skip
     write_csv(run_dir / "worlds.csv", res.rows)

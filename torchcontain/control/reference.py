@@ -72,9 +72,10 @@ class AttitudeReference(NamedTuple):
         The virtual input after the limits (thrust positivity, thrust bound, tilt);
         ``u_z R e3 = u_p``.
     saturated : torch.Tensor, shape (..., 2)
-        0/1 flags (dtype of ``u_p``): ``[..., 0]`` a thrust limit (lower or upper) was active,
-        ``[..., 1]`` the tilt limit was active; with smooth limits (``knee``) a flag marks the
-        region beyond the knee.
+        0/1 flags (dtype of ``u_p``): ``[..., 0]`` a limit of the vertical part (lower or
+        upper) was active, ``[..., 1]`` the horizontal part was limited (the tilt limit, or the
+        room ``sqrt(max_thrust^2 - u_p,z^2)`` the thrust bound leaves); with smooth limits
+        (``knee``) a flag marks the region beyond the knee.
     """
 
     theta_r: torch.Tensor

@@ -189,8 +189,9 @@ def monte_carlo(
     duration: float | None = None,
     progress: Callable[[int, int], None] | None = None,
     map_chunks: Callable | None = None,
+    first: int = 0,
 ) -> MonteCarloResult:
-    """Fly worlds ``0 .. n_worlds - 1`` of ``seed`` under both cascades.
+    """Fly worlds ``first .. first + n_worlds - 1`` of ``seed`` under both cascades.
 
     Parameters
     ----------
@@ -205,6 +206,9 @@ def monte_carlo(
         beyond the integrator's accuracy (D32).
     progress : callable, optional
         ``progress(done, total)`` after every chunk.
+    first : int
+        Index of the first world (world ``k`` of a seed is the same world in any run, so
+        ``first`` extends an earlier run or flies one world of it again).
     map_chunks : callable, optional
         ``map_chunks(fn, tasks)`` yields ``fn(*task)`` for every task in order; default
         :func:`serial_map` (this process). :class:`~torchcontain.experiments.cluster.RayBackend`
@@ -216,6 +220,8 @@ def monte_carlo(
     for name, v in (("n_worlds", n_worlds), ("chunk", chunk)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ValueError(f"first: expected an integer >= 0, got {first!r}")
     check_team(policies, nominal, cfg.learner)
     duration = cfg.sim.duration if duration is None else float(duration)
     kw = dict(dtype=nominal.followers0.dtype, device=nominal.followers0.device)
@@ -225,7 +231,8 @@ def monte_carlo(
         "learned": (policies["position"], policies["attitude"]),
         "model_based": (LinearPolicy(K["position"]), LinearPolicy(K["attitude"])),
     }
-    tasks = [(start, min(chunk, n_worlds - start)) for start in range(0, n_worlds, chunk)]
+    end = first + n_worlds
+    tasks = [(start, min(chunk, end - start)) for start in range(first, end, chunk)]
     fn = functools.partial(_fly_chunk, cfg, nominal, designs, b_hat, seed, duration)
     rows, worst = [], None
     for part, part_worst in (map_chunks or serial_map)(fn, tasks):
