@@ -91,9 +91,21 @@ def test_another_plant_is_learned_from_its_own_data(mixed_run):
     assert _rel(P_learned[OTHER_F][rate], P_true[PAPER_F][rate]) > 0.5
 
 
-def test_vehicle_numbers_do_not_leak(monkeypatch):
+#: The integral-action channels (D38): 99 unknowns per learner, so >= 99 intervals.
+INTEGRAL = [
+    "learner.position.integral_weight=17",
+    "learner.attitude.integral_weight=900",
+    "learner.attitude.n_intervals=112",
+    "learner.position.n_intervals=104",
+]
+
+
+@pytest.mark.parametrize("channels", ["paper", "integral"])
+def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
     """Bit-equal weights whether or not the code could read the true vehicle numbers (a small
-    configuration: bit-equality does not need accuracy, >= 57 intervals per learner do)."""
+    configuration: bit-equality does not need accuracy, >= 57 intervals per learner do), for
+    the paper's channels and for the integral-action ones (whose integrals are controller
+    states, not vehicle numbers)."""
     cfg = load_config(
         ExperimentConfig,
         None,
@@ -107,7 +119,8 @@ def test_vehicle_numbers_do_not_leak(monkeypatch):
             "learner.position.episodes=4",
             "learner.position.warmup_s=0.2",
             "learner.position.max_iterations=3",
-        ],
+        ]
+        + (INTEGRAL if channels == "integral" else []),
     )
     sc = paper_scenario()
     truth = sc.params
@@ -153,3 +166,5 @@ def test_vehicle_numbers_do_not_leak(monkeypatch):
     assert torch.equal(base["estimates"]["b_p_hat"], leaky["estimates"]["b_p_hat"])
     for key, v in base_flight.items():
         assert (v == leaky_flight[key]).all(), key
+    n = base["policies"]["position"]["actor"]["weight"].shape[-1]
+    assert n == (9 if channels == "integral" else 6)
