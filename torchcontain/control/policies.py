@@ -11,7 +11,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["LinearPolicy", "WorldPolicies"]
+__all__ = ["CHANNEL_STATE_SIZES", "LinearPolicy", "WorldPolicies"]
+
+#: Sizes of a learned channel's state: ``[e; e_dot]`` (6, the paper's) or ``[e; e_dot; eta]``
+#: (9, integral action, D38).
+CHANNEL_STATE_SIZES = (6, 9)
 
 
 class LinearPolicy(nn.Module):

@@ -8,6 +8,7 @@ import math
 import torch
 
 from torchcontain.control.cascade import CascadeController
+from torchcontain.control.policies import CHANNEL_STATE_SIZES
 from torchcontain.control.prefilter import ReferencePrefilter
 from torchcontain.control.reference import ObserverReference
 from torchcontain.experiments.scenarios import Scenario
@@ -124,7 +125,7 @@ def _takes_integral(name: str, policy) -> bool:
             f"make_cascade: {name} must say the size of the state it takes (an attribute n, "
             f"as LinearPolicy and WorldPolicies have)"
         )
-    if n not in (N_DELTA, N_DELTA + 3):
+    if n not in CHANNEL_STATE_SIZES:
         raise ValueError(
             f"make_cascade: {name} takes {n} states, expected {N_DELTA} ([e; e_dot]) or "
             f"{N_DELTA + 3} ([e; e_dot; eta], integral action)"

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import torch
 
-from torchcontain.control.policies import LinearPolicy
+from torchcontain.control.policies import CHANNEL_STATE_SIZES, LinearPolicy
 from torchcontain.experiments.builders import N_DELTA, N_INPUT, initial_gain
 from torchcontain.experiments.collection import (
     collect_attitude_data,
@@ -354,7 +354,7 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
                 f"checkpoint: no learned {c} policy (policies.{c}.actor); was training finished?"
             )
         n_f, n = sd["actor"]["weight"].shape[0], sd["actor"]["weight"].shape[-1]
-        if n not in (N_DELTA, N_DELTA + 3):
+        if n not in CHANNEL_STATE_SIZES:
             raise CheckpointError(
                 f"checkpoint: policies.{c}.actor takes {n} states, expected {N_DELTA} or "
                 f"{N_DELTA + 3} (integral action)"

@@ -36,7 +36,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchcontain.control.policies import LinearPolicy
+from torchcontain.control.policies import CHANNEL_STATE_SIZES, LinearPolicy
 
 __all__ = [
     "FORMAT",
@@ -150,8 +150,8 @@ def policy_json(policies: dict, b_p_hat: torch.Tensor, control: dict, library_ve
 
 def load_policy_json(path, dtype=torch.float64, device=None) -> tuple[dict, torch.Tensor, dict]:
     """``(policies, b_p_hat, control)`` of a JSON policy file: ``LinearPolicy`` per channel,
-    ``b_p_hat`` (n_f,), the control configuration as a dict. Raises :class:`ExportError`
-    naming the file and the problem."""
+    ``b_p_hat`` (n_f,), the control configuration as a dict (``from_dict(ControlConfig, .)``
+    checks it). Raises :class:`ExportError` naming the file and the problem."""
     path = Path(path)
     try:
         obj = json.loads(path.read_text())
@@ -174,13 +174,19 @@ def load_policy_json(path, dtype=torch.float64, device=None) -> tuple[dict, torc
             raise ExportError(
                 f"{path}: channels.{c}.K missing or not a numeric array ({e})"
             ) from None
-        if K.ndim != 3 or K.shape[1] != 3 or K.shape[2] not in (6, 9):
+        if K.ndim != 3 or K.shape[1] != 3 or K.shape[2] not in CHANNEL_STATE_SIZES:
             raise ExportError(
                 f"{path}: channels.{c}.K must have shape (n_f, 3, 6) or (n_f, 3, 9), "
                 f"got {tuple(K.shape)}"
             )
-        policies[c] = LinearPolicy(K)
-    b = torch.tensor(obj.get("b_p_hat", []), dtype=dtype, device=device).reshape(-1)
+        try:
+            policies[c] = LinearPolicy(K)
+        except ValueError as e:  # NaN or Inf
+            raise ExportError(f"{path}: channels.{c}.K: {e}") from None
+    try:
+        b = torch.tensor(obj.get("b_p_hat", []), dtype=dtype, device=device).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"{path}: b_p_hat is not a numeric array ({e})") from None
     n_f = policies["position"].K.shape[0]
     if policies["attitude"].K.shape[0] != n_f or b.numel() != n_f or not math.isfinite(b.sum()):
         raise ExportError(
