@@ -84,6 +84,8 @@ def main(argv=None) -> dict:
     if args.chunk < 1:
         sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
     device = resolve_device(args.device) if args.device else "cpu"
+    if args.ray is not None and not device.startswith("cpu"):
+        sys.exit(f"error: --ray flies every chunk on one worker CPU; drop --device {device}")
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
