@@ -5,8 +5,8 @@ import os
 import pytest
 import torch
 
-# Under pytest-xdist (the README's test command runs two workers) each worker gets its share
-# of the cores: two workers with two OpenMP threads each on a 2-core machine would fight.
+# Under pytest-xdist (the README's test command runs one worker per core) each worker gets
+# its share of the cores: two workers of two OpenMP threads each on 2 cores would fight.
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     _share = (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])
     torch.set_num_threads(max(1, _share))
