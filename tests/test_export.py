@@ -78,9 +78,10 @@ def test_onnx_policy_matches_the_torch_policy_under_onnxruntime(tmp_path, robust
         nu, u = sess.run(None, {"delta_position": dp.numpy(), "delta_attitude": da.numpy()})
         for got, pol, x in ((nu, policies["position"], dp), (u, policies["attitude"], da)):
             want = pol(x).numpy()
-            # float64 dot products of 9 terms in another order: a few ulps of the largest term.
+            # float64 dot products of 9 terms in another order: a few ulps of the largest term
+            # (measured up to 3.0e-16 of it).
             scale = (pol.K.abs().unsqueeze(0) * x.abs().unsqueeze(-2)).amax().item()
-            assert np.abs(got - want).max() <= 1e-14 * scale
+            assert np.abs(got - want).max() <= 3e-15 * scale
 
 
 def test_onnx_export_without_the_extra_is_a_clear_error(monkeypatch, robust):
