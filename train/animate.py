@@ -23,7 +23,7 @@ from torchcontain.workflow.animation import (
     encoder_available,
     save_animation,
 )
-from train.common import run_main
+from train.common import ANIMATION_FPS, ANIMATION_SPEED, run_main
 
 
 def parse_args(argv=None):
@@ -34,8 +34,10 @@ def parse_args(argv=None):
     p.add_argument(
         "--out", default=None, help="output file (default RUN_DIR/figures/animation.gif)"
     )
-    p.add_argument("--fps", type=float, default=10.0, help="frames per second of the file")
-    p.add_argument("--speed", type=float, default=2.0, help="seconds of flight per second shown")
+    p.add_argument("--fps", type=float, default=ANIMATION_FPS, help="frames per second of the file")
+    p.add_argument(
+        "--speed", type=float, default=ANIMATION_SPEED, help="seconds of flight per second shown"
+    )
     p.add_argument("--model-based", action="store_true", help="the model-based cascade's flight")
     return p.parse_args(argv)
 

@@ -180,7 +180,13 @@ def run_main(main, argv=None):
         raise SystemExit(2) from None
 
 
-def write_animation(traj, out, *, label: str, fps: float = 10.0, speed: float = 2.0):
+#: Frame rate [1/s] and playback speed (s of flight per s shown) of the scripts' animations.
+ANIMATION_FPS, ANIMATION_SPEED = 10.0, 2.0
+
+
+def write_animation(
+    traj, out, *, label: str, fps: float = ANIMATION_FPS, speed: float = ANIMATION_SPEED
+):
     """Render a flight (the arrays of ``trajectories.npz``) to ``out``; with no encoder for its
     format, say so on stderr and return None (the scripts that fly write one by default)."""
     from torchcontain.workflow.animation import animate, encoder_available, save_animation

@@ -125,12 +125,13 @@ def _takes_integral(name: str, policy) -> bool:
             f"make_cascade: {name} must say the size of the state it takes (an attribute n, "
             f"as LinearPolicy and WorldPolicies have)"
         )
+    paper, integral = CHANNEL_STATE_SIZES
     if n not in CHANNEL_STATE_SIZES:
         raise ValueError(
-            f"make_cascade: {name} takes {n} states, expected {N_DELTA} ([e; e_dot]) or "
-            f"{N_DELTA + 3} ([e; e_dot; eta], integral action)"
+            f"make_cascade: {name} takes {n} states, expected {paper} ([e; e_dot]) or "
+            f"{integral} ([e; e_dot; eta], integral action)"
         )
-    return n == N_DELTA + 3
+    return n == integral
 
 
 def plant_controller(scenario: Scenario, controller):

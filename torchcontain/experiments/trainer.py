@@ -356,8 +356,8 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
         n_f, n = sd["actor"]["weight"].shape[0], sd["actor"]["weight"].shape[-1]
         if n not in CHANNEL_STATE_SIZES:
             raise CheckpointError(
-                f"checkpoint: policies.{c}.actor takes {n} states, expected {N_DELTA} or "
-                f"{N_DELTA + 3} (integral action)"
+                f"checkpoint: policies.{c}.actor takes {n} states, expected "
+                f"{CHANNEL_STATE_SIZES[0]} or {CHANNEL_STATE_SIZES[1]} (integral action)"
             )
         actor = make_approximators(n_f, dtype=dtype, device=device, n_state=n)["actor"]
         # Per-learner normalisation buffers get their (n_f, .) shape from a fit; the values
