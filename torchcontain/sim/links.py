@@ -61,6 +61,15 @@ class LinkLoss:
             )
         return n
 
+    def restart_worlds(self, mask: torch.Tensor, xi: torch.Tensor, zeta: torch.Tensor) -> None:
+        """The worlds of ``mask`` (W,) start a new flight at observers ``xi`` (W, n_f, 6) and
+        leaders ``zeta`` (W, n_l, 6): a link that is down holds those values, not the last
+        flight's."""
+        if self._index is None:
+            return
+        live = torch.cat([xi, zeta], 1).unsqueeze(1).expand_as(self._held)
+        self._held = torch.where(mask.view(-1, 1, 1, 1), live, self._held)
+
     def begin_step(self, k: int, dt: float, A, pinning, xi, zeta):
         """This step's ``(A_up, pinning_up, degree, held)``: the weights of the links that are up
         (W, n_f, .), the full in-degree (W, n_f, 1) and ``sum`` of the weights times the held

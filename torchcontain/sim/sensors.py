@@ -99,6 +99,12 @@ class Sensors:
         else:
             self._held = (None, noise if noisy else None)
 
+    def restart_worlds(self, mask: torch.Tensor, followers: torch.Tensor) -> None:
+        """The worlds of ``mask`` (W,) start a new flight at ``followers`` (W, n_f, 12): their
+        delay line holds that state (a vehicle put down does not remember its last flight)."""
+        m = mask.view(-1, 1, 1)
+        self._history = {k: torch.where(m, followers, h) for k, h in self._history.items()}
+
     def measure(self, followers: torch.Tensor) -> torch.Tensor:
         """The measured states for the current step, shaped like ``followers`` (W', n_f, 12),
         ``W'`` a multiple of the sampled batch (an integrator's copies)."""

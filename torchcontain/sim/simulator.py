@@ -76,6 +76,12 @@ class TeamSimulator(TeamDynamics):
         ``"radau5"``: simplified-Newton iterations per step (fixed, so that a compiled step
         has no data-dependent control flow). 3 is measured converged on the paper's flight:
         1.4e-7 deg from 4 iterations, where 2 leave 2.4e-3 deg (D27).
+    max_halvings : int, optional
+        ``"radau5"``: how often a step whose Newton iteration has not converged may be halved
+        (default :attr:`RADAU_MAX_HALVINGS`, 10). The halving is batched, so one world that
+        leaves the model's accurate range (a vehicle flipping) makes the whole batch take up to
+        ``2**max_halvings`` substeps per step; an environment that restarts such worlds anyway
+        caps it lower (D39).
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded

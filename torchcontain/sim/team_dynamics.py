@@ -90,6 +90,7 @@ class TeamDynamics:
         compile: bool | str = False,
         exogenous_substeps: int = 1,
         newton_iterations: int = 3,
+        max_halvings: int | None = None,
         links=None,
         sensors=None,
     ):
@@ -169,6 +170,16 @@ class TeamDynamics:
         self._compile = compile
         self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
+        if max_halvings is not None:  # else the class's RADAU_MAX_HALVINGS
+            if (
+                isinstance(max_halvings, bool)
+                or not isinstance(max_halvings, int)
+                or max_halvings < 0
+            ):
+                raise ValueError(
+                    f"TeamSimulator: max_halvings must be a non-negative int, got {max_halvings!r}"
+                )
+            self.RADAU_MAX_HALVINGS = max_halvings
         self._compiled = {}
         self._tiles = {}
         # The world's step-synchronous parts: sampled at the start of every step (_begin_step).
