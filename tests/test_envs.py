@@ -93,11 +93,11 @@ def test_next_step_autoreset_restarts_the_whole_world():
     # On a plant with packet loss (held values outside the state); the restarted world's
     # observation equals the first one. The paper's attitude loop tracking the exact reference
     # survives neither lost packets (they make the reference jump: measured, it diverges in
-    # the third control period) nor a sensor delay (issue 11), so this flies the prefilter
-    # reference; the delay line's restart is tested below.
+    # the third control period) nor a sensor delay (issue 11); the env's default prefilter
+    # reference survives the packets. The delay line's restart is tested below.
     env = ContainmentVectorEnv(
         2,
-        overrides=["plant.packet_loss=0.3", "control.attitude_reference=prefilter"],
+        overrides=["plant.packet_loss=0.3"],
         start_jitter_m=0.0,
         episode_s=0.06,
     )
@@ -158,8 +158,9 @@ def test_a_flip_terminates_its_world_only():
 @pytest.mark.slow
 def test_feedback_through_the_env_contains_the_team():
     # The model-based position gain sampled every 20 ms as the agent, the released learned
-    # attitude loop inside: measured 0.046 m of position error at 8 s, attitude error
-    # 1.3e-3 rad (0.07 deg) against the tracked reference, no rotor saturation.
+    # attitude loop inside (tracking the prefiltered reference, the env's default): measured
+    # 0.056 m of position error at 8 s, attitude error 1.2e-3 rad (0.07 deg) against the
+    # tracked reference, no rotor saturation.
     env = ContainmentVectorEnv(1, checkpoint=PAPER, start_jitter_m=0.0, episode_s=8.0)
     assert env.inner == "learned"
     obs, _ = env.reset(seed=0)
@@ -172,13 +173,15 @@ def test_feedback_through_the_env_contains_the_team():
 
 
 def test_the_action_ramp_keeps_the_attitude_loop_tracking():
-    # D39: with the default C2 ramp over the control period the attitude loop follows its
-    # reference (measured max |Theta - Theta_ref| 0.092 deg over 2 s of flight); a ramp of
+    # D39: tracking the exact reference, with the default C2 ramp over the control period the
+    # attitude loop follows it (measured max |Theta - Theta_ref| 0.092 deg over 2 s of flight); a ramp of
     # 1 us, nearly a zero-order hold, makes Theta_r jump and the stiff attitude loop lose it
     # (measured 1e18 deg).
     errs = {}
     for ramp in (None, 1e-6):
-        env = ContainmentVectorEnv(1, checkpoint=PAPER, start_jitter_m=0.0, action_ramp=ramp)
+        env = ContainmentVectorEnv(
+            1, checkpoint=PAPER, start_jitter_m=0.0, action_ramp=ramp, attitude_reference="exact"
+        )
         obs, _ = env.reset(seed=0)
         worst = 0.0
         for _ in range(15):

@@ -1,8 +1,10 @@
 """The newcomer's examples run and do what they say."""
 
 import importlib.util
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -11,6 +13,7 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 def _run(name: str, argv: list[str]) -> dict:
     spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module.main(argv)
 
@@ -37,3 +40,17 @@ def test_fly_the_released_policy():
     # 1.011 m (the paper's claim, <= 0.0786 m for t >= 7 s, is tests/test_released_checkpoint).
     out = _run("03_fly_released_policy", ["--duration", "4"])
     assert out["position_error_end"] < 1.1
+
+
+def test_ppo_baseline_runs_on_the_gymnasium_env(tmp_path):
+    pytest.importorskip("gymnasium")
+    # 2 worlds x 2 updates of 32 control periods, 0.4 s episodes (20 periods): 3 episodes per
+    # world end, each with a finite return, and the TensorBoard events are written.
+    out = _run(
+        "04_ppo_baseline",
+        ["--total-steps", "128", "--num-envs", "2", "--num-steps", "32", "--episode-s", "0.4",
+         "--log-dir", str(tmp_path)],
+    )  # fmt: skip
+    assert out["steps"] == 128 and out["episodes"] == 6
+    assert np.isfinite(out["return_first_half"]) and np.isfinite(out["return_second_half"])
+    assert list(tmp_path.glob("events.out.tfevents.*"))

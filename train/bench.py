@@ -35,6 +35,13 @@ def _format(report: dict) -> str:
             f"{r['device']:6} {r['dtype']:8} {r['mode']:9} {r['threads']:>3} {r['vehicles']:>8} "
             f"{r['vehicle_steps_per_s']:>16.4g} {r['step_us']:>10.2f}"
         )
+    for r in report.get("env", []):
+        lines.append(
+            f"env (8 paper worlds, 50 control periods, Gaussian actions sd 0.2), "
+            f"{r['attitude_reference']:9} reference: {r['wall_s']:.1f} s, "
+            f"{r['env_steps_per_s']:.0f} env-steps/s, mean return {r['mean_return']:.0f}, "
+            f"{r['terminated']} terminated"
+        )
     if "paper_team" in report:
         lines.append(
             "paper team (4 followers, 5 leaders, observers, cascade PD), us per step: "

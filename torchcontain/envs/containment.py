@@ -23,7 +23,8 @@ Reward (per world)
     ``e^{-alpha t}`` is the RL discount :attr:`ContainmentVectorEnv.discount` per step).
 Episode end
     Terminated when a world's state becomes non-finite or a follower flips (|roll| or |pitch|
-    beyond 90 deg); truncated after ``episode_s``. Autoreset: next step (Gymnasium's default):
+    beyond 90 deg; the step then returns the world's previous observation, the last in
+    flight); truncated after ``episode_s``. Autoreset: next step (Gymnasium's default):
     the step after an episode ends returns that world's reset observation, reward 0.
 """
 
@@ -97,6 +98,12 @@ class ContainmentVectorEnv(VectorEnv):
         Radau step halvings per simulator step (the simulator's ``max_halvings``; D29, D39). A
         world that flips makes the whole batch halve its steps: measured 4802 Radau steps in
         one control period with the simulator's default 10, 124 with 4.
+    attitude_reference : {"prefilter", "exact", "raw"}
+        What the inner attitude loop tracks (``control.attitude_reference``, set after
+        ``config`` and ``overrides``). Default ``"prefilter"`` (D39): an agent's exploratory
+        actions make the exact reference rate rough, and Radau halves its steps: measured
+        69.0 s against 3.8 s for 50 control periods of 8 worlds under actions of standard
+        deviation 0.2, the same returns to 0.2 % (``python -m train.bench --sections env``).
     device : str
         Torch device of the simulation (``cpu``, ``cuda``).
     array : {"numpy", "torch"}
@@ -120,6 +127,7 @@ class ContainmentVectorEnv(VectorEnv):
         start_jitter_m: float = 1.0,
         action_ramp: float | None = None,
         max_halvings: int = 4,
+        attitude_reference: str = "prefilter",
         device: str = "cpu",
         array: str = "numpy",
     ):
@@ -133,6 +141,7 @@ class ContainmentVectorEnv(VectorEnv):
                 raise ValueError(f"{where}: {name} must be a finite number > 0, got {v!r}")
         if not (isinstance(start_jitter_m, (int, float)) and 0 <= start_jitter_m < math.inf):
             raise ValueError(f"{where}: start_jitter_m must be >= 0 m, got {start_jitter_m!r}")
+        overrides = [*overrides, f"control.attitude_reference={attitude_reference}"]
         d = env_design(num_envs, checkpoint, config, overrides, randomize, world_seed, device)
         cfg, sc = d.cfg, d.worlds
         self.cfg, self.scenario, self.inner = cfg, sc, d.inner
@@ -302,16 +311,20 @@ class ContainmentVectorEnv(VectorEnv):
         self._t += self.control_period
         lost = torch.zeros_like(restart)
         lost[[e.world for e in traj.nonfinite]] = True
-        att = traj.followers[..., 6:8].abs().nan_to_num(0.0)
-        flipped = (att > math.pi / 2).flatten(2).any(-1).any(0)
-        # The cost of eq. (11) at every simulator step of the period, then trapezoids.
+        # In flight at a record: finite, no follower past 90 deg of roll or pitch, and so at
+        # every earlier record of the period.
+        att = traj.followers[..., 6:8].abs().nan_to_num(math.inf)  # (T, W, n_f, 2)
+        flying = (att <= math.pi / 2).flatten(2).all(-1).to(torch.int64).cumprod(0).bool()
+        flipped = ~flying[-1] & ~lost
+        # The cost of eq. (11) at every simulator step of the period, then trapezoids, over the
+        # part of the period in flight (an ended world: up to its flip).
         dp, nu_rec, d_p = traj.signals["delta_p"][..., :6], traj.signals["nu"], traj.d_p
         cost = (
             torch.einsum("twfi,ij,twfj->twf", dp, self._Q, dp)
             + torch.einsum("twfi,ij,twfj->twf", nu_rec, self._R, nu_rec)
             - self._gamma2 * d_p.pow(2).sum(-1)
         ).sum(-1)
-        cost = torch.where(torch.isfinite(cost), cost, 0.0)  # a lost world: its finite part
+        cost = torch.where(flying, cost, 0.0)
         dt = self.sim.dt
         reward = -(0.5 * dt * (cost[1:] + cost[:-1])).sum(0)
         reward = torch.where(restart, 0.0, reward)
@@ -321,8 +334,10 @@ class ContainmentVectorEnv(VectorEnv):
         start_obs = self._observe(traj.followers[0], traj.observers[0], traj.leaders[0],
                                   {k: traj.signals[k][0] for k in ("delta_p", "delta_theta")})  # fmt: skip
         obs = _mask_rows(restart, start_obs, obs)
-        obs = _mask_rows(lost, self._obs, obs)  # a non-finite world keeps its last observation
         terminated = (lost | flipped) & ~restart
+        # An ended world returns its last observation in flight: a flip's state is no flight
+        # (measured up to 1e14 deg of attitude), and it would poison running normalisers.
+        obs = _mask_rows(terminated, self._obs, obs)
         t_episode = (self._t - self._start).view(-1)
         truncated = (t_episode >= self.episode_s - 1e-9) & ~terminated & ~restart
         # Restarted worlds hold their reset state (their simulated period is discarded).

@@ -684,6 +684,31 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     return {"accuracy": out}
 
 
+def bench_env(cfg: BenchConfig, report: dict) -> dict:
+    """The Gymnasium environment as an agent flies it: 8 paper worlds, the released attitude
+    loop inside, 50 control periods of seeded Gaussian actions (standard deviation 0.2), for
+    each attitude reference the env can track (D39). Needs the gym extra."""
+    from torchcontain.envs import ContainmentVectorEnv
+
+    out = []
+    for ref in ("prefilter", "exact"):
+        env = ContainmentVectorEnv(
+            8, checkpoint=cfg.checkpoint, episode_s=2.0, attitude_reference=ref
+        )
+        env.reset(seed=0)
+        gen = np.random.default_rng(0)
+        t0, ret, ended = time.perf_counter(), np.zeros(8), 0
+        for _ in range(50):
+            a = np.clip(gen.normal(0.0, 0.2, size=(8, 4, 3)), -1, 1).astype(np.float32)
+            _, r, term, _, _ = env.step(a)
+            ret, ended = ret + r, ended + int(term.sum())
+        wall = time.perf_counter() - t0
+        out.append({"attitude_reference": ref, "worlds": 8, "control_periods": 50,
+                    "wall_s": wall, "env_steps_per_s": 8 * 50 / wall,
+                    "mean_return": float(ret.mean()), "terminated": ended})  # fmt: skip
+    return {"env": out}
+
+
 #: (name, function) pairs run in order; each returns a dict merged into the report.
 SECTIONS = [
     ("closed_loop", bench_closed_loop),
@@ -697,7 +722,7 @@ SECTIONS = [
 
 
 #: Sections run only when asked for by name (``--sections``).
-OPT_IN_SECTIONS = {"accuracy": bench_accuracy}
+OPT_IN_SECTIONS = {"accuracy": bench_accuracy, "env": bench_env}
 
 
 def run(cfg: BenchConfig, log=print) -> dict:

@@ -1,0 +1,214 @@
+"""A PPO baseline on the Gymnasium environment (needs the gym extra: pip install -e '.[gym]').
+
+    python examples/04_ppo_baseline.py [--total-steps 4096] [--num-envs 8] [--log-dir runs/ppo]
+
+Proximal policy optimisation (clipped objective, GAE) in the style of CleanRL's ``ppo.py``, on
+``gymnasium.make_vec("torchcontain/Containment-v0")``: the agent replaces the learned position
+loop of every follower, the released attitude loop stays inside. One small Gaussian policy is
+shared by the followers and reads only its follower's observation row (a distributed
+controller, like the paper's); the critic sums per-follower values into the team's value.
+Observations and rewards are normalised by Gymnasium's vector wrappers. TensorBoard tags:
+``train/episodic_return``, ``train/policy_loss``, ``train/value_loss``, ``train/entropy``,
+``time/env_steps_per_s``; the hyperparameters as a text table. A few thousand steps show the
+pipeline working, not a controller that rivals the learned cascade (README, "Gymnasium").
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+
+import torchcontain.envs  # noqa: F401  (registers torchcontain/Containment-v0)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Args:
+    total_steps: int = 4096
+    """transitions to collect (worlds x steps)"""
+    num_envs: int = 8
+    """worlds flown as one batch"""
+    num_steps: int = 64
+    """control periods per world between updates"""
+    episode_s: float = 2.0
+    """episode length [s] (100 control periods of 20 ms)"""
+    learning_rate: float = 3e-4
+    """Adam step size"""
+    gamma: float = 0.99
+    """discount per control period"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    update_epochs: int = 4
+    """passes over each batch"""
+    num_minibatches: int = 4
+    """minibatches per pass"""
+    clip_coef: float = 0.2
+    """PPO clipping range"""
+    vf_coef: float = 0.5
+    """value-loss weight"""
+    max_grad_norm: float = 0.5
+    """gradient clipping"""
+    hidden: int = 64
+    """width of the two hidden layers"""
+    seed: int = 0
+    """seed of torch, the env's start offsets and the action samples"""
+    checkpoint: str = str(ROOT / "checkpoints" / "paper.pt")
+    """released policy whose learned attitude loop flies inside"""
+    log_dir: str = "runs/ppo"
+    """TensorBoard directory"""
+
+
+def layer(n_in: int, n_out: int, std: float = 2**0.5) -> nn.Linear:
+    lin = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(lin.weight, std)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+class Agent(nn.Module):
+    """Per-follower actor ``obs_i -> N(mu_i, sigma)`` and critic ``V = sum_i v(obs_i)``."""
+
+    def __init__(self, n_obs: int, hidden: int):
+        super().__init__()
+        self.critic = nn.Sequential(
+            layer(n_obs, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, 1, 1.0)
+        )
+        self.actor = nn.Sequential(
+            layer(n_obs, hidden),
+            nn.Tanh(),
+            layer(hidden, hidden),
+            nn.Tanh(),
+            layer(hidden, 3, 0.01),
+        )
+        # sigma = 0.2 (1 m/s^2): rougher exploration flips followers (the stiff attitude loop).
+        self.log_std = nn.Parameter(torch.full((3,), -1.6))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:  # (B, n_f, k) -> (B,)
+        return self.critic(obs).sum((-2, -1))
+
+    def act(self, obs: torch.Tensor, action: torch.Tensor | None = None):
+        dist = torch.distributions.Normal(self.actor(obs), self.log_std.exp())
+        if action is None:
+            action = dist.sample()
+        logp = dist.log_prob(action).sum((-2, -1))
+        return action, logp, dist.entropy().sum((-2, -1)), self.value(obs)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    for f in dataclasses.fields(Args):
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+    args = Args(**vars(p.parse_args(argv)))
+    torch.manual_seed(args.seed)
+    writer = SummaryWriter(args.log_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
+    )
+
+    envs = gymnasium.make_vec(
+        "torchcontain/Containment-v0",
+        num_envs=args.num_envs,
+        checkpoint=args.checkpoint,
+        episode_s=args.episode_s,
+    )
+    envs = gymnasium.wrappers.vector.RecordEpisodeStatistics(envs)
+    envs = gymnasium.wrappers.vector.NormalizeObservation(envs)
+    envs = gymnasium.wrappers.vector.NormalizeReward(envs, gamma=args.gamma)
+    W = args.num_envs
+    n_f, n_obs = envs.single_observation_space.shape
+    agent = Agent(n_obs, args.hidden).double()
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+
+    obs_buf = torch.zeros(args.num_steps, W, n_f, n_obs, dtype=torch.float64)
+    act_buf = torch.zeros(args.num_steps, W, n_f, 3, dtype=torch.float64)
+    logp_buf, rew_buf, done_buf, val_buf = (
+        torch.zeros(args.num_steps, W, dtype=torch.float64) for _ in range(4)
+    )
+    obs, _ = envs.reset(seed=args.seed)
+    obs = torch.as_tensor(obs, dtype=torch.float64)
+    done = torch.zeros(W, dtype=torch.float64)
+    returns, step, t0 = [], 0, time.perf_counter()
+    iterations = args.total_steps // (W * args.num_steps)
+    for it in range(iterations):
+        # Collect num_steps control periods of every world.
+        for k in range(args.num_steps):
+            obs_buf[k], done_buf[k] = obs, done
+            with torch.no_grad():
+                action, logp, _, value = agent.act(obs)
+            act_buf[k], logp_buf[k], val_buf[k] = action, logp, value
+            obs, reward, term, trunc, info = envs.step(action.clamp(-1, 1).numpy())
+            obs = torch.as_tensor(obs, dtype=torch.float64)
+            rew_buf[k] = torch.as_tensor(reward)
+            done = torch.as_tensor(np.logical_or(term, trunc), dtype=torch.float64)
+            step += W
+            if "episode" in info:
+                for w in np.flatnonzero(info["_episode"]):
+                    returns.append(float(info["episode"]["r"][w]))
+                    writer.add_scalar("train/episodic_return", returns[-1], step)
+        # Generalised advantage estimates. Next-step autoreset: the step after a done is a
+        # reset (reward 0), so it neither bootstraps nor carries an advantage.
+        with torch.no_grad():
+            next_value = agent.value(obs)
+        adv = torch.zeros_like(rew_buf)
+        last = torch.zeros(W, dtype=torch.float64)
+        for k in reversed(range(args.num_steps)):
+            nv = next_value if k == args.num_steps - 1 else val_buf[k + 1]
+            nd = done if k == args.num_steps - 1 else done_buf[k + 1]
+            delta = rew_buf[k] + args.gamma * nv * (1 - nd) - val_buf[k]
+            last = delta + args.gamma * args.gae_lambda * (1 - nd) * last
+            adv[k] = last
+        valid = (done_buf == 0).reshape(-1)  # drop the autoreset steps
+        ret = (adv + val_buf).reshape(-1)[valid]
+        b_obs, b_act = obs_buf.reshape(-1, n_f, n_obs)[valid], act_buf.reshape(-1, n_f, 3)[valid]
+        b_logp, b_adv = logp_buf.reshape(-1)[valid], adv.reshape(-1)[valid]
+        # Clipped policy-gradient updates.
+        n = b_obs.shape[0]
+        size = max(1, n // args.num_minibatches)
+        for _ in range(args.update_epochs):
+            for idx in torch.randperm(n).split(size):
+                _, logp, entropy, value = agent.act(b_obs[idx], b_act[idx])
+                ratio = (logp - b_logp[idx]).exp()
+                a = b_adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = torch.max(
+                    -a * ratio, -a * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
+                ).mean()
+                v_loss = 0.5 * (value - ret[idx]).pow(2).mean()
+                loss = pg_loss + args.vf_coef * v_loss
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+        writer.add_scalar("train/policy_loss", pg_loss.item(), step)
+        writer.add_scalar("train/value_loss", v_loss.item(), step)
+        writer.add_scalar("train/entropy", entropy.mean().item(), step)
+        writer.add_scalar("time/env_steps_per_s", step / (time.perf_counter() - t0), step)
+        print(f"iteration {it + 1}/{iterations}: {step} steps, "
+              f"{len(returns)} episodes, {step / (time.perf_counter() - t0):.0f} steps/s")  # fmt: skip
+    envs.close()
+    writer.close()
+    half = len(returns) // 2
+    out = {
+        "steps": step,
+        "episodes": len(returns),
+        "wall_s": time.perf_counter() - t0,
+        "return_first_half": float(np.mean(returns[:half])) if half else float("nan"),
+        "return_second_half": float(np.mean(returns[half:])) if half else float("nan"),
+    }
+    print(out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
