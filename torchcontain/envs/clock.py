@@ -15,9 +15,9 @@ from torchcontain.sim.state import tile_worlds
 __all__ = ["EpisodeClock", "HeldAction"]
 
 
-def _per_world(v: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """``v`` (P, ...) tiled to the batch of ``t`` (an integrator's copies of the worlds)."""
-    return tile_worlds(v, t.shape[0]) if t.ndim and t.shape[0] != v.shape[0] else v
+def _tiled(v: torch.Tensor, n: int) -> torch.Tensor:
+    """``v`` (P, ...) tiled to a batch of ``n`` rows (an integrator's copies of the worlds)."""
+    return tile_worlds(v, n) if v.shape[0] != n else v
 
 
 class EpisodeClock:
@@ -40,11 +40,9 @@ class EpisodeClock:
         return self.inner.initial_state(state)
 
     def __call__(self, t, state, accelerometer=None):
-        W = state.followers.shape[0]
         t = torch.as_tensor(t, dtype=self.start.dtype, device=self.start.device)
-        start = tile_worlds(self.start, W) if self.start.shape[0] != W else self.start
         t = t.reshape(-1, 1, 1) if t.ndim else t
-        t_episode = t - start
+        t_episode = t - _tiled(self.start, state.followers.shape[0])
         if self.uses_accelerometer:
             return self.inner(t_episode, state, accelerometer=accelerometer)
         return self.inner(t_episode, state)
@@ -88,5 +86,6 @@ class HeldAction:
     def __call__(self, t) -> torch.Tensor:
         t = torch.as_tensor(t, dtype=self.prev.dtype, device=self.prev.device)
         t = t.reshape(-1, 1, 1) if t.ndim else t
-        prev, nxt, t_k = (_per_world(v, t) for v in (self.prev, self.next, self.t_k))
+        n = t.shape[0] if t.ndim else self.prev.shape[0]
+        prev, nxt, t_k = (_tiled(v, n) for v in (self.prev, self.next, self.t_k))
         return prev + smoothstep((t - t_k) / self.ramp) * (nxt - prev)

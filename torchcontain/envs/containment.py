@@ -235,13 +235,16 @@ class ContainmentVectorEnv(VectorEnv):
     def _out(self, x: torch.Tensor):
         return x if self.array == "torch" else x.cpu().numpy()
 
-    def _restart_plant(self, mask: torch.Tensor) -> None:
-        """The plant's memories (sensor delay, held packets) start again in ``mask``'s worlds."""
-        s = self._state
+    def _restart(self, mask: torch.Tensor, state) -> None:
+        """The worlds of ``mask`` start an episode now, at their rows of ``state`` (the new state
+        of every world): their episode clock and the plant's memories (sensor delay, held
+        packets) start again."""
+        self._state = state
+        self._start.copy_(torch.where(mask.view(-1, 1, 1), self._t, self._start))
         if self.sim.sensors is not None:
-            self.sim.sensors.restart_worlds(mask, s.followers)
+            self.sim.sensors.restart_worlds(mask, state.followers)
         if self.sim.links is not None:
-            self.sim.links.restart_worlds(mask, s.observers, s.leaders)
+            self.sim.links.restart_worlds(mask, state.observers, state.leaders)
 
     def _actions(self, actions) -> torch.Tensor:
         a = torch.as_tensor(actions, device=self.device).to(self.sim.dtype)
@@ -278,11 +281,9 @@ class ContainmentVectorEnv(VectorEnv):
             mask = torch.ones_like(mask)
         if bool(mask.all()):  # a whole new start: the world's clock (disturbance, noise) too
             self._t = 0.0
-        self._state = self._fresh(mask)
-        self._start.copy_(torch.where(mask.view(-1, 1, 1), self._t, self._start))
+        self._restart(mask, self._fresh(mask))
         self._action.hold(mask, torch.zeros_like(self._action.prev))
         self._done = self._done & ~mask
-        self._restart_plant(mask)
         with torch.no_grad():  # a flight of no steps: the signals at the start (sensors sampled)
             traj = self.sim.rollout(self._state, self._ctrl, 0.0, t0=self._t)
         s, sig = self._state, {k: traj.signals[k][0] for k in ("delta_p", "delta_theta")}
@@ -297,13 +298,10 @@ class ContainmentVectorEnv(VectorEnv):
         a = self._actions(actions)
         restart = self._done.clone()
         if bool(restart.any()):  # next-step autoreset: these worlds start a new episode
-            self._state = self._fresh(restart)
-            self._start.copy_(torch.where(restart.view(-1, 1, 1), self._t, self._start))
-            self._restart_plant(restart)
-        nu = torch.where(restart.view(-1, 1, 1), 0.0, a * self.accel_scale / self._b_hat)
-        t_episode = self._t - self._start
-        self._action.set(nu, t_episode)
-        self._action.hold(restart, torch.zeros_like(nu))
+            self._restart(restart, self._fresh(restart))
+        nu = a * self.accel_scale / self._b_hat
+        self._action.set(nu, self._t - self._start)
+        self._action.hold(restart, torch.zeros_like(nu))  # a restarting world's action is void
         with torch.no_grad():
             traj = self.sim.rollout(
                 self._state, self._ctrl, self.control_period, t0=self._t, strict=False
@@ -331,9 +329,10 @@ class ContainmentVectorEnv(VectorEnv):
         end = traj.state(-1)
         obs = self._observe(end.followers, end.observers, end.leaders,
                             {k: traj.signals[k][-1] for k in ("delta_p", "delta_theta")})  # fmt: skip
-        start_obs = self._observe(traj.followers[0], traj.observers[0], traj.leaders[0],
-                                  {k: traj.signals[k][0] for k in ("delta_p", "delta_theta")})  # fmt: skip
-        obs = _mask_rows(restart, start_obs, obs)
+        if bool(restart.any()):  # their reset observation: the period's first record
+            start_obs = self._observe(traj.followers[0], traj.observers[0], traj.leaders[0],
+                                      {k: traj.signals[k][0] for k in ("delta_p", "delta_theta")})  # fmt: skip
+            obs = _mask_rows(restart, start_obs, obs)
         terminated = (lost | flipped) & ~restart
         # An ended world returns its last observation in flight: a flip's state is no flight
         # (measured up to 1e14 deg of attitude), and it would poison running normalisers.
@@ -341,11 +340,10 @@ class ContainmentVectorEnv(VectorEnv):
         t_episode = (self._t - self._start).view(-1)
         truncated = (t_episode >= self.episode_s - 1e-9) & ~terminated & ~restart
         # Restarted worlds hold their reset state (their simulated period is discarded).
-        self._state = type(end)(*(_mask_rows(restart, a0, a1)
-                                  for a0, a1 in zip(traj.state(0), end, strict=True)))  # fmt: skip
-        self._start.copy_(torch.where(restart.view(-1, 1, 1), self._t, self._start))
+        self._state = end
         if bool(restart.any()):
-            self._restart_plant(restart)
+            self._restart(restart, type(end)(*(_mask_rows(restart, a0, a1)
+                                               for a0, a1 in zip(traj.state(0), end, strict=True))))  # fmt: skip
         if bool(lost.any()):  # keep the state finite for the next (reset) step
             self._state = type(end)(*(_mask_rows(lost, a0, a1)
                                       for a0, a1 in zip(self._base, self._state, strict=True)))  # fmt: skip

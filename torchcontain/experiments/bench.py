@@ -699,7 +699,8 @@ def bench_env(cfg: BenchConfig, report: dict) -> dict:
         gen = np.random.default_rng(0)
         t0, ret, ended = time.perf_counter(), np.zeros(8), 0
         for _ in range(50):
-            a = np.clip(gen.normal(0.0, 0.2, size=(8, 4, 3)), -1, 1).astype(np.float32)
+            a = np.clip(gen.normal(0.0, 0.2, size=env.action_space.shape), -1, 1)
+            a = a.astype(np.float32)
             _, r, term, _, _ = env.step(a)
             ret, ended = ret + r, ended + int(term.sum())
         wall = time.perf_counter() - t0
