@@ -1,6 +1,7 @@
 """The gradient learner (irl.gradient): autograd on the Bellman residual, torch.optim, whitening."""
 
 import dataclasses
+import warnings
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from torchcontain.irl import (
     LinearApproximator,
     NonFiniteLossError,
     PolicyIteration,
+    PolicyIterationWarning,
     PolynomialFeatures,
 )
 
@@ -82,22 +84,29 @@ def test_residual_from_forward_passes_equals_the_row_form_with_its_autograd_grad
         assert rel(torch.cat([g.reshape(1, -1) for g in g_res], -1), g_rows) <= 1e-10
 
 
-def test_full_batch_gram_form_equals_the_rows():
-    """The full-batch loop evaluates the loss from X^T X (O(P^2)); same loss and autograd
-    gradient as the rows (measured ~1e-15)."""
-    from torchcontain.irl.gradient import _gram_loss, _rows_loss
+def test_full_batch_closed_form_equals_autograd_of_the_rows():
+    """The full-batch loop uses the whitened loss in closed form (diagonal Hessian, gradient
+    ``2 (h phi + b)``, no autograd graph). On columns with a condition number of ~1e6 (the
+    position channel's size), floored or not: the same loss and the same gradient as autograd
+    of the rows loss (measured 6.5e-15 and 2.3e-14 relative)."""
+    from torchcontain.irl.gradient import _gram_loss_and_grad, _rows_loss, _whitening
 
     gen = torch.Generator().manual_seed(0)
-    X = torch.randn(3, 200, 12, generator=gen, dtype=F64)
+    scale = torch.logspace(0, -6, 12, dtype=F64)
+    Tn = torch.randn(3, 200, 12, generator=gen, dtype=F64) * scale
     r0 = torch.randn(3, 200, generator=gen, dtype=F64)
-    phi = torch.randn(3, 12, generator=gen, dtype=F64, requires_grad=True)
-    rows = _rows_loss(phi, X, r0)
-    H, b = X.transpose(1, 2) @ X / 200, (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / 200
-    gram = _gram_loss(phi, H, b, r0.pow(2).mean(1))
-    assert rel(gram, rows) <= 1e-10
-    (g1,) = torch.autograd.grad(rows.sum(), phi)
-    (g2,) = torch.autograd.grad(gram.sum(), phi)
-    assert rel(g2, g1) <= 1e-10
+    for floor in (1e-13, 1e-4):  # no direction floored / the weakest ones floored
+        T, X, *_, h = _whitening(Tn, Gradient(whiten_floor=floor))
+        assert rel(X, Tn @ T) <= 1e-9  # the stable form of the same product (measured 1e-11)
+        floored = bool((h < 1.0 - 1e-12).any())
+        assert floored == (floor > 1e-6)  # the floor acts on the ~1e-6 columns only
+        phi = torch.randn(3, 12, generator=gen, dtype=F64, requires_grad=True)
+        rows = _rows_loss(phi, X, r0)
+        (g_auto,) = torch.autograd.grad(rows.sum(), phi)
+        b = (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / 200
+        loss, g = _gram_loss_and_grad(phi.detach(), h, b, r0.pow(2).mean(1))
+        assert rel(loss, rows) <= 1e-13
+        assert rel(g, g_auto) <= 2e-13
 
 
 @pytest.mark.parametrize(
@@ -132,6 +141,22 @@ def test_mlp_value_learns_the_position_channel(position_buffer):
     err_K, err_P = rel(pi.actor.gain()[0], sol.K), rel(0.5 * H, sol.P)
     # Measured: gain 3.2e-2, Hessian 8.2e-2 (the fit is worst near 0, where data are sparse).
     assert err_K <= 5e-2 and err_P <= 0.2, (err_K, err_P)
+
+
+def test_an_mlp_value_with_more_weights_than_equations_is_warned(position_buffer):
+    """Eq. (18) with more unknowns than intervals does not identify the actor: the default
+    MLP (32 wide: 488 weights, plus 36 of the actor and the disturbance) on a buffer of fewer
+    intervals is warned with both counts; the 600-interval buffer of the MLP test is not."""
+    N = position_buffer.data().Z.shape[1]
+    assert N < 524
+    value = BatchedMLP(6, (32,), output="square", generator=torch.Generator().manual_seed(0))
+    with pytest.warns(PolicyIterationWarning, match=f"524 unknowns and the data {N} equations"):
+        make_pi(position_buffer, value=value, solver=Gradient())
+    setup = dataclasses.replace(SETUPS["position"], episodes=600)
+    buf, _ = record_buffer(setup, 1, seed=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PolicyIterationWarning)
+        make_pi(buf, value=value, solver=Gradient())
 
 
 def test_bad_input_is_named():

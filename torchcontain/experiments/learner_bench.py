@@ -30,6 +30,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _optim_first_use_s() -> float:
+    """Wall time of the process's first ``torch.optim`` optimizer: its constructor imports
+    ``torch._dynamo`` once (measured ~1.1 s here). Paid before the timed runs, reported apart,
+    so that the first timed size does not carry it (0 if it was already paid)."""
+    t0 = time.perf_counter()
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    return time.perf_counter() - t0
+
+
 def bench_learner(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float64,
@@ -63,7 +72,7 @@ def bench_learner(
     -------
     dict
         ``{"system", "device", "dtype", "threads", "dt", "delta_T", "n_intervals",
-        "results": [...]}``
+        "optim_first_use_s", "results": [...]}``
         with one entry per (n_followers, solver): ``record_s`` (data, not the learner),
         ``setup_s`` (building the learner: normalisation, moments), ``run_s`` (policy iteration
         to convergence), ``to_convergence_s = setup_s + run_s``, ``per_iteration_s`` (mean),
@@ -95,6 +104,7 @@ def bench_learner(
         "dt": dt,
         "delta_T": delta_T,
         "n_intervals": n_intervals,
+        "optim_first_use_s": _optim_first_use_s(),
         "results": [],
     }
     for nf in n_followers:

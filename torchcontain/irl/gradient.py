@@ -196,34 +196,48 @@ def _rows_loss(phi: torch.Tensor, X: torch.Tensor, r0: torch.Tensor) -> torch.Te
     return ((X @ phi.unsqueeze(-1)).squeeze(-1) + r0).pow(2).mean(1)
 
 
-def _gram_loss(phi, H, b, c) -> torch.Tensor:
-    """The same for the full batch from ``H = X^T X / N``, ``b = X^T r0 / N``, ``c = mean r0^2``:
-    ``phi^T H phi + 2 b^T phi + c``, ``O(P^2)`` per learner instead of ``O(N P)`` (tests: same
-    loss and autograd gradient to 1e-10)."""
-    return (phi * (H @ phi.unsqueeze(-1)).squeeze(-1)).sum(-1) + 2.0 * (b * phi).sum(-1) + c
+def _gram_loss_and_grad(phi, h, b, c) -> tuple[torch.Tensor, torch.Tensor]:
+    """The full-batch loss and its gradient in closed form, without an autograd graph.
+
+    Whitened, the full-batch Hessian ``X^T X / N`` is the diagonal ``h = (S / S_floored)^2``
+    (1 except in floored directions; :func:`_whitening`), so with ``b = X^T r0 / N`` and
+    ``c = mean r0^2`` the loss is ``sum h phi^2 + 2 b^T phi + c`` and its gradient
+    ``2 (h phi + b)``: ``O(P)`` per learner and step instead of ``O(N P)``, and no graph (measured:
+    0.07 ms against 0.22 ms a step at 4 learners; 1.7 ms of a 2.4 ms step at 1024 learners was
+    the dense ``P x P`` product). Tests: loss and gradient equal autograd's of the rows loss to
+    1e-10, and the rows equal the modules' forward passes (``residual``) to 1e-10.
+    """
+    hb = torch.addcmul(b, h, phi)  # h phi + b
+    return (phi * (hb + b)).sum(-1) + c, 2.0 * hb
 
 
 def _whitening(Tn: torch.Tensor, s: Gradient):
-    """``T`` (B, P, P), the condition numbers before and after, and the numerical rank.
+    """``T`` (B, P, P), the whitened columns ``X = Tn T`` (B, N, P), the condition numbers
+    before and after, the numerical rank, the bound ``|T|`` and the whitened Hessian's
+    diagonal ``h`` (None without whitening).
 
-    From the singular values of the triangular QR factor of the columns (``Tn = Q R``,
-    ``R = U S V^T``, ``T = V S^-1``): they resolve condition numbers up to ~1/eps, where the
-    Gram matrix's eigenvalues would stop at ~1/sqrt(eps) (the attitude channel passes 1e11).
+    From the SVD of the triangular QR factor of the columns (``Tn = Q R``, ``R = U S V^T``,
+    ``T = V S^-1 sqrt(N)``): the singular values resolve condition numbers up to ~1/eps, where
+    the Gram matrix's eigenvalues would stop at ~1/sqrt(eps) (the attitude channel passes 1e11).
+    ``X`` is formed as ``Q U (S / S_floored) sqrt(N)``, not as the product ``Tn T``, whose
+    rounding grows with the condition number (at 3e11 the product's ``X^T X / N`` is no longer
+    diagonal and Adam on it left the LQ attitude system); so ``X^T X / N = diag(h)`` to rounding.
     """
     B, N, P = Tn.shape
-    R = torch.linalg.qr(Tn, mode="r")[1]
-    _, S, Vh = torch.linalg.svd(R)
+    Q, R = torch.linalg.qr(Tn)
+    U, S, Vh = torch.linalg.svd(R)
     tiny = torch.finfo(Tn.dtype).tiny
     cond_before = S[:, 0] / S[:, -1].clamp_min(tiny)
     rank = (S > max(N, P) * torch.finfo(Tn.dtype).eps * S[:, :1]).sum(-1)
     if s.precondition == "none":
         eye = torch.eye(P, dtype=Tn.dtype, device=Tn.device).expand(B, P, P)
-        return eye, cond_before, cond_before, rank, None
+        return eye, Tn, cond_before, cond_before, rank, None, None
     floored = torch.maximum(S, s.whiten_floor * S[:, :1]).clamp_min(tiny)
-    T = Vh.transpose(1, 2) * (math.sqrt(N) / floored).unsqueeze(1)  # X = Tn T has X^T X = N I
+    T = Vh.transpose(1, 2) * (math.sqrt(N) / floored).unsqueeze(1)
     after = S / floored
+    X = Q @ (U * (math.sqrt(N) * after).unsqueeze(1))
     cond_after = after.amax(-1) / after.amin(-1).clamp_min(tiny)
-    return T, cond_before, cond_after, rank, math.sqrt(N) / floored.amin(-1)
+    return T, X, cond_before, cond_after, rank, math.sqrt(N) / floored.amin(-1), after.pow(2)
 
 
 def gradient_solve(
@@ -266,8 +280,7 @@ def gradient_solve(
     if bool(bad.any()):  # the previous iteration's policies made the equations non-finite
         raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), 0)
     col, ys, Tn, yn = _unit_columns(Theta, y)
-    T, cond_before, cond_after, rank, T_norm = _whitening(Tn, s)
-    X = Tn @ T  # whitened columns (B, N, P)
+    T, X, cond_before, cond_after, rank, T_norm, h = _whitening(Tn, s)
     theta0 = w0 * col / ys[:, None]
     r0 = (Tn @ theta0.unsqueeze(-1)).squeeze(-1) - yn  # residual of the warm start
     phi = torch.zeros(B, P, dtype=Theta.dtype, device=Theta.device, requires_grad=True)
@@ -279,9 +292,8 @@ def gradient_solve(
     sched = _scheduler(opt, s)
     n_b = N if s.batch_size is None else s.batch_size
     order, pos, curves = None, N, []
-    gram = n_b == N and value_part is None
+    gram = n_b == N and value_part is None and h is not None
     if gram:
-        H = X.transpose(1, 2) @ X / N
         bvec = (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / N
         c0 = r0.pow(2).mean(1)
     for k in range(s.steps):
@@ -298,11 +310,14 @@ def gradient_solve(
         per = []
 
         def closure(idx=idx, Xb=Xb, rb=rb, per=per):
+            if gram:
+                with torch.no_grad():
+                    lb, phi.grad = _gram_loss_and_grad(phi.detach(), h, bvec, c0)
+                per.append(lb)
+                return lb.sum()
             opt.zero_grad()
             with torch.enable_grad():
-                if gram:
-                    lb = _gram_loss(phi, H, bvec, c0)
-                elif value_part is None:
+                if value_part is None:
                     lb = _rows_loss(phi, Xb, rb)
                 else:
                     res = (Xb @ phi.unsqueeze(-1)).squeeze(-1) + rb + value_part(idx) / ys[:, None]
@@ -312,7 +327,11 @@ def gradient_solve(
             return lb.sum()
 
         lr = opt.param_groups[0]["lr"]
-        opt.step(closure)
+        if s.optimizer == "lbfgs":  # its line search re-evaluates the closure
+            opt.step(closure)
+        else:
+            closure()
+            opt.step()
         lb = per[0]
         if not bool(torch.isfinite(lb).all()):
             raise NonFiniteLossError(torch.nonzero(~torch.isfinite(lb)).flatten().tolist(), k)
@@ -324,7 +343,7 @@ def gradient_solve(
         if value_part is None and T_norm is not None and (k + 1) % s.check_every == 0:
             with torch.no_grad():
                 if gram:
-                    g = 2.0 * ((H @ phi.unsqueeze(-1)).squeeze(-1) + bvec).norm(dim=-1)
+                    g = 2.0 * torch.addcmul(bvec, h, phi).norm(dim=-1)
                 else:
                     r = (X @ phi.unsqueeze(-1)).squeeze(-1) + r0
                     g = (X.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1).norm(dim=-1) * (2.0 / N)

@@ -287,6 +287,8 @@ class PolicyIteration(BellmanRegression):
                     f"{p.dtype}/{p.device}"
                 )
         self.value, self.actor, self.disturbance = value, actor, disturbance
+        if not self.linear_value:
+            self._warn_underdetermined(N)
         self.Q = _as_batched_matrix("Q", Q, B, nd, dtype, device, definite=False)
         self.R = _as_batched_matrix("R", R, B, m, dtype, device, definite=True)
         self.gamma2 = _as_batched_scalar("gamma2", gamma2, B, dtype, device, positive=True)
@@ -445,6 +447,24 @@ class PolicyIteration(BellmanRegression):
         self.iteration += 1
         self.converged = report.converged
         return report
+
+    def _warn_underdetermined(self, N: int) -> None:
+        """An MLP value with more weights than the buffer has equations leaves (18)
+        underdetermined: the network can absorb any actor, so the actor is not identified
+        (the default MLP has 488 weights per learner, the paper's buffers 80 and 96 intervals)."""
+        per = lambda mod: sum(p[0].numel() for p in mod.parameters())  # noqa: E731
+        n_value = per(self.value)
+        n_policy = per(self.actor) + per(self.disturbance)
+        if n_value + n_policy > N:
+            warnings.warn(
+                f"the MLP value has {n_value} weights per learner; with the actor's and the "
+                f"disturbance's {n_policy}, eq. (18) has {n_value + n_policy} unknowns and the "
+                f"data {N} equations (intervals): underdetermined, the actor is not identified. "
+                "Record more intervals (learner.<channel>.n_intervals) or narrow the MLP "
+                "(learner.<channel>.mlp_width)",
+                PolicyIterationWarning,
+                stacklevel=3,
+            )
 
     def _check_admissible(self) -> None:
         """``J^0`` (value of ``u^0`` with ``Delta^0 = 0``, a positive cost) must be >= 0 on data."""
