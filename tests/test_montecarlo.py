@@ -81,6 +81,20 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_p
                     key
                 )
     assert float(rows2[0]["mass_scale[0]"]) != float(rows2[1]["mass_scale[0]"])
+    # --merge: world 0 alone and world 1 alone make the two-world run's files.
+    main(["--checkpoint", CKPT, "--worlds", "1", "--chunk", "1", "--duration", "0.3", "--out",
+          str(tmp_path / "first0"), "--seed", "4", "--quiet"])  # fmt: skip
+    merged = main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
+                   str(tmp_path / "merged"), "--quiet"])  # fmt: skip
+    with open(tmp_path / "merged" / "worlds.csv") as f:
+        assert list(csv.DictReader(f)) == rows2
+    for c in ("learned", "model_based"):
+        assert merged[c] == s2[c]
+    assert (tmp_path / "merged" / "figures" / "claims_ecdf.png").is_file()
+    with pytest.raises(SystemExit, match="world 1 is in part 0 and in part 1"):
+        main(["--merge", str(out), str(tmp_path / "first1"), "--out", str(tmp_path / "dup")])
+    with pytest.raises(SystemExit, match="has no worlds.csv"):
+        main(["--merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "dup")])
     with pytest.raises(SystemExit, match="--first: expected an integer >= 0"):
         main(["--checkpoint", CKPT, "--worlds", "1", "--first", "-1", "--out", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):

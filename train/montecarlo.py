@@ -3,6 +3,7 @@
     python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
                                [--out DIR] [--seed S] [--first K] [--chunk C] [--duration S]
                                [--device D] [--ray [ADDRESS]] [--quiet]
+    python -m train.montecarlo --merge RUN_DIR [RUN_DIR ...] [--out DIR] [--quiet]
 
 The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
 ``configs/montecarlo.yaml``: mass +-20 %, inertia +-30 %, starts in a 20 m cube, disturbance
@@ -11,7 +12,9 @@ x[0, 3] with random phases); both cascades keep their nominal design. Writes ``w
 95 % Wilson intervals, percentiles, failures by kind), ``figures/`` (the claim metrics'
 empirical CDFs, the worst learned world's flight and ``worst_world.gif``) and TensorBoard
 scalars. ``--ray`` flies the chunks on a Ray cluster's workers (one task a chunk) and merges
-them: the same rows as one process.
+them: the same rows as one process. ``--merge`` joins runs of one checkpoint, config and seed
+that flew different worlds (``--first``) into one run's ``worlds.csv``, ``summary.json`` (its
+``wall_s`` the parts' sum) and CDF figures, flying nothing.
 """
 
 from __future__ import annotations
@@ -37,10 +40,11 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(
         prog="python -m train.montecarlo", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument(
-        "--checkpoint", required=True, help="checkpoint file (e.g. checkpoints/paper.pt)"
-    )
-    p.add_argument("--worlds", type=int, required=True, help="number of worlds N (>= 1)")
+    p.add_argument("--checkpoint", help="checkpoint file (e.g. checkpoints/paper.pt)")
+    p.add_argument("--worlds", type=int, help="number of worlds N (>= 1)")
+    p.add_argument("--merge", nargs="+", metavar="RUN_DIR", default=None,
+                   help="join these runs' worlds (one checkpoint, config and seed) instead of "
+                        "flying")  # fmt: skip
     p.add_argument(
         "--config",
         default=str(DEFAULT_RANGES),
@@ -75,8 +79,78 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w.writerows(rows)
 
 
+def read_csv(path: Path) -> list[dict]:
+    """``worlds.csv`` as :func:`write_csv` wrote it: ``world`` an int, ``*/failure`` a kind
+    (``""`` for none), every other column a float."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    conv = lambda k, v: int(v) if k == "world" else v if k.endswith("/failure") else float(v)  # noqa: E731
+    return [{k: conv(k, v) for k, v in r.items()} for r in rows]
+
+
+def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) -> None:
+    """``worlds.csv``, ``summary.json`` and the figures of a run."""
+    from torchcontain.workflow.plotting import make_montecarlo_figures
+
+    write_csv(run_dir / "worlds.csv", rows)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (run_dir / "figures").mkdir(exist_ok=True)
+    for name, fig in make_montecarlo_figures(rows, worst).items():
+        fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
+
+
+def merge(args) -> dict:
+    """``--merge``: one run's outputs from several runs' files, checked before anything is written."""
+    from torchcontain.experiments.montecarlo import merge_rows, summarize
+
+    dirs = [Path(d) for d in args.merge]
+    parts, infos, configs = [], [], []
+    for d in dirs:
+        for name in ("worlds.csv", "summary.json", "config.json"):
+            if not (d / name).is_file():
+                sys.exit(f"error: --merge: {d} has no {name} (not a train.montecarlo run)")
+        parts.append(read_csv(d / "worlds.csv"))
+        infos.append(json.loads((d / "summary.json").read_text()))
+        configs.append(json.loads((d / "config.json").read_text()))
+    for i in range(1, len(dirs)):
+        for key in ("seed", "checkpoint"):
+            if infos[i].get(key) != infos[0].get(key):
+                sys.exit(f"error: --merge: {dirs[i]} has {key} {infos[i].get(key)!r}, {dirs[0]} "
+                         f"{infos[0].get(key)!r}")  # fmt: skip
+        differ = [k for k in configs[0] if configs[i].get(k) != configs[0][k]]
+        if differ:
+            sys.exit(f"error: --merge: {dirs[i]} and {dirs[0]} differ in config {differ}")
+    try:
+        rows = merge_rows(parts)
+    except ValueError as e:
+        sys.exit(f"error: --{e}")
+    out = Path(args.out) if args.out else dirs[0].parent / "montecarlo_merged"
+    run_dir = make_run_dir(out.parent, out.name)
+    run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
+    summary = {**summarize(rows), "seed": infos[0].get("seed"),
+               "checkpoint": infos[0].get("checkpoint"),
+               "wall_s": sum(float(s.get("wall_s", 0.0)) for s in infos),
+               "merged_from": [str(d) for d in dirs]}  # fmt: skip
+    write_outputs(run_dir, rows, summary)
+    if not args.quiet:
+        _print_summary(summary, len(rows), run_dir)
+    return summary
+
+
+def _print_summary(summary: dict, n: int, run_dir: Path) -> None:
+    for c in ("learned", "model_based"):
+        a = summary[c]["all_claims"]
+        print(f"{c}: all claims in {a['pass_fraction']:.1%} of {n} worlds "
+              f"(95 % Wilson [{a['wilson_low']:.3f}, {a['wilson_high']:.3f}])")  # fmt: skip
+    print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.merge is not None:
+        return merge(args)
+    if args.checkpoint is None or args.worlds is None:
+        sys.exit("error: --checkpoint and --worlds are required (or --merge RUN_DIR ...)")
     if args.worlds < 1:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
     if args.first < 0:
@@ -114,14 +188,7 @@ def main(argv=None) -> dict:
     summary = {**res.summary, "seed": args.seed, "first": args.first, "wall_s": time.perf_counter() - t0,
                "backend": "ray" if backend else "process",
                "checkpoint": str(args.checkpoint)}  # fmt: skip
-    write_csv(run_dir / "worlds.csv", res.rows)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    from torchcontain.workflow.plotting import make_montecarlo_figures
-
-    figs = make_montecarlo_figures(res.rows, res.worst)
-    (run_dir / "figures").mkdir(exist_ok=True)
-    for name, fig in figs.items():
-        fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
+    write_outputs(run_dir, res.rows, summary, res.worst)
     if cfg.log.animation and res.worst is not None:
         cascade, world, traj = res.worst
         write_animation(traj, run_dir / "figures" / "worst_world.gif",
@@ -133,11 +200,7 @@ def main(argv=None) -> dict:
     logger.scalar("time/montecarlo_wall_s", summary["wall_s"], 0)
     logger.close()
     if not args.quiet:
-        for c in ("learned", "model_based"):
-            a = summary[c]["all_claims"]
-            print(f"{c}: all claims in {a['pass_fraction']:.1%} of {args.worlds} worlds "
-                  f"(95 % Wilson [{a['wilson_low']:.3f}, {a['wilson_high']:.3f}])")  # fmt: skip
-        print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
+        _print_summary(summary, args.worlds, run_dir)
     return summary
 
 

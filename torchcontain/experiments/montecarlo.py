@@ -26,6 +26,7 @@ from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 __all__ = [
     "CASCADES",
     "MonteCarloResult",
+    "merge_rows",
     "monte_carlo",
     "serial_map",
     "summarize",
@@ -94,6 +95,26 @@ def _sensitivity(rows: list[dict]) -> dict:
             part[name] = float(np.corrcoef(x[ok], y[ok])[0, 1]) if valid else math.nan
         out[metric] = part
     return out
+
+
+def merge_rows(parts: list[list[dict]]) -> list[dict]:
+    """The rows of several runs of one seed (e.g. ``--first`` extensions) as one run's, sorted
+    by world; a world in two parts, or parts with different columns, is an error."""
+    rows = [r for part in parts for r in part]
+    if not rows:
+        raise ValueError("merge: no rows")
+    cols = list(rows[0])
+    for i, part in enumerate(parts):
+        if part and list(part[0]) != cols:
+            raise ValueError(f"merge: part {i} has other columns than part 0 (another config?)")
+    seen: dict[int, int] = {}
+    for i, part in enumerate(parts):
+        for r in part:
+            w = int(r["world"])
+            if w in seen:
+                raise ValueError(f"merge: world {w} is in part {seen[w]} and in part {i}")
+            seen[w] = i
+    return sorted(rows, key=lambda r: int(r["world"]))
 
 
 def summarize(rows: list[dict]) -> dict:

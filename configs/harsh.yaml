@@ -1,0 +1,23 @@
+# The harsher plant of README "Harsher plant" (D40): 20 ms first-order rotor lag, rotor speeds
+# limited to 2x hover (omega^2), Dryden turbulence (5 m/s mean), measurement noise, 10 % packet
+# loss; the paper's torque disturbance off (0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
+# only the paper's ~3e7 1/s attitude loop rejects; the wind is this plant's disturbance).
+# The attitude game scaled so that its fast mode (148 1/s) is resolvable behind the lag: R_Theta
+# and gamma_Theta^2 times 1e12 (the same game as Q_Theta / 1e12; the slow mode stays at 0.98 1/s).
+# Learned on this plant: `python -m train.paper --config configs/harsh.yaml`.
+scenario:
+  disturbance: zero
+plant:
+  rotor_tau: 0.02
+  w2_max_ratio: 2.0
+  wind: dryden
+  wind_speed: 5.0
+  position_noise_std: 0.01
+  attitude_noise_std: 0.001
+  packet_loss: 0.1
+learner:
+  attitude:
+    R: 1.0e12
+    gamma2: 6.0e12
+log:
+  name: harsh
