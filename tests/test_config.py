@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import torch
@@ -574,3 +575,14 @@ def test_thrust_bound_must_leave_hover_below_the_vertical_cap():
     with pytest.raises(ConfigError, match=r"^control\.max_thrust_fraction: the vertical cap"):
         load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.2"])
     load_config(ExperimentConfig, None, ["control.max_thrust_fraction=1.3"])
+
+
+@pytest.mark.parametrize(
+    "name", sorted(p.name for p in (Path(__file__).parents[1] / "configs").glob("*.yaml"))
+)
+def test_every_shipped_config_loads_and_validates(name):
+    """A config in configs/ that no longer matches the dataclasses (a renamed key, a value
+    out of range) fails here rather than in a user's run. montecarlo.yaml holds ranges for a
+    checkpoint's config and loads the same way."""
+    cfg = load_config(ExperimentConfig, Path(__file__).parents[1] / "configs" / name, [])
+    assert isinstance(cfg, ExperimentConfig)
