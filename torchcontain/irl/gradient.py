@@ -204,8 +204,9 @@ def _gram_loss_and_grad(phi, h, b, c) -> tuple[torch.Tensor, torch.Tensor]:
     ``c = mean r0^2`` the loss is ``sum h phi^2 + 2 b^T phi + c`` and its gradient
     ``2 (h phi + b)``: ``O(P)`` per learner and step instead of ``O(N P)``, and no graph (measured:
     0.07 ms against 0.22 ms a step at 4 learners; 1.7 ms of a 2.4 ms step at 1024 learners was
-    the dense ``P x P`` product). Tests: loss and gradient equal autograd's of the rows loss to
-    1e-10, and the rows equal the modules' forward passes (``residual``) to 1e-10.
+    the dense ``P x P`` product). Tests: loss and gradient equal autograd's of the rows loss
+    (measured 7e-15 and 2e-14 relative), and the rows equal the modules' forward passes
+    (``residual``) to 1e-10.
     """
     hb = torch.addcmul(b, h, phi)  # h phi + b
     return (phi * (hb + b)).sum(-1) + c, 2.0 * hb
