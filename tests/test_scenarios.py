@@ -206,3 +206,32 @@ def test_a_checkpoint_flies_only_the_team_it_was_learned_for():
     check_team(policies, _scenario())
     with pytest.raises(ConfigError, match=r"^scenario\.n_followers: the \w+ policy is for 4 "):
         check_team(policies, _scenario("scenario.preset=random", "scenario.n_followers=8"))
+
+
+def test_crazyflie_config_is_the_paper_design_in_acceleration_units():
+    """configs/crazyflie.yaml transports the paper's weights to the Crazyflie's input units
+    (D41): R scales with (b_cf / b_paper)^2 per axis and gamma^2 with (D_cf / D_paper)^2, so the
+    game-ARE gains in acceleration units, b K, are the paper's: every position row, and the
+    attitude y row (whose axis sets the one attitude gamma^2; the x and z rows differ by 6e-6).
+    The file's numbers carry 7 digits: measured agreement 3.8e-7 (weights), 1.3e-7 (gains)."""
+    from torchcontain.experiments.gains import channel_matrices, model_based_gains
+
+    root = Path(__file__).parents[1] / "configs"
+    paper = load_config(ExperimentConfig, None, [])
+    cf = load_config(ExperimentConfig, root / "crazyflie.yaml", [])
+    sp, sc = (scenario_from_config(c.scenario, dtype=torch.float64) for c in (paper, cf))
+    Kp, Kc = model_based_gains(sp, paper.learner), model_based_gains(sc, cf.learner)
+    for ch, rows in (("position", [0, 1, 2]), ("attitude", [1])):
+        _, Bp, Dp = channel_matrices(sp, ch, False)
+        _, Bc, Dc = channel_matrices(sc, ch, False)
+        bp, bc = torch.diagonal(Bp[0, 3:]), torch.diagonal(Bc[0, 3:])
+        dp, dc = torch.diagonal(Dp[0, 3:]), torch.diagonal(Dc[0, 3:])
+        lp, lc = getattr(paper.learner, ch), getattr(cf.learner, ch)
+        R_want = torch.diagonal(lp.R_matrix()) * (bc / bp) ** 2
+        assert torch.allclose(torch.diagonal(lc.R_matrix()), R_want, rtol=3e-6, atol=0)
+        g2_want = lp.gamma2 * float((dc[rows[0]] / dp[rows[0]]) ** 2)
+        assert abs(lc.gamma2 / g2_want - 1) <= 3e-6
+        acc_p = bp[:, None] * Kp[ch][0]  # acceleration per unit error
+        acc_c = bc[:, None] * Kc[ch][0]
+        err = (acc_c[rows] - acc_p[rows]).norm() / acc_p[rows].norm()
+        assert err <= 1e-6, (ch, float(err))

@@ -163,8 +163,14 @@ def _try_solve(A, B, D, Q, R, g2, a, rtol):
     """Solve and verify; returns (P, K, L, eig_cl, eig_u, residual) or raises GammaTooSmallError."""
     n, q = A.shape[0], D.shape[1]
     As = A - 0.5 * a * np.eye(n)
-    Bt = np.hstack([B, D])
-    Rt = scipy.linalg.block_diag(R, -g2 * np.eye(q))
+    # The same Riccati equation in inputs scaled to unit weights (u~ = C^T u with R = C C^T,
+    # Delta~ = gamma Delta): scipy's solver tests the weight matrix for singularity, and a
+    # vehicle whose input is in (rad/s)^2 has weights like R = 4e-22 beside gamma^2 = 6.6
+    # (a Crazyflie with the paper's design, configs/crazyflie.yaml). P does not depend on the
+    # inputs' units.
+    C = np.linalg.cholesky(R)
+    Bt = np.hstack([np.linalg.solve(C, B.T).T, D / math.sqrt(g2)])
+    Rt = scipy.linalg.block_diag(np.eye(B.shape[1]), -np.eye(q))
     try:
         with np.errstate(all="ignore"):
             P = scipy.linalg.solve_continuous_are(As, Bt, Q, Rt)

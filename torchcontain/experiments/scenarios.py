@@ -403,6 +403,14 @@ def scenario_from_config(
         msg = str(e)
         raise ConfigError(msg if msg.startswith("scenario.") else f"scenario.{msg}") from None
     sc.notes["disturbance"] = cfg.disturbance
+    if cfg.disturbance == "paper" and (
+        cfg.disturbance_force_scale,
+        cfg.disturbance_torque_scale,
+    ) != (
+        1.0,
+        1.0,
+    ):
+        sc.disturbance = PaperDisturbance(cfg.disturbance_force_scale, cfg.disturbance_torque_scale)
     sc.notes["topology"] = (
         cfg.graph or ("ring" if cfg.preset == "paper" else "random"),
         cfg.pinning or "sparse",

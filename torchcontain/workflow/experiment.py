@@ -734,6 +734,17 @@ class ScenarioConfig:
     disturbance: Literal["paper", "zero"] = param(
         "paper", "disturbances d_p, d_Theta: the paper's (on every follower), or none", ""
     )
+    disturbance_force_scale: float = param(
+        1.0,
+        "multiplier of the paper's force amplitudes (0.3, 0.2, 0.3 N), e.g. the mass ratio for "
+        "another vehicle",
+        "",
+    )
+    disturbance_torque_scale: float = param(
+        1.0,
+        "multiplier of the paper's torque amplitudes (0.9, 0.8, 0.9 N m), e.g. the inertia ratio",
+        "",
+    )
     vehicle: VehicleConfig = param(
         VehicleConfig(), "the followers' true parameters (the plant; known to the simulator only)"
     )
@@ -776,6 +787,8 @@ class ScenarioConfig:
         check_positive(prefix + "mean_degree", self.mean_degree)
         check_positive(prefix + "spread", self.spread)
         check_positive(prefix + "observer_gain", self.observer_gain)
+        check_nonnegative(prefix + "disturbance_force_scale", self.disturbance_force_scale)
+        check_nonnegative(prefix + "disturbance_torque_scale", self.disturbance_torque_scale)
         if self.leader_matrix is not None and self.leader_dynamics != "linear":
             raise ConfigError(
                 f"{prefix}leader_matrix: only used with {prefix}leader_dynamics=linear, "
