@@ -1,8 +1,9 @@
-# The issue's harsher plant (README "Rotor dynamics" ... "Wind, sensors, packet loss", D40):
+# The issue's harsher plant (README "The harsher plant is not solved yet", D40):
 # 20 ms first-order rotor lag, rotor speeds limited to 2x hover (omega^2), Dryden turbulence
-# (5 m/s mean), measurement noise, 10 % packet loss. NOT SOLVED YET: learned on this plant
-# (`python -m train.paper --config configs/harsh.yaml`) the team flips; the measurements and the
-# reasons are in README and D40. Two choices made here, both documented in D40:
+# (5 m/s mean), measurement noise, 10 % packet loss. NOT SOLVED YET: learned on it
+# (`python -m train.paper --config configs/harsh.yaml`) the position channel does not converge
+# under the noise and the loss; learned without them and flown on all of it, the team flips
+# (the measurements are in README and D40). Two choices made here, both documented in D40:
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);
 # - the attitude game is scaled so that its fast mode (1.5e8 -> 148 1/s) is resolvable behind a
