@@ -394,7 +394,11 @@ def scenario_from_config(
             params=_vehicle_params(cfg.vehicle, n_f, dtype),
             observer_gain=cfg.observer_gain,
             observer_init=cfg.observer_init,
-            disturbance=cfg.disturbance,
+            disturbance=(
+                PaperDisturbance(cfg.disturbance_force_scale, cfg.disturbance_torque_scale)
+                if cfg.disturbance == "paper"
+                else cfg.disturbance
+            ),
             gain_check=cfg.observer_gain_check,
             name=cfg.preset,
             **lead,
@@ -403,14 +407,6 @@ def scenario_from_config(
         msg = str(e)
         raise ConfigError(msg if msg.startswith("scenario.") else f"scenario.{msg}") from None
     sc.notes["disturbance"] = cfg.disturbance
-    if cfg.disturbance == "paper" and (
-        cfg.disturbance_force_scale,
-        cfg.disturbance_torque_scale,
-    ) != (
-        1.0,
-        1.0,
-    ):
-        sc.disturbance = PaperDisturbance(cfg.disturbance_force_scale, cfg.disturbance_torque_scale)
     sc.notes["topology"] = (
         cfg.graph or ("ring" if cfg.preset == "paper" else "random"),
         cfg.pinning or "sparse",
