@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torchcontain.sim.state import batch_worlds
+
 __all__ = ["CHANNEL_STATE_SIZES", "LinearPolicy", "WorldPolicies"]
 
 #: Sizes of a learned channel's state: ``[e; e_dot]`` (6, the paper's) or ``[e; e_dot; eta]``
@@ -103,6 +105,7 @@ class WorldPolicies(nn.Module):
                 f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of the "
                 f"{W} policies; fly a multiple of {W} worlds"
             )
-        which = torch.arange(delta.shape[0], device=delta.device) % W
+        rows = batch_worlds(delta.shape[0], delta.device)  # inside a world subset (D29)
+        which = (torch.arange(delta.shape[0], device=delta.device) if rows is None else rows) % W
         outs = torch.stack([p(delta) for p in self.policies])  # (W, B, n_f, m)
         return outs[which, torch.arange(delta.shape[0], device=delta.device)]

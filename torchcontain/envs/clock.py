@@ -17,7 +17,7 @@ __all__ = ["EpisodeClock", "HeldAction"]
 
 def _tiled(v: torch.Tensor, n: int) -> torch.Tensor:
     """``v`` (P, ...) tiled to a batch of ``n`` rows (an integrator's copies of the worlds)."""
-    return tile_worlds(v, n) if v.shape[0] != n else v
+    return tile_worlds(v, n)  # also reads a world subset's rows (D29)
 
 
 class EpisodeClock:

@@ -96,8 +96,9 @@ class ContainmentVectorEnv(VectorEnv):
         the stiff attitude loop does not survive (D39).
     max_halvings : int
         Radau step halvings per simulator step (the simulator's ``max_halvings``; D29, D39). A
-        world that flips makes the whole batch halve its steps: measured 4802 Radau steps in
-        one control period with the simulator's default 10, 124 with 4.
+        world that flips halves its steps down to the cap (measured when the halving was still
+        batched: 4802 Radau steps in one control period with the simulator's default 10, 124
+        with 4).
     attitude_reference : {"prefilter", "exact", "raw"}
         What the inner attitude loop tracks (``control.attitude_reference``, set after
         ``config`` and ``overrides``). Default ``"prefilter"`` (D39): an agent's exploratory

@@ -18,6 +18,7 @@ attitude loop has eigenvalues near -3e7 1/s, where RK4 needs dt < 1e-7 s).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 
@@ -29,6 +30,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     TeamState,
     Trajectory,
+    world_subset,
 )
 from torchcontain.sim.team_dynamics import TeamDynamics
 
@@ -78,10 +80,10 @@ class TeamSimulator(TeamDynamics):
         1.4e-7 deg from 4 iterations, where 2 leave 2.4e-3 deg (D27).
     max_halvings : int, optional
         ``"radau5"``: how often a step whose Newton iteration has not converged may be halved
-        (default :attr:`RADAU_MAX_HALVINGS`, 10). The halving is batched, so one world that
-        leaves the model's accurate range (a vehicle flipping) makes the whole batch take up to
-        ``2**max_halvings`` substeps per step; an environment that restarts such worlds anyway
-        caps it lower (D39).
+        (default :attr:`RADAU_MAX_HALVINGS`, 10). Only the worlds that need it take the half
+        steps (:func:`~torchcontain.sim.state.world_subset`), but one world that leaves the
+        model's accurate range (a vehicle flipping) still takes up to ``2**max_halvings``
+        substeps per step; an environment that restarts such worlds anyway caps it lower (D39).
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -165,8 +167,9 @@ class TeamSimulator(TeamDynamics):
         Eager steps check the last Newton increment: where the frozen Jacobian does not
         describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
         within it) the iteration has not converged, and the step is redone as two half steps
-        with fresh Jacobians (D29), in the worlds that need it. A compiled step skips the check
-        (no data-dependent control flow).
+        with fresh Jacobians (D29) by the worlds that need it, as a subset of the batch
+        (:func:`~torchcontain.sim.state.world_subset`). A compiled step skips the check (no
+        data-dependent control flow).
         """
         h = self.dt if h is None else h
         W = x.shape[0]
@@ -198,12 +201,17 @@ class TeamSimulator(TeamDynamics):
             err = (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax(dim=(1, 2, 3))  # (W,)
             redo = ~(err <= self.RADAU_NEWTON_TOL)  # also catches NaN
             if bool(redo.any()):
-                # The batch takes the half steps, each world keeps its own verdict's result:
-                # a world's flight does not depend on the other worlds of its batch.
+                # Only the worlds that ask for it take the half steps, on their own (their
+                # vehicles, graphs and streams read at their rows): a world's flight does not
+                # depend on the other worlds of its batch, and one hard world costs its own
+                # half steps, not the batch's.
                 half = 0.5 * h
-                xh = self._radau5_step(t, x, controller, n_c, half, depth + 1)
-                xh = self._radau5_step(t + half, xh, controller, n_c, half, depth + 1)
-                out = torch.where(redo.unsqueeze(1), xh, out)
+                idx = torch.nonzero(redo).flatten()
+                with contextlib.nullcontext() if len(idx) == W else world_subset(idx, W):
+                    xs = x if len(idx) == W else x[idx]
+                    xs = self._radau5_step(t, xs, controller, n_c, half, depth + 1)
+                    xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1)
+                out[idx] = xs
         return out
 
     def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):

@@ -5,19 +5,81 @@ All arrays are batch-first over worlds ``W``; a :class:`Trajectory` adds a leadi
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-__all__ = ["NonFiniteStateError", "StepInfo", "TeamState", "Trajectory", "tile_worlds"]
+__all__ = [
+    "NonFiniteStateError",
+    "StepInfo",
+    "TeamState",
+    "Trajectory",
+    "batch_worlds",
+    "tile_worlds",
+    "world_subset",
+]
+
+#: ``(index, P)`` while a subset of a batch of ``P`` worlds is evaluated (:func:`world_subset`).
+_SUBSET: contextvars.ContextVar = contextvars.ContextVar("world_subset", default=None)
+
+
+@contextlib.contextmanager
+def world_subset(index: torch.Tensor, P: int):
+    """Evaluate worlds ``index`` (1-D, rows of the current batch of ``P`` worlds) on their own.
+
+    Within the block, :func:`tile_worlds` reads every per-world tensor of the ``P`` worlds at
+    these rows, so a batch of ``k len(index)`` rows sees those worlds' own vehicles, graphs,
+    disturbances and streams; :func:`batch_worlds` says which world a row is. Nested blocks
+    compose (``index`` is then relative to the enclosing subset). Used by the Radau step to
+    halve the steps of only the worlds that need it (D29).
+    """
+    outer = _SUBSET.get()
+    if outer is not None:
+        if P != len(outer[0]):
+            raise ValueError(
+                f"world_subset: the batch has {P} rows, the enclosing subset {len(outer[0])}"
+            )
+        index, P = outer[0][index], outer[1]
+    token = _SUBSET.set((index, P))
+    try:
+        yield
+    finally:
+        _SUBSET.reset(token)
+
+
+def subset_size() -> int | None:
+    """``P`` of the enclosing :func:`world_subset` (the whole batch's worlds), or None."""
+    sub = _SUBSET.get()
+    return None if sub is None else sub[1]
+
+
+def batch_worlds(W: int, device=None) -> torch.Tensor | None:
+    """The world (among the whole batch's) of each row of a batch of ``W = k s`` rows inside a
+    :func:`world_subset` of ``s`` worlds (``(W,)``), or None outside one."""
+    sub = _SUBSET.get()
+    if sub is None:
+        return None
+    index = sub[0]
+    if W % len(index):
+        raise ValueError(
+            f"a batch of {W} rows is not a multiple of the subset's {len(index)} worlds"
+        )
+    return index.to(device).repeat(W // len(index))
 
 
 def tile_worlds(v: torch.Tensor, W: int) -> torch.Tensor:
     """A per-world tensor ``(P, ...)`` for a batch of ``W = k P`` worlds laid out as ``k``
     copies of the ``P`` worlds (the integrators' finite-difference and stacked-stage batches):
-    copy ``j`` of world ``w`` is row ``j P + w``. ``P`` equal to ``W`` or 1 is returned as is."""
+    copy ``j`` of world ``w`` is row ``j P + w``. ``P`` equal to ``W`` or 1 is returned as is.
+    Inside a :func:`world_subset` a tensor of the whole batch's ``P`` worlds is first read at
+    the subset's rows."""
+    sub = _SUBSET.get()
+    if sub is not None and v.shape[0] == sub[1] and sub[1] > 1:
+        v = v[sub[0].to(v.device)]
     P = v.shape[0]
     if P in (1, W):
         return v

@@ -55,6 +55,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     StepInfo,
     TeamState,
+    subset_size,
     tile_worlds,
 )
 
@@ -219,6 +220,8 @@ class TeamDynamics:
 
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
+        if P is not None and subset_size() is not None:  # some worlds on their own (D29)
+            return self._tiled_per_world(W)
         if P is None or W == P:
             return self._coeffs, self.w2_max, self.A, self.pinning
         if W % P:
@@ -226,18 +229,18 @@ class TeamDynamics:
                 f"TeamSimulator: the parameters/graph are given for {P} worlds, a batch has {W}"
             )
         if W not in self._tiles:  # one entry: a run evaluates one k per integrator
-
-            def tile(v, ndim):  # only the per-world tensors: (P, n_f) or (P, n, n)
-                return tile_worlds(v, W) if torch.is_tensor(v) and v.ndim == ndim else v
-
-            c = self._coeffs
-            coeffs = type(c)(
-                *(tuple(tile(x, 2) for x in f) if isinstance(f, tuple) else tile(f, 2) for f in c)
-            )
-            self._tiles = {
-                W: (coeffs, tile(self.w2_max, 2), tile(self.A, 3), tile(self.pinning, 3))
-            }
+            self._tiles = {W: self._tiled_per_world(W)}
         return self._tiles[W]
+
+    def _tiled_per_world(self, W: int):
+        def tile(v, ndim):  # only the per-world tensors: (P, n_f) or (P, n, n)
+            return tile_worlds(v, W) if torch.is_tensor(v) and v.ndim == ndim else v
+
+        c = self._coeffs
+        coeffs = type(c)(
+            *(tuple(tile(x, 2) for x in f) if isinstance(f, tuple) else tile(f, 2) for f in c)
+        )
+        return coeffs, tile(self.w2_max, 2), tile(self.A, 3), tile(self.pinning, 3)
 
     def _begin_step(self, t, x: torch.Tensor) -> None:
         """Sample what the world holds over the step that starts at ``(t, x)`` (flat, the true

@@ -1,0 +1,79 @@
+"""Radau's step halving (D29) takes only the worlds that need it, each on its own."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchcontain.control.policies import LinearPolicy, WorldPolicies
+from torchcontain.experiments.evaluation import fly
+from torchcontain.experiments.gains import model_based_gains
+from torchcontain.experiments.randomize import draw_worlds
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.sim.simulator import TeamSimulator
+from torchcontain.sim.state import batch_worlds, tile_worlds, world_subset
+from torchcontain.workflow.config import apply_overrides
+from torchcontain.workflow.experiment import ExperimentConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_world_subset_reads_per_world_tensors_at_its_rows_and_nests():
+    v = torch.arange(6.0).reshape(6, 1)  # six worlds
+    with world_subset(torch.tensor([1, 4, 5]), 6):
+        # Two copies of the three worlds (an integrator's batch of 2 x 3 rows).
+        assert tile_worlds(v, 6).flatten().tolist() == [1, 4, 5, 1, 4, 5]
+        assert batch_worlds(6).tolist() == [1, 4, 5, 1, 4, 5]
+        with world_subset(torch.tensor([2]), 3):  # row 2 of the subset: world 5
+            assert tile_worlds(v, 3).flatten().tolist() == [5]  # one world: broadcast
+            assert batch_worlds(1).tolist() == [5]
+    assert batch_worlds(6) is None and tile_worlds(v, 6) is v
+    # WorldPolicies picks each row's policy by its world, not by its row in the subset.
+    pol = WorldPolicies([LinearPolicy(torch.zeros(1, 1, 1)), LinearPolicy(torch.ones(1, 1, 1))])
+    with world_subset(torch.tensor([1, 3]), 4):  # both odd worlds: the second policy
+        assert pol(torch.ones(2, 1, 1)).flatten().tolist() == [1.0, 1.0]
+
+
+@pytest.mark.slow
+def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
+    """Worlds 20-23 of the Monte Carlo ranges (seed 0; each its own mass, inertia, start,
+    disturbance amplitude and phase, Dryden stream and sensor noise) under the model-based
+    cascade for 0.3 s: 182 half steps, up to 5 deep, taken by 246 worlds in all where the whole
+    batch would take 728. Each world flies as it does alone: measured within 6.5e-9 m and
+    3.0e-8 rad (positions, Euler angles; the batched and the single evaluations round
+    differently, and a Newton check near its threshold may then decide otherwise)."""
+    cfg = apply_overrides(
+        ExperimentConfig(),
+        ["plant.wind=dryden", "plant.attitude_noise_std=1e-5"],
+        path=CONFIGS / "montecarlo.yaml",
+    )
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    K = model_based_gains(nominal, cfg.learner)
+    sizes = []
+    step = TeamSimulator._radau5_step
+
+    def counted(self, t, x, controller, n_c, h=None, depth=0):
+        sizes.append((depth, x.shape[0]))
+        return step(self, t, x, controller, n_c, h, depth)
+
+    monkeypatch.setattr(TeamSimulator, "_radau5_step", counted)
+
+    def flights(start, n):
+        worlds = draw_worlds(nominal, cfg.scenario.ranges, n, seed=0, start=start)
+        pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+        return fly(worlds, pp, pa, cfg.control, nominal.params.b_p, 0.3, cfg.sim.dt,
+                   "radau5", n_worlds=n, strict=False)  # fmt: skip
+
+    batch = flights(20, 4)
+    halved = [n for depth, n in sizes if depth > 0]
+    assert [n for depth, n in sizes if depth == 0] == [4] * 60  # 0.3 s of 5 ms steps
+    assert max(depth for depth, _ in sizes) >= 3 and 1 in halved  # some worlds on their own
+    assert sum(halved) < 0.5 * 4 * len(halved)  # measured 246 world-steps in 182 half steps
+    for w in range(4):
+        alone = flights(20 + w, 1)[0]
+        for key in ("follower_pos", "follower_att"):
+            assert np.isfinite(batch[w][key]).all()
+            np.testing.assert_allclose(batch[w][key], alone[key], rtol=0, atol=2e-7)
