@@ -91,6 +91,26 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_p
     for c in ("learned", "model_based"):
         assert merged[c] == s2[c]
     assert (tmp_path / "merged" / "figures" / "claims_ecdf.png").is_file()
+    # A run written before a config field existed (here: its config.json without the
+    # disturbance scales) merges with a newer one: both are compared as this version reads
+    # them, the missing field at its default. Another value, or an unknown key, is an error.
+    cfg_path = tmp_path / "first0" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["scenario"]["disturbance_force_scale"]
+    cfg_path.write_text(json.dumps(cfg))
+    again = main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
+                  str(tmp_path / "merged_old"), "--quiet"])  # fmt: skip
+    assert again["learned"] == s2["learned"]
+    cfg["scenario"]["disturbance_force_scale"] = 2.0
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(SystemExit, match=r"differ in config \['scenario'\]"):
+        main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
+              str(tmp_path / "dup")])  # fmt: skip
+    cfg["scenario"]["no_such_field"] = 1
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(SystemExit, match=r"first0/config.json: .*no_such_field"):
+        main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
+              str(tmp_path / "dup")])  # fmt: skip
     with pytest.raises(SystemExit, match="world 1 is in part 0 and in part 1"):
         main(["--merge", str(out), str(tmp_path / "first1"), "--out", str(tmp_path / "dup")])
     with pytest.raises(SystemExit, match="has no worlds.csv"):
