@@ -35,6 +35,8 @@ def test_world_subset_reads_per_world_tensors_at_its_rows_and_nests():
     pol = WorldPolicies([LinearPolicy(torch.zeros(1, 1, 1)), LinearPolicy(torch.ones(1, 1, 1))])
     with world_subset(torch.tensor([1, 3]), 4):  # both odd worlds: the second policy
         assert pol(torch.ones(2, 1, 1)).flatten().tolist() == [1.0, 1.0]
+    with world_subset(torch.tensor([2]), 4):  # one world, 13 rows (a Jacobian's batch)
+        assert pol(torch.ones(13, 1, 1)).flatten().tolist() == [0.0] * 13
 
 
 @pytest.mark.slow

@@ -100,12 +100,14 @@ class WorldPolicies(nn.Module):
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
         W = len(self.policies)
-        if delta.shape[0] % W:
-            raise ValueError(
-                f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of the "
-                f"{W} policies; fly a multiple of {W} worlds"
-            )
         rows = batch_worlds(delta.shape[0], delta.device)  # inside a world subset (D29)
-        which = (torch.arange(delta.shape[0], device=delta.device) if rows is None else rows) % W
+        if rows is None:
+            if delta.shape[0] % W:
+                raise ValueError(
+                    f"WorldPolicies: the batch of {delta.shape[0]} worlds is not a multiple of "
+                    f"the {W} policies; fly a multiple of {W} worlds"
+                )
+            rows = torch.arange(delta.shape[0], device=delta.device)
+        which = rows % W
         outs = torch.stack([p(delta) for p in self.policies])  # (W, B, n_f, m)
         return outs[which, torch.arange(delta.shape[0], device=delta.device)]
