@@ -207,8 +207,9 @@ class TeamSimulator(TeamDynamics):
                 # half steps, not the batch's.
                 half = 0.5 * h
                 idx = torch.nonzero(redo).flatten()
-                with contextlib.nullcontext() if len(idx) == W else world_subset(idx, W):
-                    xs = x if len(idx) == W else x[idx]
+                whole = len(idx) == W
+                with contextlib.nullcontext() if whole else world_subset(idx, W):
+                    xs = x if whole else x[idx]
                     xs = self._radau5_step(t, xs, controller, n_c, half, depth + 1)
                     xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1)
                 out[idx] = xs

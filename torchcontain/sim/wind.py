@@ -179,8 +179,9 @@ class WindDisturbance(Disturbance):
             s = ((t - self.gust_start) / self.gust_duration).clamp(0.0, 1.0)
             return (0.5 * self.speed * (1 - torch.cos(2 * math.pi * s)) * R[0]).expand(W, n_f, 3)
         P = W if self.worlds is None else len(self.worlds)
-        if subset_size() is not None:  # some worlds of the batch on their own (D29)
-            P = subset_size()
+        sub = subset_size()
+        if sub is not None:  # some worlds of the batch on their own (D29)
+            P = sub
         elif self._stream is not None and W % len(self._stream.worlds) == 0:
             # An integrator's copies of the worlds of the first call (a simulator's own copy
             # of the wind, bind_worlds, is bound to its batch at its first call).
