@@ -22,8 +22,17 @@ plant:
 sim:
   integrator: rk4
   dt: 0.001
+# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
+# this preset were measured with them. Without the integral_weight, n_intervals and episodes
+# lines below it learns the default design's integral action (D38).
 learner:
+  position:
+    integral_weight: null
+    n_intervals: 80
+    episodes: 1
   attitude:
+    integral_weight: null
+    n_intervals: 96
     R: 1.0e12
     gamma2: 6.0e12
 log:

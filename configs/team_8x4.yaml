@@ -9,5 +9,16 @@ scenario:
   mean_degree: 2.0
   pinning: sparse
   seed: 0
+# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
+# this preset were measured with them. Without the integral_weight, n_intervals and episodes
+# lines below it learns the default design's integral action (D38).
+learner:
+  position:
+    integral_weight: null
+    n_intervals: 80
+    episodes: 1
+  attitude:
+    integral_weight: null
+    n_intervals: 96
 log:
   name: team_8x4

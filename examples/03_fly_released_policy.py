@@ -8,7 +8,7 @@ from pathlib import Path
 
 from torchcontain import load_checkpoint, paper_scenario
 from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, fly, load_policies
-from torchcontain.workflow.config import ExperimentConfig, from_dict
+from torchcontain.workflow.config import saved_config
 from torchcontain.workflow.metrics import position_errors
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
@@ -21,8 +21,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     payload = load_checkpoint(args.checkpoint, expected_keys=CHECKPOINT_KEYS)  # weights_only load
-    cfg = from_dict(ExperimentConfig, payload["config"])
-    policies = load_policies(payload)  # LinearPolicy per channel, gains (n_f, 3, 6)
+    cfg = saved_config(payload["config"])  # as the version that wrote it meant it
+    # LinearPolicy per channel, gains (n_f, 3, 9): [e; e_dot; eta], integral action (D38);
+    # (n_f, 3, 6) for checkpoints/paper_faithful.pt, the paper's own channels.
+    policies = load_policies(payload)
     b_p_hat = estimates_b_p_hat(payload["estimates"])  # estimated from data at training time
     traj = fly(
         paper_scenario(),

@@ -1,6 +1,7 @@
 """Fixtures shared by the test modules."""
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,7 +13,7 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     torch.set_num_threads(max(1, _share))
 
 from torchcontain.experiments import model_based_gains, paper_scenario
-from torchcontain.workflow.config import ExperimentConfig
+from torchcontain.workflow.config import ExperimentConfig, load_config
 
 
 @pytest.fixture
@@ -26,8 +27,11 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def paper_setup():
-    """The default config, the paper's scenario and its model-based gains (n_f, 3, 6)."""
-    cfg = ExperimentConfig()
+    """The paper's channels (configs/paper_faithful.yaml: the default without integral action),
+    the paper's scenario and its model-based gains (n_f, 3, 6)."""
+    cfg = load_config(
+        ExperimentConfig, Path(__file__).parents[1] / "configs" / "paper_faithful.yaml"
+    )
     sc = paper_scenario()
     return cfg, sc, model_based_gains(sc, cfg.learner)
 

@@ -35,6 +35,7 @@ from torchcontain.workflow.config import (
     param,
     parse_override,
     save_config,
+    saved_config,
     to_dict,
 )
 
@@ -79,10 +80,26 @@ def test_defaults_are_paper_numbers_and_valid():
     # Paper, Section IV.
     assert p.alpha == a.alpha == 0.04 and p.delta_T == a.delta_T == 0.06
     assert p.gamma2 == 4.0 and a.gamma2 == 6.0
-    assert torch.equal(p.Q_matrix(), 17.0 * torch.eye(6, dtype=torch.float64))
+    assert p.Q == [17.0] * 6 and a.Q == [90.0] * 6
     assert torch.equal(p.R_matrix(), 2.0 * torch.eye(3, dtype=torch.float64))
-    assert torch.equal(a.Q_matrix(), 90.0 * torch.eye(6, dtype=torch.float64))
     assert torch.equal(a.R_matrix(), torch.eye(3, dtype=torch.float64))
+    # The default design's integral action (D38): blockdiag(Q, w I3), w = 17 and 900.
+    eye = torch.eye(3, dtype=torch.float64)
+    Qp = torch.block_diag(17.0 * torch.eye(6, dtype=torch.float64), 17.0 * eye)
+    Qa = torch.block_diag(90.0 * torch.eye(6, dtype=torch.float64), 900.0 * eye)
+    assert torch.equal(p.Q_matrix(), Qp) and torch.equal(a.Q_matrix(), Qa)
+    assert p.n_state == a.n_state == 9
+
+
+def test_paper_faithful_config_is_the_papers_channels():
+    cfg = load_config(
+        ExperimentConfig, Path(__file__).parents[1] / "configs" / "paper_faithful.yaml"
+    )
+    p, a = cfg.learner.position, cfg.learner.attitude
+    assert p.integral_weight is None and a.integral_weight is None
+    assert torch.equal(p.Q_matrix(), 17.0 * torch.eye(6, dtype=torch.float64))
+    assert torch.equal(a.Q_matrix(), 90.0 * torch.eye(6, dtype=torch.float64))
+    assert (p.n_intervals, p.episodes, a.n_intervals) == (80, 1, 96)
 
 
 def test_mutable_defaults_not_shared():
@@ -586,3 +603,36 @@ def test_every_shipped_config_loads_and_validates(name):
     checkpoint's config and loads the same way."""
     cfg = load_config(ExperimentConfig, Path(__file__).parents[1] / "configs" / name, [])
     assert isinstance(cfg, ExperimentConfig)
+
+
+def test_paper_yaml_is_the_default_written_out():
+    """configs/paper.yaml says it is train.paper's default configuration: it must stay so (its
+    vehicle entries write out the paper preset's numbers, which the default leaves unset)."""
+    from torchcontain import paper
+
+    cfg = to_dict(
+        load_config(ExperimentConfig, Path(__file__).parents[1] / "configs" / "paper.yaml")
+    )
+    assert cfg["scenario"].pop("vehicle") == {
+        **to_dict(ExperimentConfig())["scenario"]["vehicle"],
+        "m": paper.MASS,
+        "k_omega": paper.K_OMEGA,
+    }
+    default = to_dict(ExperimentConfig())
+    del default["scenario"]["vehicle"]
+    assert cfg == default
+
+
+def test_a_saved_config_without_a_later_field_means_what_its_version_meant():
+    """integral_weight came after the first checkpoints, off; it is on by default now. A saved
+    config without it (written before it existed) is the paper's channels; one with it keeps
+    its value; a field whose default never changed takes today's."""
+    saved = to_dict(ExperimentConfig())
+    for c in ("position", "attitude"):
+        del saved["learner"][c]["integral_weight"]
+    del saved["control"]["integral_band_m"]
+    cfg = saved_config(saved)
+    assert cfg.learner.position.integral_weight is None
+    assert cfg.learner.attitude.integral_weight is None
+    assert cfg.control.integral_band_m == ExperimentConfig().control.integral_band_m
+    assert to_dict(saved_config(to_dict(ExperimentConfig()))) == to_dict(ExperimentConfig())

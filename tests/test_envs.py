@@ -16,10 +16,13 @@ from torchcontain.sim.links import LinkLoss  # noqa: E402
 from torchcontain.sim.sensors import Sensors  # noqa: E402
 
 PAPER = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt")
+#: The paper's channels (no integral action): its position gain acts on delta_p alone.
+PAPER_FAITHFUL = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper_faithful.pt")
 
 
 def _feedback(env, obs):
-    """The model-based position gain as the agent: ``nu = K delta_p`` in action units."""
+    """The model-based position gain as the agent: ``nu = K delta_p`` in action units (the
+    paper's channel: ``env`` flies checkpoints/paper_faithful.pt)."""
     K = model_based_gains(env.scenario, env.cfg.learner)["position"].numpy()
     nu = np.einsum("fij,wfj->wfi", K, np.asarray(obs, dtype=np.float64)[..., :6])
     return np.clip(nu * env._b_hat.numpy() / env.accel_scale, -1.0, 1.0)
@@ -161,7 +164,7 @@ def test_feedback_through_the_env_contains_the_team():
     # attitude loop inside (tracking the prefiltered reference, the env's default): measured
     # 0.056 m of position error at 8 s, attitude error 1.2e-3 rad (0.07 deg) against the
     # tracked reference, no rotor saturation.
-    env = ContainmentVectorEnv(1, checkpoint=PAPER, start_jitter_m=0.0, episode_s=8.0)
+    env = ContainmentVectorEnv(1, checkpoint=PAPER_FAITHFUL, start_jitter_m=0.0, episode_s=8.0)
     assert env.inner == "learned"
     obs, _ = env.reset(seed=0)
     for _ in range(400):
@@ -180,7 +183,11 @@ def test_the_action_ramp_keeps_the_attitude_loop_tracking():
     errs = {}
     for ramp in (None, 1e-6):
         env = ContainmentVectorEnv(
-            1, checkpoint=PAPER, start_jitter_m=0.0, action_ramp=ramp, attitude_reference="exact"
+            1,
+            checkpoint=PAPER_FAITHFUL,
+            start_jitter_m=0.0,
+            action_ramp=ramp,
+            attitude_reference="exact",
         )
         obs, _ = env.reset(seed=0)
         worst = 0.0

@@ -17,19 +17,19 @@ from train import export as export_script
 from train.common import load_policy_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBUST = ROOT / "checkpoints" / "robust.pt"
+RELEASED = ROOT / "checkpoints" / "paper.pt"  # the default design: 9-state channels (D38)
 
 pytestmark = pytest.mark.xdist_group("export")  # one module fixture per run
 
 
 @pytest.fixture(scope="module")
-def robust():
-    return load_policy_checkpoint(ROBUST, "cpu")
+def released():
+    return load_policy_checkpoint(RELEASED, "cpu")
 
 
-def test_json_policy_round_trips_bit_for_bit_and_flies_the_same_trajectory(tmp_path, robust):
-    payload, cfg, policies = robust
-    out = export_script.main(["--checkpoint", str(ROBUST), "--format", "json", "--out", str(tmp_path / "p.json")])  # fmt: skip
+def test_json_policy_round_trips_bit_for_bit_and_flies_the_same_trajectory(tmp_path, released):
+    payload, cfg, policies = released
+    out = export_script.main(["--checkpoint", str(RELEASED), "--format", "json", "--out", str(tmp_path / "p.json")])  # fmt: skip
     loaded, b_p_hat, control = load_policy_json(out)
     for c in ("position", "attitude"):
         assert torch.equal(loaded[c].K, policies[c].K), c  # shortest round-trip floats
@@ -49,7 +49,7 @@ def test_json_policy_round_trips_bit_for_bit_and_flies_the_same_trajectory(tmp_p
 
 
 def test_json_signal_contract_names_every_state_and_input(tmp_path):
-    out = export_script.main(["--checkpoint", str(ROBUST), "--format", "json", "--out", str(tmp_path / "p.json")])  # fmt: skip
+    out = export_script.main(["--checkpoint", str(RELEASED), "--format", "json", "--out", str(tmp_path / "p.json")])  # fmt: skip
     obj = json.loads(out.read_text())
     sig = obj["signals"]["channels"]
     assert [s["name"] for s in sig["position"]["state"]][-3:] == ["eta_x", "eta_y", "eta_z"]
@@ -60,12 +60,12 @@ def test_json_signal_contract_names_every_state_and_input(tmp_path):
     assert "z-y-x" in obj["signals"]["angles"]
 
 
-def test_onnx_policy_matches_the_torch_policy_under_onnxruntime(tmp_path, robust):
+def test_onnx_policy_matches_the_torch_policy_under_onnxruntime(tmp_path, released):
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
-    _, _, policies = robust
+    _, _, policies = released
     out = tmp_path / "p.onnx"
-    export_script.main(["--checkpoint", str(ROBUST), "--format", "onnx", "--out", str(out)])
+    export_script.main(["--checkpoint", str(RELEASED), "--format", "onnx", "--out", str(out)])
     sidecar = json.loads((tmp_path / "p.onnx.signals.json").read_text())
     assert len(sidecar["channels"]["position"]["state"]) == 9
     sess = ort.InferenceSession(str(out))
@@ -84,7 +84,7 @@ def test_onnx_policy_matches_the_torch_policy_under_onnxruntime(tmp_path, robust
             assert np.abs(got - want).max() <= 3e-15 * scale
 
 
-def test_onnx_export_without_the_extra_is_a_clear_error(monkeypatch, robust):
+def test_onnx_export_without_the_extra_is_a_clear_error(monkeypatch, released):
     import builtins
 
     real = builtins.__import__
@@ -96,14 +96,14 @@ def test_onnx_export_without_the_extra_is_a_clear_error(monkeypatch, robust):
 
     monkeypatch.setattr(builtins, "__import__", no_onnx)
     with pytest.raises(ExportError, match=r"pip install -e '\.\[export\]'"):
-        export_onnx(robust[2], "unused.onnx")
+        export_onnx(released[2], "unused.onnx")
 
 
 def test_export_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "p.json"
     out.write_text("keep")
     with pytest.raises(SystemExit, match="exists"):
-        export_script.main(["--checkpoint", str(ROBUST), "--format", "json", "--out", str(out)])
+        export_script.main(["--checkpoint", str(RELEASED), "--format", "json", "--out", str(out)])
     assert out.read_text() == "keep"
 
 

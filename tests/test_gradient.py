@@ -192,6 +192,7 @@ def test_trainer_names_the_channel_and_keeps_the_last_good_checkpoint():
         ExperimentConfig,
         None,
         [
+            "learner.attitude.integral_weight=null",  # the paper's channel: 57 unknowns
             "learner.attitude.n_intervals=64",
             "learner.attitude.solver=sgd",
             "learner.attitude.gd_lr=1e6",

@@ -15,7 +15,7 @@ from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.sim.simulator import TeamSimulator
 from torchcontain.sim.state import batch_worlds, tile_worlds, world_subset
-from torchcontain.workflow.config import apply_overrides
+from torchcontain.workflow.config import apply_overrides, load_config
 from torchcontain.workflow.experiment import ExperimentConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -43,12 +43,12 @@ def test_world_subset_reads_per_world_tensors_at_its_rows_and_nests():
 def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
     """Worlds 20-23 of the Monte Carlo ranges (seed 0; each its own mass, inertia, start,
     disturbance amplitude and phase, Dryden stream and sensor noise) under the model-based
-    cascade for 0.3 s: 182 half steps, up to 5 deep, taken by 246 worlds in all where the whole
+    cascade of the paper's channels (configs/paper_faithful.yaml) for 0.3 s: 182 half steps, up to 5 deep, taken by 246 worlds in all where the whole
     batch would take 728. Each world flies as it does alone: measured within 6.5e-9 m and
     3.0e-8 rad (positions, Euler angles; the batched and the single evaluations round
     differently, and a Newton check near its threshold may then decide otherwise)."""
     cfg = apply_overrides(
-        ExperimentConfig(),
+        load_config(ExperimentConfig, CONFIGS / "paper_faithful.yaml"),
         ["plant.wind=dryden", "plant.attitude_noise_std=1e-5"],
         path=CONFIGS / "montecarlo.yaml",
     )

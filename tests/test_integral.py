@@ -17,7 +17,7 @@ from torchcontain.experiments.scenarios import paper_scenario, scenario_from_con
 from torchcontain.workflow.config import ExperimentConfig, load_config
 from torchcontain.workflow.schema import ConfigError
 
-#: The integral weights of configs/robust.yaml.
+#: The integral action of the default design (configs/paper.yaml), spelled out.
 INTEGRAL = [
     "learner.position.integral_weight=17",
     "learner.attitude.integral_weight=900",
@@ -29,6 +29,12 @@ INTEGRAL = [
 
 def _cfg(*overrides):
     return load_config(ExperimentConfig, None, [*INTEGRAL, *overrides])
+
+
+def _paper_cfg():
+    """The paper's channels [e; e_dot] (configs/paper_faithful.yaml)."""
+    root = Path(__file__).resolve().parents[1] / "configs"
+    return load_config(ExperimentConfig, root / "paper_faithful.yaml", [])
 
 
 def _gains(sc, cfg):
@@ -73,7 +79,11 @@ def test_integral_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="learner.position.integral_weight"):
         load_config(ExperimentConfig, None, ["learner.position.integral_weight=-1"])
     with pytest.raises(ConfigError, match="learner.attitude.k0_int"):
-        load_config(ExperimentConfig, None, ["learner.attitude.k0_int=0.1"])
+        load_config(
+            ExperimentConfig,
+            None,
+            ["learner.attitude.integral_weight=null", "learner.attitude.k0_int=0.1"],
+        )
     with pytest.raises(ConfigError, match="control.integral_band_m"):
         load_config(ExperimentConfig, None, ["control.integral_band_m=0"])
 
@@ -168,7 +178,7 @@ def test_integral_action_removes_the_offset_of_a_lighter_vehicle():
     at 20 ms resolves it."""
     sc = _static_team(0.8)
     out = {}
-    for name, cfg in (("paper", ExperimentConfig()), ("integral", _cfg())):
+    for name, cfg in (("paper", _paper_cfg()), ("integral", _cfg())):
         fl = _fly_nominal_design(sc, cfg, 10.0, 0.02, record_dt=0.02)
         out[name] = np.linalg.norm(fl["follower_pos"][-1] - fl["follower_ref_pos"][-1], axis=-1)
     np.testing.assert_allclose(out["paper"], 0.2 * 9.81 / 4.009, rtol=3e-4)
@@ -198,7 +208,7 @@ def test_integral_channels_are_learned_from_data_and_reload_from_the_checkpoint(
 
 @pytest.mark.slow
 def test_monte_carlo_world_22_flies_through_its_rotor_chatter():
-    """World 22 of the Monte Carlo ranges (seed 0) under the robust design: a follower's
+    """World 22 of the Monte Carlo ranges (seed 0) under the default design: a follower's
     rotors chatter at their w^2 >= 0 limit from 0.19 s, where no Radau step of 5 ms / 64
     converges. With 6 halvings (the earlier limit) the accepted steps diverge and the follower
     flips at 0.26 s (measured: |roll| 5e9 deg at 0.3 s); with the default 10 (D29) it keeps
@@ -206,7 +216,7 @@ def test_monte_carlo_world_22_flies_through_its_rotor_chatter():
     from torchcontain.experiments.randomize import draw_worlds
 
     root = Path(__file__).resolve().parents[1] / "configs"
-    cfg = load_config(ExperimentConfig, root / "robust.yaml", [])
+    cfg = load_config(ExperimentConfig, root / "paper.yaml", [])
     ranges = load_config(ExperimentConfig, root / "montecarlo.yaml", []).scenario.ranges
     world = draw_worlds(paper_scenario(), ranges, 1, seed=0, start=22)
     fl = _fly_nominal_design(world, cfg, 0.28, cfg.sim.dt, cfg.sim.integrator, strict=False)
@@ -215,13 +225,13 @@ def test_monte_carlo_world_22_flies_through_its_rotor_chatter():
 
 
 def test_a_checkpoint_whose_channels_differ_from_the_config_is_refused():
-    """robust.pt's 9-state policies with a config of the paper's 6-state channels: the
+    """paper.pt's 9-state policies with a config of the paper's 6-state channels: the
     model-based comparison would be designed for other states, so evaluation refuses it."""
     from torchcontain.experiments.evaluation import check_team
 
     root = Path(__file__).resolve().parents[1]
-    payload = torch.load(root / "checkpoints" / "robust.pt", weights_only=True)
+    payload = torch.load(root / "checkpoints" / "paper.pt", weights_only=True)
     policies = tr.load_policies(payload)
     check_team(policies, paper_scenario(), _cfg().learner)
     with pytest.raises(ConfigError, match=r"learner\.attitude\.integral_weight: .* takes 9 states"):
-        check_team(policies, paper_scenario(), ExperimentConfig().learner)
+        check_team(policies, paper_scenario(), _paper_cfg().learner)

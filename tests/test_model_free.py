@@ -43,11 +43,25 @@ def _rel(K, K_ref):
 # sim.position_dt), m x1.3 (b_p = 1/1.3, D_p = I/1.3).
 PAPER_VEHICLE = dict(m=1.0, J=[0.013e-3, 0.015e-3, 0.0076e-3], l_t=[43.65, 44.18], k_tau=118.54)
 OTHER_VEHICLE = dict(m=1.3, J=[0.052e-3, 0.060e-3, 0.0304e-3], l_t=[87.3, 88.36], k_tau=237.08)
-#: One team of 8 followers: 0-3 fly the paper's vehicle, 4-7 the other plant (one training
-#: learns both, each follower from its own data; the paper's weights and learner).
-MIXED = ["scenario.preset=random", "scenario.n_followers=8", "scenario.n_leaders=5"] + [
-    f"scenario.vehicle.{k}={[PAPER_VEHICLE[k]] * 4 + [OTHER_VEHICLE[k]] * 4}" for k in PAPER_VEHICLE
+#: The paper's channels [e; e_dot] (6 states, 57 unknowns), and configs/paper_faithful.yaml's
+#: data sets for them.
+PAPER_CHANNELS = ["learner.position.integral_weight=null", "learner.attitude.integral_weight=null"]
+PAPER_DATA = [
+    "learner.position.n_intervals=80",
+    "learner.position.episodes=1",
+    "learner.attitude.n_intervals=96",
 ]
+#: One team of 8 followers: 0-3 fly the paper's vehicle, 4-7 the other plant (one training
+#: learns both, each follower from its own data; the paper's channels, weights and learner).
+MIXED = ["scenario.preset=random", "scenario.n_followers=8", "scenario.n_leaders=5"]
+MIXED += (
+    PAPER_CHANNELS
+    + PAPER_DATA
+    + [
+        f"scenario.vehicle.{k}={[PAPER_VEHICLE[k]] * 4 + [OTHER_VEHICLE[k]] * 4}"
+        for k in PAPER_VEHICLE
+    ]
+)
 PAPER_F, OTHER_F = slice(0, 4), slice(4, 8)
 
 
@@ -91,7 +105,7 @@ def test_another_plant_is_learned_from_its_own_data(mixed_run):
     assert _rel(P_learned[OTHER_F][rate], P_true[PAPER_F][rate]) > 0.5
 
 
-#: The integral-action channels (D38): 99 unknowns per learner, so >= 99 intervals.
+#: The default's integral-action channels (D38): 99 unknowns per learner, so >= 99 intervals.
 INTEGRAL = [
     "learner.position.integral_weight=17",
     "learner.attitude.integral_weight=900",
@@ -120,7 +134,7 @@ def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
             "learner.position.warmup_s=0.2",
             "learner.position.max_iterations=3",
         ]
-        + (INTEGRAL if channels == "integral" else []),
+        + (INTEGRAL if channels == "integral" else PAPER_CHANNELS),
     )
     sc = paper_scenario()
     truth = sc.params

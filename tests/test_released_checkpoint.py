@@ -1,6 +1,7 @@
-"""checkpoints/paper.pt and checkpoints/robust.pt (integral action, D38): loadable with
+"""checkpoints/paper.pt (the default design, integral action: D38) and
+checkpoints/paper_faithful.pt (the paper's channels, written before D38 existed): loadable with
 weights_only, their policies the game-ARE gains of their channels; paper.pt meets the paper's
-claims (robust.pt's flights: README, train.evaluate and train.montecarlo)."""
+claims (paper_faithful.pt's flights: README, train.evaluate)."""
 
 from __future__ import annotations
 
@@ -19,12 +20,12 @@ from torchcontain.experiments import (
     model_based_gains,
 )
 from torchcontain.experiments.scenarios import paper_scenario
-from torchcontain.workflow.config import ExperimentConfig, from_dict
+from torchcontain.workflow.config import saved_config
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 CKPT = CHECKPOINTS / "paper.pt"
 #: Released checkpoint -> its channels' state dimension.
-RELEASED = {"paper.pt": 6, "robust.pt": 9}
+RELEASED = {"paper.pt": 9, "paper_faithful.pt": 6}
 
 
 @pytest.mark.parametrize("name", RELEASED)
@@ -43,10 +44,12 @@ def test_released_checkpoint_loads_with_weights_only(name):
 @pytest.mark.parametrize("name", RELEASED)
 def test_released_policies_are_the_game_are_gains_of_the_paper_plant(name):
     """Learning quality of the released policies, entry-wise relative to the largest entry
-    (measured: paper.pt position 3.6e-5, attitude 1.6e-4; robust.pt 2.7e-5, 1.2e-4; b_p
-    estimated to ~1e-14)."""
+    (measured: paper.pt position 2.6e-5, attitude 1.2e-4; paper_faithful.pt 3.6e-5, 1.6e-4;
+    b_p estimated to ~1e-14). paper_faithful.pt's config predates ``integral_weight``:
+    ``saved_config`` reads it as the paper's channels, not as today's default."""
     payload = torch.load(CHECKPOINTS / name, map_location="cpu", weights_only=True)
-    cfg = from_dict(ExperimentConfig, payload["config"])
+    cfg = saved_config(payload["config"])
+    assert cfg.learner.position.n_state == cfg.learner.attitude.n_state == RELEASED[name]
     K = learned_gains(load_policies(payload))
     K_mb = model_based_gains(paper_scenario(), cfg.learner)
     for c, tol in (("position", 3e-4), ("attitude", 1e-3)):

@@ -217,7 +217,7 @@ def test_crazyflie_config_is_the_paper_design_in_acceleration_units():
     from torchcontain.experiments.gains import channel_matrices, model_based_gains
 
     root = Path(__file__).parents[1] / "configs"
-    paper = load_config(ExperimentConfig, None, [])
+    paper = load_config(ExperimentConfig, root / "paper_faithful.yaml", [])  # its channels
     cf = load_config(ExperimentConfig, root / "crazyflie.yaml", [])
     sp, sc = (scenario_from_config(c.scenario, dtype=torch.float64) for c in (paper, cf))
     Kp, Kc = model_based_gains(sp, paper.learner), model_based_gains(sc, cf.learner)

@@ -1,7 +1,7 @@
 """Acceptance tests of the training and evaluation workflow, through the scripts.
 
 Everything runs ``python -m train.paper`` / ``python -m train.evaluate`` in subprocesses on a
-tiny configuration (:data:`TINY`: the smallest data sets the 57 unknowns per learner allow, a
+tiny configuration (:data:`TINY`: the paper's channels and the smallest data sets their 57 unknowns per learner allow, a
 1 s evaluation flight), so the tests check the workflow, not the quality of what is learned.
 
 Runs (module fixture :func:`workflow`, started concurrently, one thread each):
@@ -46,11 +46,14 @@ EVALUATE = [sys.executable, "-m", "train.evaluate"]
 
 #: Position iterations of the tiny config; the kill must land strictly before the last one.
 POSITION_ITERATIONS = 8
-#: Tiny configuration: 60 position intervals and 64 attitude intervals (>= 57 unknowns per
-#: learner), position data at 4 ms steps in 4 parallel episodes (290 steps), a 1 s evaluation flight sampled
+#: Tiny configuration: the paper's channels (``integral_weight=null``: 6 states, 57 unknowns
+#: per learner, where the default's integral action has 99), 60 position intervals and 64
+#: attitude intervals, position data at 4 ms steps in 4 parallel episodes (290 steps), a 1 s evaluation flight sampled
 #: every 0.01 s. eps = 0 so that the position channel always runs POSITION_ITERATIONS
 #: iterations (a wide window for the kill, independent of how fast it converges).
 _TINY_SETTINGS = (
+    "learner.position.integral_weight=null",
+    "learner.attitude.integral_weight=null",
     "sim.position_dt=0.004",
     "learner.position.delta_T=0.064",
     "learner.position.n_intervals=60",

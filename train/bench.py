@@ -2,6 +2,7 @@
 
     python -m train.bench --out bench.json [--quick] [--device cpu|cuda|all] [--no-compile]
                           [--vehicles N,...] [--worlds N,...] [--sections NAME,...]
+                          [--checkpoint PATH]
 
 The sections are documented in :mod:`torchcontain.experiments.bench`.
 """
@@ -102,6 +103,12 @@ def main(argv=None) -> dict:
         default=None,
         help="closed loop: comma-separated world counts (default 1,64,1024,16384)",
     )
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        help="the cascade the closed loop, accuracy and env sections fly (default "
+        "checkpoints/paper.pt; checkpoints/paper_faithful.pt: the paper's own channels)",
+    )
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")
     ap.add_argument(
         "--sections",
@@ -130,6 +137,8 @@ def main(argv=None) -> dict:
         cfg.worlds = tuple(int(v) for v in args.worlds.split(","))
     if args.sections:
         cfg.sections = tuple(args.sections.split(","))
+    if args.checkpoint:
+        cfg.checkpoint = args.checkpoint
     report = run(cfg)
     with open(args.out, "w") as fh:
         json.dump(report, fh, indent=2)

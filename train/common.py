@@ -140,11 +140,11 @@ def load_policy_checkpoint(path, device: str):
     exits with one line ``error: ...``."""
     from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
     from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, from_dict
+    from torchcontain.workflow.config import saved_config
 
     try:
         payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
-        cfg = from_dict(ExperimentConfig, payload["config"])
+        cfg = saved_config(payload["config"])
         policies = load_policies(payload, dtype=torch.float64, device=device)
         estimates_b_p_hat(payload.get("estimates"))  # fail early, with a clear message
     except CheckpointError as exc:

@@ -29,8 +29,7 @@ from pathlib import Path
 from torchcontain.experiments.evaluation import check_team
 from torchcontain.experiments.montecarlo import monte_carlo
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.workflow.config import apply_overrides, load_config, save_config
-from torchcontain.workflow.experiment import ExperimentConfig
+from torchcontain.workflow.config import apply_overrides, save_config, saved_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
 from torchcontain.workflow.schema import to_dict
 from train.common import load_policy_checkpoint, resolve_device, run_main, write_animation
@@ -113,8 +112,9 @@ def merge(args) -> dict:
                 sys.exit(f"error: --merge: {d} has no {name} (not a train.montecarlo run)")
         parts.append(read_csv(d / "worlds.csv"))
         infos.append(json.loads((d / "summary.json").read_text()))
-        try:  # as this version reads it: a field added since the run takes its default
-            configs.append(to_dict(load_config(ExperimentConfig, d / "config.json")))
+        try:  # as the run meant it: a field added since takes its default (saved_config)
+            cfg = saved_config(json.loads((d / "config.json").read_text())).validate()
+            configs.append(to_dict(cfg))
         except (ValueError, TypeError) as e:
             sys.exit(f"error: --merge: {d / 'config.json'}: {e}")
     for i in range(1, len(dirs)):

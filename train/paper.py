@@ -1,6 +1,9 @@
 """Reproduce the paper's Section IV: learn both channels of every follower from simulated
 data, then fly 20 s under the learned cascade and under the model-based one.
 
+The default design adds integral action to both channels (docs/paper-deviations.md, D38);
+``--config configs/paper_faithful.yaml`` learns the paper's own channels.
+
     python -m train.paper [--out DIR] [--seed N] [--device D] [--solver lstsq|adam]
                           [--config FILE] [--set KEY=VALUE ...] [--resume] [--quiet]
                           [--export PATH]

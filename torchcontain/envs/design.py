@@ -45,12 +45,12 @@ def env_design(
     from torchcontain.experiments.gains import model_based_gains
     from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
     from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, apply_overrides, from_dict
+    from torchcontain.workflow.config import ExperimentConfig, apply_overrides, saved_config
 
     payload = None
     if checkpoint is not None:
         payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
-    base = from_dict(ExperimentConfig, payload["config"]) if payload else ExperimentConfig()
+    base = saved_config(payload["config"]) if payload else ExperimentConfig()
     path = None
     if isinstance(config, ExperimentConfig):
         base = config  # an explicit config replaces the checkpoint's

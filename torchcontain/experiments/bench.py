@@ -509,10 +509,10 @@ def _released_cascade(checkpoint: str, dtype: torch.dtype = torch.float64, devic
     """``(config, policies, b_p_hat)`` of a training checkpoint, as ``train.evaluate`` loads them."""
     from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
     from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, from_dict
+    from torchcontain.workflow.config import saved_config
 
     payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
-    cfg = from_dict(ExperimentConfig, payload["config"])
+    cfg = saved_config(payload["config"])
     pol = load_policies(payload, dtype=dtype, device=device)
     return cfg, pol, estimates_b_p_hat(payload["estimates"], dtype=dtype, device=device)
 

@@ -21,7 +21,8 @@ Generic machinery (works for any such dataclass, nested to any depth):
   every nested config at that level: ``learner.*.solver=adam`` sets both channels.
 * :func:`apply_overrides` -- the same overrides applied to an existing config (e.g. the
   one stored in a checkpoint).
-* :func:`save_config` -- JSON, written atomically.
+* :func:`save_config` -- JSON, written atomically; :func:`saved_config` reads such a saved,
+  complete configuration back as the version that wrote it meant it (a checkpoint's, a run's).
 * :func:`config_table` -- markdown table ``field | value | unit | doc`` (TensorBoard text);
   :func:`config_help` -- plain-text list of every key with type, default, unit and doc.
 
@@ -35,16 +36,19 @@ Concrete configurations of this project: :class:`ExperimentConfig` gathers
 (one :class:`ChannelLearnerConfig` per learned channel) and :class:`LogConfig`. Their
 defaults are the paper's numbers where the paper gives them (Section IV: alpha = 0.04,
 gamma_p^2 = 4, R_p = 2 I3, Q_p = 17 I6, Q_Theta = 90 I6, R_Theta = I3, gamma_Theta^2 = 6,
-delta_T = 0.06 s) and documented choices elsewhere. ``ExperimentConfig.validate()``
-checks every single-field and cross-field rule; errors name the dotted field, e.g.
+delta_T = 0.06 s) and documented choices elsewhere, among them integral action in both
+learned channels (D38; ``integral_weight: null`` gives the paper's own channels).
+``ExperimentConfig.validate()`` checks every single-field and cross-field rule; errors name
+the dotted field, e.g.
 ``"learner.position.delta_T: expected an integer multiple of ..."``.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import MISSING
 from pathlib import Path
 from typing import Any
@@ -112,6 +116,7 @@ __all__ = [
     "param",
     "parse_override",
     "save_config",
+    "saved_config",
     "to_dict",
 ]
 
@@ -265,6 +270,33 @@ def load_config(
     data: dict = {} if path is None else _read_file(path)
     data = _merge_overrides(data, overrides, cls)
     return _maybe_validate(from_dict(cls, data), validate)
+
+
+#: Fields whose default changed after they were added, with the default they had then. A
+#: saved configuration holds every field of the version that wrote it, so one without such a
+#: field predates it and meant the old default (integral action became the default after D38
+#: added it off).
+DEFAULTS_WHEN_ADDED = {
+    "learner.position.integral_weight": None,
+    "learner.attitude.integral_weight": None,
+}
+
+
+def saved_config(data: Mapping[str, Any]) -> ExperimentConfig:
+    """The :class:`ExperimentConfig` of a saved, complete configuration (a checkpoint's
+    ``config``, a run's ``config.json``) as the version that wrote it meant it: a field added
+    since takes its default, except the fields of :data:`DEFAULTS_WHEN_ADDED`, which take the
+    default they had when they were added (a checkpoint written before integral action existed
+    has the paper's channels, whatever today's default)."""
+    data = copy.deepcopy(dict(data))
+    for path, value in DEFAULTS_WHEN_ADDED.items():
+        *parents, key = path.split(".")
+        node = data
+        for name in parents:
+            node = node.get(name) if isinstance(node, Mapping) else None
+        if isinstance(node, dict):
+            node.setdefault(key, value)
+    return from_dict(ExperimentConfig, data)
 
 
 def apply_overrides(

@@ -306,12 +306,17 @@ class ChannelLearnerConfig:
 
 
 def _position_channel() -> ChannelLearnerConfig:
-    # 80 intervals of 0.06 s (4.8 s of the scenario flown under the behaviour policy after a
-    # 1.5 s warm-up that holds the observers' start-up transient). Exploration of 1 m/s^2 on
-    # u_p and of 4 N on Delta_p (measured: condition number ~9e5, learned gain within 3.6e-5 at
-    # sim.position_dt = 2e-3 s).
+    # Integral action by default (D38): the state [e; e_dot; eta] has 99 unknowns in eq. (18),
+    # recorded as 4 episodes of 50 intervals of 0.06 s (3 s each, flown under the behaviour
+    # policy after a 1.5 s warm-up that holds the observers' start-up transient; the episodes
+    # after the first from random initial errors). Exploration of 1 m/s^2 on u_p and of 4 N on
+    # Delta_p (measured, `python -m train.paper`: learned gain within 2.7e-5 of the augmented
+    # game ARE). The paper's channel [e; e_dot] (configs/paper_faithful.yaml) needs 80 intervals
+    # of one episode (condition number ~9e5, gain within 3.6e-5).
     return ChannelLearnerConfig(
-        n_intervals=80,
+        n_intervals=200,
+        episodes=4,
+        integral_weight=17.0,
         exploration_amplitude=1.0,
         disturbance_exploration_amplitude=4.0,
         warmup_s=1.5,
@@ -319,14 +324,16 @@ def _position_channel() -> ChannelLearnerConfig:
 
 
 def _attitude_channel() -> ChannelLearnerConfig:
-    # Paper: Q_Theta = 90 I6, R_Theta = I3, gamma_Theta^2 = 6. The attitude input is in
-    # (rad/s)^2 with an input gain b_Theta/J ~ 3e6 1/s^2 per unit (paper's J, b_Theta). The behaviour
-    # loop (k0) is fast (poles ~ -100 1/s on roll/pitch) and the exploration has the size of
-    # that feedback: the actor is identified through u - u^n, so a recorded u orders of
-    # magnitude below the optimal feedback leaves the actor columns nearly collinear. Measured
-    # (this config, `python -m train.paper`): learned K within ~1e-4 of the game-ARE gain.
-    # Small excitation (D2): the gyroscopic term w x Jw is a drift the linear model does not
-    # have (it is not recorded: it needs J), so its bias in the learned gain grows with the
+    # Paper: Q_Theta = 90 I6, R_Theta = I3, gamma_Theta^2 = 6; by default with integral action
+    # (D38: weight 900 on eta, 10x Q_Theta's entries; 192 intervals for the 99 unknowns, where
+    # the paper's channel needs 96). The attitude input is in (rad/s)^2 with an input gain
+    # b_Theta/J ~ 3e6 1/s^2 per unit (paper's J, b_Theta). The behaviour loop (k0) is fast
+    # (poles ~ -100 1/s on roll/pitch) and the exploration has the size of that feedback: the
+    # actor is identified through u - u^n, so a recorded u orders of magnitude below the
+    # optimal feedback leaves the actor columns nearly collinear. Measured (`python -m
+    # train.paper`, with or without integral action): learned K within ~1e-4 of the game-ARE
+    # gain. Small excitation (D2): the gyroscopic term w x Jw is a drift the linear model does
+    # not have (it is not recorded: it needs J), so its bias in the learned gain grows with the
     # rates. Measured (initial errors 0.02 rad, 0.05 rad/s, exploration 1e-4, and ten times
     # less, the default): gain error 7.4e-4 / 1.7e-4 (the commands are in D2). The
     # exploratory torque, 1e-5 N m, is ~1 rad/s^2 on the paper's J ~ 1.3e-5 kg m^2.
@@ -334,8 +341,9 @@ def _attitude_channel() -> ChannelLearnerConfig:
         Q=[paper.ATTITUDE_Q] * 6,
         R=[paper.ATTITUDE_R] * 3,
         gamma2=paper.ATTITUDE_GAMMA2,
-        n_intervals=96,
+        n_intervals=192,
         episodes=16,
+        integral_weight=900.0,
         initial_offset=0.002,
         initial_rate=0.005,
         exploration_amplitude=1e-5,
