@@ -264,16 +264,22 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 
 
 @pytest.mark.slow
-def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
-    """The released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
+@pytest.mark.parametrize(
+    ("name", "tol_m", "tol_deg"),
+    [("paper_faithful.pt", 2e-6, 1e-4), ("paper.pt", 5e-6, 1e-3)],
+)
+def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample(name, tol_m, tol_deg):
+    """A released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
     limit entered at 0.29 s and left at 0.96 s) under Radau IIA at the evaluation step 5 ms
-    against 2.5 ms, at every 10 ms sample. Measured: 4.0e-7 m and 2.5e-5 deg (with the step
-    halving of D29 at its 1e-5 check); the 2.5 ms flight is itself ~20x closer to a 1.25 ms
-    one (2.1e-8 m, 1.0e-6 deg), so the difference is the 5 ms flight's error. The whole 20 s flight: python -m train.bench --sections
-    accuracy (D27)."""
+    against 2.5 ms, at every 10 ms sample. Measured, the paper's channels: 4.0e-7 m and
+    2.5e-5 deg (with the step halving of D29 at its 1e-5 check); the 2.5 ms flight is itself
+    ~20x closer to a 1.25 ms one (2.1e-8 m, 1.0e-6 deg), so the difference is the 5 ms
+    flight's error. The default's integral action: 9.4e-7 m and 1.2e-4 deg (its stiffer
+    position loop and the attitude integral). The whole 20 s flight: python -m train.bench
+    --sections accuracy (D27)."""
     from torchcontain.workflow.checkpoint import load_checkpoint
 
-    payload = load_checkpoint(CHECKPOINT, expected_keys=tr.CHECKPOINT_KEYS)
+    payload = load_checkpoint(CHECKPOINT.parent / name, expected_keys=tr.CHECKPOINT_KEYS)
     pol = tr.load_policies(payload)
     b_hat = tr.estimates_b_p_hat(payload["estimates"])
     cfg, sc = ExperimentConfig(), paper_scenario()
@@ -287,7 +293,7 @@ def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample():
     dp = np.abs(f["follower_pos"] - ref["follower_pos"]).max()
     da = np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max())
     assert f["tilt_limited"].any()  # the window holds the knee crossings
-    assert dp <= 2e-6 and da <= 1e-4, (dp, da)
+    assert dp <= tol_m and da <= tol_deg, (dp, da)
 
 
 def test_radau5_stacked_stages_equal_stage_by_stage(paper_setup):
