@@ -11,7 +11,11 @@ import pytest
 
 from torchcontain.experiments.montecarlo import summarize, wilson_interval
 
-CKPT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt")
+#: The paper's channels: these tests check the machinery (chunks, seeds, merge, input checks),
+#: not the design. The default's integral action (paper.pt, D38) makes the start-up of these
+#: randomised worlds ~5x dearer in Radau halvings (2 worlds x 0.3 s: up to 7 halvings deep,
+#: against 1), and its 1024-world run is in README.
+CKPT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper_faithful.pt")
 Z = 1.959963984540054
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,12 @@ RANGES = [
     "scenario.ranges.disturbance_scale=[0, 3]",
     f"scenario.ranges.disturbance_phase=[0, {2 * math.pi}]",
 ]
+
+
+#: The paper's channels: these tests check that a world flies the same alone or in a batch, not
+#: the design, and the default's integral action (D38) makes a randomised world's start-up
+#: several times dearer in Radau halvings (tests/test_montecarlo.py).
+PAPER_CHANNELS = Path(__file__).resolve().parents[1] / "configs" / "paper_faithful.yaml"
 
 
 def _ranges(*overrides) -> RangesConfig:
@@ -119,7 +126,7 @@ def test_a_batch_of_randomised_worlds_flies_as_each_world_alone():
     from torchcontain.experiments.evaluation import fly
     from torchcontain.experiments.gains import model_based_gains
 
-    cfg = load_config(ExperimentConfig, None, RANGES)
+    cfg = load_config(ExperimentConfig, PAPER_CHANNELS, RANGES)
     sc = scenario_from_config(cfg.scenario)
     K = model_based_gains(sc, cfg.learner)
 
@@ -182,7 +189,7 @@ def test_worlds_with_their_own_graphs_fly_in_one_batch_as_each_alone():
     from torchcontain.experiments.gains import model_based_gains
 
     cfg = load_config(
-        ExperimentConfig, None, ["scenario.preset=random", "scenario.ranges.graph=true"]
+        ExperimentConfig, PAPER_CHANNELS, ["scenario.preset=random", "scenario.ranges.graph=true"]
     )
     sc = scenario_from_config(cfg.scenario)
     K = model_based_gains(sc, cfg.learner)
