@@ -37,9 +37,10 @@ def test_learn_one_channel_from_a_buffer():
 @pytest.mark.slow
 def test_fly_the_released_policy():
     # 4 s into the flight the followers are still converging onto their references: measured
-    # 1.011 m (the paper's claim, <= 0.0786 m for t >= 7 s, is tests/test_released_checkpoint).
+    # 0.297 m with the default's integral action (1.011 m with checkpoints/paper_faithful.pt);
+    # the paper's claim (< 0.5 m for t >= 7 s) is tests/test_released_checkpoint.py.
     out = _run("03_fly_released_policy", ["--duration", "4"])
-    assert out["position_error_end"] < 1.1
+    assert out["position_error_end"] < 0.5
 
 
 def test_ppo_baseline_runs_on_the_gymnasium_env(tmp_path):
