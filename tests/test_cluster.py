@@ -19,7 +19,7 @@ from train.common import load_policy_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The paper's channels: the test checks the backend, not the design (the default's integral
-#: action makes these worlds' start-up take ~4x the Radau steps: tests/test_montecarlo.py).
+#: action makes these worlds' start-up ~2.5x dearer in Radau halvings: tests/test_montecarlo.py).
 CKPT = str(ROOT / "checkpoints" / "paper_faithful.pt")
 
 pytestmark = pytest.mark.xdist_group("ray")

@@ -13,8 +13,8 @@ from torchcontain.experiments.montecarlo import summarize, wilson_interval
 
 #: The paper's channels: these tests check the machinery (chunks, seeds, merge, input checks),
 #: not the design. The default's integral action (paper.pt, D38) makes the start-up of these
-#: randomised worlds take ~4x the Radau steps (2 worlds x 0.3 s: 1274 world-steps, halved up
-#: to 7 deep, against 312, one deep; README "Monte Carlo"), and its Monte Carlo is in README.
+#: randomised worlds ~2.5x dearer in Radau halvings (2 worlds x 0.3 s: 178 s against 72 s,
+#: the command in README "Monte Carlo"), and its Monte Carlo is in README.
 CKPT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper_faithful.pt")
 Z = 1.959963984540054
 
