@@ -10,19 +10,16 @@
 # slightly less than the paper's), input-unit amplitudes and behaviour gains with b_paper / b_cf,
 # force amplitudes with the mass ratio 0.03, torque amplitudes with J_x ratio 1.1.
 # `python -m train.paper --config configs/crazyflie.yaml`.
+# The paper's channels [e; e_dot]: the README's figures for this preset were measured with
+# them. Without this line it learns the default design's integral action (D38).
+base: paper_faithful.yaml
 scenario:
   vehicle:
     preset: crazyflie
   disturbance_force_scale: 0.03
   disturbance_torque_scale: 1.1
-# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
-# this preset were measured with them. Without the integral_weight, n_intervals and episodes
-# lines below it learns the default design's integral action (D38).
 learner:
   position:
-    integral_weight: null
-    n_intervals: 80
-    episodes: 1
     R: [1.175556e-12, 1.175556e-12, 1.175556e-12]  # 2 (7.667e-7)^2
     gamma2: 4444.444                                 # 4 (33.33)^2
     exploration_amplitude: 1.304348e6                # 1 m/s^2 of acceleration
@@ -30,8 +27,6 @@ learner:
     k0_pos: 1.304348e6                               # 1 / 7.667e-7
     k0_vel: 2.608696e6
   attitude:
-    integral_weight: null
-    n_intervals: 96
     R: [4.242665e-22, 5.513808e-22, 2.994269e-24]  # (b_cf / b_paper)^2 per axis
     gamma2: 6.601790                                 # 6 (69930 / 66667)^2, the y axis
     exploration_amplitude: 4.854904e5               # 1e-5 x 3.358e6 / 6.916e-5

@@ -9,6 +9,9 @@
 # - the attitude game is scaled so that its fast mode (1.5e8 -> 148 1/s) is resolvable behind a
 #   20 ms lag: R_Theta and gamma_Theta^2 times 1e12 (the same game as Q_Theta / 1e12; the slow
 #   mode stays at 0.98 1/s), flown by RK4 at 1 ms (the loop is no longer stiff).
+# The paper's channels [e; e_dot]: the README's figures for this preset were measured with
+# them. Without this line it learns the default design's integral action (D38).
+base: paper_faithful.yaml
 scenario:
   disturbance: zero
 plant:
@@ -22,17 +25,8 @@ plant:
 sim:
   integrator: rk4
   dt: 0.001
-# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
-# this preset were measured with them. Without the integral_weight, n_intervals and episodes
-# lines below it learns the default design's integral action (D38).
 learner:
-  position:
-    integral_weight: null
-    n_intervals: 80
-    episodes: 1
   attitude:
-    integral_weight: null
-    n_intervals: 96
     R: 1.0e12
     gamma2: 6.0e12
 log:

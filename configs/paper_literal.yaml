@@ -3,6 +3,9 @@
 # - all observers start at the origin; no soft start, no thrust bound, hard limits.
 # Thrust positivity and the tilt limit stay on: without them 3 of 4 followers flip and the
 # flight diverges (docs/paper-deviations.md). `python -m train.paper --config configs/paper_literal.yaml`
+# The paper's channels [e; e_dot]: the README's figures for this preset were measured with
+# them. Without this line it learns the default design's integral action (D38).
+base: paper_faithful.yaml
 scenario:
   observer_init: zero
 control:
@@ -10,16 +13,5 @@ control:
   soft_start_s: null
   max_thrust_fraction: null
   limit_knee: null
-# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
-# this preset were measured with them. Without the integral_weight, n_intervals and episodes
-# lines below it learns the default design's integral action (D38).
-learner:
-  position:
-    integral_weight: null
-    n_intervals: 80
-    episodes: 1
-  attitude:
-    integral_weight: null
-    n_intervals: 96
 log:
   name: paper_literal

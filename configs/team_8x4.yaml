@@ -1,6 +1,9 @@
 # A team of 8 followers and 4 leaders on a random strongly connected follower graph (mean
 # in-degree 2) with sparse pinning; starts uniform in a 20 m cube (seed 0). The paper's vehicle,
 # leader dynamics, disturbances, weights and learner. README "Other teams".
+# The paper's channels [e; e_dot]: the README's figures for this preset were measured with
+# them. Without this line it learns the default design's integral action (D38).
+base: paper_faithful.yaml
 scenario:
   preset: random
   n_followers: 8
@@ -9,16 +12,5 @@ scenario:
   mean_degree: 2.0
   pinning: sparse
   seed: 0
-# The paper's channels [e; e_dot] (as configs/paper_faithful.yaml): the README's figures for
-# this preset were measured with them. Without the integral_weight, n_intervals and episodes
-# lines below it learns the default design's integral action (D38).
-learner:
-  position:
-    integral_weight: null
-    n_intervals: 80
-    episodes: 1
-  attitude:
-    integral_weight: null
-    n_intervals: 96
 log:
   name: team_8x4

@@ -102,6 +102,54 @@ def test_paper_faithful_config_is_the_papers_channels():
     assert (p.n_intervals, p.episodes, a.n_intervals) == (80, 1, 96)
 
 
+#: Presets whose README figures were measured with the paper's channels: they extend
+#: configs/paper_faithful.yaml through its ``base`` key.
+EXTENDS_PAPER_FAITHFUL = ("crazyflie", "harsh", "paper_literal", "team_16x6", "team_8x4")
+
+
+@pytest.mark.parametrize("name", EXTENDS_PAPER_FAITHFUL)
+def test_presets_measured_with_the_papers_channels_extend_paper_faithful(name):
+    """The base's channels and data sizes arrive; the preset's own lines win over them
+    (harsh's attitude R, crazyflie's per-channel weights, each preset's log name)."""
+    root = Path(__file__).parents[1] / "configs"
+    assert yaml.safe_load((root / f"{name}.yaml").read_text())["base"] == "paper_faithful.yaml"
+    cfg = load_config(ExperimentConfig, root / f"{name}.yaml")
+    p, a = cfg.learner.position, cfg.learner.attitude
+    assert p.integral_weight is None and a.integral_weight is None
+    assert (p.n_intervals, p.episodes, a.n_intervals) == (80, 1, 96)
+    assert cfg.log.name == name
+
+
+def test_base_key_lays_the_file_over_its_base_section_by_section(tmp_path):
+    (tmp_path / "a.yaml").write_text(
+        "learner:\n  position: {gamma2: 5.0, n_intervals: 40}\nlog: {name: a}\n"
+    )
+    (tmp_path / "sub").mkdir()
+    # Relative to the including file's folder; bases chain (c -> b -> a).
+    (tmp_path / "sub" / "b.json").write_text(
+        json.dumps({"base": "../a.yaml", "learner": {"position": {"gamma2": 6.0}}})
+    )
+    (tmp_path / "c.yaml").write_text("base: sub/b.json\nsim: {dt: 0.002}\n")
+    cfg = load_config(ExperimentConfig, tmp_path / "c.yaml", ["log.name=c"])
+    assert cfg.learner.position.gamma2 == 6.0  # b over a
+    assert cfg.learner.position.n_intervals == 40  # a's, kept beside b's gamma2
+    assert cfg.sim.dt == 0.002 and cfg.log.name == "c"  # the file's own, then the override
+    assert cfg.learner.attitude == ExperimentConfig().learner.attitude  # untouched: default
+
+
+def test_base_key_errors_name_the_file(tmp_path):
+    (tmp_path / "x.yaml").write_text("base: y.yaml\n")
+    (tmp_path / "y.yaml").write_text("base: x.yaml\n")
+    with pytest.raises(ConfigError, match=r"'base' makes a cycle: .*x\.yaml -> .*y\.yaml -> .*x"):
+        load_config(ExperimentConfig, tmp_path / "x.yaml")
+    (tmp_path / "m.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(ConfigError, match=r"missing\.yaml' \(the base of .*m\.yaml'\) does not"):
+        load_config(ExperimentConfig, tmp_path / "m.yaml")
+    (tmp_path / "n.yaml").write_text("base: [a.yaml]\n")
+    with pytest.raises(ConfigTypeError, match=r"n\.yaml: 'base' must be a file name"):
+        load_config(ExperimentConfig, tmp_path / "n.yaml")
+
+
 def test_mutable_defaults_not_shared():
     c1, c2 = ExperimentConfig(), ExperimentConfig()
     c1.learner.position.Q[0] = 1.0

@@ -18,7 +18,8 @@ Generic machinery (works for any such dataclass, nested to any depth):
   overrides ``"learner.position.gamma2=4"``, ``"sim.dt=1e-3"`` (values parsed as YAML,
   so ``[1, 2, 3]``, ``null``, ``true`` and ``1e-3`` work; quote strings that YAML would
   read otherwise, e.g. ``log.name='no'``), then ``validate()``. A ``*`` segment stands for
-  every nested config at that level: ``learner.*.solver=adam`` sets both channels.
+  every nested config at that level: ``learner.*.solver=adam`` sets both channels. A file's
+  top-level ``base: OTHER_FILE`` extends that file (read first, this one laid over it).
 * :func:`apply_overrides` -- the same overrides applied to an existing config (e.g. the
   one stored in a checkpoint).
 * :func:`save_config` -- JSON, written atomically; :func:`saved_config` reads such a saved,
@@ -224,11 +225,29 @@ def _maybe_validate(cfg: Any, validate: bool) -> Any:
     return cfg
 
 
-def _read_file(path: str | Path) -> dict:
-    """The nested mapping of a ``.yaml``/``.yml``/``.json`` config file (checked)."""
+def _deep_merge(base: dict, top: Mapping) -> dict:
+    """``base`` with ``top`` laid over it: sections merge key by key, values replace."""
+    out = copy.deepcopy(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _read_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """The nested mapping of a ``.yaml``/``.yml``/``.json`` config file (checked).
+
+    A top-level ``base: OTHER_FILE`` (a path relative to this file's folder) reads that file
+    first and lays this one over it, section by section, so a preset names the file it
+    extends instead of copying its lines (``configs/team_8x4.yaml`` extends
+    ``paper_faithful.yaml``). Bases may chain; a cycle is an error.
+    """
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
+        where = f" (the base of {str(_chain[-1])!r})" if _chain else ""
+        raise ConfigError(f"config file {str(path)!r}{where} does not exist")
     text = path.read_text()
     suffix = path.suffix.lower()
     if suffix == ".json":
@@ -247,7 +266,17 @@ def _read_file(path: str | Path) -> dict:
         raise ConfigTypeError(
             f"{path}: expected a mapping at the top level, got {type(data).__name__}"
         )
-    return data
+    if "base" not in data:
+        return data
+    base = data.pop("base")
+    if not isinstance(base, str) or not base:
+        raise ConfigTypeError(f"{path}: 'base' must be a file name, got {_short(base)}")
+    base_path = path.parent / base
+    chain = (*_chain, path)
+    if base_path.resolve() in {p.resolve() for p in chain}:
+        cycle = " -> ".join(str(p) for p in (*chain, base_path))
+        raise ConfigError(f"{path}: 'base' makes a cycle: {cycle}")
+    return _deep_merge(_read_file(base_path, chain), data)
 
 
 def load_config(
