@@ -43,10 +43,17 @@ def test_world_subset_reads_per_world_tensors_at_its_rows_and_nests():
 def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
     """Worlds 20-23 of the Monte Carlo ranges (seed 0; each its own mass, inertia, start,
     disturbance amplitude and phase, Dryden stream and sensor noise) under the model-based
-    cascade of the paper's channels (configs/paper_faithful.yaml) for 0.3 s: 182 half steps, up to 5 deep, taken by 246 worlds in all where the whole
-    batch would take 728. Each world flies as it does alone: measured within 6.5e-9 m and
-    3.0e-8 rad (positions, Euler angles; the batched and the single evaluations round
-    differently, and a Newton check near its threshold may then decide otherwise)."""
+    cascade of the paper's channels (configs/paper_faithful.yaml) for 0.3 s: half steps up to
+    5 deep, 246 world-steps in 182 of them on one CPU, where the whole batch would take 728.
+    Each world flies as it does alone to the integrator's accuracy (D32), not to the bit: the
+    batched and the single evaluations round differently, and a Newton check near its
+    threshold may then decide otherwise. Measured 6.5e-9 m and 3.0e-8 rad (positions, Euler
+    angles) on that CPU; 8.7e-9 m and 3.2e-7 rad on an AMD EPYC, whose batch took 224
+    world-steps of half steps against 276 for the four worlds alone (without the wind and
+    the noise, world 20's states 5.7e-12 apart at 25 ms put a finite difference across a
+    limiter's kink: one Jacobian entry -1.1e4 alone, 1.2e-4 in a batch). A flipped check is
+    one 5 ms step against two 2.5 ms ones, whose flights differ by 4.0e-7 m and 4.4e-7 rad
+    (test_training's half-step test): the scale of the tolerances below."""
     cfg = apply_overrides(
         load_config(ExperimentConfig, CONFIGS / "paper_faithful.yaml"),
         ["plant.wind=dryden", "plant.attitude_noise_std=1e-5"],
@@ -78,4 +85,5 @@ def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
         alone = flights(20 + w, 1)[0]
         for key in ("follower_pos", "follower_att"):
             assert np.isfinite(batch[w][key]).all()
-            np.testing.assert_allclose(batch[w][key], alone[key], rtol=0, atol=2e-7)
+            atol = {"follower_pos": 2e-7, "follower_att": 1e-6}[key]  # m, rad
+            np.testing.assert_allclose(batch[w][key], alone[key], rtol=0, atol=atol)
