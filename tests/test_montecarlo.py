@@ -54,7 +54,10 @@ def test_summary_counts_a_failed_flight_as_the_worst():
 
 
 @pytest.mark.slow
-def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_path, capsys):
+def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
+    tmp_path, capsys, monkeypatch
+):
+    import torchcontain.experiments.montecarlo as mc
     from train.montecarlo import main
 
     def run(name, chunk, first=0):
@@ -85,9 +88,25 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(tmp_p
                     key
                 )
     assert float(rows2[0]["mass_scale[0]"]) != float(rows2[1]["mass_scale[0]"])
-    # --merge: world 0 alone and world 1 alone make the two-world run's files.
-    main(["--checkpoint", CKPT, "--worlds", "1", "--chunk", "1", "--duration", "0.3", "--out",
-          str(tmp_path / "first0"), "--seed", "4", "--quiet"])  # fmt: skip
+    # A run stopped after its first chunk keeps that chunk's worlds (world 0) as a run of its
+    # own, and without a terminal it reports one line a chunk.
+    fly_chunk = mc._fly_chunk
+
+    def stopped_at_world_1(*args):
+        if args[-2] == 1:  # (start, n) of the second chunk
+            raise KeyboardInterrupt
+        return fly_chunk(*args)
+
+    monkeypatch.setattr(mc, "_fly_chunk", stopped_at_world_1)
+    capsys.readouterr()
+    with pytest.raises(KeyboardInterrupt):
+        main(["--checkpoint", CKPT, "--worlds", "2", "--chunk", "1", "--duration", "0.3", "--out",
+              str(tmp_path / "first0"), "--seed", "4"])  # fmt: skip
+    assert "worlds 1/2 flown" in capsys.readouterr().err
+    with open(tmp_path / "first0" / "worlds.csv") as f:
+        assert list(csv.DictReader(f)) == rows2[:1]
+    assert json.loads((tmp_path / "first0" / "summary.json").read_text())["worlds"] == 1
+    # --merge: world 0 (the stopped run) and world 1 alone make the two-world run's files.
     merged = main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
                    str(tmp_path / "merged"), "--quiet"])  # fmt: skip
     with open(tmp_path / "merged" / "worlds.csv") as f:

@@ -21,14 +21,16 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 import time
 from pathlib import Path
 
 from torchcontain.experiments.evaluation import check_team
-from torchcontain.experiments.montecarlo import monte_carlo
+from torchcontain.experiments.montecarlo import monte_carlo, summarize
 from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
 from torchcontain.workflow.schema import to_dict
@@ -74,10 +76,12 @@ def parse_args(argv=None):
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    """``rows`` as CSV, written atomically (a run stopped mid-write keeps the last file)."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -94,7 +98,7 @@ def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) ->
     from torchcontain.workflow.plotting import make_montecarlo_figures
 
     write_csv(run_dir / "worlds.csv", rows)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     (run_dir / "figures").mkdir(exist_ok=True)
     for name, fig in make_montecarlo_figures(rows, worst).items():
         fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
@@ -102,7 +106,7 @@ def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) ->
 
 def merge(args) -> dict:
     """``--merge``: one run's outputs from several runs' files, checked before anything is written."""
-    from torchcontain.experiments.montecarlo import merge_rows, summarize
+    from torchcontain.experiments.montecarlo import merge_rows
 
     dirs = [Path(d) for d in args.merge]
     parts, infos, configs = [], [], []
@@ -179,20 +183,32 @@ def main(argv=None) -> dict:
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
+    meta = {"seed": args.seed, "first": args.first, "backend": "ray" if backend else "process",
+            "checkpoint": str(args.checkpoint)}  # fmt: skip
+
+    def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished
+        summary = {**summarize(rows), **meta, "wall_s": time.perf_counter() - t0}
+        write_csv(run_dir / "worlds.csv", rows)
+        atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary) + "\n").encode())
+
+    def report(done, total):
+        bar.update(done - bar.n)
+        if bar.disable and not args.quiet:  # no terminal (a log file): one line a chunk
+            wall = time.perf_counter() - t0
+            print(f"worlds {done}/{total} flown, {wall:.0f} s, ~{wall * (total - done) / done:.0f} s"
+                  f" left", file=sys.stderr, flush=True)  # fmt: skip
+
     try:
         res = monte_carlo(
             cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
-            chunk=args.chunk, duration=args.duration,
-            progress=lambda done, total: bar.update(done - bar.n),
+            chunk=args.chunk, duration=args.duration, progress=report, on_chunk=save_so_far,
             map_chunks=backend.map if backend else None, first=args.first,
         )  # fmt: skip
     finally:
         if backend:
             backend.close()
     bar.close()
-    summary = {**res.summary, "seed": args.seed, "first": args.first, "wall_s": time.perf_counter() - t0,
-               "backend": "ray" if backend else "process",
-               "checkpoint": str(args.checkpoint)}  # fmt: skip
+    summary = {**res.summary, **meta, "wall_s": time.perf_counter() - t0}
     write_outputs(run_dir, res.rows, summary, res.worst)
     if cfg.log.animation and res.worst is not None:
         cascade, world, traj = res.worst

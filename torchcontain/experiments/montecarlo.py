@@ -211,6 +211,7 @@ def monte_carlo(
     progress: Callable[[int, int], None] | None = None,
     map_chunks: Callable | None = None,
     first: int = 0,
+    on_chunk: Callable[[list[dict]], None] | None = None,
 ) -> MonteCarloResult:
     """Fly worlds ``first .. first + n_worlds - 1`` of ``seed`` under both cascades.
 
@@ -227,6 +228,9 @@ def monte_carlo(
         beyond the integrator's accuracy (D32).
     progress : callable, optional
         ``progress(done, total)`` after every chunk.
+    on_chunk : callable, optional
+        ``on_chunk(rows)`` after every chunk with the rows flown so far, in world order (e.g.
+        to save them, so that a run stopped midway keeps its finished worlds).
     first : int
         Index of the first world (world ``k`` of a seed is the same world in any run, so
         ``first`` extends an earlier run or flies one world of it again).
@@ -260,6 +264,8 @@ def monte_carlo(
         rows.extend(part)
         if part_worst is not None and (worst is None or part_worst[0] > worst[0]):
             worst = part_worst
+        if on_chunk:
+            on_chunk(rows)
         if progress:
             progress(len(rows), n_worlds)
     return MonteCarloResult(rows, summarize(rows), None if worst is None else worst[1])
