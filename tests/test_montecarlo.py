@@ -160,3 +160,29 @@ def test_sensitivity_names_the_parameter_that_drives_a_metric():
         1.0, abs=1e-12
     )
     assert math.isnan(s["position_error_max_m_after_7s"]["leader_velocity"])  # not varied
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threads):
+    """``sim.threads`` sets torch's CPU threads for the flights (it was once ignored here, so
+    runs quoted at one thread ran on torch's default)."""
+    import torch
+
+    import torchcontain.experiments.montecarlo as mc
+    from train.montecarlo import main
+
+    seen = []
+
+    def record(*args):
+        seen.append(torch.get_num_threads())
+        raise KeyboardInterrupt  # nothing flown: only the thread count is asked
+
+    monkeypatch.setattr(mc, "_fly_chunk", record)
+    before = torch.get_num_threads()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
+                  "--set", f"sim.threads={threads}"])  # fmt: skip
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [threads]

@@ -129,6 +129,12 @@ def write_evaluation(
     return metrics
 
 
+def set_threads(cfg) -> None:
+    """Torch's CPU threads from ``sim.threads`` (0 keeps torch's default)."""
+    if cfg.sim.threads:
+        torch.set_num_threads(cfg.sim.threads)
+
+
 def resolve_device(device: str) -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         sys.exit(f"error: --device {device}: CUDA is not available on this machine")

@@ -29,6 +29,7 @@ from train.common import (
     progress_factory,
     resolve_device,
     run_main,
+    set_threads,
     write_evaluation,
 )
 
@@ -64,8 +65,7 @@ def main(argv=None) -> dict:
     if args.quiet:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)
-    if cfg.sim.threads:
-        torch.set_num_threads(cfg.sim.threads)
+    set_threads(cfg)
     torch.manual_seed(args.seed)
 
     # The world and its checks first: nothing is written for a scenario that cannot fly.

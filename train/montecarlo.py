@@ -34,7 +34,13 @@ from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
 from torchcontain.workflow.schema import to_dict
-from train.common import load_policy_checkpoint, resolve_device, run_main, write_animation
+from train.common import (
+    load_policy_checkpoint,
+    resolve_device,
+    run_main,
+    set_threads,
+    write_animation,
+)
 
 DEFAULT_RANGES = Path(__file__).resolve().parents[1] / "configs" / "montecarlo.yaml"
 
@@ -171,6 +177,7 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --ray flies every chunk on one worker CPU; drop --device {device}")
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
+    set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
     backend = None

@@ -34,6 +34,7 @@ from train.common import (
     progress_factory,
     resolve_device,
     run_main,
+    set_threads,
     write_evaluation,
 )
 
@@ -98,8 +99,7 @@ def main(argv=None) -> dict:
     save_config(cfg, paths.config)
     print(f"run directory: {run_dir}" + (" (resuming)" if payload else ""))
 
-    if cfg.sim.threads:
-        torch.set_num_threads(cfg.sim.threads)
+    set_threads(cfg)
     torch.manual_seed(cfg.learner.seed)
     scenario = scenario_from_config(
         cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device, plant=cfg.plant
