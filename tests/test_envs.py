@@ -2,6 +2,7 @@
 
 import math
 import warnings
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +21,16 @@ PAPER = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt")
 PAPER_FAITHFUL = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper_faithful.pt")
 
 
+_GAINS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _feedback(env, obs):
     """The model-based position gain as the agent: ``nu = K delta_p`` in action units (the
-    paper's channel: ``env`` flies checkpoints/paper_faithful.pt)."""
-    K = model_based_gains(env.scenario, env.cfg.learner)["position"].numpy()
+    paper's channel: ``env`` flies checkpoints/paper_faithful.pt). The gain is solved once per
+    env: the game ARE every step was a quarter of the test's time."""
+    K = _GAINS.get(env)
+    if K is None:
+        K = _GAINS[env] = model_based_gains(env.scenario, env.cfg.learner)["position"].numpy()
     nu = np.einsum("fij,wfj->wfi", K, np.asarray(obs, dtype=np.float64)[..., :6])
     return np.clip(nu * env._b_hat.numpy() / env.accel_scale, -1.0, 1.0)
 
