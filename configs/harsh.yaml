@@ -1,14 +1,17 @@
-# The issue's harsher plant (README "The harsher plant is not solved yet", D40):
-# 20 ms first-order rotor lag, rotor speeds limited to 2x hover (omega^2), Dryden turbulence
-# (5 m/s mean), measurement noise, 10 % packet loss. NOT SOLVED YET: learned on it
-# (`python -m train.paper --config configs/harsh.yaml`) the position channel does not converge
-# under the noise and the loss; learned without them and flown on all of it, the team flips
-# (the measurements are in README and D40). Two choices made here, both documented in D40:
+# The issue's harsher plant (README "The harsher plant", D40): 20 ms first-order rotor lag,
+# rotor speeds limited to 2x hover (omega^2), Dryden turbulence (5 m/s mean), measurement noise,
+# 10 % packet loss. Learned on the plant without the noise and the loss (`--set
+# plant.position_noise_std=0 --set plant.attitude_noise_std=0 --set plant.packet_loss=null`),
+# both channels converge to their nominal game-ARE gains and the learned cascade flies the lag,
+# the limit, the wind and the noise; 10 % packet loss flips the team under both cascades, and
+# learned on all of it neither channel converges (the measurements are in README and D40).
+# Three choices made here, documented in D40:
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);
 # - the attitude game is scaled so that its fast mode (1.5e8 -> 148 1/s) is resolvable behind a
 #   20 ms lag: R_Theta and gamma_Theta^2 times 1e12 (the same game as Q_Theta / 1e12; the slow
-#   mode stays at 0.98 1/s), flown by RK4 at 1 ms (the loop is no longer stiff).
+#   mode stays at 0.98 1/s), flown by RK4 at 1 ms (the loop is no longer stiff);
+# - the attitude hover experiment is 1000x weaker than the paper's (below).
 # The paper's channels [e; e_dot]: the README's figures for this preset were measured with
 # them. Without this line it learns the default design's integral action (D38).
 base: paper_faithful.yaml
@@ -29,5 +32,12 @@ learner:
   attitude:
     R: 1.0e12
     gamma2: 6.0e12
+    # The hover experiment 1000x weaker than the paper's (D40): the gyroscopic drift the linear
+    # channel lacks scales with the rates in the data, and against this ~1 1/s game the paper's
+    # excitation biases the learned gain by 2.5x (behind the lag; 6.8e-4 with these).
+    exploration_amplitude: 1.0e-8
+    disturbance_exploration_amplitude: 1.0e-8
+    initial_offset: 2.0e-6
+    initial_rate: 5.0e-6
 log:
   name: harsh

@@ -159,6 +159,19 @@ def test_an_mlp_value_with_more_weights_than_equations_is_warned(position_buffer
         make_pi(buf, value=value, solver=Gradient())
 
 
+@pytest.mark.parametrize("n_state", [6, 9])
+def test_the_trainers_mlp_value_can_have_a_full_rank_kernel(n_state):
+    """``V = mean_k h_k^2`` has a Hessian at 0 of rank at most its number of squared outputs:
+    with 8 of them the default design's 9-state channels (D38) could never have their positive
+    definite game-ARE kernel. The trainer's MLP has ``max(8, n_state)``; the rank is measured
+    on its initialisation."""
+    from torchcontain.experiments.trainer import make_approximators
+
+    value = make_approximators(1, F64, value="mlp", n_state=n_state)["value"]
+    H = torch.func.hessian(lambda z: value(z.reshape(1, -1))[0, 0])(torch.zeros(n_state, dtype=F64))
+    assert int(torch.linalg.matrix_rank(H)) == n_state
+
+
 def test_bad_input_is_named():
     for kw, match in (
         ({"lr": 0.0}, r"Gradient\.lr: expected a finite number > 0"),

@@ -63,14 +63,24 @@ def make_approximators(
 
     Value: quadratic basis in ``delta`` (21 terms for 6 states, the LQ value ``delta^T P delta``), or an MLP
     (one tanh hidden layer of ``mlp_width``, ``output="square"``: non-negative, zero at 0,
-    Xavier initialisation seeded with 0); actor and disturbance: linear basis
-    (``u = K delta``, ``Delta = L delta``).
+    Xavier initialisation seeded with 0; ``max(8, n_state)`` squared outputs, so that its
+    Hessian at 0, of rank at most that, can be the channel's positive definite kernel);
+    actor and disturbance: linear basis (``u = K delta``, ``Delta = L delta``).
     """
     quad = PolynomialFeatures(n_state, quadratic=True)
     lin = lambda: PolynomialFeatures(n_state, quadratic=False, linear=True)  # noqa: E731
     if value == "mlp":
         gen = torch.Generator().manual_seed(0)
-        J = BatchedMLP(n_state, (mlp_width,), 1, n_f, output="square", generator=gen, dtype=dtype)
+        J = BatchedMLP(
+            n_state,
+            (mlp_width,),
+            1,
+            n_f,
+            output="square",
+            square_dim=max(8, n_state),
+            generator=gen,
+            dtype=dtype,
+        )
         J = J.to(device)
     else:
         J = LinearApproximator(quad, 1, n_f, dtype=dtype, device=device)

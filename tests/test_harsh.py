@@ -1,0 +1,64 @@
+"""Learning the slow attitude game of configs/harsh.yaml behind its rotor lag (D40).
+
+The harsher plant's attitude game (``R_Θ``, ``γ_Θ²`` scaled by 1e12) has modes near 1 s⁻¹. The
+gyroscopic drift ``Θ̇ × JΘ̇``, which the linear channel does not contain (D2), couples the
+roll and pitch rates through the yaw rate with a coefficient of the order of the rates in the
+data: against a ~1 s⁻¹ game the paper's excitation biases the learned gain completely, so the
+preset excites the hover experiment 1000 times more weakly.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchcontain import experiments as tr
+from torchcontain.experiments.scenarios import scenario_from_config
+from torchcontain.irl import PolicyIterationWarning
+from torchcontain.workflow.config import ExperimentConfig, load_config
+
+HARSH = Path(__file__).resolve().parents[1] / "configs" / "harsh.yaml"
+#: The plant learned on: lag, omega^2 limit and Dryden wind, without noise and packet loss.
+CLEAN = ["plant.position_noise_std=0", "plant.attitude_noise_std=0", "plant.packet_loss=null"]
+#: The paper's hover-experiment excitation (configs/paper_faithful.yaml), 1000x the preset's.
+PAPER_EXCITATION = [
+    "learner.attitude.exploration_amplitude=1e-5",
+    "learner.attitude.disturbance_exploration_amplitude=1e-5",
+    "learner.attitude.initial_offset=2e-3",
+    "learner.attitude.initial_rate=5e-3",
+]
+
+
+def _learn_attitude(*overrides):
+    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *overrides])
+    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
+    assert sc.rotor_tau == 0.02  # the lag is in the data
+    K = tr.model_based_gains(sc, cfg.learner)["attitude"]  # nominal game ARE, no lag
+    buf, traj = tr.collect_attitude_data(
+        sc, cfg.learner.attitude, cfg.sim.attitude_dt, torch.Generator().manual_seed(0)
+    )
+    assert not traj.saturated.any()
+    pi = tr.make_learner(buf, cfg.learner.attitude, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PolicyIterationWarning)  # the cap, checked below
+        res = pi.run(cfg.learner.attitude.max_iterations)
+    rel = (pi.actor.gain() - K).flatten(1).norm(dim=1) / K.flatten(1).norm(dim=1)
+    rate_rms = float(buf.data().Z[..., 3:6].pow(2).mean().sqrt())
+    return res, rel, rate_rms
+
+
+@pytest.mark.slow
+def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited():
+    # Measured (seed 0): the preset's excitation converges in 3 iterations to a gain 6.8e-4
+    # (relative, worst follower) from the nominal game ARE; the paper's 1000x larger one hits
+    # the 40-iteration cap 2.47 from it, with rates 1000x larger in the data.
+    res, rel, rate = _learn_attitude()
+    assert res.converged and res.iterations <= 4
+    assert rel.max() < 7e-3
+    res_p, rel_p, rate_p = _learn_attitude(*PAPER_EXCITATION)
+    assert not res_p.converged and res_p.hit_iteration_cap
+    assert rel_p.max() > 1.0
+    assert 300 < rate_p / rate < 3000
