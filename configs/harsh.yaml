@@ -34,7 +34,8 @@ learner:
     gamma2: 6.0e12
     # The hover experiment 1000x weaker than the paper's (D40): the gyroscopic drift the linear
     # channel lacks scales with the rates in the data, and against this ~1 1/s game the paper's
-    # excitation biases the learned gain by 2.5x (behind the lag; 6.8e-4 with these).
+    # excitation leaves the learned gain 2.47 (relative) from its game ARE behind the lag;
+    # these leave 6.8e-4.
     exploration_amplitude: 1.0e-8
     disturbance_exploration_amplitude: 1.0e-8
     initial_offset: 2.0e-6

@@ -54,11 +54,11 @@ def _learn_attitude(*overrides):
 def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited():
     # Measured (seed 0): the preset's excitation converges in 3 iterations to a gain 6.8e-4
     # (relative, worst follower) from the nominal game ARE; the paper's 1000x larger one hits
-    # the 40-iteration cap 2.47 from it, with rates 1000x larger in the data.
+    # the 40-iteration cap 2.47 from it, with rates in the data 1000.06 times larger (RMS).
     res, rel, rate = _learn_attitude()
     assert res.converged and res.iterations <= 4
     assert rel.max() < 7e-3
     res_p, rel_p, rate_p = _learn_attitude(*PAPER_EXCITATION)
     assert not res_p.converged and res_p.hit_iteration_cap
     assert rel_p.max() > 1.0
-    assert 300 < rate_p / rate < 3000
+    assert abs(rate_p / rate / 1000 - 1) < 1e-3
