@@ -16,6 +16,8 @@ import pytest
 import torch
 
 from torchcontain import experiments as tr
+from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.collection import achieved_virtual_input
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.irl import PolicyIterationWarning
 from torchcontain.workflow.config import ExperimentConfig, load_config
@@ -62,3 +64,37 @@ def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited()
     assert not res_p.converged and res_p.hit_iteration_cap
     assert rel_p.max() > 1.0
     assert abs(rate_p / rate / 1000 - 1) < 1e-3
+
+
+def _velocity_equation_error(*overrides):
+    """Per sample step, the worst miss of ``delta_v(t+h) - delta_v(t) = int (b_p nu_a + d_p/m)``
+    (trapezoidal, with the plant's true ``b_p`` and ``m``: a check, not the learner) on the
+    position data's flight, and the step end times."""
+    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]  # 1.62 s flights: 1.5 s warm-up, 2 intervals
+    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
+    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
+    behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
+    _, traj = tr.collect_position_data(
+        sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
+        cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    h = cfg.sim.position_dt
+    acc = sc.params.b_p[:, None] * achieved_virtual_input(traj) + traj.d_p / sc.params.m[:, None]
+    dv = traj.signals["delta_p"][..., 3:6].diff(dim=0)
+    miss = (dv - 0.5 * h * (acc[1:] + acc[:-1])).abs().amax(dim=(1, 2, 3))
+    return miss, traj.t[1:]
+
+
+@pytest.mark.slow
+def test_packet_loss_breaks_the_position_channel_equation_at_link_changes_only():
+    # D37/D40: the reference rate r_dot = v_hat + rho eps[:3] steps when a link's state
+    # changes, so delta_v jumps outside the channel model, at packet boundaries only. Measured
+    # (four 1.62 s episodes): without loss the worst sample step misses by 7.1e-3 m/s (the
+    # start-up); with 10 % loss the steps ending on a 10 ms boundary by up to 8.2 (the smallest 4.3e-3), no other
+    # step by more than 7.1e-3. A reference that stays continuous fails this test.
+    free, _ = _velocity_equation_error()
+    assert free.max() < 7e-2
+    lossy, t_end = _velocity_equation_error("plant.packet_loss=0.1")
+    on_boundary = ((t_end / 0.01) - (t_end / 0.01).round()).abs() < 1e-6
+    assert lossy[~on_boundary].max() < 7e-2
+    assert lossy[on_boundary].max() > 0.8
