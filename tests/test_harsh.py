@@ -70,7 +70,8 @@ def _velocity_equation_error(*overrides):
     """Per sample step, the worst miss of ``delta_v(t+h) - delta_v(t) = int (b_p nu_a + d_p/m)``
     (trapezoidal, with the plant's true ``b_p`` and ``m``: a check, not the learner) on the
     position data's flight, and the step end times."""
-    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]  # 1.62 s flights: 1.5 s warm-up, 2 intervals
+    # 1.62 s flights: the 1.5 s warm-up and two intervals.
+    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
     cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
     sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
     behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
