@@ -66,9 +66,10 @@ def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited()
     assert abs(rate_p / rate / 1000 - 1) < 1e-3
 
 
-def _velocity_equation_error(*overrides):
-    """Per sample step, the worst miss of ``delta_v(t+h) - delta_v(t) = int (b_p nu_a + d_p/m)``
-    (trapezoidal, with the plant's true ``b_p`` and ``m``: a check, not the learner) on the
+def _channel_equation_error(*overrides):
+    """Per sample step, the worst miss of ``delta(t+h) - delta(t) = int (A delta + B nu_a +
+    D d_p)`` (trapezoidal, with the plant's true ``A, B, D`` of :func:`channel_matrices`: a
+    check, not the learner; ``test_training`` checks the same identity per interval) on the
     position data's flight, and the step end times."""
     # 1.62 s flights: the 1.5 s warm-up and two intervals.
     short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
@@ -79,10 +80,15 @@ def _velocity_equation_error(*overrides):
         sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
         cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
     )  # fmt: skip
+    A, B, D = tr.channel_matrices(sc, "position")
+    Z = traj.signals["delta_p"]  # (T, W, n_f, 6)
+    rate = (
+        torch.einsum("fij,twfj->twfi", A, Z)
+        + torch.einsum("fij,twfj->twfi", B, achieved_virtual_input(traj))
+        + torch.einsum("fij,twfj->twfi", D, traj.d_p)
+    )
     h = cfg.sim.position_dt
-    acc = sc.params.b_p[:, None] * achieved_virtual_input(traj) + traj.d_p / sc.params.m[:, None]
-    dv = traj.signals["delta_p"][..., 3:6].diff(dim=0)
-    miss = (dv - 0.5 * h * (acc[1:] + acc[:-1])).abs().amax(dim=(1, 2, 3))
+    miss = (Z.diff(dim=0) - 0.5 * h * (rate[1:] + rate[:-1])).abs().amax(dim=(1, 2, 3))
     return miss, traj.t[1:]
 
 
@@ -90,12 +96,12 @@ def _velocity_equation_error(*overrides):
 def test_packet_loss_breaks_the_position_channel_equation_at_link_changes_only():
     # D37/D40: the reference rate r_dot = v_hat + rho eps[:3] steps when a link's state
     # changes, so delta_v jumps outside the channel model, at packet boundaries only. Measured
-    # (four 1.62 s episodes): without loss the worst sample step misses by 7.1e-3 m/s (the
-    # start-up); with 10 % loss the steps ending on a 10 ms boundary by up to 8.2 (the smallest 4.3e-3), no other
-    # step by more than 7.1e-3. A reference that stays continuous fails this test.
-    free, _ = _velocity_equation_error()
+    # (four 1.62 s episodes): without loss the worst sample step misses by 7.1e-3 (the
+    # start-up, in m/s); with 10 % loss the steps ending on a 10 ms boundary by 4.3e-3 to 8.2,
+    # no other step by more than 7.1e-3. A reference that stays continuous fails this test.
+    free, _ = _channel_equation_error()
     assert free.max() < 7e-2
-    lossy, t_end = _velocity_equation_error("plant.packet_loss=0.1")
+    lossy, t_end = _channel_equation_error("plant.packet_loss=0.1")
     on_boundary = ((t_end / 0.01) - (t_end / 0.01).round()).abs() < 1e-6
     assert lossy[~on_boundary].max() < 7e-2
     assert lossy[on_boundary].max() > 0.8
