@@ -1,10 +1,10 @@
 # The issue's harsher plant (README "The harsher plant", D40): 20 ms first-order rotor lag,
 # rotor speeds limited to 2x hover (omega^2), Dryden turbulence (5 m/s mean), measurement noise,
-# 10 % packet loss. Learned on the plant without the noise and the loss (`--set
-# plant.position_noise_std=0 --set plant.attitude_noise_std=0 --set plant.packet_loss=null`),
-# both channels converge to their nominal game-ARE gains and the learned cascade flies the lag,
-# the limit, the wind and the noise; 10 % packet loss flips the team under both cascades, and
-# learned on all of it neither channel converges (the measurements are in README and D40).
+# 10 % packet loss. Learned on the plant without the noise (`--set plant.position_noise_std=0
+# --set plant.attitude_noise_std=0`), both channels converge to their nominal game-ARE gains and
+# the learned cascade flies the whole plant inside the hull, within the position claim (the
+# position loop tracks a filtered reference, D42); learned with the noise, neither channel
+# converges (the measurements are in README and D40).
 # Three choices made here, documented in D40:
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);
@@ -25,6 +25,11 @@ plant:
   position_noise_std: 0.01
   attitude_noise_std: 0.001
   packet_loss: 0.1
+control:
+  # The position loop tracks a 4th-order filter of the observer (D42): under packet loss the
+  # observer's own rate steps at every link that comes back, which breaks the position data's
+  # channel equation and kicks the cascade over.
+  position_reference: filtered
 sim:
   integrator: rk4
   dt: 0.001

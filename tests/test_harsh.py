@@ -1,4 +1,5 @@
-"""Learning the slow attitude game of configs/harsh.yaml behind its rotor lag (D40).
+"""Learning the slow attitude game of configs/harsh.yaml behind its rotor lag (D40), and the
+position channel's equation under its packet loss (D37, D42).
 
 The harsher plant's attitude game (``R_Θ``, ``γ_Θ²`` scaled by 1e12) has modes near 1 s⁻¹. The
 gyroscopic drift ``Θ̇ × JΘ̇``, which the linear channel does not contain (D2), couples the
@@ -67,10 +68,10 @@ def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited()
 
 
 def _channel_equation_error(*overrides):
-    """Per sample step, the worst miss of ``delta(t+h) - delta(t) = int (A delta + B nu_a +
-    D d_p)`` (trapezoidal, with the plant's true ``A, B, D`` of :func:`channel_matrices`: a
-    check, not the learner; ``test_training`` checks the same identity per interval) on the
-    position data's flight, and the step end times."""
+    """Per sample step of the learner's position data (after the warm-up), the worst miss of
+    ``delta(t+h) - delta(t) = int (A delta + B nu_a + D d_p)`` (trapezoidal, with the plant's
+    true ``A, B, D`` of :func:`channel_matrices`: a check, not the learner; ``test_training``
+    checks the same identity per interval), and the step end times."""
     # 1.62 s flights: the 1.5 s warm-up and two intervals.
     short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
     cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
@@ -89,19 +90,35 @@ def _channel_equation_error(*overrides):
     )
     h = cfg.sim.position_dt
     miss = (Z.diff(dim=0) - 0.5 * h * (rate[1:] + rate[:-1])).abs().amax(dim=(1, 2, 3))
-    return miss, traj.t[1:]
+    data = traj.t[1:] > cfg.learner.position.warmup_s + 1e-9
+    return miss[data], traj.t[1:][data]
+
+
+def _on_packet_boundary(t_end):
+    return ((t_end / 0.01) - (t_end / 0.01).round()).abs() < 1e-6
 
 
 @pytest.mark.slow
 def test_packet_loss_breaks_the_position_channel_equation_at_link_changes_only():
-    # D37/D40: the reference rate r_dot = v_hat + rho eps[:3] steps when a link's state
-    # changes, so delta_v jumps outside the channel model, at packet boundaries only. Measured
-    # (four 1.62 s episodes): without loss the worst sample step misses by 7.1e-3 (the
-    # start-up, in m/s); with 10 % loss the steps ending on a 10 ms boundary by 4.3e-3 to 8.2,
-    # no other step by more than 7.1e-3. A reference that stays continuous fails this test.
-    free, _ = _channel_equation_error()
-    assert free.max() < 7e-2
-    lossy, t_end = _channel_equation_error("plant.packet_loss=0.1")
-    on_boundary = ((t_end / 0.01) - (t_end / 0.01).round()).abs() < 1e-6
-    assert lossy[~on_boundary].max() < 7e-2
-    assert lossy[on_boundary].max() > 0.8
+    # D37/D42: the observer's rate r_dot = v_hat + rho eps[:3] steps when a link comes back,
+    # so delta_v jumps outside the channel model, at packet boundaries only. Measured on the
+    # learner's data (four 0.12 s episodes after the warm-up, in m/s): without loss the worst
+    # sample step misses by 1.28e-6; with 10 % loss the steps ending on a 10 ms boundary by up
+    # to 1.34, no other step by more than 7.4e-5.
+    own_rate = "control.position_reference=observer"  # the preset tracks the filter (D42)
+    free, _ = _channel_equation_error(own_rate)
+    assert free.max() < 1.3e-5
+    lossy, t_end = _channel_equation_error(own_rate, "plant.packet_loss=0.1")
+    on_boundary = _on_packet_boundary(t_end)
+    assert lossy[~on_boundary].max() < 7.4e-4
+    assert lossy[on_boundary].max() > 0.13
+
+
+@pytest.mark.slow
+def test_the_filtered_position_reference_keeps_the_channel_equation_under_packet_loss():
+    # D42: the filter's state (r, r_dot, r_ddot, r_dddot) is continuous where the observer's
+    # rate steps. Measured as above under 10 % loss: every step within 2.4e-6 m/s, packet
+    # boundaries included (against 1.34 with the observer's own rate).
+    lossy, t_end = _channel_equation_error("plant.packet_loss=0.1")  # the preset's filter
+    assert _on_packet_boundary(t_end).any()
+    assert lossy.max() < 2.4e-5

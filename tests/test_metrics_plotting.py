@@ -139,6 +139,24 @@ def test_flight_metrics_tracked_reference_optional():
     )
 
 
+def test_flight_metrics_tracked_position_reference_optional():
+    traj = synthetic_traj(t_end=9.0)
+    # The tracked reference sits at the follower minus 0.3 m in x from 8 s on, so the error
+    # to it after 7 s is 0.3 m exactly, whatever the error to the observer.
+    trk = traj["follower_pos"].copy()
+    trk[traj["t"] >= 8.0, :, 0] -= 0.3
+    traj["follower_ref_pos_tracked"] = trk
+    m = flight_metrics(traj)
+    np.testing.assert_allclose(m["position_error_to_tracked_ref_max_m_after_7s"], 0.3, rtol=1e-12)
+    assert (
+        m["position_error_max_m_after_7s"]
+        == flight_metrics(synthetic_traj(t_end=9.0))["position_error_max_m_after_7s"]
+    )
+    traj["follower_ref_pos_tracked"] = trk[:, :2]
+    with pytest.raises(ValueError, match="follower_ref_pos_tracked"):
+        flight_metrics(traj)
+
+
 def test_flight_metrics_nan_for_unflown_interval():
     m = flight_metrics(synthetic_traj(t_end=5.0))
     assert math.isnan(m["position_error_max_m_after_7s"])

@@ -44,7 +44,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from torchcontain.control.prefilter import ReferencePrefilter
+from torchcontain.control.prefilter import PositionReferenceFilter, ReferencePrefilter
 from torchcontain.control.reference import (
     DEFAULT_LIMIT_KNEE,
     DEFAULT_MAX_THRUST_FRACTION,
@@ -58,6 +58,7 @@ from torchcontain.sim.params import GRAVITY
 
 __all__ = [
     "ATTITUDE_REFERENCES",
+    "POSITION_REFERENCES",
     "DEFAULT_SOFT_START_S",
     "CascadeController",
     "HoverAttitudeController",
@@ -66,6 +67,9 @@ __all__ = [
 
 #: The references the attitude loop can track (see :class:`CascadeController`).
 ATTITUDE_REFERENCES = ("exact", "prefilter", "raw")
+
+#: The references the position loop can track (see :class:`CascadeController`).
+POSITION_REFERENCES = ("observer", "filtered")
 
 #: Default soft-start time [s] (D5): the position command fades in from hover over 1 s.
 DEFAULT_SOFT_START_S = 1.0
@@ -125,7 +129,10 @@ class CascadeController(nn.Module):
     :class:`ObserverReference`; all from information the follower has, so they are a
     legitimate feedforward):
 
-    1. ``delta_p = [p - r; v - r_dot]``;
+    1. ``delta_p = [p - r; v - r_dot]``, with ``(r, ..., r_dddot)`` the reference's own output
+       (``position_reference="observer"``, default) or the state of a
+       :class:`PositionReferenceFilter` driven by it (``"filtered"``: continuous rates under
+       packet loss, D42);
     2. ``nu = position_policy(delta_p)`` (+ ``exploration_position(t)``);
     3. ``u_ff = (r_ddot + g e3) / b_p_hat`` and ``u_p = u_ff + nu``; with a soft start
        (D5) ``u_p <- u_h + sigma(t / soft_start) (u_p - u_h)``, ``u_h = g e3 / b_p_hat``;
@@ -180,6 +187,10 @@ class CascadeController(nn.Module):
         See step 5.
     prefilter : ReferencePrefilter or None
         The prefilter of ``attitude_reference="prefilter"`` (default: a default one).
+    position_reference : {"observer", "filtered"}
+        See step 1; ``"filtered"`` needs a reference with four outputs.
+    position_filter : PositionReferenceFilter or None
+        The filter of ``position_reference="filtered"`` (default: a default one).
     soft_start : float or None
         Ramp time [s] of the position command (step 3), or None (no ramp).
     limit_knee : float in (0, 1) or None
@@ -206,8 +217,9 @@ class CascadeController(nn.Module):
     Attributes
     ----------
     n_states : int
-        Controller states per follower: the prefilter's 6 (if any), then 3 per channel with
-        integral action (``eta_p``, then ``eta_Theta``).
+        Controller states per follower: the attitude prefilter's 6 (if any), the position
+        filter's 12 (if any), then 3 per channel with integral action (``eta_p``, then
+        ``eta_Theta``).
     uses_accelerometer : bool
         True for ``attitude_reference="exact"``.
 
@@ -232,6 +244,8 @@ class CascadeController(nn.Module):
         max_thrust: float | torch.Tensor | None | _Default = _DEFAULT,
         attitude_reference: str = "exact",
         prefilter: ReferencePrefilter | None = None,
+        position_reference: str = "observer",
+        position_filter: PositionReferenceFilter | None = None,
         soft_start: float | None = DEFAULT_SOFT_START_S,
         limit_knee: float | None = DEFAULT_LIMIT_KNEE,
         exploration_position: TimeSignal | None = None,
@@ -272,6 +286,28 @@ class CascadeController(nn.Module):
             )
         if attitude_reference == "prefilter" and prefilter is None:
             prefilter = ReferencePrefilter()
+        if position_reference not in POSITION_REFERENCES:
+            raise ValueError(
+                f"{where}: position_reference must be one of {POSITION_REFERENCES}, "
+                f"got {position_reference!r}"
+            )
+        if position_filter is not None and not isinstance(position_filter, PositionReferenceFilter):
+            raise TypeError(
+                f"{where}: position_filter must be a PositionReferenceFilter or None, "
+                f"got {type(position_filter).__name__}"
+            )
+        if position_filter is not None and position_reference != "filtered":
+            raise ValueError(
+                f"{where}: a position_filter was given but position_reference="
+                f"{position_reference!r}"
+            )
+        if position_reference == "filtered":
+            if reference is None:
+                raise ValueError(
+                    f"{where}: position_reference='filtered' needs a reference with exact "
+                    f"rates (r, r_dot, r_ddot, r_dddot), e.g. ObserverReference; got None"
+                )
+            position_filter = position_filter or PositionReferenceFilter()
         if soft_start is not None and not (
             isinstance(soft_start, (int, float)) and math.isfinite(soft_start) and soft_start > 0
         ):
@@ -342,8 +378,13 @@ class CascadeController(nn.Module):
         self.position_integral = bool(position_integral)
         self.attitude_integral = bool(attitude_integral)
         self.integral_band = None if integral_band is None else float(integral_band)
+        self.position_reference = position_reference
+        self.position_filter = position_filter
         self._n_prefilter = 0 if prefilter is None else prefilter.n_states
-        self.n_states = self._n_prefilter + 3 * (self.position_integral + self.attitude_integral)
+        self._n_filters = self._n_prefilter + (
+            0 if position_filter is None else position_filter.n_states
+        )
+        self.n_states = self._n_filters + 3 * (self.position_integral + self.attitude_integral)
         self.uses_accelerometer = attitude_reference == "exact"
         # Per-world times ``t`` of shape (W, 1, 1) (the simulator stacks Radau stages as
         # worlds) reach only the soft start and the reference rate; user time signals might
@@ -361,9 +402,15 @@ class CascadeController(nn.Module):
         """Controller state at the start of a flight, shape ``(W, n_f, n_states)``.
 
         ``state`` is a ``TeamState`` or the followers' tensor ``(W, n_f, 12)``; the prefilter
-        starts at the current attitude with zero rate.
+        starts at the current attitude with zero rate, the position filter (which needs the
+        ``TeamState``) at the reference and its rates.
         """
         x = _followers_of(state)
+        if self.position_filter is not None and isinstance(state, torch.Tensor):
+            raise TypeError(
+                "CascadeController.initial_state: the position filter starts at the reference, "
+                "which needs the TeamState, got the followers' tensor only"
+            )
         if x.ndim != 3 or x.shape[-1] != 12:
             raise ValueError(
                 f"CascadeController.initial_state: followers must have shape "
@@ -372,11 +419,27 @@ class CascadeController(nn.Module):
         c = x.new_zeros(x.shape[:-1] + (self.n_states,))
         if self.prefilter is not None:
             c[..., : self._n_prefilter] = self.prefilter.initial_state(x[..., 6:9])
+        if self.position_filter is not None:
+            raw = self._raw_reference(state)
+            c[..., self._n_prefilter : self._n_filters] = self.position_filter.initial_state(raw)
         return c
+
+    def _raw_reference(self, state) -> tuple:
+        """``self.reference(state)``, checked to give the four outputs where they are needed."""
+        out = self.reference(state)
+        if len(out) < 4 and (self.uses_accelerometer or self.position_filter is not None):
+            needs = "attitude_reference='exact'" if self.uses_accelerometer else ""
+            if self.position_filter is not None:
+                needs += (" and " if needs else "") + "position_reference='filtered'"
+            raise ValueError(
+                f"CascadeController: {needs} needs the reference's jerk: reference(state) must "
+                f"return (r, r_dot, r_ddot, r_dddot), got {len(out)} outputs"
+            )
+        return tuple(out)
 
     def _integrals(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """``(eta_p, eta_Theta)`` of the controller state (None where off)."""
-        i = self._n_prefilter
+        i = self._n_filters
         eta_p = c[..., i : i + 3] if self.position_integral else None
         i += 3 * self.position_integral
         eta_th = c[..., i : i + 3] if self.attitude_integral else None
@@ -453,19 +516,19 @@ class CascadeController(nn.Module):
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
 
         # Position channel.
+        ctrl_dot = []
         r_dddot = torch.zeros_like(p)
         if self.reference is None:
             r, r_dot, r_ddot = xi[..., :3], xi[..., 3:], torch.zeros_like(p)
         else:
-            out = self.reference(state)
+            out = self._raw_reference(state)
+            if self.position_filter is not None:
+                c = state.ctrl[..., self._n_prefilter : self._n_filters]
+                position_filter_dot = self.position_filter.derivative(t, c, out)
+                out = self.position_filter.output(c)
             r, r_dot, r_ddot = out[:3]
             if len(out) > 3:
                 r_dddot = out[3]
-            elif self.uses_accelerometer:
-                raise ValueError(
-                    "CascadeController: attitude_reference='exact' needs the reference's "
-                    "jerk: reference(state) must return (r, r_dot, r_ddot, r_dddot)"
-                )
         eta_p, eta_th = self._integrals(state.ctrl)
         parts_p = (p - r, v - r_dot) if eta_p is None else (p - r, v - r_dot, eta_p)
         delta_p = torch.cat(parts_p, dim=-1)
@@ -482,7 +545,6 @@ class CascadeController(nn.Module):
         )
         u_z = ref.u_z.unsqueeze(-1)
         p_ddot = torch.zeros_like(p)
-        ctrl_dot = []
         eta_p_dot = None
         if eta_p is not None:
             e = p - r
@@ -506,6 +568,8 @@ class CascadeController(nn.Module):
             ctrl_dot.append(self.prefilter.derivative(c, ref.theta_r))
         else:
             th_ref, th_ref_dot = ref.theta_r, torch.zeros_like(ref.theta_r)
+        if self.position_filter is not None:
+            ctrl_dot.append(position_filter_dot)
         if eta_p_dot is not None:
             ctrl_dot.append(eta_p_dot)
 

@@ -1,12 +1,23 @@
-"""Second-order prefilter of the attitude reference (the ``attitude_reference="prefilter"``
-option of the cascade; the default tracks the exact reference, D3)."""
+"""Reference prefilters of the cascade: a second-order one of the attitude reference (the
+``attitude_reference="prefilter"`` option; the default tracks the exact reference, D3) and a
+fourth-order one of the position reference (the ``position_reference="filtered"`` option, for
+packet loss, D42)."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
 
-__all__ = ["DEFAULT_PREFILTER_OMEGA", "DEFAULT_PREFILTER_ZETA", "ReferencePrefilter"]
+__all__ = [
+    "DEFAULT_POSITION_FILTER_OMEGA",
+    "DEFAULT_POSITION_FILTER_START_OMEGA",
+    "DEFAULT_PREFILTER_OMEGA",
+    "DEFAULT_PREFILTER_ZETA",
+    "PositionReferenceFilter",
+    "ReferencePrefilter",
+]
 
 #: Default prefilter natural frequency [rad/s]: 25 rad/s (critically damped: 90 % of a step
 #: in ~0.16 s) is far faster than the position loop's fastest closed-loop mode (~4.9 1/s),
@@ -89,3 +100,117 @@ class ReferencePrefilter(nn.Module):
 
     def extra_repr(self) -> str:
         return f"omega={self.omega.tolist()}, zeta={self.zeta.tolist()}"
+
+
+#: Default final pole of the position-reference filter [rad/s] (D42): its lag behind a
+#: reference accelerating at ``A`` is ``6 A / w^2`` (0.24 m for the paper's leaders' ~4 m/s^2),
+#: and under 10 % packet loss its ``r_ddot`` stays below 10 m/s^2, where the observer's jumps
+#: by up to ~560 m/s^2.
+DEFAULT_POSITION_FILTER_OMEGA = 10.0
+
+#: Default start pole [rad/s] (D42): the observers' start-up transient (rates of hundreds of
+#: m/s) is followed to ~0.3 m, then the pole moves to its final value over the start time.
+DEFAULT_POSITION_FILTER_START_OMEGA = 300.0
+
+
+class PositionReferenceFilter(nn.Module):
+    """Fourth-order tracking filter of the position reference, whose state is ``(r, r_dot,
+    r_ddot, r_dddot)``: a reference that stays C3 when the observer's rates jump (D42).
+
+    Under packet loss the observer's position ``p_hat`` is continuous, but its rate
+    ``xi_dot[:3] = v_hat + rho eps[:3]`` steps whenever a link comes back (the held value it
+    used is replaced by the live one in ``eps``), and its acceleration jumps by hundreds of
+    m/s^2. Used as the reference, each step lands in ``delta_v = v - r_dot``, outside the
+    position channel's model, and in ``u_p``, whose jump ``Theta_r`` follows. Per axis this
+    filter integrates, with ``x^(k)`` the k-th time derivative::
+
+        r^(4) = w^4 (p_hat - r) + 4 w^3 (p_hat_dot - r_dot) - 6 w^2 r_ddot - 4 w r_dddot
+
+    (all four poles at ``-w``), driven by the observer's position and exact rate
+    (:class:`ObserverReference`; the rate steps, the filter's state does not). The tracking
+    error ``e = r - p_hat`` obeys ``(s + w)^4 e = -(6 w^2 s^2 + 4 w s^3 + s^4) p_hat``: it is
+    ``-6 A / w^2`` behind a constant acceleration ``A``, and the observer's jitter reaches
+    ``r_ddot`` only through ``4 w^3 / s`` at high frequency. Feeding the observer's
+    acceleration forward as well would remove the lag and pass the jitter: measured under
+    10 % loss, ``max |r_ddot|`` 119 m/s^2 against 9.8 at ``w = 10``.
+
+    ``w`` moves from ``start_omega`` at ``t = 0`` to ``omega`` at ``t = start_time`` (a C2 ramp
+    of :func:`~torchcontain.control.cascade.smoothstep`'s shape), so that the fast start-up
+    transient of observers started at the followers is followed closely: at ``omega = 10``
+    throughout, the filter is 44 m from ``p_hat`` in the first second. The filter reads the
+    follower's own observer, nothing of the vehicle, and ``delta_p = [p - r; v - r_dot]`` keeps
+    the channel exactly linear. The claims are still measured against ``p_hat``.
+
+    Parameters
+    ----------
+    omega : float
+        Final four-fold pole [rad/s], > 0; default :data:`DEFAULT_POSITION_FILTER_OMEGA`.
+    start_omega : float
+        Pole at ``t = 0`` [rad/s], >= ``omega``; default
+        :data:`DEFAULT_POSITION_FILTER_START_OMEGA`.
+    start_time : float
+        Time [s] over which the pole moves to ``omega``, > 0; default 1 s (the cascade's
+        soft start, D5).
+    """
+
+    n_states = 12
+
+    def __init__(
+        self,
+        omega: float = DEFAULT_POSITION_FILTER_OMEGA,
+        start_omega: float = DEFAULT_POSITION_FILTER_START_OMEGA,
+        start_time: float = 1.0,
+    ):
+        super().__init__()
+        where = "PositionReferenceFilter"
+        for name, v in (("omega", omega), ("start_omega", start_omega), ("start_time", start_time)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"{where}: {name} must be a float, got {type(v).__name__}")
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{where}: {name} must be finite and > 0, got {v!r}")
+        if start_omega < omega:
+            raise ValueError(
+                f"{where}: start_omega must be >= omega, got start_omega={start_omega!r}, "
+                f"omega={omega!r}"
+            )
+        self.omega, self.start_omega = float(omega), float(start_omega)
+        self.start_time = float(start_time)
+
+    def pole(self, t) -> torch.Tensor | float:
+        """The four-fold pole ``w(t)`` [rad/s] (``t`` a float or a tensor)."""
+        s = t / self.start_time
+        s = s.clamp(0.0, 1.0) if isinstance(s, torch.Tensor) else min(max(s, 0.0), 1.0)
+        ramp = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+        return self.omega + (self.start_omega - self.omega) * (1.0 - ramp)
+
+    @staticmethod
+    def initial_state(raw) -> torch.Tensor:
+        """``c(0) = [r, r_dot, r_ddot, r_dddot]`` of the raw reference, shape ``(..., 12)``."""
+        if len(raw) != 4 or any(x.shape[-1:] != (3,) for x in raw):
+            raise ValueError(
+                "PositionReferenceFilter.initial_state: expected the raw reference "
+                "(r, r_dot, r_ddot, r_dddot), each of shape (..., 3)"
+            )
+        return torch.cat(tuple(raw), dim=-1)
+
+    @staticmethod
+    def output(c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(r, r_dot, r_ddot, r_dddot)`` [m, m/s, m/s^2, m/s^3] of the state ``c (..., 12)``."""
+        return c[..., 0:3], c[..., 3:6], c[..., 6:9], c[..., 9:12]
+
+    def derivative(self, t, c: torch.Tensor, raw) -> torch.Tensor:
+        """``dc/dt`` at time ``t`` [s] (a 0-dim tensor or broadcasting as ``(W, 1, 1)``) for the
+        raw reference ``raw = (p_hat, p_hat_dot, ...)``; shape ``(..., 12)``."""
+        w = self.pole(t.to(c.dtype) if isinstance(t, torch.Tensor) else float(t))
+        r, r_dot, r_ddot, r_dddot = self.output(c)
+        w2 = w * w
+        snap = (
+            w2 * w2 * (raw[0] - r)
+            + 4.0 * w2 * w * (raw[1] - r_dot)
+            - 6.0 * w2 * r_ddot
+            - 4.0 * w * r_dddot
+        )
+        return torch.cat((r_dot, r_ddot, r_dddot, snap), dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"omega={self.omega}, start_omega={self.start_omega}, start_time={self.start_time}"

@@ -7,9 +7,9 @@ import math
 
 import torch
 
-from torchcontain.control.cascade import CascadeController
+from torchcontain.control.cascade import DEFAULT_SOFT_START_S, CascadeController
 from torchcontain.control.policies import CHANNEL_STATE_SIZES
-from torchcontain.control.prefilter import ReferencePrefilter
+from torchcontain.control.prefilter import PositionReferenceFilter, ReferencePrefilter
 from torchcontain.control.reference import ObserverReference
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.sim.actuators import RotorLag
@@ -109,6 +109,16 @@ def make_cascade(
         max_thrust=bound(control.max_thrust_fraction),
         attitude_reference=control.attitude_reference,
         prefilter=prefilter,
+        position_reference=control.position_reference,
+        position_filter=(
+            PositionReferenceFilter(
+                control.position_filter_omega,
+                control.position_filter_start_omega,
+                control.soft_start_s or DEFAULT_SOFT_START_S,
+            )
+            if control.position_reference == "filtered"
+            else None
+        ),
         soft_start=control.soft_start_s,
         limit_knee=control.limit_knee,
         exploration_position=exploration_position,

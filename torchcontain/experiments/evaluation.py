@@ -46,7 +46,8 @@ def fly(
     (T, n_f, 3) [m], ``follower_att``, ``follower_att_ref`` (T, n_f, 3) [rad] (``Theta_r`` of
     eq. (20), the reference the paper's attitude claim is measured against),
     ``follower_att_ref_tracked`` (only when the attitude loop tracks a smoothed reference:
-    the prefilter's output), ``observer_error`` (T, n_f) (norm of eps_oi of eq. (7)),
+    the prefilter's output), ``follower_ref_pos_tracked`` (only when the position loop tracks
+    the filtered reference, D42: the filter's ``r``), ``observer_error`` (T, n_f) (norm of eps_oi of eq. (7)),
     ``hull_distance`` (T, n_f) [m], ``rotor_saturated``, ``tilt_limited``, ``thrust_limited``
     (T, n_f), ``accel_demand`` and ``accel_measured`` (T, n_f) [m/s^2] (norm of the
     acceleration the raw command asks for, ``b_p_hat u_p_raw - g e3``, and of the measured
@@ -115,6 +116,8 @@ def fly(
         }
         if control.attitude_reference == "prefilter":
             out["follower_att_ref_tracked"] = traj.signals["theta_ref"][:, w]
+        if control.position_reference == "filtered":
+            out["follower_ref_pos_tracked"] = traj.signals["r"][:, w]
         arrays = {k: v.detach().cpu().numpy() for k, v in out.items()}
         if w in lost:
             arrays["nonfinite"] = np.array(str(lost[w]))

@@ -18,8 +18,17 @@ from typing import Literal
 import torch
 
 from torchcontain import paper
-from torchcontain.control.cascade import ATTITUDE_REFERENCES, DEFAULT_SOFT_START_S
-from torchcontain.control.prefilter import DEFAULT_PREFILTER_OMEGA, DEFAULT_PREFILTER_ZETA
+from torchcontain.control.cascade import (
+    ATTITUDE_REFERENCES,
+    DEFAULT_SOFT_START_S,
+    POSITION_REFERENCES,
+)
+from torchcontain.control.prefilter import (
+    DEFAULT_POSITION_FILTER_OMEGA,
+    DEFAULT_POSITION_FILTER_START_OMEGA,
+    DEFAULT_PREFILTER_OMEGA,
+    DEFAULT_PREFILTER_ZETA,
+)
 from torchcontain.control.reference import (
     DEFAULT_LIMIT_KNEE,
     DEFAULT_MAX_THRUST_FRACTION,
@@ -499,6 +508,25 @@ class ControlConfig:
         "2nd-order prefilter; 'raw' = Theta_r with zero rate (paper-literal)",
         "",
     )
+    position_reference: Literal[POSITION_REFERENCES] = param(
+        "observer",
+        "what the position loop tracks: 'observer' = the containment observer's position and "
+        "its exact rates (D3); 'filtered' = the state of a 4th-order tracking filter driven by "
+        "them, whose rates stay continuous when packet loss makes the observer's step (D42)",
+        "",
+    )
+    position_filter_omega: float = param(
+        DEFAULT_POSITION_FILTER_OMEGA,
+        "the position filter's four-fold pole after its start (D42): lag 6 A / w^2 behind an "
+        "acceleration A",
+        "rad/s",
+    )
+    position_filter_start_omega: float = param(
+        DEFAULT_POSITION_FILTER_START_OMEGA,
+        "the position filter's pole at t = 0, moved to position_filter_omega over the soft "
+        "start (1 s when soft_start_s is null), so the observers' start-up is followed (D42)",
+        "rad/s",
+    )
     soft_start_s: float | None = param(
         DEFAULT_SOFT_START_S,
         "the position command is faded in from hover over this time (C2 ramp), so that Theta_r "
@@ -549,6 +577,12 @@ class ControlConfig:
             check_positive(prefix + "soft_start_s", self.soft_start_s)
         check_positive(prefix + "prefilter_omega", self.prefilter_omega)
         check_positive(prefix + "prefilter_zeta", self.prefilter_zeta)
+        check_positive(prefix + "position_filter_omega", self.position_filter_omega)
+        check_range(
+            prefix + "position_filter_start_omega",
+            self.position_filter_start_omega,
+            self.position_filter_omega,
+        )
         check_range(prefix + "yaw_ref", self.yaw_ref, -math.pi, math.pi)
 
 

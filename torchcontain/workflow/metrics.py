@@ -16,7 +16,9 @@ attitude claim);
 ``eps_oi`` of eq. (7)); optional ``hull_distance`` (T, n_f) [m] (computed with
 :func:`torchcontain.sim.hull.hull_distance` when absent); optional ``follower_att_ref_tracked``
 (T, n_f, 3) [rad], the smoothed reference the attitude loop tracks when it does not track
-``Theta_r`` itself (the prefilter variant).
+``Theta_r`` itself (the prefilter variant); optional ``follower_ref_pos_tracked`` (T, n_f, 3) [m],
+the filtered position reference the position loop tracks when it does not track the observer
+itself (``control.position_reference=filtered``, D42).
 """
 
 from __future__ import annotations
@@ -81,7 +83,11 @@ def validate_trajectory(traj: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
         "follower_att_ref": (T, n_f, 3),
         "observer_error": (T, n_f),
     }
-    for k, shape in (("hull_distance", (T, n_f)), ("follower_att_ref_tracked", (T, n_f, 3))):
+    for k, shape in (
+        ("hull_distance", (T, n_f)),
+        ("follower_att_ref_tracked", (T, n_f, 3)),
+        ("follower_ref_pos_tracked", (T, n_f, 3)),
+    ):
         if k in traj:
             expected[k] = shape
     for k, shape in expected.items():
@@ -213,7 +219,9 @@ def flight_metrics(
         * ``t_final_s``: the last sample time [s];
         * only if ``traj`` has ``follower_att_ref_tracked``:
           ``attitude_error_to_tracked_ref_max_deg_after_3s``, the same maximum against the
-          smoothed reference the loop tracks (a favourable variant, under its own name).
+          smoothed reference the loop tracks (a favourable variant, under its own name);
+        * only if ``traj`` has ``follower_ref_pos_tracked``:
+          ``position_error_to_tracked_ref_max_m_after_7s``, likewise for the position.
 
         A metric "after X s" is NaN when the run ends before X (``t[-1] < X``): a claim
         about an interval that was not flown is not evaluated (note: ``json.dump`` writes NaN
@@ -266,5 +274,15 @@ def flight_metrics(
         e_trk = np.abs(attitude_errors_deg(trk)).max(axis=-1)
         out[f"attitude_error_to_tracked_ref_max_deg_after_{_fmt(attitude_after)}s"] = after(
             e_trk, attitude_after
+        )
+    if "follower_ref_pos_tracked" in traj:
+        e_trk = position_errors(
+            {
+                "follower_pos": traj["follower_pos"],
+                "follower_ref_pos": traj["follower_ref_pos_tracked"],
+            }
+        )
+        out[f"position_error_to_tracked_ref_max_m_after_{_fmt(position_after)}s"] = after(
+            e_trk, position_after
         )
     return out
