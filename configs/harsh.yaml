@@ -3,8 +3,9 @@
 # 10 % packet loss. Learned on the plant without the noise (`--set plant.position_noise_std=0
 # --set plant.attitude_noise_std=0`), both channels converge to their nominal game-ARE gains and
 # the learned cascade flies the whole plant inside the hull, within the position claim (the
-# position loop tracks a filtered reference, D42); learned with the noise, neither channel
-# converges (the measurements are in README and D40).
+# position loop tracks a filtered reference, D42); learned with the noise, the attitude channel
+# does not converge, and the position channel only from low-passed data (D43, not set here; the
+# measurements are in README and D40).
 # Three choices made here, documented in D40:
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);

@@ -122,3 +122,37 @@ def test_the_filtered_position_reference_keeps_the_channel_equation_under_packet
     lossy, t_end = _channel_equation_error("plant.packet_loss=0.1")  # the preset's filter
     assert _on_packet_boundary(t_end).any()
     assert lossy.max() < 2.4e-5
+
+
+def _buffer_channel_miss(*overrides):
+    """Worst miss of the channel equation within the buffer's intervals (what the learner
+    reads), per follower's ``A, B, D``; and the buffer's states."""
+    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
+    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
+    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
+    behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
+    buf, _ = tr.collect_position_data(
+        sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
+        cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    d = buf.data()  # (n_f, N, S, k)
+    A, B, D = tr.channel_matrices(sc, "position")
+    rate = (
+        torch.einsum("fij,fnsj->fnsi", A, d.Z)
+        + torch.einsum("fij,fnsj->fnsi", B, d.u)
+        + torch.einsum("fij,fnsj->fnsi", D, d.Delta)
+    )
+    miss = (d.Z.diff(dim=2) - 0.5 * d.dt * (rate[:, :, 1:] + rate[:, :, :-1])).abs().max()
+    return float(miss), d.Z
+
+
+@pytest.mark.slow
+def test_low_passed_position_data_keep_the_channel_equation():
+    # D43: the filter runs from t = 0 over the whole flight and settles in the 1.5 s warm-up
+    # (4 Hz * 1.5 s = 6 >= 4.5). Measured: every sample step of the learner's intervals
+    # within 1.28e-6 m/s raw and 1.06e-6 filtered; the filter moves the states by up to 0.415.
+    raw, Z = _buffer_channel_miss()
+    filtered, Zf = _buffer_channel_miss("learner.position.data_filter_hz=4")
+    assert raw < 1.3e-5
+    assert filtered < 1.1e-5
+    assert (Zf - Z).abs().max() > 0.1

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
+import scipy.signal
 import torch
 
 import torchcontain.experiments.builders as builders
@@ -166,6 +168,29 @@ def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:
     )
 
 
+def common_lowpass(signals, dt: float, cutoff_hz: float) -> list[torch.Tensor]:
+    """The same 2nd-order Butterworth low-pass (cut-off ``cutoff_hz`` [Hz]) applied along time
+    to each signal ``(T, ...)`` sampled every ``dt`` [s], starting at rest (D43).
+
+    A linear time-invariant filter commutes with a linear channel: if ``(delta, u, Delta)``
+    obey ``delta_dot = A delta + B u + D Delta``, so do the filtered signals, once the
+    filter's start transient has decayed, and in discrete time to the accuracy of the
+    sampled equation. White measurement noise on ``delta`` passes only in the filter's band.
+    """
+    nyquist = 0.5 / dt
+    if not (0.0 < cutoff_hz < nyquist):
+        raise ValueError(
+            f"learner.position.data_filter_hz: expected a cut-off in (0, {nyquist:g}) Hz (the "
+            f"Nyquist frequency of the {dt:g} s samples), got {cutoff_hz!r}"
+        )
+    sos = scipy.signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+    out = []
+    for v in signals:
+        y = scipy.signal.sosfilt(sos, v.detach().cpu().numpy().astype(np.float64), axis=0)
+        out.append(torch.from_numpy(y).to(dtype=v.dtype, device=v.device))
+    return out
+
+
 def collect_position_data(
     scenario: Scenario,
     cfg: ChannelLearnerConfig,
@@ -187,7 +212,8 @@ def collect_position_data(
     observers at the followers as in the scenario, when it starts them there) and its own exploration phases. Returns the buffer
     (``Z = delta_p``, ``u = nu_a`` of :func:`achieved_virtual_input`, ``Delta = d_p`` as
     applied [N]; recorded after the first ``cfg.warmup_s`` s, which hold the observers'
-    start-up transient) and the raw trajectory.
+    start-up transient; with ``cfg.data_filter_hz`` all three low-passed alike from t = 0,
+    :func:`common_lowpass`) and the raw trajectory.
     """
     n_f, E = scenario.n_followers, cfg.episodes
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
@@ -230,9 +256,10 @@ def collect_position_data(
         traj = sim.rollout(
             s0, ctrl, n_skip * dt + cfg.n_intervals // E * cfg.delta_T, progress=progress
         )
-    signals = [
-        v[n_skip:] for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
-    ]
+    signals = (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+    if cfg.data_filter_hz is not None:
+        signals = common_lowpass(signals, dt, cfg.data_filter_hz)
+    signals = [v[n_skip:] for v in signals]
     buf = IntervalBuffer(dt, cfg.delta_T)
     buf.append(*(builders.learner_layout(v) for v in signals))
     return buf, traj

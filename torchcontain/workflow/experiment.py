@@ -56,6 +56,10 @@ Matrix = float | list[float] | list[list[float]]
 _N_STATE, _N_INPUT = 6, 3
 
 
+#: ``data_filter_hz * warmup_s`` [Hz s] at least: exp(-0.707 * 2 pi * 4.5) = 2e-9 (D43).
+DATA_FILTER_SETTLE = 4.5
+
+
 @dataclass
 class ChannelLearnerConfig:
     """Off-policy integral RL for one channel (position or attitude) of every follower.
@@ -184,6 +188,14 @@ class ChannelLearnerConfig:
         "start-up transient and the soft start are not recorded)",
         "s",
     )
+    data_filter_hz: float | None = param(
+        None,
+        "position channel: cut-off of a 2nd-order Butterworth low-pass applied alike to every "
+        "recorded signal (delta, input, disturbance) from t = 0, before the buffer (D43): it "
+        "commutes with the linear channel, so the data still obey eq. (18), and it averages "
+        "white measurement noise; the warm-up must let it settle (null: unfiltered)",
+        "Hz",
+    )
     test_collective: float = param(
         10.0,
         "attitude channel: constant collective command of the hover "
@@ -289,6 +301,16 @@ class ChannelLearnerConfig:
         check_nonnegative(prefix + "initial_offset", self.initial_offset)
         check_nonnegative(prefix + "initial_rate", self.initial_rate)
         check_nonnegative(prefix + "warmup_s", self.warmup_s)
+        if self.data_filter_hz is not None:
+            check_positive(prefix + "data_filter_hz", self.data_filter_hz)
+            # The filter starts at rest at t = 0: its transient decays as exp(-0.707 * 2 pi
+            # f t), which must be below 2e-9 (exp(-20)) when recording starts.
+            if self.data_filter_hz * self.warmup_s < DATA_FILTER_SETTLE:
+                raise ConfigError(
+                    f"{prefix}data_filter_hz: the filter must settle during the warm-up, "
+                    f"data_filter_hz * warmup_s >= {DATA_FILTER_SETTLE}; got "
+                    f"{self.data_filter_hz} Hz * {self.warmup_s} s"
+                )
         check_positive(prefix + "test_collective", self.test_collective)
         # Both gains > 0 make each axis' closed loop (a double integrator with positive
         # input gain) Hurwitz: the policy iteration needs an admissible start.
@@ -387,6 +409,12 @@ class LearnerConfig:
         check_types(self, prefix)
         self.position.validate(prefix + "position.")
         self.attitude.validate(prefix + "attitude.")
+        if self.attitude.data_filter_hz is not None:
+            raise ConfigError(
+                f"{prefix}attitude.data_filter_hz: only the position channel's data can be "
+                f"filtered (the hover experiment records from t = 0, with no warm-up for the "
+                f"filter to settle in); got {self.attitude.data_filter_hz}"
+            )
         check_range(prefix + "seed", self.seed, 0)
 
 
