@@ -2,7 +2,8 @@
 
 * :mod:`~torchcontain.control.reference` -- the attitude reference of eq. (20) with its
   limits, and the observer-based position reference.
-* :mod:`~torchcontain.control.prefilter` -- the optional smoothed attitude reference.
+* :mod:`~torchcontain.control.prefilter` -- the optional smoothed attitude reference and the
+  optional filtered position reference (D42).
 * :mod:`~torchcontain.control.cascade` -- :class:`CascadeController` (position loop ->
   attitude reference -> attitude loop) and the hover test-stand controller.
 * :mod:`~torchcontain.control.policies` -- :class:`LinearPolicy`, :class:`WorldPolicies`.
@@ -18,7 +19,7 @@ from torchcontain.control.game import (
     solve_game_are,
 )
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
-from torchcontain.control.prefilter import ReferencePrefilter
+from torchcontain.control.prefilter import PositionReferenceFilter, ReferencePrefilter
 from torchcontain.control.reference import AttitudeReference, ObserverReference, attitude_reference
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "HoverAttitudeController",
     "LinearPolicy",
     "ObserverReference",
+    "PositionReferenceFilter",
     "ReferencePrefilter",
     "WorldPolicies",
     "attitude_reference",
