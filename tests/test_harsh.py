@@ -67,20 +67,26 @@ def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited()
     assert abs(rate_p / rate / 1000 - 1) < 1e-3
 
 
+def _position_data(*overrides):
+    """The harsher plant's position data flight, short: four 1.62 s episodes (the 1.5 s warm-up
+    and two intervals). Returns the config, scenario, buffer and trajectory."""
+    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
+    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
+    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
+    behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
+    buf, traj = tr.collect_position_data(
+        sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
+        cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    return cfg, sc, buf, traj
+
+
 def _channel_equation_error(*overrides):
     """Per sample step of the learner's position data (after the warm-up), the worst miss of
     ``delta(t+h) - delta(t) = int (A delta + B nu_a + D d_p)`` (trapezoidal, with the plant's
     true ``A, B, D`` of :func:`channel_matrices`: a check, not the learner; ``test_training``
     checks the same identity per interval), and the step end times."""
-    # 1.62 s flights: the 1.5 s warm-up and two intervals.
-    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
-    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
-    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
-    behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
-    _, traj = tr.collect_position_data(
-        sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
-        cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
-    )  # fmt: skip
+    cfg, sc, _, traj = _position_data(*overrides)
     A, B, D = tr.channel_matrices(sc, "position")
     Z = traj.signals["delta_p"]  # (T, W, n_f, 6)
     rate = (
@@ -127,14 +133,7 @@ def test_the_filtered_position_reference_keeps_the_channel_equation_under_packet
 def _buffer_channel_miss(*overrides):
     """Worst miss of the channel equation within the buffer's intervals (what the learner
     reads), per follower's ``A, B, D``; and the buffer's states."""
-    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
-    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
-    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
-    behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
-    buf, _ = tr.collect_position_data(
-        sc, cfg.learner.position, cfg.control, behaviour, sc.params.b_p,
-        cfg.sim.position_dt, "rk4", torch.Generator().manual_seed(0),
-    )  # fmt: skip
+    _, sc, buf, _ = _position_data(*overrides)
     d = buf.data()  # (n_f, N, S, k)
     A, B, D = tr.channel_matrices(sc, "position")
     rate = (

@@ -92,6 +92,14 @@ def _check_callable(name: str, v, where: str) -> None:
         raise TypeError(f"{where}: {name} must be callable or None, got {type(v).__name__}")
 
 
+def _check_filter(name: str, f, cls, mode_name: str, mode: str, wanted: str, where: str) -> None:
+    """A reference filter ``f`` is an instance of ``cls`` or None, and given only in its mode."""
+    if f is not None and not isinstance(f, cls):
+        raise TypeError(f"{where}: {name} must be a {cls.__name__} or None, got {type(f).__name__}")
+    if f is not None and mode != wanted:
+        raise ValueError(f"{where}: a {name} was given but {mode_name}={mode!r}")
+
+
 def _followers_of(state) -> torch.Tensor:
     return state if isinstance(state, torch.Tensor) else state.followers
 
@@ -275,15 +283,8 @@ class CascadeController(nn.Module):
                 f"{where}: attitude_reference must be one of {ATTITUDE_REFERENCES}, "
                 f"got {attitude_reference!r}"
             )
-        if prefilter is not None and not isinstance(prefilter, ReferencePrefilter):
-            raise TypeError(
-                f"{where}: prefilter must be a ReferencePrefilter or None, "
-                f"got {type(prefilter).__name__}"
-            )
-        if prefilter is not None and attitude_reference != "prefilter":
-            raise ValueError(
-                f"{where}: a prefilter was given but attitude_reference={attitude_reference!r}"
-            )
+        _check_filter("prefilter", prefilter, ReferencePrefilter, "attitude_reference",
+                      attitude_reference, "prefilter", where)  # fmt: skip
         if attitude_reference == "prefilter" and prefilter is None:
             prefilter = ReferencePrefilter()
         if position_reference not in POSITION_REFERENCES:
@@ -291,16 +292,8 @@ class CascadeController(nn.Module):
                 f"{where}: position_reference must be one of {POSITION_REFERENCES}, "
                 f"got {position_reference!r}"
             )
-        if position_filter is not None and not isinstance(position_filter, PositionReferenceFilter):
-            raise TypeError(
-                f"{where}: position_filter must be a PositionReferenceFilter or None, "
-                f"got {type(position_filter).__name__}"
-            )
-        if position_filter is not None and position_reference != "filtered":
-            raise ValueError(
-                f"{where}: a position_filter was given but position_reference="
-                f"{position_reference!r}"
-            )
+        _check_filter("position_filter", position_filter, PositionReferenceFilter,
+                      "position_reference", position_reference, "filtered", where)  # fmt: skip
         if position_reference == "filtered":
             if reference is None:
                 raise ValueError(
