@@ -13,6 +13,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -155,3 +156,33 @@ def test_low_passed_position_data_keep_the_channel_equation():
     assert raw < 1.3e-5
     assert filtered < 1.1e-5
     assert (Zf - Z).abs().max() > 0.1
+
+
+def _fly_lossy(*overrides, duration=2.5):
+    """The nominal game-ARE cascade (what an engineer without the plant's numbers flies) on the
+    harsher plant with its 10 % packet loss, without the noise; world 0's arrays."""
+    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, "plant.packet_loss=0.1", *overrides])
+    sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
+    K = tr.model_based_gains(sc, cfg.learner)
+    pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+    return tr.fly(
+        sc, pp, pa, cfg.control, sc.params.b_p, duration, cfg.sim.dt, cfg.sim.integrator,
+        strict=False,
+    )[0]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_filtered_position_reference_flies_the_packet_loss():
+    # D42 in flight. Measured over 1.5-2.5 s: with the observer's own rate the tilt limit acts
+    # in 90 % of the samples and a follower's tilt reaches 182 deg (it flips); with the
+    # preset's filter the limit never acts and the largest tilt is 22.4 deg (the limit is 45).
+    def late(traj, key):
+        return traj[key][traj["t"] >= 1.5]
+
+    own = _fly_lossy("control.position_reference=observer")
+    filt = _fly_lossy()
+    tilt = lambda tr_: np.degrees(np.abs(late(tr_, "follower_att")[..., :2])).max()  # noqa: E731
+    assert late(own, "tilt_limited").mean() > 0.45
+    assert tilt(own) > 90.0
+    assert late(filt, "tilt_limited").mean() < 0.05
+    assert tilt(filt) < 45.0
