@@ -3,9 +3,9 @@
 # 10 % packet loss. Learned on the plant without the noise (`--set plant.position_noise_std=0
 # --set plant.attitude_noise_std=0`), both channels converge to their nominal game-ARE gains and
 # the learned cascade flies the whole plant inside the hull, within the position claim (the
-# position loop tracks a filtered reference, D42); learned with the noise, the attitude channel
-# does not converge, and the position channel only from low-passed data (D43, not set here; the
-# measurements are in README and D40).
+# position loop tracks a filtered reference, D42); learned with the noise, the position channel
+# converges from low-passed data (D43), the attitude channel does not (the measurements are in
+# README and D40).
 # Three choices made here, documented in D40:
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);
@@ -35,6 +35,15 @@ sim:
   integrator: rk4
   dt: 0.001
 learner:
+  position:
+    # Learning under the position noise (D43): one 4 Hz low-pass on every recorded signal keeps
+    # the channel equation and passes the noise in its band only; longer intervals and more
+    # episodes make up for the excitation it removes (unfiltered: 1.55 from the game ARE at
+    # the cap; filtered: 2.5e-2).
+    data_filter_hz: 4.0
+    delta_T: 0.24
+    episodes: 8
+    n_intervals: 160
   attitude:
     R: 1.0e12
     gamma2: 6.0e12

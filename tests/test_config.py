@@ -110,13 +110,15 @@ EXTENDS_PAPER_FAITHFUL = ("crazyflie", "harsh", "paper_literal", "team_16x6", "t
 @pytest.mark.parametrize("name", EXTENDS_PAPER_FAITHFUL)
 def test_presets_measured_with_the_papers_channels_extend_paper_faithful(name):
     """The base's channels and data sizes arrive; the preset's own lines win over them
-    (harsh's attitude R, crazyflie's per-channel weights, each preset's log name)."""
+    (harsh's attitude R and position data, D43; crazyflie's per-channel weights; each preset's
+    log name)."""
     root = Path(__file__).parents[1] / "configs"
     assert yaml.safe_load((root / f"{name}.yaml").read_text())["base"] == "paper_faithful.yaml"
     cfg = load_config(ExperimentConfig, root / f"{name}.yaml")
     p, a = cfg.learner.position, cfg.learner.attitude
     assert p.integral_weight is None and a.integral_weight is None
-    assert (p.n_intervals, p.episodes, a.n_intervals) == (80, 1, 96)
+    sizes = (p.n_intervals, p.episodes, a.n_intervals)
+    assert sizes == ((160, 8, 96) if name == "harsh" else (80, 1, 96))
     assert cfg.log.name == name
 
 

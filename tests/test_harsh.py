@@ -70,8 +70,12 @@ def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited()
 
 def _position_data(*overrides):
     """The harsher plant's position data flight, short: four 1.62 s episodes (the 1.5 s warm-up
-    and two intervals). Returns the config, scenario, buffer and trajectory."""
-    short = ["learner.position.n_intervals=8", "learner.position.episodes=4"]
+    and two 0.06 s intervals). Returns the config, scenario, buffer and trajectory."""
+    short = [
+        "learner.position.n_intervals=8",
+        "learner.position.episodes=4",
+        "learner.position.delta_T=0.06",
+    ]
     cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *short, *overrides])
     sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
     behaviour = LinearPolicy(tr.initial_gain(cfg.learner.attitude, sc.n_followers))
@@ -151,8 +155,8 @@ def test_low_passed_position_data_keep_the_channel_equation():
     # D43: the filter runs from t = 0 over the whole flight and settles in the 1.5 s warm-up
     # (4 Hz * 1.5 s = 6 >= 4.5). Measured: every sample step of the learner's intervals
     # within 1.28e-6 m/s raw and 1.06e-6 filtered; the filter moves the states by up to 0.415.
-    raw, Z = _buffer_channel_miss()
-    filtered, Zf = _buffer_channel_miss("learner.position.data_filter_hz=4")
+    raw, Z = _buffer_channel_miss("learner.position.data_filter_hz=null")
+    filtered, Zf = _buffer_channel_miss()  # the preset's 4 Hz
     assert raw < 1.3e-5
     assert filtered < 1.1e-5
     assert (Zf - Z).abs().max() > 0.1
