@@ -103,13 +103,12 @@ class ReferencePrefilter(nn.Module):
 
 
 #: Default final pole of the position-reference filter [rad/s] (D42): its lag behind a
-#: reference accelerating at ``A`` is ``6 A / w^2`` (0.24 m for the paper's leaders' ~4 m/s^2),
-#: and under 10 % packet loss its ``r_ddot`` stays below 10 m/s^2, where the observer's jumps
-#: by up to ~560 m/s^2.
+#: reference accelerating at ``A`` is ``6 A / w^2`` (0.24 m for the paper's leaders' ~4 m/s^2,
+#: against the claim's 0.5 m); a faster pole passes more of the observer's jitter (``4 w^3``).
 DEFAULT_POSITION_FILTER_OMEGA = 10.0
 
 #: Default start pole [rad/s] (D42): the observers' start-up transient (rates of hundreds of
-#: m/s) is followed to ~0.3 m, then the pole moves to its final value over the start time.
+#: m/s) is followed closely, then the pole moves to its final value over the start time.
 DEFAULT_POSITION_FILTER_START_OMEGA = 300.0
 
 
@@ -131,13 +130,14 @@ class PositionReferenceFilter(nn.Module):
     error ``e = r - p_hat`` obeys ``(s + w)^4 e = -(6 w^2 s^2 + 4 w s^3 + s^4) p_hat``: it is
     ``-6 A / w^2`` behind a constant acceleration ``A``, and the observer's jitter reaches
     ``r_ddot`` only through ``4 w^3 / s`` at high frequency. Feeding the observer's
-    acceleration forward as well would remove the lag and pass the jitter: measured under
-    10 % loss, ``max |r_ddot|`` 119 m/s^2 against 9.8 at ``w = 10``.
+    acceleration forward as well would remove the lag and pass the jitter's acceleration
+    (through ``6 w^2`` times the position jitter), which jumps by hundreds of m/s^2.
 
     ``w`` moves from ``start_omega`` at ``t = 0`` to ``omega`` at ``t = start_time`` (a C2 ramp
     of :func:`~torchcontain.control.cascade.smoothstep`'s shape), so that the fast start-up
-    transient of observers started at the followers is followed closely: at ``omega = 10``
-    throughout, the filter is 44 m from ``p_hat`` in the first second. The filter reads the
+    transient of observers started at the followers is followed closely (measured in
+    ``tests/test_position_filter.py``: 0.21 m off ``p_hat``, against 10.8 m at ``omega = 10``
+    throughout). The filter reads the
     follower's own observer, nothing of the vehicle, and ``delta_p = [p - r; v - r_dot]`` keeps
     the channel exactly linear. The claims are still measured against ``p_hat``.
 
