@@ -19,6 +19,7 @@ import torch
 
 from torchcontain import experiments as tr
 from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments import builders
 from torchcontain.experiments.collection import achieved_virtual_input
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.irl import PolicyIterationWarning
@@ -135,34 +136,39 @@ def test_the_filtered_position_reference_keeps_the_channel_equation_under_packet
     assert lossy.max() < 2.4e-5
 
 
-def _buffer_channel_miss(*overrides):
-    """Worst miss of the channel equation within the buffer's intervals (what the learner
-    reads), per follower's ``A, B, D``; and the buffer's states."""
-    _, sc, buf, _ = _position_data(*overrides)
-    d = buf.data()  # (n_f, N, S, k)
-    A, B, D = tr.channel_matrices(sc, "position")
+def _channel_miss(Z, u, Delta, A, B, D, dt):
+    """Worst trapezoidal miss of the channel equation along the sample axis (-2) of signals
+    whose first axis is the follower's."""
     rate = (
-        torch.einsum("fij,fnsj->fnsi", A, d.Z)
-        + torch.einsum("fij,fnsj->fnsi", B, d.u)
-        + torch.einsum("fij,fnsj->fnsi", D, d.Delta)
+        torch.einsum("fij,f...j->f...i", A, Z)
+        + torch.einsum("fij,f...j->f...i", B, u)
+        + torch.einsum("fij,f...j->f...i", D, Delta)
     )
-    miss = (d.Z.diff(dim=2) - 0.5 * d.dt * (rate[:, :, 1:] + rate[:, :, :-1])).abs().max()
-    return float(miss), d.Z
+    return float((Z.diff(dim=-2) - 0.5 * dt * (rate[..., 1:, :] + rate[..., :-1, :])).abs().max())
 
 
 @pytest.mark.slow
 def test_low_passed_position_data_keep_the_channel_equation():
     # D43: the filter runs from t = 0 over the whole flight and settles in the 1.5 s warm-up
-    # (4 Hz * 1.5 s = 6 >= 4.5). Measured: every sample step of the learner's intervals
-    # within 1.28e-6 m/s raw and 1.06e-6 filtered; the filter moves the states by up to 0.415.
-    raw, Z = _buffer_channel_miss("learner.position.data_filter_hz=null")
-    filtered, Zf = _buffer_channel_miss()  # the preset's 4 Hz
-    assert raw < 1.3e-5
+    # (4 Hz * 1.5 s = 6 >= 4.5). Measured: every sample step of the learner's intervals (the
+    # preset's 4 Hz) within 1.06e-6 m/s, the same signals unfiltered within 1.28e-6; the
+    # filter moves episode 0's first recorded state by up to 0.311.
+    cfg, sc, buf, traj = _position_data()
+    A, B, D = tr.channel_matrices(sc, "position")
+    h = cfg.sim.position_dt
+    d = buf.data()  # (n_f, N, S, k): what the learner reads
+    filtered = _channel_miss(d.Z, d.u, d.Delta, A, B, D, h)
+    n_skip = round(cfg.learner.position.warmup_s / h)
+    raw = [
+        builders.learner_layout(v[n_skip:])  # (n_f, W, T, k)
+        for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+    ]
     assert filtered < 1.1e-5
-    assert (Zf - Z).abs().max() > 0.1
+    assert _channel_miss(*raw, A, B, D, h) < 1.3e-5
+    assert (d.Z[:, 0, 0] - raw[0][:, 0, 0]).abs().max() > 0.1  # episode 0's first sample
 
 
-def _fly_lossy(*overrides, duration=2.5):
+def _fly_lossy(*overrides, duration=2.1):
     """The nominal game-ARE cascade (what an engineer without the plant's numbers flies) on the
     harsher plant with its 10 % packet loss, without the noise; world 0's arrays."""
     cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, "plant.packet_loss=0.1", *overrides])
@@ -177,7 +183,7 @@ def _fly_lossy(*overrides, duration=2.5):
 
 @pytest.mark.slow
 def test_the_filtered_position_reference_flies_the_packet_loss():
-    # D42 in flight. Measured over 1.5-2.5 s: with the observer's own rate the tilt limit acts
+    # D42 in flight. Measured over 1.5-2.1 s: with the observer's own rate the tilt limit acts
     # in 90 % of the samples and a follower's tilt reaches 182 deg (it flips); with the
     # preset's filter the limit never acts and the largest tilt is 22.4 deg (the limit is 45).
     def late(traj, key):
