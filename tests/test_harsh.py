@@ -184,7 +184,7 @@ def _fly_lossy(*overrides, duration=2.1):
 @pytest.mark.slow
 def test_the_filtered_position_reference_flies_the_packet_loss():
     # D42 in flight. Measured over 1.5-2.1 s: with the observer's own rate the tilt limit acts
-    # in 90 % of the samples and a follower's tilt reaches 182 deg (it flips); with the
+    # in 86 % of the samples and a follower's tilt reaches 182 deg (it flips); with the
     # preset's filter the limit never acts and the largest tilt is 22.4 deg (the limit is 45).
     def late(traj, key):
         return traj[key][traj["t"] >= 1.5]
