@@ -87,6 +87,18 @@ def _position_data(*overrides):
     return cfg, sc, buf, traj
 
 
+def _channel_misses(Z, u, Delta, A, B, D, dt):
+    """Per sample step and entry, the miss of ``delta(t+h) - delta(t) = int (A delta + B u +
+    D Delta)`` (trapezoidal) along the sample axis (-2) of signals whose first axis is the
+    follower's; ``A, B, D`` per follower."""
+    rate = (
+        torch.einsum("fij,f...j->f...i", A, Z)
+        + torch.einsum("fij,f...j->f...i", B, u)
+        + torch.einsum("fij,f...j->f...i", D, Delta)
+    )
+    return (Z.diff(dim=-2) - 0.5 * dt * (rate[..., 1:, :] + rate[..., :-1, :])).abs()
+
+
 def _channel_equation_error(*overrides):
     """Per sample step of the learner's position data (after the warm-up), the worst miss of
     ``delta(t+h) - delta(t) = int (A delta + B nu_a + D d_p)`` (trapezoidal, with the plant's
@@ -94,14 +106,9 @@ def _channel_equation_error(*overrides):
     checks the same identity per interval), and the step end times."""
     cfg, sc, _, traj = _position_data(*overrides)
     A, B, D = tr.channel_matrices(sc, "position")
-    Z = traj.signals["delta_p"]  # (T, W, n_f, 6)
-    rate = (
-        torch.einsum("fij,twfj->twfi", A, Z)
-        + torch.einsum("fij,twfj->twfi", B, achieved_virtual_input(traj))
-        + torch.einsum("fij,twfj->twfi", D, traj.d_p)
-    )
-    h = cfg.sim.position_dt
-    miss = (Z.diff(dim=0) - 0.5 * h * (rate[1:] + rate[:-1])).abs().amax(dim=(1, 2, 3))
+    signals = (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+    raw = [builders.learner_layout(v) for v in signals]  # (n_f, W, T, k)
+    miss = _channel_misses(*raw, A, B, D, cfg.sim.position_dt).amax(dim=(0, 1, 3))
     data = traj.t[1:] > cfg.learner.position.warmup_s + 1e-9
     return miss[data], traj.t[1:][data]
 
@@ -136,17 +143,6 @@ def test_the_filtered_position_reference_keeps_the_channel_equation_under_packet
     assert lossy.max() < 2.4e-5
 
 
-def _channel_miss(Z, u, Delta, A, B, D, dt):
-    """Worst trapezoidal miss of the channel equation along the sample axis (-2) of signals
-    whose first axis is the follower's."""
-    rate = (
-        torch.einsum("fij,f...j->f...i", A, Z)
-        + torch.einsum("fij,f...j->f...i", B, u)
-        + torch.einsum("fij,f...j->f...i", D, Delta)
-    )
-    return float((Z.diff(dim=-2) - 0.5 * dt * (rate[..., 1:, :] + rate[..., :-1, :])).abs().max())
-
-
 @pytest.mark.slow
 def test_low_passed_position_data_keep_the_channel_equation():
     # D43: the filter runs from t = 0 over the whole flight and settles in the 1.5 s warm-up
@@ -157,14 +153,14 @@ def test_low_passed_position_data_keep_the_channel_equation():
     A, B, D = tr.channel_matrices(sc, "position")
     h = cfg.sim.position_dt
     d = buf.data()  # (n_f, N, S, k): what the learner reads
-    filtered = _channel_miss(d.Z, d.u, d.Delta, A, B, D, h)
+    filtered = _channel_misses(d.Z, d.u, d.Delta, A, B, D, h).max()
     n_skip = round(cfg.learner.position.warmup_s / h)
     raw = [
         builders.learner_layout(v[n_skip:])  # (n_f, W, T, k)
         for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
     ]
     assert filtered < 1.1e-5
-    assert _channel_miss(*raw, A, B, D, h) < 1.3e-5
+    assert _channel_misses(*raw, A, B, D, h).max() < 1.3e-5
     assert (d.Z[:, 0, 0] - raw[0][:, 0, 0]).abs().max() > 0.1  # episode 0's first sample
 
 

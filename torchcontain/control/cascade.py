@@ -55,6 +55,7 @@ from torchcontain.control.reference import (
     time_step_fd,
 )
 from torchcontain.sim.params import GRAVITY
+from torchcontain.sim.signals import smoothstep
 
 __all__ = [
     "ATTITUDE_REFERENCES",
@@ -120,13 +121,6 @@ def _check_team(state, n_c: int, where: str) -> None:
             f"{where}: state.ctrl must have shape {tuple(x.shape[:-1]) + (n_c,)}, "
             f"got {tuple(state.ctrl.shape)}"
         )
-
-
-def smoothstep(s: torch.Tensor) -> torch.Tensor:
-    """Quintic ramp ``10 s^3 - 15 s^4 + 6 s^5`` on ``clamp(s, 0, 1)``: 0 -> 1 with zero first and
-    second derivatives at both ends (C2), so the exact reference rate stays continuous."""
-    s = torch.clamp(s, 0.0, 1.0)
-    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
 
 
 class CascadeController(nn.Module):

@@ -10,6 +10,8 @@ import math
 import torch
 from torch import nn
 
+from torchcontain.sim.signals import smoothstep
+
 __all__ = [
     "DEFAULT_POSITION_FILTER_OMEGA",
     "DEFAULT_POSITION_FILTER_START_OMEGA",
@@ -134,7 +136,7 @@ class PositionReferenceFilter(nn.Module):
     (through ``6 w^2`` times the position jitter), which jumps by hundreds of m/s^2.
 
     ``w`` moves from ``start_omega`` at ``t = 0`` to ``omega`` at ``t = start_time`` (a C2 ramp
-    of :func:`~torchcontain.control.cascade.smoothstep`'s shape), so that the fast start-up
+    of :func:`~torchcontain.sim.signals.smoothstep`), so that the fast start-up
     transient of observers started at the followers is followed closely (measured in
     ``tests/test_position_filter.py``: 0.21 m off ``p_hat``, against 10.8 m at ``omega = 10``
     throughout). The filter reads the
@@ -179,9 +181,11 @@ class PositionReferenceFilter(nn.Module):
     def pole(self, t) -> torch.Tensor | float:
         """The four-fold pole ``w(t)`` [rad/s] (``t`` a float or a tensor)."""
         s = t / self.start_time
-        s = s.clamp(0.0, 1.0) if isinstance(s, torch.Tensor) else min(max(s, 0.0), 1.0)
-        ramp = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
-        return self.omega + (self.start_omega - self.omega) * (1.0 - ramp)
+        ramp = smoothstep(
+            s if isinstance(s, torch.Tensor) else torch.tensor(s, dtype=torch.float64)
+        )
+        w = self.omega + (self.start_omega - self.omega) * (1.0 - ramp)
+        return w if isinstance(t, torch.Tensor) else float(w)
 
     @staticmethod
     def initial_state(raw) -> torch.Tensor:

@@ -1,8 +1,16 @@
-"""Batched time signals: sums of sinusoids, used for exploration inputs and disturbances."""
+"""Batched time signals: sums of sinusoids, used for exploration inputs and disturbances, and
+the C2 ramp of the soft starts."""
 
 from __future__ import annotations
 
 import torch
+
+
+def smoothstep(s: torch.Tensor) -> torch.Tensor:
+    """Quintic ramp ``10 s^3 - 15 s^4 + 6 s^5`` on ``clamp(s, 0, 1)``: 0 -> 1 with zero first and
+    second derivatives at both ends (C2), so that a rate computed through it stays continuous (the soft start, D5)."""
+    s = torch.clamp(s, 0.0, 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
 
 
 class SumOfSinusoids(torch.nn.Module):
