@@ -20,7 +20,7 @@ import torch
 from torchcontain import experiments as tr
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments import builders
-from torchcontain.experiments.collection import achieved_virtual_input
+from torchcontain.experiments.collection import position_signals
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.irl import PolicyIterationWarning
 from torchcontain.workflow.config import ExperimentConfig, load_config
@@ -106,8 +106,7 @@ def _channel_equation_error(*overrides):
     checks the same identity per interval), and the step end times."""
     cfg, sc, _, traj = _position_data(*overrides)
     A, B, D = tr.channel_matrices(sc, "position")
-    signals = (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
-    raw = [builders.learner_layout(v) for v in signals]  # (n_f, W, T, k)
+    raw = [builders.learner_layout(v) for v in position_signals(traj)]  # (n_f, W, T, k)
     miss = _channel_misses(*raw, A, B, D, cfg.sim.position_dt).amax(dim=(0, 1, 3))
     data = traj.t[1:] > cfg.learner.position.warmup_s + 1e-9
     return miss[data], traj.t[1:][data]
@@ -157,7 +156,7 @@ def test_low_passed_position_data_keep_the_channel_equation():
     n_skip = round(cfg.learner.position.warmup_s / h)
     raw = [
         builders.learner_layout(v[n_skip:])  # (n_f, W, T, k)
-        for v in (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+        for v in position_signals(traj)
     ]
     assert filtered < 1.1e-5
     assert _channel_misses(*raw, A, B, D, h).max() < 1.3e-5

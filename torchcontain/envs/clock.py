@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from torchcontain.control.cascade import smoothstep
+from torchcontain.sim.signals import smoothstep
 from torchcontain.sim.state import tile_worlds
 
 __all__ = ["EpisodeClock", "HeldAction"]

@@ -28,6 +28,7 @@ from torchcontain.experiments.collection import (
     collect_attitude_data,
     collect_position_data,
     estimate_thrust_gain,
+    position_signals,
 )
 from torchcontain.experiments.evaluation import Evaluation, evaluate_cascades, fly
 from torchcontain.experiments.gains import (
@@ -82,6 +83,7 @@ __all__ = [
     "make_simulator",
     "model_based_gains",
     "model_based_solutions",
+    "position_signals",
     "draw_worlds",
     "paper_scenario",
     "random_scenario",

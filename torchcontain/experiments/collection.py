@@ -168,6 +168,13 @@ def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:
     )
 
 
+def position_signals(traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What the position channel's learner records of a flight, before any warm-up cut or
+    low-pass: ``delta_p``, ``nu_a`` (:func:`achieved_virtual_input`) and ``d_p`` as applied
+    [N], each ``(T, W, n_f, k)``."""
+    return traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p
+
+
 def common_lowpass(signals, dt: float, cutoff_hz: float) -> list[torch.Tensor]:
     """The same 2nd-order Butterworth low-pass (cut-off ``cutoff_hz`` [Hz]) applied along time
     to each signal ``(T, ...)`` sampled every ``dt`` [s], starting at rest (D43).
@@ -256,7 +263,7 @@ def collect_position_data(
         traj = sim.rollout(
             s0, ctrl, n_skip * dt + cfg.n_intervals // E * cfg.delta_T, progress=progress
         )
-    signals = (traj.signals["delta_p"], achieved_virtual_input(traj), traj.d_p)
+    signals = position_signals(traj)
     if cfg.data_filter_hz is not None:
         signals = common_lowpass(signals, dt, cfg.data_filter_hz)
     signals = [v[n_skip:] for v in signals]
