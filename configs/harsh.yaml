@@ -1,12 +1,11 @@
 # The issue's harsher plant (README "The harsher plant", D40): 20 ms first-order rotor lag,
 # rotor speeds limited to 2x hover (omega^2), Dryden turbulence (5 m/s mean), measurement noise,
-# 10 % packet loss. Learned on the plant without the noise (`--set plant.position_noise_std=0
-# --set plant.attitude_noise_std=0`), both channels converge to their nominal game-ARE gains and
-# the learned cascade flies the whole plant inside the hull, within the position claim (the
-# position loop tracks a filtered reference, D42); learned with the noise, the position channel
-# converges from low-passed data (D43), the attitude channel does not (the measurements are in
-# README and D40).
-# Three choices made here, documented in D40:
+# 10 % packet loss. Learned on all of it (`python -m train.paper --config configs/harsh.yaml`),
+# both channels converge near their nominal game-ARE gains and the learned cascade flies the
+# plant inside the hull, within the position claim (the position loop tracks a filtered
+# reference, D42): the position channel learns from low-passed data (D43), the attitude
+# channel from angles rebuilt from the noise-free rates (D44).
+# Three choices made here, documented in D40 (and D44's, below):
 # - the paper's torque disturbance is off: 0.9 N m on J ~ 1.3e-5 kg m^2 is ~7e4 rad/s^2, which
 #   only the paper's ~3e7 1/s attitude loop rejects (the wind is this plant's disturbance);
 # - the attitude game is scaled so that its fast mode (1.5e8 -> 148 1/s) is resolvable behind a
@@ -49,11 +48,18 @@ learner:
     gamma2: 6.0e12
     # The hover experiment 1000x weaker than the paper's (D40): the gyroscopic drift the linear
     # channel lacks scales with the rates in the data, and against this ~1 1/s game the paper's
-    # excitation leaves the learned gain 2.47 (relative) from its game ARE behind the lag;
-    # these leave 6.8e-4.
+    # excitation leaves the learned gain 2.77e-2 (relative) from its game ARE behind the lag
+    # (2.47 under the earlier behaviour gain 1e-3); these leave 6.3e-5 (6.8e-4).
     exploration_amplitude: 1.0e-8
     disturbance_exploration_amplitude: 1.0e-8
     initial_offset: 2.0e-6
     initial_rate: 5.0e-6
+    # Learning under the attitude noise (D44): the angles are rebuilt from the noise-free
+    # rates (one constant per episode fitted to the measured angles), and the behaviour gain
+    # on the angle is 1000x weaker, because through it the 1e-3 rad noise drives the vehicle
+    # with white torque 100x the exploration's, rates of ~1e-2 rad/s whose gyroscopic drift
+    # breaks the linear channel (either alone: 1.18 or 15.5 from the game ARE; both: 1.6e-3).
+    k0_pos: 1.0e-6
+    data_error_from_rate: true
 log:
   name: harsh

@@ -1,5 +1,5 @@
-"""Learning the slow attitude game of configs/harsh.yaml behind its rotor lag (D40), and the
-position channel's equation under its packet loss (D37, D42).
+"""Learning the slow attitude game of configs/harsh.yaml behind its rotor lag (D40) and under
+its angle noise (D44), and the position channel's equation under its packet loss (D37, D42).
 
 The harsher plant's attitude game (``R_Θ``, ``γ_Θ²`` scaled by 1e12) has modes near 1 s⁻¹. The
 gyroscopic drift ``Θ̇ × JΘ̇``, which the linear channel does not contain (D2), couples the
@@ -22,7 +22,7 @@ from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments import builders
 from torchcontain.experiments.collection import position_signals
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.irl import PolicyIterationWarning
+from torchcontain.irl import IntervalBuffer, PolicyIterationWarning
 from torchcontain.workflow.config import ExperimentConfig, load_config
 
 HARSH = Path(__file__).resolve().parents[1] / "configs" / "harsh.yaml"
@@ -37,8 +37,9 @@ PAPER_EXCITATION = [
 ]
 
 
-def _learn_attitude(*overrides):
-    cfg = load_config(ExperimentConfig, HARSH, [*CLEAN, *overrides])
+def _attitude_data(*overrides, plant=CLEAN):
+    """The preset's hover experiment on ``plant``: config, nominal game-ARE gain, buffer, flight."""
+    cfg = load_config(ExperimentConfig, HARSH, [*plant, *overrides])
     sc = scenario_from_config(cfg.scenario, dtype=cfg.sim.torch_dtype, plant=cfg.plant)
     assert sc.rotor_tau == 0.02  # the lag is in the data
     K = tr.model_based_gains(sc, cfg.learner)["attitude"]  # nominal game ARE, no lag
@@ -46,6 +47,10 @@ def _learn_attitude(*overrides):
         sc, cfg.learner.attitude, cfg.sim.attitude_dt, torch.Generator().manual_seed(0)
     )
     assert not traj.saturated.any()
+    return cfg, K, buf, traj
+
+
+def _learn(cfg, K, buf):
     pi = tr.make_learner(buf, cfg.learner.attitude, seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PolicyIterationWarning)  # the cap, checked below
@@ -55,18 +60,51 @@ def _learn_attitude(*overrides):
     return res, rel, rate_rms
 
 
+def _learn_attitude(*overrides, plant=CLEAN):
+    cfg, K, buf, _ = _attitude_data(*overrides, plant=plant)
+    return _learn(cfg, K, buf)
+
+
 @pytest.mark.slow
-def test_the_slow_attitude_game_learns_behind_the_lag_only_when_weakly_excited():
-    # Measured (seed 0): the preset's excitation converges in 3 iterations to a gain 6.8e-4
-    # (relative, worst follower) from the nominal game ARE; the paper's 1000x larger one hits
-    # the 40-iteration cap 2.47 from it, with rates in the data 1000.06 times larger (RMS).
+def test_the_slow_attitude_game_learns_behind_the_lag_best_when_weakly_excited():
+    # Measured (seed 0): the preset's excitation converges in 3 iterations to a gain 6.3e-5
+    # (relative, worst follower) from the nominal game ARE; the paper's 1000x larger one to
+    # 2.77e-2 (3 iterations), with rates in the data 1000.02 times larger (RMS). (With the
+    # earlier behaviour angle gain, 1e-3 instead of D44's 1e-6: 6.8e-4, and 2.47 at the cap.)
     res, rel, rate = _learn_attitude()
     assert res.converged and res.iterations <= 4
-    assert rel.max() < 7e-3
+    assert rel.max() < 6e-4
     res_p, rel_p, rate_p = _learn_attitude(*PAPER_EXCITATION)
-    assert not res_p.converged and res_p.hit_iteration_cap
-    assert rel_p.max() > 1.0
+    assert rel_p.max() > 1e-2
     assert abs(rate_p / rate / 1000 - 1) < 1e-3
+
+
+#: The attitude noise stays (the hover experiment has no link and measures no position).
+NOISY = ["plant.position_noise_std=0", "plant.packet_loss=null"]
+
+
+@pytest.mark.slow
+def test_the_attitude_channel_learns_under_the_noise_from_rebuilt_angles_and_a_weak_angle_gain():
+    # Measured (seed 0, 1e-3 rad of angle noise, D44): the preset converges in 3 iterations to
+    # 1.6e-3 from the nominal game ARE; the same flight's measured angles hit the 40-iteration
+    # cap 1.18 off; the earlier behaviour angle gain (1e-3), through which the noise drives
+    # the vehicle with white torque, hits it 15.5 off, with rates 33.2 times the preset's.
+    cfg, K, buf, traj = _attitude_data(plant=NOISY)
+    res, rel, rate = _learn(cfg, K, buf)
+    assert res.converged and res.iterations <= 4
+    assert rel.max() < 1e-2
+    measured = IntervalBuffer(cfg.sim.attitude_dt, cfg.learner.attitude.delta_T)
+    measured.append(
+        *(
+            builders.learner_layout(v)
+            for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)
+        )
+    )
+    res_m, rel_m, _ = _learn(cfg, K, measured)
+    assert res_m.hit_iteration_cap and rel_m.max() > 0.5
+    res_k, rel_k, rate_k = _learn_attitude("learner.attitude.k0_pos=1e-3", plant=NOISY)
+    assert res_k.hit_iteration_cap and rel_k.max() > 1.0
+    assert rate_k / rate > 10
 
 
 def _position_data(*overrides):

@@ -27,6 +27,7 @@ from torchcontain.experiments.collection import (
     achieved_virtual_input,
     collect_attitude_data,
     collect_position_data,
+    error_from_rate,
     estimate_thrust_gain,
     position_signals,
 )
@@ -67,6 +68,7 @@ __all__ = [
     "channel_matrices",
     "collect_attitude_data",
     "collect_position_data",
+    "error_from_rate",
     "estimate_thrust_gain",
     "estimates_b_p_hat",
     "evaluate_cascades",

@@ -145,14 +145,47 @@ def collect_attitude_data(
         traj = sim.rollout(
             s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress
         )
+    delta = traj.signals["delta_theta"]
+    if cfg.data_error_from_rate:
+        delta = error_from_rate(delta, dt)
     buf = IntervalBuffer(dt, cfg.delta_T)
     buf.append(
-        *(
-            builders.learner_layout(v)
-            for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)
-        )
+        *(builders.learner_layout(v) for v in (delta, traj.u_applied[..., 1:], traj.d_theta))
     )
     return buf, traj
+
+
+def _cumulative_trapezoid(x: torch.Tensor, dt: float) -> torch.Tensor:
+    """``int_0^t x dt`` at every sample of ``x`` (T, ...), zero at the first."""
+    out = torch.zeros_like(x)
+    out[1:] = torch.cumsum(0.5 * dt * (x[1:] + x[:-1]), dim=0)
+    return out
+
+
+def error_from_rate(delta: torch.Tensor, dt: float) -> torch.Tensor:
+    """The recorded error state ``delta = [e; e_dot]`` or ``[e; e_dot; eta]`` (T, W, n_f, 6|9),
+    sampled every ``dt`` [s], with ``e`` rebuilt from its rate (D44).
+
+    The attitude is measured with noise, its rate without (D36), and ``e_dot`` is the
+    derivative of ``e`` (a constant reference). So ``e(t) = c + int_0^t e_dot``, exactly up
+    to the trapezoidal rule; the one unknown per episode (world), follower and axis, ``c``, is
+    the least-squares fit to the measured ``e``: the mean of ``e - int e_dot`` over the
+    episode, whose error is the noise's standard deviation over ``sqrt(T)`` instead of the
+    noise itself. With integral action ``eta`` is rebuilt as ``eta(0) + int e``, the integral
+    of the rebuilt error (the controller integrated the measured one).
+    """
+    if delta.ndim != 4 or delta.shape[-1] not in (6, 9) or delta.shape[0] < 2:
+        raise ValueError(
+            f"error_from_rate: delta must have shape (T >= 2, W, n_f, 6 or 9), "
+            f"got {tuple(delta.shape)}"
+        )
+    e, e_dot = delta[..., 0:3], delta[..., 3:6]
+    integral = _cumulative_trapezoid(e_dot, dt)
+    e_hat = (e - integral).mean(dim=0, keepdim=True) + integral
+    parts = [e_hat, e_dot]
+    if delta.shape[-1] == 9:
+        parts.append(delta[:1, ..., 6:9] + _cumulative_trapezoid(e_hat, dt))
+    return torch.cat(parts, dim=-1)
 
 
 def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:

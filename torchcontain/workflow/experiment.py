@@ -196,6 +196,13 @@ class ChannelLearnerConfig:
         "white measurement noise; the warm-up must let it settle (null: unfiltered)",
         "Hz",
     )
+    data_error_from_rate: bool = param(
+        False,
+        "attitude channel: rebuild each episode's recorded error e from its measured rate, "
+        "which carries no noise (D36): e = c + int e_dot dt, c per episode, follower and axis "
+        "the least-squares fit to the measured e; the integral state is rebuilt from it (D44)",
+        "",
+    )
     test_collective: float = param(
         10.0,
         "attitude channel: constant collective command of the hover "
@@ -414,6 +421,12 @@ class LearnerConfig:
                 f"{prefix}attitude.data_filter_hz: only the position channel's data can be "
                 f"filtered (the hover experiment records from t = 0, with no warm-up for the "
                 f"filter to settle in); got {self.attitude.data_filter_hz}"
+            )
+        if self.position.data_error_from_rate:
+            raise ConfigError(
+                f"{prefix}position.data_error_from_rate: only the attitude channel's error is "
+                f"rebuilt from its rate (D44); the position channel's noise is low-passed "
+                f"instead (data_filter_hz); got True"
             )
         check_range(prefix + "seed", self.seed, 0)
 
