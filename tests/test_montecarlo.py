@@ -186,3 +186,23 @@ def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threa
     finally:
         torch.set_num_threads(before)
     assert seen == [threads]
+
+
+@pytest.mark.parametrize("compile_", [False, True])
+def test_montecarlo_flies_with_the_configured_compile_option(tmp_path, monkeypatch, compile_):
+    """``sim.compile`` reaches the flights' simulator (it was once ignored here: a compiled
+    Monte Carlo flew eager, bit for bit the eager run)."""
+    import torchcontain.experiments.montecarlo as mc
+    from train.montecarlo import main
+
+    seen = []
+
+    def record(*args, sim_options=None, **kwargs):
+        seen.append(sim_options)
+        raise KeyboardInterrupt  # nothing flown: only the simulator's options are asked
+
+    monkeypatch.setattr(mc, "fly", record)
+    with pytest.raises(KeyboardInterrupt):
+        main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
+              "--set", f"sim.compile={str(compile_).lower()}"])  # fmt: skip
+    assert seen == [{"compile": compile_}]

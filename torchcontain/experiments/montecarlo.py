@@ -163,7 +163,8 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
     draws = worlds.notes["draws"]
     flown = {
         name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
-                  record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False)
+                  record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False,
+                  sim_options={"compile": cfg.sim.compile})
         for name, (pp, pa) in designs.items()
     }  # fmt: skip
     rows, worst = [], None
