@@ -69,3 +69,9 @@ def test_bad_input_is_named():
         load_config(ExperimentConfig, None, ["learner.position.data_error_from_rate=true"])
     with pytest.raises(ConfigError, match="data_error_from_rate"):
         load_config(ExperimentConfig, None, ["learner.attitude.data_error_from_rate=1"])
+    with pytest.raises(ConfigError, match=r"needs undelayed.*plant.delay = 0.01 s"):
+        load_config(
+            ExperimentConfig,
+            None,
+            ["learner.attitude.data_error_from_rate=true", "plant.delay=0.01"],
+        )

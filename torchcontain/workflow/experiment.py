@@ -1020,7 +1020,7 @@ class ExperimentConfig:
         Cross-field rules: each channel's ``delta_T`` is an even multiple of its data's sample
         step (``sim.position_dt`` for the position channel, ``sim.attitude_dt`` for the attitude
         channel; even for Simpson's rule); ``exploration_w_max`` is below that step's Nyquist
-        frequency.
+        frequency; ``learner.attitude.data_error_from_rate`` needs ``plant.delay = 0``.
         """
         check_types(self)
         self.scenario.validate("scenario.")
@@ -1056,4 +1056,12 @@ class ExperimentConfig:
                     f"frequency pi/{name} = {nyquist:g} rad/s, "
                     f"got {c.exploration_w_max:g} rad/s"
                 )
+        if self.learner.attitude.data_error_from_rate and self.plant.delay > 0:
+            # A delayed measurement holds the initial state for the delay's first steps, where
+            # the measured rate is not the derivative of the measured angle (not measured).
+            raise ConfigError(
+                f"learner.attitude.data_error_from_rate: needs undelayed measurements (the "
+                f"delay holds the initial state, whose rate is not the angle's derivative "
+                f"there); got plant.delay = {self.plant.delay} s"
+            )
         return self
