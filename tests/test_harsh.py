@@ -20,7 +20,7 @@ import torch
 from torchcontain import experiments as tr
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments import builders
-from torchcontain.experiments.collection import position_signals
+from torchcontain.experiments.collection import attitude_signals, position_signals
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.irl import IntervalBuffer, PolicyIterationWarning
 from torchcontain.workflow.config import ExperimentConfig, load_config
@@ -94,12 +94,7 @@ def test_the_attitude_channel_learns_under_the_noise_from_rebuilt_angles_and_a_w
     assert res.converged and res.iterations <= 4
     assert rel.max() < 1e-2
     measured = IntervalBuffer(cfg.sim.attitude_dt, cfg.learner.attitude.delta_T)
-    measured.append(
-        *(
-            builders.learner_layout(v)
-            for v in (traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta)
-        )
-    )
+    measured.append(*(builders.learner_layout(v) for v in attitude_signals(traj)))
     res_m, rel_m, _ = _learn(cfg, K, measured)
     assert res_m.hit_iteration_cap and rel_m.max() > 0.5
     res_k, rel_k, rate_k = _learn_attitude("learner.attitude.k0_pos=1e-3", plant=NOISY)

@@ -25,6 +25,7 @@ from torchcontain.experiments.builders import (
 )
 from torchcontain.experiments.collection import (
     achieved_virtual_input,
+    attitude_signals,
     collect_attitude_data,
     collect_position_data,
     error_from_rate,
@@ -65,6 +66,7 @@ __all__ = [
     "Evaluation",
     "Scenario",
     "achieved_virtual_input",
+    "attitude_signals",
     "channel_matrices",
     "collect_attitude_data",
     "collect_position_data",

@@ -145,21 +145,24 @@ def collect_attitude_data(
         traj = sim.rollout(
             s0._replace(followers=x0), ctrl, cfg.n_intervals // E * cfg.delta_T, progress=progress
         )
-    delta = traj.signals["delta_theta"]
+    delta, u, d = attitude_signals(traj)
     if cfg.data_error_from_rate:
         delta = error_from_rate(delta, dt)
     buf = IntervalBuffer(dt, cfg.delta_T)
-    buf.append(
-        *(builders.learner_layout(v) for v in (delta, traj.u_applied[..., 1:], traj.d_theta))
-    )
+    buf.append(*(builders.learner_layout(v) for v in (delta, u, d)))
     return buf, traj
+
+
+def attitude_signals(traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What the attitude channel's learner records of a hover experiment, before any rebuild
+    of the error (D44): the measured ``delta_Theta``, ``u_Theta`` as applied and ``d_Theta``
+    as applied [N m], each ``(T, W, n_f, k)``."""
+    return traj.signals["delta_theta"], traj.u_applied[..., 1:], traj.d_theta
 
 
 def _cumulative_trapezoid(x: torch.Tensor, dt: float) -> torch.Tensor:
     """``int_0^t x dt`` at every sample of ``x`` (T, ...), zero at the first."""
-    out = torch.zeros_like(x)
-    out[1:] = torch.cumsum(0.5 * dt * (x[1:] + x[:-1]), dim=0)
-    return out
+    return torch.cat((torch.zeros_like(x[:1]), torch.cumulative_trapezoid(x, dx=dt, dim=0)))
 
 
 def error_from_rate(delta: torch.Tensor, dt: float) -> torch.Tensor:
