@@ -16,6 +16,7 @@ from torchcontain.irl import (
     PolicyIteration,
     PolicyIterationWarning,
     PolynomialFeatures,
+    ResidualValue,
 )
 
 F64 = torch.float64
@@ -143,6 +144,58 @@ def test_mlp_value_learns_the_position_channel(position_buffer):
     assert err_K <= 5e-2 and err_P <= 0.2, (err_K, err_P)
 
 
+def residual_value(n, width=8, batch=1):
+    quad = LinearApproximator(PolynomialFeatures(n), 1, batch, dtype=F64)
+    gen = torch.Generator().manual_seed(0)
+    return ResidualValue(quad, BatchedMLP(n, (width,), 1, batch, output="linear", generator=gen))
+
+
+def test_residual_value_learns_the_lq_position_system_as_least_squares(position_buffer):
+    """The quadratic plus a tanh network (D45), the hidden layer stepped by Adam after each
+    whitened solve of the linear weights: on the LQ position system (the buffer the quadratic
+    learns from) it converges like least squares to the game ARE's gain, the network's
+    Hessian at 0 stays small, and the hidden layer did move (the network is learned, not
+    frozen). Measured: gain 1.2e-9 from the ARE's and from least squares', the value's
+    Hessian/2 1.1e-9 from P, both in 5 iterations; the hidden layer moved by 0.14 (relative)."""
+    n = SETUPS["position"].system.dims[0]
+    value = residual_value(n)
+    W1 = value.mlp.weights[0].detach().clone()
+    pi = make_pi(position_buffer, value=value, solver=Gradient(hidden_steps=10))
+    ls = make_pi(position_buffer)
+    ls.run(12)
+    while not pi.converged and pi.iteration < 12:
+        pi.step()
+    assert pi.converged and pi.iteration == ls.iteration
+    sol = star("position")
+    H = torch.func.hessian(lambda z: pi.value(z.reshape(1, n))[0, 0])(torch.zeros(n, dtype=F64))
+    err_K, err_ls, err_P = (
+        rel(pi.actor.gain()[0], sol.K),
+        rel(pi.actor.gain()[0], ls.actor.gain()[0]),
+        rel(0.5 * H, sol.P),
+    )
+    moved = float((value.mlp.weights[0].detach() - W1).norm() / W1.norm())
+    assert err_ls <= 1e-8 and err_K <= 1e-8 and err_P <= 1e-8, (err_K, err_ls, err_P)
+    assert moved > 0.02
+
+
+def test_residual_value_starts_as_its_quadratic_and_checks_its_parts(position_buffer):
+    value = residual_value(3, batch=2)
+    with torch.no_grad():
+        value.quadratic.weight.normal_()
+    Z = torch.randn(2, 5, 3, dtype=F64)
+    torch.testing.assert_close(value(Z), value.quadratic(Z), rtol=0, atol=0)
+    torch.testing.assert_close(value.kernel(), value.quadratic.kernel())
+    lin = LinearApproximator(PolynomialFeatures(3), 1, 2, dtype=F64)
+    with pytest.raises(TypeError, match="output='linear'"):
+        ResidualValue(lin, BatchedMLP(3, (4,), 1, 2, output="square"))
+    with pytest.raises(
+        ValueError, match=r"the same in_dim and batch_size, got \(3, 2\) and \(3, 1\)"
+    ):
+        ResidualValue(lin, BatchedMLP(3, (4,), 1, 1))
+    with pytest.raises(TypeError, match="a ResidualValue critic is nonlinear in its weights"):
+        make_pi(position_buffer, value=residual_value(6), solver="lstsq")
+
+
 def test_an_mlp_value_with_more_weights_than_equations_is_warned(position_buffer):
     """Eq. (18) with more unknowns than intervals does not identify the actor: the default
     MLP (32 wide: 488 weights, plus 36 of the actor and the disturbance) on a buffer of fewer
@@ -167,7 +220,7 @@ def test_the_trainers_mlp_value_can_have_a_full_rank_kernel(n_state):
     on its initialisation."""
     from torchcontain.experiments.trainer import make_approximators
 
-    value = make_approximators(1, F64, value="mlp", n_state=n_state)["value"]
+    value = make_approximators(1, F64, value="mlp", n_state=n_state, mlp_skip=False)["value"]
     H = torch.func.hessian(lambda z: value(z.reshape(1, -1))[0, 0])(torch.zeros(n_state, dtype=F64))
     assert int(torch.linalg.matrix_rank(H)) == n_state
 
@@ -218,3 +271,36 @@ def test_trainer_names_the_channel_and_keeps_the_last_good_checkpoint():
         trainer.run()
     assert saved and saved[-1]["counters"]["stage"] == "attitude"
     assert saved[-1]["replay"]["attitude"] is not None  # the collected data are kept
+
+
+def test_the_trainers_mlp_value_and_its_hidden_layer_settings_come_from_the_config():
+    """``value=mlp`` builds the quadratic-skip value (D45) whose solver carries the
+    ``gd_hidden_*`` and ``gd_output_ridge`` settings; ``mlp_skip=false`` the network alone;
+    bad settings are named."""
+    from torchcontain import experiments as tr
+    from torchcontain.experiments.scenarios import paper_scenario
+    from torchcontain.workflow.config import ConfigError, ExperimentConfig, load_config
+
+    over = ["learner.attitude.n_intervals=64", "learner.attitude.solver=adam",
+            "learner.attitude.value=mlp", "learner.attitude.mlp_width=4",
+            "learner.attitude.gd_hidden_steps=3", "learner.attitude.gd_hidden_lr=0.5",
+            "learner.attitude.gd_hidden_lr_decay=0.25", "learner.attitude.gd_output_ridge=1e-3"]  # fmt: skip
+    cfg = load_config(ExperimentConfig, None, over)
+    trainer = tr.CascadeTrainer(cfg, paper_scenario())
+    buf = trainer._collect("attitude")
+    pi = tr.make_learner(buf, cfg.learner.attitude, 0)
+    assert isinstance(pi.value, ResidualValue) and pi.value.mlp.weights[0].shape[1] == 4
+    s = pi.solver
+    assert (s.hidden_steps, s.hidden_lr, s.hidden_lr_decay, s.output_ridge) == (3, 0.5, 0.25, 1e-3)
+    h = pi.step().history  # the per-step curves: the hidden steps, then the last linear solve
+    assert len(h.loss) == len(h.grad_norm) == len(h.lr) > 3
+    plain = tr.make_learner(buf, dataclasses.replace(cfg.learner.attitude, mlp_skip=False), 0)
+    assert isinstance(plain.value, BatchedMLP) and plain.value.output == "square"
+    for key, match in (
+        ("gd_hidden_lr_decay=0", "gd_hidden_lr_decay: expected a number in"),
+        ("gd_hidden_lr=-1", "gd_hidden_lr"),
+        ("gd_hidden_steps=0", "gd_hidden_steps"),
+        ("gd_output_ridge=-1", "gd_output_ridge"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            load_config(ExperimentConfig, None, [f"learner.attitude.{key}"])

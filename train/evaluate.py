@@ -19,7 +19,7 @@ import torch
 
 from torchcontain.experiments.evaluation import check_team, evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import load_policies
+from torchcontain.experiments.trainer import load_policies, load_values
 from torchcontain.workflow.config import apply_overrides, save_config
 from torchcontain.workflow.runlog import make_run_dir, run_paths
 from train.common import (
@@ -85,6 +85,7 @@ def main(argv=None) -> dict:
         estimates=payload.get("estimates"),
         progress=progress_factory(cfg.log.progress and not cfg.log.quiet),
         strict=args.strict,
+        values=load_values(payload, cfg.learner),
     )
     metrics = write_evaluation(
         ev, run_dir, extra={"checkpoint": str(args.checkpoint)}, animation=cfg.log.animation

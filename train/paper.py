@@ -25,6 +25,7 @@ import torch
 from torchcontain.experiments.evaluation import evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer
+from torchcontain.irl import ResidualValue
 from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
@@ -189,9 +190,14 @@ def main(argv=None) -> dict:
         "converged_attitude": summary["attitude"]["converged"],
         "train_wall_s": train_wall,
     }
+    for c, pi in trainer.learners.items():  # how much of an MLP value is its network (D45)
+        if isinstance(pi.value, ResidualValue):
+            frac = pi.value.network_fraction(pi.data.Z)
+            extra[f"value_network_rms_fraction_{c}_max"] = float(frac.max())
     ev = evaluate_cascades(
-        cfg, scenario, policies, estimates=trainer.estimates, progress=progress, strict=args.strict
-    )
+        cfg, scenario, policies, estimates=trainer.estimates, progress=progress,
+        strict=args.strict, values={c: pi.value for c, pi in trainer.learners.items()},
+    )  # fmt: skip
     metrics = write_evaluation(
         ev, run_dir, logger=logger, step=trainer.global_step, extra=extra,
         animation=cfg.log.animation,

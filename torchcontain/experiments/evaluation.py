@@ -188,6 +188,7 @@ def evaluate_cascades(
     progress=None,
     figures: bool = True,
     strict: bool = False,
+    values: dict | None = None,
 ) -> Evaluation:
     """Fly the learned and the model-based cascade (two worlds of one batch) and measure them.
 
@@ -197,7 +198,9 @@ def evaluate_cascades(
     Nothing is written: the scripts write ``metrics.json``, the trajectories and the figures.
     ``strict=False`` (default): a cascade whose flight goes non-finite gets NaN metrics and its
     ``nonfinite`` message, counted in ``non_finite_worlds``, and the other flies on; ``True``
-    raises :class:`~torchcontain.sim.NonFiniteStateError`.
+    raises :class:`~torchcontain.sim.NonFiniteStateError`. ``values``: the learned value
+    approximators by channel; their Hessian at 0 over 2 against the game ARE's kernel ``P``
+    becomes ``value_hessian_rel_error_<channel>_max`` (Frobenius, relative, worst follower).
     """
     import time
 
@@ -243,6 +246,14 @@ def evaluate_cascades(
         # Entry by entry, relative to the largest entry of the follower's gain (every axis).
         ent = (K[c] - mb[c]).abs().amax(dim=(1, 2)) / mb[c].abs().amax(dim=(1, 2))
         metrics[f"gain_entry_rel_error_{c}_max"] = float(ent.max())
+    if values is not None:
+        from torchcontain.experiments.gains import model_based_solutions
+        from torchcontain.experiments.trainer import value_hessians
+
+        for c, (P, _) in model_based_solutions(scenario, cfg.learner).items():
+            H = value_hessians(values[c], P.shape[0], P.shape[-1]).to(P)
+            rel = (0.5 * H - P).flatten(1).norm(dim=1) / P.flatten(1).norm(dim=1)
+            metrics[f"value_hessian_rel_error_{c}_max"] = float(rel.max())
     metrics["gains"] = {
         "learned": {c: K[c].tolist() for c in ("position", "attitude")},
         "model_based": {c: mb[c].tolist() for c in ("position", "attitude")},

@@ -44,6 +44,7 @@ from torchcontain.irl import (
     LinearApproximator,
     PolicyIteration,
     PolynomialFeatures,
+    ResidualValue,
 )
 from torchcontain.irl.gradient import NonFiniteLossError
 from torchcontain.irl.initial import initial_gain_from_data
@@ -57,33 +58,35 @@ def make_approximators(
     value: str = "quadratic",
     mlp_width: int = 32,
     n_state: int = N_DELTA,
+    mlp_skip: bool = True,
 ) -> dict:
     """The approximators of eq. (19) for one channel of ``n_f`` followers on a state of
     ``n_state`` (6, or 9 with integral action).
 
-    Value: quadratic basis in ``delta`` (21 terms for 6 states, the LQ value ``delta^T P delta``), or an MLP
-    (one tanh hidden layer of ``mlp_width``, ``output="square"``: non-negative, zero at 0,
-    Xavier initialisation seeded with 0; ``max(8, n_state)`` squared outputs, so that its
-    Hessian at 0, of rank at most that, can be the channel's positive definite kernel);
+    Value: quadratic basis in ``delta`` (21 terms for 6 states, the LQ value ``delta^T P delta``),
+    or an MLP (one tanh hidden layer of ``mlp_width``, Xavier initialisation seeded with 0):
+    with ``mlp_skip`` a :class:`~torchcontain.irl.ResidualValue`, the quadratic plus the
+    network with a linear output layer starting at zero (D45); without, the network alone,
+    ``output="square"`` (non-negative, zero at 0; ``max(8, n_state)`` squared outputs, so that
+    its Hessian at 0, of rank at most that, can be the channel's positive definite kernel);
     actor and disturbance: linear basis (``u = K delta``, ``Delta = L delta``).
     """
     quad = PolynomialFeatures(n_state, quadratic=True)
     lin = lambda: PolynomialFeatures(n_state, quadratic=False, linear=True)  # noqa: E731
+    J = LinearApproximator(quad, 1, n_f, dtype=dtype, device=device)
     if value == "mlp":
         gen = torch.Generator().manual_seed(0)
-        J = BatchedMLP(
+        net = BatchedMLP(
             n_state,
             (mlp_width,),
             1,
             n_f,
-            output="square",
+            output="linear" if mlp_skip else "square",
             square_dim=max(8, n_state),
             generator=gen,
             dtype=dtype,
-        )
-        J = J.to(device)
-    else:
-        J = LinearApproximator(quad, 1, n_f, dtype=dtype, device=device)
+        ).to(device)
+        J = ResidualValue(J, net) if mlp_skip else net
     return {
         "value": J,
         "actor": LinearApproximator(lin(), N_INPUT, n_f, dtype=dtype, device=device),
@@ -102,7 +105,9 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
             f"learner.<channel>.integral_weight: the buffer holds states of {Z.shape[-1]}, "
             f"the channel's config {cfg.n_state} (integral_weight = {cfg.integral_weight})"
         )
-    apx = make_approximators(n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width, cfg.n_state)
+    apx = make_approximators(
+        n_f, Z.dtype, Z.device, cfg.value, cfg.mlp_width, cfg.n_state, cfg.mlp_skip
+    )
     Q, R = cfg.Q_matrix(Z.dtype, Z.device), cfg.R_matrix(Z.dtype, Z.device)
     if cfg.initial_policy == "identified":
         K0 = initial_gain_from_data(buffer, Q, R, cfg.gamma2, cfg.alpha)
@@ -119,6 +124,10 @@ def make_learner(buffer: IntervalBuffer, cfg: ChannelLearnerConfig, seed: int) -
             steps=cfg.gd_steps,
             batch_size=cfg.gd_batch_size or None,
             precondition=cfg.gd_precondition,
+            hidden_steps=cfg.gd_hidden_steps,
+            hidden_lr=cfg.gd_hidden_lr,
+            hidden_lr_decay=cfg.gd_hidden_lr_decay,
+            output_ridge=cfg.gd_output_ridge,
         )
     )
     return PolicyIteration(
@@ -376,6 +385,42 @@ def load_policies(payload: dict, dtype=torch.float64, device=None) -> dict[str, 
         load_state_dict_strict(actor, sd["actor"], name=f"policies.{c}.actor")
         out[c] = LinearPolicy(actor.gain().detach())
     return out
+
+
+def load_values(payload: dict, learner, dtype=torch.float64, device=None) -> dict:
+    """The learned value approximators of a checkpoint, built as ``learner`` (its channels'
+    ``value``, ``mlp_width``, ``mlp_skip``) describes them and loaded key by key."""
+    from torchcontain.workflow.checkpoint import CheckpointError, load_state_dict_strict
+
+    out = {}
+    for c in CHANNELS:
+        sd = (payload.get("policies") or {}).get(c) or {}
+        if "value" not in sd or "actor" not in sd:
+            raise CheckpointError(f"checkpoint: no learned {c} value (policies.{c}.value)")
+        n_f, n = sd["actor"]["weight"].shape[0], sd["actor"]["weight"].shape[-1]
+        cc = getattr(learner, c)
+        value = make_approximators(n_f, dtype, device, cc.value, cc.mlp_width, n, cc.mlp_skip)[
+            "value"
+        ]
+        # Per-learner normalisation buffers get their shapes from a fit (then overwritten).
+        value.fit_normalization(torch.ones(n_f, 1, n, dtype=dtype, device=device))
+        net = getattr(value, "mlp", value)
+        if isinstance(net, BatchedMLP):
+            net.set_output_scale(torch.ones(n_f, dtype=dtype, device=device))
+        load_state_dict_strict(value, sd["value"], name=f"policies.{c}.value")
+        out[c] = value
+    return out
+
+
+def value_hessians(value, n_f: int, n: int) -> torch.Tensor:
+    """``d^2 J / d Z^2`` at ``Z = 0`` of a batched scalar approximator, (n_f, n, n)."""
+    Z0 = torch.zeros(n_f, n, dtype=next(value.parameters()).dtype)
+
+    def total(Z):  # each follower's value of its own Z: the Hessian is block diagonal
+        return value(Z.reshape(n_f, 1, n)).sum()
+
+    H = torch.func.hessian(total)(Z0)  # (n_f, n, n_f, n)
+    return torch.stack([H[i, :, i] for i in range(n_f)]).detach()
 
 
 def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) -> torch.Tensor:

@@ -30,7 +30,12 @@ subset/linear map of ``Z``, :class:`CallableFeatures` for user features, :class:
 for an MLP critic (with a gradient solver, ``solver="adam"`` or ``Gradient(...)``).
 """
 
-from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, value_gradient
+from torchcontain.irl.approximators import (
+    BatchedMLP,
+    LinearApproximator,
+    ResidualValue,
+    value_gradient,
+)
 from torchcontain.irl.bases import CallableFeatures, Features, PolynomialFeatures
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 from torchcontain.irl.gradient import Gradient, GradientHistory, NonFiniteLossError
@@ -45,6 +50,7 @@ from torchcontain.irl.solvers import LeastSquares, RankDeficientError
 
 __all__ = [
     "BatchedMLP",
+    "ResidualValue",
     "CallableFeatures",
     "Features",
     "Gradient",

@@ -17,7 +17,7 @@ from torch import nn
 
 from torchcontain.irl.bases import Features, PolynomialFeatures, _check_input
 
-__all__ = ["BatchedMLP", "LinearApproximator", "value_gradient"]
+__all__ = ["BatchedMLP", "LinearApproximator", "ResidualValue", "value_gradient"]
 
 
 class LinearApproximator(nn.Module):
@@ -224,12 +224,25 @@ class BatchedMLP(nn.Module):
     def batch_size(self) -> int:
         return self.weights[0].shape[0]
 
-    def _net(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, M, in)
-        for i, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b.unsqueeze(1), x, W.transpose(1, 2))
-            if i < len(self.weights) - 1:
-                x = self.activation(x)
+    def _hidden(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, M, in) -> last hidden layer
+        for W, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
+            x = self.activation(torch.baddbmm(b.unsqueeze(1), x, W.transpose(1, 2)))
         return x
+
+    def _net(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, M, in)
+        W, b = self.weights[-1], self.biases[-1]
+        return torch.baddbmm(b.unsqueeze(1), self._hidden(x), W.transpose(1, 2))
+
+    def hidden_features(self, Z: torch.Tensor) -> torch.Tensor:
+        """The last hidden layer, zero at ``Z = 0`` and times the output scale, (B, ..., width):
+        ``output="linear"`` gives ``J = hidden_features(Z) @ weights[-1]^T``, linear in the
+        output layer."""
+        _check_input("Z", Z, self.in_dim)
+        B = Z.shape[0]
+        x = Z.reshape(B, -1, self.in_dim) / self.scale.unsqueeze(1)
+        h = self._hidden(x) - self._hidden(torch.zeros_like(x[:, :1]))
+        h = h * self.output_scale.unsqueeze(1)
+        return h.reshape(*Z.shape[:-1], h.shape[-1])
 
     def forward(self, Z: torch.Tensor) -> torch.Tensor:
         _check_input("Z", Z, self.in_dim)
@@ -264,6 +277,64 @@ class BatchedMLP(nn.Module):
         self.weights[-1].mul_(k.unsqueeze(-1))
         self.biases[-1].mul_(k)
         self.output_scale = new.clone()
+
+
+class ResidualValue(nn.Module):
+    """``J(Z) = quadratic(Z) + mlp(Z)``: an MLP value with a skip that is the quadratic of (19).
+
+    ``quadratic`` is a scalar :class:`LinearApproximator` (the quadratic basis: linear in its
+    weights), ``mlp`` a scalar :class:`BatchedMLP` (``output="linear"``) whose output layer starts
+    at zero, so the value starts as the quadratic. The gradient learner whitens the quadratic's
+    columns with the policies' (D28) and steps the network's weights by autograd; why the skip
+    (a tanh network alone does not fit the channels accurately enough to give their actor): D45.
+    """
+
+    def __init__(self, quadratic: LinearApproximator, mlp: BatchedMLP):
+        super().__init__()
+        if not isinstance(quadratic, LinearApproximator) or quadratic.n_out != 1:
+            raise TypeError("quadratic: expected a scalar LinearApproximator")
+        if not isinstance(mlp, BatchedMLP) or mlp.n_out != 1 or mlp.output != "linear":
+            raise TypeError("mlp: expected a scalar BatchedMLP with output='linear'")
+        if (quadratic.in_dim, quadratic.batch_size) != (mlp.in_dim, mlp.batch_size):
+            raise ValueError(
+                f"quadratic, mlp: expected the same in_dim and batch_size, got "
+                f"{(quadratic.in_dim, quadratic.batch_size)} and {(mlp.in_dim, mlp.batch_size)}"
+            )
+        self.quadratic, self.mlp = quadratic, mlp
+        with torch.no_grad():
+            mlp.weights[-1].zero_()  # the value starts as the quadratic
+            mlp.biases[-1].zero_()
+
+    @property
+    def in_dim(self) -> int:
+        return self.quadratic.in_dim
+
+    @property
+    def batch_size(self) -> int:
+        return self.quadratic.batch_size
+
+    @property
+    def n_out(self) -> int:
+        return 1
+
+    def forward(self, Z: torch.Tensor) -> torch.Tensor:
+        return self.quadratic(Z) + self.mlp(Z)
+
+    @torch.no_grad()
+    def fit_normalization(self, Z: torch.Tensor) -> None:
+        self.quadratic.fit_normalization(Z)
+        self.mlp.fit_normalization(Z)
+
+    def kernel(self) -> torch.Tensor:
+        """The skip's kernel ``P`` (B, n_Z, n_Z) (the network adds its own Hessian at 0)."""
+        return self.quadratic.kernel()
+
+    @torch.no_grad()
+    def network_fraction(self, Z: torch.Tensor) -> torch.Tensor:
+        """RMS of the network's part over the quadratic's on samples ``Z`` (B, ..., n_Z), (B,)."""
+        B = Z.shape[0]
+        net, quad = self.mlp(Z).reshape(B, -1), self.quadratic(Z).reshape(B, -1)
+        return net.pow(2).mean(1).sqrt() / quad.pow(2).mean(1).sqrt()
 
 
 def value_gradient(value: nn.Module, Z: torch.Tensor, create_graph: bool = False) -> torch.Tensor:

@@ -83,14 +83,15 @@ class BellmanRegression:
         e = d.error
         qform = ((e @ self.Q[:, None]) * e).sum(-1)  # delta^T Q delta, (B, N, S)
         self.cost_Q = self._integrate(qform)
-        self.value_cols = self._value_columns(self.value.features) if self.linear_value else None
+        lin = self.value_linear
+        self.value_cols = None if lin is None else self._value_columns(lin.features)
         self.names = self._column_names()
-        if not self.linear_value and self._fit_output_scale:
+        if self.value_net is not None and self._fit_output_scale:
             # Data-based output scale of an MLP critic: the RMS running cost times 1 s (a value
             # is a cost rate times a closed-loop time), so that the network's outputs are O(1).
             self._fit_output_scale = False
             rate = (self.cost_Q / d.delta_T).pow(2).mean(1).sqrt()
-            self.value.set_output_scale(torch.where(rate > 0, rate, torch.ones_like(rate)))
+            self.value_net.set_output_scale(torch.where(rate > 0, rate, torch.ones_like(rate)))
 
     def _integrate(self, f: torch.Tensor) -> torch.Tensor:
         """Discounted Simpson integral over each interval: (B, N, S[, k]) -> (B, N[, k])."""
@@ -115,8 +116,8 @@ class BellmanRegression:
 
     def _column_names(self) -> list[str]:
         names = []
-        if self.linear_value:
-            names += [f"J:{n}" for n in self.value.features.feature_names()]
+        if self.value_linear is not None:
+            names += [f"J:{n}" for n in self.value_linear.features.feature_names()]
         for label, mod in (("u", self.actor), ("Delta", self.disturbance)):
             fn = mod.features.feature_names()
             names += [f"{label}[{i}]:{n}" for i in range(mod.n_out) for n in fn]
@@ -204,22 +205,36 @@ class BellmanRegression:
         y = -(self.cost_Q + self._integrate(r_n))
         return torch.cat([cols_u, cols_d], -1), y
 
-    def _value_part(self, idx: torch.Tensor | None = None) -> torch.Tensor:
-        """``exp(-alpha dT) J(Z_end) - J(Z_0) - int e grad J . w`` from the value module's forward
-        pass (with graph), on the intervals ``idx`` (all: None), (B, n)."""
+    def _value_part(self, idx: torch.Tensor | None = None, value=None) -> torch.Tensor:
+        """``exp(-alpha dT) J(Z_end) - J(Z_0) - int e grad J . w`` from the forward pass (with
+        graph) of the value module (or of its part ``value``), on the intervals ``idx`` (all:
+        None), (B, n)."""
+        value = self.value if value is None else value
         d = self.data
         Z = d.Z if idx is None else d.Z[:, idx]
-        v = (
-            self.disc_end[:, None] * self.value(Z[:, :, -1])[..., 0]
-            - self.value(Z[:, :, 0])[..., 0]
-        )
+        v = self.disc_end[:, None] * value(Z[:, :, -1])[..., 0] - value(Z[:, :, 0])[..., 0]
         if d.drift is not None:
             drift = d.drift if idx is None else d.drift[:, idx]
             Zg = Z.detach().requires_grad_(True)
             with torch.enable_grad():
-                (gJ,) = torch.autograd.grad(self.value(Zg).sum(), Zg, create_graph=True)
+                (gJ,) = torch.autograd.grad(value(Zg).sum(), Zg, create_graph=True)
             v = v - self._integrate((gJ * drift).sum(-1))
         return v
+
+    def _hidden_columns(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The value columns of a :class:`~torchcontain.irl.ResidualValue`'s output layer,
+        ``exp(-alpha dT) h(Z_end) - h(Z_0) - int e (dh/dZ) w`` of its last hidden layer ``h``, on
+        the intervals ``idx`` (all: None), with autograd graph to the hidden layers, (B, n, width).
+        """
+        d, net = self.data, self.value_net
+        Z = d.Z if idx is None else d.Z[:, idx]
+        h = net.hidden_features
+        cols = self.disc_end[:, None, None] * h(Z[:, :, -1]) - h(Z[:, :, 0])
+        if d.drift is not None:
+            drift = d.drift if idx is None else d.drift[:, idx]
+            _, dh = torch.func.jvp(h, (Z,), (drift,))
+            cols = cols - self._integrate(dh)
+        return cols
 
     def residual(self, idx=None, u_n=None, D_n=None) -> torch.Tensor:
         """The Bellman residual of (18) on the intervals ``idx`` (all: None), (B, n), from the

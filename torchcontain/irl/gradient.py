@@ -36,7 +36,13 @@ import torch
 
 from torchcontain.irl.solvers import _unit_columns
 
-__all__ = ["Gradient", "GradientHistory", "NonFiniteLossError", "gradient_solve"]
+__all__ = [
+    "Gradient",
+    "GradientHistory",
+    "NonFiniteLossError",
+    "gradient_solve",
+    "hidden_layer_solve",
+]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -110,6 +116,21 @@ class Gradient:
     whiten_floor : float
         Singular values below ``whiten_floor * s_max`` are whitened as if they were that
         large (numerically zero directions stay bounded).
+    hidden_steps : int
+        :func:`hidden_layer_solve`: optimizer steps on the hidden layers per iteration (full
+        batch; ``batch_size`` applies to the linear solves).
+    hidden_lr : float
+        :func:`hidden_layer_solve`: the hidden layers' initial learning rate (raw weights;
+        the same optimizer and schedule). > 0.
+    hidden_lr_decay : float
+        :func:`hidden_layer_solve`: the hidden layers' rate at policy iteration ``n`` is
+        ``hidden_lr * hidden_lr_decay**n`` (in (0, 1]): with data that leave the hidden layer
+        free, a hidden layer that keeps fitting keeps moving the policies, and the iteration
+        would not meet its tolerances (D45).
+    output_ridge : float
+        :func:`hidden_layer_solve`: weight decay of the network's output layer, relative to
+        each of its columns' mean square (>= 0): combinations of hidden units that the data
+        do not see would otherwise take any size (D45).
     """
 
     optimizer: Literal["adam", "sgd", "lbfgs"] = "adam"
@@ -125,6 +146,10 @@ class Gradient:
     momentum: float = 0.9
     precondition: Literal["whiten", "none"] = "whiten"
     whiten_floor: float = 1e-13
+    hidden_steps: int = 50
+    hidden_lr: float = 1e-2
+    hidden_lr_decay: float = 0.5
+    output_ridge: float = 1e-6
 
     def __post_init__(self):
         choices = {
@@ -137,11 +162,11 @@ class Gradient:
                 raise ValueError(
                     f"Gradient.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
                 )
-        for name in ("lr", "lr_final"):
+        for name in ("lr", "lr_final", "hidden_lr"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Gradient.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("steps", "check_every"):
+        for name in ("steps", "check_every", "hidden_steps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"Gradient.{name}: expected a positive integer, got {v!r}")
@@ -152,6 +177,14 @@ class Gradient:
             raise ValueError(
                 "Gradient: expected tol >= 0, 0 <= whiten_floor < 1, 0 <= momentum < 1, got "
                 f"{self.tol!r}, {self.whiten_floor!r}, {self.momentum!r}"
+            )
+        if not (0 < self.hidden_lr_decay <= 1):
+            raise ValueError(
+                f"Gradient.hidden_lr_decay: expected a number in (0, 1], got {self.hidden_lr_decay!r}"
+            )
+        if not (isinstance(self.output_ridge, (int, float)) and self.output_ridge >= 0):
+            raise ValueError(
+                f"Gradient.output_ridge: expected a number >= 0, got {self.output_ridge!r}"
             )
 
 
@@ -364,3 +397,93 @@ def gradient_solve(
     with torch.no_grad():
         theta = theta0 + (T @ phi.detach().unsqueeze(-1)).squeeze(-1)
     return theta * ys[:, None] / col, hist
+
+
+def hidden_layer_solve(
+    columns: Callable[[], torch.Tensor],
+    y: torch.Tensor,
+    w0: torch.Tensor,
+    hidden_params: list[torch.Tensor],
+    solver: Gradient,
+    generator: torch.Generator,
+    output: slice | None = None,
+    iteration: int = 0,
+) -> tuple[torch.Tensor, GradientHistory]:
+    """Minimise the Bellman loss over a network's hidden layers and the weights ``w`` of the
+    columns that are linear in them (the quadratic's, the network's output layer's, the policies').
+
+    ``columns()`` gives the columns ``(B, N, P)`` at the current hidden layers, with autograd
+    graph to ``hidden_params``. The loss is a least-squares problem in ``w`` for fixed hidden
+    layers, whose columns are ill-conditioned (D28): a hidden-layer step that does not move
+    ``w`` with it changes the actor read off them by up to the condition number times the step
+    (measured: Adam on all weights at once diverges on the paper's channels, D45). So each
+    hidden-layer step is preceded by :func:`gradient_solve` of ``w`` (whitened, warm-started:
+    the linear weights are at their optimum for the current hidden layers), and the hidden
+    layers' gradient at that optimum is the gradient of the loss minimised over ``w``
+    (the envelope theorem: ``w``'s own gradient is zero there). ``hidden_steps`` steps of the
+    same optimizer and schedule at rate ``hidden_lr * hidden_lr_decay**iteration``; ``w`` is
+    solved once more at the end. ``output``: the output layer's columns (weight decay
+    ``output_ridge``).
+
+    Returns ``w`` (B, P) and the last linear solve's :class:`GradientHistory`, whose ``loss``
+    curve is extended by the loss before each hidden-layer step.
+    """
+    s = solver
+    hs = Gradient(
+        optimizer=s.optimizer,
+        lr=s.hidden_lr * s.hidden_lr_decay**iteration,
+        lr_final=min(s.lr_final, s.hidden_lr * s.hidden_lr_decay**iteration),
+        schedule=s.schedule,
+        steps=s.hidden_steps,
+        betas=s.betas,
+        eps=s.eps,
+        momentum=s.momentum,
+    )
+    opt = _optimizer(hidden_params, hs)
+    sched = _scheduler(opt, hs)
+    B, N = y.shape
+    ys = y.pow(2).mean(1).sqrt().clamp_min(torch.finfo(y.dtype).tiny)
+    P = w0.shape[-1]
+    y_aug = y if output is None else torch.cat([y, y.new_zeros(B, P)], 1)
+
+    def with_ridge(Th):  # rows sqrt(N ridge) rms_j e_j for the output layer's columns j
+        if output is None:
+            return Th
+        rms = Th.detach().pow(2).mean(1).sqrt()  # (B, P)
+        keep = torch.zeros(P, dtype=Th.dtype, device=Th.device)
+        keep[output] = 1.0
+        rows = torch.diag_embed(rms * keep * math.sqrt(N * s.output_ridge))
+        return torch.cat([Th, rows], 1)
+
+    w, outer, outer_lr = w0, [], []
+    for _ in range(s.hidden_steps):
+        with torch.no_grad():
+            w, hist = gradient_solve(with_ridge(columns()), y_aug, w, s, generator)
+        opt.zero_grad()
+
+        def closure(w=w):
+            with torch.enable_grad():
+                res = ((with_ridge(columns()) @ w.unsqueeze(-1)).squeeze(-1) - y_aug) / ys[:, None]
+                lb = res.pow(2).mean(1)
+                lb.sum().backward()
+            g = torch.stack([p.grad.flatten(1).norm(dim=1) for p in hidden_params]).norm(dim=0)
+            outer.append(torch.stack([lb.detach(), g]))  # (2, B)
+            return lb.sum()
+
+        outer_lr.append(opt.param_groups[0]["lr"])
+        if s.optimizer == "lbfgs":
+            opt.step(closure)
+        else:
+            closure()
+            opt.step()
+        bad = ~torch.isfinite(outer[-1]).all(0)
+        if bool(bad.any()):
+            raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), len(outer) - 1)
+        if sched is not None:
+            sched.step()
+    with torch.no_grad():
+        w, hist = gradient_solve(with_ridge(columns()), y_aug, w, s, generator)
+    # The curves: the hidden-layer steps (their loss, gradient norm, rate), then the last solve.
+    loss, grad = (list(v) for v in zip(*torch.stack(outer).amax(-1).tolist(), strict=True))
+    hist.loss, hist.grad_norm, hist.lr = loss + hist.loss, grad + hist.grad_norm, outer_lr + hist.lr
+    return w, hist

@@ -45,10 +45,10 @@ from torch import nn
 
 from torchcontain.checks import check_symmetric
 from torchcontain.control.policies import LinearPolicy
-from torchcontain.irl.approximators import BatchedMLP, LinearApproximator
+from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, ResidualValue
 from torchcontain.irl.bellman import BellmanRegression
 from torchcontain.irl.buffer import IntervalBuffer, IntervalData
-from torchcontain.irl.gradient import Gradient, GradientHistory, gradient_solve
+from torchcontain.irl.gradient import Gradient, GradientHistory, gradient_solve, hidden_layer_solve
 from torchcontain.irl.solvers import LeastSquares, least_squares
 
 __all__ = ["IterationReport", "PIResult", "PolicyIteration", "PolicyIterationWarning"]
@@ -264,11 +264,11 @@ class PolicyIteration(BellmanRegression):
                     "got "
                     f"n_out {value.n_out}, in_dim {value.in_dim}, batch_size {value.batch_size}"
                 )
-        elif isinstance(value, BatchedMLP):
+        elif isinstance(value, (BatchedMLP, ResidualValue)):
             if isinstance(solver, LeastSquares):
                 raise TypeError(
-                    "value: a BatchedMLP critic is nonlinear in its weights; use a gradient "
-                    "solver (solver='adam' or Gradient(...))"
+                    f"value: a {type(value).__name__} critic is nonlinear in its weights; use a "
+                    "gradient solver (solver='adam' or Gradient(...))"
                 )
             if value.n_out != 1 or value.in_dim != nZ or value.batch_size != B:
                 raise ValueError(
@@ -277,7 +277,8 @@ class PolicyIteration(BellmanRegression):
                 )
         else:
             raise TypeError(
-                f"value: expected a LinearApproximator or BatchedMLP, got {type(value).__name__}"
+                "value: expected a LinearApproximator, BatchedMLP or ResidualValue, got "
+                f"{type(value).__name__}"
             )
         for name, mod in (("value", value), ("actor", actor), ("disturbance", disturbance)):
             p = next(mod.parameters())
@@ -287,6 +288,9 @@ class PolicyIteration(BellmanRegression):
                     f"{p.dtype}/{p.device}"
                 )
         self.value, self.actor, self.disturbance = value, actor, disturbance
+        # The value's linear-in-weights part (its columns join the regression) and its network.
+        self.value_linear = value if self.linear_value else getattr(value, "quadratic", None)
+        self.value_net = None if self.linear_value else getattr(value, "mlp", value)
         if not self.linear_value:
             self._warn_underdetermined(N)
         self.Q = _as_batched_matrix("Q", Q, B, nd, dtype, device, definite=False)
@@ -355,12 +359,26 @@ class PolicyIteration(BellmanRegression):
         rms_new = new.pow(2).sum(-1).mean(dim=(1, 2)).sqrt()
         return diff / torch.maximum(rms_new, rms_rec).clamp_min(torch.finfo(new.dtype).tiny)
 
-    def _gradient(self, Theta, y, w0, value_part=None, value_params=None):
-        """:func:`gradient_solve`, its non-finite loss reported with the iteration."""
+    def _gradient(
+        self, Theta, y, w0, value_part=None, value_params=None, columns=None, output=None
+    ):
+        """:func:`gradient_solve` (with ``columns``: :func:`hidden_layer_solve`), its non-finite
+        loss reported with the iteration."""
         from torchcontain.irl.gradient import NonFiniteLossError
 
         saved = [p.detach().clone() for p in value_params or []]
         try:
+            if columns is not None:
+                return hidden_layer_solve(
+                    columns,
+                    y,
+                    w0,
+                    value_params,
+                    self.solver,
+                    self.generator,
+                    output,
+                    self.iteration,
+                )
             return gradient_solve(
                 Theta, y, w0, self.solver, self.generator, value_part, value_params
             )
@@ -385,28 +403,53 @@ class PolicyIteration(BellmanRegression):
         n_u = W2_old[0].numel()
         w_pol = torch.cat([W2_old.reshape(B, -1), W3_old.reshape(B, -1)], -1)
         hist, cond_w = None, torch.full((B,), math.nan, dtype=y.dtype, device=y.device)
-        if self.linear_value:
-            with torch.no_grad():
+        net, net_part, net_params = self.value_net, None, None
+        with torch.no_grad():
+            Theta, p1, w_prev = pcols, 0, w_pol
+            if self.value_linear is not None:
                 Theta = torch.cat([self.value_cols, pcols], -1)
                 p1 = self.value_cols.shape[-1]
-                w_prev = torch.cat([self.value.weight.detach().reshape(B, -1), w_pol], -1)
-            if isinstance(self.solver, LeastSquares):
-                w, cond, rank = least_squares(Theta, y, self.solver, self.names)
-            else:
-                w, hist = self._gradient(Theta, y, w_prev)
-                cond, rank, cond_w = hist.cond_before, hist.rank, hist.cond_after
+                w_prev = torch.cat([self.value_linear.weight.detach().reshape(B, -1), w_pol], -1)
+        if isinstance(self.value, ResidualValue):
+            out_w = net.weights[-1]
             with torch.no_grad():
-                self.value.weight.copy_(w[:, :p1].reshape_as(self.value.weight))
-                wp = w[:, p1:]
-                res_vec = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y
+                w_prev = torch.cat(
+                    [w_prev[:, :p1], out_w.detach().reshape(B, -1), w_prev[:, p1:]], -1
+                )
+            p_q, p1 = p1, p1 + out_w.shape[-1]
+            hidden = [p for p in net.parameters() if p is not out_w and p is not net.biases[-1]]
+            Vq, Pc = Theta[..., :p_q], Theta[..., p_q:]
+
+            def columns():  # the network's output-layer columns between the quadratic's and the policies'
+                return torch.cat([Vq, self._hidden_columns(), Pc], -1)
+        elif net is not None:
+            net_params = list(net.parameters())
+
+            def net_part(idx=None, w=None):
+                return self._value_part(idx, net)
+
+        if isinstance(self.solver, LeastSquares):
+            w, cond, rank = least_squares(Theta, y, self.solver, self.names)
         else:
-            w_prev = w_pol
-            wp, hist = self._gradient(
-                pcols, y, w_pol, self._value_part, list(self.value.parameters())
-            )
+            if isinstance(self.value, ResidualValue):
+                w, hist = self._gradient(
+                    None, y, w_prev, value_params=hidden, columns=columns, output=slice(p_q, p1)
+                )
+                with torch.no_grad():
+                    Theta = columns()
+            else:
+                w, hist = self._gradient(Theta, y, w_prev, net_part, net_params)
             cond, rank, cond_w = hist.cond_before, hist.rank, hist.cond_after
-            with torch.no_grad():
-                res_vec = (pcols @ wp.unsqueeze(-1)).squeeze(-1) + self._value_part().detach() - y
+        with torch.no_grad():
+            res_vec = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y
+            if net_part is not None:
+                res_vec = res_vec + net_part(None, w).detach()
+            if self.value_linear is not None:
+                q = self.value_linear.weight
+                q.copy_(w[:, : self.value_cols.shape[-1]].reshape_as(q))
+            if isinstance(self.value, ResidualValue):
+                net.weights[-1].copy_(w[:, p_q:p1].reshape_as(net.weights[-1]))
+            wp = w[:, p1:]
         with torch.no_grad():
             res = res_vec.norm(dim=-1) / y.norm(dim=-1).clamp_min(torch.finfo(y.dtype).tiny)
             self.actor.weight.copy_(wp[:, :n_u].reshape_as(self.actor.weight))
@@ -451,13 +494,22 @@ class PolicyIteration(BellmanRegression):
     def _warn_underdetermined(self, N: int) -> None:
         """An MLP value with more weights than the buffer has equations leaves (18)
         underdetermined: the network can absorb any actor, so the actor is not identified
-        (the default MLP has 488 weights per learner, the paper's buffers 80 and 96 intervals)."""
+        (the default MLP has 488 weights per learner, the paper's buffers 80 and 96 intervals).
+
+        A :class:`ResidualValue` counts its linear weights (the quadratic's and the output
+        layer's): at any hidden layer they, and so the actor, are a least-squares problem of
+        their own (D45); the hidden layer is not identified by few intervals, and need not be."""
         per = lambda mod: sum(p[0].numel() for p in mod.parameters())  # noqa: E731
-        n_value = per(self.value)
+        if isinstance(self.value, ResidualValue):
+            net = self.value.mlp
+            n_value = per(self.value.quadratic) + net.weights[-1][0].numel()
+            what = "linear weights (the quadratic's and the network's output layer's)"
+        else:
+            n_value, what = per(self.value), "weights"
         n_policy = per(self.actor) + per(self.disturbance)
         if n_value + n_policy > N:
             warnings.warn(
-                f"the MLP value has {n_value} weights per learner; with the actor's and the "
+                f"the MLP value has {n_value} {what} per learner; with the actor's and the "
                 f"disturbance's {n_policy}, eq. (18) has {n_value + n_policy} unknowns and the "
                 f"data {N} equations (intervals): underdetermined, the actor is not identified. "
                 "Record more intervals (learner.<channel>.n_intervals) or narrow the MLP "

@@ -115,6 +115,13 @@ class ChannelLearnerConfig:
         "",
     )
     mlp_width: int = param(32, "value='mlp': hidden width (one hidden layer, tanh)", "")
+    mlp_skip: bool = param(
+        True,
+        "value='mlp': J = the quadratic of (19) plus the network, with a linear output layer "
+        "(D45); false: the network alone, its squared outputs averaged (does not learn the "
+        "paper's channels: README)",
+        "",
+    )
     ridge: float = param(
         0.0,
         "Tikhonov regularisation added to the normal equations, "
@@ -142,6 +149,27 @@ class ChannelLearnerConfig:
     gd_steps: int = param(1000, "gradient learner: optimizer steps per policy iteration", "")
     gd_batch_size: int = param(
         0, "gradient learner: intervals per minibatch (0 = the whole buffer)", ""
+    )
+    gd_hidden_steps: int = param(
+        50,
+        "gradient learner, value='mlp' with mlp_skip: steps on the network's hidden layer per "
+        "policy iteration, each after the whitened solve of the linear weights (D45)",
+        "",
+    )
+    gd_hidden_lr: float = param(
+        1e-2, "gradient learner, value='mlp' with mlp_skip: the hidden layer's initial rate", ""
+    )
+    gd_hidden_lr_decay: float = param(
+        0.5,
+        "gradient learner, value='mlp' with mlp_skip: the hidden layer's rate is "
+        "gd_hidden_lr * gd_hidden_lr_decay^n at policy iteration n (D45)",
+        "",
+    )
+    gd_output_ridge: float = param(
+        1e-6,
+        "gradient learner, value='mlp' with mlp_skip: weight decay of the network's output "
+        "layer, relative to its columns' mean squares (D45)",
+        "",
     )
     gd_precondition: Literal["whiten", "none"] = param(
         "whiten", "gradient learner: whiten the regression columns (Gauss-Newton, D28)", ""
@@ -283,6 +311,14 @@ class ChannelLearnerConfig:
         check_range(prefix + "gd_steps", self.gd_steps, 1)
         check_range(prefix + "gd_batch_size", self.gd_batch_size, 0)
         check_range(prefix + "mlp_width", self.mlp_width, 1)
+        check_range(prefix + "gd_hidden_steps", self.gd_hidden_steps, 1)
+        check_positive(prefix + "gd_hidden_lr", self.gd_hidden_lr)
+        check_nonnegative(prefix + "gd_output_ridge", self.gd_output_ridge)
+        if not 0 < self.gd_hidden_lr_decay <= 1:
+            raise ConfigError(
+                f"{prefix}gd_hidden_lr_decay: expected a number in (0, 1], got "
+                f"{self.gd_hidden_lr_decay!r}"
+            )
         if self.gd_batch_size > self.n_intervals:
             raise ConfigError(
                 f"{prefix}gd_batch_size: {self.gd_batch_size} intervals per minibatch, "
