@@ -421,6 +421,11 @@ def test_tensorboard_events(workflow):
         ("eval/hull_distance_max_m", "hull_distance_max_m_after_10s"),
         ("eval/observer_error_max_final", "observer_error_max_final"),
         ("time/sim_steps_per_s", "eval_sim_steps_per_s"),
+        *((f"eval/gain_rel_error/{c}", f"gain_rel_error_{c}_max") for c in CHANNELS),
+        *(
+            (f"eval/value_hessian_rel_error/{c}", f"value_hessian_rel_error_{c}_max")
+            for c in CHANNELS
+        ),
     ):
         assert tag in tags["scalars"], f"missing scalar {tag}"
         (ev,) = ea.Scalars(tag)

@@ -119,6 +119,16 @@ def write_evaluation(
             },
             step,
         )
+        # The learning errors against the game ARE, where the run has them (issue 13).
+        logger.scalars(
+            {
+                f"eval/{name}/{c}": metrics[f"{name}_{c}_max"]
+                for name in ("gain_rel_error", "value_hessian_rel_error")
+                for c in ("position", "attitude")
+                if f"{name}_{c}_max" in metrics
+            },
+            step,
+        )
         for name, fig in ev.figures.items():
             logger.figure(f"eval/{name}", fig, step)
     for key, m in (("learned", metrics), ("model_based", metrics["model_based"])):
