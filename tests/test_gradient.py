@@ -249,6 +249,22 @@ def test_minibatch_larger_than_the_buffer_and_non_finite_loss(position_buffer):
     assert torch.equal(pi.actor.weight, good)  # the modules keep the last good iteration
 
 
+def test_residual_value_non_finite_loss_names_the_iteration_and_keeps_the_last_good(
+    position_buffer,
+):
+    """The hidden-layer learner (D45) reports a diverging linear solve like the others and
+    leaves the value, actor and disturbance at the last good iteration."""
+    n = SETUPS["position"].system.dims[0]
+    pi = make_pi(position_buffer, value=residual_value(n), solver=Gradient(hidden_steps=2))
+    pi.step()
+    good = [p.detach().clone() for p in (*pi.value.parameters(), pi.actor.weight)]
+    pi.solver = Gradient(optimizer="sgd", lr=1e6, schedule="constant", hidden_steps=2)
+    with pytest.raises(NonFiniteLossError, match=r"at gradient step \d+ of policy iteration 1"):
+        pi.step()
+    now = [p.detach() for p in (*pi.value.parameters(), pi.actor.weight)]
+    assert all(torch.equal(a, b) for a, b in zip(now, good, strict=True))
+
+
 def test_trainer_names_the_channel_and_keeps_the_last_good_checkpoint():
     from torchcontain import experiments as tr
     from torchcontain.experiments.scenarios import paper_scenario

@@ -73,7 +73,7 @@ def test_released_checkpoint_meets_the_papers_claims(tmp_path):
     assert metrics["hull_distance_max_m_after_10s"] < 1e-3
     assert metrics["min_follower_separation_m_final"] > 0.5
     # The learned values' Hessians at 0 against the game AREs' kernels (measured 4.8e-5, 1.2e-5).
-    assert metrics["value_hessian_rel_error_position_max"] < 5e-4
+    assert metrics["value_hessian_rel_error_position_max"] < 4.8e-4
     assert metrics["value_hessian_rel_error_attitude_max"] < 1.2e-4
     # Learned no worse than 1.1x the model-based cascade.
     mb = metrics["model_based"]
