@@ -686,3 +686,8 @@ def test_a_saved_config_without_a_later_field_means_what_its_version_meant():
     assert cfg.learner.attitude.integral_weight is None
     assert cfg.control.integral_band_m == ExperimentConfig().control.integral_band_m
     assert to_dict(saved_config(to_dict(ExperimentConfig()))) == to_dict(ExperimentConfig())
+    # An MLP value saved before the quadratic skip (D45) is the network alone.
+    saved = to_dict(ExperimentConfig())
+    del saved["learner"]["attitude"]["mlp_skip"]
+    assert ExperimentConfig().learner.attitude.mlp_skip
+    assert saved_config(saved).learner.attitude.mlp_skip is False

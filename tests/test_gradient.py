@@ -1,6 +1,7 @@
 """The gradient learner (irl.gradient): autograd on the Bellman residual, torch.optim, whitening."""
 
 import dataclasses
+import math
 import warnings
 
 import pytest
@@ -8,6 +9,7 @@ import torch
 from test_irl import rel, star  # the LQ systems' game ARE and the relative error
 
 from torchcontain.experiments.lq import lq_setups, record_buffer
+from torchcontain.experiments.trainer import value_hessians
 from torchcontain.irl import (
     BatchedMLP,
     Gradient,
@@ -18,6 +20,7 @@ from torchcontain.irl import (
     PolynomialFeatures,
     ResidualValue,
 )
+from torchcontain.irl.gradient import hidden_layer_solve
 
 F64 = torch.float64
 SETUPS = lq_setups()
@@ -153,13 +156,13 @@ def residual_value(n, width=8, batch=1):
 def test_residual_value_learns_the_lq_position_system_as_least_squares(position_buffer):
     """The quadratic plus a tanh network (D45), the hidden layer stepped by Adam after each
     whitened solve of the linear weights: on the LQ position system (the buffer the quadratic
-    learns from) it converges like least squares to the game ARE's gain, the network's
-    Hessian at 0 stays small, and the hidden layer did move (the network is learned, not
-    frozen). Measured: gain 1.2e-9 from the ARE's and from least squares', the value's
-    Hessian/2 1.1e-9 from P, both in 5 iterations; the hidden layer moved by 0.14 (relative)."""
+    learns from) it converges like least squares to the game ARE's gain and the network's
+    Hessian at 0 stays small. Measured: gain 1.2e-9 from the ARE's and from least squares',
+    the value's Hessian/2 1.1e-9 from P, both in 5 iterations. (The quadratic fits these data
+    to rounding, so the hidden layer has nothing to learn here: the next test shows it
+    learning.)"""
     n = SETUPS["position"].system.dims[0]
     value = residual_value(n)
-    W1 = value.mlp.weights[0].detach().clone()
     pi = make_pi(position_buffer, value=value, solver=Gradient(hidden_steps=10))
     ls = make_pi(position_buffer)
     ls.run(12)
@@ -173,9 +176,40 @@ def test_residual_value_learns_the_lq_position_system_as_least_squares(position_
         rel(pi.actor.gain()[0], ls.actor.gain()[0]),
         rel(0.5 * H, sol.P),
     )
-    moved = float((value.mlp.weights[0].detach() - W1).norm() / W1.norm())
     assert err_ls <= 1e-8 and err_K <= 1e-8 and err_P <= 1e-8, (err_K, err_ls, err_P)
-    assert moved > 0.02
+
+
+@pytest.mark.parametrize(("optimizer", "lr", "ratio"), [("adam", 1e-2, 0.5), ("lbfgs", 0.5, 0.1)])
+def test_hidden_layer_solve_learns_what_its_frozen_features_cannot_fit(optimizer, lr, ratio):
+    """A target that is not quadratic, ``|Z|^2 + tanh(4 Z_1 - 2) + tanh 2``, on the quadratic's
+    columns and a width-8 tanh layer's: 50 hidden-layer steps, each after the linear solve,
+    lower the loss below the least-squares optimum of the frozen initial features (computed
+    apart, by ``torch.linalg.lstsq``). Measured relative losses: frozen 1.17e-2 / 1.15e-2 (two
+    learners), Adam 3.0e-3 / 2.8e-3 (0.26 of it), L-BFGS at rate 0.5 3.0e-4 / 3.5e-4 (0.03);
+    the curves hold one entry a step."""
+    B, N, n = 2, 200, 2
+    Z = torch.randn(B, N, n, generator=torch.Generator().manual_seed(1), dtype=F64)
+    Fq = PolynomialFeatures(n)(Z)
+    y = Z.pow(2).sum(-1) + torch.tanh(4 * Z[..., 0] - 2) + math.tanh(2)
+    gen = torch.Generator().manual_seed(0)
+    mlp = BatchedMLP(n, (8,), 1, B, output="linear", generator=gen, dtype=F64)
+    mlp.fit_normalization(Z)
+    hidden = [mlp.weights[0], mlp.biases[0]]
+    columns = lambda: torch.cat([Fq, mlp.hidden_features(Z)], -1)  # noqa: E731
+
+    def loss(w):
+        with torch.no_grad():
+            r = (columns() @ w.unsqueeze(-1)).squeeze(-1) - y
+            return r.pow(2).mean(1) / y.pow(2).mean(1)
+
+    with torch.no_grad():
+        frozen = torch.linalg.lstsq(columns(), y.unsqueeze(-1)).solution.squeeze(-1)
+    solver = Gradient(optimizer=optimizer, steps=200, hidden_steps=50, hidden_lr=lr,
+                      output_ridge=0.0)  # fmt: skip
+    w0 = torch.zeros_like(frozen)
+    w, hist = hidden_layer_solve(columns, y, w0, hidden, solver, gen, slice(Fq.shape[-1], None))
+    assert (loss(w) <= ratio * loss(frozen)).all(), (loss(w), loss(frozen))
+    assert len(hist.loss) == len(hist.grad_norm) == len(hist.lr) > 50
 
 
 def test_residual_value_starts_as_its_quadratic_and_checks_its_parts(position_buffer):
@@ -184,7 +218,30 @@ def test_residual_value_starts_as_its_quadratic_and_checks_its_parts(position_bu
         value.quadratic.weight.normal_()
     Z = torch.randn(2, 5, 3, dtype=F64)
     torch.testing.assert_close(value(Z), value.quadratic(Z), rtol=0, atol=0)
-    torch.testing.assert_close(value.kernel(), value.quadratic.kernel())
+    # Its kernel and value_hessians (Hessian-vector products) agree with the full Hessian.
+    with torch.no_grad():
+        value.mlp.weights[-1].normal_()
+    full = torch.func.hessian(lambda z: value(z.reshape(2, 1, 3)).sum())(
+        torch.zeros(2, 3, dtype=F64)
+    )
+    blocks = torch.stack([full[i, :, i] for i in range(2)])
+    torch.testing.assert_close(value_hessians(value, 2, 3), blocks, rtol=1e-12, atol=0)
+    net = torch.func.hessian(lambda z: value.mlp(z.reshape(2, 1, 3)).sum())(
+        torch.zeros(2, 3, dtype=F64)
+    )
+    torch.testing.assert_close(
+        2 * value.kernel(), blocks - torch.stack([net[i, :, i] for i in range(2)])
+    )
+    # network_fraction: the RMS of what the network adds to the value over the quadratic's.
+    with torch.no_grad():
+        added, quad = (value(Z) - value.quadratic(Z)).squeeze(-1), value.quadratic(Z).squeeze(-1)
+    expected = added.pow(2).mean(1).sqrt() / quad.pow(2).mean(1).sqrt()
+    assert (expected > 0).all()
+    torch.testing.assert_close(value.network_fraction(Z), expected, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="at least one hidden layer"):
+        ResidualValue(
+            LinearApproximator(PolynomialFeatures(3), 1, 2, dtype=F64), BatchedMLP(3, (), 1, 2)
+        )
     lin = LinearApproximator(PolynomialFeatures(3), 1, 2, dtype=F64)
     with pytest.raises(TypeError, match="output='linear'"):
         ResidualValue(lin, BatchedMLP(3, (4,), 1, 2, output="square"))

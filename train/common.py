@@ -119,7 +119,7 @@ def write_evaluation(
             },
             step,
         )
-        # The learning errors against the game ARE, where the run has them (issue 13).
+        # The learning errors against the game ARE, where the run has them.
         logger.scalars(
             {
                 f"eval/{name}/{c}": metrics[f"{name}_{c}_max"]

@@ -132,8 +132,10 @@ def main(argv=None) -> dict:
                 f"train/condition_number_whitened/{channel}", rep.condition_number_whitened, step
             )
             # Per-step curves on their own axis: iteration * steps budget + step (monotone,
-            # and unchanged by a resume).
-            base = step * getattr(cfg.learner, channel).gd_steps
+            # and unchanged by a resume); an MLP value's hidden-layer steps come first (D45).
+            cc = getattr(cfg.learner, channel)
+            hidden = cc.gd_hidden_steps if cc.value == "mlp" and cc.mlp_skip else 0
+            base = step * (cc.gd_steps + hidden)
             for k, (loss, g, lr) in enumerate(zip(h.loss, h.grad_norm, h.lr, strict=True)):
                 logger.scalars(
                     {

@@ -414,13 +414,18 @@ def load_values(payload: dict, learner, dtype=torch.float64, device=None) -> dic
 
 def value_hessians(value, n_f: int, n: int) -> torch.Tensor:
     """``d^2 J / d Z^2`` at ``Z = 0`` of a batched scalar approximator, (n_f, n, n)."""
-    Z0 = torch.zeros(n_f, n, dtype=next(value.parameters()).dtype)
+    p = next(value.parameters())
+    Z0 = torch.zeros(n_f, n, dtype=p.dtype, device=p.device)
 
     def total(Z):  # each follower's value of its own Z: the Hessian is block diagonal
         return value(Z.reshape(n_f, 1, n)).sum()
 
-    H = torch.func.hessian(total)(Z0)  # (n_f, n, n_f, n)
-    return torch.stack([H[i, :, i] for i in range(n_f)]).detach()
+    # Block diagonal: the Hessian-vector product along e_j on every follower at once is
+    # column j of every follower's block (n products, not the (n_f n)^2 Hessian).
+    grad = torch.func.grad(total)
+    E = torch.eye(n, dtype=p.dtype, device=p.device)
+    cols = [torch.func.jvp(grad, (Z0,), (E[j].expand(n_f, n),))[1] for j in range(n)]
+    return torch.stack(cols, -1).detach()
 
 
 def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) -> torch.Tensor:

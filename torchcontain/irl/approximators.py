@@ -239,6 +239,8 @@ class BatchedMLP(nn.Module):
         output layer."""
         _check_input("Z", Z, self.in_dim)
         B = Z.shape[0]
+        if B != self.batch_size:
+            raise ValueError(f"Z: expected batch size {self.batch_size} (the learners), got {B}")
         x = Z.reshape(B, -1, self.in_dim) / self.scale.unsqueeze(1)
         h = self._hidden(x) - self._hidden(torch.zeros_like(x[:, :1]))
         h = h * self.output_scale.unsqueeze(1)
@@ -299,6 +301,14 @@ class ResidualValue(nn.Module):
             raise ValueError(
                 f"quadratic, mlp: expected the same in_dim and batch_size, got "
                 f"{(quadratic.in_dim, quadratic.batch_size)} and {(mlp.in_dim, mlp.batch_size)}"
+            )
+        if len(mlp.weights) < 2:
+            raise ValueError("mlp: expected at least one hidden layer (the learned part)")
+        pq, pm = quadratic.weight, mlp.weights[0]
+        if (pq.dtype, pq.device) != (pm.dtype, pm.device):
+            raise ValueError(
+                f"quadratic, mlp: expected the same dtype and device, got {pq.dtype} on "
+                f"{pq.device} and {pm.dtype} on {pm.device}"
             )
         self.quadratic, self.mlp = quadratic, mlp
         with torch.no_grad():

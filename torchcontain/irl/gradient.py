@@ -178,14 +178,12 @@ class Gradient:
                 "Gradient: expected tol >= 0, 0 <= whiten_floor < 1, 0 <= momentum < 1, got "
                 f"{self.tol!r}, {self.whiten_floor!r}, {self.momentum!r}"
             )
-        if not (0 < self.hidden_lr_decay <= 1):
-            raise ValueError(
-                f"Gradient.hidden_lr_decay: expected a number in (0, 1], got {self.hidden_lr_decay!r}"
-            )
-        if not (isinstance(self.output_ridge, (int, float)) and self.output_ridge >= 0):
-            raise ValueError(
-                f"Gradient.output_ridge: expected a number >= 0, got {self.output_ridge!r}"
-            )
+        d = self.hidden_lr_decay
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 < d <= 1):
+            raise ValueError(f"Gradient.hidden_lr_decay: expected a number in (0, 1], got {d!r}")
+        r = self.output_ridge
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r < math.inf):
+            raise ValueError(f"Gradient.output_ridge: expected a finite number >= 0, got {r!r}")
 
 
 @dataclass
@@ -425,9 +423,13 @@ def hidden_layer_solve(
     solved once more at the end. ``output``: the output layer's columns (weight decay
     ``output_ridge``).
 
-    Returns ``w`` (B, P) and the last linear solve's :class:`GradientHistory`, whose ``loss``
-    curve is extended by the loss before each hidden-layer step.
+    Returns ``w`` (B, P) and the last linear solve's :class:`GradientHistory` (its rank and
+    condition numbers are those of the solve with the weight-decay rows), whose curves are
+    preceded by one entry per hidden-layer step (the loss and the hidden layers' gradient
+    norm at the step's start, the step's rate).
     """
+    if not hidden_params:
+        raise ValueError("hidden_layer_solve: expected at least one hidden-layer parameter")
     s = solver
     hs = Gradient(
         optimizer=s.optimizer,
@@ -447,6 +449,8 @@ def hidden_layer_solve(
     y_aug = y if output is None else torch.cat([y, y.new_zeros(B, P)], 1)
 
     def with_ridge(Th):  # rows sqrt(N ridge) rms_j e_j for the output layer's columns j
+        # (P rows, zero outside the output layer: they also keep the solve's matrix tall
+        # when the intervals are fewer than the unknowns, which PolicyIteration warns of)
         if output is None:
             return Th
         rms = Th.detach().pow(2).mean(1).sqrt()  # (B, P)
@@ -456,29 +460,31 @@ def hidden_layer_solve(
         return torch.cat([Th, rows], 1)
 
     w, outer, outer_lr = w0, [], []
-    for _ in range(s.hidden_steps):
+    for k in range(s.hidden_steps):
         with torch.no_grad():
             w, hist = gradient_solve(with_ridge(columns()), y_aug, w, s, generator)
-        opt.zero_grad()
+        per = []
 
-        def closure(w=w):
+        def closure(w=w, per=per):
+            opt.zero_grad()
             with torch.enable_grad():
                 res = ((with_ridge(columns()) @ w.unsqueeze(-1)).squeeze(-1) - y_aug) / ys[:, None]
                 lb = res.pow(2).mean(1)
                 lb.sum().backward()
             g = torch.stack([p.grad.flatten(1).norm(dim=1) for p in hidden_params]).norm(dim=0)
-            outer.append(torch.stack([lb.detach(), g]))  # (2, B)
+            per.append(torch.stack([lb.detach(), g]))  # (2, B)
             return lb.sum()
 
         outer_lr.append(opt.param_groups[0]["lr"])
-        if s.optimizer == "lbfgs":
+        if s.optimizer == "lbfgs":  # its line search re-evaluates the closure
             opt.step(closure)
         else:
             closure()
             opt.step()
-        bad = ~torch.isfinite(outer[-1]).all(0)
+        outer.append(per[0])  # one entry a step: the loss and gradient at the step's start
+        bad = ~torch.isfinite(per[0]).all(0)
         if bool(bad.any()):
-            raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), len(outer) - 1)
+            raise NonFiniteLossError(torch.nonzero(bad).flatten().tolist(), k)
         if sched is not None:
             sched.step()
     with torch.no_grad():

@@ -308,6 +308,9 @@ def load_config(
 DEFAULTS_WHEN_ADDED = {
     "learner.position.integral_weight": None,
     "learner.attitude.integral_weight": None,
+    # An MLP value saved before D45's quadratic skip is the network alone.
+    "learner.position.mlp_skip": False,
+    "learner.attitude.mlp_skip": False,
 }
 
 
