@@ -13,6 +13,7 @@ from torchcontain.experiments.trainer import value_hessians
 from torchcontain.irl import (
     BatchedMLP,
     Gradient,
+    IntervalBuffer,
     LinearApproximator,
     NonFiniteLossError,
     PolicyIteration,
@@ -177,6 +178,31 @@ def test_residual_value_learns_the_lq_position_system_as_least_squares(position_
         rel(0.5 * H, sol.P),
     )
     assert err_ls <= 1e-8 and err_K <= 1e-8 and err_P <= 1e-8, (err_K, err_ls, err_P)
+
+
+def test_output_layer_columns_equal_the_networks_forward_pass_with_a_recorded_drift():
+    """The regression columns of the network's output layer (the drift term by a JVP) times its
+    weights equal the network's part of (18) from its forward pass and autograd gradient.
+    Measured 5.8e-16 relative."""
+    S = SETUPS["position"].system
+    n, m, q = S.dims
+    g = torch.Generator().manual_seed(0)
+    buf = IntervalBuffer(0.01, 0.1)
+    t = torch.linspace(0, 2, 201, dtype=F64)[:, None]
+    rand = lambda k: torch.randn(1, 201, k, generator=g, dtype=F64)  # noqa: E731
+    buf.append(torch.sin(t * torch.arange(1, n + 1, dtype=F64))[None], rand(m), rand(q),
+               drift=rand(n))  # fmt: skip
+    value = residual_value(n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PolicyIterationWarning)  # 20 intervals: underdetermined
+        pi = make_pi(buf, value=value, solver="adam")
+    with torch.no_grad():
+        value.mlp.weights[-1].normal_(generator=g)
+        net = pi.value_net
+        cols = (pi._hidden_columns() @ net.weights[-1].transpose(-1, -2)).squeeze(-1)
+        forward = pi._value_part(None, net)
+    assert pi.data.drift is not None
+    assert float((cols - forward).abs().max() / forward.abs().max()) <= 5e-15
 
 
 @pytest.mark.parametrize(("optimizer", "lr", "ratio"), [("adam", 1e-2, 0.5), ("lbfgs", 0.5, 0.1)])
