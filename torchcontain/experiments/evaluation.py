@@ -12,7 +12,7 @@ import torch
 
 import torchcontain.experiments.builders as builders
 from torchcontain.control.policies import LinearPolicy, WorldPolicies
-from torchcontain.experiments.gains import learned_gains, model_based_gains
+from torchcontain.experiments.gains import learned_gains, model_based_solutions
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.experiments.trainer import CHANNELS, estimates_b_p_hat
 from torchcontain.sim.hull import hull_distance
@@ -209,7 +209,8 @@ def evaluate_cascades(
     duration = cfg.sim.duration if duration is None else float(duration)
     record_dt = cfg.sim.dt * cfg.sim.record_every
     check_team(policies, scenario, cfg.learner)
-    mb = model_based_gains(scenario, cfg.learner)
+    solutions = model_based_solutions(scenario, cfg.learner)  # (P, K) by channel
+    mb = {c: K for c, (_, K) in solutions.items()}
     b_hat = estimates_b_p_hat(
         estimates, dtype=scenario.followers0.dtype, device=scenario.followers0.device
     )
@@ -247,10 +248,9 @@ def evaluate_cascades(
         ent = (K[c] - mb[c]).abs().amax(dim=(1, 2)) / mb[c].abs().amax(dim=(1, 2))
         metrics[f"gain_entry_rel_error_{c}_max"] = float(ent.max())
     if values is not None:
-        from torchcontain.experiments.gains import model_based_solutions
         from torchcontain.experiments.trainer import value_hessians
 
-        for c, (P, _) in model_based_solutions(scenario, cfg.learner).items():
+        for c, (P, _) in solutions.items():
             H = value_hessians(values[c], P.shape[0], P.shape[-1]).to(P)
             rel = (0.5 * H - P).flatten(1).norm(dim=1) / P.flatten(1).norm(dim=1)
             metrics[f"value_hessian_rel_error_{c}_max"] = float(rel.max())

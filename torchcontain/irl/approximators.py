@@ -233,25 +233,25 @@ class BatchedMLP(nn.Module):
         W, b = self.weights[-1], self.biases[-1]
         return torch.baddbmm(b.unsqueeze(1), self._hidden(x), W.transpose(1, 2))
 
-    def hidden_features(self, Z: torch.Tensor) -> torch.Tensor:
-        """The last hidden layer, zero at ``Z = 0`` and times the output scale, (B, ..., width):
-        ``output="linear"`` gives ``J = hidden_features(Z) @ weights[-1]^T``, linear in the
-        output layer."""
+    def _scaled_input(self, Z: torch.Tensor) -> torch.Tensor:
+        """``Z`` (B, ..., in) checked and divided by the input scale, as (B, M, in)."""
         _check_input("Z", Z, self.in_dim)
         B = Z.shape[0]
         if B != self.batch_size:
             raise ValueError(f"Z: expected batch size {self.batch_size} (the learners), got {B}")
-        x = Z.reshape(B, -1, self.in_dim) / self.scale.unsqueeze(1)
+        return Z.reshape(B, -1, self.in_dim) / self.scale.unsqueeze(1)
+
+    def hidden_features(self, Z: torch.Tensor) -> torch.Tensor:
+        """The last hidden layer, zero at ``Z = 0`` and times the output scale, (B, ..., width):
+        ``output="linear"`` gives ``J = hidden_features(Z) @ weights[-1]^T``, linear in the
+        output layer."""
+        x = self._scaled_input(Z)
         h = self._hidden(x) - self._hidden(torch.zeros_like(x[:, :1]))
         h = h * self.output_scale.unsqueeze(1)
         return h.reshape(*Z.shape[:-1], h.shape[-1])
 
     def forward(self, Z: torch.Tensor) -> torch.Tensor:
-        _check_input("Z", Z, self.in_dim)
-        B = Z.shape[0]
-        if B != self.batch_size:
-            raise ValueError(f"Z: expected batch size {self.batch_size} (the learners), got {B}")
-        x = Z.reshape(B, -1, self.in_dim) / self.scale.unsqueeze(1)
+        x = self._scaled_input(Z)
         h = self._net(x) - self._net(torch.zeros_like(x[:, :1]))
         out = h.pow(2).mean(-1, keepdim=True) if self.output == "square" else h
         out = out * self.output_scale.unsqueeze(1)

@@ -425,7 +425,7 @@ class PolicyIteration(BellmanRegression):
         elif net is not None:
             net_params = list(net.parameters())
 
-            def net_part(idx=None, w=None):
+            def net_part(idx=None):
                 return self._value_part(idx, net)
 
         if isinstance(self.solver, LeastSquares):
@@ -443,7 +443,7 @@ class PolicyIteration(BellmanRegression):
         with torch.no_grad():
             res_vec = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y
             if net_part is not None:
-                res_vec = res_vec + net_part(None, w).detach()
+                res_vec = res_vec + net_part().detach()
             if self.value_linear is not None:
                 q = self.value_linear.weight
                 q.copy_(w[:, : self.value_cols.shape[-1]].reshape_as(q))
