@@ -504,3 +504,78 @@ def test_radau5_integrates_the_paper_team_to_high_order():
     traj = sim.rollout(s0, ctrl, 0.3, record_every=10)
     err = block_relative_error(traj, scipy_reference(sim, s0, ctrl, traj.t.numpy(), "Radau"))
     assert err["leaders"] < 2e-13 and err["observers"] < 6e-7 and err["followers"] < 4e-7
+
+
+def test_follower_only_evaluation_leaves_exogenous_rates_zero_and_the_rest_unchanged():
+    """Radau's stages and Jacobian blocks read only the followers' own rates, so they skip the
+    leaders' and observers' (``exogenous=False``); every other entry is the full evaluation's."""
+    sim = paper_sim(integrator="radau5", dt=5e-3)
+    ctrl = HoverPD(sim)
+    x = random_team_states(sim, 3, seed=4).pack()
+    t = torch.tensor(0.3, dtype=D64)
+    full = sim._derivative(t, x, ctrl, 0)[0]
+    part = sim._derivative(t, x, ctrl, 0, exogenous=False)[0]
+    o2 = 6 * (sim.n_l + sim.n_f)
+    assert full[:, :o2].abs().max() > 1.0 and (part[:, :o2] == 0).all()
+    assert torch.equal(part[:, o2:], full[:, o2:])
+
+
+def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
+    """Inside ``shared_exogenous(repeats=k)`` (a Jacobian's finite-difference copies) the
+    observer reference is computed on the first of k equal blocks and repeated; with a memo
+    (the Newton iterations of one step) it is computed once per batch size and then reused. The
+    same numbers as the whole batch's either way, per-world graphs included; outside such a
+    block, or where k does not divide the batch, it is computed on every row."""
+    from torchcontain.control.reference import ObserverReference
+    from torchcontain.sim.state import exogenous_sharing, shared_exogenous
+
+    W, k = 3, 4
+    g = torch.Generator().manual_seed(5)
+    A = torch.rand(W, 4, 4, generator=g, dtype=D64) * (1 - torch.eye(4, dtype=D64))
+    _, pin = ring_graph()
+    sim = TeamSimulator(QuadrotorParams.paper(), A, pin.expand(W, 4, 5).clone())
+    s = random_team_states(sim, W, seed=6)
+    rep = TeamState(*(v.repeat(k, 1, 1) for v in s))
+    ref = ObserverReference(sim)
+    whole = ref(rep)
+    with shared_exogenous(repeats=k):
+        assert exogenous_sharing(k * W) == (k, None) and exogenous_sharing(k * W + 1) == (1, None)
+        copied = ref(rep)
+    assert exogenous_sharing(k * W) == (1, None)
+    for a, b in zip(copied, whole, strict=True):
+        assert torch.equal(a, b)
+    # Per-world graphs: the blocks are not all alike, so a wrong world-to-row map would show.
+    assert not torch.equal(whole[2][:W], whole[2][:1].expand(W, 4, 3))
+    memo = {}
+    with shared_exogenous(memo=memo):
+        first = ref(s)
+        assert ref(s._replace(followers=s.followers + 1.0)) is first  # followers: not read
+        assert ref(rep) is not first and len(memo) == 2  # another batch size, its own entry
+    for a, b in zip(first, ref(s), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="repeats must be an int >= 1"):
+        with shared_exogenous(repeats=0):
+            pass
+
+
+def test_world_subset_tiles_are_cached_per_block_and_never_shared():
+    """A world subset's per-world values (vehicles, graphs) are tiled once per block and batch
+    size, and a block (nested or not) never sees another block's."""
+    from torchcontain.sim.state import world_subset
+
+    W = 4
+    base = QuadrotorParams.paper()
+    m = torch.tensor([[1.0 + 0.1 * w] * 4 for w in range(W)], dtype=D64)
+    P = QuadrotorParams(m=m, J=base.J, k_omega=base.k_omega, l_t=base.l_t, k_tau=base.k_tau)
+    A, pin = ring_graph()
+    sim = TeamSimulator(P, A, pin)
+    inv_m = lambda got, worlds: torch.equal(got[0].inv_m[:, 0], 1.0 / m[worlds, 0])  # noqa: E731
+    with world_subset(torch.tensor([1, 3]), W):
+        first = sim._per_world(2)
+        assert sim._per_world(2) is first  # cached
+        assert inv_m(first, [1, 3]) and inv_m(sim._tiled_per_world(2), [1, 3])
+        with world_subset(torch.tensor([1]), 2):  # world 3 alone, a Jacobian's 13 copies
+            assert inv_m(sim._per_world(13), [3])
+        assert sim._per_world(2) is first  # the outer block again, after the inner one
+    with world_subset(torch.tensor([0, 2]), W):  # another block: its own worlds
+        assert inv_m(sim._per_world(2), [0, 2])

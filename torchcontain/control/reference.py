@@ -20,6 +20,7 @@ import torch
 
 from torchcontain.sim.observer import observer_error
 from torchcontain.sim.params import GRAVITY
+from torchcontain.sim.state import exogenous_sharing
 
 __all__ = [
     "DEFAULT_LIMIT_KNEE",
@@ -362,9 +363,24 @@ class ObserverReference:
 
     def __call__(self, state):
         """``(r, r_dot, r_ddot, r_dddot)``, each ``(W, n_f, 3)`` [m, m/s, m/s^2, m/s^3]."""
+        xi, zeta = state.observers, state.leaders
+        # An implicit step evaluates the same leaders and observers many times over
+        # (sim.state.shared_exogenous): compute them once, copy or reuse the result.
+        k, memo = exogenous_sharing(xi.shape[0])
+        key = (id(self), xi.shape[0])
+        if memo is not None and key in memo:
+            return memo[key]
+        W = xi.shape[0] // k
+        out = self._rates(xi[:W], zeta[:W])
+        if k > 1:
+            out = tuple(o.repeat(k, 1, 1) for o in out)
+        if memo is not None:
+            memo[key] = out
+        return out
+
+    def _rates(self, xi, zeta):
         sim = self.sim
         f, rho = sim.leader_dynamics, sim.observer_gain
-        xi, zeta = state.observers, state.leaders
         W = xi.shape[0]
         A, P = sim.graph_for(W) if hasattr(sim, "graph_for") else (sim.A, sim.pinning)
         # Packet loss: held values are constant over the step, so only eps itself has them.

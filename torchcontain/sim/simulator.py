@@ -30,6 +30,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     TeamState,
     Trajectory,
+    shared_exogenous,
     world_subset,
 )
 from torchcontain.sim.team_dynamics import TeamDynamics
@@ -174,7 +175,7 @@ class TeamSimulator(TeamDynamics):
         h = self.dt if h is None else h
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
-        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c)
+        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exo_rate=False)
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
@@ -241,19 +242,27 @@ class TeamSimulator(TeamDynamics):
                 parts = [self.disturbance(ti, W, self.n_f, self.dtype, self.device) for ti in times]
                 dist = tuple(torch.cat(d, 0) for d in zip(*parts, strict=True))
 
+            memo = {}  # the Newton iterations see the same leaders and observers
+
             def rates(Y):
                 Xs = X0.clone()
                 Xs[:, cols] = Y.transpose(1, 2).transpose(0, 1).reshape(3 * W, -1)
-                F = self._derivative(T, Xs, controller, n_c, dist=dist)[0][:, cols]
-                return F.reshape(3, W, -1).transpose(0, 1)
+                with shared_exogenous(memo=memo):
+                    F = self._derivative(T, Xs, controller, n_c, dist=dist, exogenous=False)[0]
+                return F[:, cols].reshape(3, W, -1).transpose(0, 1)
 
             return rates
 
+        memos = [{}, {}, {}]  # one a stage: its leaders and observers
+
         def rates(Y):
-            F = [
-                self._derivative(ti, fill(xi, Y[:, :, i]), controller, n_c)[0][:, cols]
-                for i, (ti, xi) in enumerate(zip(times, base, strict=True))
-            ]
+            F = []
+            for i, (ti, xi) in enumerate(zip(times, base, strict=True)):
+                with shared_exogenous(memo=memos[i]):
+                    Fi = self._derivative(
+                        ti, fill(xi, Y[:, :, i]), controller, n_c, exogenous=False
+                    )
+                F.append(Fi[0][:, cols])
             return torch.stack(F, 1)
 
         return rates
@@ -272,10 +281,11 @@ class TeamSimulator(TeamDynamics):
             z = integrators.rk4_step(rate, 0.0, z, hs)
         return z
 
-    def _follower_blocks(self, t, xT: torch.Tensor, controller, n_c: int):
+    def _follower_blocks(self, t, xT: torch.Tensor, controller, n_c: int, exo_rate: bool = True):
         """Each follower's Jacobian block of its own ``12 + n_c`` states by one-sided finite
         differences in one evaluation on ``(13 + n_c) W`` worlds (see :meth:`block_solver`).
-        Returns ``(blocks (n_f, m, m, W), rate (n, W))``, the rate at ``xT`` itself."""
+        Returns ``(blocks (n_f, m, m, W), rate (n, W))``, the rate at ``xT`` itself (zero in
+        the leaders' and observers' rows unless ``exo_rate``)."""
         n, W = xT.shape
         idx = self._vehicle_index(n_c, xT.device)  # (n_f, m)
         n_f, m = idx.shape
@@ -284,8 +294,12 @@ class TeamSimulator(TeamDynamics):
         cols = torch.arange(m, device=xT.device)
         X[(cols + 1).unsqueeze(0).expand(n_f, m), idx] += eps
         XT = X.permute(1, 0, 2).reshape(n, (m + 1) * W)
-        F = self._derivative(t, XT.transpose(0, 1), controller, n_c)[0].transpose(0, 1)
-        F = F.reshape(n, m + 1, W)
+        # The copies differ only in followers' own states: leaders and observers, and what is
+        # computed of them alone (the observer reference), are evaluated once (bit for bit the
+        # same numbers).
+        with shared_exogenous(repeats=m + 1):
+            F = self._derivative(t, XT.transpose(0, 1), controller, n_c, exogenous=exo_rate)[0]
+        F = F.transpose(0, 1).reshape(n, m + 1, W)
         blocks = (F[idx][:, :, 1:] - F[idx][:, :, :1]) / eps.unsqueeze(1)  # (n_f, m, m, W)
         return blocks, F[:, 0]
 
@@ -311,7 +325,7 @@ class TeamSimulator(TeamDynamics):
         copies of the ``W`` worlds (tiling their per-world tensors, as the simulator tiles
         per-world parameters and graphs: ``_per_world``).
         """
-        blocks, _ = self._follower_blocks(t, xT, controller, n_c)
+        blocks, _ = self._follower_blocks(t, xT, controller, n_c, exo_rate=False)
         idx = self._vehicle_index(n_c, xT.device)
         m = blocks.shape[1]
         eye = torch.eye(m, dtype=xT.dtype, device=xT.device)

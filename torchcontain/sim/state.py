@@ -19,9 +19,14 @@ __all__ = [
     "TeamState",
     "Trajectory",
     "batch_worlds",
+    "exogenous_sharing",
+    "shared_exogenous",
     "tile_worlds",
     "world_subset",
 ]
+
+#: ``(k, memo)`` while the evaluated batches share their leaders and observers (:func:`shared_exogenous`).
+_SHARED_EXOGENOUS: contextvars.ContextVar = contextvars.ContextVar("shared_exogenous", default=None)
 
 #: ``(index, P)`` while a subset of a batch of ``P`` worlds is evaluated (:func:`world_subset`).
 _SUBSET: contextvars.ContextVar = contextvars.ContextVar("world_subset", default=None)
@@ -55,6 +60,41 @@ def subset_size() -> int | None:
     """``P`` of the enclosing :func:`world_subset` (the whole batch's worlds), or None."""
     sub = _SUBSET.get()
     return None if sub is None else sub[1]
+
+
+@contextlib.contextmanager
+def shared_exogenous(repeats: int = 1, memo: dict | None = None):
+    """Declare what the batches evaluated within the block share in their leaders and observers.
+
+    ``repeats = k``: a batch is ``k`` blocks of ``W / k`` rows with equal leaders and observers
+    (the finite-difference copies of a Jacobian perturb only the followers' own states).
+    ``memo``: every batch of a given size has the same leaders and observers (the
+    simplified-Newton iterations of one implicit step); a computation of them alone may keep
+    its result there, keyed by itself and the batch size. Read by :func:`exogenous_sharing`.
+    """
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"shared_exogenous: repeats must be an int >= 1, got {repeats!r}")
+    token = _SHARED_EXOGENOUS.set((repeats, memo))
+    try:
+        yield
+    finally:
+        _SHARED_EXOGENOUS.reset(token)
+
+
+def exogenous_sharing(W: int) -> tuple[int, dict | None]:
+    """``(k, memo)`` of the enclosing :func:`shared_exogenous` block for a batch of ``W`` rows:
+    ``(1, None)`` outside one; ``k = 1`` where ``repeats`` does not divide ``W``."""
+    shared = _SHARED_EXOGENOUS.get()
+    if shared is None:
+        return 1, None
+    k, memo = shared
+    return (k if W % k == 0 else 1), memo
+
+
+def subset_key():
+    """An object that identifies the enclosing :func:`world_subset` block (None outside one):
+    the same object for the whole block, so per-subset values can be cached on it."""
+    return _SUBSET.get()
 
 
 def batch_worlds(W: int, device=None) -> torch.Tensor | None:

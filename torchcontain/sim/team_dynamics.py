@@ -55,6 +55,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     StepInfo,
     TeamState,
+    subset_key,
     subset_size,
     tile_worlds,
 )
@@ -183,6 +184,7 @@ class TeamDynamics:
             self.RADAU_MAX_HALVINGS = max_halvings
         self._compiled = {}
         self._tiles = {}
+        self._subset_tiles = {}
         # The world's step-synchronous parts: sampled at the start of every step (_begin_step).
         self.links, self.sensors = links, sensors
         self._step_graph = None
@@ -221,7 +223,18 @@ class TeamDynamics:
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
         if P is not None and subset_size() is not None:  # some worlds on their own (D29)
-            return self._tiled_per_world(W)
+            # Cached per subset block (nested halvings return to their outer block) and batch
+            # size: a Radau step reads them ~40 times. The entry keeps its key alive, so an id
+            # is not reused while it is cached.
+            key = subset_key()
+            if id(key) not in self._subset_tiles:
+                if len(self._subset_tiles) >= 16:
+                    self._subset_tiles.clear()
+                self._subset_tiles[id(key)] = (key, {})
+            tiles = self._subset_tiles[id(key)][1]
+            if W not in tiles:
+                tiles[W] = self._tiled_per_world(W)
+            return tiles[W]
         if P is None or W == P:
             return self._coeffs, self.w2_max, self.A, self.pinning
         if W % P:
@@ -470,11 +483,15 @@ class TeamDynamics:
             return _error(xi, zeta, A, Pn)
         return _error(xi, zeta, A, Pn, degree) + held
 
-    def _stage(self, t, parts, controller, n_c: int, with_info: bool = False, dist=None):
+    def _stage(
+        self, t, parts, controller, n_c: int, with_info: bool = False, dist=None, exogenous=True
+    ):
         """Rates of the stage parts at ``(t, parts)``; followers as 12 components.
 
         ``dist``: the disturbance ``(d_p, d_theta)`` already evaluated (a stacked evaluation
         with per-world times ``t`` of shape (W, 1, 1), see :meth:`_radau5_step`).
+        ``exogenous=False``: the leaders' and observers' rates are left zero (an implicit step
+        of the followers alone reads only theirs).
 
         The follower model is evaluated component by component and the stage
         combinations of RK4 act on the components, so that under ``torch.compile`` the
@@ -486,8 +503,10 @@ class TeamDynamics:
             fol = torch.stack(fc, -1)
         W = lead.shape[0]
         state = TeamState(lead, obs, fol, ctrl)
-        lead_dot = self.leader_dynamics(lead)
-        xi_dot = self.observer_rate(state)
+        if exogenous or with_info:
+            lead_dot, xi_dot = self.leader_dynamics(lead), self.observer_rate(state)
+        else:
+            lead_dot, xi_dot = torch.zeros_like(lead), torch.zeros_like(obs)
         if getattr(self.disturbance, "is_zero", False):
             d_p = d_t = None
         elif dist is not None:
@@ -553,10 +572,19 @@ class TeamDynamics:
         return controller(t, state, accelerometer=accelerometer)
 
     def _derivative(
-        self, t, x: torch.Tensor, controller, n_c: int, with_info: bool = False, dist=None
+        self,
+        t,
+        x: torch.Tensor,
+        controller,
+        n_c: int,
+        with_info: bool = False,
+        dist=None,
+        exogenous: bool = True,
     ):
-        """Flat ``(W, n)`` state -> flat rate, and a StepInfo if ``with_info``."""
-        rates, info = self._stage(t, self._split(x, n_c), controller, n_c, with_info, dist)
+        """Flat ``(W, n)`` state -> flat rate, and a StepInfo if ``with_info`` (``exogenous``:
+        :meth:`_stage`)."""
+        parts = self._split(x, n_c)
+        rates, info = self._stage(t, parts, controller, n_c, with_info, dist, exogenous)
         return self._join(rates), info
 
     def evaluate(self, t, state: TeamState, controller):
