@@ -87,3 +87,68 @@ def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
             assert np.isfinite(batch[w][key]).all()
             atol = {"follower_pos": 2e-7, "follower_att": 1e-6}[key]  # m, rad
             np.testing.assert_allclose(batch[w][key], alone[key], rtol=0, atol=atol)
+
+
+def test_radau_shortcuts_change_no_number(monkeypatch):
+    """The Radau step's shortcuts change no number: the observer reference computed on one of
+    the Jacobian's copies and once for the Newton iterations, and a world subset's tiles kept
+    for its block, give the flight of the plain evaluations bit for bit, through the halvings
+    of world subsets, in the stacked-stage and the stage-by-stage path. Three worlds of the
+    Monte Carlo ranges (each its own vehicle, start, disturbance amplitude and phase) under
+    the model-based cascade of the paper's channels for 0.05 s, with the Newton check at 1e-8
+    (the default 1e-5) so that single worlds halve on their own."""
+    import torchcontain.control.reference as reference
+    import torchcontain.experiments.builders as builders
+    import torchcontain.sim.team_dynamics as team_dynamics
+    from torchcontain.control.reference import ObserverReference
+
+    cfg = apply_overrides(
+        load_config(ExperimentConfig, CONFIGS / "paper_faithful.yaml"),
+        [],
+        path=CONFIGS / "montecarlo.yaml",
+    )
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    K = model_based_gains(nominal, cfg.learner)
+    worlds = draw_worlds(nominal, cfg.scenario.ranges, 3, seed=0, start=20)
+    monkeypatch.setattr(TeamSimulator, "RADAU_NEWTON_TOL", 1e-8)
+    sizes, rows = [], []
+    step, rates = TeamSimulator._radau5_step, ObserverReference._rates
+
+    def counted(self, t, x, controller, n_c, h=None, depth=0):
+        sizes.append(x.shape[0] if depth else 0)
+        return step(self, t, x, controller, n_c, h, depth)
+
+    def counted_rates(self, xi, zeta):
+        rows.append(xi.shape[0])
+        return rates(self, xi, zeta)
+
+    monkeypatch.setattr(TeamSimulator, "_radau5_step", counted)
+    monkeypatch.setattr(ObserverReference, "_rates", counted_rates)
+
+    def flight():
+        rows.clear()
+        pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
+        out = fly(worlds, pp, pa, cfg.control, nominal.params.b_p, 0.05, cfg.sim.dt,
+                  "radau5", n_worlds=3, strict=False)  # fmt: skip
+        return out, sum(rows)
+
+    plant = builders.plant_controller
+    for stacked in (True, False):
+        with monkeypatch.context() as m:
+            if not stacked:  # the stage-by-stage path of controllers without world times
+
+                def by_stage(scenario, controller):
+                    controller.accepts_world_time = False
+                    return plant(scenario, controller)
+
+                m.setattr(builders, "plant_controller", by_stage)
+            sizes.clear()
+            fast, fast_rows = flight()
+            assert 1 in sizes and 3 in sizes  # single worlds and the whole batch halved
+            m.setattr(reference, "exogenous_sharing", lambda W: (1, None))
+            m.setattr(team_dynamics, "subset_cache", lambda: {})
+            plain, plain_rows = flight()
+        assert fast_rows < 0.3 * plain_rows, (stacked, fast_rows, plain_rows)
+        for a, b in zip(fast, plain, strict=True):
+            for key in ("follower_pos", "follower_att", "observer_error", "accel_measured"):
+                assert np.array_equal(a[key], b[key]), (stacked, key)

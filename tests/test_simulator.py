@@ -523,13 +523,14 @@ def test_follower_only_evaluation_leaves_exogenous_rates_zero_and_the_rest_uncha
 def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
     """Inside ``shared_exogenous(repeats=k)`` (a Jacobian's finite-difference copies) the
     observer reference is computed on the first of k equal blocks and repeated; with a memo
-    (the Newton iterations of one step) it is computed once per batch size and then reused. The
-    same numbers as the whole batch's either way, per-world graphs included; outside such a
-    block, or where k does not divide the batch, it is computed on every row."""
+    (the Newton iterations of one step) it is reused for equal leaders and observers. The same
+    numbers as the whole batch's either way, per-world graphs included. A declaration the
+    batch does not meet (blocks that differ, changed observers) is checked and computed in
+    full, so it costs time, never a result."""
     from torchcontain.control.reference import ObserverReference
     from torchcontain.sim.state import exogenous_sharing, shared_exogenous
 
-    W, k = 3, 4
+    W, k = 3, 3  # k = W: a strided read (rows 0, k, 2k) would see world 0 three times
     g = torch.Generator().manual_seed(5)
     A = torch.rand(W, 4, 4, generator=g, dtype=D64) * (1 - torch.eye(4, dtype=D64))
     _, pin = ring_graph()
@@ -538,24 +539,57 @@ def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
     rep = TeamState(*(v.repeat(k, 1, 1) for v in s))
     ref = ObserverReference(sim)
     whole = ref(rep)
+    assert not torch.equal(whole[2][:W], whole[2][:1].expand(W, 4, 3))  # the worlds differ
+    calls = []
+    rates = ref._rates
+    ref._rates = lambda xi, zeta: calls.append(xi.shape[0]) or rates(xi, zeta)
     with shared_exogenous(repeats=k):
         assert exogenous_sharing(k * W) == (k, None) and exogenous_sharing(k * W + 1) == (1, None)
         copied = ref(rep)
-    assert exogenous_sharing(k * W) == (1, None)
+        wrong = rep._replace(
+            observers=rep.observers + torch.arange(k * W, dtype=D64)[:, None, None]
+        )
+        assert torch.equal(ref(wrong)[2], ObserverReference(sim)(wrong)[2])
+    assert calls == [W, k * W] and exogenous_sharing(k * W) == (1, None)
     for a, b in zip(copied, whole, strict=True):
         assert torch.equal(a, b)
-    # Per-world graphs: the blocks are not all alike, so a wrong world-to-row map would show.
-    assert not torch.equal(whole[2][:W], whole[2][:1].expand(W, 4, 3))
-    memo = {}
-    with shared_exogenous(memo=memo):
+    calls.clear()
+    with shared_exogenous(memo={}):
         first = ref(s)
         assert ref(s._replace(followers=s.followers + 1.0)) is first  # followers: not read
-        assert ref(rep) is not first and len(memo) == 2  # another batch size, its own entry
+        moved = s._replace(observers=s.observers + 1e-9)
+        assert torch.equal(ref(moved)[1], ObserverReference(sim)(moved)[1])
+    assert calls == [W, W]
     for a, b in zip(first, ref(s), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="repeats must be an int >= 1"):
         with shared_exogenous(repeats=0):
             pass
+
+
+def test_shared_exogenous_traces_into_one_graph():
+    """``torch.compile`` (fullgraph) traces a cascade evaluation with the observer reference
+    inside a sharing block: the hint is a no-op while tracing (a context variable would break
+    the graph and, in a compiled Radau step, bring back its eager-only halving check)."""
+    from torchcontain.control import CascadeController, LinearPolicy, ObserverReference
+    from torchcontain.sim.state import shared_exogenous
+
+    sim = paper_sim(integrator="radau5", dt=5e-3)
+    ctl = CascadeController(
+        LinearPolicy(torch.full((3, 6), -0.5, dtype=D64)),
+        LinearPolicy(torch.full((3, 6), -0.1, dtype=D64)),
+        ObserverReference(sim),
+        sim.params.b_p,
+    )
+    x = random_team_states(sim, 2, seed=7).pack()
+    t = torch.tensor(0.1, dtype=D64)
+
+    def f(x):
+        with shared_exogenous(repeats=2, memo={}):
+            return sim._derivative(t, x.repeat(2, 1), ctl, 0, exogenous=False)[0]
+
+    compiled = torch.compile(f, backend="eager", fullgraph=True)
+    torch.testing.assert_close(compiled(x), f(x), rtol=0, atol=0)
 
 
 def test_world_subset_tiles_are_cached_per_block_and_never_shared():

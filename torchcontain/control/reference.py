@@ -332,6 +332,11 @@ def time_step_fd(dtype: torch.dtype) -> float:
     return 0.1 * torch.finfo(dtype).eps ** (1.0 / 3.0)
 
 
+def _blocks_equal(v: torch.Tensor, n: int) -> bool:
+    """Whether ``v`` (W, ...) is ``W / n`` copies of its first ``n`` rows."""
+    return bool((v.unflatten(0, (-1, n)) == v[:n]).all())
+
+
 class ObserverReference:
     """Each follower's position reference from its containment observer, with exact rates.
 
@@ -365,17 +370,23 @@ class ObserverReference:
         """``(r, r_dot, r_ddot, r_dddot)``, each ``(W, n_f, 3)`` [m, m/s, m/s^2, m/s^3]."""
         xi, zeta = state.observers, state.leaders
         # An implicit step evaluates the same leaders and observers many times over
-        # (sim.state.shared_exogenous): compute them once, copy or reuse the result.
-        k, memo = exogenous_sharing(xi.shape[0])
-        key = (id(self), xi.shape[0])
+        # (torchcontain.sim.state.shared_exogenous): compute them once and copy or reuse the
+        # result, after checking that the inputs are what was declared (a few comparisons
+        # against ~60 operations). The result may be shared: do not modify it in place.
+        W = xi.shape[0]
+        k, memo = exogenous_sharing(W)
+        key = ("observer_reference", id(self), W)
         if memo is not None and key in memo:
-            return memo[key]
-        W = xi.shape[0] // k
-        out = self._rates(xi[:W], zeta[:W])
-        if k > 1:
-            out = tuple(o.repeat(k, 1, 1) for o in out)
+            xi0, zeta0, out = memo[key]
+            if torch.equal(xi, xi0) and torch.equal(zeta, zeta0):
+                return out
+        n = W // k
+        if k > 1 and _blocks_equal(xi, n) and _blocks_equal(zeta, n):
+            out = tuple(o.repeat(k, 1, 1) for o in self._rates(xi[:n], zeta[:n]))
+        else:
+            out = self._rates(xi, zeta)
         if memo is not None:
-            memo[key] = out
+            memo[key] = (xi, zeta, out)
         return out
 
     def _rates(self, xi, zeta):

@@ -175,7 +175,7 @@ class TeamSimulator(TeamDynamics):
         h = self.dt if h is None else h
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
-        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exo_rate=False)
+        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
@@ -253,7 +253,7 @@ class TeamSimulator(TeamDynamics):
 
             return rates
 
-        memos = [{}, {}, {}]  # one a stage: its leaders and observers
+        memos = [{} for _ in times]  # a stage's leaders and observers are its own
 
         def rates(Y):
             F = []
@@ -281,11 +281,11 @@ class TeamSimulator(TeamDynamics):
             z = integrators.rk4_step(rate, 0.0, z, hs)
         return z
 
-    def _follower_blocks(self, t, xT: torch.Tensor, controller, n_c: int, exo_rate: bool = True):
+    def _follower_blocks(self, t, xT: torch.Tensor, controller, n_c: int, exogenous: bool = True):
         """Each follower's Jacobian block of its own ``12 + n_c`` states by one-sided finite
         differences in one evaluation on ``(13 + n_c) W`` worlds (see :meth:`block_solver`).
         Returns ``(blocks (n_f, m, m, W), rate (n, W))``, the rate at ``xT`` itself (zero in
-        the leaders' and observers' rows unless ``exo_rate``)."""
+        the leaders' and observers' rows unless ``exogenous``)."""
         n, W = xT.shape
         idx = self._vehicle_index(n_c, xT.device)  # (n_f, m)
         n_f, m = idx.shape
@@ -294,11 +294,10 @@ class TeamSimulator(TeamDynamics):
         cols = torch.arange(m, device=xT.device)
         X[(cols + 1).unsqueeze(0).expand(n_f, m), idx] += eps
         XT = X.permute(1, 0, 2).reshape(n, (m + 1) * W)
-        # The copies differ only in followers' own states: leaders and observers, and what is
-        # computed of them alone (the observer reference), are evaluated once (bit for bit the
-        # same numbers).
+        # The copies differ only in the followers' own states, so what is computed of the
+        # leaders and observers alone (the observer reference) is computed on one copy.
         with shared_exogenous(repeats=m + 1):
-            F = self._derivative(t, XT.transpose(0, 1), controller, n_c, exogenous=exo_rate)[0]
+            F = self._derivative(t, XT.transpose(0, 1), controller, n_c, exogenous=exogenous)[0]
         F = F.transpose(0, 1).reshape(n, m + 1, W)
         blocks = (F[idx][:, :, 1:] - F[idx][:, :, :1]) / eps.unsqueeze(1)  # (n_f, m, m, W)
         return blocks, F[:, 0]
@@ -325,7 +324,7 @@ class TeamSimulator(TeamDynamics):
         copies of the ``W`` worlds (tiling their per-world tensors, as the simulator tiles
         per-world parameters and graphs: ``_per_world``).
         """
-        blocks, _ = self._follower_blocks(t, xT, controller, n_c, exo_rate=False)
+        blocks, _ = self._follower_blocks(t, xT, controller, n_c, exogenous=False)
         idx = self._vehicle_index(n_c, xT.device)
         m = blocks.shape[1]
         eye = torch.eye(m, dtype=xT.dtype, device=xT.device)

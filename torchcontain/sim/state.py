@@ -32,6 +32,13 @@ _SHARED_EXOGENOUS: contextvars.ContextVar = contextvars.ContextVar("shared_exoge
 _SUBSET: contextvars.ContextVar = contextvars.ContextVar("world_subset", default=None)
 
 
+def _subset():
+    """The enclosing :func:`world_subset` block's ``(index, P, cache)``, or None. None while
+    ``torch.compile`` traces: a compiled step never halves (D29), and a context variable would
+    break its graph."""
+    return None if torch.compiler.is_compiling() else _SUBSET.get()
+
+
 @contextlib.contextmanager
 def world_subset(index: torch.Tensor, P: int):
     """Evaluate worlds ``index`` (1-D, rows of the current batch of ``P`` worlds) on their own.
@@ -49,7 +56,7 @@ def world_subset(index: torch.Tensor, P: int):
                 f"world_subset: the batch has {P} rows, the enclosing subset {len(outer[0])}"
             )
         index, P = outer[0][index], outer[1]
-    token = _SUBSET.set((index, P))
+    token = _SUBSET.set((index, P, {}))  # the dict: per-block values (subset_cache)
     try:
         yield
     finally:
@@ -58,7 +65,7 @@ def world_subset(index: torch.Tensor, P: int):
 
 def subset_size() -> int | None:
     """``P`` of the enclosing :func:`world_subset` (the whole batch's worlds), or None."""
-    sub = _SUBSET.get()
+    sub = _subset()
     return None if sub is None else sub[1]
 
 
@@ -68,12 +75,18 @@ def shared_exogenous(repeats: int = 1, memo: dict | None = None):
 
     ``repeats = k``: a batch is ``k`` blocks of ``W / k`` rows with equal leaders and observers
     (the finite-difference copies of a Jacobian perturb only the followers' own states).
-    ``memo``: every batch of a given size has the same leaders and observers (the
+    ``memo``: the batches of the block mostly see the same leaders and observers (the
     simplified-Newton iterations of one implicit step); a computation of them alone may keep
-    its result there, keyed by itself and the batch size. Read by :func:`exogenous_sharing`.
+    its inputs and result there and reuse the result for equal inputs. Read by
+    :func:`exogenous_sharing`. A hint only: a reader checks it and computes in full where the
+    inputs do not match, so a wrong declaration costs time, never a result. A no-op while
+    ``torch.compile`` traces (a context variable breaks the graph).
     """
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ValueError(f"shared_exogenous: repeats must be an int >= 1, got {repeats!r}")
+    if torch.compiler.is_compiling():  # a context variable would break the graph
+        yield
+        return
     token = _SHARED_EXOGENOUS.set((repeats, memo))
     try:
         yield
@@ -84,23 +97,24 @@ def shared_exogenous(repeats: int = 1, memo: dict | None = None):
 def exogenous_sharing(W: int) -> tuple[int, dict | None]:
     """``(k, memo)`` of the enclosing :func:`shared_exogenous` block for a batch of ``W`` rows:
     ``(1, None)`` outside one; ``k = 1`` where ``repeats`` does not divide ``W``."""
-    shared = _SHARED_EXOGENOUS.get()
+    shared = None if torch.compiler.is_compiling() else _SHARED_EXOGENOUS.get()
     if shared is None:
         return 1, None
     k, memo = shared
     return (k if W % k == 0 else 1), memo
 
 
-def subset_key():
-    """An object that identifies the enclosing :func:`world_subset` block (None outside one):
-    the same object for the whole block, so per-subset values can be cached on it."""
-    return _SUBSET.get()
+def subset_cache() -> dict | None:
+    """A dict that lives as long as the enclosing :func:`world_subset` block (None outside one),
+    for values that depend only on the block's worlds (their tiled vehicles and graphs)."""
+    sub = _subset()
+    return None if sub is None else sub[2]
 
 
 def batch_worlds(W: int, device=None) -> torch.Tensor | None:
     """The world (among the whole batch's) of each row of a batch of ``W = k s`` rows inside a
     :func:`world_subset` of ``s`` worlds (``(W,)``), or None outside one."""
-    sub = _SUBSET.get()
+    sub = _subset()
     if sub is None:
         return None
     index = sub[0]
@@ -117,7 +131,7 @@ def tile_worlds(v: torch.Tensor, W: int) -> torch.Tensor:
     copy ``j`` of world ``w`` is row ``j P + w``. ``P`` equal to ``W`` or 1 is returned as is.
     Inside a :func:`world_subset` a tensor of the whole batch's ``P`` worlds is first read at
     the subset's rows."""
-    sub = _SUBSET.get()
+    sub = _subset()
     if sub is not None and v.shape[0] == sub[1] and sub[1] > 1:
         v = v[sub[0].to(v.device)]
     P = v.shape[0]

@@ -55,7 +55,7 @@ from torchcontain.sim.state import (
     NonFiniteStateError,
     StepInfo,
     TeamState,
-    subset_key,
+    subset_cache,
     subset_size,
     tile_worlds,
 )
@@ -184,7 +184,6 @@ class TeamDynamics:
             self.RADAU_MAX_HALVINGS = max_halvings
         self._compiled = {}
         self._tiles = {}
-        self._subset_tiles = {}
         # The world's step-synchronous parts: sampled at the start of every step (_begin_step).
         self.links, self.sensors = links, sensors
         self._step_graph = None
@@ -223,18 +222,11 @@ class TeamDynamics:
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
         if P is not None and subset_size() is not None:  # some worlds on their own (D29)
-            # Cached per subset block (nested halvings return to their outer block) and batch
-            # size: a Radau step reads them ~40 times. The entry keeps its key alive, so an id
-            # is not reused while it is cached.
-            key = subset_key()
-            if id(key) not in self._subset_tiles:
-                if len(self._subset_tiles) >= 16:
-                    self._subset_tiles.clear()
-                self._subset_tiles[id(key)] = (key, {})
-            tiles = self._subset_tiles[id(key)][1]
-            if W not in tiles:
-                tiles[W] = self._tiled_per_world(W)
-            return tiles[W]
+            # Once per subset block and batch size: a Radau step reads them ~40 times.
+            cache, key = subset_cache(), ("per_world", id(self), W)
+            if key not in cache:
+                cache[key] = self._tiled_per_world(W)
+            return cache[key]
         if P is None or W == P:
             return self._coeffs, self.w2_max, self.A, self.pinning
         if W % P:
@@ -491,7 +483,7 @@ class TeamDynamics:
         ``dist``: the disturbance ``(d_p, d_theta)`` already evaluated (a stacked evaluation
         with per-world times ``t`` of shape (W, 1, 1), see :meth:`_radau5_step`).
         ``exogenous=False``: the leaders' and observers' rates are left zero (an implicit step
-        of the followers alone reads only theirs).
+        of the followers alone reads only theirs), unless ``with_info`` needs them.
 
         The follower model is evaluated component by component and the stage
         combinations of RK4 act on the components, so that under ``torch.compile`` the
