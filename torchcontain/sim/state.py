@@ -28,7 +28,7 @@ __all__ = [
 #: ``(k, memo)`` while the evaluated batches share their leaders and observers (:func:`shared_exogenous`).
 _SHARED_EXOGENOUS: contextvars.ContextVar = contextvars.ContextVar("shared_exogenous", default=None)
 
-#: ``(index, P)`` while a subset of a batch of ``P`` worlds is evaluated (:func:`world_subset`).
+#: ``(index, P, cache)`` while a subset of a batch of ``P`` worlds is evaluated (:func:`world_subset`).
 _SUBSET: contextvars.ContextVar = contextvars.ContextVar("world_subset", default=None)
 
 
