@@ -56,7 +56,6 @@ from torchcontain.sim.state import (
     StepInfo,
     TeamState,
     subset_cache,
-    subset_size,
     tile_worlds,
 )
 
@@ -221,9 +220,10 @@ class TeamDynamics:
 
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
-        if P is not None and subset_size() is not None:  # some worlds on their own (D29)
+        cache = None if P is None else subset_cache()
+        if cache is not None:  # some worlds on their own (D29)
             # Once per subset block and batch size: a Radau step reads them ~40 times.
-            cache, key = subset_cache(), ("per_world", id(self), W)
+            key = ("per_world", id(self), W)
             if key not in cache:
                 cache[key] = self._tiled_per_world(W)
             return cache[key]
