@@ -75,6 +75,9 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
     assert json.loads((out / "summary.json").read_text())["seed"] == 4
     assert (out / "figures" / "claims_ecdf.png").stat().st_size > 10_000
+    assert (out / "figures" / "claims_paired.png").stat().st_size > 10_000
+    # 0.3 s flights have no metric after 7 s: no p99 to compare, said so.
+    assert s2["comparison"]["position_error_max_m_after_7s"]["verdict"] == "undefined"
     assert (out / "figures" / "worst_fig4_position_errors.png").is_file()
     for a, b in zip(rows2, rows3, strict=True):
         for key in a:
@@ -113,6 +116,7 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
         assert list(csv.DictReader(f)) == rows2
     for c in ("learned", "model_based"):
         assert merged[c] == s2[c]
+    assert json.dumps(merged["comparison"]) == json.dumps(s2["comparison"])  # NaN as "NaN"
     assert (tmp_path / "merged" / "figures" / "claims_ecdf.png").is_file()
     # A run written before a config field existed (here: its config.json without the
     # disturbance scales) merges with a newer one: both are compared as this version reads

@@ -9,8 +9,9 @@ The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
 ``configs/montecarlo.yaml``: mass +-20 %, inertia +-30 %, starts in a 20 m cube, disturbance
 x[0, 3] with random phases); both cascades keep their nominal design. Writes ``worlds.csv``
 (one row a world: its draws and both cascades' metrics), ``summary.json`` (pass fractions with
-95 % Wilson intervals, percentiles, failures by kind), ``figures/`` (the claim metrics'
-empirical CDFs, the worst learned world's flight and ``worst_world.gif``) and TensorBoard
+95 % Wilson intervals, percentiles, the learned p99s against the model-based ones with paired
+bootstrap intervals, failures by kind), ``figures/`` (the claim metrics' empirical CDFs and
+paired differences, the worst learned world's flight and ``worst_world.gif``) and TensorBoard
 scalars. ``--ray`` flies the chunks on a Ray cluster's workers (one task a chunk) and merges
 them: the same rows as one process. ``--merge`` joins runs of one checkpoint, config and seed
 that flew different worlds (``--first``) into one run's ``worlds.csv``, ``summary.json`` (its
@@ -23,6 +24,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -157,6 +159,9 @@ def _print_summary(summary: dict, n: int, run_dir: Path) -> None:
         a = summary[c]["all_claims"]
         print(f"{c}: all claims in {a['pass_fraction']:.1%} of {n} worlds "
               f"(95 % Wilson [{a['wilson_low']:.3f}, {a['wilson_high']:.3f}])")  # fmt: skip
+    for key, d in summary["comparison"].items():
+        print(f"p99 learned - model-based, {key}: {d['difference']:+.3g} (95 % paired bootstrap "
+              f"[{d['ci95_low']:+.3g}, {d['ci95_high']:+.3g}]: {d['verdict']})")  # fmt: skip
     print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
 
 
@@ -225,6 +230,9 @@ def main(argv=None) -> dict:
     for c in ("learned", "model_based"):
         for key, s in summary[c].items():
             logger.scalar(f"eval/pass_fraction/{key}/{c}", s["pass_fraction"], 0)
+    for key, d in summary["comparison"].items():
+        if math.isfinite(d["difference"]):  # undefined where a p99 is a failed flight
+            logger.scalar(f"eval/p99_learned_minus_model_based/{key}", d["difference"], 0)
     logger.scalar("time/montecarlo_wall_s", summary["wall_s"], 0)
     logger.close()
     if not args.quiet:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from torchcontain.control.policies import LinearPolicy
+from torchcontain.experiments.comparison import paired_percentile_difference
 from torchcontain.experiments.evaluation import check_team, fly, world_metrics
 from torchcontain.experiments.gains import model_based_gains
 from torchcontain.experiments.randomize import draw_worlds
@@ -119,6 +120,9 @@ def merge_rows(parts: list[list[dict]]) -> list[dict]:
 
 def summarize(rows: list[dict]) -> dict:
     """Pass fractions (95 % Wilson), percentiles and maxima of every claim metric, per cascade;
+    ``comparison``: per claim metric, the learned p99 minus the model-based one with its 95 %
+    paired-bootstrap interval and verdict (the learned cascade ``worse``, ``better`` or
+    ``indistinguishable``: :func:`~torchcontain.experiments.comparison.paired_percentile_difference`);
     ``sensitivity`` (:func:`_sensitivity`); ``failures`` by kind."""
     n = len(rows)
     out: dict = {"worlds": n}
@@ -144,6 +148,12 @@ def summarize(rows: list[dict]) -> dict:
             "wilson_high": hi,
         }
         out[c] = part
+    out["comparison"] = {
+        key: paired_percentile_difference(
+            [r[f"learned/{key}"] for r in rows], [r[f"model_based/{key}"] for r in rows], q=99.0
+        )
+        for key in CLAIMS
+    }
     out["sensitivity"] = _sensitivity(rows)
     out["failures"] = {
         c: {

@@ -426,10 +426,31 @@ def plot_paper_figures(
     return save_figures(figs, Path(out_dir) / subdir, dpi=dpi)
 
 
+def _paired_figure(rows: list[dict], claims: dict) -> Figure:
+    fig = _new_figure(4.2 * len(claims), 3.6)
+    for ax, key in zip(fig.subplots(1, len(claims)), claims, strict=True):
+        a = np.array([r[f"learned/{key}"] for r in rows], dtype=float)
+        b = np.array([r[f"model_based/{key}"] for r in rows], dtype=float)
+        ok = np.isfinite(a) & np.isfinite(b)  # a failed flight has no difference to show
+        ax.plot(b[ok], a[ok] - b[ok], ".", ms=3)
+        ax.axhline(0.0, color="k", lw=0.8)
+        p99 = np.percentile(np.where(np.isfinite(b), b, np.inf), 99, method="higher")
+        if np.isfinite(p99):  # a failed flight at the p99 has no place on the axis
+            ax.axvline(p99, color="k", lw=0.8, ls=":", label="model-based p99")
+            ax.legend(fontsize=8)
+        ax.set_xlabel(f"model-based {key}")
+        ax.set_ylabel("learned minus model-based")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Paired differences over {len(rows)} worlds (the same world under both cascades)")
+    return fig
+
+
 def make_montecarlo_figures(rows: list[dict], worst=None) -> dict[str, Figure]:
     """The Monte Carlo figures: ``claims_ecdf`` (the empirical CDF of every claim metric over
     the worlds, learned against model-based, the claim's limit dashed; a failed flight counts
-    as beyond every value) and, when ``worst = (cascade, world, traj)`` is given, the paper's
+    as beyond every value), ``claims_paired`` (each world's learned minus model-based metric
+    against its model-based one, the model-based p99 dotted: where the two cascades differ, and
+    whether the tail does) and, when ``worst = (cascade, world, traj)`` is given, the paper's
     figures of that flight, names prefixed ``worst_``."""
     from torchcontain.workflow.metrics import CLAIMS
 
@@ -449,7 +470,7 @@ def make_montecarlo_figures(rows: list[dict], worst=None) -> dict[str, Figure]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(f"Claim metrics over {n} randomised worlds (empirical CDF)")
-    figs = {"claims_ecdf": fig}
+    figs = {"claims_ecdf": fig, "claims_paired": _paired_figure(rows, CLAIMS)}
     if worst is not None:
         cascade, world, traj = worst
         label = f"{cascade.replace('_', '-')} cascade, world {world} (largest position error)"
