@@ -199,7 +199,8 @@ def main(argv=None) -> dict:
             "checkpoint": str(args.checkpoint)}  # fmt: skip
 
     def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished
-        summary = {**summarize(rows), **meta, "wall_s": time.perf_counter() - t0}
+        # (its bootstrap comparison is left to the end, or to --merge: it is not free at scale)
+        summary = {**summarize(rows, compare=False), **meta, "wall_s": time.perf_counter() - t0}
         write_csv(run_dir / "worlds.csv", rows)
         atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary) + "\n").encode())
 

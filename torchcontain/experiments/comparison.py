@@ -1,30 +1,46 @@
 """Paired comparison of two cascades flown on the same worlds: is one's tail worse than the
-other's beyond what the sample of worlds can tell?
+other's, as far as the sample of worlds can tell?
 
-A Monte Carlo's percentile is an estimate from ``n`` worlds. When two cascades differ by less
-than the spread of that estimate (the learned cascade is the model-based one to within its
-learning error, README "Monte Carlo"), the sign of the difference of their sample percentiles is
-a coin flip. The paired bootstrap resamples the *worlds* (the same draw for both cascades, so
-their shared world-to-world variation cancels) and reads the interval of the percentile
-difference off the resamples (percentile method, 95 %).
+A Monte Carlo's percentile is an estimate from ``n`` worlds. The paired bootstrap resamples the
+*worlds* (the same draw for both cascades, so the world-to-world variation they share cancels)
+and reads the interval of the percentile difference off the resamples (percentile method,
+95 %). Because of the pairing the interval is about as wide as the per-world differences near
+the percentile, not as the spread of the worlds: a difference of micrometres that every world
+near the tail shares is resolved, and called ``worse``. The verdict is statistical, not a
+judgement of size; the difference itself says how large it is.
 """
 
 from __future__ import annotations
 
+import math
+import operator
+
 import numpy as np
 
-__all__ = ["COMPARISON_RESAMPLES", "paired_percentile_difference"]
+__all__ = ["COMPARISON_RESAMPLES", "MIN_TAIL_WORLDS", "paired_percentile_difference"]
 
 #: Bootstrap resamples of :func:`paired_percentile_difference`.
 COMPARISON_RESAMPLES = 2000
+#: A verdict needs the percentile to be at least the 10th largest of the worlds' values (the
+#: p99 of >= 901 worlds): the bootstrap of a sample maximum, or of an order statistic next to
+#: it, is inconsistent (one end of its interval sticks to the sample's).
+MIN_TAIL_WORLDS = 10
 
-# Resamples drawn at once: bounds the (block, n) index arrays at ~1e8 bytes for 1e5 worlds.
-_BLOCK = 100
+_BLOCK_ELEMENTS = 10**7  # resampled worlds held at once (~0.5 GB with percentile's copies)
 
 
-def _percentile(v: np.ndarray, q: float) -> np.ndarray:
+def _worst_first(x) -> np.ndarray:
+    # A failed flight (NaN, or any non-finite value) is the worst, +inf: as in summarize.
+    x = np.asarray(x, dtype=float)
+    return np.where(np.isfinite(x), x, np.inf)
+
+
+def _difference(a: np.ndarray, b: np.ndarray, q: float) -> np.ndarray:
     # "higher": an order statistic, as summarize's percentiles (no arithmetic on an infinity).
-    return np.percentile(v, q, axis=-1, method="higher")
+    pa = np.percentile(a, q, axis=-1, method="higher")
+    pb = np.percentile(b, q, axis=-1, method="higher")
+    with np.errstate(invalid="ignore"):
+        return pa - pb  # inf - inf: NaN, both a failed flight
 
 
 def paired_percentile_difference(
@@ -35,45 +51,53 @@ def paired_percentile_difference(
     Parameters
     ----------
     a, b : array_like, shape (n,)
-        One metric per world for two cascades, world ``k`` in entry ``k`` of both; a failed
-        flight as ``+inf`` (or NaN, read as ``+inf``: the worst).
+        One metric per world for two cascades (any unit, the same for both), world ``k`` in
+        entry ``k`` of both; a failed flight as NaN or ``+inf``, read as the worst value.
     q : float
         Percentile in (0, 100].
     resamples : int
         Bootstrap resamples (>= 100: the 2.5 % and 97.5 % points need some).
     seed : int
-        The resampling stream: the result is a function of ``(a, b, q, resamples, seed)``, so a
-        merged run's summary equals the single run's.
+        The resampling stream (``numpy.random.default_rng``): the result is a function of the
+        arguments, so a merged run's summary equals the single run's.
 
     Returns
     -------
     dict
-        ``difference`` (the sample percentiles' difference, same unit as the metric),
-        ``ci95_low``, ``ci95_high`` (paired bootstrap), ``verdict`` of ``a`` against ``b``
-        (``"worse"`` if the interval lies above 0, ``"better"`` if below, ``"indistinguishable"`` if it holds 0,
-        ``"undefined"`` where a percentile is a failed flight in both), ``max_abs_world_difference``
-        (the largest ``|a_k - b_k|`` over worlds where both are finite) and ``a_worse_fraction``
-        (the fraction of worlds with ``a_k > b_k``).
+        ``difference``: the sample percentiles' difference (the metric's unit; NaN where both
+        are a failed flight). ``ci95_low``, ``ci95_high``: its 95 % paired-bootstrap interval,
+        the 2.5 % and 97.5 % points of the resampled differences read as order statistics
+        (conservative by at most one resample; a resample in which both percentiles are a
+        failed flight is a tie, 0). ``verdict`` of ``a`` against ``b``: ``"worse"`` (the
+        interval above 0), ``"better"`` (below), ``"indistinguishable"`` (it holds 0),
+        ``"undefined"`` (``difference`` is NaN; the interval NaN) or ``"too few worlds"`` (the
+        percentile is not at least the :data:`MIN_TAIL_WORLDS`-th largest value, e.g. the p99
+        of 900 worlds or fewer; the interval NaN). ``max_abs_world_difference``: the largest ``|a_k - b_k|`` over the
+        worlds where both are finite (NaN if none). ``a_worse_fraction``: the fraction of
+        worlds with ``a_k > b_k``.
+
+    Raises
+    ------
+    ValueError
+        If ``a`` and ``b`` are not of one shape ``(n,)``, ``n >= 1``, ``q`` is outside
+        (0, 100] or ``resamples`` is not an integer >= 100.
     """
-    a = np.nan_to_num(np.asarray(a, dtype=float), nan=np.inf)
-    b = np.nan_to_num(np.asarray(b, dtype=float), nan=np.inf)
+    a, b = _worst_first(a), _worst_first(b)
     if a.ndim != 1 or a.shape != b.shape or a.size == 0:
         raise ValueError(
             f"a and b: expected equal shapes (n,) with n >= 1, got {a.shape} and {b.shape}"
         )
     if not 0.0 < q <= 100.0:
         raise ValueError(f"q: expected a percentile in (0, 100], got {q}")
-    if isinstance(resamples, bool) or not isinstance(resamples, int) or resamples < 100:
+    try:
+        resamples = operator.index(resamples)
+    except TypeError:
+        resamples = -1
+    if isinstance(resamples, bool) or resamples < 100:
         raise ValueError(f"resamples: expected an integer >= 100, got {resamples!r}")
-    with np.errstate(invalid="ignore"):  # inf - inf: undefined, NaN
-        diff = float(_percentile(a, q) - _percentile(b, q))
-        rng = np.random.default_rng(seed)
-        boot = []
-        for start in range(0, resamples, _BLOCK):
-            idx = rng.integers(0, a.size, size=(min(_BLOCK, resamples - start), a.size))
-            boot.append(_percentile(a[idx], q) - _percentile(b[idx], q))
-        boot = np.concatenate(boot)
+    n = a.size
     finite = np.isfinite(a) & np.isfinite(b)
+    diff = float(_difference(a, b, q))
     out = {
         "difference": diff,
         "ci95_low": float("nan"),
@@ -84,10 +108,18 @@ def paired_percentile_difference(
         else float("nan"),
         "a_worse_fraction": float(np.mean(a > b)),
     }
-    if np.isnan(boot).any():
+    if np.isnan(diff):
         return out
-    # Order statistics again (conservative by at most one resample; defined with infinities).
-    lo = np.percentile(boot, 2.5, method="lower")
-    hi = np.percentile(boot, 97.5, method="higher")
+    if n - math.ceil((n - 1) * q / 100.0) < MIN_TAIL_WORLDS:  # the percentile's rank from the top
+        return out | {"verdict": "too few worlds"}
+    rng = np.random.default_rng(seed)
+    block = max(1, _BLOCK_ELEMENTS // n)
+    boot = []
+    for start in range(0, resamples, block):
+        idx = rng.integers(0, n, size=(min(block, resamples - start), n))  # the same for both
+        boot.append(_difference(a[idx], b[idx], q))
+    boot = np.nan_to_num(np.concatenate(boot), nan=0.0, posinf=np.inf, neginf=-np.inf)
+    lo = float(np.percentile(boot, 2.5, method="lower"))
+    hi = float(np.percentile(boot, 97.5, method="higher"))
     verdict = "worse" if lo > 0 else "better" if hi < 0 else "indistinguishable"
-    return out | {"ci95_low": float(lo), "ci95_high": float(hi), "verdict": verdict}
+    return out | {"ci95_low": lo, "ci95_high": hi, "verdict": verdict}

@@ -118,12 +118,14 @@ def merge_rows(parts: list[list[dict]]) -> list[dict]:
     return sorted(rows, key=lambda r: int(r["world"]))
 
 
-def summarize(rows: list[dict]) -> dict:
+def summarize(rows: list[dict], compare: bool = True) -> dict:
     """Pass fractions (95 % Wilson), percentiles and maxima of every claim metric, per cascade;
-    ``comparison``: per claim metric, the learned p99 minus the model-based one with its 95 %
-    paired-bootstrap interval and verdict (the learned cascade ``worse``, ``better`` or
-    ``indistinguishable``: :func:`~torchcontain.experiments.comparison.paired_percentile_difference`);
-    ``sensitivity`` (:func:`_sensitivity`); ``failures`` by kind."""
+    with ``compare``, ``comparison``: per claim metric, the learned p99 minus the model-based one
+    with its 95 % paired-bootstrap interval and the verdict on the learned cascade (``worse``,
+    ``better``, ``indistinguishable``, ``undefined`` or ``too few worlds``:
+    :func:`~torchcontain.experiments.comparison.paired_percentile_difference`; it costs
+    ~0.1 s per claim at 1024 worlds and grows with them); ``sensitivity`` (:func:`_sensitivity`);
+    ``failures`` by kind."""
     n = len(rows)
     out: dict = {"worlds": n}
     for c in CASCADES:
@@ -148,12 +150,13 @@ def summarize(rows: list[dict]) -> dict:
             "wilson_high": hi,
         }
         out[c] = part
-    out["comparison"] = {
-        key: paired_percentile_difference(
-            [r[f"learned/{key}"] for r in rows], [r[f"model_based/{key}"] for r in rows], q=99.0
-        )
-        for key in CLAIMS
-    }
+    if compare:
+        out["comparison"] = {
+            key: paired_percentile_difference(
+                [r[f"learned/{key}"] for r in rows], [r[f"model_based/{key}"] for r in rows]
+            )
+            for key in CLAIMS
+        }
     out["sensitivity"] = _sensitivity(rows)
     out["failures"] = {
         c: {
