@@ -72,9 +72,10 @@ def paired_percentile_difference(
         interval above 0), ``"better"`` (below), ``"indistinguishable"`` (it holds 0),
         ``"undefined"`` (``difference`` is NaN; the interval NaN) or ``"too few worlds"`` (the
         percentile is not at least the :data:`MIN_TAIL_WORLDS`-th largest value, e.g. the p99
-        of 900 worlds or fewer; the interval NaN). ``max_abs_world_difference``: the largest ``|a_k - b_k|`` over the
-        worlds where both are finite (NaN if none). ``a_worse_fraction``: the fraction of
-        worlds with ``a_k > b_k``.
+        of 900 worlds or fewer; the interval NaN). ``max_abs_world_difference``: the largest
+        ``|a_k - b_k|`` over the worlds where both are finite (NaN if none).
+        ``a_worse_fraction``: the fraction of worlds with ``a_k > b_k`` (a failure of ``a``
+        alone counts).
 
     Raises
     ------
