@@ -106,8 +106,10 @@ def test_bad_input_names_the_argument():
         paired_percentile_difference(B, B, q=0)
     with pytest.raises(ValueError, match="resamples: expected an integer >= 100, got 10"):
         paired_percentile_difference(B, B, resamples=10)
-    with pytest.raises(ValueError, match="resamples: expected an integer >= 100"):
+    with pytest.raises(ValueError, match=r"resamples: expected an integer >= 100, got 150\.0$"):
         paired_percentile_difference(B, B, resamples=150.0)
+    with pytest.raises(ValueError, match="resamples: expected an integer >= 100, got True"):
+        paired_percentile_difference(B, B, resamples=True)
     assert paired_percentile_difference(B, B, resamples=np.int64(100))["verdict"] == (
         "indistinguishable"
     )

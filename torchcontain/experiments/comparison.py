@@ -17,7 +17,7 @@ import operator
 
 import numpy as np
 
-__all__ = ["COMPARISON_RESAMPLES", "MIN_TAIL_WORLDS", "paired_percentile_difference"]
+__all__ = ["COMPARISON_RESAMPLES", "MIN_TAIL_WORLDS", "paired_percentile_difference", "worst_first"]
 
 #: Bootstrap resamples of :func:`paired_percentile_difference`.
 COMPARISON_RESAMPLES = 2000
@@ -29,8 +29,8 @@ MIN_TAIL_WORLDS = 10
 _BLOCK_ELEMENTS = 10**7  # resampled worlds held at once (~0.5 GB with percentile's copies)
 
 
-def _worst_first(x) -> np.ndarray:
-    # A failed flight (NaN, or any non-finite value) is the worst, +inf: as in summarize.
+def worst_first(x) -> np.ndarray:
+    """``x`` as floats with a failed flight (NaN, or any non-finite value) the worst, ``+inf``."""
     x = np.asarray(x, dtype=float)
     return np.where(np.isfinite(x), x, np.inf)
 
@@ -83,7 +83,7 @@ def paired_percentile_difference(
         If ``a`` and ``b`` are not of one shape ``(n,)``, ``n >= 1``, ``q`` is outside
         (0, 100] or ``resamples`` is not an integer >= 100.
     """
-    a, b = _worst_first(a), _worst_first(b)
+    a, b = worst_first(a), worst_first(b)
     if a.ndim != 1 or a.shape != b.shape or a.size == 0:
         raise ValueError(
             f"a and b: expected equal shapes (n,) with n >= 1, got {a.shape} and {b.shape}"
@@ -91,11 +91,12 @@ def paired_percentile_difference(
     if not 0.0 < q <= 100.0:
         raise ValueError(f"q: expected a percentile in (0, 100], got {q}")
     try:
-        resamples = operator.index(resamples)
+        count = -1 if isinstance(resamples, bool) else operator.index(resamples)
     except TypeError:
-        resamples = -1
-    if isinstance(resamples, bool) or resamples < 100:
+        count = -1
+    if count < 100:
         raise ValueError(f"resamples: expected an integer >= 100, got {resamples!r}")
+    resamples = count
     n = a.size
     finite = np.isfinite(a) & np.isfinite(b)
     diff = float(_difference(a, b, q))

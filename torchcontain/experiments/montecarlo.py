@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from torchcontain.control.policies import LinearPolicy
-from torchcontain.experiments.comparison import paired_percentile_difference
+from torchcontain.experiments.comparison import paired_percentile_difference, worst_first
 from torchcontain.experiments.evaluation import check_team, fly, world_metrics
 from torchcontain.experiments.gains import model_based_gains
 from torchcontain.experiments.randomize import draw_worlds
@@ -136,12 +136,12 @@ def summarize(rows: list[dict], compare: bool = True) -> dict:
             ok = v < limit  # NaN (a failed flight) fails
             ok_all &= ok
             lo, hi = wilson_interval(int(ok.sum()), n)
-            worst_first = np.where(np.isfinite(v), v, np.inf)  # a failed flight is the worst
-            pct = np.percentile(worst_first, [50, 90, 99], method="higher")
+            worst = worst_first(v)
+            pct = np.percentile(worst, [50, 90, 99], method="higher")
             part[key] = {
                 "pass_fraction": float(ok.mean()), "wilson_low": lo, "wilson_high": hi,
                 "p50": float(pct[0]), "p90": float(pct[1]), "p99": float(pct[2]),
-                "max": float(worst_first.max()),
+                "max": float(worst.max()),
             }  # fmt: skip
         lo, hi = wilson_interval(int(ok_all.sum()), n)
         part["all_claims"] = {
