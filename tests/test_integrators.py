@@ -214,3 +214,35 @@ def test_newton_iterations_are_checked():
     for bad in (0, 2.0, True):
         with pytest.raises(ValueError, match="newton_iterations must be a positive int"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)
+
+
+def test_radau_newton_system_in_the_eigenbasis_of_A_inverse_equals_the_direct_solve():
+    """The simulator solves ``(I - h A (x) J) dZ = G`` as one real and one complex m-square
+    system (``RADAU_T``, ``RADAU_T_INV_A_INV``, ``RADAU_GAMMA``, ``RADAU_SIGMA``; Hairer &
+    Wanner IV.8). Against the 3m-square solve, on a J with the paper's stiff attitude
+    eigenvalue (-3e7 1/s, so h |lambda| = 1.5e5) and slow ones. Both are backward stable
+    (measured residuals 1.2e-16 direct, 2.5e-16 here, relative to |M| |dZ|); they differ by
+    1.1e-11 relative, within what the system's condition number 8.1e5 allows (cond * eps =
+    9e-11)."""
+    rng = np.random.default_rng(0)
+    m, h = 6, 5e-3
+    V = rng.standard_normal((m, m))
+    J = V @ np.diag([-3e7, -2e4, -50.0, -1.0, 0.0, 0.9]) @ np.linalg.inv(V)
+    G = rng.standard_normal((3, m))
+    A = np.array(integrators.RADAU_A)
+    M = np.eye(3 * m) - h * np.kron(A, J)
+    direct = np.linalg.solve(M, G.reshape(-1)).reshape(3, m)
+    R = np.array(integrators.RADAU_T_INV_A_INV) @ G
+    eye = np.eye(m)
+    dW0 = np.linalg.solve(integrators.RADAU_GAMMA * eye - h * J, R[0])
+    dW12 = np.linalg.solve(integrators.RADAU_SIGMA * eye - h * J, R[1] + 1j * R[2])
+    dZ = np.array(integrators.RADAU_T) @ np.stack([dW0, dW12.real, dW12.imag])
+    residual = np.abs(M @ dZ.reshape(-1) - G.reshape(-1)).max()
+    assert residual <= 2e-15 * np.abs(M).max() * np.abs(dZ).max()
+    assert np.abs(dZ - direct).max() <= 1e-10 * np.abs(direct).max()
+    # The transform itself: T^-1 A^-1 T is diag(gamma) (+) [[a, q], [-q, a]].
+    T = np.array(integrators.RADAU_T)
+    L = np.array(integrators.RADAU_T_INV_A_INV) @ T
+    s = integrators.RADAU_SIGMA
+    want = np.array([[integrators.RADAU_GAMMA, 0, 0], [0, s.real, -s.imag], [0, s.imag, s.real]])
+    np.testing.assert_allclose(L, want, rtol=0, atol=1e-13)

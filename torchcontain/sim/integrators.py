@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch.func import jacfwd, jvp, vmap
 
@@ -128,6 +129,32 @@ RADAU_A = (
     ((296.0 + 169.0 * _S6) / 1800.0, (88.0 + 7.0 * _S6) / 360.0, (-2.0 - 3.0 * _S6) / 225.0),
     ((16.0 - _S6) / 36.0, (16.0 + _S6) / 36.0, 1.0 / 9.0),
 )
+
+
+def _radau_transform():
+    """``T, T^-1 A^-1, gamma, sigma`` with ``T^-1 A^-1 T = [[gamma, 0, 0], [0, a, q], [0, -q, a]]``.
+
+    ``A^-1`` has one real eigenvalue ``gamma`` and a complex pair; ``T`` holds the real
+    eigenvector and the real and imaginary parts of a complex one. The simplified-Newton
+    system ``(I - h A (x) J) dZ = G`` is then ``(gamma I - h J) dW_0 = R_0`` and
+    ``(sigma I - h J) (dW_1 + i dW_2) = R_1 + i R_2``, ``sigma = a - i q``, with
+    ``R = (T^-1 A^-1 (x) I) G`` and ``dZ = (T (x) I) dW`` (Hairer & Wanner, Solving ODEs II,
+    Sec. IV.8): one real and one complex ``m``-square LU instead of one ``3m``-square.
+    """
+    A_inv = np.linalg.inv(np.array(RADAU_A))
+    lam, vec = np.linalg.eig(A_inv)
+    real, cplx = int(np.argmin(np.abs(lam.imag))), int(np.argmax(lam.imag))
+    T = np.stack([vec[:, real].real, vec[:, cplx].real, vec[:, cplx].imag], 1)
+    T_inv_A_inv = np.linalg.solve(T, A_inv)
+    block = T_inv_A_inv @ T
+    a, q = block[1, 1], block[1, 2]
+    expected = np.array([[lam[real].real, 0, 0], [0, a, q], [0, -q, a]])
+    assert np.abs(block - expected).max() < 1e-12, block
+    as_tuple = lambda M: tuple(map(tuple, M.tolist()))  # plain floats, like RADAU_A
+    return as_tuple(T), as_tuple(T_inv_A_inv), float(lam[real].real), complex(a, -q)
+
+
+RADAU_T, RADAU_T_INV_A_INV, RADAU_GAMMA, RADAU_SIGMA = _radau_transform()
 
 #: Names accepted by the simulator: explicit RK4, ROS2 with the full Jacobian, ROS2 as a
 #: W-method with each follower's own Jacobian block ("ros2w"), the exponential

@@ -160,10 +160,11 @@ class TeamSimulator(TeamDynamics):
         RK4 to the three nodes ``t + c_i h``; given them, every follower's own ``m = 12 + n_c``
         states form an independent system. Its stage equations ``Z = h (A (x) I) F(y + Z)``
         are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` with the
-        finite-difference Jacobian block at ``(t, y)`` (one LU of ``I - h A (x) J``, ``3m``
-        square, per follower and step). Stiffly accurate: the stiff attitude states land on
-        their quasi-steady state, with none of the order reduction of the Rosenbrock and
-        exponential-Euler schemes (D27).
+        finite-difference Jacobian block at ``(t, y)``; their ``3m``-square system with
+        ``I - h A (x) J`` is solved as one real and one complex ``m``-square LU per follower
+        and step (in the eigenbasis of ``A^-1``: ``integrators._radau_transform``). Stiffly
+        accurate: the stiff attitude states land on their quasi-steady state, with none of
+        the order reduction of the Rosenbrock and exponential-Euler schemes (D27).
 
         Eager steps check the last Newton increment: where the frozen Jacobian does not
         describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
@@ -179,22 +180,34 @@ class TeamSimulator(TeamDynamics):
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
-        A = torch.tensor(integrators.RADAU_A, dtype=x.dtype, device=x.device)
+        kw = dict(dtype=x.dtype, device=x.device)
+        A = torch.tensor(integrators.RADAU_A, **kw)
+        T = torch.tensor(integrators.RADAU_T, **kw)
+        T_inv_A_inv = torch.tensor(integrators.RADAU_T_INV_A_INV, **kw)
         exo, z, prev = [], x[:, :o2], 0.0
         for c in integrators.RADAU_C:
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        kron = torch.einsum("ij,fabw->wfiajb", A, blocks).reshape(W, n_f, 3 * m, 3 * m)
-        eye = torch.eye(3 * m, dtype=x.dtype, device=x.device)
-        lu, piv = torch.linalg.lu_factor(eye - h * kron)
+        # The Newton matrix I - h A (x) J in the eigenbasis of A^-1: a real and a complex
+        # m-square LU instead of a 3m-square one, the same iterates (integrators._radau_transform).
+        hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
+        eye = torch.eye(m, **kw)
+        lu_r, piv_r = torch.linalg.lu_factor(integrators.RADAU_GAMMA * eye - hJ)
+        lu_c, piv_c = torch.linalg.lu_factor(
+            integrators.RADAU_SIGMA * eye - hJ.to(lu_r.dtype.to_complex())
+        )
         y0 = x[:, cols].reshape(W, n_f, 1, m)
         Z = x.new_zeros(W, n_f, 3, m)
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
         for _ in range(self.newton_iterations):
             F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
             G = Z - h * torch.einsum("ij,wfjb->wfib", A, F)
-            dZ = torch.linalg.lu_solve(lu, piv, G.reshape(W, n_f, 3 * m, 1)).reshape_as(Z)
+            R = torch.einsum("ij,wfjb->wfib", T_inv_A_inv, G).unsqueeze(-1)  # (W, n_f, 3, m, 1)
+            dW0 = torch.linalg.lu_solve(lu_r, piv_r, R[:, :, 0])
+            dW12 = torch.linalg.lu_solve(lu_c, piv_c, torch.complex(R[:, :, 1], R[:, :, 2]))
+            dW = torch.stack([dW0, dW12.real, dW12.imag], 2).squeeze(-1)
+            dZ = torch.einsum("ij,wfjb->wfib", T, dW)
             Z = Z - dZ
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
