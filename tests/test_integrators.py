@@ -216,31 +216,32 @@ def test_newton_iterations_are_checked():
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)
 
 
-def test_radau_newton_system_in_the_eigenbasis_of_A_inverse_equals_the_direct_solve():
-    """The simulator solves ``(I - h A (x) J) dZ = G`` as one real and one complex m-square
-    system (``RADAU_T``, ``RADAU_T_INV_A_INV``, ``RADAU_GAMMA``, ``RADAU_SIGMA``; Hairer &
-    Wanner IV.8). Against the 3m-square solve, on a J with the paper's stiff attitude
-    eigenvalue (-3e7 1/s, so h |lambda| = 1.5e5) and slow ones. Both are backward stable
-    (measured residuals 1.2e-16 direct, 2.5e-16 here, relative to |M| |dZ|); they differ by
-    1.1e-11 relative, within what the system's condition number 8.1e5 allows (cond * eps =
-    9e-11)."""
-    rng = np.random.default_rng(0)
+def test_radau_newton_solver_equals_the_3m_square_solve():
+    """``integrators.radau_newton_solver`` (the simulator's Radau step) solves ``(I - A (x) hJ)
+    dZ = G`` in the eigenbasis of ``A^-1``. Against ``torch.linalg.solve`` of the 3m-square
+    matrix, on a batch of J with the paper's stiff attitude eigenvalue (-3e7 1/s, so
+    h |lambda| = 1.5e5) and slow ones: both backward stable in float64 (measured residuals
+    2.8e-16 direct, 5.4e-16 here, relative to |M| |dZ|) and 3.9e-10 apart relative, within
+    what the matrices' condition number, up to 1.6e8, allows (cond * u = 1.7e-8, u = 2^-53);
+    in float32 (complex64 LU) the residual is 2.1e-7, 3.5 of its unit roundoff."""
+    g = torch.Generator().manual_seed(0)
     m, h = 6, 5e-3
-    V = rng.standard_normal((m, m))
-    J = V @ np.diag([-3e7, -2e4, -50.0, -1.0, 0.0, 0.9]) @ np.linalg.inv(V)
-    G = rng.standard_normal((3, m))
-    A = np.array(integrators.RADAU_A)
-    M = np.eye(3 * m) - h * np.kron(A, J)
-    direct = np.linalg.solve(M, G.reshape(-1)).reshape(3, m)
-    R = np.array(integrators.RADAU_T_INV_A_INV) @ G
-    eye = np.eye(m)
-    dW0 = np.linalg.solve(integrators.RADAU_GAMMA * eye - h * J, R[0])
-    dW12 = np.linalg.solve(integrators.RADAU_SIGMA * eye - h * J, R[1] + 1j * R[2])
-    dZ = np.array(integrators.RADAU_T) @ np.stack([dW0, dW12.real, dW12.imag])
-    residual = np.abs(M @ dZ.reshape(-1) - G.reshape(-1)).max()
-    assert residual <= 2e-15 * np.abs(M).max() * np.abs(dZ).max()
-    assert np.abs(dZ - direct).max() <= 1e-10 * np.abs(direct).max()
-    # The transform itself: T^-1 A^-1 T is diag(gamma) (+) [[a, q], [-q, a]].
+    V = torch.randn(2, 3, m, m, generator=g, dtype=D64)
+    lam = torch.tensor([-3e7, -2e4, -50.0, -1.0, 0.0, 0.9], dtype=D64)
+    J = V @ torch.diag_embed(lam.expand(2, 3, m)) @ torch.linalg.inv(V)
+    G = torch.randn(2, 3, 3, m, generator=g, dtype=D64)
+    A = torch.tensor(integrators.RADAU_A, dtype=D64)
+    M = torch.eye(3 * m, dtype=D64) - torch.kron(A, h * J)  # stage-major, as G is laid out
+    direct = torch.linalg.solve(M, G.reshape(2, 3, 3 * m)).reshape_as(G)
+    for dtype, tol in ((D64, 2e-15), (torch.float32, 1e-6)):
+        dZ = integrators.radau_newton_solver((h * J).to(dtype))(G.to(dtype)).double()
+        assert dZ.shape == G.shape and dZ.dtype == torch.float64
+        residual = (M @ dZ.reshape(2, 3, 3 * m, 1)).squeeze(-1) - G.reshape(2, 3, 3 * m)
+        scale = M.abs().amax(dim=(-2, -1)) * dZ.abs().amax(dim=(-2, -1))
+        assert (residual.abs().amax(-1) / scale).max() <= tol, dtype
+    dZ = integrators.radau_newton_solver(h * J)(G)
+    assert ((dZ - direct).abs().max() / direct.abs().max()) <= 4e-9
+    # The transform itself: T^-1 A^-1 T is diag(gamma) (+) [[a, q], [-q, a]], sigma = a - iq.
     T = np.array(integrators.RADAU_T)
     L = np.array(integrators.RADAU_T_INV_A_INV) @ T
     s = integrators.RADAU_SIGMA

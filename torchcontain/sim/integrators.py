@@ -132,15 +132,10 @@ RADAU_A = (
 
 
 def _radau_transform():
-    """``T, T^-1 A^-1, gamma, sigma`` with ``T^-1 A^-1 T = [[gamma, 0, 0], [0, a, q], [0, -q, a]]``.
-
-    ``A^-1`` has one real eigenvalue ``gamma`` and a complex pair; ``T`` holds the real
-    eigenvector and the real and imaginary parts of a complex one. The simplified-Newton
-    system ``(I - h A (x) J) dZ = G`` is then ``(gamma I - h J) dW_0 = R_0`` and
-    ``(sigma I - h J) (dW_1 + i dW_2) = R_1 + i R_2``, ``sigma = a - i q``, with
-    ``R = (T^-1 A^-1 (x) I) G`` and ``dZ = (T (x) I) dW`` (Hairer & Wanner, Solving ODEs II,
-    Sec. IV.8): one real and one complex ``m``-square LU instead of one ``3m``-square.
-    """
+    """``T, T^-1 A^-1, gamma, sigma`` with ``T^-1 A^-1 T = [[gamma, 0, 0], [0, a, q], [0, -q, a]]``
+    and ``sigma = a - i q``: ``A^-1`` has one real eigenvalue ``gamma`` and a complex pair;
+    ``T`` holds the real eigenvector and the real and imaginary parts of a complex one
+    (used by :func:`radau_newton_solver`)."""
     A_inv = np.linalg.inv(np.array(RADAU_A))
     lam, vec = np.linalg.eig(A_inv)
     real, cplx = int(np.argmin(np.abs(lam.imag))), int(np.argmax(lam.imag))
@@ -149,12 +144,56 @@ def _radau_transform():
     block = T_inv_A_inv @ T
     a, q = block[1, 1], block[1, 2]
     expected = np.array([[lam[real].real, 0, 0], [0, a, q], [0, -q, a]])
-    assert np.abs(block - expected).max() < 1e-12, block
-    as_tuple = lambda M: tuple(map(tuple, M.tolist()))  # plain floats, like RADAU_A
+    if np.abs(block - expected).max() > 1e-12:
+        raise RuntimeError(f"Radau IIA: T^-1 A^-1 T is not block diagonal: {block}")
+
+    def as_tuple(M):  # plain floats, like RADAU_A (a traced step reads them as constants)
+        return tuple(map(tuple, M.tolist()))
+
     return as_tuple(T), as_tuple(T_inv_A_inv), float(lam[real].real), complex(a, -q)
 
 
 RADAU_T, RADAU_T_INV_A_INV, RADAU_GAMMA, RADAU_SIGMA = _radau_transform()
+
+
+def radau_newton_solver(hJ: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``G -> dZ`` solving Radau IIA's simplified-Newton system ``(I - A (x) hJ) dZ = G``.
+
+    Parameters
+    ----------
+    hJ : Tensor, shape (..., m, m)
+        The step times the Jacobian of each independent system (a batch of them).
+
+    Returns
+    -------
+    solve : callable
+        ``G (..., 3, m) -> dZ (..., 3, m)``, stage index before state index.
+
+    Notes
+    -----
+    In the eigenbasis of ``A^-1`` (Hairer & Wanner, Solving ODEs II, Sec. IV.8): with
+    ``R = (T^-1 A^-1 (x) I) G`` the system is ``(gamma I - hJ) dW_0 = R_0`` and
+    ``(sigma I - hJ) (dW_1 + i dW_2) = R_1 + i R_2``, and ``dZ = (T (x) I) dW``. One real and
+    one complex ``m``-square LU, factored here once, instead of one ``3m``-square: the same
+    iterates in exact arithmetic, ~5x fewer flops per factorisation.
+    """
+    m = hJ.shape[-1]
+    kw = dict(dtype=hJ.dtype, device=hJ.device)
+    eye = torch.eye(m, **kw)
+    T = torch.tensor(RADAU_T, **kw)
+    T_inv_A_inv = torch.tensor(RADAU_T_INV_A_INV, **kw)
+    lu_r, piv_r = torch.linalg.lu_factor(RADAU_GAMMA * eye - hJ)
+    lu_c, piv_c = torch.linalg.lu_factor(RADAU_SIGMA * eye - hJ)  # complex of hJ's precision
+
+    def solve(G: torch.Tensor) -> torch.Tensor:
+        R = torch.einsum("ij,...jb->...ib", T_inv_A_inv, G).unsqueeze(-1)  # (..., 3, m, 1)
+        dW0 = torch.linalg.lu_solve(lu_r, piv_r, R[..., 0, :, :])
+        dW12 = torch.linalg.lu_solve(lu_c, piv_c, torch.complex(R[..., 1, :, :], R[..., 2, :, :]))
+        dW = torch.stack([dW0, dW12.real, dW12.imag], -3).squeeze(-1)
+        return torch.einsum("ij,...jb->...ib", T, dW)
+
+    return solve
+
 
 #: Names accepted by the simulator: explicit RK4, ROS2 with the full Jacobian, ROS2 as a
 #: W-method with each follower's own Jacobian block ("ros2w"), the exponential

@@ -180,34 +180,19 @@ class TeamSimulator(TeamDynamics):
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
-        kw = dict(dtype=x.dtype, device=x.device)
-        A = torch.tensor(integrators.RADAU_A, **kw)
-        T = torch.tensor(integrators.RADAU_T, **kw)
-        T_inv_A_inv = torch.tensor(integrators.RADAU_T_INV_A_INV, **kw)
+        A = torch.tensor(integrators.RADAU_A, dtype=x.dtype, device=x.device)
         exo, z, prev = [], x[:, :o2], 0.0
         for c in integrators.RADAU_C:
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        # The Newton matrix I - h A (x) J in the eigenbasis of A^-1: a real and a complex
-        # m-square LU instead of a 3m-square one, the same iterates (integrators._radau_transform).
-        hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
-        eye = torch.eye(m, **kw)
-        lu_r, piv_r = torch.linalg.lu_factor(integrators.RADAU_GAMMA * eye - hJ)
-        lu_c, piv_c = torch.linalg.lu_factor(
-            integrators.RADAU_SIGMA * eye - hJ.to(lu_r.dtype.to_complex())
-        )
+        solve = integrators.radau_newton_solver(h * blocks.permute(3, 0, 1, 2))  # (W, n_f, m, m)
         y0 = x[:, cols].reshape(W, n_f, 1, m)
         Z = x.new_zeros(W, n_f, 3, m)
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
         for _ in range(self.newton_iterations):
             F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
-            G = Z - h * torch.einsum("ij,wfjb->wfib", A, F)
-            R = torch.einsum("ij,wfjb->wfib", T_inv_A_inv, G).unsqueeze(-1)  # (W, n_f, 3, m, 1)
-            dW0 = torch.linalg.lu_solve(lu_r, piv_r, R[:, :, 0])
-            dW12 = torch.linalg.lu_solve(lu_c, piv_c, torch.complex(R[:, :, 1], R[:, :, 2]))
-            dW = torch.stack([dW0, dW12.real, dW12.imag], 2).squeeze(-1)
-            dZ = torch.einsum("ij,wfjb->wfib", T, dW)
+            dZ = solve(Z - h * torch.einsum("ij,wfjb->wfib", A, F))
             Z = Z - dZ
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
