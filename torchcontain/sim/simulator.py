@@ -162,7 +162,7 @@ class TeamSimulator(TeamDynamics):
         are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` with the
         finite-difference Jacobian block at ``(t, y)``; their ``3m``-square system with
         ``I - h A (x) J`` is solved as one real and one complex ``m``-square LU per follower
-        and step (in the eigenbasis of ``A^-1``: ``integrators._radau_transform``). Stiffly
+        and step (in the eigenbasis of ``A^-1``: ``integrators.radau_newton_solver``). Stiffly
         accurate: the stiff attitude states land on their quasi-steady state, with none of
         the order reduction of the Rosenbrock and exponential-Euler schemes (D27).
 
