@@ -44,7 +44,8 @@ def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
     """Worlds 20-23 of the Monte Carlo ranges (seed 0; each its own mass, inertia, start,
     disturbance amplitude and phase, Dryden stream and sensor noise) under the model-based
     cascade of the paper's channels (configs/paper_faithful.yaml) for 0.3 s: half steps up to
-    5 deep, 246 world-steps in 182 of them on one CPU, where the whole batch would take 728.
+    2 deep, 46 world-steps in 30 of them on one CPU, where the whole batch would take 120
+    (before D29's further Newton iterations and error estimate: 5 deep, 246 in 182).
     Each world flies as it does alone to the integrator's accuracy (D32), not to the bit: the
     batched and the single evaluations round differently, and a Newton check near its
     threshold may then decide otherwise. Measured 6.5e-9 m and 3.0e-8 rad (positions, Euler
@@ -79,8 +80,8 @@ def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
     batch = flights(20, 4)
     halved = [n for depth, n in sizes if depth > 0]
     assert [n for depth, n in sizes if depth == 0] == [4] * 60  # 0.3 s of 5 ms steps
-    assert max(depth for depth, _ in sizes) >= 3 and 1 in halved  # some worlds on their own
-    assert sum(halved) < 0.5 * 4 * len(halved)  # measured 246 world-steps in 182 half steps
+    assert max(depth for depth, _ in sizes) >= 2 and 1 in halved  # some worlds on their own
+    assert sum(halved) < 0.5 * 4 * len(halved)  # measured 46 world-steps in 30 half steps
     for w in range(4):
         alone = flights(20 + w, 1)[0]
         for key in ("follower_pos", "follower_att"):
@@ -96,7 +97,8 @@ def test_radau_shortcuts_change_no_number(monkeypatch):
     of world subsets, in the stacked-stage and the stage-by-stage path. Three worlds of the
     Monte Carlo ranges (each its own vehicle, start, disturbance amplitude and phase) under
     the model-based cascade of the paper's channels for 0.05 s, with the Newton check at 1e-8
-    (the default 1e-5) so that single worlds halve on their own."""
+    and the error estimate's at 1e-6 (both 1e-5 by default) so that single worlds iterate on
+    and halve on their own."""
     import torchcontain.control.reference as reference
     import torchcontain.experiments.builders as builders
     import torchcontain.sim.team_dynamics as team_dynamics
@@ -129,7 +131,8 @@ def test_radau_shortcuts_change_no_number(monkeypatch):
         rows.clear()
         pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
         out = fly(worlds, pp, pa, cfg.control, nominal.params.b_p, 0.05, cfg.sim.dt,
-                  "radau5", n_worlds=3, strict=False)  # fmt: skip
+                  "radau5", n_worlds=3, strict=False,
+                  sim_options={"local_tol": 1e-6})  # fmt: skip
         return out, sum(rows)
 
     plant = builders.plant_controller
@@ -152,3 +155,32 @@ def test_radau_shortcuts_change_no_number(monkeypatch):
         for a, b in zip(fast, plain, strict=True):
             for key in ("follower_pos", "follower_att", "observer_error", "accel_measured"):
                 assert np.array_equal(a[key], b[key]), (stacked, key)
+
+
+@pytest.mark.slow
+def test_error_estimate_keeps_a_randomised_start_up_accurate():
+    """World 4 of the Monte Carlo ranges (seed 0) under the released policy
+    (`checkpoints/paper.pt`, learned cascade) for its first 0.6 s, the default 5 ms step
+    against 1.25 ms, at every 10 ms sample. The Newton iterations that go on instead of
+    halving (D29) converge on steps too long where the solution turns fast; RADAU5's error
+    estimate halves those. Measured with the estimate 5.9e-7 m and 6.0e-5 deg; without it
+    (``local_tol=None``) 3.8e-4 m and 3.2e-2 deg; with the convergence check alone (before
+    both) 1.1e-5 m and 8.8e-4 deg (in a batch of 16 worlds, which this world alone flies to
+    4.4e-9 m; over 1.5 s the three are 2.6e-6, 2.1e-3 and 5.8e-5 m apart from 1.25 ms)."""
+    from torchcontain.experiments.trainer import estimates_b_p_hat
+    from train.common import load_policy_checkpoint
+
+    root = Path(__file__).resolve().parents[1]
+    payload, cfg, policies = load_policy_checkpoint(root / "checkpoints" / "paper.pt", "cpu")
+    cfg = apply_overrides(cfg, [], path=CONFIGS / "montecarlo.yaml")
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    world = draw_worlds(nominal, cfg.scenario.ranges, 1, seed=0, start=4)
+    b_hat = estimates_b_p_hat(payload["estimates"], dtype=torch.float64, device="cpu")
+
+    def flight(dt, **options):
+        return fly(world, policies["position"], policies["attitude"], cfg.control, b_hat, 0.6,
+                   dt, "radau5", strict=False, sim_options=options)[0]  # fmt: skip
+
+    ref, got = flight(1.25e-3), flight(5e-3)
+    assert np.abs(got["follower_pos"] - ref["follower_pos"]).max() <= 6e-6
+    assert np.degrees(np.abs(got["follower_att"] - ref["follower_att"]).max()) <= 6e-4

@@ -214,6 +214,11 @@ def test_newton_iterations_are_checked():
     for bad in (0, 2.0, True):
         with pytest.raises(ValueError, match="newton_iterations must be a positive int"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)
+        with pytest.raises(ValueError, match="max_newton_iterations must be a positive int"):
+            TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), max_newton_iterations=bad)
+    for bad in (0.0, -1e-5, True, "1e-5"):
+        with pytest.raises(ValueError, match="local_tol must be a positive number or None"):
+            TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), local_tol=bad)
 
 
 def test_radau_newton_solver_equals_the_3m_square_solve():
@@ -234,12 +239,12 @@ def test_radau_newton_solver_equals_the_3m_square_solve():
     M = torch.eye(3 * m, dtype=D64) - torch.kron(A, h * J)  # stage-major, as G is laid out
     direct = torch.linalg.solve(M, G.reshape(2, 3, 3 * m)).reshape_as(G)
     for dtype, tol in ((D64, 2e-15), (torch.float32, 1e-6)):
-        dZ = integrators.radau_newton_solver((h * J).to(dtype))(G.to(dtype)).double()
+        dZ = integrators.radau_newton_solver((h * J).to(dtype)).solve(G.to(dtype)).double()
         assert dZ.shape == G.shape and dZ.dtype == torch.float64
         residual = (M @ dZ.reshape(2, 3, 3 * m, 1)).squeeze(-1) - G.reshape(2, 3, 3 * m)
         scale = M.abs().amax(dim=(-2, -1)) * dZ.abs().amax(dim=(-2, -1))
         assert (residual.abs().amax(-1) / scale).max() <= tol, dtype
-    dZ = integrators.radau_newton_solver(h * J)(G)
+    dZ = integrators.radau_newton_solver(h * J).solve(G)
     assert ((dZ - direct).abs().max() / direct.abs().max()) <= 4e-9
     # The transform itself: T^-1 A^-1 T is diag(gamma) (+) [[a, q], [-q, a]], sigma = a - iq.
     T = np.array(integrators.RADAU_T)
@@ -247,3 +252,39 @@ def test_radau_newton_solver_equals_the_3m_square_solve():
     s = integrators.RADAU_SIGMA
     want = np.array([[integrators.RADAU_GAMMA, 0, 0], [0, s.real, -s.imag], [0, s.imag, s.real]])
     np.testing.assert_allclose(L, want, rtol=0, atol=1e-13)
+
+
+def _radau_step_and_estimate(f, J, y0, h):
+    """One Radau IIA step of ``y' = f(y)`` (Newton on the exact Jacobian ``J``, iterated to
+    convergence) and its error estimate."""
+    solver = integrators.radau_newton_solver(h * J)
+    A = torch.tensor(integrators.RADAU_A, dtype=D64)
+    Z = torch.zeros(3, y0.shape[-1], dtype=D64)
+    for _ in range(8):
+        Z = Z - solver.solve(Z - h * A @ torch.stack([f(y0 + Z[i]) for i in range(3)]))
+    return y0 + Z[2], solver.error_estimate(h * f(y0), Z)
+
+
+def test_radau_error_estimate_has_the_embedded_order_and_filters_stiff_components():
+    """RADAU5's estimate (the simulator's halving check, D29) on ``y' = J y``, non-stiff: it
+    is the local error of an order-3 embedded solution, so it falls as ``h^4`` (measured ratio
+    15.0 from h = 0.05 to 0.025; a wrong weight in ``RADAU_E`` leaves a lower order), and it
+    bounds the step's own ``h^6`` error by far (6e3 times at h = 0.025). A stiff component
+    (``lambda h = -5e6``) counts only by its distance from its quasi-steady state: 0 on it,
+    ``-d`` (to 2.5e-6 relative, ``(9 + z) / (gamma - z)``) at a distance ``d``."""
+    J = torch.tensor([[-1.0, 2, 0, 0], [-2, -1, 0, 0], [0, 0, -0.5, 1], [0, 0, 0, -3]], dtype=D64)
+    y0 = torch.tensor([1.0, -0.5, 0.3, 2.0], dtype=D64)
+    est, true = [], []
+    for h in (0.05, 0.025):
+        y1, e = _radau_step_and_estimate(lambda y: J @ y, J, y0, h)
+        est.append(e.norm())
+        true.append((y1 - torch.linalg.matrix_exp(h * J) @ y0).norm())
+    assert 16 / 1.1 <= est[0] / est[1] <= 16 * 1.1
+    assert est[1] >= 1e3 * true[1]
+    lam, q = -1e9, 0.7
+    for d in (0.0, 1e-3):
+        y0 = torch.tensor([q + d], dtype=D64)
+        _, e = _radau_step_and_estimate(
+            lambda y: lam * (y - q), torch.tensor([[lam]], dtype=D64), y0, 5e-3
+        )
+        assert abs(e.item() + d) <= 1e-5 * d

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -154,10 +155,22 @@ def _radau_transform():
 
 
 RADAU_T, RADAU_T_INV_A_INV, RADAU_GAMMA, RADAU_SIGMA = _radau_transform()
+#: Weights of RADAU5's error estimate on the stage increments ``Z_i`` (Hairer & Wanner, Solving
+#: ODEs II, Sec. IV.8; ``radau5.f``'s ``DD1 .. DD3``, which multiply ``Z_i / h``).
+RADAU_E = (-(13.0 + 7.0 * _S6) / 3.0, (-13.0 + 7.0 * _S6) / 3.0, -1.0 / 3.0)
 
 
-def radau_newton_solver(hJ: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-    """``G -> dZ`` solving Radau IIA's simplified-Newton system ``(I - A (x) hJ) dZ = G``.
+class RadauNewtonSolver(NamedTuple):
+    """What :func:`radau_newton_solver` returns: ``solve(G) -> dZ`` and
+    ``error_estimate(hf0, Z) -> err``."""
+
+    solve: Callable[[torch.Tensor], torch.Tensor]
+    error_estimate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def radau_newton_solver(hJ: torch.Tensor) -> RadauNewtonSolver:
+    """Radau IIA's simplified-Newton system ``(I - A (x) hJ) dZ = G``, factored, and the
+    method's error estimate on the same factors.
 
     Parameters
     ----------
@@ -166,8 +179,13 @@ def radau_newton_solver(hJ: torch.Tensor) -> Callable[[torch.Tensor], torch.Tens
 
     Returns
     -------
-    solve : callable
-        ``G (..., 3, m) -> dZ (..., 3, m)``, stage index before state index.
+    RadauNewtonSolver
+        ``solve``: ``G (..., 3, m) -> dZ (..., 3, m)``, stage index before state index.
+        ``error_estimate``: ``(h f(y0) (..., m), Z (..., 3, m)) -> err (..., m)``, RADAU5's
+        estimate of the step's local error, ``(gamma I - hJ)^-1 (h f(y0) + sum_i e_i Z_i)``:
+        the difference to an embedded order-3 solution, filtered by the real factor so that
+        stiff components count only by their distance from their quasi-steady state (it tends
+        to ``-(y0 - y_qss)`` for them; Hairer & Wanner IV.8).
 
     Notes
     -----
@@ -192,7 +210,11 @@ def radau_newton_solver(hJ: torch.Tensor) -> Callable[[torch.Tensor], torch.Tens
         dW = torch.stack([dW0, dW12.real, dW12.imag], -3).squeeze(-1)
         return torch.einsum("ij,...jb->...ib", T, dW)
 
-    return solve
+    def error_estimate(hf0: torch.Tensor, Z: torch.Tensor) -> torch.Tensor:
+        r = hf0 + torch.einsum("i,...ib->...b", torch.tensor(RADAU_E, **kw), Z)
+        return torch.linalg.lu_solve(lu_r, piv_r, r.unsqueeze(-1)).squeeze(-1)
+
+    return RadauNewtonSolver(solve, error_estimate)
 
 
 #: Names accepted by the simulator: explicit RK4, ROS2 with the full Jacobian, ROS2 as a

@@ -79,8 +79,16 @@ class TeamSimulator(TeamDynamics):
         ``"radau5"``: simplified-Newton iterations per step (fixed, so that a compiled step
         has no data-dependent control flow). 3 is measured converged on the paper's flight:
         1.4e-7 deg from 4 iterations, where 2 leave 2.4e-3 deg (D27).
+    max_newton_iterations : int
+        ``"radau5"``, eager steps: the worlds whose last increment is still above
+        :attr:`RADAU_NEWTON_TOL` iterate on, each while its increment shrinks, up to this many
+        iterations in all (RADAU5's 7; ``newton_iterations`` turns it off; D29).
+    local_tol : float or None
+        ``"radau5"``, eager steps: a world whose RADAU5 error estimate exceeds this, relative
+        to ``1 + |y0| + |y1|`` per state, is halved like a world whose iteration has not
+        converged (None: no estimate, the halvings check convergence only; D29).
     max_halvings : int, optional
-        ``"radau5"``: how often a step whose Newton iteration has not converged may be halved
+        ``"radau5"``: how often a step that fails those checks may be halved
         (default :attr:`RADAU_MAX_HALVINGS`, 10). Only the worlds that need it take the half
         steps (:func:`~torchcontain.sim.state.world_subset`), but one world that leaves the
         model's accurate range (a vehicle flipping) still takes up to ``2**max_halvings``
@@ -146,8 +154,11 @@ class TeamSimulator(TeamDynamics):
         out[:, cols] = x[:, cols] + dy.reshape(W, -1)
         return out
 
-    #: Radau: a step whose last simplified-Newton increment exceeds this, relative to
-    #: ``1 + |y|`` per state, is redone as two half steps (up to :attr:`RADAU_MAX_HALVINGS`).
+    #: Radau (D29): a world whose last simplified-Newton increment exceeds this, relative to
+    #: ``1 + |y|`` per state, iterates on while the increment shrinks, up to
+    #: ``max_newton_iterations`` in all; a world whose iteration then has not converged, or whose
+    #: error estimate exceeds ``local_tol`` (relative to ``1 + |y0| + |y1|``), redoes the step
+    #: as two half steps (up to :attr:`RADAU_MAX_HALVINGS`, or ``max_halvings``).
     RADAU_NEWTON_TOL = 1e-5
     RADAU_MAX_HALVINGS = 10
 
@@ -176,28 +187,32 @@ class TeamSimulator(TeamDynamics):
         h = self.dt if h is None else h
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
-        blocks, _ = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
+        blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
-        A = torch.tensor(integrators.RADAU_A, dtype=x.dtype, device=x.device)
         exo, z, prev = [], x[:, :o2], 0.0
         for c in integrators.RADAU_C:
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        solve = integrators.radau_newton_solver(h * blocks.permute(3, 0, 1, 2))  # (W, n_f, m, m)
+        hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
+        solver = integrators.radau_newton_solver(hJ)
         y0 = x[:, cols].reshape(W, n_f, 1, m)
         Z = x.new_zeros(W, n_f, 3, m)
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
         for _ in range(self.newton_iterations):
-            F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
-            dZ = solve(Z - h * torch.einsum("ij,wfjb->wfib", A, F))
-            Z = Z - dZ
+            Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
+        check = depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling()
+        if check:
+            Z, err = self._radau_iterate_on(t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err)
+            if self.local_tol is not None:
+                hf0 = h * f0[idx].permute(2, 0, 1)  # (W, n_f, m)
+                ok = self._radau_error_ok(t, x, controller, n_c, h, solver, hf0, y0, Z, err)
+                err = torch.where(ok, err, math.inf)
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
-        if depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling():
-            err = (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax(dim=(1, 2, 3))  # (W,)
+        if check:
             redo = ~(err <= self.RADAU_NEWTON_TOL)  # also catches NaN
             if bool(redo.any()):
                 # Only the worlds that ask for it take the half steps, on their own (their
@@ -213,6 +228,70 @@ class TeamSimulator(TeamDynamics):
                     xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1)
                 out[idx] = xs
         return out
+
+    @staticmethod
+    def _radau_newton(stages, solve, y0: torch.Tensor, Z: torch.Tensor, h: float):
+        """One simplified-Newton iteration on the stage increments ``Z (W, n_f, 3, m)``:
+        ``(Z - dZ, err)``, ``err (W,)`` the largest increment relative to ``1 + |y|``."""
+        W, n_f, _, m = Z.shape
+        A = torch.tensor(integrators.RADAU_A, dtype=Z.dtype, device=Z.device)
+        F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
+        dZ = solve(Z - h * torch.einsum("ij,wfjb->wfib", A, F))
+        Z = Z - dZ
+        return Z, (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax(dim=(1, 2, 3))
+
+    def _radau_iterate_on(self, t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err):
+        """The worlds whose Newton increment is above :attr:`RADAU_NEWTON_TOL` iterate on, as
+        a subset of the batch, each while its increment shrinks, up to
+        ``max_newton_iterations`` in all: ``(Z, err)`` with their rows replaced (``err`` inf
+        where an iteration diverged). Cheaper than the half steps with fresh Jacobians, which
+        remain for the worlds that do not converge (D29)."""
+        extra = self.max_newton_iterations - self.newton_iterations
+        idx = torch.nonzero(~(err <= self.RADAU_NEWTON_TOL)).flatten()
+        if extra <= 0 or len(idx) == 0:
+            return Z, err
+        W = x.shape[0]
+        whole = len(idx) == W
+        with contextlib.nullcontext() if whole else world_subset(idx, W):
+            rows = (lambda v: v) if whole else (lambda v: v[idx])
+            stages = self._radau_stage_rates(t, rows(x), [rows(e) for e in exo], controller, n_c, h)
+            solve = (solver if whole else integrators.radau_newton_solver(hJ[idx])).solve
+            Zs, es, y0s = rows(Z), rows(err), rows(y0)
+            active = torch.ones_like(es, dtype=torch.bool)
+            for _ in range(extra):
+                Zn, en = self._radau_newton(stages, solve, y0s, Zs, h)
+                Zs = torch.where(active.view(-1, 1, 1, 1), Zn, Zs)
+                diverged = active & ~(en < es)  # or NaN
+                es = torch.where(active, torch.where(diverged, math.inf, en), es)
+                active = active & ~diverged & ~(en <= self.RADAU_NEWTON_TOL)
+                if not bool(active.any()):
+                    break
+        if whole:
+            return Zs, es
+        return Z.index_put((idx,), Zs), err.index_put((idx,), es)
+
+    def _radau_error_ok(self, t, x, controller, n_c, h, solver, hf0, y0, Z, err):
+        """``(W,)`` bool: RADAU5's error estimate within ``local_tol`` (relative to
+        ``1 + |y0| + |y1|``). Where the first estimate is not, the refined one decides
+        (``h f(y0 + est)`` for ``h f(y0)``, on those worlds as a subset): the first tends to
+        ``-(y0 - y_qss)`` on a stiff state, so it rejects every step that starts off the
+        quasi-steady state, e.g. after a sensor sample has moved the stiff attitude loop's
+        command, and its half steps would start off it again (Hairer & Wanner IV.8)."""
+        scale = 1.0 + y0[:, :, 0].abs() + (y0[:, :, 0] + Z[:, :, 2]).abs()  # (W, n_f, m)
+        est = solver.error_estimate(hf0, Z)
+        ok = (est.abs() / scale).amax(dim=(1, 2)) <= self.local_tol
+        idx = torch.nonzero(~ok & (err <= self.RADAU_NEWTON_TOL)).flatten()
+        if len(idx) == 0:
+            return ok
+        W, (n_f, m) = x.shape[0], y0.shape[1:4:2]
+        cols = self._vehicle_index(n_c, x.device).reshape(-1)
+        xs = x[idx].clone()
+        xs[:, cols] = (y0[idx, :, 0] + est[idx]).reshape(len(idx), -1)
+        with world_subset(idx, W):
+            F = self._derivative(t, xs, controller, n_c, exogenous=False)[0]
+        hf = hf0.index_put((idx,), h * F[:, cols].reshape(len(idx), n_f, m))
+        est = solver.error_estimate(hf, Z)[idx]
+        return ok.index_put((idx,), (est.abs() / scale[idx]).amax(dim=(1, 2)) <= self.local_tol)
 
     def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
         """``Y (W, n_f, 3, m) -> (W, 3, n_f m)``: the followers' own rates at the three Radau

@@ -91,6 +91,8 @@ class TeamDynamics:
         compile: bool | str = False,
         exogenous_substeps: int = 1,
         newton_iterations: int = 3,
+        max_newton_iterations: int = 7,
+        local_tol: float | None = 1e-5,
         max_halvings: int | None = None,
         links=None,
         sensors=None,
@@ -171,6 +173,16 @@ class TeamDynamics:
         self._compile = compile
         self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
+        self.max_newton_iterations = _positive_int("max_newton_iterations", max_newton_iterations)
+        if local_tol is not None and not (
+            isinstance(local_tol, (int, float))
+            and not isinstance(local_tol, bool)
+            and local_tol > 0
+        ):
+            raise ValueError(
+                f"TeamSimulator: local_tol must be a positive number or None, got {local_tol!r}"
+            )
+        self.local_tol = local_tol
         if max_halvings is not None:  # else the class's RADAU_MAX_HALVINGS
             if (
                 isinstance(max_halvings, bool)
