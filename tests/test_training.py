@@ -266,17 +266,18 @@ def test_world_policies_need_a_multiple_of_their_worlds(paper_setup):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "tol_m", "tol_deg"),
-    [("paper_faithful.pt", 2e-6, 1e-4), ("paper.pt", 5e-6, 1e-3)],
+    [("paper_faithful.pt", 2e-6, 1e-4), ("paper.pt", 5e-6, 6e-4)],
 )
 def test_radau5_cascade_flight_agrees_with_a_half_step_flight_at_every_sample(name, tol_m, tol_deg):
     """A released cascade's first 1.2 s (soft start, observer start-up, follower 1's tilt
     limit entered at 0.29 s and left at 0.96 s) under Radau IIA at the evaluation step 5 ms
-    against 2.5 ms, at every 10 ms sample. Measured, the paper's channels: 4.0e-7 m and
-    2.5e-5 deg (with the step halving of D29 at its 1e-5 check); the 2.5 ms flight is itself
-    ~20x closer to a 1.25 ms one (2.1e-8 m, 1.0e-6 deg), so the difference is the 5 ms
-    flight's error. The default's integral action: 9.4e-7 m and 1.2e-4 deg (its stiffer
-    position loop and the attitude integral). The whole 20 s flight: python -m train.bench
-    --sections accuracy (D27)."""
+    against 2.5 ms, at every 10 ms sample. Measured, the paper's channels: 3.0e-7 m and
+    1.5e-5 deg (with D29's further Newton iterations and error estimate; 4.0e-7 m and
+    2.5e-5 deg with its convergence check alone); the 2.5 ms flight is itself ~18x closer to
+    a 1.25 ms one (1.7e-8 m, 8.6e-7 deg), so the difference is the 5 ms flight's error. The
+    default's integral action: 1.5e-6 m and 6.6e-5 deg (9.4e-7 m and 1.2e-4 deg before; its
+    stiffer position loop and the attitude integral; 2.5 ms is 4.9e-8 m and 8.4e-6 deg from
+    1.25 ms). The whole 20 s flight: python -m train.bench --sections accuracy (D27)."""
     from torchcontain.workflow.checkpoint import load_checkpoint
 
     payload = load_checkpoint(CHECKPOINT.parent / name, expected_keys=tr.CHECKPOINT_KEYS)
@@ -322,9 +323,11 @@ def test_radau5_stacked_stages_equal_stage_by_stage(paper_setup):
 def test_radau5_halves_a_step_whose_newton_iteration_does_not_converge(monkeypatch):
     """Follower 9 of configs/team_16x6.yaml starts 16 m from its target and turns at its tilt
     limit within 0.3 s: the frozen-Jacobian Newton iteration of a 5 ms step does not converge
-    there. Without the halving (D29) the flight diverges (measured |Theta| ~ 6e17 deg at
-    0.45 s); with it, it agrees with a 2.5 ms flight (measured 4.3e-7 m, 4.5e-5 deg; 2.5 ms
-    against 1.25 ms: 7.9e-8 m, 7.9e-6 deg, so the difference is the 5 ms flight's error)."""
+    there. Without the halving (D29; no halving left also means no further Newton
+    iterations) the flight diverges (measured |Theta| ~ 6e17 deg at 0.45 s); with it, it agrees with a 2.5 ms flight (measured 1.4e-6 m, 1.3e-4 deg; 2.5 ms
+    against 1.25 ms: 8.3e-8 m, 8.3e-6 deg, so the difference is the 5 ms flight's error;
+    4.3e-7 m and 4.5e-5 deg with the convergence check alone, before D29's further Newton
+    iterations and error estimate, which accept some steps here that it halved)."""
     from torchcontain.experiments.gains import model_based_gains
     from torchcontain.experiments.scenarios import scenario_from_config
     from torchcontain.sim.simulator import TeamSimulator

@@ -80,13 +80,15 @@ class TeamSimulator(TeamDynamics):
         has no data-dependent control flow). 3 is measured converged on the paper's flight:
         1.4e-7 deg from 4 iterations, where 2 leave 2.4e-3 deg (D27).
     max_newton_iterations : int
-        ``"radau5"``, eager steps: the worlds whose last increment is still above
-        :attr:`RADAU_NEWTON_TOL` iterate on, each while its increment shrinks, up to this many
-        iterations in all (RADAU5's 7; ``newton_iterations`` turns it off; D29).
+        ``"radau5"``, eager steps with a halving left: the worlds whose last increment is still
+        above :attr:`RADAU_NEWTON_TOL` iterate on, each while its increment shrinks, up to this
+        many iterations in all (RADAU5's 7; a value <= ``newton_iterations`` turns it off; at
+        the last halving allowed the step is accepted as the fixed iterations leave it; D29).
     local_tol : float or None
-        ``"radau5"``, eager steps: a world whose RADAU5 error estimate exceeds this, relative
-        to ``1 + |y0| + |y1|`` per state, is halved like a world whose iteration has not
-        converged (None: no estimate, the halvings check convergence only; D29).
+        ``"radau5"``, eager steps with a halving left: a converged world whose RADAU5 error
+        estimate exceeds this, relative to ``1 + |y0| + |y1|`` per state, and then its refined
+        estimate too, is halved like a world whose iteration has not converged (None: no
+        estimate, the halvings check convergence only; D29).
     max_halvings : int, optional
         ``"radau5"``: how often a step that fails those checks may be halved
         (default :attr:`RADAU_MAX_HALVINGS`, 10). Only the worlds that need it take the half
@@ -155,7 +157,7 @@ class TeamSimulator(TeamDynamics):
         return out
 
     #: Radau (D29): a world whose last simplified-Newton increment exceeds this, relative to
-    #: ``1 + |y|`` per state, iterates on while the increment shrinks, up to
+    #: ``1 + |y0| + |Z_i|`` per state and stage, iterates on while the increment shrinks, up to
     #: ``max_newton_iterations`` in all; a world whose iteration then has not converged, or whose
     #: error estimate exceeds ``local_tol`` (relative to ``1 + |y0| + |y1|``), redoes the step
     #: as two half steps (up to :attr:`RADAU_MAX_HALVINGS`, or ``max_halvings``).
@@ -179,9 +181,11 @@ class TeamSimulator(TeamDynamics):
 
         Eager steps check the last Newton increment: where the frozen Jacobian does not
         describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
-        within it) the iteration has not converged, and the step is redone as two half steps
-        with fresh Jacobians (D29) by the worlds that need it, as a subset of the batch
-        (:func:`~torchcontain.sim.state.world_subset`). A compiled step skips the check (no
+        within it) the iteration has not converged, and those worlds iterate on while it
+        contracts (:meth:`_radau_iterate_on`). The converged steps are judged by RADAU5's error
+        estimate (:meth:`_radau_error_ok`), and a world that fails either check redoes the step
+        as two half steps with fresh Jacobians (D29), as a subset of the batch
+        (:func:`~torchcontain.sim.state.world_subset`). A compiled step skips the checks (no
         data-dependent control flow).
         """
         h = self.dt if h is None else h
@@ -203,6 +207,8 @@ class TeamSimulator(TeamDynamics):
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
         for _ in range(self.newton_iterations):
             Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
+        # The checks and what they lead to go together: at the last halving allowed (and in a
+        # compiled step) the step is accepted as the fixed iterations leave it.
         check = depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling()
         if check:
             Z, err = self._radau_iterate_on(t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err)
@@ -232,7 +238,7 @@ class TeamSimulator(TeamDynamics):
     @staticmethod
     def _radau_newton(stages, solve, y0: torch.Tensor, Z: torch.Tensor, h: float):
         """One simplified-Newton iteration on the stage increments ``Z (W, n_f, 3, m)``:
-        ``(Z - dZ, err)``, ``err (W,)`` the largest increment relative to ``1 + |y|``."""
+        ``(Z - dZ, err)``, ``err (W,)`` the largest increment relative to ``1 + |y0| + |Z_i|``."""
         W, n_f, _, m = Z.shape
         A = torch.tensor(integrators.RADAU_A, dtype=Z.dtype, device=Z.device)
         F = stages(y0 + Z).reshape(W, 3, n_f, m).transpose(1, 2)  # (W, n_f, 3, m)
