@@ -289,7 +289,7 @@ class TeamSimulator(TeamDynamics):
         idx = torch.nonzero(~ok & (err <= self.RADAU_NEWTON_TOL)).flatten()
         if len(idx) == 0:
             return ok
-        W, (n_f, m) = x.shape[0], y0.shape[1:4:2]
+        W, n_f, m = x.shape[0], Z.shape[1], Z.shape[3]
         cols = self._vehicle_index(n_c, x.device).reshape(-1)
         xs = x[idx].clone()
         xs[:, cols] = (y0[idx, :, 0] + est[idx]).reshape(len(idx), -1)
