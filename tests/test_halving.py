@@ -65,9 +65,9 @@ def test_halved_worlds_fly_as_they_fly_alone(monkeypatch):
     sizes = []
     step = TeamSimulator._radau5_step
 
-    def counted(self, t, x, controller, n_c, h=None, depth=0):
+    def counted(self, t, x, controller, n_c, h=None, depth=0, chain=None):
         sizes.append((depth, x.shape[0]))
-        return step(self, t, x, controller, n_c, h, depth)
+        return step(self, t, x, controller, n_c, h, depth, chain)
 
     monkeypatch.setattr(TeamSimulator, "_radau5_step", counted)
 
@@ -116,9 +116,9 @@ def test_radau_shortcuts_change_no_number(monkeypatch):
     sizes, rows = [], []
     step, rates = TeamSimulator._radau5_step, ObserverReference._rates
 
-    def counted(self, t, x, controller, n_c, h=None, depth=0):
+    def counted(self, t, x, controller, n_c, h=None, depth=0, chain=None):
         sizes.append(x.shape[0] if depth else 0)
-        return step(self, t, x, controller, n_c, h, depth)
+        return step(self, t, x, controller, n_c, h, depth, chain)
 
     def counted_rates(self, xi, zeta):
         rows.append(xi.shape[0])
@@ -161,26 +161,60 @@ def test_radau_shortcuts_change_no_number(monkeypatch):
 def test_error_estimate_keeps_a_randomised_start_up_accurate():
     """World 4 of the Monte Carlo ranges (seed 0) under the released policy
     (`checkpoints/paper.pt`, learned cascade) for its first 0.6 s, the default 5 ms step
-    against 1.25 ms, at every 10 ms sample. The Newton iterations that go on instead of
-    halving (D29) converge on steps too long where the solution turns fast; RADAU5's error
-    estimate halves those. Measured with the estimate 5.9e-7 m and 6.0e-5 deg; without it
-    (``local_tol=None``) 3.8e-4 m and 3.2e-2 deg; with the convergence check alone (before
-    both) 1.1e-5 m and 8.8e-4 deg (in a batch of 16 worlds, which this world alone flies to
-    4.4e-9 m; over 1.5 s the three are 2.6e-6, 2.1e-3 and 5.8e-5 m apart from 1.25 ms)."""
-    from torchcontain.experiments.trainer import estimates_b_p_hat
-    from train.common import load_policy_checkpoint
+    against 1.25 ms, at every 10 ms sample (the bench's ``startup`` section on one world). The
+    Newton iterations that go on instead of halving (D29) converge on steps too long where the
+    solution turns fast; RADAU5's error estimate halves those. Measured with the estimate
+    5.9e-7 m and 6.0e-5 deg; without it (``local_tol=None``) 3.8e-4 m and 3.2e-2 deg; with the
+    convergence check alone (before both) 1.1e-5 m and 8.8e-4 deg (in a batch of 16 worlds,
+    which this world alone flies to 4.4e-9 m; over 1.5 s the three are 2.6e-6, 2.1e-3 and
+    5.8e-5 m apart from 1.25 ms)."""
+    from torchcontain.experiments.bench import _released_cascade
+    from torchcontain.experiments.startup_accuracy import STARTUP_VARIANTS, startup_accuracy
 
     root = Path(__file__).resolve().parents[1]
-    payload, cfg, policies = load_policy_checkpoint(root / "checkpoints" / "paper.pt", "cpu")
-    cfg = apply_overrides(cfg, [], path=CONFIGS / "montecarlo.yaml")
-    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
-    world = draw_worlds(nominal, cfg.scenario.ranges, 1, seed=0, start=4)
-    b_hat = estimates_b_p_hat(payload["estimates"], dtype=torch.float64, device="cpu")
+    cfg, policies, b_hat = _released_cascade(str(root / "checkpoints" / "paper.pt"))
+    default = [v for v in STARTUP_VARIANTS if v[0] == "default"]
+    got = startup_accuracy(cfg, policies, b_hat, 1, 0.6, default, first=4)
+    assert got["reference"]["dt"] == 1.25e-3 and got["first"] == 4
+    (v,) = got["variants"]
+    assert v["dt"] == 5e-3 and v["worst_world_position"] == 4
+    assert v["position_diff_max_m"] <= 6e-6
+    assert v["attitude_diff_max_deg"] <= 6e-4
 
-    def flight(dt, **options):
-        return fly(world, policies["position"], policies["attitude"], cfg.control, b_hat, 0.6,
-                   dt, "radau5", strict=False, sim_options=options)[0]  # fmt: skip
 
-    ref, got = flight(1.25e-3), flight(5e-3)
-    assert np.abs(got["follower_pos"] - ref["follower_pos"]).max() <= 6e-6
-    assert np.degrees(np.abs(got["follower_att"] - ref["follower_att"]).max()) <= 6e-4
+def test_halving_stops_where_the_error_estimate_stops_falling(monkeypatch):
+    """Two randomised worlds behind a 20 ms rotor lag with w^2 <= 2x hover, model-based
+    cascade of the default channels, 0.1 s: the lag adds a ringing pair near 3.9e4 rad/s
+    (period 0.16 ms, D33) that a step near 5 ms does not resolve, so the error estimate
+    rejects the first step and grows as it is halved (0.026, 0.054, 0.098 relative). Two
+    halvings that have not reduced a chain's estimate by RADAU_ESTIMATE_GAIN each stop it;
+    where it falls (the ringing resolved at 20-40 us), the chain goes on. Measured 226
+    half-step calls, 8 deep, all in the first 4 steps. Halving on (before) took every step to
+    the 10th halving, ~2^11 calls a step (0.01 s cost 91 s on one CPU)."""
+    import torchcontain.experiments.builders as builders
+
+    cfg = load_config(
+        ExperimentConfig,
+        None,
+        ["scenario.ranges.mass_scale=[0.8, 1.2]", "plant.rotor_tau=0.02", "plant.w2_max_ratio=2.0"],
+    )
+    sc = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    worlds = draw_worlds(sc, cfg.scenario.ranges, 2, seed=0)
+    K = model_based_gains(sc, cfg.learner)
+    sim = builders.make_simulator(worlds, cfg.sim.dt, cfg.sim.integrator)
+    cascade = builders.make_cascade(
+        sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]), cfg.control, sc.params.b_p
+    )
+    ctrl = builders.plant_controller(worlds, cascade)
+    depths = []
+    step = TeamSimulator._radau5_step
+
+    def counted(self, t, x, controller, n_c, h=None, depth=0, chain=None):
+        depths.append(depth)
+        return step(self, t, x, controller, n_c, h, depth, chain)
+
+    monkeypatch.setattr(TeamSimulator, "_radau5_step", counted)
+    traj = sim.rollout(builders.initial_state(sim, worlds, ctrl, n_worlds=2), ctrl, 0.1)
+    assert bool(torch.isfinite(traj.followers).all())
+    assert depths.count(0) == 20
+    assert len(depths) - 20 <= 460 and max(depths) < TeamSimulator.RADAU_MAX_HALVINGS

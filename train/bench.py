@@ -83,6 +83,19 @@ def _format(report: dict) -> str:
                 f"{v['attitude_diff_max_deg']:.2e} deg ({v['attitude_diff_max_deg_after_3s']:.2e}), "
                 f"attitude claim {v['attitude_error_max_deg_after_3s']:.4f} deg"
             )
+    st = report.get("startup")
+    if st:
+        lines.append(
+            f"startup: Monte Carlo worlds 0-{st['worlds'] - 1}, first {st['duration_s']:g} s, "
+            f"against radau5 at {st['reference']['dt']:g} s:"
+        )
+        for v in st["variants"]:
+            lines.append(
+                f"  {v['name']:28} dt {v['dt']:g}: position diff {v['position_diff_max_m']:.2e} m "
+                f"(world {v['worst_world_position']}), attitude diff "
+                f"{v['attitude_diff_max_deg']:.2e} deg (world {v['worst_world_attitude']}), "
+                f"wall {v['wall_s']:.1f} s"
+            )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
     return "\n".join(lines)

@@ -24,6 +24,10 @@ new ones to :data:`SECTIONS`):
 * ``roofline``   -- FLOPs and bytes per vehicle-step against the measured peak of simple
   fused elementwise kernels on this machine: ``roofline``.
 
+Opt-in sections (by name in ``--sections``): ``accuracy`` (the paper's 20 s flight per
+integrator against a quarter step, D27), ``startup`` (Radau's halving checks on randomised
+start-ups, D29) and ``env`` (the Gymnasium environment's steps/s).
+
 Timings are the best of a few repeats (the machine may be shared); the CPU thread count
 of every record is stored with it.
 """
@@ -684,6 +688,18 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     return {"accuracy": out}
 
 
+def bench_startup(cfg: BenchConfig, report: dict) -> dict:
+    """Radau's halving checks on randomised start-ups: Monte Carlo worlds 0-15, the first
+    1.5 s (quick: worlds 0-3, 0.3 s), against a quarter step
+    (:func:`~torchcontain.experiments.startup_accuracy.startup_accuracy`; D29). ~3 min on one
+    CPU core; ``python -m train.bench --sections startup``."""
+    from torchcontain.experiments.startup_accuracy import startup_accuracy
+
+    c, pol, b_hat = _released_cascade(cfg.checkpoint)
+    n, duration = (4, 0.3) if cfg.quick else (16, 1.5)
+    return {"startup": startup_accuracy(c, pol, b_hat, n_worlds=n, duration=duration)}
+
+
 def bench_env(cfg: BenchConfig, report: dict) -> dict:
     """The Gymnasium environment as an agent flies it: 8 paper worlds, the released attitude
     loop inside, 50 control periods of seeded Gaussian actions (standard deviation 0.2), for
@@ -723,7 +739,7 @@ SECTIONS = [
 
 
 #: Sections run only when asked for by name (``--sections``).
-OPT_IN_SECTIONS = {"accuracy": bench_accuracy, "env": bench_env}
+OPT_IN_SECTIONS = {"accuracy": bench_accuracy, "startup": bench_startup, "env": bench_env}
 
 
 def run(cfg: BenchConfig, log=print) -> dict:

@@ -87,8 +87,9 @@ class TeamSimulator(TeamDynamics):
     local_tol : float or None
         ``"radau5"``, eager steps with a halving left: a converged world whose RADAU5 error
         estimate exceeds this, relative to ``1 + |y0| + |y1|`` per state, and then its refined
-        estimate too, is halved like a world whose iteration has not converged (None: no
-        estimate, the halvings check convergence only; D29).
+        estimate too, is halved like a world whose iteration has not converged, unless halving
+        has stopped reducing its estimate (:attr:`RADAU_ESTIMATE_GAIN`) (None: no estimate, the
+        halvings check convergence only; D29).
     max_halvings : int, optional
         ``"radau5"``: how often a step that fails those checks may be halved
         (default :attr:`RADAU_MAX_HALVINGS`, 10). Only the worlds that need it take the half
@@ -163,9 +164,24 @@ class TeamSimulator(TeamDynamics):
     #: as two half steps (up to :attr:`RADAU_MAX_HALVINGS`, or ``max_halvings``).
     RADAU_NEWTON_TOL = 1e-5
     RADAU_MAX_HALVINGS = 10
+    #: Radau (D29): halving for the error estimate stops where it does not pay. A world's chain
+    #: of halvings starts at its first step whose iteration converged, with that step's
+    #: estimate ``e0``; ``n >= 2`` halvings on, a half step whose estimate is still above
+    #: ``e0 / RADAU_ESTIMATE_GAIN**n`` is accepted. The estimate falls as ``h**4`` (16x a
+    #: halving) where the step resolves the solution; where it does not fall, the step holds a
+    #: mode that no step near it resolves (a 20 ms rotor lag's ringing, period 0.16 ms, D33),
+    #: and halving on would cost up to ``2**10`` times as much.
+    RADAU_ESTIMATE_GAIN = 2.0
 
     def _radau5_step(
-        self, t, x: torch.Tensor, controller, n_c: int, h: float | None = None, depth: int = 0
+        self,
+        t,
+        x: torch.Tensor,
+        controller,
+        n_c: int,
+        h: float | None = None,
+        depth: int = 0,
+        chain: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Radau IIA step (order 5, stiffly accurate, L-stable) of the followers.
 
@@ -183,9 +199,12 @@ class TeamSimulator(TeamDynamics):
         describe the step (a fast manoeuvre of a stiff attitude loop, a rotor limit reached
         within it) the iteration has not converged, and those worlds iterate on while it
         contracts (:meth:`_radau_iterate_on`). The converged steps are judged by RADAU5's error
-        estimate (:meth:`_radau_error_ok`), and a world that fails either check redoes the step
+        estimate (:meth:`_radau_error`), and a world that fails either check redoes the step
         as two half steps with fresh Jacobians (D29), as a subset of the batch
-        (:func:`~torchcontain.sim.state.world_subset`). A compiled step skips the checks (no
+        (:func:`~torchcontain.sim.state.world_subset`), unless halving for the estimate does
+        not pay (:attr:`RADAU_ESTIMATE_GAIN`; ``chain``: ``(e0, d0)``, each ``(W,)``, the first
+        estimate of each world's chain of halvings, inf where none converged yet, and its
+        depth). A compiled step skips the checks (no
         data-dependent control flow).
         """
         h = self.dt if h is None else h
@@ -214,7 +233,16 @@ class TeamSimulator(TeamDynamics):
             Z, err = self._radau_iterate_on(t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err)
             if self.local_tol is not None:
                 hf0 = h * f0[idx].permute(2, 0, 1)  # (W, n_f, m)
-                ok = self._radau_error_ok(t, x, controller, n_c, h, solver, hf0, y0, Z, err)
+                est = self._radau_error(t, x, controller, n_c, h, solver, hf0, y0, Z, err)
+                est = torch.where(err <= self.RADAU_NEWTON_TOL, est, math.inf)
+                if chain is None:
+                    chain = (est, torch.full_like(est, depth))
+                else:  # a chain starts at its first converged iteration
+                    start = ~torch.isfinite(chain[0])
+                    chain = (torch.where(start, est, chain[0]), chain[1].masked_fill(start, depth))
+                n = depth - chain[1]  # halvings since the chain's first estimate
+                stalled = (n >= 2) & (est * torch.pow(self.RADAU_ESTIMATE_GAIN, n) >= chain[0])
+                ok = (est <= self.local_tol) | stalled
                 err = torch.where(ok, err, math.inf)
         out = torch.cat([exo[-1], x[:, o2:]], 1)
         out[:, cols] = (y0[:, :, 0] + Z[:, :, 2]).reshape(W, -1)
@@ -227,13 +255,23 @@ class TeamSimulator(TeamDynamics):
                 # half steps, not the batch's.
                 half = 0.5 * h
                 idx = torch.nonzero(redo).flatten()
-                whole = len(idx) == W
-                with contextlib.nullcontext() if whole else world_subset(idx, W):
-                    xs = x if whole else x[idx]
-                    xs = self._radau5_step(t, xs, controller, n_c, half, depth + 1)
-                    xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1)
+                context, rows = self._rows(idx, W)
+                with context:
+                    xs = rows(x)
+                    ch = None if chain is None else tuple(map(rows, chain))
+                    xs = self._radau5_step(t, xs, controller, n_c, half, depth + 1, ch)
+                    xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1, ch)
                 out[idx] = xs
         return out
+
+    @staticmethod
+    def _rows(idx: torch.Tensor, W: int):
+        """``(context, rows)`` for the worlds ``idx`` of a batch of ``W``: evaluate inside
+        ``context`` (a :func:`~torchcontain.sim.state.world_subset`, or nothing when ``idx`` is
+        the whole batch) on ``rows(v)``, their rows of a per-world tensor ``v``."""
+        if len(idx) == W:
+            return contextlib.nullcontext(), lambda v: v
+        return world_subset(idx, W), lambda v: v[idx]
 
     @staticmethod
     def _radau_newton(stages, solve, y0: torch.Tensor, Z: torch.Tensor, h: float):
@@ -258,8 +296,8 @@ class TeamSimulator(TeamDynamics):
             return Z, err
         W = x.shape[0]
         whole = len(idx) == W
-        with contextlib.nullcontext() if whole else world_subset(idx, W):
-            rows = (lambda v: v) if whole else (lambda v: v[idx])
+        context, rows = self._rows(idx, W)
+        with context:
             stages = self._radau_stage_rates(t, rows(x), [rows(e) for e in exo], controller, n_c, h)
             solve = (solver if whole else integrators.radau_newton_solver(hJ[idx])).solve
             Zs, es, y0s = rows(Z), rows(err), rows(y0)
@@ -276,28 +314,29 @@ class TeamSimulator(TeamDynamics):
             return Zs, es
         return Z.index_put((idx,), Zs), err.index_put((idx,), es)
 
-    def _radau_error_ok(self, t, x, controller, n_c, h, solver, hf0, y0, Z, err):
-        """``(W,)`` bool: RADAU5's error estimate within ``local_tol`` (relative to
-        ``1 + |y0| + |y1|``). Where the first estimate is not, the refined one decides
+    def _radau_error(self, t, x, controller, n_c, h, solver, hf0, y0, Z, err):
+        """``(W,)``: RADAU5's error estimate, its largest entry relative to ``1 + |y0| + |y1|``.
+        Where the first estimate exceeds ``local_tol``, the refined one is returned
         (``h f(y0 + est)`` for ``h f(y0)``, on those worlds as a subset): the first tends to
         ``-(y0 - y_qss)`` on a stiff state, so it rejects every step that starts off the
         quasi-steady state, e.g. after a sensor sample has moved the stiff attitude loop's
         command, and its half steps would start off it again (Hairer & Wanner IV.8)."""
         scale = 1.0 + y0[:, :, 0].abs() + (y0[:, :, 0] + Z[:, :, 2]).abs()  # (W, n_f, m)
         est = solver.error_estimate(hf0, Z)
-        ok = (est.abs() / scale).amax(dim=(1, 2)) <= self.local_tol
-        idx = torch.nonzero(~ok & (err <= self.RADAU_NEWTON_TOL)).flatten()
+        rel = (est.abs() / scale).amax(dim=(1, 2))
+        idx = torch.nonzero(~(rel <= self.local_tol) & (err <= self.RADAU_NEWTON_TOL)).flatten()
         if len(idx) == 0:
-            return ok
+            return rel
         W, n_f, m = x.shape[0], Z.shape[1], Z.shape[3]
         cols = self._vehicle_index(n_c, x.device).reshape(-1)
-        xs = x[idx].clone()
-        xs[:, cols] = (y0[idx, :, 0] + est[idx]).reshape(len(idx), -1)
-        with world_subset(idx, W):
+        context, rows = self._rows(idx, W)
+        xs = rows(x).clone()
+        xs[:, cols] = (rows(y0)[:, :, 0] + rows(est)).reshape(len(idx), -1)
+        with context:
             F = self._derivative(t, xs, controller, n_c, exogenous=False)[0]
         hf = hf0.index_put((idx,), h * F[:, cols].reshape(len(idx), n_f, m))
         est = solver.error_estimate(hf, Z)[idx]
-        return ok.index_put((idx,), (est.abs() / scale[idx]).amax(dim=(1, 2)) <= self.local_tol)
+        return rel.index_put((idx,), (est.abs() / scale[idx]).amax(dim=(1, 2)))
 
     def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
         """``Y (W, n_f, 3, m) -> (W, 3, n_f m)``: the followers' own rates at the three Radau
