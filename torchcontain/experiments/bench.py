@@ -691,8 +691,8 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
 def bench_startup(cfg: BenchConfig, report: dict) -> dict:
     """Radau's halving checks on randomised start-ups: Monte Carlo worlds 0-15, the first
     1.5 s (quick: worlds 0-3, 0.3 s), against a quarter step
-    (:func:`~torchcontain.experiments.startup_accuracy.startup_accuracy`; D29). ~3 min on one
-    CPU core; ``python -m train.bench --sections startup``."""
+    (:func:`~torchcontain.experiments.startup_accuracy.startup_accuracy`; D29). ~5 min on this
+    project's 2-core CPU; ``python -m train.bench --sections startup``."""
     from torchcontain.experiments.startup_accuracy import startup_accuracy
 
     c, pol, b_hat = _released_cascade(cfg.checkpoint)

@@ -1,12 +1,12 @@
 """Radau's accuracy on randomised start-ups (the bench's opt-in ``startup`` section, D29).
 
 The Monte Carlo's first seconds are where Radau halves its steps: followers up to 10 m off
-the paper's starts turn hard while the observers converge. This section flies worlds
-``0 .. n - 1`` of the default Monte Carlo ranges (``configs/montecarlo.yaml``, seed 0) under
-a checkpoint's learned cascade, once with Radau at a quarter of the checkpoint's evaluation
-step ``sim.dt`` (the reference) and once per variant of :data:`STARTUP_VARIANTS`: a step and
-the simulator options that select a halving check. It reports each variant's largest difference from the
-reference at any 10 ms sample, its worst world, and its wall time.
+the paper's starts turn hard while the observers converge. :func:`startup_accuracy` flies
+worlds of the default Monte Carlo ranges (``configs/montecarlo.yaml``, seed 0) under a
+checkpoint's learned cascade, once with Radau at a quarter of the checkpoint's evaluation
+step ``sim.dt`` (the reference) and once per variant of :data:`STARTUP_VARIANTS` (a step and
+the simulator options that select a halving check), and reports each variant's largest
+difference from the reference at any 10 ms sample, its worst world and its wall time.
 """
 
 from __future__ import annotations
@@ -42,19 +42,17 @@ def startup_accuracy(
     duration: float = 1.5,
     variants=STARTUP_VARIANTS,
     first: int = 0,
-    log=None,
 ) -> dict:
-    """Fly the first ``duration`` seconds [s] of Monte Carlo worlds ``first .. first + n_worlds
-    - 1`` (one
-    batch, learned cascade of ``policies`` with the checkpoint's config ``cfg``) under each of
-    ``variants`` (default :data:`STARTUP_VARIANTS`) and the reference (Radau at
-    ``cfg.sim.dt / 4``).
+    """Fly the first ``duration`` seconds [s] of Monte Carlo worlds ``first`` to
+    ``first + n_worlds - 1`` (one batch, the learned cascade of ``policies`` under the
+    checkpoint's config ``cfg``) under each of ``variants`` (default :data:`STARTUP_VARIANTS`)
+    and the reference (Radau at ``cfg.sim.dt / 4``).
 
     Returns
     -------
     dict
-        ``first``, ``worlds``, ``duration_s``, ``reference`` (``dt``, ``wall_s``) and ``variants``: one
-        dict each with ``name``, ``dt`` [s], ``options``, ``wall_s``,
+        ``first``, ``worlds``, ``duration_s``, ``reference`` (``dt``, ``wall_s``) and
+        ``variants``: one dict each with ``name``, ``dt`` [s], ``options``, ``wall_s``,
         ``position_diff_max_m`` [m] and ``attitude_diff_max_deg`` [deg] (largest over worlds,
         followers, axes and samples), ``worst_world_position`` and ``worst_world_attitude``
         (Monte Carlo world numbers).
@@ -98,6 +96,4 @@ def startup_accuracy(
                 "worst_world_attitude": first + int(np.nanargmax(da)),
             }
         )
-        if log is not None:
-            log(f"[bench] startup: {name} done ({wall:.0f} s)")
     return out
