@@ -86,7 +86,8 @@ def _format(report: dict) -> str:
     st = report.get("startup")
     if st:
         lines.append(
-            f"startup: Monte Carlo worlds 0-{st['worlds'] - 1}, first {st['duration_s']:g} s, "
+            f"startup: Monte Carlo worlds {st['first']}-{st['first'] + st['worlds'] - 1}, "
+            f"first {st['duration_s']:g} s, "
             f"against radau5 at {st['reference']['dt']:g} s:"
         )
         for v in st["variants"]:

@@ -167,10 +167,10 @@ class TeamSimulator(TeamDynamics):
     #: Radau (D29): halving for the error estimate stops where it does not pay. A world's chain
     #: of halvings starts at its first step whose iteration converged, with that step's
     #: estimate ``e0``; ``n >= 2`` halvings on, a half step whose iteration converged and whose
-    #: estimate is still above ``e0 / RADAU_ESTIMATE_GAIN**n`` is accepted. The estimate falls as ``h**4`` (16x a
-    #: halving) where the step resolves the solution; where it does not fall, the step holds a
-    #: mode that no step near it resolves (a 20 ms rotor lag's ringing, period 0.16 ms, D33),
-    #: and halving on would cost up to ``2**10`` times as much.
+    #: estimate is still above ``e0 / RADAU_ESTIMATE_GAIN**n`` is accepted. The estimate falls
+    #: as ``h**4`` (16x a halving) where the step resolves the solution; where it does not fall,
+    #: the step holds a mode that no step near it resolves (a 20 ms rotor lag's ringing, period
+    #: 0.16 ms, D33), and halving on would cost up to ``2**10`` times as much.
     RADAU_ESTIMATE_GAIN = 2.0
 
     def _radau5_step(
