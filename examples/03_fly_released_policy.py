@@ -6,9 +6,8 @@ python examples/03_fly_released_policy.py [--duration S] [--checkpoint PATH]
 import argparse
 from pathlib import Path
 
-from torchcontain import load_checkpoint, paper_scenario
-from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, fly, load_policies
-from torchcontain.workflow.config import saved_config
+from torchcontain import load_trained, paper_scenario
+from torchcontain.experiments import fly
 from torchcontain.workflow.metrics import position_errors
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
@@ -20,12 +19,11 @@ def main(argv=None):
     ap.add_argument("--checkpoint", default=str(CHECKPOINT))
     args = ap.parse_args(argv)
 
-    payload = load_checkpoint(args.checkpoint, expected_keys=CHECKPOINT_KEYS)  # weights_only load
-    cfg = saved_config(payload["config"])  # as the version that wrote it meant it
-    # LinearPolicy per channel, gains (n_f, 3, 9): [e; e_dot; eta], integral action (D38);
-    # (n_f, 3, 6) for checkpoints/paper_faithful.pt, the paper's own channels.
-    policies = load_policies(payload)
-    b_p_hat = estimates_b_p_hat(payload["estimates"])  # estimated from data at training time
+    # A weights_only load; the config as the version that wrote it meant it; a LinearPolicy
+    # per channel, gains (n_f, 3, 9): [e; e_dot; eta], integral action (D38), or (n_f, 3, 6)
+    # for checkpoints/paper_faithful.pt, the paper's own channels; b_p_hat estimated from
+    # data at training time.
+    cfg, policies, b_p_hat, _ = load_trained(args.checkpoint)
     traj = fly(
         paper_scenario(),
         policies["position"],

@@ -168,11 +168,11 @@ def test_error_estimate_keeps_a_randomised_start_up_accurate():
     convergence check alone (before both) 1.1e-5 m and 8.8e-4 deg (in a batch of 16 worlds,
     which this world alone flies to 4.4e-9 m; over 1.5 s the three are 2.6e-6, 2.1e-3 and
     5.8e-5 m apart from 1.25 ms)."""
-    from torchcontain.experiments.bench import _released_cascade
+    from torchcontain.experiments import load_trained
     from torchcontain.experiments.startup_accuracy import STARTUP_VARIANTS, startup_accuracy
 
     root = Path(__file__).resolve().parents[1]
-    cfg, policies, b_hat = _released_cascade(str(root / "checkpoints" / "paper.pt"))
+    cfg, policies, b_hat, _ = load_trained(root / "checkpoints" / "paper.pt")
     default = [v for v in STARTUP_VARIANTS if v[0] == "default"]
     got = startup_accuracy(cfg, policies, b_hat, 1, 0.6, default, first=4)
     assert got["reference"]["dt"] == 1.25e-3 and got["first"] == 4

@@ -83,3 +83,28 @@ def test_released_checkpoint_meets_the_papers_claims(tmp_path):
     assert math.isclose(
         on_disk["position_error_max_m_after_7s"], metrics["position_error_max_m_after_7s"]
     )
+
+
+def test_load_trained_gives_a_flight_what_it_needs_and_names_what_is_missing(tmp_path):
+    """``load_trained``: the run's config (paper_faithful.pt's read as the paper's channels,
+    as ``saved_config`` reads a file without ``integral_weight``), the policies and ``b_p_hat``
+    in the asked dtype; a checkpoint without a channel's actor or the estimate is refused by
+    name."""
+    from torchcontain import load_trained
+    from torchcontain.workflow.checkpoint import CheckpointError, save_checkpoint
+
+    cfg, policies, b_p_hat, payload = load_trained(
+        CHECKPOINTS / "paper_faithful.pt", dtype=torch.float32
+    )
+    assert cfg.learner.position.integral_weight is None and payload["counters"]["stage"] == "done"
+    assert policies["position"].K.dtype == b_p_hat.dtype == torch.float32
+    assert policies["position"].K.shape == (4, 3, 6) and b_p_hat.shape == (4,)
+    full = torch.load(CKPT, map_location="cpu", weights_only=True)
+    for broken, named in (
+        ({**full, "estimates": {}}, "estimates.b_p_hat"),
+        ({**full, "policies": {"attitude": full["policies"]["attitude"]}}, "policies.position"),
+    ):
+        path = tmp_path / f"{named}.pt"
+        save_checkpoint(path, {k: v for k, v in broken.items() if k in CHECKPOINT_KEYS})
+        with pytest.raises(CheckpointError, match=named.replace(".", r"\.")):
+            load_trained(path)

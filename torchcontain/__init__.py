@@ -19,7 +19,7 @@ from torchcontain.control.cascade import CascadeController
 from torchcontain.control.game import solve_game_are
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.scenarios import Scenario, paper_scenario
-from torchcontain.experiments.trainer import CascadeTrainer
+from torchcontain.experiments.trainer import CascadeTrainer, load_trained
 from torchcontain.irl.buffer import IntervalBuffer
 from torchcontain.irl.policy_iteration import PolicyIteration
 from torchcontain.sim.params import QuadrotorParams
@@ -39,6 +39,7 @@ __all__ = [
     "TeamSimulator",
     "load_checkpoint",
     "load_config",
+    "load_trained",
     "paper_scenario",
     "solve_game_are",
 ]

@@ -154,15 +154,11 @@ def resolve_device(device: str) -> str:
 def load_policy_checkpoint(path, device: str):
     """``(payload, cfg, policies)`` of a checkpoint (float64 policies on ``device``); a bad file
     exits with one line ``error: ...``."""
-    from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-    from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
-    from torchcontain.workflow.config import saved_config
+    from torchcontain.experiments.trainer import load_trained
+    from torchcontain.workflow.checkpoint import CheckpointError
 
     try:
-        payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
-        cfg = saved_config(payload["config"])
-        policies = load_policies(payload, dtype=torch.float64, device=device)
-        estimates_b_p_hat(payload.get("estimates"))  # fail early, with a clear message
+        cfg, policies, _, payload = load_trained(path, device=device)
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
     return payload, cfg, policies

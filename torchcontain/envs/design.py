@@ -43,14 +43,11 @@ def env_design(
     ``scenario.ranges`` (as ``train.montecarlo`` does)."""
     from torchcontain.experiments.evaluation import check_team
     from torchcontain.experiments.gains import model_based_gains
-    from torchcontain.experiments.trainer import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-    from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import ExperimentConfig, apply_overrides, saved_config
+    from torchcontain.experiments.trainer import load_trained
+    from torchcontain.workflow.config import ExperimentConfig, apply_overrides
 
-    payload = None
-    if checkpoint is not None:
-        payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
-    base = saved_config(payload["config"]) if payload else ExperimentConfig()
+    trained = None if checkpoint is None else load_trained(checkpoint, device=device)
+    base = trained.config if trained else ExperimentConfig()
     path = None
     if isinstance(config, ExperimentConfig):
         base = config  # an explicit config replaces the checkpoint's
@@ -58,11 +55,9 @@ def env_design(
         path = config  # a file is applied over it
     cfg = apply_overrides(base, [*overrides, f"sim.device={device}"], path=path)
     nominal = scenario_from_config(cfg.scenario, device=device, plant=cfg.plant)
-    if payload is not None:
-        policies = load_policies(payload, device=device)
-        check_team(policies, nominal)
-        attitude = policies["attitude"]
-        b_hat = estimates_b_p_hat(payload.get("estimates"), device=device)
+    if trained is not None:
+        check_team(trained.policies, nominal)
+        attitude, b_hat = trained.policies["attitude"], trained.b_p_hat
         inner = "learned"
     else:
         attitude = LinearPolicy(model_based_gains(nominal, cfg.learner)["attitude"])

@@ -509,18 +509,6 @@ def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
 FLIGHT_DT, FLIGHT_S = 5e-3, 20.0
 
 
-def _released_cascade(checkpoint: str, dtype: torch.dtype = torch.float64, device="cpu"):
-    """``(config, policies, b_p_hat)`` of a training checkpoint, as ``train.evaluate`` loads them."""
-    from torchcontain.experiments import CHECKPOINT_KEYS, estimates_b_p_hat, load_policies
-    from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import saved_config
-
-    payload = load_checkpoint(checkpoint, map_location=device, expected_keys=CHECKPOINT_KEYS)
-    cfg = saved_config(payload["config"])
-    pol = load_policies(payload, dtype=dtype, device=device)
-    return cfg, pol, estimates_b_p_hat(payload["estimates"], dtype=dtype, device=device)
-
-
 def closed_loop_record(
     checkpoint: str,
     worlds: int,
@@ -541,13 +529,19 @@ def closed_loop_record(
     """
     import resource
 
-    from torchcontain.experiments import initial_state, make_cascade, make_simulator, paper_scenario
+    from torchcontain.experiments import (
+        initial_state,
+        load_trained,
+        make_cascade,
+        make_simulator,
+        paper_scenario,
+    )
 
     if threads:
         torch.set_num_threads(threads)
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
-    cfg, pol, b_hat = _released_cascade(checkpoint, dt_, device)
+    cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
     integrator = cfg.sim.integrator
     sc = paper_scenario(dtype=dt_, device=device)
     sim = make_simulator(sc, FLIGHT_DT, integrator, compile=(mode == "compiled"))
@@ -633,10 +627,10 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     Slow (the reference alone is 16000 Radau steps, ~10 min on one CPU core): not in the
     default sections; ``python -m train.bench --sections accuracy``.
     """
-    from torchcontain.experiments import fly, paper_scenario
+    from torchcontain.experiments import fly, load_trained, paper_scenario
     from torchcontain.experiments.evaluation import world_metrics
 
-    c, pol, b_hat = _released_cascade(cfg.checkpoint)
+    c, pol, b_hat, _ = load_trained(cfg.checkpoint)
     duration = 2.0 if cfg.quick else FLIGHT_S
     claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
 
@@ -693,9 +687,10 @@ def bench_startup(cfg: BenchConfig, report: dict) -> dict:
     1.5 s (quick: worlds 0-3, 0.3 s), against a quarter step
     (:func:`~torchcontain.experiments.startup_accuracy.startup_accuracy`; D29). ~5 min on this
     project's 2-core CPU; ``python -m train.bench --sections startup``."""
+    from torchcontain.experiments import load_trained
     from torchcontain.experiments.startup_accuracy import startup_accuracy
 
-    c, pol, b_hat = _released_cascade(cfg.checkpoint)
+    c, pol, b_hat, _ = load_trained(cfg.checkpoint)
     n, duration = (4, 0.3) if cfg.quick else (16, 1.5)
     return {"startup": startup_accuracy(c, pol, b_hat, n_worlds=n, duration=duration)}
 

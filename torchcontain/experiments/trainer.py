@@ -26,6 +26,8 @@ the metrics of :func:`evaluate_cascades` (the true ``b_p`` beside its estimate) 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from torchcontain.control.policies import CHANNEL_STATE_SIZES, LinearPolicy
@@ -48,7 +50,7 @@ from torchcontain.irl import (
 )
 from torchcontain.irl.gradient import NonFiniteLossError
 from torchcontain.irl.initial import initial_gain_from_data
-from torchcontain.workflow.config import ChannelLearnerConfig
+from torchcontain.workflow.config import ChannelLearnerConfig, ExperimentConfig
 
 
 def make_approximators(
@@ -438,3 +440,39 @@ def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) 
             "after the attitude data collection"
         )
     return torch.as_tensor(estimates["b_p_hat"], dtype=dtype, device=device)
+
+
+class TrainedCascade(NamedTuple):
+    """What :func:`load_trained` reads from a training checkpoint."""
+
+    #: The run's configuration as it meant it (:func:`~torchcontain.workflow.config.saved_config`).
+    config: ExperimentConfig
+    #: ``{"position": LinearPolicy, "attitude": LinearPolicy}``, the learned actors' gains.
+    policies: dict[str, LinearPolicy]
+    #: ``b_p_hat (n_f,)`` [m/s^2 per (rad/s)^2], the data-driven input-gain estimate.
+    b_p_hat: torch.Tensor
+    #: The whole checkpoint (its ``counters``, ``estimates``, ``policies``' values, ...).
+    payload: dict
+
+
+def load_trained(path, dtype=torch.float64, device="cpu") -> TrainedCascade:
+    """A training checkpoint's learned cascade, as ``train.evaluate`` flies it: the run's
+    configuration, the learned policies and ``b_p_hat``, in ``dtype`` on ``device``.
+
+    Raises
+    ------
+    CheckpointError
+        The file is missing, not a training checkpoint (a key of :data:`CHECKPOINT_KEYS`
+        absent), has no learned policy of a channel or no ``b_p`` estimate; the message
+        names what is missing.
+    """
+    from torchcontain.workflow.checkpoint import load_checkpoint
+    from torchcontain.workflow.config import saved_config
+
+    payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
+    return TrainedCascade(
+        saved_config(payload["config"]),
+        load_policies(payload, dtype=dtype, device=device),
+        estimates_b_p_hat(payload.get("estimates"), dtype=dtype, device=device),
+        payload,
+    )
