@@ -1,6 +1,6 @@
-"""The Ray backend of the Monte Carlo: a local instance with 2 workers gives the single-process
-rows; a missing extra or a cluster address that does not answer is a clear error before any
-flight."""
+"""The parallel backends of the Monte Carlo: 2 local worker processes and a local Ray instance
+with 2 workers give the single-process rows; bad worker counts, a missing extra or a cluster
+address that does not answer are clear errors before any flight."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchcontain.experiments.cluster import ClusterError, RayBackend
+from torchcontain.experiments.cluster import ClusterError, ProcessBackend, RayBackend
 from torchcontain.experiments.montecarlo import monte_carlo
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.config import apply_overrides
@@ -33,20 +33,30 @@ def _same(a, b) -> bool:
     return a == b
 
 
-@pytest.mark.slow
-def test_ray_workers_give_the_single_process_rows():
-    pytest.importorskip("ray")
+@pytest.fixture(scope="module")
+def single_process():
+    """4 worlds of seed 3 in chunks of 2, 0.2 s, flown in this process: ``(fly, result)``,
+    ``fly(map_chunks, progress)`` the same run through another chunk map."""
     payload, cfg, policies = load_policy_checkpoint(CKPT, "cpu")
     cfg = apply_overrides(cfg, [], path=ROOT / "configs" / "montecarlo.yaml")
     nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
-    kw = dict(seed=3, chunk=2, duration=0.2)
-    alone = monte_carlo(cfg, nominal, policies, payload["estimates"], 4, **kw)
+
+    def fly(map_chunks=None, progress=None):
+        return monte_carlo(cfg, nominal, policies, payload["estimates"], 4, seed=3, chunk=2,
+                           duration=0.2, map_chunks=map_chunks, progress=progress)  # fmt: skip
+
+    return fly, fly()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["processes", "ray"])
+def test_parallel_workers_give_the_single_process_rows(single_process, backend):
+    fly, alone = single_process
+    if backend == "ray":
+        pytest.importorskip("ray")
     seen = []
-    with RayBackend(None, num_cpus=2) as ray_backend:
-        merged = monte_carlo(
-            cfg, nominal, policies, payload["estimates"], 4, **kw,
-            map_chunks=ray_backend.map, progress=lambda done, total: seen.append(done),
-        )  # fmt: skip
+    with ProcessBackend(2) if backend == "processes" else RayBackend(None, num_cpus=2) as b:
+        merged = fly(b.map, lambda done, total: seen.append(done))
     assert seen == [2, 4]
     assert [r["world"] for r in merged.rows] == [0, 1, 2, 3]
     # The same chunks fly the same worlds with the same code: equal rows, bit for bit.
@@ -55,6 +65,26 @@ def test_ray_workers_give_the_single_process_rows():
         bad = [k for k in a if not _same(a[k], b[k])]
         assert not bad, {k: (a[k], b[k]) for k in bad}
     assert merged.worst[1] == alone.worst[1]
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
+def test_a_bad_worker_count_is_refused(workers):
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        ProcessBackend(workers)
+
+
+def test_the_script_refuses_bad_workers_before_any_flight(tmp_path):
+    from train.montecarlo import main
+
+    out = tmp_path / "mc"
+    for argv, msg in (
+        (["--workers", "0"], r"--workers: expected an integer >= 1 or 'auto', got '0'"),
+        (["--workers", "two"], r"--workers: expected an integer >= 1 or 'auto', got 'two'"),
+        (["--workers", "2", "--ray"], r"--ray and --workers: choose one"),
+    ):
+        with pytest.raises(SystemExit, match=msg):
+            main(["--checkpoint", CKPT, "--worlds", "2", "--out", str(out), *argv])
+    assert not out.exists()
 
 
 def test_an_address_that_does_not_answer_fails_before_any_flight(tmp_path):

@@ -97,6 +97,14 @@ def _format(report: dict) -> str:
                 f"{v['attitude_diff_max_deg']:.2e} deg (world {v['worst_world_attitude']}), "
                 f"wall {v['wall_s']:.1f} s"
             )
+    for r in report.get("montecarlo", []):
+        same = r.get("rows_equal_one_thread")
+        lines.append(
+            f"montecarlo {r['worlds']} worlds x 2 cascades, chunks of {r['chunk']}, "
+            f"{r['duration_s']:g} s, {r['how']} ({r['workers']} x {r['threads']} thread): "
+            f"{r['wall_s']:.1f} s, {r['flights_per_s']:.2f} flights/s"
+            + ("" if same is None else f", rows {'=' if same else '!='} the one-thread run's")
+        )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
     return "\n".join(lines)

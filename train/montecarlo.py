@@ -2,7 +2,7 @@
 
     python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
                                [--out DIR] [--seed S] [--first K] [--chunk C] [--duration S]
-                               [--device D] [--ray [ADDRESS]] [--quiet]
+                               [--device D] [--workers N|auto] [--ray [ADDRESS]] [--quiet]
     python -m train.montecarlo --merge RUN_DIR [RUN_DIR ...] [--out DIR] [--quiet]
 
 The worlds vary the checkpoint's scenario by ``scenario.ranges`` (default file
@@ -12,10 +12,11 @@ x[0, 3] with random phases); both cascades keep their nominal design. Writes ``w
 95 % Wilson intervals, percentiles, the learned p99s against the model-based ones with paired
 bootstrap intervals, failures by kind), ``figures/`` (the claim metrics' empirical CDFs and
 paired differences, the worst learned world's flight and ``worst_world.gif``) and TensorBoard
-scalars. ``--ray`` flies the chunks on a Ray cluster's workers (one task a chunk) and merges
-them: the same rows as one process. ``--merge`` joins runs of one checkpoint, config and seed
-that flew different worlds (``--first``) into one run's ``worlds.csv``, ``summary.json`` (its
-``wall_s`` the parts' sum) and CDF figures, flying nothing.
+scalars. ``--workers N`` flies N chunks at a time in local processes, ``--ray`` on a Ray
+cluster's workers (one task a chunk); either merges them into the same rows as one process.
+``--merge`` joins runs of one checkpoint, config and seed that flew different worlds
+(``--first``) into one run's ``worlds.csv``, ``summary.json`` (its ``wall_s`` the parts' sum)
+and CDF figures, flying nothing.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import time
 from pathlib import Path
 
 from torchcontain.experiments.evaluation import check_team
-from torchcontain.experiments.montecarlo import monte_carlo, summarize
+from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES, monte_carlo, summarize
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
@@ -44,8 +45,6 @@ from train.common import (
     write_animation,
 )
 
-DEFAULT_RANGES = Path(__file__).resolve().parents[1] / "configs" / "montecarlo.yaml"
-
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(
@@ -58,7 +57,7 @@ def parse_args(argv=None):
                         "flying")  # fmt: skip
     p.add_argument(
         "--config",
-        default=str(DEFAULT_RANGES),
+        default=str(MONTE_CARLO_RANGES),
         help="ranges file applied to the checkpoint's config",
     )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -76,6 +75,9 @@ def parse_args(argv=None):
         "--duration", type=float, default=None, help="flight time [s] (default sim.duration)"
     )
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
+    p.add_argument("--workers", default="1", metavar="N",
+                   help="fly the chunks side by side in N local processes of one torch thread "
+                        "each ('auto': one a CPU; default 1: this process)")  # fmt: skip
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="fly the chunks on Ray workers: a local instance (no ADDRESS), 'auto' "
                         "or HOST:PORT of a running cluster (needs the ray extra)")  # fmt: skip
@@ -177,25 +179,40 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
     if args.chunk < 1:
         sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
+    from torchcontain.experiments.cluster import ProcessBackend, RayBackend, available_cpus
+
+    if args.workers == "auto":
+        workers = available_cpus()
+    elif args.workers.isdigit() and int(args.workers) >= 1:
+        workers = int(args.workers)
+    else:
+        sys.exit(f"error: --workers: expected an integer >= 1 or 'auto', got {args.workers!r}")
     device = resolve_device(args.device) if args.device else "cpu"
-    if args.ray is not None and not device.startswith("cpu"):
-        sys.exit(f"error: --ray flies every chunk on one worker CPU; drop --device {device}")
+    for flag, on in (("--ray", args.ray is not None), (f"--workers {workers}", workers > 1)):
+        if on and not device.startswith("cpu"):
+            sys.exit(f"error: {flag} flies every chunk on one worker CPU; drop --device {device}")
+    if args.ray is not None and workers > 1:
+        sys.exit("error: --ray and --workers: choose one (Ray runs a task on each worker CPU)")
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
-    backend = None
+    backend, kind = None, "process"
     if args.ray is not None:  # connect before anything is written or flown
-        from torchcontain.experiments.cluster import RayBackend
-
-        backend = RayBackend(None if args.ray == "local" else args.ray)
+        backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
+    elif workers > 1:
+        backend, kind = (
+            ProcessBackend(min(workers, math.ceil(args.worlds / args.chunk))),
+            "processes",
+        )
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
     run_dir = make_run_dir(out.parent, out.name)
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
-    meta = {"seed": args.seed, "first": args.first, "backend": "ray" if backend else "process",
+    meta = {"seed": args.seed, "first": args.first, "backend": kind,
+            "workers": backend.workers if kind == "processes" else 1,
             "checkpoint": str(args.checkpoint)}  # fmt: skip
 
     def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished

@@ -35,6 +35,7 @@ of every record is stored with it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import platform
@@ -695,6 +696,56 @@ def bench_startup(cfg: BenchConfig, report: dict) -> dict:
     return {"startup": startup_accuracy(c, pol, b_hat, n_worlds=n, duration=duration)}
 
 
+def bench_montecarlo(cfg: BenchConfig, report: dict) -> dict:
+    """What ``train.montecarlo`` costs, flown as it flies: worlds 0-63 of the default ranges
+    (seed 0) under both cascades of the checkpoint, in chunks of 16, for 1 s (quick: 4 worlds
+    in chunks of 2, 0.2 s), once in this process on one torch thread, once on every thread,
+    and once in :class:`~torchcontain.experiments.cluster.ProcessBackend` processes of one
+    thread (one a CPU, at most one a chunk; ``--workers auto``, spawning included). Each
+    record: ``wall_s`` and ``flights_per_s``; the last two say whether their rows equal the
+    one-thread run's bit for bit (``rows_equal_one_thread``). ``python -m train.bench
+    --sections montecarlo`` (~6.5 min on this project's 2-core CPU)."""
+    from torchcontain.experiments import load_trained, scenario_from_config
+    from torchcontain.experiments.cluster import ProcessBackend, available_cpus
+    from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES, monte_carlo
+    from torchcontain.workflow.config import apply_overrides
+
+    c, pol, _, payload = load_trained(cfg.checkpoint)
+    c = apply_overrides(c, [], path=MONTE_CARLO_RANGES)
+    nominal = scenario_from_config(c.scenario, plant=c.plant)
+    n, chunk, duration = (4, 2, 0.2) if cfg.quick else (64, 16, 1.0)
+    default_threads = torch.get_num_threads()
+
+    def flight(threads, workers=1):
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        try:
+            with ProcessBackend(workers) if workers > 1 else contextlib.nullcontext() as backend:
+                res = monte_carlo(c, nominal, pol, payload["estimates"], n, chunk=chunk,
+                                  duration=duration, map_chunks=backend and backend.map)  # fmt: skip
+        finally:
+            torch.set_num_threads(default_threads)
+        wall = time.perf_counter() - t0
+        return res.rows, {"how": "processes" if workers > 1 else "serial", "threads": threads,
+                          "workers": workers, "worlds": n, "chunk": chunk,
+                          "duration_s": duration, "wall_s": wall, "flights_per_s": 2 * n / wall}  # fmt: skip
+
+    ref, one = flight(1)
+    out = [one]
+    for threads, workers in ((default_threads, 1), (1, min(available_cpus(), n // chunk))):
+        rows, rec = flight(threads, workers)
+        out.append({**rec, "rows_equal_one_thread": _same_rows(rows, ref)})
+    return {"montecarlo": out}
+
+
+def _same_rows(a: list[dict], b: list[dict]) -> bool:
+    """Monte Carlo rows equal, NaN equal to NaN."""
+    same = lambda x, y: x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))  # noqa: E731
+    return len(a) == len(b) and all(
+        r.keys() == s.keys() and all(same(r[k], s[k]) for k in r) for r, s in zip(a, b, strict=True)
+    )
+
+
 def bench_env(cfg: BenchConfig, report: dict) -> dict:
     """The Gymnasium environment as an agent flies it: 8 paper worlds, the released attitude
     loop inside, 50 control periods of seeded Gaussian actions (standard deviation 0.2), for
@@ -734,7 +785,12 @@ SECTIONS = [
 
 
 #: Sections run only when asked for by name (``--sections``).
-OPT_IN_SECTIONS = {"accuracy": bench_accuracy, "startup": bench_startup, "env": bench_env}
+OPT_IN_SECTIONS = {
+    "accuracy": bench_accuracy,
+    "startup": bench_startup,
+    "montecarlo": bench_montecarlo,
+    "env": bench_env,
+}
 
 
 def run(cfg: BenchConfig, log=print) -> dict:

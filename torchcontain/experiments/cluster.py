@@ -1,4 +1,13 @@
-"""Run a Monte Carlo's chunks on a Ray cluster (the ``ray`` extra: ``pip install -e '.[ray]'``).
+"""Run a Monte Carlo's chunks in parallel: on this machine's cores (:class:`ProcessBackend`,
+the standard library's process pool) or on a Ray cluster (:class:`RayBackend`, the ``ray``
+extra: ``pip install -e '.[ray]'``).
+
+:class:`ProcessBackend` spawns ``workers`` processes of one torch thread each and runs one
+chunk at a time in each: the eager Radau step of a Monte Carlo chunk is bound by the cost of
+its many small tensor operations, which a second torch thread barely shares out, so the cores
+are used by flying chunks side by side (``python -m train.bench --sections montecarlo``, on
+this project's 2-core CPU: worlds 0-63 for 1 s in chunks of 16, 153 s on one thread, 146 s on
+two, 83 s in two processes).
 
 :class:`RayBackend` connects to a running cluster (``address="auto"`` or ``"HOST:PORT"``) or
 starts a local instance (``address=None``), and its :meth:`~RayBackend.map` is the
@@ -10,9 +19,12 @@ the same worlds as in a single process, so the merged rows are the same.
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import socket
+from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["ClusterError", "RayBackend"]
+__all__ = ["ClusterError", "ProcessBackend", "RayBackend"]
 
 #: Seconds to wait for a cluster address to accept a connection before giving up.
 CONNECT_TIMEOUT_S = 5.0
@@ -34,6 +46,59 @@ def _probe(address: str, timeout: float) -> None:
             f"Ray address {address} does not answer within {timeout:g} s ({e}); is the "
             f"cluster up (`ray start --head`)?"
         ) from None
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+class ProcessBackend:
+    """``workers`` local processes whose :meth:`map` runs tasks side by side.
+
+    Parameters
+    ----------
+    workers : int
+        Processes (>= 1), each of one torch thread; :func:`available_cpus` uses every core.
+        Each holds one chunk's flight in memory (~1.6 GB at the Monte Carlo's default 64
+        worlds).
+
+    The processes are spawned (a forked child of a process whose torch thread pool has started
+    can deadlock) and import torchcontain once each (a few seconds). Use as a context manager:
+    the processes end on exit, and pending tasks are cancelled.
+    """
+
+    def __init__(self, workers: int):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"ProcessBackend: workers must be an integer >= 1, got {workers!r}")
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread
+        )
+
+    def map(self, fn, tasks):
+        """``fn(*task)`` for every task in the worker processes, yielded in task order."""
+        futures = [self._pool.submit(fn, *task) for task in tasks]
+        for f in futures:
+            yield f.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 class RayBackend:

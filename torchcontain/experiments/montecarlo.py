@@ -13,6 +13,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +36,9 @@ __all__ = [
 ]
 
 CASCADES = ("learned", "model_based")
+#: The default evaluation ranges (mass +-20 %, inertia +-30 %, starts in a 20 m cube,
+#: disturbance x[0, 3] with random phases), laid over a checkpoint's config.
+MONTE_CARLO_RANGES = Path(__file__).resolve().parents[2] / "configs" / "montecarlo.yaml"
 _VEHICLE_SCALES = ("mass_scale", "inertia_scale", "k_omega_scale", "arm_scale", "k_tau_scale")
 
 

@@ -12,17 +12,15 @@ difference from the reference at any 10 ms sample, its worst world and its wall 
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from torchcontain.experiments.evaluation import fly
+from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
 from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.config import apply_overrides
-
-MONTE_CARLO_RANGES = Path(__file__).resolve().parents[2] / "configs" / "montecarlo.yaml"
 
 #: (name, step as a fraction of ``sim.dt``, simulator options): D29's halving checks.
 STARTUP_VARIANTS = (
