@@ -254,8 +254,10 @@ def monte_carlo(
         ``first`` extends an earlier run or flies one world of it again).
     map_chunks : callable, optional
         ``map_chunks(fn, tasks)`` yields ``fn(*task)`` for every task in order; default
-        :func:`serial_map` (this process). :class:`~torchcontain.experiments.cluster.RayBackend`
-        runs the chunks on a Ray cluster's workers. The chunks and their seeds are the same
+        :func:`serial_map` (this process). The ``map`` of
+        :class:`~torchcontain.experiments.cluster.ProcessBackend` runs the chunks side by side
+        in local processes, :class:`~torchcontain.experiments.cluster.RayBackend`'s on a Ray
+        cluster's workers. The chunks and their seeds are the same
         either way, so the rows are too.
     """
     from torchcontain.experiments.trainer import estimates_b_p_hat
