@@ -60,18 +60,21 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     import torchcontain.experiments.montecarlo as mc
     from train.montecarlo import main
 
-    def run(name, chunk, first=0):
+    def run(name, chunk, first=0, workers=1):
         out = tmp_path / name
         s = main(["--checkpoint", CKPT, "--worlds", str(2 - first), "--chunk", str(chunk),
                   "--duration", "0.3", "--out", str(out), "--seed", "4", "--quiet",
-                  "--first", str(first)])  # fmt: skip
+                  "--first", str(first), "--workers", str(workers)])  # fmt: skip
         with open(out / "worlds.csv") as f:
             return s, list(csv.DictReader(f)), out
 
-    s2, rows2, out = run("chunk1", 1)
+    # Chunks of one world in two worker processes, then world 1 alone in this process: the
+    # same world, whichever chunk and process flew it.
+    s2, rows2, out = run("chunk1", 1, workers=2)
     s3, rows3, _ = run("chunk2", 2)
-    _, rows_first, _ = run("first1", 1, first=1)  # world 1 alone: the same world
+    _, rows_first, _ = run("first1", 1, first=1)
     assert rows_first == rows2[1:]
+    assert (s2["backend"], s2["workers"], s3["backend"]) == ("processes", 2, "serial")
     assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
     assert json.loads((out / "summary.json").read_text())["seed"] == 4
     assert (out / "figures" / "claims_ecdf.png").stat().st_size > 10_000

@@ -198,7 +198,7 @@ def main(argv=None) -> dict:
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
-    backend, kind = None, "process"
+    backend, kind = None, "serial"
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
     elif workers > 1:
