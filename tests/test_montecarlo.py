@@ -19,6 +19,20 @@ CKPT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "paper_faithful
 Z = 1.959963984540054
 
 
+def test_time_left_counts_rounds_of_chunks_flown_side_by_side():
+    from train.montecarlo import time_left
+
+    # 1024 worlds in chunks of 128 on two workers: 4 rounds of 100 s. Chunks 1 and 2 close the
+    # first round at 100 s (3 rounds left), chunk 3 the second at 200 s.
+    assert time_left(100.0, 128, 1024, 128, 2) == time_left(100.0, 256, 1024, 128, 2) == 300.0
+    assert time_left(200.0, 384, 1024, 128, 2) == 200.0
+    assert time_left(400.0, 1024, 1024, 128, 2) == 0.0
+    # One worker: the worlds left at the rate so far (equal chunks; a short last one counts
+    # as a chunk).
+    assert time_left(50.0, 128, 512, 128, 1) == 50.0 * 384 / 128
+    assert time_left(30.0, 300, 1000, 100, 1) == 30.0 * 7 / 3
+
+
 def test_wilson_interval():
     # All passed: the lower bound is n / (n + z^2); none passed: the upper is z^2 / (n + z^2).
     assert wilson_interval(10, 10)[0] == pytest.approx(10 / (10 + Z * Z), rel=1e-12)

@@ -67,7 +67,9 @@ def test_released_policies_are_the_game_are_gains_of_the_paper_plant(name):
 def test_released_checkpoint_meets_the_papers_claims(tmp_path):
     from train.evaluate import main
 
-    metrics = main(["--checkpoint", str(CKPT), "--out", str(tmp_path / "eval"), "--quiet"])
+    # Without the animation (its 20 s of frames cost ~15 s; tests/test_animation.py has it).
+    args = ["--checkpoint", str(CKPT), "--out", str(tmp_path / "eval"), "--quiet"]
+    metrics = main([*args, "--set", "log.animation=false"])
     assert metrics["position_error_max_m_after_7s"] < 0.5
     assert metrics["attitude_error_max_deg_after_3s"] < 0.2
     assert metrics["hull_distance_max_m_after_10s"] < 1e-3

@@ -150,6 +150,29 @@ def test_tag_and_value_checks(tmp_path):
             log2.scalar("train/x", 1.0, 0)
 
 
+def test_a_saved_figure_is_logged_with_the_pixels_of_its_file(tmp_path):
+    from PIL import Image
+
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.plot([0, 1], [1, 0], color="tab:red")
+    png = tmp_path / "fig.png"
+    fig.savefig(png, dpi=50)
+    plt.close(fig)
+    with RunLogger(tmp_path / "run") as log:
+        log.image("eval/fig", png, step=3)
+        (tmp_path / "not.png").write_bytes(b"GIF89a")
+        with pytest.raises(ValueError, match=r"png: expected a PNG file, got '.*not\.png'"):
+            log.image("eval/other", tmp_path / "not.png")
+        with pytest.raises(FileNotFoundError, match="missing.png"):
+            log.image("eval/other", tmp_path / "missing.png")
+        with pytest.raises(ValueError, match="tag"):
+            log.image("fig", png)
+    (event,) = _events(tmp_path / "run").Images("eval/fig")
+    with Image.open(io.BytesIO(event.encoded_image_string)) as got, Image.open(png) as want:
+        assert event.step == 3 and (event.width, event.height) == want.size == (150, 100)
+        assert np.array_equal(np.asarray(got.convert("RGB")), np.asarray(want.convert("RGB")))
+
+
 def test_disabled_logger_writes_nothing_but_checks(tmp_path):
     run = tmp_path / "quiet"
     with RunLogger(run, enabled=False) as log:

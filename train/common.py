@@ -97,13 +97,17 @@ def write_evaluation(
     ``figures/*.png`` (with ``animation``: ``figures/animation.gif`` of the learned flight too)
     and ``metrics.json`` (with ``extra`` merged in); logs ``eval/*`` scalars and the figures when
     a logger is given. Returns the metrics written."""
+    import matplotlib.pyplot as plt
+
     from torchcontain.workflow.plotting import save_figures
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(run_dir / "trajectories.npz", **ev.trajectories["learned"])
     np.savez_compressed(run_dir / "trajectories_model_based.npz", **ev.trajectories["model_based"])
-    save_figures(ev.figures, run_dir / "figures")
+    pngs = save_figures(ev.figures, run_dir / "figures")
+    for fig in ev.figures.values():  # logged from their files below: not drawn twice
+        plt.close(fig)
     if animation:
         write_animation(ev.trajectories["learned"], run_dir / "figures" / "animation.gif",
                         label="learned cascade")  # fmt: skip
@@ -129,8 +133,8 @@ def write_evaluation(
             },
             step,
         )
-        for name, fig in ev.figures.items():
-            logger.figure(f"eval/{name}", fig, step)
+        for name, png in pngs.items():
+            logger.image(f"eval/{name}", png, step)
     for key, m in (("learned", metrics), ("model_based", metrics["model_based"])):
         if "nonfinite" in m:
             print(f"warning: the {key} flight went non-finite: {m['nonfinite']}", file=sys.stderr)

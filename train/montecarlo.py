@@ -167,6 +167,17 @@ def _print_summary(summary: dict, n: int, run_dir: Path) -> None:
     print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
 
 
+def time_left(wall: float, done: int, total: int, chunk: int, workers: int) -> float:
+    """Seconds left [s] after ``wall`` seconds, when ``done`` of ``total`` worlds are flown in
+    chunks of ``chunk``, ``workers`` chunks side by side and reported in order: the chunks go in
+    rounds of ``workers``, the chunk just reported closes its round, and the rounds left take
+    as long as those so far. (Counting worlds instead takes the chunks in flight for unstarted
+    ones: 1024 worlds in chunks of 128 on two workers, 7 rounds left for 3 at the first.)"""
+    n_chunks, finished = math.ceil(total / chunk), math.ceil(done / chunk)
+    rounds, closed = math.ceil(n_chunks / workers), (finished - 1) // workers + 1
+    return wall * (rounds - closed) / closed
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.merge is not None:
@@ -225,8 +236,9 @@ def main(argv=None) -> dict:
         bar.update(done - bar.n)
         if bar.disable and not args.quiet:  # no terminal (a log file): one line a chunk
             wall = time.perf_counter() - t0
-            print(f"worlds {done}/{total} flown, {wall:.0f} s, ~{wall * (total - done) / done:.0f} s"
-                  f" left", file=sys.stderr, flush=True)  # fmt: skip
+            left = time_left(wall, done, total, args.chunk, meta["workers"])
+            print(f"worlds {done}/{total} flown, {wall:.0f} s, ~{left:.0f} s left",
+                  file=sys.stderr, flush=True)  # fmt: skip
 
     try:
         res = monte_carlo(

@@ -17,7 +17,6 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-import scipy.signal
 import torch
 
 import torchcontain.experiments.builders as builders
@@ -226,6 +225,8 @@ def common_lowpass(signals, dt: float, cutoff_hz: float) -> list[torch.Tensor]:
             f"learner.position.data_filter_hz: expected a cut-off in (0, {nyquist:g}) Hz (the "
             f"Nyquist frequency of the {dt:g} s samples), got {cutoff_hz!r}"
         )
+    import scipy.signal  # here: its import costs every process ~0.7 s, filtered or not
+
     sos = scipy.signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
     out = []
     for v in signals:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.signal
 import torch
 
 from torchcontain.sim.disturbances import Disturbance
@@ -111,6 +110,8 @@ class WindDisturbance(Disturbance):
         self.seed, self.worlds, self.sample_period = int(seed), worlds, float(sample_period)
         self._stream = None
         if kind == "dryden":
+            import scipy.signal  # here: its import costs every process ~0.7 s, calm or not
+
             self._filters = [
                 scipy.signal.cont2discrete(f, sample_period, method="zoh")[:2]
                 for f in dryden_filters(self.speed, self.altitude)
@@ -133,6 +134,8 @@ class WindDisturbance(Disturbance):
         while len(self._blocks) <= b:
             n = self._stream.get(len(self._blocks)) * math.sqrt(math.pi / self.sample_period)
             out = np.empty(n.shape)
+            import scipy.signal
+
             for c, (num, den) in enumerate(self._filters):
                 y, self._zi[c] = scipy.signal.lfilter(
                     num.ravel(), den, n[..., c].numpy(), axis=1, zi=self._zi[c]

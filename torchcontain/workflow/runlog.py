@@ -235,8 +235,28 @@ class RunLogger:
 
         self.text(tag, config_table(cfg), step)
 
+    def image(self, tag: str, png: str | Path, step: int = 0) -> None:
+        """Log a PNG file already written (a figure saved with ``savefig``) as an image.
+
+        Its pixels are logged as they are: a figure written to disk is not drawn again, which
+        for the evaluation's line plots of 20 s flights is most of the cost of logging it."""
+        self._check_tag(tag, scalar=False)
+        step = _check_step(step)
+        path = Path(png)
+        with open(path, "rb") as f:  # a missing file fails here, by its name
+            if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                raise ValueError(f"png: expected a PNG file, got {str(path)!r}")
+        if self._writer is not None:
+            import numpy as np
+            from PIL import Image
+
+            with Image.open(path) as im:
+                pixels = np.asarray(im.convert("RGB"))
+            self._writer.add_image(tag, pixels, step, dataformats="HWC")
+
     def figure(self, tag: str, figure: Any, step: int = 0, close: bool = True) -> None:
-        """Log a matplotlib figure as an image (closed afterwards unless ``close=False``)."""
+        """Log a matplotlib figure as an image (closed afterwards unless ``close=False``).
+        A figure also saved to disk is logged cheaper from its file (:meth:`image`)."""
         self._check_tag(tag, scalar=False)
         step = _check_step(step)
         if not hasattr(figure, "savefig"):
