@@ -56,6 +56,7 @@ def test_parallel_workers_give_the_single_process_rows(single_process, backend):
         pytest.importorskip("ray")
     seen = []
     with ProcessBackend(2) if backend == "processes" else RayBackend(None, num_cpus=2) as b:
+        assert b.workers == 2
         merged = fly(b.map, lambda done, total: seen.append(done))
     assert seen == [2, 4]
     assert [r["world"] for r in merged.rows] == [0, 1, 2, 3]

@@ -223,7 +223,7 @@ def main(argv=None) -> dict:
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
     meta = {"seed": args.seed, "first": args.first, "backend": kind,
-            "workers": backend.workers if kind == "processes" else 1,
+            "workers": backend.workers if backend else 1,
             "checkpoint": str(args.checkpoint)}  # fmt: skip
 
     def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished

@@ -113,7 +113,9 @@ class RayBackend:
     num_cpus : int, optional
         CPUs of a local instance (ignored when connecting to a cluster).
 
-    Use as a context manager: the connection (and a local instance) ends on exit.
+    Use as a context manager: the connection (and a local instance) ends on exit. Its
+    ``workers`` are the cluster's CPUs when connected: the tasks of one CPU each that run side
+    by side (a cluster that scales later runs more).
     """
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None):
@@ -137,6 +139,7 @@ class RayBackend:
             )
         except ConnectionError as e:
             raise ClusterError(f"Ray address {address!r}: {e}") from None
+        self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
 
     def map(self, fn, tasks):
         """``fn(*task)`` for every task on the cluster, yielded in task order."""
