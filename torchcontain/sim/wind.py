@@ -131,11 +131,11 @@ class WindDisturbance(Disturbance):
 
     def _turbulence_block(self, b: int) -> torch.Tensor:
         """Block ``b`` of the filtered turbulence, ``(P, block, n_f, 3)`` [m/s] (u, v, w)."""
+        import scipy.signal
+
         while len(self._blocks) <= b:
             n = self._stream.get(len(self._blocks)) * math.sqrt(math.pi / self.sample_period)
             out = np.empty(n.shape)
-            import scipy.signal
-
             for c, (num, den) in enumerate(self._filters):
                 y, self._zi[c] = scipy.signal.lfilter(
                     num.ravel(), den, n[..., c].numpy(), axis=1, zi=self._zi[c]
