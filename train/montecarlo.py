@@ -209,21 +209,18 @@ def main(argv=None) -> dict:
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
-    backend, kind = None, "serial"
+    backend, kind, n_chunks = None, "serial", math.ceil(args.worlds / args.chunk)
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
     elif workers > 1:
-        backend, kind = (
-            ProcessBackend(min(workers, math.ceil(args.worlds / args.chunk))),
-            "processes",
-        )
+        backend, kind = ProcessBackend(min(workers, n_chunks)), "processes"
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
     run_dir = make_run_dir(out.parent, out.name)
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
     meta = {"seed": args.seed, "first": args.first, "backend": kind,
-            "workers": backend.workers if backend else 1,
+            "workers": min(backend.workers, n_chunks) if backend else 1,  # flying at once
             "checkpoint": str(args.checkpoint)}  # fmt: skip
 
     def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished
