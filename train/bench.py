@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import torch
 
@@ -110,8 +111,8 @@ def _format(report: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m train.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="JSON file to write")
     ap.add_argument("--quick", action="store_true", help="eager only, short timings (< 30 s)")
     ap.add_argument(
@@ -140,11 +141,15 @@ def main(argv=None) -> dict:
         + " (default: all of them), or the opt-in "
         + ",".join(OPT_IN_SECTIONS),
     )
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
     if args.device in (None, "all"):
         devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
     elif args.device == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda: no CUDA device is available")
+        sys.exit("error: --device cuda: no CUDA device is available")
     else:
         devices = (args.device,)
     cfg = BenchConfig(devices=devices)

@@ -19,7 +19,7 @@ from torchcontain.experiments.lq import lq_report
 from train.common import run_main
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.lq", description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, type=Path, help="JSON file to write")
     p.add_argument("--seed", type=int, default=0, help="seed of the recorded data (default 0)")
@@ -34,7 +34,11 @@ def main(argv: list[str] | None = None) -> dict:
         default=None,
         help="subset of systems (default: all)",
     )
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
     report = lq_report(
         seed=args.seed,
         dtype=getattr(torch, args.dtype),

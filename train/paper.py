@@ -68,8 +68,9 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def main(argv=None) -> dict:
-    args = parse_args(argv)
+def config_from_args(args) -> ExperimentConfig:
+    """The configuration a run of these arguments trains: ``--config``, then ``--set``, then the
+    flags that stand for fields (``--seed``, ``--solver``, ``--device``, ``--quiet``)."""
     overrides = list(args.overrides)
     if args.seed is not None:
         overrides.append(f"learner.seed={args.seed}")
@@ -82,7 +83,12 @@ def main(argv=None) -> dict:
         overrides.append(f"sim.device={resolve_device(args.device)}")
     if args.quiet:
         overrides.append("log.quiet=true")
-    cfg = load_config(ExperimentConfig, args.config, overrides)
+    return load_config(ExperimentConfig, args.config, overrides)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    cfg = config_from_args(args)
 
     # Run directory: never overwrite a previous run silently.
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / cfg.log.name

@@ -1,0 +1,86 @@
+"""Every script command the README and docs/ show still runs as written: its arguments parse,
+the checkpoints and configs it names are in the repository, and its ``--set`` overrides name
+fields of the configuration it would fly, with values that configuration accepts.
+
+A command with a placeholder (``[...]``, ``…``, ``$VAR``) is a synopsis, not a command, and is
+not checked. Nothing is flown: this guards the documentation against renamed flags and keys.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _commands() -> list[tuple[str, str]]:
+    """``(where, command)`` for every ``python -m train.X ...`` in an inline code span (which
+    may wrap lines) or a fenced block line (``\\`` continues it) of the documentation."""
+    found: dict[str, str] = {}
+    for path in DOCS:
+        text = path.read_text()
+        spans = [(m.start(), m.group(1)) for m in re.finditer(r"```\w*\n(.*?)```", text, re.S)]
+        blank = re.sub(r"```\w*\n.*?```", lambda m: " " * len(m.group(0)), text, flags=re.S)
+        spans += [
+            (m.start(), m.group(1).replace("\n", " ")) for m in re.finditer(r"`([^`]+)`", blank)
+        ]
+        for pos, span in spans:
+            for line in span.replace("\\\n", " ").split("\n"):
+                for part in re.split(r"&&|;|\|", line.split(" # ")[0]):
+                    part = " ".join(part.split())
+                    i = part.find("python -m train.")
+                    if i >= 0:
+                        cmd = part[i:]
+                        where = f"{path.name}:{text.count(chr(10), 0, pos) + 1}"
+                        found.setdefault(cmd, where)
+    return [(w, c) for c, w in found.items()]
+
+
+COMMANDS = _commands()
+CHECKED = [(w, c) for w, c in COMMANDS if not re.search(r"\[|…|\.\.\.|\$", c)]
+
+
+def test_the_docs_show_commands():
+    # The extractor found them: 48 distinct commands at the time of writing, 40 of them checked
+    # (the rest are synopses with placeholders).
+    assert len(COMMANDS) >= 40 and len(CHECKED) >= 30
+
+
+def _option(argv: list[str], flag: str) -> str | None:
+    return argv[argv.index(flag) + 1] if flag in argv else None
+
+
+@pytest.mark.parametrize("where,command", CHECKED, ids=[w for w, _ in CHECKED])
+def test_a_documented_command_runs_as_written(where, command):
+    from torchcontain.workflow.config import apply_overrides, saved_config
+
+    _, _, module, *argv = shlex.split(command)
+    try:
+        args = importlib.import_module(module).parse_args(argv)
+    except SystemExit:
+        pytest.fail(f"{where}: `{command}`: the arguments do not parse (usage above)")
+    for flag in ("--checkpoint", "--config"):
+        value = _option(argv, flag)
+        if value and value.split("/")[0] in ("checkpoints", "configs"):
+            assert (ROOT / value).is_file(), f"{where}: `{command}`: no file {value}"
+    if module == "train.paper":  # a bad key or value raises ConfigError
+        from train.paper import config_from_args
+
+        args.config = args.config and str(ROOT / args.config)
+        config_from_args(args)
+        return
+    overrides = getattr(args, "overrides", [])
+    if not overrides:
+        return
+    import torch
+
+    ckpt = args.checkpoint if (ROOT / args.checkpoint).is_file() else "checkpoints/paper.pt"
+    payload = torch.load(ROOT / ckpt, weights_only=True, map_location="cpu")
+    config = getattr(args, "config", None)
+    apply_overrides(saved_config(payload["config"]), overrides, path=config and ROOT / config)
