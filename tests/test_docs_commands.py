@@ -84,3 +84,42 @@ def test_a_documented_command_runs_as_written(where, command):
     payload = torch.load(ROOT / ckpt, weights_only=True, map_location="cpu")
     config = getattr(args, "config", None)
     apply_overrides(saved_config(payload["config"]), overrides, path=config and ROOT / config)
+
+
+def _cited(pattern: str) -> list[tuple[str, str]]:
+    """``(where, name)`` for every match of ``pattern`` in an inline code span of the docs."""
+    found: dict[str, str] = {}
+    for path in DOCS:
+        text = path.read_text()
+        for m in re.finditer(r"`([^`]+)`", text):
+            for name in re.findall(pattern, " ".join(m.group(1).split())):
+                found.setdefault(name, f"{path.name}:{text.count(chr(10), 0, m.start()) + 1}")
+    return [(w, n) for n, w in found.items()]
+
+
+def test_the_tests_the_docs_cite_exist():
+    # A decision's doc names the test that checks it: a renamed test leaves a dangling name.
+    cited = _cited(r"tests/\w+\.py(?:::\w+)?")
+    assert len(cited) >= 20  # 27 at the time of writing
+    for where, name in cited:
+        path, _, test = name.partition("::")
+        assert (ROOT / path).is_file(), f"{where}: no file {path}"
+        if test:
+            source = (ROOT / path).read_text()
+            assert re.search(rf"def {test}\b", source), f"{where}: no test {test} in {path}"
+
+
+def test_the_library_names_the_docs_cite_exist():
+    cited = _cited(r"\btorchcontain(?:\.\w+)+")
+    assert len(cited) >= 10  # 18 at the time of writing
+    for where, name in cited:
+        parts = name.split(".")
+        for i in range(len(parts), 0, -1):  # the longest importable prefix, then attributes
+            try:
+                obj = importlib.import_module(".".join(parts[:i]))
+                break
+            except ImportError:
+                continue
+        for attr in parts[i:]:
+            assert hasattr(obj, attr), f"{where}: {name}: no {attr} in {obj!r}"
+            obj = getattr(obj, attr)
