@@ -384,7 +384,7 @@ def _position_channel() -> ChannelLearnerConfig:
     # recorded as 4 episodes of 50 intervals of 0.06 s (3 s each, flown under the behaviour
     # policy after a 1.5 s warm-up that holds the observers' start-up transient; the episodes
     # after the first from random initial errors). Exploration of 1 m/s^2 on u_p and of 4 N on
-    # Delta_p (measured, `python -m train.paper`: learned gain within 2.7e-5 of the augmented
+    # Delta_p (measured, `python -m train.paper`: learned gain within 2.6e-5 of the augmented
     # game ARE). The paper's channel [e; e_dot] (configs/paper_faithful.yaml) needs 80 intervals
     # of one episode (condition number ~9e5, gain within 3.6e-5).
     return ChannelLearnerConfig(
@@ -575,8 +575,8 @@ class ControlConfig:
     )
     limit_knee: float | None = param(
         DEFAULT_LIMIT_KNEE,
-        "the limits are C2-smooth, exact up to this fraction of each limit (null: hard "
-        "limits; the exact reference rate needs smooth ones)",
+        "the limits are C6-smooth, exact up to this fraction of each limit (null: hard "
+        "limits; the exact reference rate needs smooth ones; D6)",
         "",
     )
     attitude_reference: Literal[ATTITUDE_REFERENCES] = param(
