@@ -8,6 +8,8 @@ only to compare.
     python examples/02_learn_one_channel.py
 """
 
+import argparse
+
 import torch
 
 from torchcontain import IntervalBuffer, PolicyIteration, solve_game_are
@@ -16,6 +18,7 @@ from torchcontain.irl import LinearApproximator, PolynomialFeatures
 
 
 def main(argv=None):
+    argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args(argv)  # --help
     S = position_channel()  # A, B, D, Q, R, gamma2, alpha and a behaviour gain
     n, m, q = S.dims
     gen = torch.Generator().manual_seed(0)

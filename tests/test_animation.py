@@ -62,9 +62,15 @@ def test_script_writes_the_default_file_and_never_overwrites(tmp_path):
     assert out == tmp_path / "figures" / "animation.gif"
     assert len(_frames(out)) == 6
     before = out.read_bytes()
-    with pytest.raises(SystemExit, match="exists"):
-        animate_script.main([str(tmp_path)])
+    # Again (as after train.paper, which wrote animation.gif): the next free name.
+    assert animate_script.main([str(tmp_path), "--fps", "1"]) == out.with_name("animation-1.gif")
     assert out.read_bytes() == before
+    with pytest.raises(SystemExit, match="exists"):  # a file asked for by name is never replaced
+        animate_script.main([str(tmp_path), "--out", str(out)])
+    assert out.read_bytes() == before
+    np.savez(tmp_path / "trajectories_model_based.npz", **_flight(T=3))
+    mb = animate_script.main([str(tmp_path), "--model-based", "--fps", "1"])
+    assert mb == tmp_path / "figures" / "animation_model_based.gif"
 
 
 @pytest.mark.parametrize(

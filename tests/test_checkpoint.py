@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import stat
 import zipfile
 
 import numpy as np
@@ -404,3 +405,17 @@ def test_set_rng_state_rejects_bad_input():
     st["numpy"] = {"bit_generator": "MT19937"}
     with pytest.raises(ValueError, match="not a valid rng_state"):
         set_rng_state(st)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path, umask):
+    # mkstemp's temporary file is 0o600: renamed as it is, a run's config.json and
+    # checkpoints would be private among files that open() made shareable.
+    old = os.umask(umask)
+    try:
+        (tmp_path / "plain.txt").write_text("x")
+        ckpt.atomic_write_bytes(tmp_path / "atomic.txt", b"x")
+    finally:
+        os.umask(old)
+    mode = lambda name: stat.S_IMODE((tmp_path / name).stat().st_mode)  # noqa: E731
+    assert mode("atomic.txt") == mode("plain.txt") == 0o666 & ~umask

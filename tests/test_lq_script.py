@@ -69,3 +69,14 @@ def test_lq_script_cli_needs_out():
         [sys.executable, "-m", "train.lq"], cwd=ROOT, capture_output=True, text=True, check=False
     )
     assert proc.returncode == 2 and "--out" in proc.stderr
+
+
+@pytest.mark.parametrize("script", ["train.lq", "train.bench"])
+def test_an_existing_report_is_never_overwritten(tmp_path, script):
+    import importlib
+
+    out = tmp_path / "report.json"
+    out.write_text("{}")
+    with pytest.raises(SystemExit, match="report.json exists; choose another name"):
+        importlib.import_module(script).main(["--out", str(out)])
+    assert out.read_text() == "{}"

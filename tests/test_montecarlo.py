@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -91,6 +93,12 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     assert (s2["backend"], s2["workers"], s3["backend"]) == ("processes", 2, "serial")
     assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
     assert json.loads((out / "summary.json").read_text())["seed"] == 4
+    # --duration is the flights' sim.duration, so config.json says how long they flew (and
+    # --merge, which compares configs, refuses runs of other durations); the summary names
+    # the checkpoint by its bytes too.
+    assert json.loads((out / "config.json").read_text())["sim"]["duration"] == 0.3
+    assert s2["duration_s"] == 0.3
+    assert s2["checkpoint_sha256"] == hashlib.sha256(Path(CKPT).read_bytes()).hexdigest()
     assert (out / "figures" / "claims_ecdf.png").stat().st_size > 10_000
     assert (out / "figures" / "claims_paired.png").stat().st_size > 10_000
     # 0.3 s flights have no metric after 7 s: no p99 to compare, said so.
@@ -119,10 +127,15 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
 
     monkeypatch.setattr(mc, "_fly_chunk", stopped_at_world_1)
     capsys.readouterr()
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as stop:  # Ctrl-C: what is kept, and how to go on
         main(["--checkpoint", CKPT, "--worlds", "2", "--chunk", "1", "--duration", "0.3", "--out",
               str(tmp_path / "first0"), "--seed", "4"])  # fmt: skip
-    assert "worlds 1/2 flown" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert stop.value.code == 130 and "worlds 1/2 flown" in err
+    assert f"interrupted: 1 of 2 worlds kept in {tmp_path / 'first0'}" in err
+    assert "--first 1 --worlds 1" in err
+    # The warning of a flight too short for the claims (0.3 s: none is measured).
+    assert "warning: 0.3 s flights end before these claims are measured" in err
     with open(tmp_path / "first0" / "worlds.csv") as f:
         assert list(csv.DictReader(f)) == rows2[:1]
     assert json.loads((tmp_path / "first0" / "summary.json").read_text())["worlds"] == 1
@@ -135,6 +148,22 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
         assert merged[c] == s2[c]
     assert json.dumps(merged["comparison"]) == json.dumps(s2["comparison"])  # NaN as "NaN"
     assert (tmp_path / "merged" / "figures" / "claims_ecdf.png").is_file()
+    assert (merged["duration_s"], merged["checkpoint_sha256"]) == (0.3, s2["checkpoint_sha256"])
+    # The checkpoint is compared by content: the same bytes at another path merge, other bytes
+    # at the same path do not.
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path / "first1", moved)
+    info = json.loads((moved / "summary.json").read_text())
+    (moved / "summary.json").write_text(json.dumps({**info, "checkpoint": "/elsewhere/paper.pt"}))
+    main(["--merge", str(tmp_path / "first0"), str(moved), "--out", str(tmp_path / "m2"),
+          "--quiet"])  # fmt: skip
+    (moved / "summary.json").write_text(json.dumps({**info, "checkpoint_sha256": "0" * 64}))
+    with pytest.raises(SystemExit, match="has checkpoint_sha256 '0000"):
+        main(["--merge", str(tmp_path / "first0"), str(moved), "--out", str(tmp_path / "m3")])
+    del info["checkpoint_sha256"]  # a run from before the hash: its path is compared
+    (moved / "summary.json").write_text(json.dumps({**info, "checkpoint": "/elsewhere/paper.pt"}))
+    with pytest.raises(SystemExit, match="has checkpoint '/elsewhere/paper.pt'"):
+        main(["--merge", str(tmp_path / "first0"), str(moved), "--out", str(tmp_path / "m3")])
     # A run written before a config field existed (here: its config.json without the
     # disturbance scales) merges with a newer one: both are compared as this version reads
     # them, the missing field at its default. Another value, or an unknown key, is an error.
@@ -155,7 +184,7 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     with pytest.raises(SystemExit, match=r"first0/config.json: .*no_such_field"):
         main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
               str(tmp_path / "dup")])  # fmt: skip
-    with pytest.raises(SystemExit, match="world 1 is in part 0 and in part 1"):
+    with pytest.raises(SystemExit, match=f"world 1 is in {out} and in {tmp_path / 'first1'}"):
         main(["--merge", str(out), str(tmp_path / "first1"), "--out", str(tmp_path / "dup")])
     with pytest.raises(SystemExit, match="has no worlds.csv"):
         main(["--merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "dup")])
@@ -183,6 +212,10 @@ def test_sensitivity_names_the_parameter_that_drives_a_metric():
     assert math.isnan(s["position_error_max_m_after_7s"]["leader_velocity"])  # not varied
 
 
+class _Asked(Exception):
+    """Raised by a stand-in for the chunk flight once it has seen what a test asks."""
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threads):
     """``sim.threads`` sets torch's CPU threads for the flights (it was once ignored here, so
@@ -196,12 +229,12 @@ def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threa
 
     def record(*args):
         seen.append(torch.get_num_threads())
-        raise KeyboardInterrupt  # nothing flown: only the thread count is asked
+        raise _Asked  # nothing flown: only the thread count is asked
 
     monkeypatch.setattr(mc, "_fly_chunk", record)
     before = torch.get_num_threads()
     try:
-        with pytest.raises(KeyboardInterrupt):
+        with pytest.raises(_Asked):
             main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
                   "--set", f"sim.threads={threads}"])  # fmt: skip
     finally:
@@ -220,10 +253,10 @@ def test_montecarlo_flies_with_the_configured_compile_option(tmp_path, monkeypat
 
     def record(*args, sim_options=None, **kwargs):
         seen.append(sim_options)
-        raise KeyboardInterrupt  # nothing flown: only the simulator's options are asked
+        raise _Asked  # nothing flown: only the simulator's options are asked
 
     monkeypatch.setattr(mc, "fly", record)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(_Asked):
         main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
               "--set", f"sim.compile={str(compile_).lower()}"])  # fmt: skip
     assert seen == [{"compile": compile_}]

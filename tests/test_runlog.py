@@ -209,3 +209,16 @@ def test_progress_enabled_only_on_a_terminal(monkeypatch):
         assert bar.total == 10 and not bar.disable
         bar.update(10)
     assert bar.n == 10
+
+
+def test_progress_without_a_terminal_is_a_line_each_quarter(capsys):
+    # pytest's captured stderr is no terminal: a long flight logged to a file says how far it is.
+    from train.common import progress_factory
+
+    update = progress_factory(True)("flight")
+    for k in range(1, 101):
+        update(k / 100)
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(" after ")[0] for line in lines] == [
+        f"flight: {q} %" for q in (25, 50, 75, 100)
+    ]

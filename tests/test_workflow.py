@@ -689,6 +689,27 @@ def test_best_checkpoint_holds_the_finished_policies(workflow):
         )
 
 
+@pytest.mark.parametrize(
+    "script, args, message",
+    [
+        ("evaluate", ["--device", "gpu"], "error: --device gpu: not a torch device"),
+        ("montecarlo", ["--worlds", "0"], "error: --worlds: expected an integer >= 1, got 0"),
+        ("montecarlo", ["--worlds", "2", "--duration", "-1"], "error: sim.duration:"),
+    ],
+)
+def test_script_errors_are_one_line_exit_2_and_write_nothing(tmp_path, script, args, message):
+    # The scripts' own checks exit as the library's errors do (status 2), before a run
+    # directory exists; a bad device is not reported as a corrupted checkpoint.
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", f"train.{script}", "--checkpoint", "checkpoints/paper.pt",
+         "--out", str(out), *args],
+        cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.strip().startswith(message), r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and not out.exists()
+
+
 def test_library_errors_are_one_line_and_exit_2(tmp_path):
     """A bad --set value: one line naming the field, exit status 2, no traceback."""
     r = subprocess.run(

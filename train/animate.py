@@ -5,13 +5,16 @@
 
 Reads ``RUN_DIR/trajectories.npz`` (``--model-based``: ``trajectories_model_based.npz``), as
 written by ``train.paper`` and ``train.evaluate`` (which also write the learned flight's
-animation by default, ``log.animation``), and writes ``RUN_DIR/figures/animation.gif`` unless ``--out`` says otherwise (``.mp4`` needs
-ffmpeg). An existing file is never overwritten.
+animation by default, ``log.animation``), and writes the first of
+``RUN_DIR/figures/animation.gif``, ``animation-1.gif``, ... that does not exist
+(``animation_model_based[-N].gif`` with ``--model-based``) unless ``--out`` names the file
+(``.mp4`` needs ffmpeg). An existing file is never overwritten.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -32,7 +35,10 @@ def parse_args(argv=None):
     )
     p.add_argument("run_dir", help="run directory holding trajectories.npz")
     p.add_argument(
-        "--out", default=None, help="output file (default RUN_DIR/figures/animation.gif)"
+        "--out",
+        default=None,
+        help="output file (default: the first free RUN_DIR/figures/animation[-N].gif, "
+        "animation_model_based[-N].gif with --model-based)",
     )
     p.add_argument("--fps", type=float, default=ANIMATION_FPS, help="frames per second of the file")
     p.add_argument(
@@ -46,9 +52,14 @@ def main(argv=None) -> Path:
     args = parse_args(argv)
     run_dir = Path(args.run_dir)
     src = run_dir / ("trajectories_model_based.npz" if args.model_based else "trajectories.npz")
-    out = Path(args.out) if args.out else run_dir / "figures" / "animation.gif"
     if not src.is_file():
         sys.exit(f"error: {src}: no such file (a run directory of train.paper or train.evaluate?)")
+    if args.out:
+        out = Path(args.out)
+    else:  # next to the one the run wrote, which stays
+        base = run_dir / "figures" / f"animation{'_model_based' if args.model_based else ''}.gif"
+        names = (base.with_stem(f"{base.stem}-{i}") if i else base for i in itertools.count())
+        out = next(p for p in names if not p.exists())
     if out.exists():
         sys.exit(f"error: --out: {out} exists; choose another name (nothing is overwritten)")
     if not encoder_available(out):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import torch
@@ -113,7 +114,9 @@ def _format(report: dict) -> str:
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m train.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", required=True, help="JSON file to write")
+    ap.add_argument(
+        "--out", required=True, help="JSON file to write (a new one: never overwritten)"
+    )
     ap.add_argument("--quick", action="store_true", help="eager only, short timings (< 30 s)")
     ap.add_argument(
         "--device", default=None, help="cpu, cuda or all (default: cpu, plus cuda when present)"
@@ -146,6 +149,8 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if os.path.exists(args.out):  # before minutes of timing, not after
+        sys.exit(f"error: --out: {args.out} exists; choose another name (nothing is overwritten)")
     if args.device in (None, "all"):
         devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
     elif args.device == "cuda" and not torch.cuda.is_available():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
         "--out",
         default=None,
         help="run directory (default: runs/<log.name>); never overwritten: "
-        "an existing one gets a -1, -2, ... suffix unless --resume",
+        "an existing one gets a -1, -2, ... suffix (train.paper: unless --resume)",
     )
     p.add_argument(
         "--device", default=None, help="torch device, e.g. cpu or cuda (sets sim.device)"
@@ -41,7 +42,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def progress_factory(enabled: bool):
-    """``desc -> (fraction -> None)`` callbacks driving tqdm bars (off when not a terminal)."""
+    """``desc -> (fraction -> None)`` callbacks driving tqdm bars; without a terminal (a log
+    file) a line on stderr at each quarter instead, so a long flight is not silent."""
     if not enabled:
         return None
 
@@ -53,11 +55,15 @@ def progress_factory(enabled: bool):
             leave=False,
             bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
         )
-        state = {"done": 0}
+        state = {"done": 0, "t0": time.perf_counter()}
 
         def update(fraction: float) -> None:
             target = int(round(100 * fraction))
             if target > state["done"]:
+                if bar.disable and target // 25 > state["done"] // 25:
+                    wall = time.perf_counter() - state["t0"]
+                    print(f"{desc}: {target // 25 * 25} % after {wall:.0f} s", file=sys.stderr,
+                          flush=True)  # fmt: skip
                 bar.update(target - state["done"])
                 state["done"] = target
             if fraction >= 1.0:
@@ -115,6 +121,7 @@ def write_evaluation(
     if logger is not None:
         logger.scalars(
             {
+                # The issue's tag names (README), holding the claims' metrics.
                 "eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
                 "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
                 "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
@@ -150,6 +157,12 @@ def set_threads(cfg) -> None:
 
 
 def resolve_device(device: str) -> str:
+    """``device`` checked before anything is loaded onto it (a checkpoint mapped to a device
+    torch does not know would otherwise read as a corrupted file)."""
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError):
+        sys.exit(f"error: --device {device}: not a torch device (e.g. cpu, cuda, cuda:1)")
     if device.startswith("cuda") and not torch.cuda.is_available():
         sys.exit(f"error: --device {device}: CUDA is not available on this machine")
     return device
@@ -168,9 +181,21 @@ def load_policy_checkpoint(path, device: str):
     return payload, cfg, policies
 
 
+def warn_unreached_claims(duration: float) -> None:
+    """Say on stderr which claims a flight of ``duration`` [s] ends before measuring: their
+    metrics are NaN and they count as not met (a short flight is a smoke test, not a result)."""
+    from torchcontain.workflow.metrics import CLAIM_START_S
+
+    late = [f"{k} (t >= {t0:g} s)" for k, t0 in CLAIM_START_S.items() if duration < t0]
+    if late:
+        print(f"warning: {duration:g} s flights end before these claims are measured: "
+              f"{', '.join(late)}; they are NaN and count as not met", file=sys.stderr)  # fmt: skip
+
+
 def run_main(main, argv=None):
-    """Run a script's ``main``; the library's own errors become one line ``error: ...`` on
-    stderr and exit status 2 (argparse's status for bad usage), not a traceback."""
+    """Run a script's ``main``; the library's own errors and the scripts' ``sys.exit("error:
+    ...")`` become one line ``error: ...`` on stderr and exit status 2 (argparse's status for
+    bad usage), not a traceback."""
     from torchcontain.control.game import GammaTooSmallError
     from torchcontain.experiments.cluster import ClusterError
     from torchcontain.irl.gradient import NonFiniteLossError
@@ -182,6 +207,11 @@ def run_main(main, argv=None):
 
     try:
         return main(argv)
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):  # argparse's 2, an interrupted run's 130, 0
+            raise
+        print(exc.code, file=sys.stderr)
+        raise SystemExit(2) from None
     except (
         ConfigError,
         CheckpointError,

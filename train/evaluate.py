@@ -30,6 +30,7 @@ from train.common import (
     resolve_device,
     run_main,
     set_threads,
+    warn_unreached_claims,
     write_evaluation,
 )
 
@@ -65,6 +66,7 @@ def main(argv=None) -> dict:
     if args.quiet:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)
+    warn_unreached_claims(cfg.sim.duration)
     set_threads(cfg)
     torch.manual_seed(args.seed)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -21,7 +22,9 @@ from train.common import run_main
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.lq", description=__doc__.split("\n")[0])
-    p.add_argument("--out", required=True, type=Path, help="JSON file to write")
+    p.add_argument(
+        "--out", required=True, type=Path, help="JSON file to write (a new one: never overwritten)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the recorded data (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument(
@@ -39,6 +42,8 @@ def parse_args(argv=None):
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    if args.out.exists():
+        sys.exit(f"error: --out: {args.out} exists; choose another name (nothing is overwritten)")
     report = lq_report(
         seed=args.seed,
         dtype=getattr(torch, args.dtype),

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import io
 import json
 import math
@@ -42,6 +43,7 @@ from train.common import (
     resolve_device,
     run_main,
     set_threads,
+    warn_unreached_claims,
     write_animation,
 )
 
@@ -71,9 +73,8 @@ def parse_args(argv=None):
     p.add_argument("--first", type=int, default=0,
                    help="index of the first world: worlds FIRST .. FIRST+N-1 (default 0)")  # fmt: skip
     p.add_argument("--chunk", type=int, default=64, help="worlds per batched rollout (memory)")
-    p.add_argument(
-        "--duration", type=float, default=None, help="flight time [s] (default sim.duration)"
-    )
+    p.add_argument("--duration", type=float, default=None,
+                   help="flight time [s] (sets sim.duration, which config.json records)")  # fmt: skip
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
     p.add_argument("--workers", default="1", metavar="N",
                    help="fly the chunks side by side in N local processes of one torch thread "
@@ -131,8 +132,11 @@ def merge(args) -> dict:
             configs.append(to_dict(cfg))
         except (ValueError, TypeError) as e:
             sys.exit(f"error: --merge: {d / 'config.json'}: {e}")
+    # The same checkpoint is the same bytes wherever it lay (runs written before the hash
+    # was recorded compare their paths).
+    same = "checkpoint_sha256" if all("checkpoint_sha256" in s for s in infos) else "checkpoint"
     for i in range(1, len(dirs)):
-        for key in ("seed", "checkpoint"):
+        for key in ("seed", same):
             if infos[i].get(key) != infos[0].get(key):
                 sys.exit(f"error: --merge: {dirs[i]} has {key} {infos[i].get(key)!r}, {dirs[0]} "
                          f"{infos[0].get(key)!r}")  # fmt: skip
@@ -140,7 +144,7 @@ def merge(args) -> dict:
         if differ:
             sys.exit(f"error: --merge: {dirs[i]} and {dirs[0]} differ in config {differ}")
     try:
-        rows = merge_rows(parts)
+        rows = merge_rows(parts, names=[str(d) for d in dirs])
     except ValueError as e:
         sys.exit(f"error: --{e}")
     out = Path(args.out) if args.out else dirs[0].parent / "montecarlo_merged"
@@ -148,6 +152,7 @@ def merge(args) -> dict:
     run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
     summary = {**summarize(rows), "seed": infos[0].get("seed"),
                "checkpoint": infos[0].get("checkpoint"),
+               **{k: infos[0][k] for k in ("checkpoint_sha256", "duration_s") if k in infos[0]},
                "wall_s": sum(float(s.get("wall_s", 0.0)) for s in infos),
                "merged_from": [str(d) for d in dirs]}  # fmt: skip
     write_outputs(run_dir, rows, summary)
@@ -205,7 +210,11 @@ def main(argv=None) -> dict:
     if args.ray is not None and workers > 1:
         sys.exit("error: --ray and --workers: choose one (Ray runs a task on each worker CPU)")
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
-    cfg = apply_overrides(cfg, [*args.overrides, f"sim.device={device}"], path=args.config)
+    overrides = [*args.overrides, f"sim.device={device}"]
+    if args.duration is not None:  # checked as the config's, and recorded in config.json
+        overrides.append(f"sim.duration={args.duration}")
+    cfg = apply_overrides(cfg, overrides, path=args.config)
+    warn_unreached_claims(cfg.sim.duration)
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
@@ -221,13 +230,16 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     meta = {"seed": args.seed, "first": args.first, "backend": kind,
             "workers": min(backend.workers, n_chunks) if backend else 1,  # flying at once
-            "checkpoint": str(args.checkpoint)}  # fmt: skip
+            "checkpoint": str(args.checkpoint), "duration_s": cfg.sim.duration,
+            "checkpoint_sha256": hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()}  # fmt: skip
+    kept = [0]
 
     def save_so_far(rows):  # a run stopped midway is a run of the worlds it finished
         # (its bootstrap comparison is left to the end, or to --merge: it is not free at scale)
         summary = {**summarize(rows, compare=False), **meta, "wall_s": time.perf_counter() - t0}
         write_csv(run_dir / "worlds.csv", rows)
         atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary) + "\n").encode())
+        kept[0] = len(rows)
 
     def report(done, total):
         bar.update(done - bar.n)
@@ -240,9 +252,16 @@ def main(argv=None) -> dict:
     try:
         res = monte_carlo(
             cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
-            chunk=args.chunk, duration=args.duration, progress=report, on_chunk=save_so_far,
+            chunk=args.chunk, progress=report, on_chunk=save_so_far,
             map_chunks=backend.map if backend else None, first=args.first,
         )  # fmt: skip
+    except KeyboardInterrupt:
+        bar.close()
+        n, k = args.worlds - kept[0], args.first + kept[0]
+        print(f"interrupted: {kept[0]} of {args.worlds} worlds kept in {run_dir} (worlds.csv, "
+              f"summary.json); fly the other {n} with --first {k} --worlds {n} and join the "
+              "runs with --merge", file=sys.stderr)  # fmt: skip
+        raise SystemExit(130) from None
     finally:
         if backend:
             backend.close()

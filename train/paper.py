@@ -36,6 +36,7 @@ from train.common import (
     resolve_device,
     run_main,
     set_threads,
+    warn_unreached_claims,
     write_evaluation,
 )
 
@@ -89,6 +90,7 @@ def config_from_args(args) -> ExperimentConfig:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = config_from_args(args)
+    warn_unreached_claims(cfg.sim.duration)
 
     # Run directory: never overwrite a previous run silently.
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / cfg.log.name
@@ -103,6 +105,9 @@ def main(argv=None) -> dict:
         )
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
+    if args.resume and payload is None:
+        print(f"warning: --resume: {run_dir} holds no checkpoint to resume from; training from "
+              "the start", file=sys.stderr)  # fmt: skip
     save_config(cfg, paths.config)
     print(f"run directory: {run_dir}" + (" (resuming)" if payload else ""))
 

@@ -102,22 +102,26 @@ def _sensitivity(rows: list[dict]) -> dict:
     return out
 
 
-def merge_rows(parts: list[list[dict]]) -> list[dict]:
+def merge_rows(parts: list[list[dict]], names: list[str] | None = None) -> list[dict]:
     """The rows of several runs of one seed (e.g. ``--first`` extensions) as one run's, sorted
-    by world; a world in two parts, or parts with different columns, is an error."""
+    by world; a world in two parts, or parts with different columns, is an error that names
+    the parts (``names``, e.g. their run directories; default ``part 0``, ``part 1``, ...)."""
+    names = names or [f"part {i}" for i in range(len(parts))]
     rows = [r for part in parts for r in part]
     if not rows:
         raise ValueError("merge: no rows")
     cols = list(rows[0])
     for i, part in enumerate(parts):
         if part and list(part[0]) != cols:
-            raise ValueError(f"merge: part {i} has other columns than part 0 (another config?)")
+            raise ValueError(
+                f"merge: {names[i]} has other columns than {names[0]} (another config?)"
+            )
     seen: dict[int, int] = {}
     for i, part in enumerate(parts):
         for r in part:
             w = int(r["world"])
             if w in seen:
-                raise ValueError(f"merge: world {w} is in part {seen[w]} and in part {i}")
+                raise ValueError(f"merge: world {w} is in {names[seen[w]]} and in {names[i]}")
             seen[w] = i
     return sorted(rows, key=lambda r: int(r["world"]))
 

@@ -123,15 +123,33 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where the OS says it (Linux); elsewhere
+    by setting and restoring it (briefly ``0o022``, never a laxer mask for other threads)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (temp file in the same directory, fsync,
     :func:`os.replace`). On any error the destination is untouched and the temporary
-    file is removed. The parent directory is created if needed."""
+    file is removed. The parent directory is created if needed. The file gets the mode a plain
+    ``open(path, "w")`` would give it (``0o666`` less the umask), not ``mkstemp``'s private
+    ``0o600``: runs and checkpoints are shared."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
         try:
+            os.fchmod(fd, 0o666 & ~_umask())
             _write_all(fd, data)
             os.fsync(fd)
         finally:

@@ -30,6 +30,7 @@ import numpy as np
 
 __all__ = [
     "CLAIMS",
+    "CLAIM_START_S",
     "TRAJECTORY_KEYS",
     "attitude_errors_deg",
     "flight_metrics",
@@ -164,6 +165,12 @@ CLAIMS = {
     "position_error_max_m_after_7s": 0.5,
     "attitude_error_max_deg_after_3s": 0.2,
     "hull_distance_max_m_after_10s": 1e-3,
+}
+#: The time [s] from which each claim of :data:`CLAIMS` is measured (as its key says).
+CLAIM_START_S = {
+    "position_error_max_m_after_7s": 7.0,
+    "attitude_error_max_deg_after_3s": 3.0,
+    "hull_distance_max_m_after_10s": 10.0,
 }
 
 
