@@ -419,3 +419,14 @@ def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path, umask):
         os.umask(old)
     mode = lambda name: stat.S_IMODE((tmp_path / name).stat().st_mode)  # noqa: E731
     assert mode("atomic.txt") == mode("plain.txt") == 0o666 & ~umask
+
+
+def test_resume_with_another_configuration_names_what_differs():
+    from torchcontain import experiments as tr
+    from torchcontain.experiments.scenarios import paper_scenario
+
+    trainer = tr.CascadeTrainer(ExperimentConfig(), paper_scenario())
+    other = to_dict(ExperimentConfig())
+    other["learner"]["position"]["gamma2"] = 7.0
+    with pytest.raises(CheckpointError, match=r"\(learner\.position\.gamma2 .* -> .*\); resume"):
+        trainer.load_payload({"config": other, "counters": {"stage": "attitude"}})

@@ -238,11 +238,17 @@ class CascadeTrainer:
     def load_payload(self, payload: dict) -> None:
         """Continue from a checkpoint written by :meth:`payload` (same config)."""
         from torchcontain.workflow.checkpoint import CheckpointError, set_rng_state
+        from torchcontain.workflow.schema import _flatten
 
         if payload["config"] != self._config_dict:
+            old, new = _flatten(payload["config"]), _flatten(self._config_dict)
+            differ = [f"{k} {old.get(k)!r} -> {new.get(k)!r}"
+                      for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)]  # fmt: skip
             raise CheckpointError(
-                "resume: the checkpoint was written with a different configuration; "
-                "resume with the same config, or start a new run"
+                "resume: the checkpoint was written with a different configuration ("
+                + "; ".join(differ[:5])
+                + ("; ..." if len(differ) > 5 else "")
+                + "); resume with the same config, or start a new run"
             )
         self.stage = payload["counters"]["stage"]
         replay = payload.get("replay") or {}
