@@ -428,5 +428,28 @@ def test_resume_with_another_configuration_names_what_differs():
     trainer = tr.CascadeTrainer(ExperimentConfig(), paper_scenario())
     other = to_dict(ExperimentConfig())
     other["learner"]["position"]["gamma2"] = 7.0
-    with pytest.raises(CheckpointError, match=r"\(learner\.position\.gamma2 .* -> .*\); resume"):
+    with pytest.raises(CheckpointError, match=r"\(learner\.position\.gamma2 7\.0 -> .*\); resume"):
         trainer.load_payload({"config": other, "counters": {"stage": "attitude"}})
+    del other["learner"]["position"]["integral_weight"]  # as if written before the field
+    with pytest.raises(CheckpointError) as err:
+        trainer.load_payload({"config": other, "counters": {"stage": "attitude"}})
+    msg = str(err.value)  # the field both have first, the one it lacks after it
+    assert msg.index("gamma2 7.0") < msg.index("learner.position.integral_weight (absent) -> ")
+
+
+def test_the_umask_is_read_without_proc_too(monkeypatch):
+    # Where /proc/self/status is absent (macOS) the mask is read by setting and restoring it.
+    real_open = open
+
+    def no_proc(path, *a, **k):
+        if str(path) == "/proc/self/status":
+            raise FileNotFoundError(path)
+        return real_open(path, *a, **k)
+
+    old = os.umask(0o027)
+    try:
+        monkeypatch.setattr("builtins.open", no_proc)
+        assert ckpt._umask() == 0o027
+        assert os.umask(0o027) == 0o027  # left as it was
+    finally:
+        os.umask(old)

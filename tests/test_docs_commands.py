@@ -32,7 +32,8 @@ def _commands() -> list[tuple[str, str]]:
         ]
         for pos, span in spans:
             for line in span.replace("\\\n", " ").split("\n"):
-                for part in re.split(r"&&|;|\|", line.split(" # ")[0]):
+                # Shell separators (a pipe between spaces: `onnx|json` is one argument).
+                for part in re.split(r"&&|;|\s\|\s", line.split(" # ")[0]):
                     part = " ".join(part.split())
                     i = part.find("python -m train.")
                     if i >= 0:
@@ -47,7 +48,7 @@ CHECKED = [(w, c) for w, c in COMMANDS if not re.search(r"\[|…|\.\.\.|\$", c)]
 
 
 def test_the_docs_show_commands():
-    # The extractor found them: 48 distinct commands at the time of writing, 40 of them checked
+    # The extractor found them: 55 distinct commands at the time of writing, 45 of them checked
     # (the rest are synopses with placeholders).
     assert len(COMMANDS) >= 40 and len(CHECKED) >= 30
 
@@ -75,7 +76,9 @@ def test_a_documented_command_runs_as_written(where, command):
         args.config = args.config and str(ROOT / args.config)
         config_from_args(args)
         return
-    overrides = getattr(args, "overrides", [])
+    overrides = list(getattr(args, "overrides", []))
+    if getattr(args, "duration", None) is not None:  # what evaluate and montecarlo set
+        overrides.append(f"sim.duration={args.duration}")
     if not overrides:
         return
     import torch

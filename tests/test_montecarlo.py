@@ -164,6 +164,15 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     (moved / "summary.json").write_text(json.dumps({**info, "checkpoint": "/elsewhere/paper.pt"}))
     with pytest.raises(SystemExit, match="has checkpoint '/elsewhere/paper.pt'"):
         main(["--merge", str(tmp_path / "first0"), str(moved), "--out", str(tmp_path / "m3")])
+    # A part from before the duration was recorded merges with a warning, and the merged
+    # summary claims no duration or hash that not every part has.
+    legacy = {k: v for k, v in info.items() if k != "duration_s"}
+    (moved / "summary.json").write_text(json.dumps({**legacy, "checkpoint": CKPT}))
+    capsys.readouterr()
+    m4 = main(["--merge", str(tmp_path / "first0"), str(moved), "--out", str(tmp_path / "m4"),
+               "--quiet"])  # fmt: skip
+    assert f"{moved} predate the recorded flight duration" in capsys.readouterr().err
+    assert "duration_s" not in m4 and "checkpoint_sha256" not in m4
     # A run written before a config field existed (here: its config.json without the
     # disturbance scales) merges with a newer one: both are compared as this version reads
     # them, the missing field at its default. Another value, or an unknown key, is an error.
@@ -176,7 +185,9 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     assert again["learned"] == s2["learned"]
     cfg["scenario"]["disturbance_force_scale"] = 2.0
     cfg_path.write_text(json.dumps(cfg))
-    with pytest.raises(SystemExit, match=r"differ in config \['scenario'\]"):
+    with pytest.raises(
+        SystemExit, match=r"differ in config: scenario.disturbance_force_scale 2.0 -> 1.0"
+    ):
         main(["--merge", str(tmp_path / "first0"), str(tmp_path / "first1"), "--out",
               str(tmp_path / "dup")])  # fmt: skip
     cfg["scenario"]["no_such_field"] = 1
@@ -260,3 +271,13 @@ def test_montecarlo_flies_with_the_configured_compile_option(tmp_path, monkeypat
         main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
               "--set", f"sim.compile={str(compile_).lower()}"])  # fmt: skip
     assert seen == [{"compile": compile_}]
+
+
+def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):
+    from train.montecarlo import _interrupted
+
+    assert "no world was flown to the end" in _interrupted(0, 8, 0, tmp_path)
+    # All 8 flown (stopped in the final comparison): --merge of the one run finishes it.
+    assert f"--merge {tmp_path} writes" in _interrupted(8, 8, 0, tmp_path)
+    # 3 of worlds 16..23 kept: the rest are worlds 19..23.
+    assert "fly the other 5 with --first 19 --worlds 5" in _interrupted(3, 8, 16, tmp_path)

@@ -172,7 +172,7 @@ def main(argv=None) -> dict:
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
     report = run(cfg)
-    with open(args.out, "w") as fh:
+    with open(args.out, "x") as fh:  # "x": nor a file made during the timing
         json.dump(report, fh, indent=2)
     print(_format(report))
     print(f"[bench] wrote {args.out}")

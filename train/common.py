@@ -165,6 +165,13 @@ def resolve_device(device: str) -> str:
         sys.exit(f"error: --device {device}: not a torch device (e.g. cpu, cuda, cuda:1)")
     if device.startswith("cuda") and not torch.cuda.is_available():
         sys.exit(f"error: --device {device}: CUDA is not available on this machine")
+    try:  # mps, xpu, cuda:7 on a machine without them
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as exc:
+        reason = str(exc).splitlines()[0].split(". ")[0][:120]  # torch's first sentence
+        sys.exit(f"error: --device {device}: not available here ({reason})")
+    if torch.device(device).type == "meta":
+        sys.exit(f"error: --device {device}: holds no data; fly on cpu or cuda")
     return device
 
 

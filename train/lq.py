@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> dict:
         systems=tuple(args.systems) if args.systems else None,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1))
+    with open(args.out, "x") as fh:  # "x": nor a file made while learning
+        fh.write(json.dumps(report, indent=1))
     for s in report["systems"]:
         for name, r in s["results"].items():
             print(

@@ -37,7 +37,7 @@ from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
-from torchcontain.workflow.schema import to_dict
+from torchcontain.workflow.schema import config_differences, to_dict
 from train.common import (
     load_policy_checkpoint,
     resolve_device,
@@ -140,9 +140,13 @@ def merge(args) -> dict:
             if infos[i].get(key) != infos[0].get(key):
                 sys.exit(f"error: --merge: {dirs[i]} has {key} {infos[i].get(key)!r}, {dirs[0]} "
                          f"{infos[0].get(key)!r}")  # fmt: skip
-        differ = [k for k in configs[0] if configs[i].get(k) != configs[0][k]]
+        differ = config_differences(configs[0], configs[i])
         if differ:
-            sys.exit(f"error: --merge: {dirs[i]} and {dirs[0]} differ in config {differ}")
+            sys.exit(f"error: --merge: {dirs[0]} and {dirs[i]} differ in config: {differ}")
+    old = [str(d) for d, s in zip(dirs, infos, strict=True) if "duration_s" not in s]
+    if old and len(old) < len(dirs):  # a run from before --duration was recorded
+        print(f"warning: --merge: {', '.join(old)} predate the recorded flight duration: their "
+              "config.json's sim.duration may not be what they flew", file=sys.stderr)  # fmt: skip
     try:
         rows = merge_rows(parts, names=[str(d) for d in dirs])
     except ValueError as e:
@@ -152,7 +156,8 @@ def merge(args) -> dict:
     run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
     summary = {**summarize(rows), "seed": infos[0].get("seed"),
                "checkpoint": infos[0].get("checkpoint"),
-               **{k: infos[0][k] for k in ("checkpoint_sha256", "duration_s") if k in infos[0]},
+               **{k: infos[0][k] for k in ("checkpoint_sha256", "duration_s")
+                  if all(k in s for s in infos)},
                "wall_s": sum(float(s.get("wall_s", 0.0)) for s in infos),
                "merged_from": [str(d) for d in dirs]}  # fmt: skip
     write_outputs(run_dir, rows, summary)
@@ -170,6 +175,19 @@ def _print_summary(summary: dict, n: int, run_dir: Path) -> None:
         print(f"p99 learned - model-based, {key}: {d['difference']:+.3g} (95 % paired bootstrap "
               f"[{d['ci95_low']:+.3g}, {d['ci95_high']:+.3g}]: {d['verdict']})")  # fmt: skip
     print(f"failures {summary['failures']}; {summary['wall_s']:.1f} s; outputs in {run_dir}")
+
+
+def _interrupted(kept: int, worlds: int, first: int, run_dir: Path) -> str:
+    """What an interrupted run kept in ``run_dir``, and the command that goes on from there."""
+    if kept == 0:
+        return f"interrupted: no world was flown to the end; {run_dir} holds nothing to merge"
+    if kept == worlds:
+        return (f"interrupted: all {worlds} worlds are in {run_dir}/worlds.csv; --merge "
+                f"{run_dir} writes their summary, comparison and figures")  # fmt: skip
+    n = worlds - kept
+    return (f"interrupted: {kept} of {worlds} worlds kept in {run_dir} (worlds.csv, "
+            f"summary.json); fly the other {n} with --first {first + kept} --worlds {n} and "
+            "join the runs with --merge")  # fmt: skip
 
 
 def time_left(wall: float, done: int, total: int, chunk: int, workers: int) -> float:
@@ -238,8 +256,8 @@ def main(argv=None) -> dict:
         # (its bootstrap comparison is left to the end, or to --merge: it is not free at scale)
         summary = {**summarize(rows, compare=False), **meta, "wall_s": time.perf_counter() - t0}
         write_csv(run_dir / "worlds.csv", rows)
+        kept[0] = len(rows)  # what --merge reads
         atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary) + "\n").encode())
-        kept[0] = len(rows)
 
     def report(done, total):
         bar.update(done - bar.n)
@@ -257,10 +275,7 @@ def main(argv=None) -> dict:
         )  # fmt: skip
     except KeyboardInterrupt:
         bar.close()
-        n, k = args.worlds - kept[0], args.first + kept[0]
-        print(f"interrupted: {kept[0]} of {args.worlds} worlds kept in {run_dir} (worlds.csv, "
-              f"summary.json); fly the other {n} with --first {k} --worlds {n} and join the "
-              "runs with --merge", file=sys.stderr)  # fmt: skip
+        print(_interrupted(kept[0], args.worlds, args.first, run_dir), file=sys.stderr)
         raise SystemExit(130) from None
     finally:
         if backend:

@@ -24,11 +24,12 @@ import torch
 
 from torchcontain.experiments.evaluation import evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer
+from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer, check_resumable
 from torchcontain.irl import ResidualValue
 from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
 from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
+from torchcontain.workflow.schema import to_dict
 from train.common import (
     add_common_arguments,
     print_summary,
@@ -103,6 +104,8 @@ def main(argv=None) -> dict:
             if args.resume and ckpt.latest()
             else None
         )
+        if payload is not None:  # before config.json is rewritten with another configuration
+            check_resumable(payload, to_dict(cfg))
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
     if args.resume and payload is None:

@@ -160,6 +160,21 @@ def _generator(seed: int, channel: str) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 2 + CHANNELS.index(channel))
 
 
+def check_resumable(payload: dict, config: dict) -> None:
+    """Raise :class:`~torchcontain.workflow.checkpoint.CheckpointError` naming the fields in
+    which the configuration ``config`` (``to_dict``) differs from the one ``payload`` was
+    written with: a resumed run continues the same run or none."""
+    from torchcontain.workflow.checkpoint import CheckpointError
+    from torchcontain.workflow.schema import config_differences
+
+    if payload["config"] != config:
+        raise CheckpointError(
+            "resume: the checkpoint was written with a different configuration ("
+            f"{config_differences(payload['config'], config)}); resume with the same config, "
+            "or start a new run"
+        )
+
+
 class CascadeTrainer:
     """Algorithm 1 for the attitude, then the position channel of every follower, resumable.
 
@@ -237,19 +252,9 @@ class CascadeTrainer:
 
     def load_payload(self, payload: dict) -> None:
         """Continue from a checkpoint written by :meth:`payload` (same config)."""
-        from torchcontain.workflow.checkpoint import CheckpointError, set_rng_state
-        from torchcontain.workflow.schema import _flatten
+        from torchcontain.workflow.checkpoint import set_rng_state
 
-        if payload["config"] != self._config_dict:
-            old, new = _flatten(payload["config"]), _flatten(self._config_dict)
-            differ = [f"{k} {old.get(k)!r} -> {new.get(k)!r}"
-                      for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)]  # fmt: skip
-            raise CheckpointError(
-                "resume: the checkpoint was written with a different configuration ("
-                + "; ".join(differ[:5])
-                + ("; ..." if len(differ) > 5 else "")
-                + "); resume with the same config, or start a new run"
-            )
+        check_resumable(payload, self._config_dict)
         self.stage = payload["counters"]["stage"]
         replay = payload.get("replay") or {}
         for c in CHANNELS:

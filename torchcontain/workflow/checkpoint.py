@@ -125,7 +125,8 @@ def _fsync_dir(directory: Path) -> None:
 
 def _umask() -> int:
     """The process's umask, read without changing it where the OS says it (Linux); elsewhere
-    by setting and restoring it (briefly ``0o022``, never a laxer mask for other threads)."""
+    by setting and restoring it (briefly ``0o777``: other threads' files are then at worst
+    more private than asked, never less)."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
@@ -133,7 +134,7 @@ def _umask() -> int:
                     return int(line.split()[1], 8)
     except OSError:
         pass
-    mask = os.umask(0o022)
+    mask = os.umask(0o777)
     os.umask(mask)
     return mask
 
@@ -149,7 +150,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
         try:
-            os.fchmod(fd, 0o666 & ~_umask())
+            if hasattr(os, "fchmod"):  # not on Windows before Python 3.13
+                try:
+                    os.fchmod(fd, 0o666 & ~_umask())
+                except OSError:  # a filesystem without modes (vfat, some network mounts)
+                    pass
             _write_all(fd, data)
             os.fsync(fd)
         finally:

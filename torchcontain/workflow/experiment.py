@@ -386,7 +386,8 @@ def _position_channel() -> ChannelLearnerConfig:
     # after the first from random initial errors). Exploration of 1 m/s^2 on u_p and of 4 N on
     # Delta_p (measured, `python -m train.paper`: learned gain within 2.6e-5 of the augmented
     # game ARE). The paper's channel [e; e_dot] (configs/paper_faithful.yaml) needs 80 intervals
-    # of one episode (condition number ~9e5, gain within 3.6e-5).
+    # of one episode (condition number ~9e5, gain within 3.6e-5 in the release, 5.3e-5 learned
+    # again at ec457a5).
     return ChannelLearnerConfig(
         n_intervals=200,
         episodes=4,

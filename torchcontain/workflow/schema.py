@@ -288,3 +288,16 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def config_differences(a: Mapping[str, Any], b: Mapping[str, Any], limit: int = 5) -> str:
+    """The leaves in which two nested config dicts differ, ``"key a -> b; ..."`` (``""`` when
+    none): the fields both have first, then those only one has (``(absent)``), at most
+    ``limit`` of them and ``...`` for the rest."""
+    fa, fb = _flatten(a), _flatten(b)
+    absent = object()
+    keys = sorted(fa.keys() | fb.keys(), key=lambda k: (k not in fa or k not in fb, k))
+    shown = lambda v: "(absent)" if v is absent else repr(v)  # noqa: E731
+    items = [f"{k} {shown(fa.get(k, absent))} -> {shown(fb.get(k, absent))}"
+             for k in keys if fa.get(k, absent) != fb.get(k, absent)]  # fmt: skip
+    return "; ".join(items[:limit]) + ("; ..." if len(items) > limit else "")
