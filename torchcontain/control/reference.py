@@ -282,9 +282,9 @@ def attitude_reference(
         The vertical part may use all of it; the horizontal part gets the rest (step 4).
     knee : float in (0, 1) or None
         ``None`` (default): hard limits (``min``/``max``, kinks at the limits). A number: each
-        limit is C6-smooth (:data:`KNEE_ORDER`), exact below ``knee`` times an upper limit (above ``limit / knee``
-        for the lower one) and approaching the limit asymptotically beyond (D6); the flags
-        then mark the smooth region.
+        limit is C6-smooth (:data:`KNEE_ORDER`), exact below ``knee`` times an upper limit
+        (above ``limit / knee`` for the lower one) and approaching the limit asymptotically
+        beyond (D6); the flags then mark the smooth region.
 
     Returns
     -------

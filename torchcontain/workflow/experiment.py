@@ -491,7 +491,8 @@ class SimConfig:
         "radau5",
         "integrator of the flights under the cascade: 'radau5' (Radau IIA, order 5, stiffly "
         "accurate, on per-vehicle Jacobian blocks: a 20 s flight at 5 ms within 1e-4 m and "
-        "1e-4 deg of a 4x smaller step at every sample, ~1.4x the cost of ros2w per flight; D27), "
+        "1e-4 deg of a 4x smaller step at every sample, ~1.4x the cost of ros2w per flight; "
+        "D27), "
         "'ros2w' (L-stable Rosenbrock on the same blocks: fast; on the paper's channels its "
         "stiff attitude lags by up to 1.2 deg in the start-up, under the default's integral "
         "action it diverges at 5 ms), 'exp2' (exponential Rosenbrock-Euler), 'ros2' "

@@ -24,6 +24,7 @@ itself (``control.position_reference=filtered``, D42).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 
 import numpy as np
@@ -166,12 +167,8 @@ CLAIMS = {
     "attitude_error_max_deg_after_3s": 0.2,
     "hull_distance_max_m_after_10s": 1e-3,
 }
-#: The time [s] from which each claim of :data:`CLAIMS` is measured (as its key says).
-CLAIM_START_S = {
-    "position_error_max_m_after_7s": 7.0,
-    "attitude_error_max_deg_after_3s": 3.0,
-    "hull_distance_max_m_after_10s": 10.0,
-}
+#: The time [s] from which each claim of :data:`CLAIMS` is measured, read from its key.
+CLAIM_START_S = {k: float(re.search(r"_after_([\d.]+)s$", k).group(1)) for k in CLAIMS}
 
 
 #: The keys of :func:`flight_metrics` with its default thresholds (a world that went
