@@ -697,17 +697,24 @@ def test_best_checkpoint_holds_the_finished_policies(workflow):
         ("montecarlo", ["--worlds", "2", "--duration", "-1"], "error: sim.duration:"),
     ],
 )
-def test_script_errors_are_one_line_exit_2_and_write_nothing(tmp_path, script, args, message):
-    # The scripts' own checks exit as the library's errors do (status 2), before a run
-    # directory exists; a bad device is not reported as a corrupted checkpoint.
+def test_script_errors_are_one_line_exit_2_and_write_nothing(
+    tmp_path, capsys, script, args, message
+):
+    # The scripts' own checks exit as the library's errors do (status 2, through run_main as
+    # `python -m` runs them), before a run directory exists; a bad device is not reported as
+    # a corrupted checkpoint.
+    import importlib
+
+    from train.common import run_main
+
     out = tmp_path / "run"
-    r = subprocess.run(
-        [sys.executable, "-m", f"train.{script}", "--checkpoint", "checkpoints/paper.pt",
-         "--out", str(out), *args],
-        cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S,
-    )  # fmt: skip
-    assert r.returncode == 2 and r.stderr.strip().startswith(message), r.stderr[-2000:]
-    assert "Traceback" not in r.stderr and not out.exists()
+    main = importlib.import_module(f"train.{script}").main
+    with pytest.raises(SystemExit) as stop:
+        run_main(main, ["--checkpoint", str(REPO / "checkpoints/paper.pt"), "--out", str(out),
+                        *args])  # fmt: skip
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.strip().startswith(message), err[-2000:]
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_library_errors_are_one_line_and_exit_2(tmp_path):
