@@ -8,6 +8,7 @@ from pathlib import Path
 
 from torchcontain import load_trained, paper_scenario
 from torchcontain.experiments import fly
+from torchcontain.workflow.checkpoint import CheckpointError
 from torchcontain.workflow.metrics import position_errors
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
@@ -23,7 +24,10 @@ def main(argv=None):
     # per channel, gains (n_f, 3, 9): [e; e_dot; eta], integral action (D38), or (n_f, 3, 6)
     # for checkpoints/paper_faithful.pt, the paper's own channels; b_p_hat estimated from
     # data at training time.
-    cfg, policies, b_p_hat, _ = load_trained(args.checkpoint)
+    try:
+        cfg, policies, b_p_hat, _ = load_trained(args.checkpoint)
+    except CheckpointError as exc:  # a missing or broken file: one line, not a traceback
+        ap.error(str(exc))
     traj = fly(
         paper_scenario(),
         policies["position"],

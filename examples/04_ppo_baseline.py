@@ -109,6 +109,12 @@ def main(argv=None) -> dict:
     for f in dataclasses.fields(Args):
         p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     args = Args(**vars(p.parse_args(argv)))
+    counts = ("total_steps", "num_envs", "num_steps", "update_epochs", "num_minibatches")
+    for name in counts:  # a count below 1 would fail deep in the env or the update loop
+        if getattr(args, name) < 1:
+            p.error(
+                f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}"
+            )
     torch.manual_seed(args.seed)
     writer = SummaryWriter(args.log_dir)
     writer.add_text(

@@ -55,3 +55,17 @@ def test_ppo_baseline_runs_on_the_gymnasium_env(tmp_path):
     assert out["steps"] == 128 and out["episodes"] == 6
     assert np.isfinite(out["return_first_half"]) and np.isfinite(out["return_second_half"])
     assert list(tmp_path.glob("events.out.tfevents.*"))
+
+
+def test_the_examples_refuse_bad_arguments_in_one_line(capsys):
+    with pytest.raises(SystemExit) as stop:
+        _run("03_fly_released_policy", ["--checkpoint", "/nonexistent/paper.pt"])
+    assert (
+        stop.value.code == 2 and "'/nonexistent/paper.pt' does not exist" in capsys.readouterr().err
+    )
+    pytest.importorskip("gymnasium")
+    with pytest.raises(SystemExit) as stop:
+        _run("04_ppo_baseline", ["--num-envs", "0"])
+    assert stop.value.code == 2 and "--num-envs: expected an integer >= 1, got 0" in (
+        capsys.readouterr().err
+    )
