@@ -26,7 +26,7 @@ from torchcontain.workflow.animation import (
     encoder_available,
     save_animation,
 )
-from train.common import ANIMATION_FPS, ANIMATION_SPEED, run_main
+from train.common import ANIMATION_FPS, ANIMATION_SPEED, refuse_existing, run_main
 
 
 def parse_args(argv=None):
@@ -60,8 +60,7 @@ def main(argv=None) -> Path:
         base = run_dir / "figures" / f"animation{'_model_based' if args.model_based else ''}.gif"
         names = (base.with_stem(f"{base.stem}-{i}") if i else base for i in itertools.count())
         out = next(p for p in names if not p.exists())
-    if out.exists():
-        sys.exit(f"error: --out: {out} exists; choose another name (nothing is overwritten)")
+    refuse_existing(out)
     if not encoder_available(out):
         sys.exit(f"error: --out: no encoder for {out.suffix!r} here (.gif: Pillow, .mp4: ffmpeg)")
     with np.load(src) as z:

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 import torch
 
 from torchcontain.experiments.bench import OPT_IN_SECTIONS, SECTIONS, BenchConfig, run
-from train.common import run_main
+from train.common import refuse_existing, run_main
 
 
 def _format(report: dict) -> str:
@@ -149,8 +148,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    if os.path.exists(args.out):  # before minutes of timing, not after
-        sys.exit(f"error: --out: {args.out} exists; choose another name (nothing is overwritten)")
+    refuse_existing(args.out)  # before minutes of timing, not after
     if args.device in (None, "all"):
         devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
     elif args.device == "cuda" and not torch.cuda.is_available():

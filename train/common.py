@@ -156,11 +156,19 @@ def set_threads(cfg) -> None:
         torch.set_num_threads(cfg.sim.threads)
 
 
+def refuse_existing(*paths) -> None:
+    """Exit with one line naming the first of ``paths`` that exists: the scripts never
+    overwrite an output file (checked before the work, not after)."""
+    for path in map(Path, paths):
+        if path.exists():
+            sys.exit(f"error: --out: {path} exists; choose another name (nothing is overwritten)")
+
+
 def resolve_device(device: str) -> str:
     """``device`` checked before anything is loaded onto it (a checkpoint mapped to a device
     torch does not know would otherwise read as a corrupted file)."""
     try:
-        torch.device(device)
+        kind = torch.device(device).type
     except (RuntimeError, TypeError):
         sys.exit(f"error: --device {device}: not a torch device (e.g. cpu, cuda, cuda:1)")
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -170,7 +178,7 @@ def resolve_device(device: str) -> str:
     except (RuntimeError, AssertionError) as exc:
         reason = str(exc).splitlines()[0].split(". ")[0][:120]  # torch's first sentence
         sys.exit(f"error: --device {device}: not available here ({reason})")
-    if torch.device(device).type == "meta":
+    if kind == "meta":
         sys.exit(f"error: --device {device}: holds no data; fly on cpu or cuda")
     return device
 

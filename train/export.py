@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torchcontain
@@ -22,7 +21,7 @@ from torchcontain.experiments.trainer import estimates_b_p_hat
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import to_dict
 from torchcontain.workflow.export import export_onnx, policy_json, signals
-from train.common import load_policy_checkpoint, run_main
+from train.common import load_policy_checkpoint, refuse_existing, run_main
 
 
 def parse_args(argv=None):
@@ -39,9 +38,7 @@ def main(argv=None) -> Path:
     args = parse_args(argv)
     out = Path(args.out)
     sidecar = out.with_name(out.name + ".signals.json")
-    for path in (out, sidecar) if args.format == "onnx" else (out,):
-        if path.exists():
-            sys.exit(f"error: --out: {path} exists; choose another name (nothing is overwritten)")
+    refuse_existing(*((out, sidecar) if args.format == "onnx" else (out,)))
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, "cpu")
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.format == "json":

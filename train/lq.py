@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
 
 from torchcontain.experiments.lq import lq_report
-from train.common import run_main
+from train.common import refuse_existing, run_main
 
 
 def parse_args(argv=None):
@@ -42,8 +41,7 @@ def parse_args(argv=None):
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    if args.out.exists():
-        sys.exit(f"error: --out: {args.out} exists; choose another name (nothing is overwritten)")
+    refuse_existing(args.out)
     report = lq_report(
         seed=args.seed,
         dtype=getattr(torch, args.dtype),
