@@ -20,18 +20,23 @@ from train.common import refuse_existing, run_main
 
 
 def _format(report: dict) -> str:
-    lines = [
-        "closed loop (learned cascade, paper team, the checkpoint's integrator at 5 ms): worlds "
-        "dtype mode device integrator: 20 s flight wall [s], follower-steps/s, peak RSS [MB]"
-    ]
+    lines = []
+    if report.get("closed_loop"):
+        lines.append(
+            "closed loop (learned cascade, paper team, the checkpoint's integrator at 5 ms): "
+            "worlds dtype mode device integrator: 20 s flight wall [s], follower-steps/s, "
+            "peak RSS [MB]"
+        )
     for r in report.get("closed_loop", []):
         lines.append(
             f"  {r['worlds']:>6} {r['dtype']:8} {r['mode']:9} {r['device']:5} {r['integrator']:6} "
             f"{r['flight_wall_s']:10.3g} {r['follower_steps_per_s']:10.3g} {r['peak_rss_mb']:8.0f}"
         )
-    lines += [
-        f"{'device':6} {'dtype':8} {'mode':9} {'thr':>3} {'vehicles':>8} {'vehicle-steps/s':>16} {'us/step':>10}"
-    ]
+    if report.get("results"):
+        lines.append(
+            f"{'device':6} {'dtype':8} {'mode':9} {'thr':>3} {'vehicles':>8} "
+            f"{'vehicle-steps/s':>16} {'us/step':>10}"
+        )
     for r in report.get("results", []):
         lines.append(
             f"{r['device']:6} {r['dtype']:8} {r['mode']:9} {r['threads']:>3} {r['vehicles']:>8} "
@@ -105,6 +110,15 @@ def _format(report: dict) -> str:
             f"{r['duration_s']:g} s, {r['how']} ({r['workers']} x {r['threads']} thread): "
             f"{r['wall_s']:.1f} s, {r['flights_per_s']:.2f} flights/s"
             + ("" if same is None else f", rows {'=' if same else '!='} the one-thread run's")
+        )
+    for r in report.get("radau_step", []):
+        rates = ", ".join(
+            f"{q['rows']} rows {q['ms']:.2f} ms ({q['us_per_row']:.1f} us/row)" for q in r["rates"]
+        )
+        lines.append(
+            f"radau step, {r['worlds']} Monte Carlo worlds ({r['device']}, {r['threads']} thread), "
+            f"after {r['warmup_s']:g} s: {r['step_ms']:.1f} ms a step, {r['world_step_us']:.0f} us "
+            f"a world-step, {r['step_operator_calls']} operator calls; rates on {rates}"
         )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")

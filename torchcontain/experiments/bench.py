@@ -26,7 +26,8 @@ new ones to :data:`SECTIONS`):
 
 Opt-in sections (by name in ``--sections``): ``accuracy`` (the paper's 20 s flight per
 integrator against a quarter step, D27), ``startup`` (Radau's halving checks on randomised
-start-ups, D29) and ``env`` (the Gymnasium environment's steps/s).
+start-ups, D29), ``montecarlo`` (what ``train.montecarlo`` costs), ``radau_step`` (where a
+Radau step of its flights spends its time) and ``env`` (the Gymnasium environment's steps/s).
 
 Timings are the best of a few repeats (the machine may be shared); the CPU thread count
 of every record is stored with it.
@@ -746,6 +747,22 @@ def _same_rows(a: list[dict], b: list[dict]) -> bool:
     )
 
 
+def bench_radau_step(cfg: BenchConfig, report: dict) -> dict:
+    """Where a Radau step of the Monte Carlo's flights spends its time, per device of
+    ``--device``: batches of 16, 64, 256 and 1024 worlds (quick: 2 and 4) after 2 s of flight
+    (:func:`~torchcontain.experiments.step_profile.radau_step_profile`). ``python -m
+    train.bench --sections radau_step`` (~9 min on this project's 2-core CPU)."""
+    from torchcontain.experiments import load_trained
+    from torchcontain.experiments.step_profile import radau_step_profile
+
+    kw = dict(worlds=(2, 4), warmup_s=0.02, steps=2, repeats=1) if cfg.quick else {}
+    out = []
+    for device in cfg.devices:
+        c, pol, b_hat, _ = load_trained(cfg.checkpoint, device=device)
+        out += radau_step_profile(c, pol, b_hat, **kw)
+    return {"radau_step": out}
+
+
 def bench_env(cfg: BenchConfig, report: dict) -> dict:
     """The Gymnasium environment as an agent flies it: 8 paper worlds, the released attitude
     loop inside, 50 control periods of seeded Gaussian actions (standard deviation 0.2), for
@@ -789,6 +806,7 @@ OPT_IN_SECTIONS = {
     "accuracy": bench_accuracy,
     "startup": bench_startup,
     "montecarlo": bench_montecarlo,
+    "radau_step": bench_radau_step,
     "env": bench_env,
 }
 
