@@ -74,7 +74,9 @@ def radau_step_profile(
     ``cfg`` is the checkpoint's config (its ``sim.dt`` and ``control``), flown with the default
     Monte Carlo ranges laid over it as ``train.montecarlo`` flies it; ``policies`` and
     ``b_p_hat`` as :func:`~torchcontain.experiments.load_trained` gives them, on the device to
-    profile.
+    profile. ``warmup_s`` [s] of flight precede the timed ``steps`` (the best of ``repeats``);
+    ``threads``: torch's CPU threads meanwhile (default 1, as each ``train.montecarlo``
+    worker process flies; None: as they are), restored afterwards.
 
     Returns
     -------
