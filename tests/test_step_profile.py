@@ -1,6 +1,7 @@
-"""``radau_step_profile`` (``python -m train.bench --sections radau_step``): what it records,
-that the closed-loop rates issue the same operators at any batch (the per-operation cost model
-the README's wall-time paragraph rests on), and that it leaves the thread count alone."""
+"""``radau_step_profile`` (``python -m train.bench --sections radau_step``): the rates it
+reports are the ones the steps evaluate (the README's "28 rows a world-step"), they issue the
+same operators at any batch (the per-operation cost model its wall-time paragraph rests on),
+and the profile leaves torch's thread count as it found it."""
 
 from __future__ import annotations
 
@@ -17,19 +18,25 @@ from train import bench
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
 
 
-def test_the_radau_step_profile_records_each_batch_and_formats():
+def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
     cfg, pol, b_hat, _ = load_trained(CKPT)
     before = torch.get_num_threads()
-    recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=0.01, steps=1, repeats=1)
-    assert torch.get_num_threads() == before
+    torch.set_num_threads(2)
+    try:
+        recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=0.01, steps=2, repeats=1)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
     assert [r["worlds"] for r in recs] == [2, 4]
     for r in recs:
+        W, n_c = r["worlds"], r["n_c"]
         assert r["threads"] == 1 and r["device"] == "cpu" and r["warmup_s"] == pytest.approx(0.01)
-        assert r["world_step_us"] == pytest.approx(1e3 * r["step_ms"] / r["worlds"])
-        # A step evaluates the rates several times (Jacobian, three Newton iterations, ...).
-        assert r["step_operator_calls"] > 3 * r["rates"][0]["operator_calls"] > 0
-        assert [q["copies"] for q in r["rates"]] == [1, 3, 13 + r["n_c"]]
-        assert [q["rows"] for q in r["rates"]] == [k * r["worlds"] for k in (1, 3, 13 + r["n_c"])]
+        assert n_c == 6  # paper.pt's integral states eta_p, eta_Theta (D38)
+        # These early steps of these worlds neither iterate on nor halve: one evaluation on the
+        # Jacobian's (13 + n_c) W rows and three Newton iterations on the 3 W stacked stages.
+        assert {q["rows"]: q["calls_a_step"] for q in r["rates"]} == {3 * W: 3, (13 + n_c) * W: 1}
+        assert 0.0 < r["rates_share_of_step"] <= 1.0
+        assert r["step_operator_calls"] > sum(q["operator_calls"] for q in r["rates"]) > 0
     # The same operators whatever the batch: no per-world Python loop in the closed loop.
     calls = lambda r: [q["operator_calls"] for q in r["rates"]]  # noqa: E731
     assert calls(recs[0]) == calls(recs[1])

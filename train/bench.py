@@ -113,12 +113,14 @@ def _format(report: dict) -> str:
         )
     for r in report.get("radau_step", []):
         rates = ", ".join(
-            f"{q['rows']} rows {q['ms']:.2f} ms ({q['us_per_row']:.1f} us/row)" for q in r["rates"]
+            f"{q['calls_a_step']:g} x {q['rows']} rows ({q['ms']:.2f} ms, {q['us_per_row']:.1f} us/row)"
+            for q in r["rates"]
         )
         lines.append(
-            f"radau step, {r['worlds']} Monte Carlo worlds ({r['device']}, {r['threads']} thread), "
-            f"after {r['warmup_s']:g} s: {r['step_ms']:.1f} ms a step, {r['world_step_us']:.0f} us "
-            f"a world-step, {r['step_operator_calls']} operator calls; rates on {rates}"
+            f"radau step, {r['worlds']} Monte Carlo worlds ({r['device']}, {r['threads']} "
+            f"thread{'s' * (r['threads'] != 1)}), after {r['warmup_s']:g} s: {r['step_ms']:.1f} ms a "
+            f"step, {r['world_step_us']:.0f} us a world-step, {r['step_operator_calls']} operator "
+            f"calls, {100 * r['rates_share_of_step']:.0f} % in the rates: {rates}"
         )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")

@@ -8,10 +8,11 @@ cascade), after ``warmup_s`` of flight, :func:`radau_step_profile` measures
 * the step: milliseconds per step and microseconds per world-step (the best of ``repeats``
   runs of ``steps`` consecutive steps, halvings included where the flight needs them), and the
   PyTorch operator calls of one step;
-* one evaluation of the followers' closed-loop rates at each batch a step evaluates: ``W``
-  worlds (the error estimate's refinement), ``3 W`` (a Newton iteration: the three stages
-  stacked) and ``(13 + n_c) W`` (the finite-difference Jacobian blocks, D27): milliseconds,
-  operator calls and microseconds per row.
+* every evaluation of the closed-loop rates the steps make (``TeamSimulator._derivative``,
+  timed where the steps call it), by its batch of rows: ``(13 + n_c) W`` for the
+  finite-difference Jacobian blocks (D27), ``3 W`` for each Newton iteration (the three stages
+  stacked), fewer for the worlds that iterate on or halve their step (D29): calls a step,
+  milliseconds a call, microseconds a row and operator calls a call.
 
 Where the time per world-step stops falling as ``W`` grows, a step is bound by its arithmetic,
 not by the cost of issuing its operators, and larger chunks no longer help.
@@ -29,7 +30,6 @@ from torchcontain.experiments import builders
 from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
 from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
-from torchcontain.sim.state import shared_exogenous
 from torchcontain.workflow.config import apply_overrides
 
 __all__ = ["radau_step_profile"]
@@ -53,8 +53,7 @@ def _best_s(fn, repeats: int, device: torch.device) -> float:
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        _sync(device)
         best = min(best, time.perf_counter() - t0)
     return best
 
@@ -82,9 +81,11 @@ def radau_step_profile(
     -------
     list of dict
         One a batch: ``worlds``, ``n_c``, ``dt`` [s], ``warmup_s`` [s], ``steps``, ``threads``,
-        ``device``, ``step_ms``, ``world_step_us``, ``step_operator_calls`` and ``rates``: one
-        dict each for ``copies`` 1, 3 and ``13 + n_c`` with ``rows`` (``copies * W``), ``ms``,
-        ``operator_calls`` and ``us_per_row``.
+        ``device``, ``step_ms``, ``world_step_us``, ``step_operator_calls`` (of one step),
+        ``rates_share_of_step`` (the rates' part of a step's time, from the timed calls) and
+        ``rates``: one dict a batch of rows the steps evaluated the rates on, with ``rows``,
+        ``calls_a_step``, ``ms`` (a call), ``us_per_row`` and ``operator_calls`` (a call, in one
+        more step, counted; None where that step made no call of these rows).
     """
     if cfg.sim.integrator != "radau5":
         raise ValueError(
@@ -107,6 +108,7 @@ def radau_step_profile(
 
 
 def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -> dict:
+    """One batch of ``W`` worlds: see :func:`radau_step_profile`."""
     scenario = draw_worlds(nominal, cfg.scenario.ranges, W, seed=0)
     dt = cfg.sim.dt
     sim = builders.make_simulator(scenario, dt, cfg.sim.integrator)
@@ -122,30 +124,43 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
         flight["k"] += n
 
     step_s = _best_s(lambda: advance(steps), repeats, sim.device) / steps
+    # The rates as the steps evaluate them: the simulator's own calls, timed where they are
+    # made (an instance attribute shadows the method of this one simulator).
+    log, counter = {}, []  # log: rows -> [calls, seconds, operator calls]
+    inner = sim._derivative
+
+    def timed(t, X, *args, **kwargs):
+        _sync(sim.device)
+        c0, t0 = counter[0].calls if counter else 0, time.perf_counter()
+        out = inner(t, X, *args, **kwargs)
+        _sync(sim.device)
+        entry = log.setdefault(X.shape[0], [0, 0.0, 0])
+        entry[0] += 1
+        entry[1] += time.perf_counter() - t0
+        entry[2] += counter[0].calls - c0 if counter else 0
+        return out
+
+    sim._derivative = timed
+    advance(steps)
+    timed_log, log = log, {}
     with _OperatorCount() as count:
+        counter.append(count)
         advance(1)
-    x, n_c = flight["state"].pack(), flight["state"].ctrl.shape[-1]
-    t = torch.tensor(flight["k"] * dt, dtype=x.dtype, device=x.device)
-    rates = [_rates_cost(sim, ctrl, t, x, n_c, k, max(repeats, 3)) for k in (1, 3, 13 + n_c)]
-    return {"worlds": W, "n_c": n_c, "dt": dt, "warmup_s": n_warm * dt, "steps": steps,
-            "threads": torch.get_num_threads(), "device": str(sim.device),
-            "step_ms": 1e3 * step_s, "world_step_us": 1e6 * step_s / W,
-            "step_operator_calls": count.calls, "rates": rates}  # fmt: skip
+    del sim._derivative
+    rates = [
+        {"rows": rows, "calls_a_step": n / steps, "ms": 1e3 * sec / n,
+         "us_per_row": 1e6 * sec / (n * rows),
+         "operator_calls": log[rows][2] // log[rows][0] if rows in log else None}
+        for rows, (n, sec, _) in sorted(timed_log.items())
+    ]  # fmt: skip
+    rates_s = sum(sec for n, sec, _ in timed_log.values()) / steps
+    return {"worlds": W, "n_c": flight["state"].ctrl.shape[-1], "dt": dt,
+            "warmup_s": n_warm * dt, "steps": steps, "threads": torch.get_num_threads(),
+            "device": str(sim.device), "step_ms": 1e3 * step_s, "world_step_us": 1e6 * step_s / W,
+            "step_operator_calls": count.calls, "rates_share_of_step": rates_s / step_s,
+            "rates": rates}  # fmt: skip
 
 
-def _rates_cost(sim, ctrl, t, x, n_c: int, copies: int, repeats: int) -> dict:
-    """One evaluation of the followers' rates on ``copies`` copies of the batch ``x``, as a
-    step evaluates them: their own rates only, what the leaders and observers alone determine
-    computed on one copy (``shared_exogenous``)."""
-    X = x.repeat(copies, 1)
-
-    def evaluate():
-        with shared_exogenous(repeats=copies):
-            sim._derivative(t, X, ctrl, n_c, exogenous=False)
-
-    evaluate()
-    s = _best_s(evaluate, repeats, sim.device)
-    with _OperatorCount() as count:
-        evaluate()
-    return {"copies": copies, "rows": copies * x.shape[0], "ms": 1e3 * s,
-            "operator_calls": count.calls, "us_per_row": 1e6 * s / X.shape[0]}  # fmt: skip
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
