@@ -112,15 +112,19 @@ def _format(report: dict) -> str:
             + ("" if same is None else f", rows {'=' if same else '!='} the one-thread run's")
         )
     for r in report.get("radau_step", []):
+        W = r["worlds"]
+        main = [q for q in r["rates"] if q["rows"] >= 3 * W]  # the Newton and Jacobian batches
         rates = ", ".join(
             f"{q['calls_a_step']:g} x {q['rows']} rows ({q['ms']:.2f} ms, {q['us_per_row']:.1f} us/row)"
-            for q in r["rates"]
+            for q in main
         )
+        subsets = sum(q["calls_a_step"] for q in r["rates"] if q["rows"] < 3 * W)
         lines.append(
-            f"radau step, {r['worlds']} Monte Carlo worlds ({r['device']}, {r['threads']} "
+            f"radau step, {W} Monte Carlo worlds ({r['device']}, {r['threads']} "
             f"thread{'s' * (r['threads'] != 1)}), after {r['warmup_s']:g} s: {r['step_ms']:.1f} ms a "
             f"step, {r['world_step_us']:.0f} us a world-step, {r['step_operator_calls']} operator "
             f"calls, {100 * r['rates_share_of_step']:.0f} % in the rates: {rates}"
+            + (f", {subsets:g} on world subsets" if subsets else "")
         )
     for k, v in report.get("ratios", {}).items():
         lines.append(f"ratio {k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")

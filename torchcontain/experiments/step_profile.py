@@ -82,7 +82,7 @@ def radau_step_profile(
     list of dict
         One a batch: ``worlds``, ``n_c``, ``dt`` [s], ``warmup_s`` [s], ``steps``, ``threads``,
         ``device``, ``step_ms``, ``world_step_us``, ``step_operator_calls`` (of one step),
-        ``rates_share_of_step`` (the rates' part of a step's time, from the timed calls) and
+        ``rates_share_of_step`` (the rates' part of the time of the steps that timed them) and
         ``rates``: one dict a batch of rows the steps evaluated the rates on, with ``rows``,
         ``calls_a_step``, ``ms`` (a call), ``us_per_row`` and ``operator_calls`` (a call, in one
         more step, counted; None where that step made no call of these rows).
@@ -141,7 +141,9 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
         return out
 
     sim._derivative = timed
+    t0 = time.perf_counter()
     advance(steps)
+    timed_s = (time.perf_counter() - t0) / steps  # these steps, with the rates timed
     timed_log, log = log, {}
     with _OperatorCount() as count:
         counter.append(count)
@@ -157,7 +159,7 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
     return {"worlds": W, "n_c": flight["state"].ctrl.shape[-1], "dt": dt,
             "warmup_s": n_warm * dt, "steps": steps, "threads": torch.get_num_threads(),
             "device": str(sim.device), "step_ms": 1e3 * step_s, "world_step_us": 1e6 * step_s / W,
-            "step_operator_calls": count.calls, "rates_share_of_step": rates_s / step_s,
+            "step_operator_calls": count.calls, "rates_share_of_step": rates_s / timed_s,
             "rates": rates}  # fmt: skip
 
 
