@@ -113,10 +113,10 @@ def _format(report: dict) -> str:
         )
     for r in report.get("radau_step", []):
         W = r["worlds"]
-        main = [q for q in r["rates"] if q["rows"] >= 3 * W]  # the Newton and Jacobian batches
+        batches = [q for q in r["rates"] if q["rows"] >= 3 * W]  # the Newton and Jacobian ones
         rates = ", ".join(
             f"{q['calls_a_step']:g} x {q['rows']} rows ({q['ms']:.2f} ms, {q['us_per_row']:.1f} us/row)"
-            for q in main
+            for q in batches
         )
         subsets = sum(q["calls_a_step"] for q in r["rates"] if q["rows"] < 3 * W)
         lines.append(

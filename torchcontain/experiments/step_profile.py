@@ -27,6 +27,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchcontain.experiments import builders
+from torchcontain.experiments.bench import _sync
 from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
 from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
@@ -47,8 +48,9 @@ class _OperatorCount(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def _best_s(fn, repeats: int, device: torch.device) -> float:
-    """Seconds of the fastest of ``repeats`` calls (the machine may be shared)."""
+def _best_s(fn, repeats: int, device: str) -> float:
+    """Seconds of the fastest of ``repeats`` calls. Not :func:`.bench.best_time`: its untimed
+    calls would fly the flight on past the steps the profile means."""
     best = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -123,17 +125,18 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
         flight["state"] = sim.advance(flight["k"] * dt, flight["state"], ctrl, n)
         flight["k"] += n
 
-    step_s = _best_s(lambda: advance(steps), repeats, sim.device) / steps
+    device = str(sim.device)
+    step_s = _best_s(lambda: advance(steps), repeats, device) / steps
     # The rates as the steps evaluate them: the simulator's own calls, timed where they are
     # made (an instance attribute shadows the method of this one simulator).
     log, counter = {}, []  # log: rows -> [calls, seconds, operator calls]
     inner = sim._derivative
 
     def timed(t, X, *args, **kwargs):
-        _sync(sim.device)
+        _sync(device)
         c0, t0 = counter[0].calls if counter else 0, time.perf_counter()
         out = inner(t, X, *args, **kwargs)
-        _sync(sim.device)
+        _sync(device)
         entry = log.setdefault(X.shape[0], [0, 0.0, 0])
         entry[0] += 1
         entry[1] += time.perf_counter() - t0
@@ -158,11 +161,6 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
     rates_s = sum(sec for n, sec, _ in timed_log.values()) / steps
     return {"worlds": W, "n_c": flight["state"].ctrl.shape[-1], "dt": dt,
             "warmup_s": n_warm * dt, "steps": steps, "threads": torch.get_num_threads(),
-            "device": str(sim.device), "step_ms": 1e3 * step_s, "world_step_us": 1e6 * step_s / W,
+            "device": device, "step_ms": 1e3 * step_s, "world_step_us": 1e6 * step_s / W,
             "step_operator_calls": count.calls, "rates_share_of_step": rates_s / timed_s,
             "rates": rates}  # fmt: skip
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
