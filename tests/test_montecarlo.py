@@ -253,10 +253,12 @@ def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threa
     assert seen == [threads]
 
 
-@pytest.mark.parametrize("compile_", [False, True])
-def test_montecarlo_flies_with_the_configured_compile_option(tmp_path, monkeypatch, compile_):
-    """``sim.compile`` reaches the flights' simulator (it was once ignored here: a compiled
-    Monte Carlo flew eager, bit for bit the eager run)."""
+@pytest.mark.parametrize("compile_, reuse", [(False, None), (True, 2)])
+def test_montecarlo_flies_with_the_configured_simulator_options(
+    tmp_path, monkeypatch, compile_, reuse
+):
+    """``sim.compile`` and ``sim.jacobian_reuse`` reach the flights' simulator (compile was
+    once ignored here: a compiled Monte Carlo flew eager, bit for bit the eager run)."""
     import torchcontain.experiments.montecarlo as mc
     from train.montecarlo import main
 
@@ -267,10 +269,13 @@ def test_montecarlo_flies_with_the_configured_compile_option(tmp_path, monkeypat
         raise _Asked  # nothing flown: only the simulator's options are asked
 
     monkeypatch.setattr(mc, "fly", record)
+    sets = ["--set", f"sim.compile={str(compile_).lower()}"]
+    if reuse is not None:
+        sets += ["--set", f"sim.jacobian_reuse={reuse}"]
     with pytest.raises(_Asked):
         main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
-              "--set", f"sim.compile={str(compile_).lower()}"])  # fmt: skip
-    assert seen == [{"compile": compile_}]
+              *sets])  # fmt: skip
+    assert seen == [{"compile": compile_, "jacobian_reuse": 4 if reuse is None else reuse}]
 
 
 def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):

@@ -1,5 +1,5 @@
 """``radau_step_profile`` (``python -m train.bench --sections radau_step``): the rates it
-reports are the ones the steps evaluate (the README's "28 rows a world-step"), they issue the
+reports are the ones the steps evaluate (the README's rows a world-step), they issue the
 same operators at any batch (the per-operation cost model its wall-time paragraph rests on),
 and the profile leaves torch's thread count as it found it."""
 
@@ -23,22 +23,36 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=0.01, steps=2, repeats=1)
+        recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=0.02, steps=4, repeats=1)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
     assert [r["worlds"] for r in recs] == [2, 4]
     for r in recs:
         W, n_c = r["worlds"], r["n_c"]
-        assert r["threads"] == 1 and r["device"] == "cpu" and r["warmup_s"] == pytest.approx(0.01)
+        assert r["threads"] == 1 and r["device"] == "cpu" and r["warmup_s"] == pytest.approx(0.02)
         assert n_c == 6  # paper.pt's integral states eta_p, eta_Theta (D38)
-        # These early steps of these worlds neither iterate on nor halve: one evaluation on the
-        # Jacobian's (13 + n_c) W rows and three Newton iterations on the 3 W stacked stages.
-        assert {q["rows"]: q["calls_a_step"] for q in r["rates"]} == {3 * W: 3, (13 + n_c) * W: 1}
+        # Three Newton iterations a step on the 3 W stacked stages, and the Jacobian's
+        # (13 + n_c) W rows at one of the K = 4 timed steps (the flight's steps 8-11: at k = 8,
+        # D46), the W rows of the rates at the step's start at the other three. Beside them
+        # only smaller batches: a world subset iterating on (3 rows a world; measured here
+        # at one of the four steps of the 2 worlds, with the Jacobian of up to 3 steps before).
+        K = cfg.sim.jacobian_reuse
+        assert K == 4
+        got = {q["rows"]: q["calls_a_step"] for q in r["rates"]}
+        plain = {3 * W: 3, (13 + n_c) * W: 1 / K, W: (K - 1) / K}
+        assert {rows: got.get(rows) for rows in plain} == plain
+        assert all(rows < 3 * W and rows % 3 == 0 for rows in got.keys() - plain.keys())
         assert 0.0 < r["rates_share_of_step"] <= 1.0
-        assert r["step_operator_calls"] > sum(q["operator_calls"] for q in r["rates"]) > 0
+        counted = [q["operator_calls"] for q in r["rates"] if q["operator_calls"] is not None]
+        assert r["step_operator_calls"] > sum(counted) > 0
+
     # The same operators whatever the batch: no per-world Python loop in the closed loop.
-    calls = lambda r: [q["operator_calls"] for q in r["rates"]]  # noqa: E731
+    def calls(r):  # the counted step, k = 12, renews the Jacobian: its and the Newton batches
+        return {q["rows"] // r["worlds"]: q["operator_calls"] for q in r["rates"]
+                if q["rows"] // r["worlds"] in (3, 13 + r["n_c"])}  # fmt: skip
+
+    assert None not in calls(recs[0]).values()
     assert calls(recs[0]) == calls(recs[1])
     lines = bench._format({"radau_step": recs}).splitlines()
     assert len(lines) == 2 and lines[1].startswith(

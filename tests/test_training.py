@@ -337,14 +337,15 @@ def test_radau5_halves_a_step_whose_newton_iteration_does_not_converge(monkeypat
     sc = scenario_from_config(cfg.scenario)
     K = model_based_gains(sc, cfg.learner)
 
-    def flight(dt):
+    def flight(dt, options=None):
         pp, pa = LinearPolicy(K["position"]), LinearPolicy(K["attitude"])
-        return tr.fly(sc, pp, pa, cfg.control, sc.params.b_p, 0.45, dt, "radau5", strict=False)[0]
+        return tr.fly(sc, pp, pa, cfg.control, sc.params.b_p, 0.45, dt, "radau5", strict=False,
+                      sim_options=options)[0]  # fmt: skip
 
     f, ref = flight(5e-3), flight(2.5e-3)
     dp = np.abs(f["follower_pos"] - ref["follower_pos"]).max()
     da = np.degrees(np.abs(f["follower_att"] - ref["follower_att"]).max())
     assert dp <= 3e-6 and da <= 3e-4, (dp, da)
     monkeypatch.setattr(TeamSimulator, "RADAU_MAX_HALVINGS", 0)
-    bad = flight(5e-3)
+    bad = flight(5e-3, {"jacobian_reuse": 1})
     assert "nonfinite" in bad or np.abs(bad["follower_att"]).max() > 1e3

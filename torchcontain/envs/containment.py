@@ -164,7 +164,13 @@ class ContainmentVectorEnv(VectorEnv):
         W, n_f, n_l = num_envs, sc.n_followers, sc.n_leaders
         self.n_followers, self.n_leaders = n_f, n_l
         self.accel_scale, self.start_jitter_m = float(accel_scale), float(start_jitter_m)
-        self.sim = make_simulator(sc, dt, cfg.sim.integrator, max_halvings=max_halvings)
+        self.sim = make_simulator(
+            sc,
+            dt,
+            cfg.sim.integrator,
+            max_halvings=max_halvings,
+            jacobian_reuse=cfg.sim.jacobian_reuse,
+        )
         kw = dict(dtype=self.sim.dtype, device=self.device)
         ramp = self.control_period if action_ramp is None else action_ramp
         if not (isinstance(ramp, (int, float)) and 0 < ramp <= self.control_period):

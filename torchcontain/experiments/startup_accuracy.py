@@ -22,13 +22,15 @@ from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.config import apply_overrides
 
-#: (name, step as a fraction of ``sim.dt``, simulator options): D29's halving checks.
+#: (name, step as a fraction of ``sim.dt``, simulator options): D29's halving checks and
+#: D46's reused Jacobians.
 STARTUP_VARIANTS = (
     ("default", 1.0, {}),
     ("default at half the step", 0.5, {}),
     ("estimate at 1e-6", 1.0, {"local_tol": 1e-6}),
     ("iterations on, no estimate", 1.0, {"local_tol": None}),
     ("convergence check only", 1.0, {"max_newton_iterations": 3, "local_tol": None}),
+    ("fresh Jacobians every step", 1.0, {"jacobian_reuse": 1}),
 )
 
 
@@ -44,7 +46,7 @@ def startup_accuracy(
     """Fly the first ``duration`` seconds [s] of Monte Carlo worlds ``first`` to
     ``first + n_worlds - 1`` (one batch, the learned cascade of ``policies`` under the
     checkpoint's config ``cfg``) under each of ``variants`` (default :data:`STARTUP_VARIANTS`)
-    and the reference (Radau at ``cfg.sim.dt / 4``).
+    and the reference (Radau at ``cfg.sim.dt / 4``, fresh Jacobians at every step).
 
     Returns
     -------
@@ -70,7 +72,7 @@ def startup_accuracy(
         return pos, np.stack([w["follower_att"] for w in tr]), wall
 
     dt = cfg.sim.dt
-    ref_pos, ref_att, wall = flight(dt / 4, {})
+    ref_pos, ref_att, wall = flight(dt / 4, {"jacobian_reuse": 1})
     out = {
         "first": first,
         "worlds": n_worlds,

@@ -10,8 +10,9 @@ cascade), after ``warmup_s`` of flight, :func:`radau_step_profile` measures
   PyTorch operator calls of one step;
 * every evaluation of the closed-loop rates the steps make (``TeamSimulator._derivative``,
   timed where the steps call it), by its batch of rows: ``(13 + n_c) W`` for the
-  finite-difference Jacobian blocks (D27), ``3 W`` for each Newton iteration (the three stages
-  stacked), fewer for the worlds that iterate on or halve their step (D29): calls a step,
+  finite-difference Jacobian blocks (D27), at one step in ``sim.jacobian_reuse`` (D46), and ``W``
+  for the rates at the step's start at the others, ``3 W`` for each Newton iteration (the three
+  stages stacked), fewer for the worlds that iterate on or halve their step (D29): calls a step,
   milliseconds a call, microseconds a row and operator calls a call.
 
 Where the time per world-step stops falling as ``W`` grows, a step is bound by its arithmetic,
@@ -113,45 +114,50 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
     """One batch of ``W`` worlds: see :func:`radau_step_profile`."""
     scenario = draw_worlds(nominal, cfg.scenario.ranges, W, seed=0)
     dt = cfg.sim.dt
-    sim = builders.make_simulator(scenario, dt, cfg.sim.integrator)
+    sim = builders.make_simulator(
+        scenario, dt, cfg.sim.integrator, jacobian_reuse=cfg.sim.jacobian_reuse
+    )
     cascade = builders.make_cascade(
         sim, policies["position"], policies["attitude"], cfg.control, b_p_hat
     )
     ctrl = builders.plant_controller(scenario, cascade)
-    state = builders.initial_state(sim, scenario, ctrl, n_worlds=W)
-    flight = {"state": sim.advance(0.0, state, ctrl, n_warm), "k": n_warm}
+    # One flight from the warm-up on: its steps reuse Jacobians as a rollout's do (D46),
+    # on the flight's own schedule, not anew at each timed call.
+    with sim._reusing_jacobians():
+        state = builders.initial_state(sim, scenario, ctrl, n_worlds=W)
+        flight = {"state": sim.advance(0.0, state, ctrl, n_warm), "k": n_warm}
 
-    def advance(n):  # the next n steps of the flight
-        flight["state"] = sim.advance(flight["k"] * dt, flight["state"], ctrl, n)
-        flight["k"] += n
+        def advance(n):  # the next n steps of the flight
+            flight["state"] = sim.advance(flight["k"] * dt, flight["state"], ctrl, n)
+            flight["k"] += n
 
-    device = str(sim.device)
-    step_s = _best_s(lambda: advance(steps), repeats, device) / steps
-    # The rates as the steps evaluate them: the simulator's own calls, timed where they are
-    # made (an instance attribute shadows the method of this one simulator).
-    log, counter = {}, []  # log: rows -> [calls, seconds, operator calls]
-    inner = sim._derivative
+        device = str(sim.device)
+        step_s = _best_s(lambda: advance(steps), repeats, device) / steps
+        # The rates as the steps evaluate them: the simulator's own calls, timed where they are
+        # made (an instance attribute shadows the method of this one simulator).
+        log, counter = {}, []  # log: rows -> [calls, seconds, operator calls]
+        inner = sim._derivative
 
-    def timed(t, X, *args, **kwargs):
-        _sync(device)
-        c0, t0 = counter[0].calls if counter else 0, time.perf_counter()
-        out = inner(t, X, *args, **kwargs)
-        _sync(device)
-        entry = log.setdefault(X.shape[0], [0, 0.0, 0])
-        entry[0] += 1
-        entry[1] += time.perf_counter() - t0
-        entry[2] += counter[0].calls - c0 if counter else 0
-        return out
+        def timed(t, X, *args, **kwargs):
+            _sync(device)
+            c0, t0 = counter[0].calls if counter else 0, time.perf_counter()
+            out = inner(t, X, *args, **kwargs)
+            _sync(device)
+            entry = log.setdefault(X.shape[0], [0, 0.0, 0])
+            entry[0] += 1
+            entry[1] += time.perf_counter() - t0
+            entry[2] += counter[0].calls - c0 if counter else 0
+            return out
 
-    sim._derivative = timed
-    t0 = time.perf_counter()
-    advance(steps)
-    timed_s = (time.perf_counter() - t0) / steps  # these steps, with the rates timed
-    timed_log, log = log, {}
-    with _OperatorCount() as count:
-        counter.append(count)
-        advance(1)
-    del sim._derivative
+        sim._derivative = timed
+        t0 = time.perf_counter()
+        advance(steps)
+        timed_s = (time.perf_counter() - t0) / steps  # these steps, with the rates timed
+        timed_log, log = log, {}
+        with _OperatorCount() as count:
+            counter.append(count)
+            advance(1)
+        del sim._derivative
     rates = [
         {"rows": rows, "calls_a_step": n / steps, "ms": 1e3 * sec / n,
          "us_per_row": 1e6 * sec / (n * rows),

@@ -96,6 +96,13 @@ class TeamSimulator(TeamDynamics):
         steps (:func:`~torchcontain.sim.state.world_subset`), but one world that leaves the
         model's accurate range (a vehicle flipping) still takes up to ``2**max_halvings``
         substeps per step; an environment that restarts such worlds anyway caps it lower (D39).
+    jacobian_reuse : int
+        ``"radau5"``, eager: inside one :meth:`rollout` or :meth:`advance`, the followers'
+        Jacobian blocks and their LU factors serve up to this many consecutive steps (renewed
+        for all worlds at once at a call's first step and at the steps ``k`` with ``k %
+        jacobian_reuse == 0``, ``t = k dt``), as RADAU5 reuses its Jacobian; the stage
+        iteration, its checks and the halvings (which take fresh Jacobians) are unchanged
+        (default 4; 1: fresh blocks at every step, as :meth:`step` always takes; D46).
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -189,7 +196,8 @@ class TeamSimulator(TeamDynamics):
         RK4 to the three nodes ``t + c_i h``; given them, every follower's own ``m = 12 + n_c``
         states form an independent system. Its stage equations ``Z = h (A (x) I) F(y + Z)``
         are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` with the
-        finite-difference Jacobian block at ``(t, y)``; their ``3m``-square system with
+        finite-difference Jacobian block at ``(t, y)`` (inside a rollout or advance, that of
+        up to ``jacobian_reuse - 1`` steps earlier: :meth:`_radau_jacobians`); their ``3m``-square system with
         ``I - h A (x) J`` is solved as one real and one complex ``m``-square LU per follower
         and step (in the eigenbasis of ``A^-1``: ``integrators.radau_newton_solver``). Stiffly
         accurate: the stiff attitude states land on their quasi-steady state, with none of
@@ -210,7 +218,16 @@ class TeamSimulator(TeamDynamics):
         h = self.dt if h is None else h
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
-        blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
+        eager = not torch.compiler.is_compiling()
+        reuse = eager and depth == 0 and self._jacobians is not None
+        if reuse:
+            hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h)
+        else:
+            blocks, f0 = self._follower_blocks(
+                t, x.transpose(0, 1), controller, n_c, exogenous=False
+            )
+            hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
+            solver = integrators.radau_newton_solver(hJ)
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
@@ -219,8 +236,6 @@ class TeamSimulator(TeamDynamics):
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
-        solver = integrators.radau_newton_solver(hJ)
         y0 = x[:, cols].reshape(W, n_f, 1, m)
         Z = x.new_zeros(W, n_f, 3, m)
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
@@ -228,7 +243,7 @@ class TeamSimulator(TeamDynamics):
             Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
         # The checks and what they lead to go together: at the last halving allowed (and in a
         # compiled step) the step is accepted as the fixed iterations leave it.
-        check = depth < self.RADAU_MAX_HALVINGS and not torch.compiler.is_compiling()
+        check = depth < self.RADAU_MAX_HALVINGS and eager
         if check:
             Z, err = self._radau_iterate_on(t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err)
             if self.local_tol is not None:
@@ -263,6 +278,38 @@ class TeamSimulator(TeamDynamics):
                     xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1, ch)
                 out[idx] = xs
         return out
+
+    def _radau_jacobians(self, t, x: torch.Tensor, controller, n_c: int, h: float):
+        """``(hJ, solver, f0)`` for a full step inside a rollout or advance that reuses
+        Jacobians (``jacobian_reuse = K > 1``; D46). The Jacobian blocks and their LU factors
+        are renewed, for every world at once, at the first step of the call and at the steps
+        ``k`` (``t = k dt``) with ``k % K == 0``, and reused in between: a world's Jacobians
+        depend neither on the other worlds of its batch nor on its own flight's history.
+        ``f0 (n, W)``: the rates at ``(t, x)`` (the followers' rows), evaluated anew."""
+        cache = self._jacobians
+        k = math.floor(float(t) / self.dt + 1e-6)
+        if "hJ" in cache and cache["hJ"].shape[0] == x.shape[0] and k % self.jacobian_reuse:
+            f0 = self._derivative(t, x, controller, n_c, exogenous=False)[0].transpose(0, 1)
+            return cache["hJ"], cache["solver"], f0
+        blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
+        hJ = h * blocks.permute(3, 0, 1, 2)
+        solver = integrators.radau_newton_solver(hJ)
+        # A new dict, never changed in place: a rollout keeps it as its snapshot for a replay.
+        self._jacobians = {"hJ": hJ, "solver": solver}
+        return hJ, solver, f0
+
+    @contextlib.contextmanager
+    def _reusing_jacobians(self):
+        """Inside: the Radau steps reuse Jacobians across steps (``jacobian_reuse > 1``), from
+        a fresh start; nested calls share the outer one's."""
+        if self.jacobian_reuse <= 1 or self.integrator != "radau5" or self._jacobians is not None:
+            yield
+            return
+        self._jacobians = {}
+        try:
+            yield
+        finally:
+            self._jacobians = None
 
     @staticmethod
     def _rows(idx: torch.Tensor, W: int):
@@ -609,7 +656,8 @@ class TeamSimulator(TeamDynamics):
                 f"TeamSimulator.advance: n_steps must be a non-negative int, got {n_steps!r}"
             )
         n = torch.tensor(n_steps, dtype=torch.int64, device=self.device)
-        x = self._advancer()(self._time(t), state.pack(), n, controller, n_c)
+        with self._reusing_jacobians():
+            x = self._advancer()(self._time(t), state.pack(), n, controller, n_c)
         return TeamState.unpack(x, self.n_l, self.n_f, n_c)
 
     def rollout(
@@ -672,7 +720,13 @@ class TeamSimulator(TeamDynamics):
         state0 = self._check_state(state0, n_c, "rollout", t=t0)
         self._begin_step(self._time(t0), state0.pack())
         self._validate_controller(t0, state0, controller)
+        with self._reusing_jacobians():
+            return self._rollout(
+                state0, controller, n_c, n_steps, record_every, progress, t0, strict
+            )
 
+    def _rollout(self, state0, controller, n_c, n_steps, record_every, progress, t0, strict):
+        """:meth:`rollout` after its checks."""
         step = self._stepper(True)
         advance = self._advancer()
         times = lambda k: self._time(t0 + k * self.dt)
@@ -681,7 +735,7 @@ class TeamSimulator(TeamDynamics):
         lost: dict[int, NonFiniteStateError] = {}  # world -> what made it non-finite
         lost_mask = torch.zeros(state0.leaders.shape[0], dtype=torch.bool, device=self.device)
         k = 0
-        last_good = (0, x)
+        last_good = (0, x, self._jacobians)
         while k < n_steps:
             # The first step after a record yields the diagnostics at that record (RK4's k1).
             n_here = min(record_every, n_steps - k)
@@ -703,7 +757,7 @@ class TeamSimulator(TeamDynamics):
                 lost_mask |= new_bad
                 x = x.clone()
                 x[list(lost)] = float("nan")
-            last_good = (k, x)
+            last_good = (k, x, self._jacobians)
             if progress is not None:
                 progress(k / n_steps)
         # Final record.
@@ -723,7 +777,15 @@ class TeamSimulator(TeamDynamics):
     ) -> NonFiniteStateError:
         """Replay from the last good state one step at a time to find the first bad step (of
         any world not already lost, or of ``world``)."""
-        k, x = last_good
+        k, x, reused = last_good  # the replay reuses the Jacobians the flight had there
+        kept, self._jacobians = self._jacobians, reused
+        try:
+            return self._replay(k, x, k_bad, x_bad, controller, n_c, t0, world)
+        finally:
+            self._jacobians = kept
+
+    def _replay(self, k, x, k_bad, x_bad, controller, n_c, t0, world):
+        """:meth:`_locate_nonfinite`'s replay from step ``k``."""
         watch = torch.isfinite(x).all(1) if world is None else None
         while k < k_bad:
             x, _ = self._step_T(self._time(t0 + k * self.dt), x, controller, n_c, False)

@@ -94,6 +94,7 @@ class TeamDynamics:
         max_newton_iterations: int = 7,
         local_tol: float | None = 1e-5,
         max_halvings: int | None = None,
+        jacobian_reuse: int = 4,
         links=None,
         sensors=None,
     ):
@@ -174,6 +175,8 @@ class TeamDynamics:
         self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
         self.max_newton_iterations = _positive_int("max_newton_iterations", max_newton_iterations)
+        self.jacobian_reuse = _positive_int("jacobian_reuse", jacobian_reuse)
+        self._jacobians = None  # the Radau steps' reused Jacobians, within one rollout/advance
         if local_tol is not None and not (
             isinstance(local_tol, (int, float))
             and not isinstance(local_tol, bool)

@@ -499,6 +499,14 @@ class SimConfig:
         "(full exact Jacobian) or 'rk4' (explicit: unstable with the learned attitude loop)",
         "",
     )
+    jacobian_reuse: int = param(
+        4,
+        "radau5: the followers' Jacobian blocks and their LU factors serve this many "
+        "consecutive steps of a flight (renewed for every world at once; 1: fresh at every "
+        "step). Measured on 64 Monte Carlo worlds: a smooth-flight step 36 % cheaper, the "
+        "flights within the 5 ms step's own error of a 1.25 ms one (D46)",
+        "",
+    )
     record_every: int = param(
         2,
         "evaluation flights record one sample every record_every steps "
@@ -538,6 +546,7 @@ class SimConfig:
         check_positive(prefix + "position_dt", self.position_dt)
         check_positive(prefix + "duration", self.duration)
         check_range(prefix + "record_every", self.record_every, 1)
+        check_range(prefix + "jacobian_reuse", self.jacobian_reuse, 1)
         check_range(prefix + "threads", self.threads, 0)
         if self.dt > self.duration:
             raise ConfigError(
