@@ -610,9 +610,11 @@ def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
     return {"closed_loop": res}
 
 
-#: The accuracy section's reference: Radau IIA at FLIGHT_DT / 4 (its own error, measured from
-#: the 2.5 ms variant's order, is ~1e-8 m / 1e-7 deg; D27).
+#: The accuracy section's reference: Radau IIA at FLIGHT_DT / 4 with fresh Jacobian blocks at
+#: every step (its own error, measured from the 2.5 ms variant's order, is ~1e-8 m / 1e-7 deg;
+#: D27, D46). The variants fly the simulator's defaults.
 ACCURACY_REFERENCE = ("radau5", FLIGHT_DT / 4)
+ACCURACY_REFERENCE_OPTIONS = {"jacobian_reuse": 1}
 #: (integrator, step) pairs of the accuracy section, each against the reference.
 ACCURACY_VARIANTS = (
     ("radau5", FLIGHT_DT),
@@ -636,7 +638,7 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     duration = 2.0 if cfg.quick else FLIGHT_S
     claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
 
-    def flight(integrator, dt):
+    def flight(integrator, dt, options=None):
         t0 = time.perf_counter()
         with torch.no_grad():
             tr = fly(
@@ -649,15 +651,17 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
                 dt,
                 integrator,
                 record_dt=0.01,
+                sim_options=options,
             )[0]
         return tr, time.perf_counter() - t0
 
-    ref, wall = flight(*ACCURACY_REFERENCE)
+    ref, wall = flight(*ACCURACY_REFERENCE, ACCURACY_REFERENCE_OPTIONS)
     out = {
         "duration_s": duration,
         "reference": {
             "integrator": ACCURACY_REFERENCE[0],
             "dt": ACCURACY_REFERENCE[1],
+            "options": dict(ACCURACY_REFERENCE_OPTIONS),
             "wall_s": wall,
             **{k: world_metrics(ref)[k] for k in claims},
         },
