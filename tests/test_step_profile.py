@@ -35,8 +35,8 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
         # Three Newton iterations a step on the 3 W stacked stages, and the Jacobian's
         # (13 + n_c) W rows at one of the K = 4 timed steps (the flight's steps 8-11: at k = 8,
         # D46), the W rows of the rates at the step's start at the other three. Beside them
-        # only smaller batches: a world subset iterating on (3 rows a world; measured here
-        # at one of the four steps of the 2 worlds, with the Jacobian of up to 3 steps before).
+        # only smaller batches: world subsets iterating on (3 rows a world), as many as the
+        # flight needs.
         K = cfg.sim.jacobian_reuse
         assert K == 4
         got = {q["rows"]: q["calls_a_step"] for q in r["rates"]}

@@ -546,9 +546,13 @@ def closed_loop_record(
     cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
     integrator = cfg.sim.integrator
     sc = paper_scenario(dtype=dt_, device=device)
-    sim = make_simulator(sc, FLIGHT_DT, integrator, compile=(mode == "compiled"))
+    sim = make_simulator(
+        sc, FLIGHT_DT, integrator, compile=(mode == "compiled"),
+        jacobian_reuse=cfg.sim.jacobian_reuse,
+    )  # fmt: skip
     ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
-    with torch.no_grad():
+    # One flight across the one-step calls: its steps reuse Jacobians as a rollout's (D46).
+    with torch.no_grad(), sim._reusing_jacobians():
         s = initial_state(sim, sc, ctrl, n_worlds=worlds)
         t0 = time.perf_counter()
         s = sim.advance(0.0, s, ctrl, 2)

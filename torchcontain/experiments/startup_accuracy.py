@@ -81,6 +81,8 @@ def startup_accuracy(
         "variants": [],
     }
     for name, fraction, options in variants:
+        # The checkpoint's own Jacobian reuse unless the variant sets it (D46).
+        options = {"jacobian_reuse": cfg.sim.jacobian_reuse, **options}
         pos, att, wall = flight(fraction * dt, options)
         dp = np.abs(pos - ref_pos).max(axis=(1, 2, 3))  # per world; NaN (a lost world) stays
         da = np.degrees(np.abs(att - ref_att).max(axis=(1, 2, 3)))

@@ -220,8 +220,9 @@ class TeamSimulator(TeamDynamics):
         o2 = 6 * (self.n_l + self.n_f)
         eager = not torch.compiler.is_compiling()
         reuse = eager and depth == 0 and self._jacobians is not None
-        if reuse:
-            hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h)
+        if reuse:  # f0 only where the error estimate reads it
+            need_f0 = self.local_tol is not None and depth < self.RADAU_MAX_HALVINGS
+            hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h, need_f0)
         else:
             blocks, f0 = self._follower_blocks(
                 t, x.transpose(0, 1), controller, n_c, exogenous=False
@@ -279,17 +280,24 @@ class TeamSimulator(TeamDynamics):
                 out[idx] = xs
         return out
 
-    def _radau_jacobians(self, t, x: torch.Tensor, controller, n_c: int, h: float):
+    def _radau_jacobians(
+        self, t, x: torch.Tensor, controller, n_c: int, h: float, need_f0: bool = True
+    ):
         """``(hJ, solver, f0)`` for a full step inside a rollout or advance that reuses
         Jacobians (``jacobian_reuse = K > 1``; D46). The Jacobian blocks and their LU factors
-        are renewed, for every world at once, at the first step of the call and at the steps
-        ``k`` (``t = k dt``) with ``k % K == 0``, and reused in between: a world's Jacobians
-        depend neither on the other worlds of its batch nor on its own flight's history.
-        ``f0 (n, W)``: the rates at ``(t, x)`` (the followers' rows), evaluated anew."""
+        are renewed, for every world at once, at the first step of the outermost call and at
+        the steps ``k`` (``t = k dt``) with ``k % K == 0``, and reused in between. When they
+        are renewed depends on the step's index alone, not on any world's flight, so a world's
+        Jacobians do not depend on the other worlds of its batch. ``f0 (n, W)``: the rates at
+        ``(t, x)`` (the followers' rows); on a reusing step evaluated anew where ``need_f0``
+        (the error estimate reads it), else None."""
         cache = self._jacobians
-        k = math.floor(float(t) / self.dt + 1e-6)
-        if "hJ" in cache and cache["hJ"].shape[0] == x.shape[0] and k % self.jacobian_reuse:
-            f0 = self._derivative(t, x, controller, n_c, exogenous=False)[0].transpose(0, 1)
+        k = round(float(t) / self.dt)  # full steps start at multiples of dt (float32 too)
+        shape = (x.shape[0], self.n_f, 12 + n_c, 12 + n_c)
+        if "hJ" in cache and cache["hJ"].shape == shape and k % self.jacobian_reuse:
+            f0 = None
+            if need_f0:
+                f0 = self._derivative(t, x, controller, n_c, exogenous=False)[0].transpose(0, 1)
             return cache["hJ"], cache["solver"], f0
         blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
         hJ = h * blocks.permute(3, 0, 1, 2)
@@ -302,7 +310,8 @@ class TeamSimulator(TeamDynamics):
     def _reusing_jacobians(self):
         """Inside: the Radau steps reuse Jacobians across steps (``jacobian_reuse > 1``), from
         a fresh start; nested calls share the outer one's."""
-        if self.jacobian_reuse <= 1 or self.integrator != "radau5" or self._jacobians is not None:
+        off = self.jacobian_reuse <= 1 or self.integrator != "radau5" or self._compile
+        if off or self._jacobians is not None:  # a compiled step never reuses: nor its replay
             yield
             return
         self._jacobians = {}
@@ -640,7 +649,11 @@ class TeamSimulator(TeamDynamics):
         """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.step")
-        x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
+        kept, self._jacobians = self._jacobians, None  # a lone step: fresh Jacobians (D46)
+        try:
+            x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
+        finally:
+            self._jacobians = kept
         return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
 
     def advance(self, t, state: TeamState, controller, n_steps: int) -> TeamState:

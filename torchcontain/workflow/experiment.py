@@ -503,8 +503,8 @@ class SimConfig:
         4,
         "radau5: the followers' Jacobian blocks and their LU factors serve this many "
         "consecutive steps of a flight (renewed for every world at once; 1: fresh at every "
-        "step). Measured on 64 Monte Carlo worlds: a smooth-flight step 36 % cheaper, the "
-        "flights within the 5 ms step's own error of a 1.25 ms one (D46)",
+        "step). Measured on 64 Monte Carlo worlds: 18 % less flight time, the claim "
+        "metrics within 6e-8 m and 2e-7 deg of fresh blocks' (D46)",
         "",
     )
     record_every: int = param(
