@@ -224,11 +224,7 @@ class TeamSimulator(TeamDynamics):
             need_f0 = self.local_tol is not None and depth < self.RADAU_MAX_HALVINGS
             hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h, need_f0)
         else:
-            blocks, f0 = self._follower_blocks(
-                t, x.transpose(0, 1), controller, n_c, exogenous=False
-            )
-            hJ = h * blocks.permute(3, 0, 1, 2)  # (W, n_f, m, m)
-            solver = integrators.radau_newton_solver(hJ)
+            hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
@@ -299,12 +295,17 @@ class TeamSimulator(TeamDynamics):
             if need_f0:
                 f0 = self._derivative(t, x, controller, n_c, exogenous=False)[0].transpose(0, 1)
             return cache["hJ"], cache["solver"], f0
-        blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
-        hJ = h * blocks.permute(3, 0, 1, 2)
-        solver = integrators.radau_newton_solver(hJ)
+        hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         # A new dict, never changed in place: a rollout keeps it as its snapshot for a replay.
         self._jacobians = {"hJ": hJ, "solver": solver}
         return hJ, solver, f0
+
+    def _fresh_radau_jacobians(self, t, x: torch.Tensor, controller, n_c: int, h: float):
+        """``(hJ (W, n_f, m, m), solver, f0 (n, W))``: the Jacobian blocks at ``(t, x)`` times
+        ``h``, their factored Newton system and the rates there."""
+        blocks, f0 = self._follower_blocks(t, x.transpose(0, 1), controller, n_c, exogenous=False)
+        hJ = h * blocks.permute(3, 0, 1, 2)
+        return hJ, integrators.radau_newton_solver(hJ), f0
 
     @contextlib.contextmanager
     def _reusing_jacobians(self):
@@ -314,11 +315,18 @@ class TeamSimulator(TeamDynamics):
         if off or self._jacobians is not None:  # a compiled step never reuses: nor its replay
             yield
             return
-        self._jacobians = {}
+        with self._holding_jacobians({}):
+            yield
+
+    @contextlib.contextmanager
+    def _holding_jacobians(self, jacobians: dict | None):
+        """Inside: the Radau steps' reused Jacobians are ``jacobians`` (None: none reused);
+        the outer ones are restored after."""
+        kept, self._jacobians = self._jacobians, jacobians
         try:
             yield
         finally:
-            self._jacobians = None
+            self._jacobians = kept
 
     @staticmethod
     def _rows(idx: torch.Tensor, W: int):
@@ -649,11 +657,8 @@ class TeamSimulator(TeamDynamics):
         """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.step")
-        kept, self._jacobians = self._jacobians, None  # a lone step: fresh Jacobians (D46)
-        try:
+        with self._holding_jacobians(None):  # a lone step: fresh Jacobians (D46)
             x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
-        finally:
-            self._jacobians = kept
         return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
 
     def advance(self, t, state: TeamState, controller, n_steps: int) -> TeamState:
@@ -790,12 +795,9 @@ class TeamSimulator(TeamDynamics):
     ) -> NonFiniteStateError:
         """Replay from the last good state one step at a time to find the first bad step (of
         any world not already lost, or of ``world``)."""
-        k, x, reused = last_good  # the replay reuses the Jacobians the flight had there
-        kept, self._jacobians = self._jacobians, reused
-        try:
+        k, x, reused = last_good
+        with self._holding_jacobians(reused):  # the Jacobians the flight had there
             return self._replay(k, x, k_bad, x_bad, controller, n_c, t0, world)
-        finally:
-            self._jacobians = kept
 
     def _replay(self, k, x, k_bad, x_bad, controller, n_c, t0, world):
         """:meth:`_locate_nonfinite`'s replay from step ``k``."""
