@@ -33,7 +33,7 @@ def test_blocks_are_renewed_at_a_calls_first_step_and_every_kth(block_times, one
     # No halvings (max_halvings=0), so every evaluation of blocks is a step's own.
     ends = {}
     for K, expected in [(1, list(range(1, 9))), (4, [1, 4, 8]), (16, [1])]:
-        sim = _radau(K, max_halvings=0)
+        sim = _radau(K, max_halvings=0, extrapolated_iterations=0)
         s0 = sim.advance(0.0, paper_state(sim, 2), HoverPD(sim), 1)  # k = 0
         block_times.clear()
         ends[K] = sim.advance(5e-3, s0, HoverPD(sim), 8).followers  # k = 1 .. 8
@@ -83,7 +83,7 @@ def test_a_replay_reuses_the_blocks_the_flight_had(block_times, one_thread):
     assert e.time == pytest.approx(0.035, abs=1e-12)
     assert "did not reproduce" not in str(e)
     assert block_times == [0, 4, 8]
-    assert sim._jacobians is None  # nothing is kept after the rollout
+    assert sim._flight is None  # nothing is kept after the rollout
 
 
 def test_jacobian_reuse_is_checked():

@@ -253,12 +253,13 @@ def test_montecarlo_flies_on_the_configured_threads(tmp_path, monkeypatch, threa
     assert seen == [threads]
 
 
-@pytest.mark.parametrize("compile_, reuse", [(False, None), (True, 2)])
+@pytest.mark.parametrize("compile_, reuse, extrapolated", [(False, None, None), (True, 2, 0)])
 def test_montecarlo_flies_with_the_configured_simulator_options(
-    tmp_path, monkeypatch, compile_, reuse
+    tmp_path, monkeypatch, compile_, reuse, extrapolated
 ):
-    """``sim.compile`` and ``sim.jacobian_reuse`` reach the flights' simulator (compile was
-    once ignored here: a compiled Monte Carlo flew eager, bit for bit the eager run)."""
+    """``sim.compile``, ``sim.jacobian_reuse`` and ``sim.extrapolated_iterations`` reach the
+    flights' simulator (compile was once ignored here: a compiled Monte Carlo flew eager, bit
+    for bit the eager run)."""
     import torchcontain.experiments.montecarlo as mc
     from train.montecarlo import main
 
@@ -272,10 +273,13 @@ def test_montecarlo_flies_with_the_configured_simulator_options(
     sets = ["--set", f"sim.compile={str(compile_).lower()}"]
     if reuse is not None:
         sets += ["--set", f"sim.jacobian_reuse={reuse}"]
+    if extrapolated is not None:
+        sets += ["--set", f"sim.extrapolated_iterations={extrapolated}"]
     with pytest.raises(_Asked):
         main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
               *sets])  # fmt: skip
-    assert seen == [{"compile": compile_, "jacobian_reuse": 4 if reuse is None else reuse}]
+    assert seen == [{"compile": compile_, "jacobian_reuse": 4 if reuse is None else reuse,
+                     "extrapolated_iterations": 2 if extrapolated is None else extrapolated}]  # fmt: skip
 
 
 def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):

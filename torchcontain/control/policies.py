@@ -70,7 +70,8 @@ class LinearPolicy(nn.Module):
                 f"LinearPolicy: per-follower K of shape {tuple(K.shape)} needs delta "
                 f"of shape (..., {K.shape[0]}, {self.n}), got {tuple(delta.shape)}"
             )
-        return (K @ delta.unsqueeze(-1)).squeeze(-1)
+        # einsum: one product a follower over all worlds (K @ delta broadcast K to every world).
+        return torch.einsum("foi,...fi->...fo", K, delta)
 
     def extra_repr(self) -> str:
         return f"K shape={tuple(self.K.shape)}"

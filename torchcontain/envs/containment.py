@@ -169,7 +169,7 @@ class ContainmentVectorEnv(VectorEnv):
             dt,
             cfg.sim.integrator,
             max_halvings=max_halvings,
-            jacobian_reuse=cfg.sim.jacobian_reuse,
+            **cfg.sim.step_options(),
         )
         kw = dict(dtype=self.sim.dtype, device=self.device)
         ramp = self.control_period if action_ramp is None else action_ramp

@@ -548,11 +548,11 @@ def closed_loop_record(
     sc = paper_scenario(dtype=dt_, device=device)
     sim = make_simulator(
         sc, FLIGHT_DT, integrator, compile=(mode == "compiled"),
-        jacobian_reuse=cfg.sim.jacobian_reuse,
+        **cfg.sim.step_options(),
     )  # fmt: skip
     ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
     # One flight across the one-step calls: its steps reuse Jacobians as a rollout's (D46).
-    with torch.no_grad(), sim._reusing_jacobians():
+    with torch.no_grad(), sim._radau_flight():
         s = initial_state(sim, sc, ctrl, n_worlds=worlds)
         t0 = time.perf_counter()
         s = sim.advance(0.0, s, ctrl, 2)
@@ -615,10 +615,11 @@ def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
 
 
 #: The accuracy section's reference: Radau IIA at FLIGHT_DT / 4 with fresh Jacobian blocks at
-#: every step (its own error, measured from the 2.5 ms variant's order, is ~1e-8 m / 1e-7 deg;
-#: D27, D46). The variants fly the simulator's defaults.
+#: every step, each step's iteration from zero (its own error, measured from the 2.5 ms
+#: variant's order, is ~1e-8 m / 1e-7 deg; D27, D46, D47). The variants fly the simulator's
+#: defaults.
 ACCURACY_REFERENCE = ("radau5", FLIGHT_DT / 4)
-ACCURACY_REFERENCE_OPTIONS = {"jacobian_reuse": 1}
+ACCURACY_REFERENCE_OPTIONS = {"jacobian_reuse": 1, "extrapolated_iterations": 0}
 #: (integrator, step) pairs of the accuracy section, each against the reference.
 ACCURACY_VARIANTS = (
     ("radau5", FLIGHT_DT),

@@ -233,7 +233,7 @@ def evaluate_cascades(
         n_worlds=2,
         strict=strict,
         plant_worlds=[0, 0],  # both cascades in the same wind, noise and packet losses
-        sim_options={"compile": cfg.sim.compile, "jacobian_reuse": cfg.sim.jacobian_reuse},
+        sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
     )
     wall = time.perf_counter() - t0
     trajs = {"learned": flown[0], "model_based": flown[1]}

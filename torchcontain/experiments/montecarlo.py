@@ -185,8 +185,7 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
     flown = {
         name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
                   record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False,
-                  sim_options={"compile": cfg.sim.compile,
-                               "jacobian_reuse": cfg.sim.jacobian_reuse})
+                  sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()})
         for name, (pp, pa) in designs.items()
     }  # fmt: skip
     rows, worst = [], None

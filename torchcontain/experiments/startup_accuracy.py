@@ -22,15 +22,16 @@ from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.config import apply_overrides
 
-#: (name, step as a fraction of ``sim.dt``, simulator options): D29's halving checks and
-#: D46's reused Jacobians.
+#: (name, step as a fraction of ``sim.dt``, simulator options): D29's halving checks, D46's
+#: reused Jacobians and D47's extrapolated starting values.
 STARTUP_VARIANTS = (
     ("default", 1.0, {}),
     ("default at half the step", 0.5, {}),
     ("estimate at 1e-6", 1.0, {"local_tol": 1e-6}),
     ("iterations on, no estimate", 1.0, {"local_tol": None}),
-    ("convergence check only", 1.0, {"max_newton_iterations": 3, "local_tol": None}),
+    ("convergence check only", 1.0, {"max_newton_iterations": 1, "local_tol": None}),
     ("fresh Jacobians every step", 1.0, {"jacobian_reuse": 1}),
+    ("Newton from zero every step", 1.0, {"extrapolated_iterations": 0}),
 )
 
 
@@ -46,7 +47,8 @@ def startup_accuracy(
     """Fly the first ``duration`` seconds [s] of Monte Carlo worlds ``first`` to
     ``first + n_worlds - 1`` (one batch, the learned cascade of ``policies`` under the
     checkpoint's config ``cfg``) under each of ``variants`` (default :data:`STARTUP_VARIANTS`)
-    and the reference (Radau at ``cfg.sim.dt / 4``, fresh Jacobians at every step).
+    and the reference (Radau at ``cfg.sim.dt / 4``, fresh Jacobians and iterations from zero at
+    every step).
 
     Returns
     -------
@@ -72,7 +74,7 @@ def startup_accuracy(
         return pos, np.stack([w["follower_att"] for w in tr]), wall
 
     dt = cfg.sim.dt
-    ref_pos, ref_att, wall = flight(dt / 4, {"jacobian_reuse": 1})
+    ref_pos, ref_att, wall = flight(dt / 4, {"jacobian_reuse": 1, "extrapolated_iterations": 0})
     out = {
         "first": first,
         "worlds": n_worlds,
@@ -81,8 +83,8 @@ def startup_accuracy(
         "variants": [],
     }
     for name, fraction, options in variants:
-        # The checkpoint's own Jacobian reuse unless the variant sets it (D46).
-        options = {"jacobian_reuse": cfg.sim.jacobian_reuse, **options}
+        # The checkpoint's own Radau options unless the variant sets them (D46, D47).
+        options = {**cfg.sim.step_options(), **options}
         pos, att, wall = flight(fraction * dt, options)
         dp = np.abs(pos - ref_pos).max(axis=(1, 2, 3))  # per world; NaN (a lost world) stays
         da = np.degrees(np.abs(att - ref_att).max(axis=(1, 2, 3)))

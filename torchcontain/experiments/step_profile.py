@@ -114,16 +114,14 @@ def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -
     """One batch of ``W`` worlds: see :func:`radau_step_profile`."""
     scenario = draw_worlds(nominal, cfg.scenario.ranges, W, seed=0)
     dt = cfg.sim.dt
-    sim = builders.make_simulator(
-        scenario, dt, cfg.sim.integrator, jacobian_reuse=cfg.sim.jacobian_reuse
-    )
+    sim = builders.make_simulator(scenario, dt, cfg.sim.integrator, **cfg.sim.step_options())
     cascade = builders.make_cascade(
         sim, policies["position"], policies["attitude"], cfg.control, b_p_hat
     )
     ctrl = builders.plant_controller(scenario, cascade)
     # One flight from the warm-up on: its steps reuse Jacobians as a rollout's do (D46),
     # on the flight's own schedule, not anew at each timed call.
-    with sim._reusing_jacobians():
+    with sim._radau_flight():
         state = builders.initial_state(sim, scenario, ctrl, n_worlds=W)
         flight = {"state": sim.advance(0.0, state, ctrl, n_warm), "k": n_warm}
 

@@ -132,6 +132,24 @@ RADAU_A = (
 )
 
 
+def _radau_extrapolation():
+    """``E (3, 3)``: a step's stage increments ``Z`` extrapolated to the next step of the same
+    size. The collocation polynomial ``u`` of a step (``u(0) = 0``, ``u(c_j) = Z_j`` in units of
+    the step, relative to its start) continued to the next step's nodes ``1 + c_i``, relative to
+    that step's start ``u(1) = Z_3``: ``Z'_i = sum_j E_ij Z_j - Z_3`` (Hairer & Wanner IV.8,
+    the starting values of RADAU5; D47)."""
+    nodes = np.array((0.0, *RADAU_C))
+    E = np.zeros((3, 3))
+    for i, s in enumerate(1.0 + np.array(RADAU_C)):
+        for j in range(1, 4):
+            others = np.delete(nodes, j)
+            E[i, j - 1] = np.prod((s - others) / (nodes[j] - others))
+    return tuple(map(tuple, E))
+
+
+RADAU_EXTRAPOLATION = _radau_extrapolation()
+
+
 def _radau_transform():
     """``T, T^-1 A^-1, gamma, sigma`` with ``T^-1 A^-1 T = [[gamma, 0, 0], [0, a, q], [0, -q, a]]``
     and ``sigma = a - i q``: ``A^-1`` has one real eigenvalue ``gamma`` and a complex pair;

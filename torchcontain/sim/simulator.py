@@ -82,7 +82,7 @@ class TeamSimulator(TeamDynamics):
     max_newton_iterations : int
         ``"radau5"``, eager steps with a halving left: the worlds whose last increment is still
         above :attr:`RADAU_NEWTON_TOL` iterate on, each while its increment shrinks, up to this
-        many iterations in all (RADAU5's 7; a value <= ``newton_iterations`` turns it off; at
+        many iterations in all (RADAU5's 7; a value <= the fixed iterations turns it off; at
         the last halving allowed the step is accepted as the fixed iterations leave it; D29).
     local_tol : float or None
         ``"radau5"``, eager steps with a halving left: a converged world whose RADAU5 error
@@ -103,6 +103,15 @@ class TeamSimulator(TeamDynamics):
         jacobian_reuse == 0``, ``t = k dt``), as RADAU5 reuses its Jacobian; the stage
         iteration, its checks and the halvings (which take fresh Jacobians) are unchanged
         (default 4; 1: fresh blocks at every step, as :meth:`step` always takes; D46).
+    extrapolated_iterations : int
+        ``"radau5"``, eager, inside one :meth:`rollout` or :meth:`advance`: a full step starts
+        its iteration from the last step's collocation polynomial continued to its nodes
+        (RADAU5's starting values) and makes this many fixed iterations instead of
+        ``newton_iterations`` from ``Z = 0``; a world that does not continue the last step (its
+        first step, one after half steps) starts from 0 and iterates on (default 2: measured
+        closer to the converged stages than 3 from 0; 0: every step from 0; only where the
+        iteration can go on: ``extrapolated_iterations < max_newton_iterations`` and a halving
+        allowed; D47).
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -219,30 +228,41 @@ class TeamSimulator(TeamDynamics):
         W = x.shape[0]
         o2 = 6 * (self.n_l + self.n_f)
         eager = not torch.compiler.is_compiling()
-        reuse = eager and depth == 0 and self._jacobians is not None
+        reuse = eager and depth == 0 and self._flight is not None
+        idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
+        n_f, m = idx.shape
+        cols = idx.reshape(-1)
+        y0 = x[:, cols].reshape(W, n_f, 1, m)
+        # Inside a flight the iteration starts from the last step's collocation polynomial
+        # where a world continues that step (D47); read before a renewal replaces the cache.
+        # Only where the unconverged worlds (those starting from 0 among them) can iterate on.
+        extrapolate = (
+            reuse
+            and 0 < self.extrapolated_iterations < self.max_newton_iterations
+            and depth < self.RADAU_MAX_HALVINGS
+        )
+        Z = self._radau_start(t, x, n_f, m) if extrapolate else x.new_zeros(W, n_f, 3, m)
+        iterations = self.extrapolated_iterations if extrapolate else self.newton_iterations
         if reuse:  # f0 only where the error estimate reads it
             need_f0 = self.local_tol is not None and depth < self.RADAU_MAX_HALVINGS
             hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h, need_f0)
         else:
             hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
-        idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
-        n_f, m = idx.shape
-        cols = idx.reshape(-1)
         exo, z, prev = [], x[:, :o2], 0.0
         for c in integrators.RADAU_C:
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        y0 = x[:, cols].reshape(W, n_f, 1, m)
-        Z = x.new_zeros(W, n_f, 3, m)
         stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
-        for _ in range(self.newton_iterations):
+        for _ in range(iterations):
             Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
         # The checks and what they lead to go together: at the last halving allowed (and in a
         # compiled step) the step is accepted as the fixed iterations leave it.
         check = depth < self.RADAU_MAX_HALVINGS and eager
         if check:
-            Z, err = self._radau_iterate_on(t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err)
+            Z, err = self._radau_iterate_on(
+                t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err, iterations
+            )
             if self.local_tol is not None:
                 hf0 = h * f0[idx].permute(2, 0, 1)  # (W, n_f, m)
                 est = self._radau_error(t, x, controller, n_c, h, solver, hf0, y0, Z, err)
@@ -274,7 +294,29 @@ class TeamSimulator(TeamDynamics):
                     xs = self._radau5_step(t, xs, controller, n_c, half, depth + 1, ch)
                     xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1, ch)
                 out[idx] = xs
+        if extrapolate:  # a new dict, never changed in place (a rollout's snapshot for a replay)
+            kept = err <= self.RADAU_NEWTON_TOL if check else torch.ones_like(err, dtype=torch.bool)
+            k = round(float(t) / self.dt)
+            self._flight = {**self._flight, "Z": Z, "Z_kept": kept, "Z_k": k, "Z_x": out}
         return out
+
+    def _radau_start(self, t, x: torch.Tensor, n_f: int, m: int) -> torch.Tensor:
+        """``Z (W, n_f, 3, m)``: the starting stage increments of the full step at ``(t, x)``
+        inside a flight (D47): the last step's collocation polynomial continued to this step's
+        nodes (``integrators.RADAU_EXTRAPOLATION``) for the worlds that continue it (the last
+        step was the one before, on the same worlds, not redone as half steps, and ended at
+        this world's ``x``), 0 for the others. Which worlds continue depends on each world's
+        own flight alone, not on its batch."""
+        cache = self._flight
+        W = x.shape[0]
+        k = round(float(t) / self.dt)
+        if cache.get("Z_k") != k - 1 or cache["Z"].shape != (W, n_f, 3, m):
+            return x.new_zeros(W, n_f, 3, m)
+        Zp = cache["Z"]
+        E = torch.tensor(integrators.RADAU_EXTRAPOLATION, dtype=x.dtype, device=x.device)
+        Z = torch.einsum("ij,wfjm->wfim", E, Zp) - Zp[:, :, 2:3]
+        go_on = cache["Z_kept"] & (x == cache["Z_x"]).all(1)  # NaN worlds do not go on
+        return torch.where(go_on.view(W, 1, 1, 1), Z, 0.0)
 
     def _radau_jacobians(
         self, t, x: torch.Tensor, controller, n_c: int, h: float, need_f0: bool = True
@@ -287,7 +329,7 @@ class TeamSimulator(TeamDynamics):
         Jacobians do not depend on the other worlds of its batch. ``f0 (n, W)``: the rates at
         ``(t, x)`` (the followers' rows); on a reusing step evaluated anew where ``need_f0``
         (the error estimate reads it), else None."""
-        cache = self._jacobians
+        cache = self._flight
         k = round(float(t) / self.dt)  # full steps start at multiples of dt (float32 too)
         shape = (x.shape[0], self.n_f, 12 + n_c, 12 + n_c)
         if "hJ" in cache and cache["hJ"].shape == shape and k % self.jacobian_reuse:
@@ -297,7 +339,7 @@ class TeamSimulator(TeamDynamics):
             return cache["hJ"], cache["solver"], f0
         hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         # A new dict, never changed in place: a rollout keeps it as its snapshot for a replay.
-        self._jacobians = {"hJ": hJ, "solver": solver}
+        self._flight = {"hJ": hJ, "solver": solver}
         return hJ, solver, f0
 
     def _fresh_radau_jacobians(self, t, x: torch.Tensor, controller, n_c: int, h: float):
@@ -308,25 +350,28 @@ class TeamSimulator(TeamDynamics):
         return hJ, integrators.radau_newton_solver(hJ), f0
 
     @contextlib.contextmanager
-    def _reusing_jacobians(self):
-        """Inside: the Radau steps reuse Jacobians across steps (``jacobian_reuse > 1``), from
-        a fresh start; nested calls share the outer one's."""
-        off = self.jacobian_reuse <= 1 or self.integrator != "radau5" or self._compile
-        if off or self._jacobians is not None:  # a compiled step never reuses: nor its replay
+    def _radau_flight(self):
+        """Inside: one flight, whose Radau steps carry what they reuse from step to step (the
+        Jacobians with ``jacobian_reuse > 1``, D46; the last step's stages with
+        ``extrapolated_iterations > 0``, D47), from a fresh start; nested calls share the
+        outer one's."""
+        carried = self.jacobian_reuse > 1 or self.extrapolated_iterations > 0
+        off = not carried or self.integrator != "radau5" or self._compile
+        if off or self._flight is not None:  # a compiled step never reuses: nor its replay
             yield
             return
-        with self._holding_jacobians({}):
+        with self._holding_flight({}):
             yield
 
     @contextlib.contextmanager
-    def _holding_jacobians(self, jacobians: dict | None):
-        """Inside: the Radau steps' reused Jacobians are ``jacobians`` (None: none reused);
-        the outer ones are restored after."""
-        kept, self._jacobians = self._jacobians, jacobians
+    def _holding_flight(self, flight: dict | None):
+        """Inside: what the Radau steps carry is ``flight`` (None: nothing, every step fresh);
+        the outer one is restored after."""
+        kept, self._flight = self._flight, flight
         try:
             yield
         finally:
-            self._jacobians = kept
+            self._flight = kept
 
     @staticmethod
     def _rows(idx: torch.Tensor, W: int):
@@ -348,13 +393,13 @@ class TeamSimulator(TeamDynamics):
         Z = Z - dZ
         return Z, (dZ.abs() / (1.0 + y0.abs() + Z.abs())).amax(dim=(1, 2, 3))
 
-    def _radau_iterate_on(self, t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err):
+    def _radau_iterate_on(self, t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err, done):
         """The worlds whose Newton increment is above :attr:`RADAU_NEWTON_TOL` iterate on, as
         a subset of the batch, each while its increment shrinks, up to
         ``max_newton_iterations`` in all: ``(Z, err)`` with their rows replaced (``err`` inf
-        where an iteration diverged). Cheaper than the half steps with fresh Jacobians, which
-        remain for the worlds that do not converge (D29)."""
-        extra = self.max_newton_iterations - self.newton_iterations
+        where an iteration diverged; ``done``: the iterations made). Cheaper than the half steps
+        with fresh Jacobians, which remain for the worlds that do not converge (D29)."""
+        extra = self.max_newton_iterations - done
         idx = torch.nonzero(~(err <= self.RADAU_NEWTON_TOL)).flatten()
         if extra <= 0 or len(idx) == 0:
             return Z, err
@@ -657,7 +702,7 @@ class TeamSimulator(TeamDynamics):
         """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.step")
-        with self._holding_jacobians(None):  # a lone step: fresh Jacobians (D46)
+        with self._holding_flight(None):  # a lone step: fresh Jacobians, Z = 0 (D46, D47)
             x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
         return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
 
@@ -674,7 +719,7 @@ class TeamSimulator(TeamDynamics):
                 f"TeamSimulator.advance: n_steps must be a non-negative int, got {n_steps!r}"
             )
         n = torch.tensor(n_steps, dtype=torch.int64, device=self.device)
-        with self._reusing_jacobians():
+        with self._radau_flight():
             x = self._advancer()(self._time(t), state.pack(), n, controller, n_c)
         return TeamState.unpack(x, self.n_l, self.n_f, n_c)
 
@@ -738,7 +783,7 @@ class TeamSimulator(TeamDynamics):
         state0 = self._check_state(state0, n_c, "rollout", t=t0)
         self._begin_step(self._time(t0), state0.pack())
         self._validate_controller(t0, state0, controller)
-        with self._reusing_jacobians():
+        with self._radau_flight():
             return self._rollout(
                 state0, controller, n_c, n_steps, record_every, progress, t0, strict
             )
@@ -753,7 +798,7 @@ class TeamSimulator(TeamDynamics):
         lost: dict[int, NonFiniteStateError] = {}  # world -> what made it non-finite
         lost_mask = torch.zeros(state0.leaders.shape[0], dtype=torch.bool, device=self.device)
         k = 0
-        last_good = (0, x, self._jacobians)
+        last_good = (0, x, self._flight)
         while k < n_steps:
             # The first step after a record yields the diagnostics at that record (RK4's k1).
             n_here = min(record_every, n_steps - k)
@@ -775,7 +820,7 @@ class TeamSimulator(TeamDynamics):
                 lost_mask |= new_bad
                 x = x.clone()
                 x[list(lost)] = float("nan")
-            last_good = (k, x, self._jacobians)
+            last_good = (k, x, self._flight)
             if progress is not None:
                 progress(k / n_steps)
         # Final record.
@@ -796,7 +841,7 @@ class TeamSimulator(TeamDynamics):
         """Replay from the last good state one step at a time to find the first bad step (of
         any world not already lost, or of ``world``)."""
         k, x, reused = last_good
-        with self._holding_jacobians(reused):  # the Jacobians the flight had there
+        with self._holding_flight(reused):  # what the flight carried there
             return self._replay(k, x, k_bad, x_bad, controller, n_c, t0, world)
 
     def _replay(self, k, x, k_bad, x_bad, controller, n_c, t0, world):

@@ -95,6 +95,7 @@ class TeamDynamics:
         local_tol: float | None = 1e-5,
         max_halvings: int | None = None,
         jacobian_reuse: int = 4,
+        extrapolated_iterations: int = 2,
         links=None,
         sensors=None,
     ):
@@ -176,7 +177,18 @@ class TeamDynamics:
         self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
         self.max_newton_iterations = _positive_int("max_newton_iterations", max_newton_iterations)
         self.jacobian_reuse = _positive_int("jacobian_reuse", jacobian_reuse)
-        self._jacobians = None  # the Radau steps' reused Jacobians, within one rollout/advance
+        if (
+            isinstance(extrapolated_iterations, bool)
+            or not isinstance(extrapolated_iterations, int)
+            or extrapolated_iterations < 0
+        ):
+            raise ValueError(
+                "TeamSimulator: extrapolated_iterations must be a non-negative int, got "
+                f"{extrapolated_iterations!r}"
+            )
+        self.extrapolated_iterations = extrapolated_iterations
+        # What the Radau steps carry within one rollout/advance (Jacobians, last stages).
+        self._flight = None
         if local_tol is not None and not (
             isinstance(local_tol, (int, float))
             and not isinstance(local_tol, bool)

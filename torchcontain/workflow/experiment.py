@@ -507,6 +507,14 @@ class SimConfig:
         "metrics within 6e-8 m and 2e-7 deg of fresh blocks' (D46)",
         "",
     )
+    extrapolated_iterations: int = param(
+        2,
+        "radau5: a step of a flight starts its simplified-Newton iteration from the last "
+        "step's collocation polynomial (RADAU5's starting values) and makes this many fixed "
+        "iterations instead of 3 from zero; worlds not yet converged iterate on (0: every "
+        "step from zero; D47)",
+        "",
+    )
     record_every: int = param(
         2,
         "evaluation flights record one sample every record_every steps "
@@ -530,6 +538,13 @@ class SimConfig:
     )
     device: str = param("cpu", "torch device, e.g. 'cpu', 'cuda', 'cuda:1'", "")
 
+    def step_options(self) -> dict:
+        """The Radau step's options for :class:`~torchcontain.sim.simulator.TeamSimulator`."""
+        return {
+            "jacobian_reuse": self.jacobian_reuse,
+            "extrapolated_iterations": self.extrapolated_iterations,
+        }
+
     @property
     def sample_dt(self) -> float:
         """Time between recorded samples, ``dt * record_every`` [s]."""
@@ -547,6 +562,7 @@ class SimConfig:
         check_positive(prefix + "duration", self.duration)
         check_range(prefix + "record_every", self.record_every, 1)
         check_range(prefix + "jacobian_reuse", self.jacobian_reuse, 1)
+        check_range(prefix + "extrapolated_iterations", self.extrapolated_iterations, 0)
         check_range(prefix + "threads", self.threads, 0)
         if self.dt > self.duration:
             raise ConfigError(
