@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from test_simulator import HoverPD, paper_sim, paper_state
 
 from torchcontain.sim import integrators
 from torchcontain.sim.simulator import TeamSimulator
+from torchcontain.sim.state import TeamState
 from torchcontain.workflow.config import load_config
 from torchcontain.workflow.experiment import ConfigError, ExperimentConfig
 
@@ -30,8 +32,9 @@ def test_extrapolation_continues_the_collocation_cubic():
 
 @pytest.fixture
 def iterations(monkeypatch):
-    """Per full step ``k`` (``t = k dt``): the Newton iterations on all its worlds, each
-    recorded as whether it started from ``Z = 0``."""
+    """Per full step ``k`` (``t = k dt``): the Newton iterations on both worlds of the batch
+    (the fixed ones, and iterate-on where both go on), each recorded as which world's
+    increments started at 0."""
     counts, step = {}, TeamSimulator._radau5_step
     newton = TeamSimulator._radau_newton
     current = []
@@ -42,8 +45,8 @@ def iterations(monkeypatch):
         return step(self, t, x, *args, **kwargs)
 
     def counted(stages, solve, y0, Z, h):
-        if Z.shape[0] == 2:  # the whole batch's iterations, not a subset's
-            counts.setdefault(current[-1], []).append(bool((Z == 0).all()))
+        if Z.shape[0] == 2:  # the whole batch's iterations, not a one-world subset's
+            counts.setdefault(current[-1], []).append((Z == 0).flatten(1).all(1).tolist())
         return newton(stages, solve, y0, Z, h)
 
     monkeypatch.setattr(TeamSimulator, "_radau5_step", stepped)
@@ -54,22 +57,23 @@ def iterations(monkeypatch):
 def test_a_flight_iterates_twice_from_the_extrapolation(iterations, one_thread):
     # The hover flight's first 6 steps are halved for the error estimate (they start off the
     # quasi-steady state, D29); from step 8 on both worlds continue their last full step.
-    for extrapolated, fixed, zero in [(2, 2, False), (0, 3, True)]:
+    no, both = [False, False], [True, True]
+    for extrapolated, fixed, zero in [(2, 2, no), (0, 3, both)]:
         sim = _radau(extrapolated_iterations=extrapolated)
         with sim._radau_flight():
             s = sim.advance(0.0, paper_state(sim, 2), HoverPD(sim), 8)
             iterations.clear()
             sim.advance(8 * DT, s, HoverPD(sim), 6)
-        expected = [zero] + [False] * (fixed - 1)
+        expected = [zero] + [no] * (fixed - 1)
         assert iterations == {k: expected for k in range(8, 14)}, extrapolated
     sim = _radau()
     s = sim.advance(0.0, paper_state(sim, 2), HoverPD(sim), 8)
     iterations.clear()
     sim.advance(8 * DT, s, HoverPD(sim), 1)  # a new flight: nothing to continue, from 0
-    assert iterations[8][:2] == [True, False]
+    assert iterations[8][:2] == [both, no]
     iterations.clear()
     sim.step(8 * DT, s, HoverPD(sim))  # a lone step: 3 from zero, as ever
-    assert iterations == {8: [True, False, False]}
+    assert iterations == {8: [both, no, no]}
 
 
 def test_the_extrapolated_iteration_ends_at_the_converged_stages(one_thread):
@@ -96,17 +100,36 @@ def test_only_a_world_that_continues_the_last_step_is_extrapolated(one_thread):
         s = sim.advance(0.0, paper_state(sim, 2), ctrl, 10)  # past the halved start (above)
         x = s.pack()
         n_f, m = sim.n_f, 12
-        Z = sim._radau_start(10 * DT, x, n_f, m)
+        Z = sim._radau_start(10, x, n_f, m)
         assert (Z.abs().amax(dim=(1, 2, 3)) > 0).all()
         moved = x.clone()
         moved[1, -1] += 1e-3  # world 1 does not continue its last step
-        Z = sim._radau_start(10 * DT, moved, n_f, m)
+        Z = sim._radau_start(10, moved, n_f, m)
         assert Z[0].abs().max() > 0 and Z[1].abs().max() == 0
-        assert sim._radau_start(11 * DT, x, n_f, m).abs().max() == 0  # not the next step
+        assert sim._radau_start(11, x, n_f, m).abs().max() == 0  # not the next step
         sim.advance(0.0, paper_state(sim, 2), ctrl, 2)  # steps 0, 1: halved, not continued
-        Z = sim._radau_start(2 * DT, sim._flight["Z_x"], n_f, m)
+        Z = sim._radau_start(2, sim._flight["Z_x"], n_f, m)
         assert Z.abs().max() == 0
     assert sim._flight is None
+
+
+def test_a_flight_resumed_from_its_snapshot_flies_on_bit_for_bit(one_thread):
+    # What a rollout keeps at a record for the replay of a non-finite world: the carried dict.
+    # Resumed from it, the flight is the unbroken one; resumed without it (from 0 at its first
+    # step) it is not. Fresh blocks at every step, so only the starting values carry over.
+    sim = _radau(jacobian_reuse=1)
+    ctrl = HoverPD(sim)
+    with sim._radau_flight():
+        s = sim.advance(0.0, paper_state(sim, 2), ctrl, 10)
+        snapshot, x10 = sim._flight, s.pack().clone()
+        unbroken = sim.advance(10 * DT, s, ctrl, 6).pack()
+    with sim._holding_flight(snapshot):
+        resumed = sim.advance(
+            10 * DT, TeamState.unpack(x10.clone(), sim.n_l, sim.n_f), ctrl, 6
+        ).pack()
+    anew = sim.advance(10 * DT, TeamState.unpack(x10.clone(), sim.n_l, sim.n_f), ctrl, 6).pack()
+    assert torch.equal(resumed, unbroken)
+    assert not torch.equal(anew, unbroken)
 
 
 def test_extrapolated_iterations_is_checked():

@@ -108,10 +108,12 @@ class TeamSimulator(TeamDynamics):
         its iteration from the last step's collocation polynomial continued to its nodes
         (RADAU5's starting values) and makes this many fixed iterations instead of
         ``newton_iterations`` from ``Z = 0``; a world that does not continue the last step (its
-        first step, one after half steps) starts from 0 and iterates on (default 2: measured
-        closer to the converged stages than 3 from 0; 0: every step from 0; only where the
-        iteration can go on: ``extrapolated_iterations < max_newton_iterations`` and a halving
-        allowed; D47).
+        first step, one after half steps) starts from 0 and iterates on (default 2: on Monte
+        Carlo states mid-flight closer to the converged stages than 3 from 0, on a smooth hover
+        both far below the step's own error; 0: every step from 0; only where the iteration
+        can go on: ``extrapolated_iterations < max_newton_iterations`` and a halving allowed;
+        D47). ``max_newton_iterations`` counts from the fixed iterations made, so in a flight
+        ``max_newton_iterations = 3`` leaves one iteration more to go on, not none.
     compile : bool or str
         ``torch.compile`` the step (True: the C++ wrapper and pointwise concatenation on
         CPU; a str: that compile ``mode``). With RK4, :meth:`advance` and the unrecorded
@@ -204,7 +206,9 @@ class TeamSimulator(TeamDynamics):
         Leaders and observers (autonomous: no follower feeds back into them) are advanced by
         RK4 to the three nodes ``t + c_i h``; given them, every follower's own ``m = 12 + n_c``
         states form an independent system. Its stage equations ``Z = h (A (x) I) F(y + Z)``
-        are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` with the
+        are solved by ``newton_iterations`` simplified-Newton steps from ``Z = 0`` (inside a
+        rollout or advance, ``extrapolated_iterations`` from the last step's collocation
+        polynomial where a world continues it: :meth:`_radau_start`, D47) with the
         finite-difference Jacobian block at ``(t, y)`` (inside a rollout or advance, that of
         up to ``jacobian_reuse - 1`` steps earlier: :meth:`_radau_jacobians`); their ``3m``-square system with
         ``I - h A (x) J`` is solved as one real and one complex ``m``-square LU per follower
@@ -229,6 +233,7 @@ class TeamSimulator(TeamDynamics):
         o2 = 6 * (self.n_l + self.n_f)
         eager = not torch.compiler.is_compiling()
         reuse = eager and depth == 0 and self._flight is not None
+        k = round(float(t) / self.dt) if reuse else None  # full steps start at k dt
         idx = self._vehicle_index(n_c, x.device)  # (n_f, m); covers x[:, o2:]
         n_f, m = idx.shape
         cols = idx.reshape(-1)
@@ -241,11 +246,11 @@ class TeamSimulator(TeamDynamics):
             and 0 < self.extrapolated_iterations < self.max_newton_iterations
             and depth < self.RADAU_MAX_HALVINGS
         )
-        Z = self._radau_start(t, x, n_f, m) if extrapolate else x.new_zeros(W, n_f, 3, m)
+        Z = self._radau_start(k, x, n_f, m) if extrapolate else x.new_zeros(W, n_f, 3, m)
         iterations = self.extrapolated_iterations if extrapolate else self.newton_iterations
         if reuse:  # f0 only where the error estimate reads it
             need_f0 = self.local_tol is not None and depth < self.RADAU_MAX_HALVINGS
-            hJ, solver, f0 = self._radau_jacobians(t, x, controller, n_c, h, need_f0)
+            hJ, solver, f0 = self._radau_jacobians(k, t, x, controller, n_c, h, need_f0)
         else:
             hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         exo, z, prev = [], x[:, :o2], 0.0
@@ -295,13 +300,14 @@ class TeamSimulator(TeamDynamics):
                     xs = self._radau5_step(t + half, xs, controller, n_c, half, depth + 1, ch)
                 out[idx] = xs
         if extrapolate:  # a new dict, never changed in place (a rollout's snapshot for a replay)
-            kept = err <= self.RADAU_NEWTON_TOL if check else torch.ones_like(err, dtype=torch.bool)
-            k = round(float(t) / self.dt)
-            self._flight = {**self._flight, "Z": Z, "Z_kept": kept, "Z_k": k, "Z_x": out}
+            # (extrapolate implies check: err is inf where the step was redone as half steps)
+            kept = err <= self.RADAU_NEWTON_TOL
+            # A copy: the caller's state is a view of ``out`` and may be changed in place.
+            self._flight = {**self._flight, "Z": Z, "Z_kept": kept, "Z_k": k, "Z_x": out.clone()}
         return out
 
-    def _radau_start(self, t, x: torch.Tensor, n_f: int, m: int) -> torch.Tensor:
-        """``Z (W, n_f, 3, m)``: the starting stage increments of the full step at ``(t, x)``
+    def _radau_start(self, k: int, x: torch.Tensor, n_f: int, m: int) -> torch.Tensor:
+        """``Z (W, n_f, 3, m)``: the starting stage increments of the full step ``k`` from ``x``
         inside a flight (D47): the last step's collocation polynomial continued to this step's
         nodes (``integrators.RADAU_EXTRAPOLATION``) for the worlds that continue it (the last
         step was the one before, on the same worlds, not redone as half steps, and ended at
@@ -309,7 +315,6 @@ class TeamSimulator(TeamDynamics):
         own flight alone, not on its batch."""
         cache = self._flight
         W = x.shape[0]
-        k = round(float(t) / self.dt)
         if cache.get("Z_k") != k - 1 or cache["Z"].shape != (W, n_f, 3, m):
             return x.new_zeros(W, n_f, 3, m)
         Zp = cache["Z"]
@@ -319,10 +324,11 @@ class TeamSimulator(TeamDynamics):
         return torch.where(go_on.view(W, 1, 1, 1), Z, 0.0)
 
     def _radau_jacobians(
-        self, t, x: torch.Tensor, controller, n_c: int, h: float, need_f0: bool = True
+        self, k: int, t, x: torch.Tensor, controller, n_c: int, h: float, need_f0: bool = True
     ):
-        """``(hJ, solver, f0)`` for a full step inside a rollout or advance that reuses
-        Jacobians (``jacobian_reuse = K > 1``; D46). The Jacobian blocks and their LU factors
+        """``(hJ, solver, f0)`` for the full step ``k`` (``t = k dt``) inside a rollout or
+        advance (``jacobian_reuse = K``; D46; with K = 1, which D47's flights allow, renewed at
+        every step). The Jacobian blocks and their LU factors
         are renewed, for every world at once, at the first step of the outermost call and at
         the steps ``k`` (``t = k dt``) with ``k % K == 0``, and reused in between. When they
         are renewed depends on the step's index alone, not on any world's flight, so a world's
@@ -330,7 +336,6 @@ class TeamSimulator(TeamDynamics):
         ``(t, x)`` (the followers' rows); on a reusing step evaluated anew where ``need_f0``
         (the error estimate reads it), else None."""
         cache = self._flight
-        k = round(float(t) / self.dt)  # full steps start at multiples of dt (float32 too)
         shape = (x.shape[0], self.n_f, 12 + n_c, 12 + n_c)
         if "hJ" in cache and cache["hJ"].shape == shape and k % self.jacobian_reuse:
             f0 = None
