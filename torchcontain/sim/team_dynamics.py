@@ -66,9 +66,11 @@ def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
     return float(v)
 
 
-def _positive_int(name: str, v, fn: str = "TeamSimulator") -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise ValueError(f"{fn}: {name} must be a positive int, got {v!r}")
+def _checked_int(name: str, v, fn: str = "TeamSimulator", least: int = 1) -> int:
+    """``v``, an int ``>= least`` (1: positive, 0: non-negative), else a ValueError naming it."""
+    if isinstance(v, bool) or not isinstance(v, int) or v < least:
+        kind = "positive" if least == 1 else "non-negative" if least == 0 else f">= {least}"
+        raise ValueError(f"{fn}: {name} must be a {kind} int, got {v!r}")
     return v
 
 
@@ -173,20 +175,13 @@ class TeamDynamics:
         self.w2_max = w2_max
         self._coeffs = follower_coefficients(params)  # batch (n_f,) or (W, n_f)
         self._compile = compile
-        self.exogenous_substeps = _positive_int("exogenous_substeps", exogenous_substeps)
-        self.newton_iterations = _positive_int("newton_iterations", newton_iterations)
-        self.max_newton_iterations = _positive_int("max_newton_iterations", max_newton_iterations)
-        self.jacobian_reuse = _positive_int("jacobian_reuse", jacobian_reuse)
-        if (
-            isinstance(extrapolated_iterations, bool)
-            or not isinstance(extrapolated_iterations, int)
-            or extrapolated_iterations < 0
-        ):
-            raise ValueError(
-                "TeamSimulator: extrapolated_iterations must be a non-negative int, got "
-                f"{extrapolated_iterations!r}"
-            )
-        self.extrapolated_iterations = extrapolated_iterations
+        self.exogenous_substeps = _checked_int("exogenous_substeps", exogenous_substeps)
+        self.newton_iterations = _checked_int("newton_iterations", newton_iterations)
+        self.max_newton_iterations = _checked_int("max_newton_iterations", max_newton_iterations)
+        self.jacobian_reuse = _checked_int("jacobian_reuse", jacobian_reuse)
+        self.extrapolated_iterations = _checked_int(
+            "extrapolated_iterations", extrapolated_iterations, least=0
+        )
         # What the Radau steps carry within one rollout/advance (Jacobians, last stages).
         self._flight = None
         if local_tol is not None and not (
@@ -199,15 +194,7 @@ class TeamDynamics:
             )
         self.local_tol = local_tol
         if max_halvings is not None:  # else the class's RADAU_MAX_HALVINGS
-            if (
-                isinstance(max_halvings, bool)
-                or not isinstance(max_halvings, int)
-                or max_halvings < 0
-            ):
-                raise ValueError(
-                    f"TeamSimulator: max_halvings must be a non-negative int, got {max_halvings!r}"
-                )
-            self.RADAU_MAX_HALVINGS = max_halvings
+            self.RADAU_MAX_HALVINGS = _checked_int("max_halvings", max_halvings, least=0)
         self._compiled = {}
         self._tiles = {}
         # The world's step-synchronous parts: sampled at the start of every step (_begin_step).
