@@ -32,7 +32,7 @@ from torchcontain.sim.dynamics import (
     thrust_direction,
 )
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, paper_leader_dynamics
-from torchcontain.sim.observer import observer_error, observer_rhs
+from torchcontain.sim.observer import coupling_matrix, observer_error, observer_rhs
 from torchcontain.sim.params import GRAVITY, QuadrotorParams
 from torchcontain.sim.signals import SumOfSinusoids
 
@@ -383,6 +383,27 @@ def test_sinusoid_callable_and_sum_disturbances():
 class _Graph:
     def __init__(self, A, pinning):
         self.A, self.pinning = A, pinning
+
+
+def test_coupling_matrix_is_eq7s_errors_as_one_product():
+    # L [zeta; xi] is gain * eps on the observers' rows and 0 on the leaders', for one graph,
+    # per-world graphs (a batch of A beside one pinning) and a given in-degree (packet loss).
+    g = gen(15)
+    n_f, n_l, W = 4, 3, 5
+    A = torch.rand(W, n_f, n_f, generator=g, dtype=D64) * (1 - torch.eye(n_f, dtype=D64))
+    Pn = torch.rand(n_f, n_l, generator=g, dtype=D64)
+    xi = torch.randn(W, n_f, 6, generator=g, dtype=D64)
+    zeta = torch.randn(W, n_l, 6, generator=g, dtype=D64)
+    z = torch.cat((zeta, xi), 1)
+    deg = 1.0 + torch.rand(W, n_f, 1, generator=g, dtype=D64)
+    for AA, d in ((A[0], None), (A, None), (A, deg)):
+        L = coupling_matrix(AA, Pn, 10.0, d)
+        assert L.shape == (AA.shape[:-2] + (n_l + n_f, n_l + n_f))
+        Lz = L @ z
+        assert torch.equal(Lz[:, :n_l], torch.zeros_like(zeta))
+        torch.testing.assert_close(
+            Lz[:, n_l:], 10.0 * observer_error(xi, zeta, AA, Pn, d), rtol=1e-14, atol=1e-13
+        )
 
 
 def test_observer_error_and_rate_match_the_sums_of_eq7():

@@ -15,6 +15,7 @@ from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.sim.disturbances import PaperDisturbance, SumDisturbance
 from torchcontain.sim.links import LinkLoss
 from torchcontain.sim.noise import BlockStream, bind_worlds
+from torchcontain.sim.observer import observer_error
 from torchcontain.sim.sensors import Sensors
 from torchcontain.sim.wind import WindDisturbance, dryden_filters, dryden_scales
 from torchcontain.workflow.config import ConfigError, ExperimentConfig, load_config
@@ -128,6 +129,30 @@ def test_a_link_that_is_down_delivers_the_value_held_at_the_start_of_the_outage(
     torch.testing.assert_close(held[0], held0, rtol=1e-15, atol=1e-12)
     torch.testing.assert_close(degree[0, :, 0], A.sum(-1) + P.sum(-1))
     assert torch.equal(sim.graph_for(1)[0], torch.zeros(1, 4, 4, **F64))
+
+
+def test_exogenous_rates_under_packet_loss_are_eq7_with_the_held_values():
+    # Half the links down at t = 0.01 s: the leaders' and observers' rates f_l(z) + L z + c
+    # are f_l and eq. (7) over the links that are up, with the full in-degree and the values
+    # held from the lost packets.
+    sim, traj = _observer_flight(LinkLoss(0.5, period=2e-3, seed=4), steps=10)
+    lead, obs = traj.leaders[-1], traj.observers[-1]
+    sim._begin_step(0.01, torch.cat((lead, obs), 1).reshape(1, -1))
+    (A, P), (degree, held) = sim.graph_for(1), sim.link_terms(1)
+    assert (
+        0
+        < A.count_nonzero() + P.count_nonzero()
+        < sim.A.count_nonzero() + sim.pinning.count_nonzero()
+    )
+    rates = sim.exogenous_rates(torch.cat((lead, obs), 1))
+    assert torch.equal(rates[:, : sim.n_l], sim.leader_dynamics(lead))
+    eps = observer_error(obs, lead, A, P, degree) + held
+    torch.testing.assert_close(
+        rates[:, sim.n_l :],
+        sim.leader_dynamics(obs) + sim.observer_gain * eps,
+        rtol=1e-14,
+        atol=1e-12,
+    )
 
 
 def test_links_go_down_with_the_given_probability_per_period():

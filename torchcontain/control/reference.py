@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import torch
 
-from torchcontain.sim.observer import observer_error
+from torchcontain.sim.observer import coupling_matrix
 from torchcontain.sim.params import GRAVITY
 from torchcontain.sim.state import exogenous_sharing
 
@@ -364,7 +364,8 @@ class ObserverReference:
     Parameters
     ----------
     sim : TeamSimulator (or any object with ``leader_dynamics``, ``A``, ``pinning`` and
-        ``observer_gain``; a simulator's ``graph_for(W)`` gives per-world graphs)
+        ``observer_gain``; a simulator's ``observer_coupling(W)`` gives per-world graphs and
+        packet loss)
     """
 
     def __init__(self, sim):
@@ -395,24 +396,24 @@ class ObserverReference:
 
     def _rates(self, xi, zeta):
         sim = self.sim
-        f, rho = sim.leader_dynamics, sim.observer_gain
-        W = xi.shape[0]
-        A, P = sim.graph_for(W) if hasattr(sim, "graph_for") else (sim.A, sim.pinning)
-        # Packet loss: held values are constant over the step, so only eps itself has them.
-        deg, held = sim.link_terms(W) if hasattr(sim, "link_terms") else (None, None)
-        eps = lambda a, b: observer_error(a, b, A, P, deg)  # noqa: E731
-        e0 = eps(xi, zeta) if held is None else eps(xi, zeta) + held
-        n_f = xi.shape[-2]
-        z = torch.cat((xi, zeta), dim=-2)
-        fz = f(z)
-        xi_dot, zeta_dot = fz[..., :n_f, :] + rho * e0, fz[..., n_f:, :]
-        z_dot = torch.cat((xi_dot, zeta_dot), dim=-2)
+        f = sim.leader_dynamics
+        W, n_l = xi.shape[0], zeta.shape[-2]
+        # z = [zeta; xi] and its rates f_l(z) + L z (+ c: packet loss' held values, constant
+        # over the step, so only in z_dot): the leaders' rows of L are 0 (coupling_matrix).
+        if hasattr(sim, "observer_coupling"):
+            L, c = sim.observer_coupling(W)
+        else:
+            L, c = coupling_matrix(sim.A, sim.pinning, sim.observer_gain), None
+        z = torch.cat((zeta, xi), dim=-2)
+        z_dot = f(z) + L @ z
+        if c is not None:
+            z_dot = z_dot + c
         h = time_step_fd(z.dtype)
         ends = f(torch.stack((z + h * z_dot, z - h * z_dot)))
         df = (ends[0] - ends[1]) / (2.0 * h)  # Df_l(z) z_dot
-        e1 = eps(xi_dot, zeta_dot)
-        xi_ddot = df[..., :n_f, :] + rho * e1
-        zeta_ddot = df[..., n_f:, :]
-        r_ddot = xi_dot[..., 3:] + rho * e1[..., :3]
-        r_dddot = xi_ddot[..., 3:] + rho * eps(xi_ddot, zeta_ddot)[..., :3]
+        e1 = L @ z_dot
+        z_ddot = df + e1
+        xi_dot = z_dot[..., n_l:, :]
+        r_ddot = xi_dot[..., 3:] + e1[..., n_l:, :3]
+        r_dddot = z_ddot[..., n_l:, 3:] + (L @ z_ddot)[..., n_l:, :3]
         return xi[..., :3], xi_dot[..., :3], r_ddot, r_dddot

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["OBSERVER_INITS", "graph_tensors", "observer_error", "observer_rhs"]
+__all__ = ["OBSERVER_INITS", "coupling_matrix", "graph_tensors", "observer_error", "observer_rhs"]
 
 
 #: How a scenario may start the observers (D4): at their own follower (distributed, the
@@ -75,6 +75,27 @@ def _error(xi, zeta, A, pinning, degree=None):
     # (packet loss, :class:`~torchcontain.sim.links.LinkLoss`).
     deg = (A.sum(-1) + pinning.sum(-1)).unsqueeze(-1) if degree is None else degree
     return torch.matmul(A, xi) + torch.matmul(pinning, zeta) - deg * xi
+
+
+def coupling_matrix(A, pinning, gain, degree=None) -> torch.Tensor:
+    """``L (..., n, n)``, ``n = n_l + n_f``: the observers' coupling of eq. (7) as one product.
+
+    For ``z = [zeta; xi] (W, n, 6)`` (the leaders first, as in the flat state),
+    ``(L z)[n_l + i] = gain eps_i`` and the leaders' rows are 0, so the leaders' and
+    observers' rates are ``f_l(z) + L z``: one evaluation of ``f_l`` and one product for the
+    whole exogenous part instead of one per kind of vehicle and one per neighbour kind
+    (``L = gain [[0, 0], [pinning, A - diag(degree)]]``; ``degree`` (..., n_f, 1) as in
+    :func:`observer_error`, default the row sums). The same sums in another order: equal to
+    :func:`observer_error` up to rounding.
+    """
+    deg = (A.sum(-1) + pinning.sum(-1)) if degree is None else degree.squeeze(-1)
+    batch = torch.broadcast_shapes(A.shape[:-2], pinning.shape[:-2], deg.shape[:-1])
+    n_f, n_l = pinning.shape[-2:]
+    lower = torch.cat(
+        (pinning.expand(*batch, n_f, n_l), (A - torch.diag_embed(deg)).expand(*batch, n_f, n_f)),
+        -1,
+    )
+    return gain * torch.cat((lower.new_zeros(*batch, n_l, n_l + n_f), lower), -2)
 
 
 def _check_states(xi, zeta, fn):

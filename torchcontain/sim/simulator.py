@@ -505,12 +505,10 @@ class TeamSimulator(TeamDynamics):
 
     def _exogenous_rk4(self, z: torch.Tensor, h: float) -> torch.Tensor:
         """Leaders and observers ``z`` (W, 6 (n_l + n_f)) advanced by ``h`` (RK4 substeps)."""
-        W, o1 = z.shape[0], 6 * self.n_l
+        W, n = z.shape[0], self.n_l + self.n_f
 
         def rate(_t, z):
-            lead, obs = z[:, :o1].reshape(W, self.n_l, 6), z[:, o1:].reshape(W, self.n_f, 6)
-            xi_dot = self.observer_rate(TeamState(lead, obs, None, None))
-            return torch.cat([self.leader_dynamics(lead).reshape(W, -1), xi_dot.reshape(W, -1)], 1)
+            return self.exogenous_rates(z.view(W, n, 6)).view(W, -1)
 
         hs = h / self.exogenous_substeps
         for _ in range(self.exogenous_substeps):

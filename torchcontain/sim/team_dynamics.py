@@ -47,7 +47,7 @@ from torchcontain.sim.dynamics import (
     follower_rhs_components,
 )
 from torchcontain.sim.leaders import paper_leader_dynamics
-from torchcontain.sim.observer import _error, graph_tensors
+from torchcontain.sim.observer import coupling_matrix, graph_tensors
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.state import (
     _FOLLOWER_COMPONENTS,
@@ -151,6 +151,8 @@ class TeamDynamics:
                 f"TeamSimulator: disturbance must be callable, got {type(disturbance).__name__}"
             )
         self.observer_gain = _positive_float("observer_gain", observer_gain)
+        # The observers' coupling as one product on [leaders; observers] (observer_coupling).
+        self._L = coupling_matrix(self.A, self.pinning, self.observer_gain)
         if integrator not in integrators.INTEGRATORS:
             raise ValueError(
                 f"TeamSimulator: integrator must be one of {sorted(integrators.INTEGRATORS)}, "
@@ -212,7 +214,8 @@ class TeamDynamics:
             )
 
     def _per_world(self, W: int):
-        """``(coefficients, w2_max, A, pinning)`` for a batch of ``W`` worlds.
+        """``(coefficients, w2_max, A, pinning, L)`` for a batch of ``W`` worlds (``L``: the
+        observers' coupling matrix, :meth:`observer_coupling`).
 
         Per-world values (given for ``P`` worlds) are tiled when an integrator evaluates
         ``W = k P`` copies of the batch (its finite-difference and stacked-stage batches are laid
@@ -220,8 +223,9 @@ class TeamDynamics:
         world sees that world's own vehicle and graph.
         """
         if self._step_graph is not None:  # packet loss: the links up in this step, tiled for W
-            A, Pn = (tile_worlds(m, W) for m in self._step_graph[:2])
-            return (*self._per_world_fixed(W)[:2], A, Pn)
+            A, Pn, degree = (tile_worlds(m, W) for m in self._step_graph[:3])
+            L = coupling_matrix(A, Pn, self.observer_gain, degree)
+            return (*self._per_world_fixed(W)[:2], A, Pn, L)
         return self._per_world_fixed(W)
 
     def link_terms(self, W: int):
@@ -242,7 +246,7 @@ class TeamDynamics:
                 cache[key] = self._tiled_per_world(W)
             return cache[key]
         if P is None or W == P:
-            return self._coeffs, self.w2_max, self.A, self.pinning
+            return self._coeffs, self.w2_max, self.A, self.pinning, self._L
         if W % P:
             raise ValueError(
                 f"TeamSimulator: the parameters/graph are given for {P} worlds, a batch has {W}"
@@ -259,7 +263,13 @@ class TeamDynamics:
         coeffs = type(c)(
             *(tuple(tile(x, 2) for x in f) if isinstance(f, tuple) else tile(f, 2) for f in c)
         )
-        return coeffs, tile(self.w2_max, 2), tile(self.A, 3), tile(self.pinning, 3)
+        return (
+            coeffs,
+            tile(self.w2_max, 2),
+            tile(self.A, 3),
+            tile(self.pinning, 3),
+            tile(self._L, 3),
+        )
 
     def _begin_step(self, t, x: torch.Tensor) -> None:
         """Sample what the world holds over the step that starts at ``(t, x)`` (flat, the true
@@ -269,7 +279,7 @@ class TeamDynamics:
         k = math.floor(float(t) / self.dt + 1e-6)
         W = x.shape[0]
         if self.links is not None:
-            A, P = self._per_world_fixed(W)[2:]  # the full graph, not the last step's
+            A, P = self._per_world_fixed(W)[2:4]  # the full graph, not the last step's
             o1, o2 = 6 * self.n_l, 6 * (self.n_l + self.n_f)
             zeta, xi = (
                 x[:, :o1].unflatten(1, (self.n_l, 6)),
@@ -282,7 +292,37 @@ class TeamDynamics:
 
     def graph_for(self, W: int):
         """``(A, pinning)`` for a batch of ``W`` worlds (per-world graphs tiled, :meth:`_per_world`)."""
-        return self._per_world(W)[2:]
+        return self._per_world(W)[2:4]
+
+    def observer_coupling(self, W: int):
+        """``(L, c)`` for a batch of ``W`` worlds: the leaders' and observers' rates are
+        ``f_l(z) + L z + c`` for ``z = [zeta; xi] (W, n_l + n_f, 6)``, eq. (4) and (7).
+
+        ``L`` (``(n, n)`` or ``(W, n, n)``, ``n = n_l + n_f``) is ``observer_gain`` times the
+        graph's coupling (:func:`~torchcontain.sim.observer.coupling_matrix`: zero rows for the
+        leaders), per-world graphs tiled and, under packet loss, this step's links; ``c``
+        ``(W or 1, n, 6)`` is the gain times the values held from lost packets (zero rows for the
+        leaders), or None without packet loss.
+        """
+        L = self._per_world(W)[4]
+        _, held = self.link_terms(W)
+        if held is None:
+            return L, None
+        zero = held.new_zeros(held.shape[0], self.n_l, 6)  # held: (W or 1, n_f, 6)
+        return L, self.observer_gain * torch.cat((zero, held), 1)
+
+    def exogenous_rates(self, z: torch.Tensor) -> torch.Tensor:
+        """Rates ``(W, n_l + n_f, 6)`` of the leaders and observers ``z = [zeta; xi]``
+        (stacked as in the flat state): ``f_l(z) + L z (+ c)`` (:meth:`observer_coupling`)."""
+        L, c = self.observer_coupling(z.shape[0])
+        if self.n_f <= 16 and torch.compiler.is_compiling():
+            # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
+            # (a matmul is an opaque library call).
+            Lz = (L.unsqueeze(-1) * z.unsqueeze(-3)).sum(-2)
+        else:
+            Lz = torch.matmul(L, z)
+        out = self.leader_dynamics(z) + Lz
+        return out if c is None else out + c
 
     # ------------------------------------------------------------------ layout
     def _sizes(self, n_c: int):
@@ -470,24 +510,8 @@ class TeamDynamics:
 
         This is the acceleration reference each follower knows locally (feed-forward).
         """
-        xi, zeta = state.observers, state.leaders
-        return self.leader_dynamics(xi) + self.observer_gain * self._obs_error(xi, zeta)
-
-    def _obs_error(self, xi, zeta):
-        _, _, A, Pn = self._per_world(xi.shape[0])
-        if self.n_f <= 16 and torch.compiler.is_compiling():
-            # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
-            # (a matmul is an opaque library call). Same sums as observer._error.
-            deg = (A.sum(-1) + Pn.sum(-1)).unsqueeze(-1)
-            return (
-                (A.unsqueeze(-1) * xi.unsqueeze(-3)).sum(-2)
-                + (Pn.unsqueeze(-1) * zeta.unsqueeze(-3)).sum(-2)
-                - deg * xi
-            )
-        degree, held = self.link_terms(xi.shape[0])
-        if held is None:
-            return _error(xi, zeta, A, Pn)
-        return _error(xi, zeta, A, Pn, degree) + held
+        z = torch.cat((state.leaders, state.observers), 1)
+        return self.exogenous_rates(z)[:, self.n_l :]
 
     def _stage(
         self, t, parts, controller, n_c: int, with_info: bool = False, dist=None, exogenous=True
@@ -510,7 +534,8 @@ class TeamDynamics:
         W = lead.shape[0]
         state = TeamState(lead, obs, fol, ctrl)
         if exogenous or with_info:
-            lead_dot, xi_dot = self.leader_dynamics(lead), self.observer_rate(state)
+            z_dot = self.exogenous_rates(torch.cat((lead, obs), 1))
+            lead_dot, xi_dot = z_dot[:, : self.n_l], z_dot[:, self.n_l :]
         else:
             lead_dot, xi_dot = torch.zeros_like(lead), torch.zeros_like(obs)
         if getattr(self.disturbance, "is_zero", False):
@@ -522,7 +547,7 @@ class TeamDynamics:
         u_cmd, cdot, signals = self._controller_outputs(
             self._call(controller, t, state, fc, d_p), W, n_c
         )
-        coeffs, w2_max, _, _ = self._per_world(W)
+        coeffs, w2_max = self._per_world(W)[:2]
         u_app, sat = apply_rotor_limits(u_cmd, w2_max)
         fdot = follower_rhs_components(
             fc,
