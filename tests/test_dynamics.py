@@ -386,24 +386,25 @@ class _Graph:
 
 
 def test_coupling_matrix_is_eq7s_errors_as_one_product():
-    # L [zeta; xi] is gain * eps on the observers' rows and 0 on the leaders', for one graph,
-    # per-world graphs (a batch of A beside one pinning) and a given in-degree (packet loss).
+    # L [zeta; xi] is gain * eps, for one graph, per-world graphs (a batch of A beside one
+    # pinning, and the reverse) and a given in-degree (packet loss).
     g = gen(15)
     n_f, n_l, W = 4, 3, 5
     A = torch.rand(W, n_f, n_f, generator=g, dtype=D64) * (1 - torch.eye(n_f, dtype=D64))
-    Pn = torch.rand(n_f, n_l, generator=g, dtype=D64)
+    Pn = torch.rand(W, n_f, n_l, generator=g, dtype=D64)
     xi = torch.randn(W, n_f, 6, generator=g, dtype=D64)
     zeta = torch.randn(W, n_l, 6, generator=g, dtype=D64)
     z = torch.cat((zeta, xi), 1)
     deg = 1.0 + torch.rand(W, n_f, 1, generator=g, dtype=D64)
-    for AA, d in ((A[0], None), (A, None), (A, deg)):
-        L = coupling_matrix(AA, Pn, 10.0, d)
-        assert L.shape == (AA.shape[:-2] + (n_l + n_f, n_l + n_f))
-        Lz = L @ z
-        assert torch.equal(Lz[:, :n_l], torch.zeros_like(zeta))
+    for AA, PP, d in ((A[0], Pn[0], None), (A, Pn[0], None), (A[0], Pn, None), (A, Pn[0], deg)):
+        L = coupling_matrix(AA, PP, 10.0, d)
+        batch = torch.broadcast_shapes(AA.shape[:-2], PP.shape[:-2])
+        assert L.shape == batch + (n_f, n_l + n_f)
         torch.testing.assert_close(
-            Lz[:, n_l:], 10.0 * observer_error(xi, zeta, AA, Pn, d), rtol=1e-14, atol=1e-13
+            L @ z, 10.0 * observer_error(xi, zeta, AA, PP, d), rtol=1e-14, atol=1e-13
         )
+    with pytest.raises(ValueError, match=r"degree must have shape \(\.\.\., 4, 1\), got \(5, 4\)"):
+        coupling_matrix(A, Pn, 10.0, deg[..., 0])
 
 
 def test_observer_error_and_rate_match_the_sums_of_eq7():

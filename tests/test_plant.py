@@ -144,8 +144,11 @@ def test_exogenous_rates_under_packet_loss_are_eq7_with_the_held_values():
         < A.count_nonzero() + P.count_nonzero()
         < sim.A.count_nonzero() + sim.pinning.count_nonzero()
     )
-    rates = sim.exogenous_rates(torch.cat((lead, obs), 1))
+    z = torch.cat((lead, obs), 1)
+    rates = sim.exogenous_rates(z)
     assert torch.equal(rates[:, : sim.n_l], sim.leader_dynamics(lead))
+    z[:, sim.n_l, 0] = math.inf  # an observer that overflows leaves the leaders' rates finite
+    assert torch.equal(sim.exogenous_rates(z)[:, : sim.n_l], rates[:, : sim.n_l])
     eps = observer_error(obs, lead, A, P, degree) + held
     torch.testing.assert_close(
         rates[:, sim.n_l :],

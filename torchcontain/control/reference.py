@@ -364,8 +364,8 @@ class ObserverReference:
     Parameters
     ----------
     sim : TeamSimulator (or any object with ``leader_dynamics``, ``A``, ``pinning`` and
-        ``observer_gain``; a simulator's ``observer_coupling(W)`` gives per-world graphs and
-        packet loss)
+        ``observer_gain``: one graph for every world, no packet loss; a simulator's
+        ``observer_coupling(W)`` gives per-world graphs and packet loss)
     """
 
     def __init__(self, sim):
@@ -398,22 +398,23 @@ class ObserverReference:
         sim = self.sim
         f = sim.leader_dynamics
         W, n_l = xi.shape[0], zeta.shape[-2]
-        # z = [zeta; xi] and its rates f_l(z) + L z (+ c: packet loss' held values, constant
-        # over the step, so only in z_dot): the leaders' rows of L are 0 (coupling_matrix).
+        # On z = [zeta; xi]: L z = rho eps (coupling_matrix), c the values held from lost
+        # packets (constant over the step, so only in xi_dot).
         if hasattr(sim, "observer_coupling"):
             L, c = sim.observer_coupling(W)
         else:
             L, c = coupling_matrix(sim.A, sim.pinning, sim.observer_gain), None
         z = torch.cat((zeta, xi), dim=-2)
-        z_dot = f(z) + L @ z
-        if c is not None:
-            z_dot = z_dot + c
+        fz = f(z)
+        e0 = L @ z if c is None else L @ z + c
+        xi_dot = fz[..., n_l:, :] + e0
+        z_dot = torch.cat((fz[..., :n_l, :], xi_dot), dim=-2)
         h = time_step_fd(z.dtype)
         ends = f(torch.stack((z + h * z_dot, z - h * z_dot)))
         df = (ends[0] - ends[1]) / (2.0 * h)  # Df_l(z) z_dot
         e1 = L @ z_dot
-        z_ddot = df + e1
-        xi_dot = z_dot[..., n_l:, :]
-        r_ddot = xi_dot[..., 3:] + e1[..., n_l:, :3]
-        r_dddot = z_ddot[..., n_l:, 3:] + (L @ z_ddot)[..., n_l:, :3]
+        xi_ddot = df[..., n_l:, :] + e1
+        z_ddot = torch.cat((df[..., :n_l, :], xi_ddot), dim=-2)
+        r_ddot = xi_dot[..., 3:] + e1[..., :3]
+        r_dddot = xi_ddot[..., 3:] + (L @ z_ddot)[..., :3]
         return xi[..., :3], xi_dot[..., :3], r_ddot, r_dddot

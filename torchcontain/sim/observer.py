@@ -77,25 +77,40 @@ def _error(xi, zeta, A, pinning, degree=None):
     return torch.matmul(A, xi) + torch.matmul(pinning, zeta) - deg * xi
 
 
-def coupling_matrix(A, pinning, gain, degree=None) -> torch.Tensor:
-    """``L (..., n, n)``, ``n = n_l + n_f``: the observers' coupling of eq. (7) as one product.
+def coupling_matrix(A, pinning=None, gain=1.0, degree=None) -> torch.Tensor:
+    """``L (..., n_f, n_l + n_f)``: the observers' errors of eq. (7) as one product.
 
-    For ``z = [zeta; xi] (W, n, 6)`` (the leaders first, as in the flat state),
-    ``(L z)[n_l + i] = gain eps_i`` and the leaders' rows are 0, so the leaders' and
-    observers' rates are ``f_l(z) + L z``: one evaluation of ``f_l`` and one product for the
-    whole exogenous part instead of one per kind of vehicle and one per neighbour kind
-    (``L = gain [[0, 0], [pinning, A - diag(degree)]]``; ``degree`` (..., n_f, 1) as in
-    :func:`observer_error`, default the row sums). The same sums in another order: equal to
-    :func:`observer_error` up to rounding.
+    For ``z = [zeta; xi] (W, n_l + n_f, 6)`` (the leaders first, as in the flat state),
+    ``L z = gain eps`` ``(W, n_f, 6)``, so the leaders' and observers' rates are
+    ``f_l(z)`` plus ``L z`` on the observers' rows: one evaluation of ``f_l`` and one product
+    for the whole exogenous part (``L = gain [pinning, A - diag(degree)]``). The same sums as
+    :func:`observer_error` in another order (equal up to rounding).
+
+    Parameters
+    ----------
+    A, pinning
+        As in :func:`observer_error` (``pinning`` None when ``A`` is a graph object); per-world
+        ``(W, ., .)`` batches broadcast.
+    gain : float
+        Observer gain ``varrho_l`` [1/s].
+    degree : torch.Tensor (..., n_f, 1), optional
+        In-degree where ``A``, ``pinning`` hold only the links that are up (packet loss;
+        default their row sums). The values held from lost packets are not in ``L``: add
+        ``gain * held`` (:meth:`~torchcontain.sim.team_dynamics.TeamDynamics.observer_coupling`).
     """
-    deg = (A.sum(-1) + pinning.sum(-1)) if degree is None else degree.squeeze(-1)
-    batch = torch.broadcast_shapes(A.shape[:-2], pinning.shape[:-2], deg.shape[:-1])
+    A, pinning = graph_tensors(A, pinning, fn="coupling_matrix")
     n_f, n_l = pinning.shape[-2:]
-    lower = torch.cat(
-        (pinning.expand(*batch, n_f, n_l), (A - torch.diag_embed(deg)).expand(*batch, n_f, n_f)),
-        -1,
-    )
-    return gain * torch.cat((lower.new_zeros(*batch, n_l, n_l + n_f), lower), -2)
+    if degree is None:
+        deg = A.sum(-1) + pinning.sum(-1)
+    elif degree.ndim < 2 or tuple(degree.shape[-2:]) != (n_f, 1):
+        raise ValueError(
+            f"coupling_matrix: degree must have shape (..., {n_f}, 1), got {tuple(degree.shape)}"
+        )
+    else:
+        deg = degree.squeeze(-1)
+    batch = torch.broadcast_shapes(A.shape[:-2], pinning.shape[:-2], deg.shape[:-1])
+    own = A - torch.diag_embed(deg)
+    return gain * torch.cat((pinning.expand(*batch, n_f, n_l), own.expand(*batch, n_f, n_f)), -1)
 
 
 def _check_states(xi, zeta, fn):

@@ -50,7 +50,8 @@ class TeamSimulator(TeamDynamics):
     pinning : torch.Tensor (n_f, n_l) or (W, n_f, n_l)
         Leader-to-follower weights.
     leader_dynamics : callable
-        Batched ``f_l``: ``(..., 6) -> (..., 6)``; used for leaders and observers.
+        Batched ``f_l``: ``(..., 6) -> (..., 6)``, vehicle by vehicle (it is evaluated on the
+        leaders and observers stacked, ``(W, n_l + n_f, 6)``).
     disturbance : callable
         ``d(t, W, n_f, dtype, device) -> (d_p [N], d_theta [N m])``, each (W, n_f, 3).
     observer_gain : float
@@ -508,7 +509,7 @@ class TeamSimulator(TeamDynamics):
         W, n = z.shape[0], self.n_l + self.n_f
 
         def rate(_t, z):
-            return self.exogenous_rates(z.view(W, n, 6)).view(W, -1)
+            return self.exogenous_rates(z.view(W, n, 6)).reshape(W, -1)
 
         hs = h / self.exogenous_substeps
         for _ in range(self.exogenous_substeps):

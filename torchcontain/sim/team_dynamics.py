@@ -151,7 +151,8 @@ class TeamDynamics:
                 f"TeamSimulator: disturbance must be callable, got {type(disturbance).__name__}"
             )
         self.observer_gain = _positive_float("observer_gain", observer_gain)
-        # The observers' coupling as one product on [leaders; observers] (observer_coupling).
+        # The observers' coupling as one product on [leaders; observers] (observer_coupling),
+        # derived once: A, pinning and the gain are fixed after construction.
         self._L = coupling_matrix(self.A, self.pinning, self.observer_gain)
         if integrator not in integrators.INTEGRATORS:
             raise ValueError(
@@ -223,8 +224,7 @@ class TeamDynamics:
         world sees that world's own vehicle and graph.
         """
         if self._step_graph is not None:  # packet loss: the links up in this step, tiled for W
-            A, Pn, degree = (tile_worlds(m, W) for m in self._step_graph[:3])
-            L = coupling_matrix(A, Pn, self.observer_gain, degree)
+            A, Pn, L = (tile_worlds(self._step_graph[i], W) for i in (0, 1, 4))
             return (*self._per_world_fixed(W)[:2], A, Pn, L)
         return self._per_world_fixed(W)
 
@@ -234,7 +234,7 @@ class TeamDynamics:
         error is ``observer_error(xi, zeta, *graph_for(W), degree) + held``."""
         if self._step_graph is None:
             return None, None
-        return tuple(tile_worlds(m, W) for m in self._step_graph[2:])
+        return tuple(tile_worlds(m, W) for m in self._step_graph[2:4])
 
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
@@ -285,7 +285,10 @@ class TeamDynamics:
                 x[:, :o1].unflatten(1, (self.n_l, 6)),
                 x[:, o1:o2].unflatten(1, (self.n_f, 6)),
             )
-            self._step_graph = self.links.begin_step(k, self.dt, A, P, xi, zeta)
+            A_up, P_up, degree, held = self.links.begin_step(k, self.dt, A, P, xi, zeta)
+            # The step's coupling and held term, once a step (observer_coupling tiles them).
+            L = coupling_matrix(A_up, P_up, self.observer_gain, degree)
+            self._step_graph = (A_up, P_up, degree, held, L, self.observer_gain * held)
         if self.sensors is not None:
             fol = x[:, 6 * (self.n_l + self.n_f) : 18 * self.n_f + 6 * self.n_l]
             self.sensors.begin_step(k, fol.unflatten(1, (self.n_f, 12)), self.dt)
@@ -295,34 +298,36 @@ class TeamDynamics:
         return self._per_world(W)[2:4]
 
     def observer_coupling(self, W: int):
-        """``(L, c)`` for a batch of ``W`` worlds: the leaders' and observers' rates are
-        ``f_l(z) + L z + c`` for ``z = [zeta; xi] (W, n_l + n_f, 6)``, eq. (4) and (7).
+        """``(L, c)`` for a batch of ``W`` worlds: the observers' rates are
+        ``f_l(xi) + L z + c`` for ``z = [zeta; xi] (W, n_l + n_f, 6)``, eq. (7).
 
-        ``L`` (``(n, n)`` or ``(W, n, n)``, ``n = n_l + n_f``) is ``observer_gain`` times the
-        graph's coupling (:func:`~torchcontain.sim.observer.coupling_matrix`: zero rows for the
-        leaders), per-world graphs tiled and, under packet loss, this step's links; ``c``
-        ``(W or 1, n, 6)`` is the gain times the values held from lost packets (zero rows for the
-        leaders), or None without packet loss.
+        ``L`` (``(n_f, n)``, ``n = n_l + n_f``, or ``(P, n_f, n)`` for ``P`` in ``(1, W)``) is
+        the observer gain times the graph's coupling
+        (:func:`~torchcontain.sim.observer.coupling_matrix`), per-world graphs tiled and, under
+        packet loss, this step's links; ``c`` ``(W or 1, n_f, 6)`` is the gain times the
+        values held from lost packets, or None without packet loss.
         """
         L = self._per_world(W)[4]
-        _, held = self.link_terms(W)
-        if held is None:
+        if self._step_graph is None:
             return L, None
-        zero = held.new_zeros(held.shape[0], self.n_l, 6)  # held: (W or 1, n_f, 6)
-        return L, self.observer_gain * torch.cat((zero, held), 1)
+        return L, tile_worlds(self._step_graph[5], W)
 
     def exogenous_rates(self, z: torch.Tensor) -> torch.Tensor:
         """Rates ``(W, n_l + n_f, 6)`` of the leaders and observers ``z = [zeta; xi]``
-        (stacked as in the flat state): ``f_l(z) + L z (+ c)`` (:meth:`observer_coupling`)."""
+        (stacked as in the flat state): ``f_l(z)``, plus ``L z (+ c)`` on the observers' rows
+        (:meth:`observer_coupling`). The leaders' rows are ``f_l(zeta)`` alone, so an observer
+        that overflows leaves the leaders finite."""
         L, c = self.observer_coupling(z.shape[0])
         if self.n_f <= 16 and torch.compiler.is_compiling():
             # Compiled small teams: broadcast-multiply-sum fuses into the surrounding kernel
             # (a matmul is an opaque library call).
-            Lz = (L.unsqueeze(-1) * z.unsqueeze(-3)).sum(-2)
+            eps = (L.unsqueeze(-1) * z.unsqueeze(-3)).sum(-2)
         else:
-            Lz = torch.matmul(L, z)
-        out = self.leader_dynamics(z) + Lz
-        return out if c is None else out + c
+            eps = torch.matmul(L, z)
+        if c is not None:
+            eps = eps + c
+        f = self.leader_dynamics(z)
+        return torch.cat((f[:, : self.n_l], f[:, self.n_l :] + eps), 1)
 
     # ------------------------------------------------------------------ layout
     def _sizes(self, n_c: int):
