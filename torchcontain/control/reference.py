@@ -135,8 +135,8 @@ def _knee(s: torch.Tensor) -> torch.Tensor:
     """``s (1 + s^n)^(-1/n)`` for ``s >= 0``: ``s - s^(n+1) / n + ...``, so it leaves the identity
     with its first ``n`` derivatives continuous, is increasing and tends to 1. (A tanh knee is
     only C^2: its third derivative jumps, and a stiffly accurate integrator then drops to low
-    order at every knee crossing, D6.)"""
-    s = s.clamp_min(0.0)
+    order at every knee crossing, D6.) The callers select it where ``s > 0``; elsewhere it is
+    finite (``n`` even), so no clamp is needed for ``torch.where``."""
     s2 = s * s
     # s^6 by products and the root as exp(log1p): 2.3x cheaper than two pows in float64 on the
     # CPU (the knees were the largest part of the rates' arithmetic), equal to ~1 ulp.
@@ -152,7 +152,8 @@ def _upper(x: torch.Tensor, limit, knee: float | None):
         return torch.minimum(x, limit), x > limit
     k = knee * limit
     w = limit - k
-    return torch.where(x > k, k + w * _knee((x - k) / w), x), x > k
+    on = x > k
+    return torch.where(on, k + w * _knee((x - k) / w), x), on
 
 
 def _lower(x: torch.Tensor, limit, knee: float | None):
@@ -162,7 +163,8 @@ def _lower(x: torch.Tensor, limit, knee: float | None):
         return torch.maximum(x, limit), x < limit
     k = limit / knee
     w = k - limit
-    return torch.where(x < k, k - w * _knee((k - x) / w), x), x < k
+    on = x < k
+    return torch.where(on, k - w * _knee((k - x) / w), x), on
 
 
 def _attitude_reference(
@@ -172,7 +174,8 @@ def _attitude_reference(
     ux, uy, uz = u_p.unbind(-1)
     kw = dict(dtype=u_p.dtype, device=u_p.device)
     zero = torch.zeros_like(uz)
-    thrust_limited = torch.zeros_like(uz, dtype=torch.bool)
+    one = torch.ones_like(uz)  # the placeholder of the double wheres below
+    thrust_limited = None
     if min_thrust is not None:
         uz, thrust_limited = _lower(uz, torch.as_tensor(min_thrust, **kw), knee)
     if max_thrust is not None:
@@ -181,12 +184,12 @@ def _attitude_reference(
         # gets what the tilt limit and |u_p| <= M leave (D6).
         M = torch.as_tensor(max_thrust, **kw)
         uz, hi = _upper(uz, M, knee)
-        thrust_limited = thrust_limited | hi
+        thrust_limited = hi if thrust_limited is None else thrust_limited | hi
     h2 = ux * ux + uy * uy
     pos = h2 > 0
     # Double-where: the sqrt is only differentiated where |h| > 0, so hover has finite rates.
-    h_norm = torch.where(pos, torch.sqrt(torch.where(pos, h2, torch.ones_like(h2))), zero)
-    h_lim, over = h_norm, torch.zeros_like(pos)
+    h_norm = torch.where(pos, torch.sqrt(torch.where(pos, h2, one)), zero)
+    h_lim, over = h_norm, None
     if tilt_max is not None:
         # The tilt angle (between u_p and e3) of the (limited) vertical part, limited.
         tau = torch.atan2(h_norm, uz)
@@ -197,21 +200,17 @@ def _attitude_reference(
         dpos = d > 0
         # At uz = M (a hard bound, or a soft one in rounding) no room is left: h = 0 there,
         # and the soft limit is evaluated on a safe placeholder so no NaN is formed.
-        room = torch.sqrt(torch.where(dpos, d, torch.ones_like(d)))
+        room = torch.sqrt(torch.where(dpos, d, one))
         h_soft, over_m = _upper(h_lim, room, knee)
         h_lim = torch.where(dpos, h_soft, zero)
-        over = over | over_m | ~dpos
+        over = over_m | ~dpos if over is None else over | over_m | ~dpos
     if tilt_max is not None or max_thrust is not None:
-        scale = torch.where(
-            over & pos,
-            h_lim / torch.where(pos, h_norm, torch.ones_like(h_norm)),
-            torch.ones_like(h2),
-        )
+        scale = torch.where(over & pos, h_lim / torch.where(pos, h_norm, one), one)
         ux, uy = ux * scale, uy * scale
         tilt_limited = over.to(u_p.dtype)
     else:
         tilt_limited = zero
-    thrust_limited = thrust_limited.to(u_p.dtype)
+    thrust_limited = zero if thrust_limited is None else thrust_limited.to(u_p.dtype)
     u_lim = torch.stack((ux, uy, uz), dim=-1)
     u_z = torch.linalg.vector_norm(u_lim, dim=-1)
     psi = torch.as_tensor(psi_r, dtype=u_p.dtype, device=u_p.device).expand_as(u_z)
