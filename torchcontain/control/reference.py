@@ -129,14 +129,17 @@ def _check_limits(
 
 #: Order ``n`` of the soft limits' knee function ``s (1 + s^n)^(-1/n)``: C^n at the knee.
 KNEE_ORDER = 6
+assert KNEE_ORDER % 2 == 0  # _knee is finite for negative s only for an even order
 
 
 def _knee(s: torch.Tensor) -> torch.Tensor:
     """``s (1 + s^n)^(-1/n)`` for ``s >= 0``: ``s - s^(n+1) / n + ...``, so it leaves the identity
     with its first ``n`` derivatives continuous, is increasing and tends to 1. (A tanh knee is
     only C^2: its third derivative jumps, and a stiffly accurate integrator then drops to low
-    order at every knee crossing, D6.) The callers select it where ``s > 0``; elsewhere it is
-    finite (``n`` even), so no clamp is needed for ``torch.where``."""
+    order at every knee crossing, D6.) The callers select it where ``s > 0`` by ``torch.where``;
+    elsewhere it is finite for finite ``s`` (``n`` even), so no clamp is needed in the forward
+    mode the integrators differentiate in (under reverse-mode autograd an unselected branch
+    that overflows, ``|u_p|`` beyond ~1e50, would give NaN gradients)."""
     s2 = s * s
     # s^6 by products and the root as exp(log1p): 2.3x cheaper than two pows in float64 on the
     # CPU (the knees were the largest part of the rates' arithmetic), equal to ~1 ulp.
