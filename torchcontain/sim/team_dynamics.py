@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from torch.func import jvp, vmap
@@ -72,6 +73,17 @@ def _checked_int(name: str, v, fn: str = "TeamSimulator", least: int = 1) -> int
         kind = "positive" if least == 1 else "non-negative" if least == 0 else f">= {least}"
         raise ValueError(f"{fn}: {name} must be a {kind} int, got {v!r}")
     return v
+
+
+class _StepGraph(NamedTuple):
+    """A packet-loss step's links (:meth:`TeamDynamics._begin_step`), each for the true batch."""
+
+    A: torch.Tensor  # the links up (W, n_f, n_f)
+    pinning: torch.Tensor  # (W, n_f, n_l)
+    degree: torch.Tensor  # the full in-degree (W, n_f, 1)
+    held: torch.Tensor  # the weights times the values held from lost links (W, n_f, 6)
+    L: torch.Tensor  # coupling_matrix of the links up, with the full degree
+    c: torch.Tensor  # observer_gain * held
 
 
 class TeamDynamics:
@@ -224,7 +236,8 @@ class TeamDynamics:
         world sees that world's own vehicle and graph.
         """
         if self._step_graph is not None:  # packet loss: the links up in this step, tiled for W
-            A, Pn, L = (tile_worlds(self._step_graph[i], W) for i in (0, 1, 4))
+            g = self._step_graph
+            A, Pn, L = (tile_worlds(m, W) for m in (g.A, g.pinning, g.L))
             return (*self._per_world_fixed(W)[:2], A, Pn, L)
         return self._per_world_fixed(W)
 
@@ -234,7 +247,7 @@ class TeamDynamics:
         error is ``observer_error(xi, zeta, *graph_for(W), degree) + held``."""
         if self._step_graph is None:
             return None, None
-        return tuple(tile_worlds(m, W) for m in self._step_graph[2:4])
+        return tile_worlds(self._step_graph.degree, W), tile_worlds(self._step_graph.held, W)
 
     def _per_world_fixed(self, W: int):
         P = self._fixed_W
@@ -288,7 +301,7 @@ class TeamDynamics:
             A_up, P_up, degree, held = self.links.begin_step(k, self.dt, A, P, xi, zeta)
             # The step's coupling and held term, once a step (observer_coupling tiles them).
             L = coupling_matrix(A_up, P_up, self.observer_gain, degree)
-            self._step_graph = (A_up, P_up, degree, held, L, self.observer_gain * held)
+            self._step_graph = _StepGraph(A_up, P_up, degree, held, L, self.observer_gain * held)
         if self.sensors is not None:
             fol = x[:, 6 * (self.n_l + self.n_f) : 18 * self.n_f + 6 * self.n_l]
             self.sensors.begin_step(k, fol.unflatten(1, (self.n_f, 12)), self.dt)
@@ -310,7 +323,7 @@ class TeamDynamics:
         L = self._per_world(W)[4]
         if self._step_graph is None:
             return L, None
-        return L, tile_worlds(self._step_graph[5], W)
+        return L, tile_worlds(self._step_graph.c, W)
 
     def exogenous_rates(self, z: torch.Tensor) -> torch.Tensor:
         """Rates ``(W, n_l + n_f, 6)`` of the leaders and observers ``z = [zeta; xi]``
