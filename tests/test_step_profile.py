@@ -34,13 +34,15 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
         assert n_c == 6  # paper.pt's integral states eta_p, eta_Theta (D38)
         # Two Newton iterations a step on the 3 W stacked stages (from the last step's
         # collocation polynomial, D47), and the Jacobian's (13 + n_c) W rows at one of the
-        # K = 4 timed steps (the flight's steps 8-11: at k = 8, D46), the W rows of the rates at
-        # the step's start at the other three. Beside them only smaller batches: world subsets
-        # iterating on (3 rows a world), as many as the flight needs.
+        # K = 4 timed steps (the flight's steps 8-11: at k = 8, D46). At the other three the
+        # first iteration stacks the step's start as a fourth block (4 W rows: the error
+        # estimate's f(y0), which the renewing step has from its finite differences). Beside
+        # them only smaller batches: world subsets iterating on (3 rows a world), as many as
+        # the flight needs.
         K, fixed = cfg.sim.jacobian_reuse, cfg.sim.extrapolated_iterations
         assert (K, fixed) == (4, 2)
         got = {q["rows"]: q["calls_a_step"] for q in r["rates"]}
-        plain = {3 * W: fixed, (13 + n_c) * W: 1 / K, W: (K - 1) / K}
+        plain = {3 * W: fixed - (K - 1) / K, 4 * W: (K - 1) / K, (13 + n_c) * W: 1 / K}
         assert {rows: got.get(rows) for rows in plain} == plain
         assert all(rows < 3 * W and rows % 3 == 0 for rows in got.keys() - plain.keys())
         assert 0.0 < r["rates_share_of_step"] <= 1.0

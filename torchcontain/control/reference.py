@@ -380,13 +380,15 @@ class ObserverReference:
         # (torchcontain.sim.state.shared_exogenous): compute them once and copy or reuse the
         # result, after checking that the inputs are what was declared (a few comparisons
         # against ~60 operations). The result may be shared: do not modify it in place.
+        # A batch that is the first rows of the one kept reuses those rows (a Radau step's
+        # first Newton call stacks the step's start after its three stages, the others not).
         W = xi.shape[0]
         k, memo = exogenous_sharing(W)
-        key = ("observer_reference", id(self), W)
+        key = ("observer_reference", id(self))
         if memo is not None and key in memo:
             xi0, zeta0, out = memo[key]
-            if torch.equal(xi, xi0) and torch.equal(zeta, zeta0):
-                return out
+            if xi0.shape[0] >= W and torch.equal(xi, xi0[:W]) and torch.equal(zeta, zeta0[:W]):
+                return out if xi0.shape[0] == W else tuple(o[:W] for o in out)
         n = W // k
         if k > 1 and _blocks_equal(xi, n) and _blocks_equal(zeta, n):
             out = tuple(o.repeat(k, 1, 1) for o in self._rates(xi[:n], zeta[:n]))

@@ -10,9 +10,10 @@ cascade), after ``warmup_s`` of flight, :func:`radau_step_profile` measures
   PyTorch operator calls of one step;
 * every evaluation of the closed-loop rates the steps make (``TeamSimulator._derivative``,
   timed where the steps call it), by its batch of rows: ``(13 + n_c) W`` for the
-  finite-difference Jacobian blocks (D27), at one step in ``sim.jacobian_reuse`` (D46), and ``W``
-  for the rates at the step's start at the others, ``3 W`` for each Newton iteration (the three
-  stages stacked), fewer for the worlds that iterate on or halve their step (D29): calls a step,
+  finite-difference Jacobian blocks (D27), at one step in ``sim.jacobian_reuse`` (D46), ``3 W``
+  for each Newton iteration (the three stages stacked), ``4 W`` for the first at the other steps
+  (the step's start stacked on them: the error estimate's rates there), fewer for the worlds
+  that iterate on or halve their step (D29): calls a step,
   milliseconds a call, microseconds a row and operator calls a call.
 
 Where the time per world-step stops falling as ``W`` grows, a step is bound by its arithmetic,

@@ -249,9 +249,8 @@ class TeamSimulator(TeamDynamics):
         )
         Z = self._radau_start(k, x, n_f, m) if extrapolate else x.new_zeros(W, n_f, 3, m)
         iterations = self.extrapolated_iterations if extrapolate else self.newton_iterations
-        if reuse:  # f0 only where the error estimate reads it
-            need_f0 = self.local_tol is not None and depth < self.RADAU_MAX_HALVINGS
-            hJ, solver, f0 = self._radau_jacobians(k, t, x, controller, n_c, h, need_f0)
+        if reuse:  # f0 None where the blocks are reused
+            hJ, solver, f0 = self._radau_jacobians(k, t, x, controller, n_c, h)
         else:
             hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         exo, z, prev = [], x[:, :o2], 0.0
@@ -259,18 +258,20 @@ class TeamSimulator(TeamDynamics):
             z = self._exogenous_rk4(z, (c - prev) * h)
             exo.append(z)
             prev = c
-        stages = self._radau_stage_rates(t, x, exo, controller, n_c, h)
-        for _ in range(iterations):
-            Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
         # The checks and what they lead to go together: at the last halving allowed (and in a
         # compiled step) the step is accepted as the fixed iterations leave it.
         check = depth < self.RADAU_MAX_HALVINGS and eager
+        # The error estimate's f(y0), where no fresh Jacobian brought it, in the first Newton call.
+        start = check and self.local_tol is not None and f0 is None
+        stages, start_rates = self._radau_stage_rates(t, x, exo, controller, n_c, h, start)
+        for _ in range(iterations):
+            Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
         if check:
             Z, err = self._radau_iterate_on(
                 t, x, exo, controller, n_c, h, solver, hJ, y0, Z, err, iterations
             )
             if self.local_tol is not None:
-                hf0 = h * f0[idx].permute(2, 0, 1)  # (W, n_f, m)
+                hf0 = h * (start_rates() if f0 is None else f0[idx].permute(2, 0, 1))  # (W, n_f, m)
                 est = self._radau_error(t, x, controller, n_c, h, solver, hf0, y0, Z, err)
                 est = torch.where(err <= self.RADAU_NEWTON_TOL, est, math.inf)
                 if chain is None:
@@ -324,9 +325,7 @@ class TeamSimulator(TeamDynamics):
         go_on = cache["Z_kept"] & (x == cache["Z_x"]).all(1)  # NaN worlds do not go on
         return torch.where(go_on.view(W, 1, 1, 1), Z, 0.0)
 
-    def _radau_jacobians(
-        self, k: int, t, x: torch.Tensor, controller, n_c: int, h: float, need_f0: bool = True
-    ):
+    def _radau_jacobians(self, k: int, t, x: torch.Tensor, controller, n_c: int, h: float):
         """``(hJ, solver, f0)`` for the full step ``k`` (``t = k dt``) inside a rollout or
         advance (``jacobian_reuse = K``; D46; with K = 1, which D47's flights allow, renewed at
         every step). The Jacobian blocks and their LU factors
@@ -334,15 +333,12 @@ class TeamSimulator(TeamDynamics):
         the steps ``k`` (``t = k dt``) with ``k % K == 0``, and reused in between. When they
         are renewed depends on the step's index alone, not on any world's flight, so a world's
         Jacobians do not depend on the other worlds of its batch. ``f0 (n, W)``: the rates at
-        ``(t, x)`` (the followers' rows); on a reusing step evaluated anew where ``need_f0``
-        (the error estimate reads it), else None."""
+        ``(t, x)`` that the finite differences of renewed blocks bring; None where the blocks
+        are reused (the step evaluates them with its first Newton iteration where it needs them)."""
         cache = self._flight
         shape = (x.shape[0], self.n_f, 12 + n_c, 12 + n_c)
         if "hJ" in cache and cache["hJ"].shape == shape and k % self.jacobian_reuse:
-            f0 = None
-            if need_f0:
-                f0 = self._derivative(t, x, controller, n_c, exogenous=False)[0].transpose(0, 1)
-            return cache["hJ"], cache["solver"], f0
+            return cache["hJ"], cache["solver"], None
         hJ, solver, f0 = self._fresh_radau_jacobians(t, x, controller, n_c, h)
         # A new dict, never changed in place: a rollout keeps it as its snapshot for a replay.
         self._flight = {"hJ": hJ, "solver": solver}
@@ -413,7 +409,9 @@ class TeamSimulator(TeamDynamics):
         whole = len(idx) == W
         context, rows = self._rows(idx, W)
         with context:
-            stages = self._radau_stage_rates(t, rows(x), [rows(e) for e in exo], controller, n_c, h)
+            stages = self._radau_stage_rates(
+                t, rows(x), [rows(e) for e in exo], controller, n_c, h
+            )[0]
             solve = (solver if whole else integrators.radau_newton_solver(hJ[idx])).solve
             Zs, es, y0s = rows(Z), rows(err), rows(y0)
             active = torch.ones_like(es, dtype=torch.bool)
@@ -453,18 +451,31 @@ class TeamSimulator(TeamDynamics):
         est = solver.error_estimate(hf, Z)[idx]
         return rel.index_put((idx,), (est.abs() / scale[idx]).amax(dim=(1, 2)))
 
-    def _radau_stage_rates(self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float):
-        """``Y (W, n_f, 3, m) -> (W, 3, n_f m)``: the followers' own rates at the three Radau
-        stages (stage ``i``: time ``t + c_i h``, exogenous part ``exo[i]``, own states ``Y[..., i, :]``).
+    def _radau_stage_rates(
+        self, t, x: torch.Tensor, exo: list, controller, n_c: int, h: float, start: bool = False
+    ):
+        """``(rates, start_rates)`` of a Radau step from ``(t, x)``: ``rates``, ``Y (W, n_f, 3, m)
+        -> (W, 3, n_f m)``, the followers' own rates at the three Radau stages (stage ``i``: time
+        ``t + c_i h``, exogenous part ``exo[i]``, own states ``Y[..., i, :]``); ``start_rates()
+        -> (W, n_f, m)``, their rates at ``(t, x)`` (the error estimate's ``f(y0)``).
 
         A controller with ``accepts_world_time`` is evaluated once on the three stages stacked
         as ``3 W`` worlds with per-world times ``(3 W, 1, 1)`` and the disturbance evaluated per
-        stage (one call instead of three: the eager cost is per operation, not per world).
+        stage (one call instead of three: the eager cost is per operation, not per world). With
+        ``start``, the first call of ``rates`` stacks ``(t, x)`` as a fourth block, which
+        ``start_rates`` then returns (one call fewer a step); else ``start_rates`` evaluates them.
         """
         W, o2 = x.shape[0], 6 * (self.n_l + self.n_f)
-        cols = self._vehicle_index(n_c, x.device).reshape(-1)
+        idx = self._vehicle_index(n_c, x.device)
+        cols = idx.reshape(-1)
         times = [t + c * h for c in integrators.RADAU_C]
         base = [torch.cat([z, x[:, o2:]], 1) for z in exo]
+        held = {}  # the start's rates, where the first call of ``rates`` evaluated them
+
+        def start_rates() -> torch.Tensor:
+            if "F0" not in held:
+                held["F0"] = self._derivative(t, x, controller, n_c, exogenous=False)[0][:, cols]
+            return held["F0"].reshape(W, *idx.shape)
 
         def fill(xi, Yi):
             xi = xi.clone()
@@ -472,23 +483,32 @@ class TeamSimulator(TeamDynamics):
             return xi
 
         if getattr(controller, "accepts_world_time", False):
-            X0 = torch.cat(base, 0)
-            T = torch.cat([ti.expand(W, 1, 1) for ti in times])
+            blocks = times + [t] if start else times
+            X0 = torch.cat(base + [x] if start else base, 0)
+            T = torch.cat([ti.expand(W, 1, 1) for ti in blocks])
             dist = None
             if not getattr(self.disturbance, "is_zero", False):
-                parts = [self.disturbance(ti, W, self.n_f, self.dtype, self.device) for ti in times]
+                parts = [
+                    self.disturbance(ti, W, self.n_f, self.dtype, self.device) for ti in blocks
+                ]
                 dist = tuple(torch.cat(d, 0) for d in zip(*parts, strict=True))
-
+            n = 3 * W
+            T3, dist3 = T[:n], None if dist is None else tuple(d[:n] for d in dist)
+            first = [start]
             memo = {}  # the Newton iterations see the same leaders and observers
 
             def rates(Y):
-                Xs = X0.clone()
-                Xs[:, cols] = Y.transpose(1, 2).transpose(0, 1).reshape(3 * W, -1)
+                with_start, first[0] = first[0], False
+                Xs = (X0 if with_start else X0[:n]).clone()
+                Xs[:n, cols] = Y.transpose(1, 2).transpose(0, 1).reshape(n, -1)
+                Ts, ds = (T, dist) if with_start else (T3, dist3)
                 with shared_exogenous(memo=memo):
-                    F = self._derivative(T, Xs, controller, n_c, dist=dist, exogenous=False)[0]
-                return F[:, cols].reshape(3, W, -1).transpose(0, 1)
+                    F = self._derivative(Ts, Xs, controller, n_c, dist=ds, exogenous=False)[0]
+                if with_start:
+                    held["F0"] = F[n:, cols]
+                return F[:n, cols].reshape(3, W, -1).transpose(0, 1)
 
-            return rates
+            return rates, start_rates
 
         memos = [{} for _ in times]  # a stage's leaders and observers are its own
 
@@ -502,7 +522,7 @@ class TeamSimulator(TeamDynamics):
                 F.append(Fi[0][:, cols])
             return torch.stack(F, 1)
 
-        return rates
+        return rates, start_rates
 
     def _exogenous_rk4(self, z: torch.Tensor, h: float) -> torch.Tensor:
         """Leaders and observers ``z`` (W, 6 (n_l + n_f)) advanced by ``h`` (RK4 substeps)."""

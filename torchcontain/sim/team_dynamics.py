@@ -264,8 +264,10 @@ class TeamDynamics:
             raise ValueError(
                 f"TeamSimulator: the parameters/graph are given for {P} worlds, a batch has {W}"
             )
-        if W not in self._tiles:  # one entry: a run evaluates one k per integrator
-            self._tiles = {W: self._tiled_per_world(W)}
+        if W not in self._tiles:  # a Radau step tiles for 3 or 4 W rows and (13 + n_c) W
+            if len(self._tiles) >= 4:
+                del self._tiles[next(iter(self._tiles))]  # the oldest
+            self._tiles[W] = self._tiled_per_world(W)
         return self._tiles[W]
 
     def _tiled_per_world(self, W: int):
