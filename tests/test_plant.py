@@ -235,3 +235,34 @@ def test_dryden_without_mean_wind_and_an_odd_packet_period_are_refused():
         load_config(ExperimentConfig, None, ["plant.packet_loss=0.1", "plant.packet_period=0.003"])
     with pytest.raises(ValueError, match="packet_loss: expected a probability"):
         LinkLoss(2.0)
+
+
+# ---------------------------------------------------------------------------- accelerometer
+def test_the_accelerometer_reads_the_plants_translational_acceleration():
+    """The exact attitude reference's accelerometer (``p_ddot``: the response to the commanded
+    collective, the disturbance included) is the translational acceleration the plant's rates
+    give, wherever the rotors deliver that collective: two Monte Carlo worlds (their own mass,
+    disturbance amplitude and phase) under the released cascade for 0.1 s, in which no rotor
+    saturates. Bit for bit: both read one evaluation of the attitude's sines and cosines and
+    the same formulas, and an unsaturated collective passes the rotor limits unchanged."""
+    from pathlib import Path
+
+    from torchcontain.experiments import load_trained
+    from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
+    from torchcontain.workflow.config import apply_overrides
+
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    cfg, pol, b_hat, _ = load_trained(ckpt)
+    cfg = apply_overrides(cfg, [], path=MONTE_CARLO_RANGES)
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    worlds = draw_worlds(nominal, cfg.scenario.ranges, 2, seed=0)
+    sim = builders.make_simulator(worlds, cfg.sim.dt, cfg.sim.integrator)
+    cascade = builders.make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
+    assert cascade.uses_accelerometer
+    ctrl = builders.plant_controller(worlds, cascade)
+    with torch.no_grad():
+        traj = sim.rollout(builders.initial_state(sim, worlds, ctrl, n_worlds=2), ctrl, 0.1)
+    read, plant = traj.signals["p_ddot"], traj.accel[..., :3]
+    assert not bool(traj.saturated.any())
+    assert plant.abs().max() > 1.0 and not bool((plant[..., 0] == 0).all())
+    assert torch.equal(read, plant)

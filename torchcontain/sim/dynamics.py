@@ -30,6 +30,7 @@ __all__ = [
     "ALLOCATION_INV",
     "FollowerCoefficients",
     "apply_rotor_limits",
+    "attitude_trig",
     "commands_to_rotor_speeds_sq",
     "coriolis_matrix",
     "follower_accelerations",
@@ -40,6 +41,7 @@ __all__ = [
     "rotation_matrix",
     "rotor_speeds_sq_to_commands",
     "skew",
+    "thrust_acceleration",
     "thrust_direction",
 ]
 
@@ -244,37 +246,60 @@ def follower_coefficients(params: QuadrotorParams) -> FollowerCoefficients:
     )
 
 
+def attitude_trig(x: Sequence[torch.Tensor]) -> tuple:
+    """``(sin phi, cos phi, sin theta, cos theta, sin psi, cos psi)`` of the 12 unbound state
+    components ``x``: what :func:`thrust_acceleration` and :func:`follower_rhs_components` read
+    of the attitude, computed once where both are evaluated at one state."""
+    phi, theta, psi = x[6], x[7], x[8]
+    return (
+        torch.sin(phi), torch.cos(phi), torch.sin(theta), torch.cos(theta),
+        torch.sin(psi), torch.cos(psi),
+    )  # fmt: skip
+
+
+def thrust_acceleration(
+    trig: Sequence[torch.Tensor],
+    uz: torch.Tensor,
+    d_p: Sequence[torch.Tensor] | None,
+    coeffs: FollowerCoefficients,
+) -> tuple:
+    """``(a_x, a_y, a_z)`` [m/s^2] of eq. (1): thrust ``b_p u_z`` along the body axis, gravity and
+    ``d_p / m``, for the attitude's :func:`attitude_trig` ``trig`` and the collective ``uz``."""
+    sf, cf, st, ct, ss, cs = trig
+    a = coeffs.b_p * uz  # thrust acceleration [m/s^2]
+    ax = a * (cs * st * cf + ss * sf)
+    ay = a * (ss * st * cf - cs * sf)
+    az = a * (ct * cf) - GRAVITY
+    if d_p is not None:
+        im = coeffs.inv_m
+        ax, ay, az = ax + im * d_p[0], ay + im * d_p[1], az + im * d_p[2]
+    return ax, ay, az
+
+
 def follower_rhs_components(
     x: Sequence[torch.Tensor],
     u: Sequence[torch.Tensor],
     d_p: Sequence[torch.Tensor] | None,
     d_theta: Sequence[torch.Tensor] | None,
     coeffs: FollowerCoefficients,
+    trig: Sequence[torch.Tensor] | None = None,
 ) -> tuple:
     """:func:`follower_rhs` on unbound components: the fused hot path.
 
     ``x`` is a sequence of 12 tensors, ``u`` of 4, ``d_p``/``d_theta`` of 3 (or None for
     zero), all broadcastable with each other and with ``coeffs`` -- whatever their memory
-    layout. Returns the 12 components of ``x_dot``.
+    layout; ``trig``: :func:`attitude_trig` of ``x`` where already computed. Returns the 12
+    components of ``x_dot``.
     """
-    _, _, _, vx, vy, vz, phi, theta, psi, wp, wq, wr = x
+    _, _, _, vx, vy, vz, _, _, _, wp, wq, wr = x
     uz, uphi, uth, upsi = u
-    sf, cf = torch.sin(phi), torch.cos(phi)
-    st, ct = torch.sin(theta), torch.cos(theta)
-    ss, cs = torch.sin(psi), torch.cos(psi)
-    a = coeffs.b_p * uz  # thrust acceleration [m/s^2]
-    ax = a * (cs * st * cf + ss * sf)
-    ay = a * (ss * st * cf - cs * sf)
-    az = a * (ct * cf) - GRAVITY
+    ax, ay, az = thrust_acceleration(attitude_trig(x) if trig is None else trig, uz, d_p, coeffs)
     gx, gy, gz = coeffs.gyro
     cx, cy, cz = coeffs.b_over_J
     # J^-1 (-w x Jw): (J_y - J_z) q r / J_x etc. (sign: -(w x Jw)_x = (J_y - J_z) q r).
     alx = gx * wq * wr + cx * uphi
     aly = gy * wr * wp + cy * uth
     alz = gz * wp * wq + cz * upsi
-    if d_p is not None:
-        im = coeffs.inv_m
-        ax, ay, az = ax + im * d_p[0], ay + im * d_p[1], az + im * d_p[2]
     if d_theta is not None:
         ix, iy, iz = coeffs.inv_J
         alx, aly, alz = alx + ix * d_theta[0], aly + iy * d_theta[1], alz + iz * d_theta[2]

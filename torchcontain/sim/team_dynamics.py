@@ -44,8 +44,10 @@ from torchcontain.sim import integrators
 from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
 from torchcontain.sim.dynamics import (
     apply_rotor_limits,
+    attitude_trig,
     follower_coefficients,
     follower_rhs_components,
+    thrust_acceleration,
 )
 from torchcontain.sim.leaders import paper_leader_dynamics
 from torchcontain.sim.observer import coupling_matrix, graph_tensors
@@ -564,8 +566,9 @@ class TeamDynamics:
             d_p, d_t = dist
         else:
             d_p, d_t = self.disturbance(t, W, self.n_f, self.dtype, self.device)
+        trig = attitude_trig(fc)  # read by the accelerometer and the rates
         u_cmd, cdot, signals = self._controller_outputs(
-            self._call(controller, t, state, fc, d_p), W, n_c
+            self._call(controller, t, state, fc, d_p, trig), W, n_c
         )
         coeffs, w2_max = self._per_world(W)[:2]
         u_app, sat = apply_rotor_limits(u_cmd, w2_max)
@@ -575,6 +578,7 @@ class TeamDynamics:
             None if d_p is None else d_p.unbind(-1),
             None if d_t is None else d_t.unbind(-1),
             coeffs,
+            trig,
         )
         fdot = tuple(torch.broadcast_tensors(*fdot))
         rates = (lead_dot, xi_dot, None, fdot, cdot)
@@ -585,8 +589,9 @@ class TeamDynamics:
         accel = torch.stack([fdot[k] for k in (3, 4, 5, 9, 10, 11)], dim=-1)
         return rates, StepInfo(xi_dot, u_cmd, u_app, sat, d_p, d_t, accel, dict(signals))
 
-    def _call(self, controller, t, state: TeamState, fc, d_p):
-        """Call the controller; one that sets ``uses_accelerometer`` also gets the sensor.
+    def _call(self, controller, t, state: TeamState, fc, d_p, trig=None):
+        """Call the controller; one that sets ``uses_accelerometer`` also gets the sensor
+        (``trig``: :func:`~torchcontain.sim.dynamics.attitude_trig` of ``fc`` where computed).
 
         The accelerometer is ``u_z (W, n_f, 1) -> p_ddot (W, n_f, 3)`` [m/s^2]: the followers'
         translational acceleration under the collective command ``u_z`` at the current state
@@ -609,16 +614,13 @@ class TeamDynamics:
             if readings:
                 raise RuntimeError("accelerometer: one reading per controller evaluation")
             readings.append(True)
-            uz = u_z[..., 0]
-            zero = torch.zeros_like(uz)
-            out = follower_rhs_components(
-                fc,
-                (uz, zero, zero, zero),
+            out = thrust_acceleration(
+                attitude_trig(fc) if trig is None else trig,
+                u_z[..., 0],
                 None if d_p is None else d_p.unbind(-1),
-                None,
                 self._per_world(state.leaders.shape[0])[0],
             )
-            return torch.stack(torch.broadcast_tensors(*out[3:6]), dim=-1)
+            return torch.stack(torch.broadcast_tensors(*out), dim=-1)
 
         return controller(t, state, accelerometer=accelerometer)
 
