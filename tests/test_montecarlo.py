@@ -76,21 +76,24 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     import torchcontain.experiments.montecarlo as mc
     from train.montecarlo import main
 
-    def run(name, chunk, first=0, workers=1):
+    def run(name, chunk, first=0, workers=1):  # chunk None: the default, auto
         out = tmp_path / name
-        s = main(["--checkpoint", CKPT, "--worlds", str(2 - first), "--chunk", str(chunk),
+        size = [] if chunk is None else ["--chunk", str(chunk)]
+        s = main(["--checkpoint", CKPT, "--worlds", str(2 - first), *size,
                   "--duration", "0.3", "--out", str(out), "--seed", "4", "--quiet",
                   "--first", str(first), "--workers", str(workers)])  # fmt: skip
         with open(out / "worlds.csv") as f:
             return s, list(csv.DictReader(f)), out
 
-    # Chunks of one world in two worker processes, then world 1 alone in this process: the
-    # same world, whichever chunk and process flew it.
-    s2, rows2, out = run("chunk1", 1, workers=2)
+    # Chunks of one world in two worker processes (the default chunk shares the two worlds
+    # between the workers), then world 1 alone in this process: the same world, whichever
+    # chunk and process flew it.
+    s2, rows2, out = run("chunk1", None, workers=2)
     s3, rows3, _ = run("chunk2", 2)
     _, rows_first, _ = run("first1", 1, first=1)
     assert rows_first == rows2[1:]
     assert (s2["backend"], s2["workers"], s3["backend"]) == ("processes", 2, "serial")
+    assert (s2["chunk"], s3["chunk"]) == (1, 2)
     assert s2["worlds"] == 2 and {"learned", "model_based", "failures"} <= set(s2)
     assert json.loads((out / "summary.json").read_text())["seed"] == 4
     # --duration is the flights' sim.duration, so config.json says how long they flew (and
@@ -203,10 +206,41 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
         main(["--checkpoint", CKPT, "--worlds", "1", "--first", "-1", "--out", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
         main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
+    for chunk in ("0", "-1", "big"):
+        with pytest.raises(
+            SystemExit, match=f"--chunk: expected an integer >= 1 or 'auto', got '{chunk}'"
+        ):
+            main(
+                [
+                    "--checkpoint",
+                    CKPT,
+                    "--worlds",
+                    "1",
+                    "--chunk",
+                    chunk,
+                    "--out",
+                    str(tmp_path / "c"),
+                ]
+            )
     with pytest.raises(ValueError, match=r"^scenario\.n_followers: the \w+ policy is for 4"):
         main(["--checkpoint", CKPT, "--worlds", "2", "--out", str(tmp_path / "bad2"),
               "--set", "scenario.preset=random", "--set", "scenario.n_followers=8"])  # fmt: skip
     assert not (tmp_path / "bad2").exists()
+
+
+def test_auto_chunk_shares_the_worlds_within_the_memory():
+    from torchcontain.experiments.montecarlo import AUTO_CHUNK_MAX, auto_chunk
+
+    per_world = 2.1e3 * 2001 * 4  # bytes: a 20 s flight of the paper's team at 10 ms
+    # The acceptance's 1024 worlds on this project's 2 cores and ~20 GB: 4 chunks of 256.
+    assert auto_chunk(1024, 2, 2001, 4, 20 * 2**30) == AUTO_CHUNK_MAX == 256
+    assert auto_chunk(1024, 16, 2001, 4, None) == 64  # one chunk a worker
+    assert auto_chunk(3, 2, 2001, 4, None) == 2
+    # Half the memory for all workers' chunks: 4 GB on 2 workers is 59 worlds a chunk.
+    assert auto_chunk(1024, 2, 2001, 4, 4 * 10**9) == int(0.5 * 4e9 / (2 * per_world)) == 59
+    assert auto_chunk(1024, 2, 2001, 4, 10**6) == 1  # never 0
+    with pytest.raises(ValueError, match="auto_chunk: workers: expected an integer >= 1, got 0"):
+        auto_chunk(8, 0, 2001, 4, None)
 
 
 def test_sensitivity_names_the_parameter_that_drives_a_metric():

@@ -1,7 +1,7 @@
 """Fly a checkpoint's learned cascade and the model-based one on N randomised worlds.
 
     python -m train.montecarlo --checkpoint PATH --worlds N [--config FILE] [--set KEY=VALUE ...]
-                               [--out DIR] [--seed S] [--first K] [--chunk C] [--duration S]
+                               [--out DIR] [--seed S] [--first K] [--chunk C|auto] [--duration S]
                                [--device D] [--workers N|auto] [--ray [ADDRESS]] [--quiet]
     python -m train.montecarlo --merge RUN_DIR [RUN_DIR ...] [--out DIR] [--quiet]
 
@@ -32,7 +32,12 @@ import time
 from pathlib import Path
 
 from torchcontain.experiments.evaluation import check_team
-from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES, monte_carlo, summarize
+from torchcontain.experiments.montecarlo import (
+    MONTE_CARLO_RANGES,
+    auto_chunk,
+    monte_carlo,
+    summarize,
+)
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
@@ -72,7 +77,10 @@ def parse_args(argv=None):
     )
     p.add_argument("--first", type=int, default=0,
                    help="index of the first world: worlds FIRST .. FIRST+N-1 (default 0)")  # fmt: skip
-    p.add_argument("--chunk", type=int, default=64, help="worlds per batched rollout (memory)")
+    p.add_argument("--chunk", default="auto",
+                   help="worlds per batched rollout (memory; default 'auto': the worlds shared "
+                        "evenly among the workers, at most 256, within half this machine's "
+                        "available memory)")  # fmt: skip
     p.add_argument("--duration", type=float, default=None,
                    help="flight time [s] (sets sim.duration, which config.json records)")  # fmt: skip
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
@@ -211,9 +219,14 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
     if args.first < 0:
         sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
-    if args.chunk < 1:
-        sys.exit(f"error: --chunk: expected an integer >= 1, got {args.chunk}")
-    from torchcontain.experiments.cluster import ProcessBackend, RayBackend, available_cpus
+    if args.chunk != "auto" and not (args.chunk.isdigit() and int(args.chunk) >= 1):
+        sys.exit(f"error: --chunk: expected an integer >= 1 or 'auto', got {args.chunk!r}")
+    from torchcontain.experiments.cluster import (
+        ProcessBackend,
+        RayBackend,
+        available_cpus,
+        available_memory,
+    )
 
     if args.workers == "auto":
         workers = available_cpus()
@@ -236,17 +249,25 @@ def main(argv=None) -> dict:
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
-    backend, kind, n_chunks = None, "serial", math.ceil(args.worlds / args.chunk)
+    backend, kind = None, "serial"
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
-    elif workers > 1:
+        workers = backend.workers
+    if args.chunk == "auto":
+        samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
+        n_f = nominal.n_followers
+        chunk = auto_chunk(args.worlds, workers, samples, n_f, available_memory())
+    else:
+        chunk = int(args.chunk)
+    n_chunks = math.ceil(args.worlds / chunk)
+    if backend is None and workers > 1:
         backend, kind = ProcessBackend(min(workers, n_chunks)), "processes"
     out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
     run_dir = make_run_dir(out.parent, out.name)
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()
-    meta = {"seed": args.seed, "first": args.first, "backend": kind,
+    meta = {"seed": args.seed, "first": args.first, "backend": kind, "chunk": chunk,
             "workers": min(backend.workers, n_chunks) if backend else 1,  # flying at once
             "checkpoint": str(args.checkpoint), "duration_s": cfg.sim.duration,
             "checkpoint_sha256": hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()}  # fmt: skip
@@ -263,14 +284,14 @@ def main(argv=None) -> dict:
         bar.update(done - bar.n)
         if bar.disable and not args.quiet:  # no terminal (a log file): one line a chunk
             wall = time.perf_counter() - t0
-            left = time_left(wall, done, total, args.chunk, meta["workers"])
+            left = time_left(wall, done, total, chunk, meta["workers"])
             print(f"worlds {done}/{total} flown, {wall:.0f} s, ~{left:.0f} s left",
                   file=sys.stderr, flush=True)  # fmt: skip
 
     try:
         res = monte_carlo(
             cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
-            chunk=args.chunk, progress=report, on_chunk=save_so_far,
+            chunk=chunk, progress=report, on_chunk=save_so_far,
             map_chunks=backend.map if backend else None, first=args.first,
         )  # fmt: skip
     except KeyboardInterrupt:

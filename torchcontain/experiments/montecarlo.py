@@ -27,7 +27,9 @@ from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 
 __all__ = [
     "CASCADES",
+    "AUTO_CHUNK_MAX",
     "MonteCarloResult",
+    "auto_chunk",
     "merge_rows",
     "monte_carlo",
     "serial_map",
@@ -218,6 +220,41 @@ def serial_map(fn, tasks):
     """``fn(*task)`` for every task, in order, in this process (the default chunk map)."""
     for task in tasks:
         yield fn(*task)
+
+
+#: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 256 worlds
+#: flew 15 % faster than chunks of 128 (both cascades, worlds 0-255, 360 s against 423 s), most
+#: of it in the start-up's world subsets; a smooth step took 7 % less a world (112 against
+#: 120 us: bound by its arithmetic), and a run keeps what it flew chunk by chunk.
+AUTO_CHUNK_MAX = 256
+#: Peak memory a world adds to a chunk's process, per recorded sample and follower, both
+#: cascades: 2.1 kB, from 3.05 against 5.20 GB peak for chunks of 128 and 256 worlds of the
+#: paper's team (4 followers, 20 s at 10 ms: 2001 samples).
+AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 2.1e3
+
+
+def auto_chunk(
+    n_worlds: int, workers: int, samples: int, n_f: int, available_bytes: int | None
+) -> int:
+    """Worlds a chunk for ``n_worlds`` worlds on ``workers`` processes flying side by side: as
+    many as share the worlds evenly among the workers, at most :data:`AUTO_CHUNK_MAX`, and no
+    more than the chunks of all workers fit in half of ``available_bytes``
+    (:func:`~torchcontain.experiments.cluster.available_memory`; None: no memory bound), at
+    :data:`AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER` for each of a world's ``samples``
+    recorded samples and ``n_f`` followers. At least 1."""
+    for name, v in (
+        ("n_worlds", n_worlds),
+        ("workers", workers),
+        ("samples", samples),
+        ("n_f", n_f),
+    ):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"auto_chunk: {name}: expected an integer >= 1, got {v!r}")
+    chunk = min(AUTO_CHUNK_MAX, math.ceil(n_worlds / workers))
+    if available_bytes is not None:
+        per_world = AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER * samples * n_f
+        chunk = min(chunk, int(0.5 * available_bytes / (workers * per_world)))
+    return max(1, chunk)
 
 
 def monte_carlo(
