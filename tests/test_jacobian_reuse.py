@@ -91,3 +91,71 @@ def test_jacobian_reuse_is_checked():
         _radau(0)
     with pytest.raises(ConfigError, match=r"sim\.jacobian_reuse"):
         load_config(ExperimentConfig, None, ["sim.jacobian_reuse=0"]).validate()
+
+
+def test_the_error_estimates_start_rates_ride_on_the_first_newton_call(monkeypatch):
+    """On a step that reuses its blocks the error estimate's rates at the step's start are the
+    fourth block of the first Newton call (4 W rows, then 3 W), not a call of W rows of their
+    own, and the error estimate reads the same from them as from a call of their own: three
+    Monte Carlo worlds (their own vehicles, disturbance amplitudes and phases) under the
+    released cascade after 0.1 s.
+    A controller evaluated stage by stage gets a call of its own for them."""
+    from pathlib import Path
+
+    from torchcontain.experiments import builders, load_trained
+    from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
+    from torchcontain.experiments.randomize import draw_worlds
+    from torchcontain.experiments.scenarios import scenario_from_config
+    from torchcontain.sim import integrators
+    from torchcontain.workflow.config import apply_overrides
+
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    cfg, pol, b_hat, _ = load_trained(ckpt)
+    cfg = apply_overrides(cfg, [], path=MONTE_CARLO_RANGES)
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    W = 3
+    worlds = draw_worlds(nominal, cfg.scenario.ranges, W, seed=0)
+    sim = builders.make_simulator(worlds, cfg.sim.dt, cfg.sim.integrator)
+    cascade = builders.make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
+    ctrl = builders.plant_controller(worlds, cascade)
+    n_c = cascade.n_states
+    with torch.no_grad():
+        s = sim.advance(0.0, builders.initial_state(sim, worlds, ctrl, n_worlds=W), ctrl, 20)
+    t, x, h = torch.tensor(0.1, dtype=torch.float64), s.pack(), sim.dt
+    o2 = 6 * (sim.n_l + sim.n_f)
+    exo = [sim._exogenous_rk4(x[:, :o2], c * h) for c in integrators.RADAU_C]
+    n_f, m = sim._vehicle_index(n_c, x.device).shape
+    Z = 1e-4 * torch.randn(W, n_f, 3, m, generator=torch.Generator().manual_seed(0), dtype=x.dtype)
+    y0 = x[:, sim._vehicle_index(n_c, x.device).reshape(-1)].reshape(W, n_f, 1, m)
+    rows, derivative = [], sim._derivative
+    monkeypatch.setattr(
+        sim,
+        "_derivative",
+        lambda t, X, *a, **k: rows.append(X.shape[0]) or derivative(t, X, *a, **k),
+    )
+    with torch.no_grad():
+        got = {}
+        for start in (True, False):
+            rows.clear()
+            rates, start_rates = sim._radau_stage_rates(t, x, exo, ctrl, n_c, h, start)
+            F = [rates(y0 + Z), rates(y0 + 2 * Z)]
+            got[start] = (F, start_rates(), list(rows))
+        ctrl.accepts_world_time = False
+        rows.clear()
+        by_stage = sim._radau_stage_rates(t, x, exo, ctrl, n_c, h, True)
+        by_stage[0](y0 + Z), by_stage[1]()
+    assert got[True][2] == [4 * W, 3 * W] and got[False][2] == [3 * W, 3 * W, W]
+    assert rows == [W, W, W, W]  # three stages, then the start in a call of its own
+    for a, b in zip(got[True][0], got[False][0], strict=True):
+        assert torch.equal(a, b)
+    # The start's rates: those of a call of their own to rounding (1-ulp differences of the
+    # attitude reference between batch shapes, which the stiff attitude gains amplify in the
+    # angular accelerations: measured 5.3e-3 of entries up to 176, in rad/s^2); through the
+    # error estimate's filter (gamma I - hJ)^-1 the same estimate, measured 8.4e-11 apart
+    # relative to 1 + |y0| (the estimate here 1.0e-2: Z is not a converged step's; the step
+    # compares it with local_tol = 1e-5).
+    assert got[True][1].abs().max() > 1.0
+    solver = sim._fresh_radau_jacobians(t, x, ctrl, n_c, h)[1]
+    est = {k: solver.error_estimate(h * got[k][1], Z) for k in (True, False)}
+    scale = 1.0 + y0[:, :, 0].abs()
+    assert ((est[True] - est[False]).abs() / scale).max() < 1e-9

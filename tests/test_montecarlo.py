@@ -231,14 +231,18 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
 def test_auto_chunk_shares_the_worlds_within_the_memory():
     from torchcontain.experiments.montecarlo import AUTO_CHUNK_MAX, auto_chunk
 
-    per_world = 2.1e3 * 2001 * 4  # bytes: a 20 s flight of the paper's team at 10 ms
-    # The acceptance's 1024 worlds on this project's 2 cores and ~20 GB: 4 chunks of 256.
-    assert auto_chunk(1024, 2, 2001, 4, 20 * 2**30) == AUTO_CHUNK_MAX == 256
+    # The acceptance's 1024 worlds on this project's 2 cores and ~23 GB: 4 chunks of 256.
+    assert auto_chunk(1024, 2, 2001, 4, 23 * 10**9) == AUTO_CHUNK_MAX == 256
     assert auto_chunk(1024, 16, 2001, 4, None) == 64  # one chunk a worker
     assert auto_chunk(3, 2, 2001, 4, None) == 2
-    # Half the memory for all workers' chunks: 4 GB on 2 workers is 59 worlds a chunk.
-    assert auto_chunk(1024, 2, 2001, 4, 4 * 10**9) == int(0.5 * 4e9 / (2 * per_world)) == 59
-    assert auto_chunk(1024, 2, 2001, 4, 10**6) == 1  # never 0
+    # The fewest rounds of chunks of at most 256, shared evenly: 600 worlds on 2 workers in
+    # 4 chunks of 150 (not 256, 256 and 88, whose last round would leave a worker idle).
+    assert auto_chunk(600, 2, 2001, 4, None) == 150
+    # Three quarters of the memory for the workers, 0.9e9 bytes a process and 2.1e3 a
+    # follower-sample: 8e9 bytes on 2 workers leave 3e9 - 0.9e9 = 2.1e9 bytes a process,
+    # 2.1e9 / (2.1e3 * 2001 * 4) = 124.9 worlds.
+    assert auto_chunk(1024, 2, 2001, 4, 8 * 10**9) == 124
+    assert auto_chunk(1024, 2, 2001, 4, 10**9) == 1  # never 0
     with pytest.raises(ValueError, match="auto_chunk: workers: expected an integer >= 1, got 0"):
         auto_chunk(8, 0, 2001, 4, None)
 

@@ -523,7 +523,8 @@ def test_follower_only_evaluation_leaves_exogenous_rates_zero_and_the_rest_uncha
 def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
     """Inside ``shared_exogenous(repeats=k)`` (a Jacobian's finite-difference copies) the
     observer reference is computed on the first of k equal blocks and repeated; with a memo
-    (the Newton iterations of one step) it is reused for equal leaders and observers. The same
+    (the Newton iterations of one step) it is reused for equal leaders and observers, and for a
+    batch that is the first rows of the one kept. The same
     numbers as the whole batch's either way, per-world graphs included. A declaration the
     batch does not meet (blocks that differ, changed observers) is checked and computed in
     full, so it costs time, never a result."""
@@ -562,6 +563,24 @@ def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
     assert calls == [W, W]
     for a, b in zip(first, ref(s), strict=True):
         assert torch.equal(a, b)
+    # A batch that is the first rows of the one kept (a Radau step's first Newton call stacks
+    # the step's start after its three stages, the later calls not) is served from those rows;
+    # rows from elsewhere are computed.
+    calls.clear()
+    rows = lambda v, a, b: TeamState(*(x[a:b] for x in v))  # noqa: E731
+    stacked = rep._replace(observers=rep.observers + torch.arange(k * W, dtype=D64)[:, None, None])
+    with shared_exogenous(memo={}):
+        ref(stacked)
+        head = ref(rows(stacked, 0, 2 * W))
+        tail = ref(rows(stacked, W, k * W))
+    assert calls == [k * W, 2 * W]
+    fresh = ObserverReference(sim)
+    for got, want in (
+        (head, fresh(rows(stacked, 0, 2 * W))),
+        (tail, fresh(rows(stacked, W, k * W))),
+    ):
+        for a, b in zip(got, want, strict=True):
+            assert torch.equal(a, b)
     with pytest.raises(ValueError, match="repeats must be an int >= 1"):
         with shared_exogenous(repeats=0):
             pass

@@ -33,6 +33,7 @@ from pathlib import Path
 
 from torchcontain.experiments.evaluation import check_team
 from torchcontain.experiments.montecarlo import (
+    AUTO_CHUNK_MAX,
     MONTE_CARLO_RANGES,
     auto_chunk,
     monte_carlo,
@@ -79,8 +80,8 @@ def parse_args(argv=None):
                    help="index of the first world: worlds FIRST .. FIRST+N-1 (default 0)")  # fmt: skip
     p.add_argument("--chunk", default="auto",
                    help="worlds per batched rollout (memory; default 'auto': the worlds shared "
-                        "evenly among the workers, at most 256, within half this machine's "
-                        "available memory)")  # fmt: skip
+                        f"evenly among the workers in chunks of at most {AUTO_CHUNK_MAX}, within "
+                        "this machine's available memory)")  # fmt: skip
     p.add_argument("--duration", type=float, default=None,
                    help="flight time [s] (sets sim.duration, which config.json records)")  # fmt: skip
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda")
@@ -219,7 +220,7 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
     if args.first < 0:
         sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
-    if args.chunk != "auto" and not (args.chunk.isdigit() and int(args.chunk) >= 1):
+    if args.chunk != "auto" and not (args.chunk.isdecimal() and int(args.chunk) >= 1):
         sys.exit(f"error: --chunk: expected an integer >= 1 or 'auto', got {args.chunk!r}")
     from torchcontain.experiments.cluster import (
         ProcessBackend,
@@ -230,7 +231,7 @@ def main(argv=None) -> dict:
 
     if args.workers == "auto":
         workers = available_cpus()
-    elif args.workers.isdigit() and int(args.workers) >= 1:
+    elif args.workers.isdecimal() and int(args.workers) >= 1:
         workers = int(args.workers)
     else:
         sys.exit(f"error: --workers: expected an integer >= 1 or 'auto', got {args.workers!r}")
@@ -256,7 +257,9 @@ def main(argv=None) -> dict:
     if args.chunk == "auto":
         samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
         n_f = nominal.n_followers
-        chunk = auto_chunk(args.worlds, workers, samples, n_f, available_memory())
+        # A Ray cluster's workers hold their chunks on their own machines, not on this one.
+        memory = None if args.ray is not None else available_memory()
+        chunk = auto_chunk(args.worlds, workers, samples, n_f, memory)
     else:
         chunk = int(args.chunk)
     n_chunks = math.ceil(args.worlds / chunk)

@@ -23,6 +23,7 @@ import multiprocessing
 import os
 import socket
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 __all__ = ["ClusterError", "ProcessBackend", "RayBackend"]
 
@@ -57,16 +58,23 @@ def available_cpus() -> int:
 
 
 def available_memory() -> int | None:
-    """Bytes of memory available to new work on this machine (Linux's ``MemAvailable``), or
-    None where the OS does not say."""
+    """Bytes of memory available to new work on this machine: Linux's ``MemAvailable``, less
+    where this process's cgroup (a container, a batch job) allows less (cgroup v2's
+    ``memory.max - memory.current``); None where the OS says neither."""
+    found = []
     try:
         with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024  # kB
-    except OSError:
+            found += [int(ln.split()[1]) * 1024 for ln in f if ln.startswith("MemAvailable:")]
+    except (OSError, ValueError, IndexError):
         pass
-    return None
+    try:
+        cg = Path("/sys/fs/cgroup")
+        limit = (cg / "memory.max").read_text().strip()
+        if limit != "max":
+            found.append(int(limit) - int((cg / "memory.current").read_text()))
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else None
 
 
 def _one_thread() -> None:
@@ -82,8 +90,8 @@ class ProcessBackend:
     ----------
     workers : int
         Processes (>= 1), each of one torch thread; :func:`available_cpus` uses every core.
-        Each holds one chunk's flight in memory (~1.6 GB at the Monte Carlo's default 64
-        worlds).
+        Each holds one chunk's flight in memory (the Monte Carlo's: 2.8 GB at 128 worlds,
+        5.2 GB at 256; ``montecarlo.auto_chunk``).
 
     The processes are spawned (a forked child of a process whose torch thread pool has started
     can deadlock) and import torchcontain once each (a few seconds). Use as a context manager:

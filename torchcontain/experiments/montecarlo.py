@@ -26,8 +26,10 @@ from torchcontain.experiments.scenarios import Scenario
 from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
 
 __all__ = [
-    "CASCADES",
+    "AUTO_CHUNK_BYTES_PER_PROCESS",
+    "AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER",
     "AUTO_CHUNK_MAX",
+    "CASCADES",
     "MonteCarloResult",
     "auto_chunk",
     "merge_rows",
@@ -223,25 +225,30 @@ def serial_map(fn, tasks):
 
 
 #: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 256 worlds
-#: flew 15 % faster than chunks of 128 (both cascades, worlds 0-255, 360 s against 423 s), most
-#: of it in the start-up's world subsets; a smooth step took 7 % less a world (112 against
+#: took 15 % less time than chunks of 128 (both cascades, worlds 0-255, 360 s against 423 s),
+#: most of it in the start-up's world subsets; a smooth step took 7 % less a world (112 against
 #: 120 us: bound by its arithmetic), and a run keeps what it flew chunk by chunk.
 AUTO_CHUNK_MAX = 256
-#: Peak memory a world adds to a chunk's process, per recorded sample and follower, both
-#: cascades: 2.1 kB, from 3.05 against 5.20 GB peak for chunks of 128 and 256 worlds of the
-#: paper's team (4 followers, 20 s at 10 ms: 2001 samples).
+#: Peak memory [bytes] a world adds to a chunk's process, per recorded sample and follower,
+#: both cascades, and a process's own: from 3.05e9 and 5.20e9 bytes peak for chunks of 128 and
+#: 256 worlds of the paper's team (4 followers, 20 s at 10 ms: 2001 samples), 2.1e3 bytes a
+#: follower-sample and 0.9e9 bytes a process.
 AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 2.1e3
+AUTO_CHUNK_BYTES_PER_PROCESS = 0.9e9
 
 
 def auto_chunk(
     n_worlds: int, workers: int, samples: int, n_f: int, available_bytes: int | None
 ) -> int:
-    """Worlds a chunk for ``n_worlds`` worlds on ``workers`` processes flying side by side: as
-    many as share the worlds evenly among the workers, at most :data:`AUTO_CHUNK_MAX`, and no
-    more than the chunks of all workers fit in half of ``available_bytes``
-    (:func:`~torchcontain.experiments.cluster.available_memory`; None: no memory bound), at
-    :data:`AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER` for each of a world's ``samples``
-    recorded samples and ``n_f`` followers. At least 1."""
+    """Worlds a chunk for ``n_worlds`` worlds on ``workers`` processes flying side by side.
+
+    The fewest rounds of ``workers`` chunks of at most :data:`AUTO_CHUNK_MAX` worlds, the
+    worlds shared evenly among their chunks; then no more than the workers' processes fit in
+    three quarters of ``available_bytes`` (the rest for the machine's other work)
+    (:func:`~torchcontain.experiments.cluster.available_memory`; None: no memory bound), each
+    :data:`AUTO_CHUNK_BYTES_PER_PROCESS` and :data:`AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER`
+    for each of a world's ``samples`` recorded samples and ``n_f`` followers. At least 1.
+    """
     for name, v in (
         ("n_worlds", n_worlds),
         ("workers", workers),
@@ -250,10 +257,12 @@ def auto_chunk(
     ):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"auto_chunk: {name}: expected an integer >= 1, got {v!r}")
-    chunk = min(AUTO_CHUNK_MAX, math.ceil(n_worlds / workers))
+    rounds = math.ceil(n_worlds / (workers * AUTO_CHUNK_MAX))
+    chunk = math.ceil(n_worlds / (workers * rounds))
     if available_bytes is not None:
         per_world = AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER * samples * n_f
-        chunk = min(chunk, int(0.5 * available_bytes / (workers * per_world)))
+        room = 0.75 * available_bytes / workers - AUTO_CHUNK_BYTES_PER_PROCESS
+        chunk = min(chunk, int(room / per_world))
     return max(1, chunk)
 
 

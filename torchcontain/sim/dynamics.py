@@ -264,7 +264,9 @@ def thrust_acceleration(
     coeffs: FollowerCoefficients,
 ) -> tuple:
     """``(a_x, a_y, a_z)`` [m/s^2] of eq. (1): thrust ``b_p u_z`` along the body axis, gravity and
-    ``d_p / m``, for the attitude's :func:`attitude_trig` ``trig`` and the collective ``uz``."""
+    ``d_p / m``, for the attitude's :func:`attitude_trig` ``trig``, the collective command
+    ``uz`` (the units of :func:`follower_rhs`'s ``u_applied``; ``b_p uz`` in m/s^2) and the
+    disturbance force components ``d_p`` [N] (or None)."""
     sf, cf, st, ct, ss, cs = trig
     a = coeffs.b_p * uz  # thrust acceleration [m/s^2]
     ax = a * (cs * st * cf + ss * sf)

@@ -262,8 +262,8 @@ class TeamSimulator(TeamDynamics):
         # compiled step) the step is accepted as the fixed iterations leave it.
         check = depth < self.RADAU_MAX_HALVINGS and eager
         # The error estimate's f(y0), where no fresh Jacobian brought it, in the first Newton call.
-        start = check and self.local_tol is not None and f0 is None
-        stages, start_rates = self._radau_stage_rates(t, x, exo, controller, n_c, h, start)
+        stack_start = check and self.local_tol is not None and f0 is None
+        stages, start_rates = self._radau_stage_rates(t, x, exo, controller, n_c, h, stack_start)
         for _ in range(iterations):
             Z, err = self._radau_newton(stages, solver.solve, y0, Z, h)
         if check:
@@ -334,7 +334,8 @@ class TeamSimulator(TeamDynamics):
         are renewed depends on the step's index alone, not on any world's flight, so a world's
         Jacobians do not depend on the other worlds of its batch. ``f0 (n, W)``: the rates at
         ``(t, x)`` that the finite differences of renewed blocks bring; None where the blocks
-        are reused (the step evaluates them with its first Newton iteration where it needs them)."""
+        are reused (the step evaluates them where it needs them: with its first Newton
+        iteration, :meth:`_radau_stage_rates`)."""
         cache = self._flight
         shape = (x.shape[0], self.n_f, 12 + n_c, 12 + n_c)
         if "hJ" in cache and cache["hJ"].shape == shape and k % self.jacobian_reuse:
@@ -462,8 +463,9 @@ class TeamSimulator(TeamDynamics):
         A controller with ``accepts_world_time`` is evaluated once on the three stages stacked
         as ``3 W`` worlds with per-world times ``(3 W, 1, 1)`` and the disturbance evaluated per
         stage (one call instead of three: the eager cost is per operation, not per world). With
-        ``start``, the first call of ``rates`` stacks ``(t, x)`` as a fourth block, which
-        ``start_rates`` then returns (one call fewer a step); else ``start_rates`` evaluates them.
+        ``start``, its first call of ``rates`` stacks ``(t, x)`` as a fourth block, which
+        ``start_rates`` then returns (one call fewer a step); else, and for a controller evaluated
+        stage by stage, ``start_rates`` evaluates them in a call of their own.
         """
         W, o2 = x.shape[0], 6 * (self.n_l + self.n_f)
         idx = self._vehicle_index(n_c, x.device)
@@ -493,13 +495,15 @@ class TeamSimulator(TeamDynamics):
                 ]
                 dist = tuple(torch.cat(d, 0) for d in zip(*parts, strict=True))
             n = 3 * W
-            T3, dist3 = T[:n], None if dist is None else tuple(d[:n] for d in dist)
-            first = [start]
+            X3, T3, dist3 = X0, T, dist  # the stages alone (sliced only where start is stacked)
+            if start:
+                X3, T3 = X0[:n], T[:n]
+                dist3 = None if dist is None else tuple(d[:n] for d in dist)
             memo = {}  # the Newton iterations see the same leaders and observers
 
             def rates(Y):
-                with_start, first[0] = first[0], False
-                Xs = (X0 if with_start else X0[:n]).clone()
+                with_start = start and "F0" not in held  # the first call
+                Xs = (X0 if with_start else X3).clone()
                 Xs[:n, cols] = Y.transpose(1, 2).transpose(0, 1).reshape(n, -1)
                 Ts, ds = (T, dist) if with_start else (T3, dist3)
                 with shared_exogenous(memo=memo):

@@ -18,7 +18,8 @@ p_ddot (W, n_f, 3)`` [m/s^2], the followers' measured translational acceleration
 that collective command (see :meth:`TeamSimulator._call`). A controller with
 ``accepts_world_time = True`` may also be called with per-world times ``t`` of shape
 ``(W, 1, 1)``: ``"radau5"`` then evaluates its three stages as one batch of ``3 W`` worlds
-(otherwise stage by stage).
+(``4 W`` in a reusing step's first Newton call, the step's start stacked on them; otherwise
+stage by stage).
 
 Layout
 ------
@@ -599,12 +600,12 @@ class TeamDynamics:
         rotors produce ``u_z``. It is the plant's response, not a model handed to the
         controller: the controller sees numbers only, never the vehicle parameters.
         """
+        if fc is None:  # the plant's state: the accelerometer reads its response
+            fc = state.followers.unbind(-1)
         if self.sensors is not None:  # the controller sees its measurements
             state = state._replace(followers=self.sensors.measure(state.followers))
         if not getattr(controller, "uses_accelerometer", False):
             return controller(t, state)
-        if fc is None:
-            fc = state.followers.unbind(-1)
 
         readings = []
 
