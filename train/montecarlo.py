@@ -257,8 +257,9 @@ def main(argv=None) -> dict:
     if args.chunk == "auto":
         samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
         n_f = nominal.n_followers
-        # A Ray cluster's workers hold their chunks on their own machines, not on this one.
-        memory = None if args.ray is not None else available_memory()
+        # A Ray cluster's workers hold their chunks on their own machines; a local instance's
+        # on this one, as local processes do.
+        memory = available_memory() if args.ray in (None, "local") else None
         chunk = auto_chunk(args.worlds, workers, samples, n_f, memory)
     else:
         chunk = int(args.chunk)

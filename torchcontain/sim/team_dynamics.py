@@ -600,12 +600,13 @@ class TeamDynamics:
         rotors produce ``u_z``. It is the plant's response, not a model handed to the
         controller: the controller sees numbers only, never the vehicle parameters.
         """
-        if fc is None:  # the plant's state: the accelerometer reads its response
-            fc = state.followers.unbind(-1)
+        plant = state.followers  # the accelerometer reads the plant's response, not a reading
         if self.sensors is not None:  # the controller sees its measurements
-            state = state._replace(followers=self.sensors.measure(state.followers))
+            state = state._replace(followers=self.sensors.measure(plant))
         if not getattr(controller, "uses_accelerometer", False):
             return controller(t, state)
+        if fc is None:
+            fc = plant.unbind(-1)
 
         readings = []
 
