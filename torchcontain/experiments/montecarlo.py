@@ -227,7 +227,9 @@ def serial_map(fn, tasks):
 #: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 256 worlds
 #: took 15 % less time than chunks of 128 (both cascades, worlds 0-255, 360 s against 423 s),
 #: most of it in the start-up's world subsets; a smooth step took 7 % less a world (112 against
-#: 120 us: bound by its arithmetic), and a run keeps what it flew chunk by chunk.
+#: 120 us: bound by its arithmetic; ``step_profile.radau_step_profile(cfg, policies, b_p_hat,
+#: worlds=(128, 256), warmup_s=5.0)`` on ``load_trained("checkpoints/paper.pt")``), and a run
+#: keeps what it flew chunk by chunk.
 AUTO_CHUNK_MAX = 256
 #: Peak memory [bytes] a world adds to a chunk's process, per recorded sample and follower,
 #: both cascades, and a process's own: from 3.05e9 and 5.20e9 bytes peak for chunks of 128 and
