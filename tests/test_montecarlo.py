@@ -231,17 +231,17 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
 def test_auto_chunk_shares_the_worlds_within_the_memory():
     from torchcontain.experiments.montecarlo import AUTO_CHUNK_MAX, auto_chunk
 
-    # The acceptance's 1024 worlds on this project's 2 cores and ~23 GB: 4 chunks of 256.
-    assert auto_chunk(1024, 2, 2001, 4, 23 * 10**9) == AUTO_CHUNK_MAX == 256
+    # The acceptance's 1024 worlds on this project's 2 cores and ~23 GB: 2 chunks of 512.
+    assert auto_chunk(1024, 2, 2001, 4, 23 * 10**9) == AUTO_CHUNK_MAX == 512
     assert auto_chunk(1024, 16, 2001, 4, None) == 64  # one chunk a worker
     assert auto_chunk(3, 2, 2001, 4, None) == 2
-    # The fewest rounds of chunks of at most 256, shared evenly: 600 worlds on 2 workers in
-    # 4 chunks of 150 (not 256, 256 and 88, whose last round would leave a worker idle).
-    assert auto_chunk(600, 2, 2001, 4, None) == 150
-    # Three quarters of the memory for the workers, 0.9e9 bytes a process and 2.1e3 a
-    # follower-sample: 8e9 bytes on 2 workers leave 3e9 - 0.9e9 = 2.1e9 bytes a process,
-    # 2.1e9 / (2.1e3 * 2001 * 4) = 124.9 worlds.
-    assert auto_chunk(1024, 2, 2001, 4, 8 * 10**9) == 124
+    # The fewest rounds of chunks of at most 512, shared evenly: 1200 worlds on 2 workers in
+    # 4 chunks of 300 (not 512, 512 and 176, whose last round would leave a worker idle).
+    assert auto_chunk(1200, 2, 2001, 4, None) == 300
+    # Three quarters of the memory for the workers, 0.45e9 bytes a process and 1.6e3 a
+    # follower-sample: 8e9 bytes on 2 workers leave 3e9 - 0.45e9 = 2.55e9 bytes a process,
+    # 2.55e9 / (1.6e3 * 2001 * 4) = 199.1 worlds.
+    assert auto_chunk(1024, 2, 2001, 4, 8 * 10**9) == 199
     assert auto_chunk(1024, 2, 2001, 4, 10**9) == 1  # never 0
     with pytest.raises(ValueError, match="auto_chunk: workers: expected an integer >= 1, got 0"):
         auto_chunk(8, 0, 2001, 4, None)

@@ -294,6 +294,27 @@ def test_trajectory_records_and_npz(tmp_path):
     assert seen == [0.4, 0.8, 1.0]
 
 
+class TwoSignals(HoverPD):
+    def __call__(self, t, s):
+        u, cdot, sig = super().__call__(t, s)
+        return u, cdot, {**sig, "thrust": u[..., :1]}
+
+
+def test_a_rollout_records_the_signals_asked_for_and_refuses_unknown_ones():
+    sim = paper_sim()
+    ctrl = TwoSignals(sim)
+    full = sim.rollout(paper_state(sim, 2), ctrl, 0.02, record_every=2)
+    part = sim.rollout(paper_state(sim, 2), ctrl, 0.02, record_every=2, signals=["thrust"])
+    assert set(full.signals) == {"Theta_r", "thrust"} and set(part.signals) == {"thrust"}
+    assert torch.equal(part.signals["thrust"], full.signals["thrust"])
+    assert torch.equal(part.followers, full.followers) and torch.equal(part.accel, full.accel)
+    with pytest.raises(
+        ValueError,
+        match=r"signals \['theta'\] are not the controller's; it emits \['Theta_r', 'thrust'\]",
+    ):
+        sim.rollout(paper_state(sim), ctrl, 0.01, signals=["thrust", "theta"])
+
+
 class Integrating:
     """A controller with its own state: a per-follower integrator of the height error."""
 

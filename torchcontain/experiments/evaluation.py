@@ -82,6 +82,11 @@ def fly(
     sim = builders.make_simulator(scenario, dt, integrator, **(sim_options or {}))
     cascade = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     ctrl = builders.plant_controller(scenario, cascade)
+    signals = {"theta_ref_raw", "tilt_limited", "thrust_limited", "u_p_raw"}  # read below
+    if control.attitude_reference == "prefilter":
+        signals.add("theta_ref")
+    if control.position_reference == "filtered":
+        signals.add("r")
     with torch.no_grad():
         traj = sim.rollout(
             builders.initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
@@ -90,6 +95,7 @@ def fly(
             record_every=record_every,
             progress=progress,
             strict=strict,
+            signals=signals,
         )
     lost = {e.world: e for e in traj.nonfinite}
     g = torch.tensor((0.0, 0.0, GRAVITY), dtype=sim.dtype, device=sim.device)

@@ -215,6 +215,9 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
             if name == "learned" and "nonfinite" not in traj and (worst is None or err > worst[0]):
                 worst = (err, (name, start + w, traj))
         rows.append(row)
+    if worst is not None:  # a copy: the batch's views would keep the whole recording alive
+        err, (name, w, traj) = worst
+        worst = (err, (name, w, {k: np.array(v) for k, v in traj.items()}))
     return rows, worst
 
 
@@ -224,19 +227,21 @@ def serial_map(fn, tasks):
         yield fn(*task)
 
 
-#: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 256 worlds
-#: took 15 % less time than chunks of 128 (both cascades, worlds 0-255, 360 s against 423 s),
-#: most of it in the start-up's world subsets; a smooth step took 7 % less a world (112 against
-#: 120 us: bound by its arithmetic; ``step_profile.radau_step_profile(cfg, policies, b_p_hat,
-#: worlds=(128, 256), warmup_s=5.0)`` on ``load_trained("checkpoints/paper.pt")``), and a run
-#: keeps what it flew chunk by chunk.
-AUTO_CHUNK_MAX = 256
+#: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 512 worlds
+#: took 9.5 % less time than chunks of 256 (both cascades, worlds 0-511, one thread each side by
+#: side: 484 s against 535 s), chunks of 256 15 % less than chunks of 128 (worlds 0-255, 360 s
+#: against 423 s), most of it in the start-up's world subsets (a smooth step took 7 % less a
+#: world from 128 to 256 worlds: bound by its arithmetic; ``step_profile.radau_step_profile(cfg,
+#: policies, b_p_hat, worlds=(128, 256), warmup_s=5.0)`` on ``load_trained(
+#: "checkpoints/paper.pt")``). 512 flies the acceptance's 1024 worlds in one round on 2 workers.
+AUTO_CHUNK_MAX = 512
 #: Peak memory [bytes] a world adds to a chunk's process, per recorded sample and follower,
-#: both cascades, and a process's own: from 3.05e9 and 5.20e9 bytes peak for chunks of 128 and
-#: 256 worlds of the paper's team (4 followers, 20 s at 10 ms: 2001 samples), 2.1e3 bytes a
-#: follower-sample and 0.9e9 bytes a process.
-AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 2.1e3
-AUTO_CHUNK_BYTES_PER_PROCESS = 0.9e9
+#: both cascades, and a process's own: peaks of 3.52e9 and 6.75e9 bytes for chunks of 256 and
+#: 512 worlds of the paper's team (4 followers, 20 s at 10 ms: 2001 samples; since a flight
+#: records only the signals it reads) make 1.58e3 bytes a follower-sample, rounded up; a
+#: 16-world run's 0.45e9 bytes a process's own.
+AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 1.6e3
+AUTO_CHUNK_BYTES_PER_PROCESS = 0.45e9
 
 
 def auto_chunk(

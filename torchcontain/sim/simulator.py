@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import torch
 from torch._higher_order_ops.while_loop import while_loop
@@ -28,6 +28,7 @@ from torch._higher_order_ops.while_loop import while_loop
 from torchcontain.sim import integrators
 from torchcontain.sim.state import (
     NonFiniteStateError,
+    StepInfo,
     TeamState,
     Trajectory,
     shared_exogenous,
@@ -760,6 +761,7 @@ class TeamSimulator(TeamDynamics):
         progress: Callable[[float], None] | None = None,
         t0: float = 0.0,
         strict: bool = True,
+        signals: Collection[str] | None = None,
     ) -> Trajectory:
         """Simulate ``duration`` seconds from ``state0`` at time ``t0``.
 
@@ -781,6 +783,10 @@ class TeamSimulator(TeamDynamics):
             recorded in ``Trajectory.nonfinite`` (world, vehicle, component, first time), its
             state is set to NaN, and the other worlds fly on (worlds never mix: each has its
             own Jacobian blocks and policies).
+        signals : collection of str, optional
+            The controller's signals to record (``Trajectory.signals``); default every one. A
+            record's unlisted signals are dropped as it is taken: a long batched flight keeps
+            what its reader uses (the recording is most of its memory).
 
         Returns
         -------
@@ -810,15 +816,30 @@ class TeamSimulator(TeamDynamics):
             )
         state0 = self._check_state(state0, n_c, "rollout", t=t0)
         self._begin_step(self._time(t0), state0.pack())
-        self._validate_controller(t0, state0, controller)
+        emitted = self._validate_controller(t0, state0, controller)
+        if signals is not None:
+            signals = frozenset(signals)
+            if unknown := sorted(signals - emitted):
+                raise ValueError(
+                    f"rollout: signals {unknown} are not the controller's; it emits "
+                    f"{sorted(emitted)}"
+                )
         with self._radau_flight():
             return self._rollout(
-                state0, controller, n_c, n_steps, record_every, progress, t0, strict
+                state0, controller, n_c, n_steps, record_every, progress, t0, strict, signals
             )
 
-    def _rollout(self, state0, controller, n_c, n_steps, record_every, progress, t0, strict):
+    def _rollout(
+        self, state0, controller, n_c, n_steps, record_every, progress, t0, strict, signals
+    ):
         """:meth:`rollout` after its checks."""
         step = self._stepper(True)
+        if signals is None:
+            kept = lambda info: info
+        else:
+            kept = lambda info: info._replace(
+                signals={k: v for k, v in info.signals.items() if k in signals}
+            )
         advance = self._advancer()
         times = lambda k: self._time(t0 + k * self.dt)
         x = state0.pack()
@@ -833,7 +854,7 @@ class TeamSimulator(TeamDynamics):
             rec_t.append(t0 + k * self.dt)
             rec_x.append(x)
             x, info = step(times(k), x, controller, n_c)
-            rec_i.append(info)
+            rec_i.append(kept(info))
             if n_here > 1:
                 n_rest = torch.tensor(n_here - 1, dtype=torch.int64, device=self.device)
                 x = advance(times(k + 1), x, n_rest, controller, n_c)
@@ -856,7 +877,7 @@ class TeamSimulator(TeamDynamics):
         _, info = self._derivative(times(n_steps), x, controller, n_c, with_info=True)
         rec_t.append(t0 + n_steps * self.dt)
         rec_x.append(x)
-        rec_i.append(info)
+        rec_i.append(kept(info))
         if progress is not None and n_steps == 0:
             progress(1.0)
         traj = self._assemble(rec_t, rec_x, rec_i, n_c)
@@ -893,11 +914,13 @@ class TeamSimulator(TeamDynamics):
         )
 
     def _assemble(self, rec_t, rec_x, rec_i, n_c: int) -> Trajectory:
+        """The records as time-first tensors; the lists are emptied as they are stacked, so
+        that the peak is the recording once and one field, not twice."""
         X = torch.stack(rec_x, 0)  # (T, W, n)
+        rec_x.clear()
         T, W = X.shape[:2]
         states = TeamState.unpack(X.reshape(T * W, -1), self.n_l, self.n_f, n_c)
         states = TeamState(*(v.reshape(T, W, *v.shape[1:]) for v in states))
-        stack = lambda seq: torch.stack(list(seq), 0)
         sig_keys = set(rec_i[0].signals)
         for info in rec_i:
             if set(info.signals) != sig_keys:
@@ -905,20 +928,18 @@ class TeamSimulator(TeamDynamics):
                     f"controller: the signal names changed during the run: {sorted(sig_keys)} vs "
                     f"{sorted(info.signals)}"
                 )
+        columns = {f: [getattr(i, f) for i in rec_i] for f in StepInfo._fields if f != "signals"}
+        columns |= {f"signals/{k}": [i.signals[k] for i in rec_i] for k in sorted(sig_keys)}
+        rec_i.clear()
+        stacked = {name: torch.stack(columns.pop(name), 0) for name in list(columns)}
         return Trajectory(
             t=torch.tensor(rec_t, dtype=self.dtype, device=self.device),
             leaders=states.leaders,
             observers=states.observers,
             followers=states.followers,
             ctrl=states.ctrl,
-            xi_dot=stack(i.xi_dot for i in rec_i),
-            u_cmd=stack(i.u_cmd for i in rec_i),
-            u_applied=stack(i.u_applied for i in rec_i),
-            saturated=stack(i.saturated for i in rec_i),
-            d_p=stack(i.d_p for i in rec_i),
-            d_theta=stack(i.d_theta for i in rec_i),
-            accel=stack(i.accel for i in rec_i),
-            signals={key: stack(i.signals[key] for i in rec_i) for key in sorted(sig_keys)},
+            **{f: stacked[f] for f in StepInfo._fields if f != "signals"},
+            signals={k: stacked[f"signals/{k}"] for k in sorted(sig_keys)},
         )
 
     # ------------------------------------------------------------------ helpers

@@ -483,8 +483,9 @@ class TeamDynamics:
                 )
         return u, cdot, signals
 
-    def _validate_controller(self, t, state: TeamState, controller):
-        """One checked call of the controller at the start of a run (dtype, device, finiteness)."""
+    def _validate_controller(self, t, state: TeamState, controller) -> frozenset[str]:
+        """One checked call of the controller at the start of a run (dtype, device, finiteness);
+        the names of the signals it emits."""
         n_c = self._n_c(controller)
         W = state.followers.shape[0]
         d_p = (
@@ -514,6 +515,7 @@ class TeamDynamics:
             self.dtype,
             self.device,
         )
+        return frozenset(signals)
 
     @staticmethod
     def _n_c(controller) -> int:
