@@ -313,6 +313,23 @@ def test_a_rollout_records_the_signals_asked_for_and_refuses_unknown_ones():
         match=r"signals \['theta'\] are not the controller's; it emits \['Theta_r', 'thrust'\]",
     ):
         sim.rollout(paper_state(sim), ctrl, 0.01, signals=["thrust", "theta"])
+    with pytest.raises(TypeError, match=r"signals must be a collection of names, got the str"):
+        sim.rollout(paper_state(sim), ctrl, 0.01, signals="thrust")
+
+
+class LateSignal(HoverPD):
+    """Emits one more signal from t = 5 ms on."""
+
+    def __call__(self, t, s):
+        u, cdot, sig = super().__call__(t, s)
+        return u, cdot, {**sig, "late": u[..., :1]} if float(t.max()) >= 0.005 else sig
+
+
+def test_a_signal_that_appears_mid_run_is_an_error_listed_or_not():
+    sim = paper_sim()
+    for signals in (None, ["Theta_r"]):
+        with pytest.raises(ValueError, match=r"the signal names changed during the run"):
+            sim.rollout(paper_state(sim), LateSignal(sim), 0.02, signals=signals)
 
 
 class Integrating:

@@ -228,8 +228,8 @@ def serial_map(fn, tasks):
 
 
 #: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 512 worlds
-#: took 9.5 % less time than chunks of 256 (both cascades, worlds 0-511, one thread each side by
-#: side: 484 s against 535 s), chunks of 256 15 % less than chunks of 128 (worlds 0-255, 360 s
+#: took 9.3 % less time than chunks of 256 (both cascades, worlds 0-511, one thread each side by
+#: side, 7941ba3's code: 488 s against 538 s), chunks of 256 15 % less than chunks of 128 (worlds 0-255, 360 s
 #: against 423 s), most of it in the start-up's world subsets (a smooth step took 7 % less a
 #: world from 128 to 256 worlds: bound by its arithmetic; ``step_profile.radau_step_profile(cfg,
 #: policies, b_p_hat, worlds=(128, 256), warmup_s=5.0)`` on ``load_trained(
@@ -239,7 +239,8 @@ AUTO_CHUNK_MAX = 512
 #: both cascades, and a process's own: peaks of 3.52e9 and 6.75e9 bytes for chunks of 256 and
 #: 512 worlds of the paper's team (4 followers, 20 s at 10 ms: 2001 samples; since a flight
 #: records only the signals it reads) make 1.58e3 bytes a follower-sample, rounded up; a
-#: 16-world run's 0.45e9 bytes a process's own.
+#: process's own is a 16-world, 3 s run's peak, 0.45e9 bytes (above the two peaks' 0.29e9
+#: intercept: a margin).
 AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 1.6e3
 AUTO_CHUNK_BYTES_PER_PROCESS = 0.45e9
 

@@ -786,7 +786,8 @@ class TeamSimulator(TeamDynamics):
         signals : collection of str, optional
             The controller's signals to record (``Trajectory.signals``); default every one. A
             record's unlisted signals are dropped as it is taken: a long batched flight keeps
-            what its reader uses (the recording is most of its memory).
+            what its reader uses (the recording is most of its memory). The controller must
+            emit the same signals at every record, listed or not.
 
         Returns
         -------
@@ -798,6 +799,11 @@ class TeamSimulator(TeamDynamics):
             The state became NaN/Inf; names the world, vehicle and first time. The state
             is checked at every record; on failure the last interval is replayed step by
             step to find the first non-finite step.
+        ValueError
+            ``signals`` names a signal the controller does not emit, or the controller's
+            signal names change during the run.
+        TypeError
+            ``signals`` is a single string (a collection of names is expected).
         """
         n_c = self._n_c(controller)
         if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
@@ -817,6 +823,10 @@ class TeamSimulator(TeamDynamics):
         state0 = self._check_state(state0, n_c, "rollout", t=t0)
         self._begin_step(self._time(t0), state0.pack())
         emitted = self._validate_controller(t0, state0, controller)
+        if isinstance(signals, str):
+            raise TypeError(
+                f"rollout: signals must be a collection of names, got the str {signals!r}"
+            )
         if signals is not None:
             signals = frozenset(signals)
             if unknown := sorted(signals - emitted):
@@ -826,20 +836,45 @@ class TeamSimulator(TeamDynamics):
                 )
         with self._radau_flight():
             return self._rollout(
-                state0, controller, n_c, n_steps, record_every, progress, t0, strict, signals
+                state0,
+                controller,
+                n_c,
+                n_steps,
+                record_every,
+                progress,
+                t0,
+                strict,
+                emitted,
+                signals,
             )
 
     def _rollout(
-        self, state0, controller, n_c, n_steps, record_every, progress, t0, strict, signals
+        self,
+        state0,
+        controller,
+        n_c,
+        n_steps,
+        record_every,
+        progress,
+        t0,
+        strict,
+        emitted,
+        signals,
     ):
-        """:meth:`rollout` after its checks."""
+        """:meth:`rollout` after its checks; ``emitted``: the controller's signal names at the
+        start, ``signals``: those to keep (None: all)."""
         step = self._stepper(True)
-        if signals is None:
-            kept = lambda info: info
-        else:
-            kept = lambda info: info._replace(
-                signals={k: v for k, v in info.signals.items() if k in signals}
-            )
+
+        def kept(info):
+            if set(info.signals) != emitted:
+                raise ValueError(
+                    f"controller: the signal names changed during the run: {sorted(emitted)} "
+                    f"vs {sorted(info.signals)}"
+                )
+            if signals is None:
+                return info
+            return info._replace(signals={k: v for k, v in info.signals.items() if k in signals})
+
         advance = self._advancer()
         times = lambda k: self._time(t0 + k * self.dt)
         x = state0.pack()
@@ -915,23 +950,18 @@ class TeamSimulator(TeamDynamics):
 
     def _assemble(self, rec_t, rec_x, rec_i, n_c: int) -> Trajectory:
         """The records as time-first tensors; the lists are emptied as they are stacked, so
-        that the peak is the recording once and one field, not twice."""
+        that the peak is the recording once and one field, not twice (the states last: a
+        signal may be a view of its record's state)."""
+        sig_keys = sorted(rec_i[0].signals)
+        columns = {f: [getattr(i, f) for i in rec_i] for f in StepInfo._fields if f != "signals"}
+        columns |= {f"signals/{k}": [i.signals[k] for i in rec_i] for k in sig_keys}
+        rec_i.clear()
+        stacked = {name: torch.stack(columns.pop(name), 0) for name in list(columns)}
         X = torch.stack(rec_x, 0)  # (T, W, n)
         rec_x.clear()
         T, W = X.shape[:2]
         states = TeamState.unpack(X.reshape(T * W, -1), self.n_l, self.n_f, n_c)
         states = TeamState(*(v.reshape(T, W, *v.shape[1:]) for v in states))
-        sig_keys = set(rec_i[0].signals)
-        for info in rec_i:
-            if set(info.signals) != sig_keys:
-                raise ValueError(
-                    f"controller: the signal names changed during the run: {sorted(sig_keys)} vs "
-                    f"{sorted(info.signals)}"
-                )
-        columns = {f: [getattr(i, f) for i in rec_i] for f in StepInfo._fields if f != "signals"}
-        columns |= {f"signals/{k}": [i.signals[k] for i in rec_i] for k in sorted(sig_keys)}
-        rec_i.clear()
-        stacked = {name: torch.stack(columns.pop(name), 0) for name in list(columns)}
         return Trajectory(
             t=torch.tensor(rec_t, dtype=self.dtype, device=self.device),
             leaders=states.leaders,
@@ -939,7 +969,7 @@ class TeamSimulator(TeamDynamics):
             followers=states.followers,
             ctrl=states.ctrl,
             **{f: stacked[f] for f in StepInfo._fields if f != "signals"},
-            signals={k: stacked[f"signals/{k}"] for k in sorted(sig_keys)},
+            signals={k: stacked[f"signals/{k}"] for k in sig_keys},
         )
 
     # ------------------------------------------------------------------ helpers
