@@ -834,36 +834,6 @@ class TeamSimulator(TeamDynamics):
                     f"rollout: signals {unknown} are not the controller's; it emits "
                     f"{sorted(emitted)}"
                 )
-        with self._radau_flight():
-            return self._rollout(
-                state0,
-                controller,
-                n_c,
-                n_steps,
-                record_every,
-                progress,
-                t0,
-                strict,
-                emitted,
-                signals,
-            )
-
-    def _rollout(
-        self,
-        state0,
-        controller,
-        n_c,
-        n_steps,
-        record_every,
-        progress,
-        t0,
-        strict,
-        emitted,
-        signals,
-    ):
-        """:meth:`rollout` after its checks; ``emitted``: the controller's signal names at the
-        start, ``signals``: those to keep (None: all)."""
-        step = self._stepper(True)
 
         def kept(info):
             if set(info.signals) != emitted:
@@ -875,6 +845,14 @@ class TeamSimulator(TeamDynamics):
                 return info
             return info._replace(signals={k: v for k, v in info.signals.items() if k in signals})
 
+        with self._radau_flight():
+            return self._rollout(state0, controller, n_c, n_steps, record_every, progress, t0,
+                                 strict, kept)  # fmt: skip
+
+    def _rollout(self, state0, controller, n_c, n_steps, record_every, progress, t0, strict, kept):
+        """:meth:`rollout` after its checks; ``kept(info)``: a record as it is kept (its
+        signal names checked, the unlisted signals dropped)."""
+        step = self._stepper(True)
         advance = self._advancer()
         times = lambda k: self._time(t0 + k * self.dt)
         x = state0.pack()
