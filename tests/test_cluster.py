@@ -41,11 +41,30 @@ def single_process():
     cfg = apply_overrides(cfg, [], path=ROOT / "configs" / "montecarlo.yaml")
     nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
 
-    def fly(map_chunks=None, progress=None):
+    def fly(map_chunks=None, progress=None, in_flight=None):
         return monte_carlo(cfg, nominal, policies, payload["estimates"], 4, seed=3, chunk=2,
-                           duration=0.2, map_chunks=map_chunks, progress=progress)  # fmt: skip
+                           duration=0.2, map_chunks=map_chunks, progress=progress,
+                           in_flight=in_flight)  # fmt: skip
 
     return fly, fly()
+
+
+def _check_in_flight(seen):
+    """The worlds flown while chunks fly: fractions of the 4 worlds, never more, rising."""
+    worlds = [w for w, total in seen]
+    assert {total for _, total in seen} == {4}
+    assert any(0 < w < 2 for w in worlds) and any(2 < w < 4 for w in worlds), worlds
+    assert max(worlds) <= 4 and worlds == sorted(worlds)
+
+
+def test_the_serial_map_reports_the_flights_under_way(single_process):
+    fly, alone = single_process
+    seen = []
+    res = fly(in_flight=lambda w, total: seen.append((w, total)))
+    _check_in_flight(seen)
+    # A chunk's two flights (learned, then model-based) each report their own half.
+    assert any(0.9 < w < 1.1 for w, _ in seen)
+    assert [r["world"] for r in res.rows] == [r["world"] for r in alone.rows]
 
 
 @pytest.mark.slow
@@ -57,8 +76,15 @@ def test_parallel_workers_give_the_single_process_rows(single_process, backend):
     seen = []
     with ProcessBackend(2) if backend == "processes" else RayBackend(None, num_cpus=2) as b:
         assert b.workers == 2
-        merged = fly(b.map, lambda done, total: seen.append(done))
+        flying = []
+        merged = fly(b.map, lambda done, total: seen.append(done),
+                     lambda w, total: flying.append((w, total)))  # fmt: skip
     assert seen == [2, 4]
+    if backend == "processes":  # Ray's tasks report when they return
+        assert flying and max(w for w, _ in flying) <= 4
+        assert any(0 < w < 4 and w not in (2, 4) for w, _ in flying), flying
+    else:
+        assert flying == []
     assert [r["world"] for r in merged.rows] == [0, 1, 2, 3]
     # The same chunks fly the same worlds with the same code: equal rows, bit for bit.
     for a, b in zip(alone.rows, merged.rows, strict=True):

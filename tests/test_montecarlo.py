@@ -123,10 +123,10 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     # own, and without a terminal it reports one line a chunk.
     fly_chunk = mc._fly_chunk
 
-    def stopped_at_world_1(*args):
+    def stopped_at_world_1(*args, **kw):
         if args[-2] == 1:  # (start, n) of the second chunk
             raise KeyboardInterrupt
-        return fly_chunk(*args)
+        return fly_chunk(*args, **kw)
 
     monkeypatch.setattr(mc, "_fly_chunk", stopped_at_world_1)
     capsys.readouterr()

@@ -285,17 +285,28 @@ def main(argv=None) -> dict:
         atomic_write_bytes(run_dir / "summary.json", (json.dumps(summary) + "\n").encode())
 
     def report(done, total):
-        bar.update(done - bar.n)
+        bar.update(max(0, done - bar.n))  # flying() may have counted other chunks' flights
         if bar.disable and not args.quiet:  # no terminal (a log file): one line a chunk
             wall = time.perf_counter() - t0
             left = time_left(wall, done, total, chunk, meta["workers"])
             print(f"worlds {done}/{total} flown, {wall:.0f} s, ~{left:.0f} s left",
                   file=sys.stderr, flush=True)  # fmt: skip
 
+    tenths = [0]
+
+    def flying(worlds, total):  # within the chunks: the bar, or a line every tenth of the run
+        if not bar.disable:
+            bar.update(max(0, int(worlds) - bar.n))
+        elif int(10 * worlds / total) > tenths[0] and worlds < total:
+            tenths[0] = int(10 * worlds / total)
+            print(f"worlds ~{worlds:.1f}/{total} flown (the chunks under way by their flight "
+                  f"time), {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
+
     try:
         res = monte_carlo(
             cfg, nominal, policies, payload["estimates"], args.worlds, seed=args.seed,
             chunk=chunk, progress=report, on_chunk=save_so_far,
+            in_flight=None if args.quiet else flying,
             map_chunks=backend.map if backend else None, first=args.first,
         )  # fmt: skip
     except KeyboardInterrupt:

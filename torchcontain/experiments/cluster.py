@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import queue
 import socket
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FuturesTimeout
 from pathlib import Path
 
 __all__ = ["ClusterError", "ProcessBackend", "RayBackend"]
@@ -83,6 +85,28 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
+_PROGRESS = None  # a ProcessBackend worker's queue for the flights' progress
+
+
+def _worker_start(queue) -> None:
+    global _PROGRESS
+    _one_thread()
+    _PROGRESS = queue
+
+
+def _reporting(fn, call: int, k: int, *task):
+    """``fn(*task, report=...)`` in a worker, ``report(fraction)`` sent on to the driver as
+    ``(call, k, fraction)`` every half percent (and at the end)."""
+    last = [-1.0]
+
+    def report(fraction: float) -> None:
+        if fraction - last[0] >= 0.005 or fraction >= 1.0:
+            last[0] = fraction
+            _PROGRESS.put((call, k, fraction))
+
+    return fn(*task, report=report)
+
+
 class ProcessBackend:
     """``workers`` local processes whose :meth:`map` runs tasks side by side.
 
@@ -102,15 +126,44 @@ class ProcessBackend:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"ProcessBackend: workers must be an integer >= 1, got {workers!r}")
         self.workers = workers
+        ctx = multiprocessing.get_context("spawn")
+        self._progress, self._calls = ctx.Queue(), 0
         self._pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread
+            workers, mp_context=ctx, initializer=_worker_start, initargs=(self._progress,)
         )
 
-    def map(self, fn, tasks):
-        """``fn(*task)`` for every task in the worker processes, yielded in task order."""
-        futures = [self._pool.submit(fn, *task) for task in tasks]
+    def map(self, fn, tasks, on_progress=None):
+        """``fn(*task)`` for every task in the worker processes, yielded in task order.
+
+        ``on_progress(k, fraction)``: task ``k``'s progress while it runs, in this process;
+        ``fn`` then takes ``report=`` (a callable of the fraction done, in the worker)."""
+        if on_progress is None:
+            futures = [self._pool.submit(fn, *task) for task in tasks]
+        else:
+            self._calls += 1  # tells this call's reports from a stopped earlier call's
+            futures = [
+                self._pool.submit(_reporting, fn, self._calls, k, *task)
+                for k, task in enumerate(tasks)
+            ]
         for f in futures:
+            while on_progress is not None:
+                try:
+                    f.result(timeout=0.5)
+                    break
+                except FuturesTimeout:
+                    pass
+                finally:
+                    self._drain(on_progress)
             yield f.result()
+
+    def _drain(self, on_progress) -> None:
+        while True:
+            try:
+                call, k, fraction = self._progress.get_nowait()
+            except queue.Empty:
+                return
+            if call == self._calls:
+                on_progress(k, fraction)
 
     def close(self) -> None:
         self._pool.shutdown(cancel_futures=True)
@@ -162,8 +215,9 @@ class RayBackend:
             raise ClusterError(f"Ray address {address!r}: {e}") from None
         self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
 
-    def map(self, fn, tasks):
-        """``fn(*task)`` for every task on the cluster, yielded in task order."""
+    def map(self, fn, tasks, on_progress=None):
+        """``fn(*task)`` for every task on the cluster, yielded in task order (``on_progress``
+        is not called: a task reports when it returns)."""
         ray = self._ray
         fn_ref = ray.put(fn)
         run = ray.remote(num_cpus=1)(_call)

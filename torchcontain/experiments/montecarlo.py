@@ -180,17 +180,20 @@ def summarize(rows: list[dict], compare: bool = True) -> dict:
     return out
 
 
-def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
+def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c, report=None):
     """Worlds ``start .. start + c - 1`` under every design: ``(rows, worst)``, ``worst`` the
     ``(position error, (cascade, world, trajectory))`` of the chunk's worst learned flight or
-    None. A module-level function of plain arguments, so a cluster worker can run it."""
+    None; ``report(fraction)`` while the designs fly, one after the other. A module-level
+    function of plain arguments, so a cluster worker can run it."""
     worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
     draws = worlds.notes["draws"]
+    n = len(designs)
     flown = {
         name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
                   record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False,
-                  sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()})
-        for name, (pp, pa) in designs.items()
+                  sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
+                  progress=report and (lambda f, i=i: report((i + f) / n)))
+        for i, (name, (pp, pa)) in enumerate(designs.items())
     }  # fmt: skip
     rows, worst = [], None
     for w in range(c):
@@ -221,10 +224,14 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c):
     return rows, worst
 
 
-def serial_map(fn, tasks):
-    """``fn(*task)`` for every task, in order, in this process (the default chunk map)."""
-    for task in tasks:
-        yield fn(*task)
+def serial_map(fn, tasks, on_progress=None):
+    """``fn(*task)`` for every task, in order, in this process (the default chunk map);
+    with ``on_progress(k, fraction)``, ``fn`` takes ``report=`` for task ``k``'s progress."""
+    for k, task in enumerate(tasks):
+        if on_progress is None:
+            yield fn(*task)
+        else:
+            yield fn(*task, report=functools.partial(on_progress, k))
 
 
 #: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 512 worlds
@@ -285,6 +292,7 @@ def monte_carlo(
     chunk: int = 64,
     duration: float | None = None,
     progress: Callable[[int, int], None] | None = None,
+    in_flight: Callable[[float, int], None] | None = None,
     map_chunks: Callable | None = None,
     first: int = 0,
     on_chunk: Callable[[list[dict]], None] | None = None,
@@ -304,6 +312,11 @@ def monte_carlo(
         beyond the integrator's accuracy (D32).
     progress : callable, optional
         ``progress(done, total)`` after every chunk.
+    in_flight : callable, optional
+        ``in_flight(worlds, total)`` while chunks fly: the worlds flown, those of the chunks
+        under way counted by their flights' fraction done (every half percent of a chunk's
+        flights); ``map_chunks`` then gets ``on_progress`` (:func:`serial_map` and
+        ``ProcessBackend.map`` report it, ``RayBackend.map`` when a chunk returns).
     on_chunk : callable, optional
         ``on_chunk(rows)`` after every chunk with the rows flown so far, in world order (e.g.
         to save them, so that a run stopped midway keeps its finished worlds).
@@ -311,7 +324,8 @@ def monte_carlo(
         Index of the first world (world ``k`` of a seed is the same world in any run, so
         ``first`` extends an earlier run or flies one world of it again).
     map_chunks : callable, optional
-        ``map_chunks(fn, tasks)`` yields ``fn(*task)`` for every task in order; default
+        ``map_chunks(fn, tasks[, on_progress])`` yields ``fn(*task)`` for every task in order
+        (with ``on_progress(k, fraction)``, task ``k``'s progress); default
         :func:`serial_map` (this process). The ``map`` of
         :class:`~torchcontain.experiments.cluster.ProcessBackend` runs the chunks side by side
         in local processes, :class:`~torchcontain.experiments.cluster.RayBackend`'s on a Ray
@@ -338,7 +352,18 @@ def monte_carlo(
     tasks = [(start, min(chunk, end - start)) for start in range(first, end, chunk)]
     fn = functools.partial(_fly_chunk, cfg, nominal, designs, b_hat, seed, duration)
     rows, worst = [], None
-    for part, part_worst in (map_chunks or serial_map)(fn, tasks):
+    kw = {}
+    if in_flight is not None:
+        under_way: dict[int, float] = {}  # task -> fraction done
+
+        def on_progress(k: int, fraction: float) -> None:
+            under_way[k] = fraction
+            in_flight(len(rows) + sum(f * tasks[j][1] for j, f in under_way.items()), n_worlds)
+
+        kw["on_progress"] = on_progress
+    for k, (part, part_worst) in enumerate((map_chunks or serial_map)(fn, tasks, **kw)):
+        if in_flight is not None:
+            under_way.pop(k, None)
         rows.extend(part)
         if part_worst is not None and (worst is None or part_worst[0] > worst[0]):
             worst = part_worst
