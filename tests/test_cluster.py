@@ -81,7 +81,7 @@ def test_parallel_workers_give_the_single_process_rows(single_process, backend):
                      lambda w, total: flying.append((w, total)))  # fmt: skip
     assert seen == [2, 4]
     if backend == "processes":  # Ray's tasks report when they return
-        assert flying and max(w for w, _ in flying) <= 4
+        _check_in_flight(flying)
         assert any(0 < w < 4 and w not in (2, 4) for w, _ in flying), flying
     else:
         assert flying == []
@@ -92,6 +92,36 @@ def test_parallel_workers_give_the_single_process_rows(single_process, backend):
         bad = [k for k in a if not _same(a[k], b[k])]
         assert not bad, {k: (a[k], b[k]) for k in bad}
     assert merged.worst[1] == alone.worst[1]
+
+
+def _fills_the_report_pipe(n):
+    """A task whose reports (~150 kB) nobody reads: more than the pipe holds."""
+    from torchcontain.experiments import cluster
+
+    for _ in range(n):
+        cluster._PROGRESS.put((0, 0, 0.5))
+    return n
+
+
+def _fails(n, report):
+    for i in range(n):
+        report(i / n)
+    raise TimeoutError("a task's own timeout")  # what concurrent.futures also calls its own
+
+
+@pytest.mark.slow
+def test_a_backend_whose_reports_went_unread_still_closes_and_a_failed_task_raises():
+    import threading
+
+    b = ProcessBackend(1)
+    assert list(b.map(_fills_the_report_pipe, [(5000,)])) == [5000]
+    closing = threading.Thread(target=b.close, daemon=True)
+    closing.start()
+    closing.join(60)  # the worker's exit waited for its unread reports before the fix
+    assert not closing.is_alive()
+    seen = []
+    with ProcessBackend(1) as b, pytest.raises(TimeoutError, match="a task's own timeout"):
+        list(b.map(_fails, [(1000,)], on_progress=lambda k, f: seen.append(f)))
 
 
 @pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])

@@ -23,8 +23,7 @@ import multiprocessing
 import os
 import queue
 import socket
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures import TimeoutError as FuturesTimeout
+from concurrent.futures import ProcessPoolExecutor, wait
 from pathlib import Path
 
 __all__ = ["ClusterError", "ProcessBackend", "RayBackend"]
@@ -88,10 +87,13 @@ def _one_thread() -> None:
 _PROGRESS = None  # a ProcessBackend worker's queue for the flights' progress
 
 
-def _worker_start(queue) -> None:
+def _worker_start(reports) -> None:
     global _PROGRESS
     _one_thread()
-    _PROGRESS = queue
+    # A worker whose unread reports fill the pipe (after Ctrl-C, nobody reads) must still
+    # exit: the reports may be lost.
+    reports.cancel_join_thread()
+    _PROGRESS = reports
 
 
 def _reporting(fn, call: int, k: int, *task):
@@ -147,13 +149,10 @@ class ProcessBackend:
             ]
         for f in futures:
             while on_progress is not None:
-                try:
-                    f.result(timeout=0.5)
+                done, _ = wait([f], timeout=0.5)  # not f.result(timeout): a task may raise one
+                self._drain(on_progress)
+                if done:
                     break
-                except FuturesTimeout:
-                    pass
-                finally:
-                    self._drain(on_progress)
             yield f.result()
 
     def _drain(self, on_progress) -> None:
@@ -167,6 +166,7 @@ class ProcessBackend:
 
     def close(self) -> None:
         self._pool.shutdown(cancel_futures=True)
+        self._progress.close()
 
     def __enter__(self):
         return self

@@ -314,9 +314,10 @@ def monte_carlo(
         ``progress(done, total)`` after every chunk.
     in_flight : callable, optional
         ``in_flight(worlds, total)`` while chunks fly: the worlds flown, those of the chunks
-        under way counted by their flights' fraction done (every half percent of a chunk's
-        flights); ``map_chunks`` then gets ``on_progress`` (:func:`serial_map` and
-        ``ProcessBackend.map`` report it, ``RayBackend.map`` when a chunk returns).
+        under way counted by their flights' fraction done (:func:`serial_map`: at every
+        record; ``ProcessBackend.map``: every half percent of a chunk's flights;
+        ``RayBackend.map`` never calls it, its chunks count through ``progress``);
+        ``map_chunks`` then gets ``on_progress``.
     on_chunk : callable, optional
         ``on_chunk(rows)`` after every chunk with the rows flown so far, in world order (e.g.
         to save them, so that a run stopped midway keeps its finished worlds).
@@ -356,14 +357,20 @@ def monte_carlo(
     if in_flight is not None:
         under_way: dict[int, float] = {}  # task -> fraction done
 
+        handed = [0]  # chunks handed back, in task order: a late report of one is not counted
+
         def on_progress(k: int, fraction: float) -> None:
+            if k < handed[0]:
+                return
             under_way[k] = fraction
-            in_flight(len(rows) + sum(f * tasks[j][1] for j, f in under_way.items()), n_worlds)
+            flown = len(rows) + sum(f * tasks[j][1] for j, f in under_way.items())
+            in_flight(min(flown, n_worlds), n_worlds)
 
         kw["on_progress"] = on_progress
     for k, (part, part_worst) in enumerate((map_chunks or serial_map)(fn, tasks, **kw)):
         if in_flight is not None:
             under_way.pop(k, None)
+            handed[0] = k + 1
         rows.extend(part)
         if part_worst is not None and (worst is None or part_worst[0] > worst[0]):
             worst = part_worst
