@@ -236,11 +236,12 @@ def serial_map(fn, tasks, on_progress=None):
 
 #: The largest chunk :func:`auto_chunk` picks: on this project's 2-core CPU chunks of 512 worlds
 #: took 9.3 % less time than chunks of 256 (both cascades, worlds 0-511, one thread each side by
-#: side, 7941ba3's code: 488 s against 538 s), chunks of 256 15 % less than chunks of 128 (worlds 0-255, 360 s
-#: against 423 s), most of it in the start-up's world subsets (a smooth step took 7 % less a
-#: world from 128 to 256 worlds: bound by its arithmetic; ``step_profile.radau_step_profile(cfg,
-#: policies, b_p_hat, worlds=(128, 256), warmup_s=5.0)`` on ``load_trained(
-#: "checkpoints/paper.pt")``). 512 flies the acceptance's 1024 worlds in one round on 2 workers.
+#: side, 7941ba3's code: 488 s against 538 s), chunks of 256 15 % less than chunks of 128
+#: (worlds 0-255, 360 s against 423 s), most of it in the start-up's world subsets (a smooth
+#: step took 7 % less a world from 128 to 256 worlds: bound by its arithmetic;
+#: ``step_profile.radau_step_profile(cfg, policies, b_p_hat, worlds=(128, 256), warmup_s=5.0)``
+#: on ``load_trained("checkpoints/paper.pt")``). 512 flies the acceptance's 1024 worlds in one
+#: round on 2 workers.
 AUTO_CHUNK_MAX = 512
 #: Peak memory [bytes] a world adds to a chunk's process, per recorded sample and follower,
 #: both cascades, and a process's own: peaks of 3.52e9 and 6.75e9 bytes for chunks of 256 and
