@@ -328,3 +328,44 @@ def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):
     assert f"--merge {tmp_path} writes" in _interrupted(8, 8, 0, tmp_path)
     # 3 of worlds 16..23 kept: the rest are worlds 19..23.
     assert "fly the other 5 with --first 19 --worlds 5" in _interrupted(3, 8, 16, tmp_path)
+
+
+def test_a_chunk_releases_each_cascades_recording_before_the_next_flies(monkeypatch):
+    """A chunk's recording is its memory: the learned cascade's flights, whose per-world
+    arrays are views of one batch, are scored and dropped before the model-based cascade
+    flies (once both were held to the end, twice the peak), all but a copy of the worst."""
+    import gc
+    import weakref
+
+    import torchcontain.experiments.montecarlo as mc
+    from torchcontain.experiments import load_trained, scenario_from_config
+    from torchcontain.workflow.config import apply_overrides
+
+    class Flights(list):  # plain lists and dicts take no weak references
+        pass
+
+    class Flight(dict):
+        pass
+
+    fly, flown = mc.fly, []
+
+    def watched(*args, **kwargs):
+        gc.collect()
+        flown.append([r() is not None for r in refs])  # which earlier flights still live
+        out = Flights(Flight(traj) for traj in fly(*args, **kwargs))
+        refs.extend([weakref.ref(out), *map(weakref.ref, out)])
+        return out
+
+    refs = []
+    monkeypatch.setattr(mc, "fly", watched)
+    cfg, policies, b_hat, _ = load_trained(CKPT)
+    cfg = apply_overrides(cfg, [], path=mc.MONTE_CARLO_RANGES)
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    designs = {
+        "learned": (policies["position"], policies["attitude"]),
+        "model_based": (policies["position"], policies["attitude"]),
+    }
+    rows, worst = mc._fly_chunk(cfg, nominal, designs, b_hat, 0, 0.1, 0, 2)
+    assert flown == [[], [False, False, False]]  # the list and both worlds' flights were gone
+    assert [r["world"] for r in rows] == [0, 1] and worst[1][:2] == ("learned", 0)
+    assert not isinstance(worst[1][2], Flight)  # the worst world is a copy of its arrays

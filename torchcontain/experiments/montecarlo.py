@@ -151,10 +151,14 @@ def summarize(rows: list[dict], compare: bool = True) -> dict:
             worst = worst_first(v)
             pct = np.percentile(worst, [50, 90, 99], method="higher")
             part[key] = {
-                "pass_fraction": float(ok.mean()), "wilson_low": lo, "wilson_high": hi,
-                "p50": float(pct[0]), "p90": float(pct[1]), "p99": float(pct[2]),
+                "pass_fraction": float(ok.mean()),
+                "wilson_low": lo,
+                "wilson_high": hi,
+                "p50": float(pct[0]),
+                "p90": float(pct[1]),
+                "p99": float(pct[2]),
                 "max": float(worst.max()),
-            }  # fmt: skip
+            }
         lo, hi = wilson_interval(int(ok_all.sum()), n)
         part["all_claims"] = {
             "pass_fraction": float(ok_all.mean()),
@@ -184,44 +188,58 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c, report=No
     """Worlds ``start .. start + c - 1`` under every design: ``(rows, worst)``, ``worst`` the
     ``(position error, (cascade, world, trajectory))`` of the chunk's worst learned flight or
     None; ``report(fraction)`` while the designs fly, one after the other. A module-level
-    function of plain arguments, so a cluster worker can run it."""
+    function of plain arguments, so a cluster worker can run it. Each design's flight is
+    scored and released before the next one flies: a chunk holds one recording at a time."""
     worlds = draw_worlds(nominal, cfg.scenario.ranges, c, seed=seed, start=start)
-    draws = worlds.notes["draws"]
-    n = len(designs)
-    flown = {
-        name: fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
-                  record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False,
-                  sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
-                  progress=report and (lambda f, i=i: report((i + f) / n)))
-        for i, (name, (pp, pa)) in enumerate(designs.items())
-    }  # fmt: skip
-    rows, worst = [], None
-    for w in range(c):
-        row = {"world": start + w}
-        for name, d in draws.items():
-            if name in ("A", "pinning"):
-                continue
-            v = d[w].cpu().numpy()
-            if v.ndim == 0:
-                row[name] = float(v)
-            else:  # e.g. inertia_scale[2,1]: follower 2, axis y
-                row.update(
-                    {f"{name}[{','.join(map(str, i))}]": float(v[i]) for i in np.ndindex(v.shape)}
-                )
-        for name in CASCADES:
-            traj = flown[name][w]
+    rows = [{"world": start + w, **_draw_columns(worlds.notes["draws"], w)} for w in range(c)]
+    worst = None
+    for i, name in enumerate(CASCADES):
+        pp, pa = designs[name]
+        flown = fly(
+            worlds,
+            pp,
+            pa,
+            cfg.control,
+            b_hat,
+            duration,
+            cfg.sim.dt,
+            cfg.sim.integrator,
+            record_dt=cfg.sim.sample_dt,
+            n_worlds=c,
+            strict=False,
+            sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
+            progress=report and (lambda f, i=i: report((i + f) / len(CASCADES))),
+        )
+        for w, (row, traj) in enumerate(zip(rows, flown, strict=True)):
             m = world_metrics(traj)
             row.update({f"{name}/{k}": m[k] for k in METRIC_KEYS})
             row[f"{name}/failure"] = _failure(traj, m)
             err = m["position_error_max_m_after_7s"]
             err = err if np.isfinite(err) else math.inf
             if name == "learned" and "nonfinite" not in traj and (worst is None or err > worst[0]):
-                worst = (err, (name, start + w, traj))
-        rows.append(row)
-    if worst is not None:  # a copy: the batch's views would keep the whole recording alive
-        err, (name, w, traj) = worst
-        worst = (err, (name, w, {k: np.array(v) for k, v in traj.items()}))
+                worst = (err, w)
+        if name == "learned" and worst is not None:  # a copy: views keep the recording alive
+            err, w = worst
+            worst = (err, (name, start + w, {k: np.array(v) for k, v in flown[w].items()}))
+        del flown, traj  # the last world's views too
     return rows, worst
+
+
+def _draw_columns(draws: dict, w: int) -> dict:
+    """World ``w``'s drawn parameters as ``worlds.csv`` columns, one a scalar: e.g.
+    ``inertia_scale[2,1]`` for follower 2, axis y (the graph's draws are not columns)."""
+    row = {}
+    for name, d in draws.items():
+        if name in ("A", "pinning"):
+            continue
+        v = d[w].cpu().numpy()
+        if v.ndim == 0:
+            row[name] = float(v)
+        else:
+            row.update(
+                {f"{name}[{','.join(map(str, i))}]": float(v[i]) for i in np.ndindex(v.shape)}
+            )
+    return row
 
 
 def serial_map(fn, tasks, on_progress=None):
