@@ -146,8 +146,11 @@ def test_the_error_estimates_start_rates_ride_on_the_first_newton_call(monkeypat
         by_stage[0](y0 + Z), by_stage[1]()
     assert got[True][2] == [4 * W, 3 * W] and got[False][2] == [3 * W, 3 * W, W]
     assert rows == [W, W, W, W]  # three stages, then the start in a call of its own
+    # The stages' rates: the same rows in a batch of another shape, equal to its rounding
+    # (at this state 7 of 648 entries differ, by at most 1.2e-14 of their size; at the state
+    # of D46's blocks over 4 steps they were equal bit for bit).
     for a, b in zip(got[True][0], got[False][0], strict=True):
-        assert torch.equal(a, b)
+        assert ((a - b).abs() <= 1e-13 * a.abs()).all()
     # The start's rates: those of a call of their own to rounding (1-ulp differences of the
     # attitude reference between batch shapes, which the stiff attitude gains amplify in the
     # angular accelerations: measured 5.3e-3 of entries up to 176, in rad/s^2); through the

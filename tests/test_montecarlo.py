@@ -316,7 +316,7 @@ def test_montecarlo_flies_with_the_configured_simulator_options(
     with pytest.raises(_Asked):
         main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
               *sets])  # fmt: skip
-    assert seen == [{"compile": compile_, "jacobian_reuse": 4 if reuse is None else reuse,
+    assert seen == [{"compile": compile_, "jacobian_reuse": 16 if reuse is None else reuse,
                      "extrapolated_iterations": 2 if extrapolated is None else extrapolated}]  # fmt: skip
 
 

@@ -68,7 +68,7 @@ def radau_step_profile(
     b_p_hat,
     worlds=(16, 64, 256, 1024),
     warmup_s: float = 2.0,
-    steps: int = 8,
+    steps: int | None = None,
     repeats: int = 3,
     threads: int | None = 1,
 ) -> list[dict]:
@@ -77,7 +77,9 @@ def radau_step_profile(
     ``cfg`` is the checkpoint's config (its ``sim.dt`` and ``control``), flown with the default
     Monte Carlo ranges laid over it as ``train.montecarlo`` flies it; ``policies`` and
     ``b_p_hat`` as :func:`~torchcontain.experiments.load_trained` gives them, on the device to
-    profile. ``warmup_s`` [s] of flight precede the timed ``steps`` (the best of ``repeats``);
+    profile. ``warmup_s`` [s] of flight precede the timed ``steps`` (the best of ``repeats``;
+    default ``sim.jacobian_reuse``: one renewal of the Jacobian blocks and the steps that reuse
+    them, D46, so that a warm-up of whole renewal periods times them in their proportions);
     ``threads``: torch's CPU threads meanwhile (default 1, as each ``train.montecarlo``
     worker process flies; None: as they are), restored afterwards.
 
@@ -98,6 +100,7 @@ def radau_step_profile(
     cfg = apply_overrides(cfg, [], path=MONTE_CARLO_RANGES)
     nominal = scenario_from_config(cfg.scenario, device=b_p_hat.device, plant=cfg.plant)
     n_warm = round(warmup_s / cfg.sim.dt)
+    steps = cfg.sim.jacobian_reuse if steps is None else steps
     before = torch.get_num_threads()
     try:
         if threads is not None:

@@ -104,7 +104,7 @@ class TeamSimulator(TeamDynamics):
         for all worlds at once at a call's first step and at the steps ``k`` with ``k %
         jacobian_reuse == 0``, ``t = k dt``), as RADAU5 reuses its Jacobian; the stage
         iteration, its checks and the halvings (which take fresh Jacobians) are unchanged
-        (default 4; 1: fresh blocks at every step, as :meth:`step` always takes; D46).
+        (default 16; 1: fresh blocks at every step, as :meth:`step` always takes; D46).
     extrapolated_iterations : int
         ``"radau5"``, eager, inside one :meth:`rollout` or :meth:`advance`: a full step starts
         its iteration from the last step's collocation polynomial continued to its nodes

@@ -111,7 +111,7 @@ class TeamDynamics:
         max_newton_iterations: int = 7,
         local_tol: float | None = 1e-5,
         max_halvings: int | None = None,
-        jacobian_reuse: int = 4,
+        jacobian_reuse: int = 16,
         extrapolated_iterations: int = 2,
         links=None,
         sensors=None,

@@ -500,11 +500,11 @@ class SimConfig:
         "",
     )
     jacobian_reuse: int = param(
-        4,
+        16,
         "radau5: the followers' Jacobian blocks and their LU factors serve this many "
         "consecutive steps of a flight (renewed for every world at once; 1: fresh at every "
-        "step). Measured on 64 Monte Carlo worlds: 18 % less flight time, the claim "
-        "metrics within 6e-8 m and 2e-7 deg of fresh blocks' (D46)",
+        "step). Measured on 512 Monte Carlo worlds: 14.5 % less time than 4 steps a block, "
+        "the claim metrics within 7.5e-7 m and 9.2e-8 deg of its flights (D46)",
         "",
     )
     extrapolated_iterations: int = param(
