@@ -238,10 +238,10 @@ def test_auto_chunk_shares_the_worlds_within_the_memory():
     # The fewest rounds of chunks of at most 512, shared evenly: 1200 worlds on 2 workers in
     # 4 chunks of 300 (not 512, 512 and 176, whose last round would leave a worker idle).
     assert auto_chunk(1200, 2, 2001, 4, None) == 300
-    # Three quarters of the memory for the workers, 0.45e9 bytes a process and 1.6e3 a
+    # Three quarters of the memory for the workers, 0.45e9 bytes a process and 1.3e3 a
     # follower-sample: 8e9 bytes on 2 workers leave 3e9 - 0.45e9 = 2.55e9 bytes a process,
-    # 2.55e9 / (1.6e3 * 2001 * 4) = 199.1 worlds.
-    assert auto_chunk(1024, 2, 2001, 4, 8 * 10**9) == 199
+    # 2.55e9 / (1.3e3 * 2001 * 4) = 245.07 worlds.
+    assert auto_chunk(1024, 2, 2001, 4, 8 * 10**9) == 245
     assert auto_chunk(1024, 2, 2001, 4, 10**9) == 1  # never 0
     with pytest.raises(ValueError, match="auto_chunk: workers: expected an integer >= 1, got 0"):
         auto_chunk(8, 0, 2001, 4, None)

@@ -262,12 +262,12 @@ def serial_map(fn, tasks, on_progress=None):
 #: round on 2 workers.
 AUTO_CHUNK_MAX = 512
 #: Peak memory [bytes] a world adds to a chunk's process, per recorded sample and follower,
-#: both cascades, and a process's own: peaks of 3.52e9 and 6.75e9 bytes for chunks of 256 and
-#: 512 worlds of the paper's team (4 followers, 20 s at 10 ms: 2001 samples; since a flight
-#: records only the signals it reads) make 1.58e3 bytes a follower-sample, rounded up; a
-#: process's own is a 16-world, 3 s run's peak, 0.45e9 bytes (above the two peaks' 0.29e9
-#: intercept: a margin).
-AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 1.6e3
+#: and a process's own: peaks of 2.85e9 and 5.41e9 bytes for chunks of 256 and 512 worlds of
+#: the paper's team (4 followers, 20 s at 10 ms: 2001 samples; since 4d30420 a chunk holds one
+#: cascade's recording at a time, of the signals its reader uses) make 1.25e3 bytes a
+#: follower-sample, rounded up; a process's own is a 16-world, 3 s run's peak, 0.45e9 bytes
+#: (above the two peaks' 0.29e9 intercept: a margin).
+AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 1.3e3
 AUTO_CHUNK_BYTES_PER_PROCESS = 0.45e9
 
 
