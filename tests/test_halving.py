@@ -164,8 +164,8 @@ def test_error_estimate_keeps_a_randomised_start_up_accurate():
     against 1.25 ms, at every 10 ms sample (the bench's ``startup`` section on one world). The
     Newton iterations that go on instead of halving (D29) converge on steps too long where the
     solution turns fast; RADAU5's error estimate halves those. Measured with the estimate
-    5.9e-7 m and 6.0e-5 deg (the same digits with D46's blocks reused over 4 steps and with
-    fresh blocks at every step); without it (``local_tol=None``) 3.8e-4 m and 3.2e-2 deg; with the
+    5.9e-7 m and 6.0e-5 deg (the same digits with D46's blocks reused over 16 steps, as over 4,
+    and with fresh blocks at every step); without it (``local_tol=None``) 3.8e-4 m and 3.2e-2 deg; with the
     convergence check alone (before both) 1.1e-5 m and 8.8e-4 deg (in a batch of 16 worlds,
     which this world alone flies to 4.4e-9 m; over 1.5 s the three are 2.6e-6, 2.1e-3 and
     5.8e-5 m apart from 1.25 ms)."""

@@ -333,9 +333,12 @@ def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):
 def test_a_chunk_releases_each_cascades_recording_before_the_next_flies(monkeypatch):
     """A chunk's recording is its memory: the learned cascade's flights, whose per-world
     arrays are views of one batch, are scored and dropped before the model-based cascade
-    flies (once both were held to the end, twice the peak), all but a copy of the worst."""
+    flies (once both were held to the chunk's end, twice the recordings), all but a copy of
+    the worst world's arrays."""
     import gc
     import weakref
+
+    import numpy as np
 
     import torchcontain.experiments.montecarlo as mc
     from torchcontain.experiments import load_trained, scenario_from_config
@@ -347,13 +350,15 @@ def test_a_chunk_releases_each_cascades_recording_before_the_next_flies(monkeypa
     class Flight(dict):
         pass
 
-    fly, flown = mc.fly, []
+    fly, alive = mc.fly, []
 
     def watched(*args, **kwargs):
         gc.collect()
-        flown.append([r() is not None for r in refs])  # which earlier flights still live
+        alive.append(sum(r() is not None for r in refs))  # earlier flights' objects still live
         out = Flights(Flight(traj) for traj in fly(*args, **kwargs))
-        refs.extend([weakref.ref(out), *map(weakref.ref, out)])
+        arrays = [v for traj in out for v in traj.values() if isinstance(v, np.ndarray)]
+        assert len(arrays) > 20
+        refs.extend(map(weakref.ref, [out, *out, *arrays]))
         return out
 
     refs = []
@@ -365,7 +370,9 @@ def test_a_chunk_releases_each_cascades_recording_before_the_next_flies(monkeypa
         "learned": (policies["position"], policies["attitude"]),
         "model_based": (policies["position"], policies["attitude"]),
     }
-    rows, worst = mc._fly_chunk(cfg, nominal, designs, b_hat, 0, 0.1, 0, 2)
-    assert flown == [[], [False, False, False]]  # the list and both worlds' flights were gone
-    assert [r["world"] for r in rows] == [0, 1] and worst[1][:2] == ("learned", 0)
-    assert not isinstance(worst[1][2], Flight)  # the worst world is a copy of its arrays
+    rows, worst = mc._fly_chunk(cfg, nominal, designs, b_hat, 0, 0.1, 5, 2)  # worlds 5, 6
+    assert alive == [0, 0]  # when the second flew, nothing of the first was left
+    # 0.1 s flights have no error after 7 s (NaN, ranked infinite): the first world stands.
+    assert [r["world"] for r in rows] == [5, 6] and worst[1][:2] == ("learned", 5)
+    kept = [v for v in worst[1][2].values() if isinstance(v, np.ndarray)]
+    assert kept and all(v.base is None for v in kept)  # copies, not views of the batch

@@ -23,11 +23,13 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        # The timed steps: one renewal period (D46), after 5 of them (0.4 s), where neither
-        # world halves a step (both at once would make a batch of the plain rows below; at
-        # 0.8 s they do).
+        # One renewal period (D46) of steps a call: after a warm-up of 5 (0.4 s), one timed
+        # whole, the flight's steps 6K .. 7K - 1 timed for their rates, where neither world
+        # halves a step (both at once would make a batch of the plain rows below, as in steps
+        # 11K .. 12K - 1 after a warm-up of 10), then the counted step 7K.
         K = cfg.sim.jacobian_reuse
-        recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=20 * K * 5e-3, repeats=1)
+        warmup_s = 5 * K * cfg.sim.dt
+        recs = radau_step_profile(cfg, pol, b_hat, worlds=(2, 4), warmup_s=warmup_s, repeats=1)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
@@ -35,11 +37,11 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
     for r in recs:
         W, n_c = r["worlds"], r["n_c"]
         assert r["threads"] == 1 and r["device"] == "cpu" and r["steps"] == K
-        assert r["warmup_s"] == pytest.approx(20 * K * cfg.sim.dt)
+        assert r["warmup_s"] == pytest.approx(warmup_s)
         assert n_c == 6  # paper.pt's integral states eta_p, eta_Theta (D38)
         # Two Newton iterations a step on the 3 W stacked stages (from the last step's
         # collocation polynomial, D47), and the Jacobian's (13 + n_c) W rows at one of the
-        # K = 16 timed steps (the flight's steps 2K .. 3K - 1: at k = 2K, D46). At the other
+        # K = 16 timed steps (the flight's steps 6K .. 7K - 1: at k = 6K, D46). At the other
         # K - 1 the first iteration stacks the step's start as a fourth block (4 W rows: the
         # error estimate's f(y0), which the renewing step has from its finite differences).
         # Beside them only smaller batches: world subsets iterating on (3 rows a world), as
@@ -55,7 +57,7 @@ def test_the_radau_step_profile_reports_the_rates_the_steps_evaluate():
         assert r["step_operator_calls"] > sum(counted) > 0
 
     # The same operators whatever the batch: no per-world Python loop in the closed loop.
-    def calls(r):  # the counted step, k = 3K, renews the Jacobian: its and the Newton batches
+    def calls(r):  # the counted step, k = 7K, renews the Jacobian: its and the Newton batches
         return {q["rows"] // r["worlds"]: q["operator_calls"] for q in r["rates"]
                 if q["rows"] // r["worlds"] in (3, 13 + r["n_c"])}  # fmt: skip
 

@@ -760,11 +760,11 @@ def bench_radau_step(cfg: BenchConfig, report: dict) -> dict:
     """Where a Radau step of the Monte Carlo's flights spends its time, per device of
     ``--device``: batches of 16, 64, 256 and 1024 worlds (quick: 2 and 4) after 2 s of flight
     (:func:`~torchcontain.experiments.step_profile.radau_step_profile`). ``python -m
-    train.bench --sections radau_step`` (~9 min on this project's 2-core CPU)."""
+    train.bench --sections radau_step`` (~6 min on this project's 2-core CPU)."""
     from torchcontain.experiments import load_trained
     from torchcontain.experiments.step_profile import radau_step_profile
 
-    kw = dict(worlds=(2, 4), warmup_s=0.02, steps=2, repeats=1) if cfg.quick else {}
+    kw = dict(worlds=(2, 4), warmup_s=0.02, repeats=1) if cfg.quick else {}
     out = []
     for device in cfg.devices:
         c, pol, b_hat, _ = load_trained(cfg.checkpoint, device=device)

@@ -116,8 +116,8 @@ class ProcessBackend:
     ----------
     workers : int
         Processes (>= 1), each of one torch thread; :func:`available_cpus` uses every core.
-        Each holds one chunk's flight in memory (the Monte Carlo's: 3.5 GB at 256 worlds,
-        6.8 GB at 512; ``montecarlo.auto_chunk``).
+        Each holds one chunk's flight in memory (the Monte Carlo's: 2.9 GB at 256 worlds,
+        5.4 GB at 512; ``montecarlo.auto_chunk``).
 
     The processes are spawned (a forked child of a process whose torch thread pool has started
     can deadlock) and import torchcontain once each (a few seconds). Use as a context manager:

@@ -77,9 +77,10 @@ def radau_step_profile(
     ``cfg`` is the checkpoint's config (its ``sim.dt`` and ``control``), flown with the default
     Monte Carlo ranges laid over it as ``train.montecarlo`` flies it; ``policies`` and
     ``b_p_hat`` as :func:`~torchcontain.experiments.load_trained` gives them, on the device to
-    profile. ``warmup_s`` [s] of flight precede the timed ``steps`` (the best of ``repeats``;
-    default ``sim.jacobian_reuse``: one renewal of the Jacobian blocks and the steps that reuse
-    them, D46, so that a warm-up of whole renewal periods times them in their proportions);
+    profile. ``warmup_s`` [s] of flight precede the timed ``steps`` (the best of ``repeats``).
+    ``steps`` defaults to ``sim.jacobian_reuse``, one renewal period of the Jacobian blocks
+    (D46): any that many consecutive steps hold one renewal; after a warm-up of whole periods
+    the one step counted for its operators after them renews too.
     ``threads``: torch's CPU threads meanwhile (default 1, as each ``train.montecarlo``
     worker process flies; None: as they are), restored afterwards.
 

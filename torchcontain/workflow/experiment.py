@@ -503,7 +503,7 @@ class SimConfig:
         16,
         "radau5: the followers' Jacobian blocks and their LU factors serve this many "
         "consecutive steps of a flight (renewed for every world at once; 1: fresh at every "
-        "step). Measured on 512 Monte Carlo worlds: 14.5 % less time than 4 steps a block, "
+        "step). Measured on 512 Monte Carlo worlds: 14.6 % less time than 4 steps a block, "
         "the claim metrics within 7.5e-7 m and 9.2e-8 deg of its flights (D46)",
         "",
     )
