@@ -151,14 +151,10 @@ def summarize(rows: list[dict], compare: bool = True) -> dict:
             worst = worst_first(v)
             pct = np.percentile(worst, [50, 90, 99], method="higher")
             part[key] = {
-                "pass_fraction": float(ok.mean()),
-                "wilson_low": lo,
-                "wilson_high": hi,
-                "p50": float(pct[0]),
-                "p90": float(pct[1]),
-                "p99": float(pct[2]),
+                "pass_fraction": float(ok.mean()), "wilson_low": lo, "wilson_high": hi,
+                "p50": float(pct[0]), "p90": float(pct[1]), "p99": float(pct[2]),
                 "max": float(worst.max()),
-            }
+            }  # fmt: skip
         lo, hi = wilson_interval(int(ok_all.sum()), n)
         part["all_claims"] = {
             "pass_fraction": float(ok_all.mean()),
