@@ -191,21 +191,10 @@ def _fly_chunk(cfg, nominal, designs, b_hat, seed, duration, start, c, report=No
     worst = None
     for i, name in enumerate(CASCADES):
         pp, pa = designs[name]
-        flown = fly(
-            worlds,
-            pp,
-            pa,
-            cfg.control,
-            b_hat,
-            duration,
-            cfg.sim.dt,
-            cfg.sim.integrator,
-            record_dt=cfg.sim.sample_dt,
-            n_worlds=c,
-            strict=False,
-            sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
-            progress=report and (lambda f, i=i: report((i + f) / len(CASCADES))),
-        )
+        flown = fly(worlds, pp, pa, cfg.control, b_hat, duration, cfg.sim.dt, cfg.sim.integrator,
+                    record_dt=cfg.sim.sample_dt, n_worlds=c, strict=False,
+                    sim_options={"compile": cfg.sim.compile, **cfg.sim.step_options()},
+                    progress=report and (lambda f, i=i: report((i + f) / len(CASCADES))))  # fmt: skip
         for w, (row, traj) in enumerate(zip(rows, flown, strict=True)):
             m = world_metrics(traj)
             row.update({f"{name}/{k}": m[k] for k in METRIC_KEYS})
