@@ -206,6 +206,8 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
         main(["--checkpoint", CKPT, "--worlds", "1", "--first", "-1", "--out", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
         main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit, match="--seed: expected an integer >= 0, got -1"):
+        main(["--checkpoint", CKPT, "--worlds", "1", "--seed", "-1", "--out", str(tmp_path / "s")])
     for chunk in ("0", "-1", "big"):
         with pytest.raises(
             SystemExit, match=f"--chunk: expected an integer >= 1 or 'auto', got '{chunk}'"
@@ -376,3 +378,32 @@ def test_a_chunk_releases_each_cascades_recording_before_the_next_flies(monkeypa
     assert [r["world"] for r in rows] == [5, 6] and worst[1][:2] == ("learned", 5)
     kept = [v for v in worst[1][2].values() if isinstance(v, np.ndarray)]
     assert kept and all(v.base is None for v in kept)  # copies, not views of the batch
+
+
+def test_monte_carlo_checks_its_counts_and_seed_before_any_chunk_flies():
+    from torchcontain.experiments.montecarlo import monte_carlo
+    from torchcontain.experiments.scenarios import scenario_from_config
+    from torchcontain.workflow.config import apply_overrides
+    from train.common import load_policy_checkpoint
+
+    payload, cfg, policies = load_policy_checkpoint(CKPT, "cpu")
+    cfg = apply_overrides(cfg, [], path=Path(CKPT).parents[1] / "configs" / "montecarlo.yaml")
+    nominal = scenario_from_config(cfg.scenario, plant=cfg.plant)
+    flown = []
+
+    def map_chunks(fn, tasks):
+        flown.extend(tasks)
+        return []
+
+    cases = [({"seed": -1}, "seed: expected an integer >= 0, got -1"),
+             ({"seed": 2.0}, "seed: expected an integer >= 0, got 2.0"),
+             ({"first": -3}, "first: expected an integer >= 0, got -3"),
+             ({"n_worlds": 0}, "n_worlds: expected an integer >= 1, got 0"),
+             ({"chunk": 0}, "chunk: expected an integer >= 1, got 0")]  # fmt: skip
+    for kw, match in cases:
+        args = {"n_worlds": 2, **kw}
+        n = args.pop("n_worlds")
+        with pytest.raises(ValueError, match=f"^{match}$"):
+            monte_carlo(cfg, nominal, policies, payload["estimates"], n, map_chunks=map_chunks,
+                        duration=0.1, **args)  # fmt: skip
+    assert flown == []

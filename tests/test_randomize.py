@@ -113,6 +113,11 @@ def test_draw_worlds_rejects_what_it_cannot_draw():
         draw_worlds(sc, _ranges(*RANGES), 2)
     with pytest.raises(ValueError, match=r"^n_worlds: expected an integer >= 1"):
         draw_worlds(paper_scenario(), _ranges(*RANGES), 0)
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match=rf"^seed: expected an integer >= 0, got {seed!r}"):
+            draw_worlds(paper_scenario(), _ranges(*RANGES), 1, seed=seed)
+    with pytest.raises(ValueError, match=r"^worlds: expected integers >= 0, got -1"):
+        draw_worlds(paper_scenario(), _ranges(*RANGES), 2, start=-1)
 
 
 @pytest.mark.slow

@@ -220,6 +220,8 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
     if args.first < 0:
         sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
+    if args.seed < 0:
+        sys.exit(f"error: --seed: expected an integer >= 0, got {args.seed}")
     if args.chunk != "auto" and not (args.chunk.isdecimal() and int(args.chunk) >= 1):
         sys.exit(f"error: --chunk: expected an integer >= 1 or 'auto', got {args.chunk!r}")
     from torchcontain.experiments.cluster import (

@@ -12,6 +12,7 @@ in ``ranges.normal``, a normal of mean ``(lo + hi) / 2`` and standard deviation
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import numpy as np
 import torch
@@ -23,7 +24,7 @@ from torchcontain.sim.noise import bind_worlds
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.topology import GraphBatch, follower_adjacency, pinning_pattern
 
-__all__ = ["DRAWN", "draw_worlds", "world_draws"]
+__all__ = ["DRAWN", "check_seed", "draw_worlds", "world_draws"]
 
 #: (name, per-world shape as a function of (n_f, n_l)) in the order the uniforms are used.
 DRAWN = (
@@ -43,6 +44,13 @@ _NEUTRAL = {"mass_scale": 1.0, "inertia_scale": 1.0, "k_omega_scale": 1.0, "arm_
             "k_tau_scale": 1.0, "disturbance_scale": 1.0}  # fmt: skip
 
 
+def check_seed(seed) -> None:
+    """Raise ``ValueError`` unless ``seed`` is an integer >= 0 (a world seed: numpy's
+    ``SeedSequence`` takes non-negative integers only)."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+
+
 def _generator(seed: int, world: int) -> torch.Generator:
     state = np.random.SeedSequence([int(seed), int(world)]).generate_state(2, dtype=np.uint32)
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
@@ -55,6 +63,11 @@ def world_draws(
     float64 tensors, every name of :data:`DRAWN` (neutral where the range is null), and, with
     ``topology = (graph, pinning, mean_degree)`` (:func:`~torchcontain.sim.topology.make_graph`'s
     kinds), each world's ``A`` (W, n_f, n_f) and ``pinning`` (W, n_f, n_l)."""
+    check_seed(seed)
+    worlds = list(worlds)
+    bad = [k for k in worlds if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0]
+    if bad:  # numpy's SeedSequence takes non-negative integers only
+        raise ValueError(f"worlds: expected integers >= 0, got {bad[0]!r}")
     shapes = [(name, shape(n_f, n_l)) for name, shape in DRAWN]
     sizes = [int(np.prod(sh, dtype=np.int64)) for _, sh in shapes]
     normal = set(ranges.normal)
