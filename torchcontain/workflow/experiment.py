@@ -11,6 +11,7 @@ cross-field rule; errors name the dotted field.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -38,6 +39,7 @@ from torchcontain.control.reference import (
 from torchcontain.sim.integrators import INTEGRATORS
 from torchcontain.sim.leaders import LEADER_DYNAMICS
 from torchcontain.sim.observer import OBSERVER_INITS
+from torchcontain.sim.team_dynamics import TeamDynamics
 from torchcontain.sim.topology import GRAPHS, PINNINGS
 from torchcontain.workflow.schema import ConfigError, check_types, param
 from torchcontain.workflow.validators import (
@@ -468,6 +470,15 @@ class LearnerConfig:
         check_range(prefix + "seed", self.seed, 0)
 
 
+#: The Radau step's options that :class:`SimConfig` exposes, at the simulator's own defaults
+#: (one source: the simulator's signature).
+_STEP_DEFAULTS = {
+    name: p.default
+    for name, p in inspect.signature(TeamDynamics.__init__).parameters.items()
+    if name in ("jacobian_reuse", "extrapolated_iterations")
+}
+
+
 @dataclass
 class SimConfig:
     """Time integration of the team."""
@@ -500,7 +511,7 @@ class SimConfig:
         "",
     )
     jacobian_reuse: int = param(
-        16,
+        _STEP_DEFAULTS["jacobian_reuse"],
         "radau5: the followers' Jacobian blocks and their LU factors serve this many "
         "consecutive steps of a flight (renewed for every world at once; 1: fresh at every "
         "step). Measured on 512 Monte Carlo worlds: 14.6 % less time than 4 steps a block, "
@@ -508,7 +519,7 @@ class SimConfig:
         "",
     )
     extrapolated_iterations: int = param(
-        2,
+        _STEP_DEFAULTS["extrapolated_iterations"],
         "radau5: a step of a flight starts its simplified-Newton iteration from the last "
         "step's collocation polynomial (RADAU5's starting values) and makes this many fixed "
         "iterations instead of 3 from zero; worlds not yet converged iterate on (0: every "
