@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from train import bench  # the script; its sections live in torchcontain.experiments.bench
 
 
@@ -52,6 +54,8 @@ def test_bench_writes_the_documented_json(tmp_path):
         "device",
         "integrator",
         "flight_wall_s",
+        "flown_s",
+        "extrapolated",
         "follower_steps_per_s",
         "peak_rss_mb",
     }
@@ -61,3 +65,18 @@ def test_bench_writes_the_documented_json(tmp_path):
     for r in data["closed_loop"]:
         assert r.keys() >= keys and r["finite"] and r["integrator"] == "radau5"
         assert r["flight_wall_s"] > 0 and r["peak_rss_mb"] > 0
+        # Quick: the flight's first 0.1 s (20 steps), its wall time scaled to the 20 s.
+        assert r["flown_s"] == pytest.approx(0.1) and r["extrapolated"]
+
+
+def test_the_closed_loop_flies_the_whole_flight_where_its_world_seconds_allow():
+    from torchcontain.experiments.bench import FLIGHT_S, BenchConfig, closed_loop_flown_s
+
+    cfg = BenchConfig()  # 2048 world-seconds a record
+    assert [closed_loop_flown_s(cfg, w) for w in (1, 64, 102)] == [FLIGHT_S] * 3
+    # 2048 / 300 = 6.83 s: 1365 whole steps.
+    assert closed_loop_flown_s(cfg, 300) == pytest.approx(1365 * 0.005, rel=1e-12)
+    assert closed_loop_flown_s(cfg, 1024) == 2.0
+    assert closed_loop_flown_s(cfg, 16384) == 0.125  # 25 steps of 5 ms
+    assert closed_loop_flown_s(cfg, 10**7) == 0.05  # never under 10 steps
+    assert closed_loop_flown_s(BenchConfig(quick=True), 1) == 0.1

@@ -24,13 +24,15 @@ def _format(report: dict) -> str:
     if report.get("closed_loop"):
         lines.append(
             "closed loop (learned cascade, paper team, the checkpoint's integrator at 5 ms): "
-            "worlds dtype mode device integrator: 20 s flight wall [s], follower-steps/s, "
-            "peak RSS [MB]"
+            "worlds dtype mode device integrator: 20 s flight wall [s] (from the seconds "
+            "flown), follower-steps/s, peak RSS [MB]"
         )
     for r in report.get("closed_loop", []):
+        flown = f"(from {r['flown_s']:g} s)" if r["extrapolated"] else ""
         lines.append(
             f"  {r['worlds']:>6} {r['dtype']:8} {r['mode']:9} {r['device']:5} {r['integrator']:6} "
-            f"{r['flight_wall_s']:10.3g} {r['follower_steps_per_s']:10.3g} {r['peak_rss_mb']:8.0f}"
+            f"{r['flight_wall_s']:10.3g} {flown:13} {r['follower_steps_per_s']:10.3g} "
+            f"{r['peak_rss_mb']:8.0f}"
         )
     if report.get("results"):
         lines.append(

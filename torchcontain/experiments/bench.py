@@ -10,8 +10,9 @@ new ones to :data:`SECTIONS`):
   observers, reference extraction with limits, exact reference rate) on the paper's team
   built by ``paper_scenario()``, integrated by the checkpoint's integrator (``radau5``) at
   the evaluation step, for 1, 64,
-  1024 and 16384 worlds, float64 and float32, eager and compiled, per device: wall time
-  per 20 s flight, follower-steps/s and peak resident memory (each record in its own
+  1024 and 16384 worlds, float64 and float32, eager and compiled, per device: the wall time
+  of a 20 s flight, flown from its start (1 to 64 worlds the whole flight; more worlds its
+  first seconds, scaled), follower-steps/s and peak resident memory (each record in its own
   process): ``closed_loop``.
 * ``paper_team`` -- kernel-level stand-in, not the paper's controller: a team of the
   paper's vehicles with a ring graph, a model-based PD cascade and a scaled disturbance: microseconds per RK4 step (eager,
@@ -72,6 +73,10 @@ class BenchConfig:
     #: compiled record compiles its own graph: ~80 s on 2 CPU cores).
     worlds: tuple = (1, 64, 1024, 16384)
     closed_loop_compiled: tuple = ((1, "float64"), (16384, "float32"))
+    #: Closed loop: world-seconds of flight a record flies, at most the whole flight: 1 to 64
+    #: worlds the whole 20 s, 1024 worlds its first 2 s, 16384 the first 0.125 s (its wall
+    #: time then extrapolated, an upper bound: the start-up's steps are the dearest).
+    closed_loop_world_seconds: float = 2048.0
     checkpoint: str = str(Path(__file__).resolve().parents[2] / "checkpoints" / "paper.pt")
 
 
@@ -517,17 +522,21 @@ def closed_loop_record(
     dtype: str,
     mode: str,
     device: str,
-    min_time: float = 1.0,
+    flown_s: float = FLIGHT_S,
     threads: int = 0,
 ) -> dict:
-    """Time the learned cascade of ``checkpoint`` on ``worlds`` copies of the paper's team.
+    """Time the learned cascade of ``checkpoint`` flying ``worlds`` copies of the paper's team.
 
-    Builds exactly what ``train.evaluate`` flies (the checkpoint's policies and its estimated
-    ``b_p``, ``make_cascade`` with the config's limits and reference scheme, the config's
-    integrator at ``FLIGHT_DT``), steps it until ``min_time`` seconds have passed (at least 3 steps, after
-    2 warm-up steps that include any compilation) and extrapolates to a ``FLIGHT_S`` flight.
-    ``peak_rss_mb`` is this process's peak resident memory (run each record in a fresh
-    process to attribute it, as :func:`bench_closed_loop` does).
+    Flies what ``train.evaluate`` flies (the checkpoint's policies and its estimated ``b_p``,
+    ``make_cascade`` with the config's limits and reference scheme, the config's integrator
+    at ``FLIGHT_DT``), as it flies it: one rollout from ``t = 0``, the start-up and its Radau
+    halvings included, recorded every ``sim.record_every`` steps with the signals
+    :func:`~torchcontain.experiments.evaluation.fly` reads (its per-world scoring aside).
+    ``flown_s`` [s] of the ``FLIGHT_S`` flight are flown; ``flight_wall_s`` is their wall
+    time, scaled to the whole flight where ``flown_s < FLIGHT_S`` (``extrapolated``: then an
+    upper bound, the start-up's steps being the dearest). A 2-step rollout before it pays any
+    compilation (``warmup_s``). ``peak_rss_mb`` is this process's peak resident memory (run
+    each record in a fresh process to attribute it, as :func:`bench_closed_loop` does).
     """
     import resource
 
@@ -538,7 +547,11 @@ def closed_loop_record(
         make_simulator,
         paper_scenario,
     )
+    from torchcontain.experiments.evaluation import flight_signals
 
+    n_steps = round(flown_s / FLIGHT_DT)
+    if n_steps < 1 or abs(n_steps * FLIGHT_DT - flown_s) > 1e-9 * flown_s:
+        raise ValueError(f"flown_s: expected a multiple of {FLIGHT_DT} s, got {flown_s!r}")
     if threads:
         torch.set_num_threads(threads)
     _allow_recompiles()
@@ -551,20 +564,17 @@ def closed_loop_record(
         **cfg.sim.step_options(),
     )  # fmt: skip
     ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
-    # One flight across the one-step calls: its steps reuse Jacobians as a rollout's (D46).
-    with torch.no_grad(), sim._radau_flight():
-        s = initial_state(sim, sc, ctrl, n_worlds=worlds)
+    kw = dict(record_every=cfg.sim.record_every, signals=flight_signals(cfg.control))
+
+    def flight(duration):
         t0 = time.perf_counter()
-        s = sim.advance(0.0, s, ctrl, 2)
+        traj = sim.rollout(initial_state(sim, sc, ctrl, n_worlds=worlds), ctrl, duration, **kw)
         _sync(device)
-        warmup = time.perf_counter() - t0
-        n, t0 = 0, time.perf_counter()
-        while n < 3 or time.perf_counter() - t0 < min_time:
-            s = sim.advance((2 + n) * FLIGHT_DT, s, ctrl, 1)  # the flight's own clock
-            n += 1
-        _sync(device)
-        per_step = (time.perf_counter() - t0) / n
-        finite = bool(torch.isfinite(s.followers).all())
+        return traj, time.perf_counter() - t0
+
+    with torch.no_grad():
+        warmup = flight(2 * FLIGHT_DT)[1]
+        traj, wall = flight(n_steps * FLIGHT_DT)
     n_f = sc.n_followers
     return {
         "worlds": worlds,
@@ -573,14 +583,15 @@ def closed_loop_record(
         "device": device,
         "integrator": integrator,
         "dt": FLIGHT_DT,
-        "timed_steps": n,
-        "step_ms": 1e3 * per_step,
-        "flight_wall_s": per_step * round(FLIGHT_S / FLIGHT_DT),
-        "follower_steps_per_s": worlds * n_f / per_step,
+        "flown_s": n_steps * FLIGHT_DT,
+        "extrapolated": n_steps < round(FLIGHT_S / FLIGHT_DT),
+        "flight_wall_s": wall * FLIGHT_S / (n_steps * FLIGHT_DT),
+        "step_ms": 1e3 * wall / n_steps,
+        "follower_steps_per_s": worlds * n_f * n_steps / wall,
         "warmup_s": warmup,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "threads": torch.get_num_threads(),
-        "finite": finite,
+        "finite": bool(torch.isfinite(traj.followers[-1]).all()),
     }
 
 
@@ -589,6 +600,16 @@ def _record_in_subprocess(kwargs: dict) -> dict:
 
     with mp.get_context("spawn").Pool(1) as pool:
         return pool.apply(closed_loop_record, (), kwargs)
+
+
+def closed_loop_flown_s(cfg: BenchConfig, worlds: int) -> float:
+    """Seconds of the flight that ``worlds`` fly in the closed-loop section: the whole
+    ``FLIGHT_S`` up to ``cfg.closed_loop_world_seconds / worlds``, at least 10 steps, in whole
+    steps (quick: 0.1 s)."""
+    if cfg.quick:
+        return 20 * FLIGHT_DT
+    s = min(FLIGHT_S, cfg.closed_loop_world_seconds / worlds)
+    return max(10, math.floor(s / FLIGHT_DT + 1e-9)) * FLIGHT_DT
 
 
 def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
@@ -608,7 +629,7 @@ def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
                         dtype=dtype,
                         mode=mode,
                         device=device,
-                        min_time=0.3 if cfg.quick else 1.0,
+                        flown_s=closed_loop_flown_s(cfg, w),
                     )
                     res.append(_record_in_subprocess(kw))
     return {"closed_loop": res}

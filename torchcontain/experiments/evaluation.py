@@ -82,11 +82,7 @@ def fly(
     sim = builders.make_simulator(scenario, dt, integrator, **(sim_options or {}))
     cascade = builders.make_cascade(sim, position_policy, attitude_policy, control, b_p_hat)
     ctrl = builders.plant_controller(scenario, cascade)
-    signals = {"theta_ref_raw", "tilt_limited", "thrust_limited", "u_p_raw"}  # read below
-    if control.attitude_reference == "prefilter":
-        signals.add("theta_ref")
-    if control.position_reference == "filtered":
-        signals.add("r")
+    signals = flight_signals(control)
     with torch.no_grad():
         traj = sim.rollout(
             builders.initial_state(sim, scenario, ctrl, n_worlds=n_worlds),
@@ -130,6 +126,18 @@ def fly(
             arrays["nonfinite_time"] = np.array(lost[w].time)
         worlds.append(arrays)
     return worlds
+
+
+def flight_signals(control) -> set[str]:
+    """The cascade's signals that :func:`fly` records and reads, under ``control`` (a
+    ``ControlConfig``): the attitude reference of eq. (20), the limits' flags, the raw position
+    command, and the tracked references where the loops track smoothed ones."""
+    signals = {"theta_ref_raw", "tilt_limited", "thrust_limited", "u_p_raw"}
+    if control.attitude_reference == "prefilter":
+        signals.add("theta_ref")
+    if control.position_reference == "filtered":
+        signals.add("r")
+    return signals
 
 
 def world_metrics(traj: dict) -> dict:
