@@ -79,6 +79,9 @@ def test_script_writes_the_default_file_and_never_overwrites(tmp_path):
         (["--out", "x.avi"], "no encoder for '.avi'"),
         (["--speed", "0"], "speed: expected a finite number > 0"),
         (["--model-based"], "trajectories_model_based.npz: no such file"),
+        # 0.1 s of flight at 1e-9 s a second: 1e9 frames of 3 samples, refused before counted.
+        (["--speed", "1e-9"], r"make 10000000\d\d frames, but the flight records 3 samples"),
+        (["--out", "/proc/x.gif"], "cannot write in /proc"),
     ],
 )
 def test_script_errors(tmp_path, args, match):
@@ -86,6 +89,12 @@ def test_script_errors(tmp_path, args, match):
     args = [a if a != "x.avi" else str(tmp_path / a) for a in args]
     with pytest.raises(SystemExit, match=match):
         animate_script.main([str(tmp_path), *args])
+
+
+def test_a_file_that_is_not_a_trajectory_is_one_line(tmp_path):
+    (tmp_path / "trajectories.npz").write_bytes(b"not a zip file")
+    with pytest.raises(SystemExit, match="trajectories.npz: not a trajectories file"):
+        animate_script.main([str(tmp_path)])
 
 
 def test_bad_trajectory_is_a_clear_error():

@@ -206,7 +206,9 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
         main(["--checkpoint", CKPT, "--worlds", "1", "--first", "-1", "--out", str(tmp_path / "b")])
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
         main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
-    with pytest.raises(SystemExit, match="--seed: expected an integer >= 0, got -1"):
+    with pytest.raises(
+        SystemExit, match="--seed: expected an integer in \\[0, 2\\*\\*63 - 1\\], got -1"
+    ):
         main(["--checkpoint", CKPT, "--worlds", "1", "--seed", "-1", "--out", str(tmp_path / "s")])
     for chunk in ("0", "-1", "big"):
         with pytest.raises(

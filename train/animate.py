@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +64,11 @@ def main(argv=None) -> Path:
     refuse_existing(out)
     if not encoder_available(out):
         sys.exit(f"error: --out: no encoder for {out.suffix!r} here (.gif: Pillow, .mp4: ffmpeg)")
-    with np.load(src) as z:
-        traj = {k: z[k] for k in z.files}
+    try:
+        with np.load(src) as z:
+            traj = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        sys.exit(f"error: {src}: not a trajectories file of this package ({e})")
     label = "model-based cascade" if args.model_based else "learned cascade"
     try:
         anim = animate(traj, fps=args.fps, speed=args.speed, label=label)

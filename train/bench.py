@@ -16,7 +16,7 @@ import sys
 import torch
 
 from torchcontain.experiments.bench import OPT_IN_SECTIONS, SECTIONS, BenchConfig, run
-from train.common import refuse_existing, run_main
+from train.common import parse_counts, refuse_existing, resolve_device, run_main
 
 
 def _format(report: dict) -> str:
@@ -173,22 +173,25 @@ def main(argv=None) -> dict:
     refuse_existing(args.out)  # before minutes of timing, not after
     if args.device in (None, "all"):
         devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
-    elif args.device == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda: no CUDA device is available")
     else:
-        devices = (args.device,)
+        devices = (resolve_device(args.device),)
     cfg = BenchConfig(devices=devices)
     if args.quick:
         cfg.modes, cfg.min_time, cfg.repeats, cfg.quick = ("eager",), 0.05, 2, True
         cfg.threads = (torch.get_num_threads(),)
     if args.no_compile:
         cfg.modes = ("eager",)
-    if args.vehicles:
-        cfg.vehicles = tuple(int(v) for v in args.vehicles.split(","))
-    if args.worlds:
-        cfg.worlds = tuple(int(v) for v in args.worlds.split(","))
-    if args.sections:
-        cfg.sections = tuple(args.sections.split(","))
+    if args.vehicles is not None:
+        cfg.vehicles = parse_counts(args.vehicles, "--vehicles")
+    if args.worlds is not None:
+        cfg.worlds = parse_counts(args.worlds, "--worlds")
+    if args.sections is not None:
+        cfg.sections = tuple(s.strip() for s in args.sections.split(","))
+        known = [n for n, _ in SECTIONS] + list(OPT_IN_SECTIONS)
+        unknown = [s for s in cfg.sections if s not in known]
+        if unknown:
+            sys.exit(f"error: --sections: unknown {', '.join(map(repr, unknown))}; expected "
+                     f"some of {', '.join(known)}")  # fmt: skip
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
     report = run(cfg)

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from torchcontain.workflow.runlog import make_run_dir
 from torchcontain.workflow.runlog import progress as progress_bar
 
 
@@ -151,17 +155,82 @@ def write_evaluation(
 
 
 def set_threads(cfg) -> None:
-    """Torch's CPU threads from ``sim.threads`` (0 keeps torch's default)."""
-    if cfg.sim.threads:
-        torch.set_num_threads(cfg.sim.threads)
+    """Torch's CPU threads from ``sim.threads`` (0 keeps torch's default); more threads than
+    this machine has CPUs is an error (each a thread of its own: thousands crash torch)."""
+    n, cpus = cfg.sim.threads, os.cpu_count() or 1
+    if n > cpus:
+        sys.exit(f"error: sim.threads: expected at most the {cpus} CPUs of this machine, got {n}")
+    if n:
+        torch.set_num_threads(n)
 
 
-def refuse_existing(*paths) -> None:
-    """Exit with one line naming the first of ``paths`` that exists: the scripts never
-    overwrite an output file (checked before the work, not after)."""
+def refuse_existing(*paths, flag: str = "--out") -> None:
+    """Exit with one line naming the first of ``paths`` (output files) that exists, or whose
+    directory cannot be made or written: the scripts never overwrite an output file and
+    find out before the work, not after."""
     for path in map(Path, paths):
+        if path.name in ("", ".", ".."):
+            sys.exit(f"error: {flag}: expected a file name, got {str(path)!r}")
         if path.exists():
-            sys.exit(f"error: --out: {path} exists; choose another name (nothing is overwritten)")
+            sys.exit(f"error: {flag}: {path} exists; choose another name (nothing is overwritten)")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            sys.exit(f"error: {flag}: cannot make the directory {path.parent} ({_reason(exc)})")
+        try:  # as root os.access says yes to /proc: a file made and removed says
+            tempfile.TemporaryFile(dir=path.parent).close()
+        except OSError as exc:
+            sys.exit(f"error: {flag}: cannot write in {path.parent} ({_reason(exc)})")
+
+
+def output_run_dir(out, resume: bool = False) -> Path:
+    """The run directory of ``--out`` (:func:`~torchcontain.workflow.runlog.make_run_dir`: a
+    new one, ``-1``, ``-2``, ... where it exists, or with ``resume`` that one); a path that
+    cannot be one exits with one line."""
+    out = Path(out)
+    try:
+        return make_run_dir(out.parent, out.name, resume=resume)
+    except OSError as exc:
+        sys.exit(f"error: --out: cannot make the run directory {out} ({_reason(exc)})")
+    except ValueError as exc:
+        sys.exit(f"error: --out: {exc}")
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+#: The largest seed the scripts take: torch's generators hold a signed 64-bit seed.
+SEED_MAX = 2**63 - 1
+
+
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    """Exit with one line unless ``0 <= seed <= SEED_MAX``."""
+    if not 0 <= seed <= SEED_MAX:
+        sys.exit(f"error: {flag}: expected an integer in [0, 2**63 - 1], got {seed}")
+
+
+def flight_overrides(args) -> list[str]:
+    """The ``--set`` overrides of a script that flies a checkpoint, with ``--duration`` as
+    ``sim.duration`` after them; ``sim.device`` is the script's ``--device`` (which also maps
+    the checkpoint), so a ``--set`` of it exits with one line rather than being overridden."""
+    overrides = list(args.overrides)
+    for o in overrides:
+        if o.split("=", 1)[0].strip() == "sim.device":
+            sys.exit("error: --set sim.device: use --device (it also loads the checkpoint there)")
+    if args.duration is not None:
+        if not math.isfinite(args.duration):  # YAML would read "nan" as a string
+            sys.exit(f"error: --duration: expected a finite number of seconds, got {args.duration}")
+        overrides.append(f"sim.duration={args.duration!r}")
+    return overrides
+
+
+def parse_counts(text: str, flag: str) -> tuple[int, ...]:
+    """``"1,64,1024"`` as ``(1, 64, 1024)``; anything but integers >= 1 exits with one line."""
+    parts = [p.strip() for p in text.split(",")]
+    if not all(p.isdecimal() and int(p) >= 1 for p in parts):
+        sys.exit(f"error: {flag}: expected comma-separated integers >= 1, got {text!r}")
+    return tuple(int(p) for p in parts)
 
 
 def resolve_device(device: str) -> str:

@@ -21,10 +21,13 @@ from torchcontain.experiments.evaluation import check_team, evaluate_cascades
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.experiments.trainer import load_policies, load_values
 from torchcontain.workflow.config import apply_overrides, save_config
-from torchcontain.workflow.runlog import make_run_dir, run_paths
+from torchcontain.workflow.runlog import run_paths
 from train.common import (
     add_common_arguments,
+    check_seed,
+    flight_overrides,
     load_policy_checkpoint,
+    output_run_dir,
     print_summary,
     progress_factory,
     resolve_device,
@@ -60,9 +63,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     device = resolve_device(args.device) if args.device else "cpu"
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
-    overrides = list(args.overrides) + [f"sim.device={device}"]
-    if args.duration is not None:
-        overrides.append(f"sim.duration={args.duration}")
+    check_seed(args.seed)
+    overrides = flight_overrides(args) + [f"sim.device={device}"]
     if args.quiet:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)
@@ -75,8 +77,8 @@ def main(argv=None) -> dict:
         cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device, plant=cfg.plant
     )
     check_team(policies, scenario)
-    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "eval"
-    run_dir = make_run_dir(out.parent, out.name)
+    out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / "eval"
+    run_dir = output_run_dir(out)
     save_config(cfg, run_paths(run_dir).config)
     if cfg.sim.torch_dtype != torch.float64:
         policies = load_policies(payload, dtype=cfg.sim.torch_dtype, device=cfg.sim.device)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from torchcontain.experiments.lq import lq_report
-from train.common import refuse_existing, run_main
+from train.common import check_seed, refuse_existing, resolve_device, run_main
 
 
 def parse_args(argv=None):
@@ -42,13 +42,13 @@ def parse_args(argv=None):
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     refuse_existing(args.out)
+    check_seed(args.seed)
     report = lq_report(
         seed=args.seed,
         dtype=getattr(torch, args.dtype),
-        device=torch.device(args.device),
+        device=torch.device(resolve_device(args.device)),
         systems=tuple(args.systems) if args.systems else None,
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "x") as fh:  # "x": nor a file made while learning
         fh.write(json.dumps(report, indent=1))
     for s in report["systems"]:

@@ -42,10 +42,13 @@ from torchcontain.experiments.montecarlo import (
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config, saved_config
-from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
+from torchcontain.workflow.runlog import RunLogger, progress, run_paths
 from torchcontain.workflow.schema import config_differences, to_dict
 from train.common import (
+    check_seed,
+    flight_overrides,
     load_policy_checkpoint,
+    output_run_dir,
     resolve_device,
     run_main,
     set_threads,
@@ -134,8 +137,17 @@ def merge(args) -> dict:
         for name in ("worlds.csv", "summary.json", "config.json"):
             if not (d / name).is_file():
                 sys.exit(f"error: --merge: {d} has no {name} (not a train.montecarlo run)")
-        parts.append(read_csv(d / "worlds.csv"))
-        infos.append(json.loads((d / "summary.json").read_text()))
+        try:
+            part = read_csv(d / "worlds.csv")
+            infos.append(json.loads((d / "summary.json").read_text()))
+        except (ValueError, KeyError, UnicodeDecodeError) as e:
+            sys.exit(f"error: --merge: {d}: worlds.csv or summary.json is not a run's ({e})")
+        if not part or "world" not in part[0]:
+            sys.exit(f"error: --merge: {d / 'worlds.csv'} holds no worlds")
+        if parts and part[0].keys() != parts[0][0].keys():
+            sys.exit(f"error: --merge: {d / 'worlds.csv'} has other columns than "
+                     f"{dirs[0] / 'worlds.csv'}")  # fmt: skip
+        parts.append(part)
         try:  # as the run meant it: a field added since takes its default (saved_config)
             cfg = saved_config(json.loads((d / "config.json").read_text())).validate()
             configs.append(to_dict(cfg))
@@ -160,8 +172,8 @@ def merge(args) -> dict:
         rows = merge_rows(parts, names=[str(d) for d in dirs])
     except ValueError as e:
         sys.exit(f"error: --{e}")
-    out = Path(args.out) if args.out else dirs[0].parent / "montecarlo_merged"
-    run_dir = make_run_dir(out.parent, out.name)
+    out = Path(args.out) if args.out is not None else dirs[0].parent / "montecarlo_merged"
+    run_dir = output_run_dir(out)
     run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
     summary = {**summarize(rows), "seed": infos[0].get("seed"),
                "checkpoint": infos[0].get("checkpoint"),
@@ -213,6 +225,16 @@ def time_left(wall: float, done: int, total: int, chunk: int, workers: int) -> f
 def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.merge is not None:
+        flying = [flag for flag, given in (
+            ("--checkpoint", args.checkpoint is not None), ("--worlds", args.worlds is not None),
+            ("--config", args.config != str(MONTE_CARLO_RANGES)), ("--set", bool(args.overrides)),
+            ("--seed", args.seed != 0), ("--first", args.first != 0),
+            ("--chunk", args.chunk != "auto"), ("--duration", args.duration is not None),
+            ("--device", args.device is not None), ("--workers", args.workers != "1"),
+            ("--ray", args.ray is not None)) if given]  # fmt: skip
+        if flying:
+            sys.exit(f"error: --merge joins runs as they were flown: {', '.join(flying)} "
+                     f"do not apply")  # fmt: skip
         return merge(args)
     if args.checkpoint is None or args.worlds is None:
         sys.exit("error: --checkpoint and --worlds are required (or --merge RUN_DIR ...)")
@@ -220,8 +242,7 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --worlds: expected an integer >= 1, got {args.worlds}")
     if args.first < 0:
         sys.exit(f"error: --first: expected an integer >= 0, got {args.first}")
-    if args.seed < 0:
-        sys.exit(f"error: --seed: expected an integer >= 0, got {args.seed}")
+    check_seed(args.seed)
     if args.chunk != "auto" and not (args.chunk.isdecimal() and int(args.chunk) >= 1):
         sys.exit(f"error: --chunk: expected an integer >= 1 or 'auto', got {args.chunk!r}")
     from torchcontain.experiments.cluster import (
@@ -244,9 +265,8 @@ def main(argv=None) -> dict:
     if args.ray is not None and workers > 1:
         sys.exit("error: --ray and --workers: choose one (Ray runs a task on each worker CPU)")
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
-    overrides = [*args.overrides, f"sim.device={device}"]
-    if args.duration is not None:  # checked as the config's, and recorded in config.json
-        overrides.append(f"sim.duration={args.duration}")
+    # --duration is checked as the config's sim.duration, and recorded in config.json.
+    overrides = [*flight_overrides(args), f"sim.device={device}"]
     cfg = apply_overrides(cfg, overrides, path=args.config)
     warn_unreached_claims(cfg.sim.duration)
     set_threads(cfg)
@@ -268,8 +288,8 @@ def main(argv=None) -> dict:
     n_chunks = math.ceil(args.worlds / chunk)
     if backend is None and workers > 1:
         backend, kind = ProcessBackend(min(workers, n_chunks)), "processes"
-    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / "montecarlo"
-    run_dir = make_run_dir(out.parent, out.name)
+    out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / "montecarlo"
+    run_dir = output_run_dir(out)
     save_config(cfg, run_paths(run_dir).config)
     bar = progress(args.worlds, desc="worlds", enabled=not args.quiet)
     t0 = time.perf_counter()

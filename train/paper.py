@@ -28,12 +28,14 @@ from torchcontain.experiments.trainer import CHECKPOINT_KEYS, CascadeTrainer, ch
 from torchcontain.irl import ResidualValue
 from torchcontain.workflow.checkpoint import CheckpointError, CheckpointManager, save_checkpoint
 from torchcontain.workflow.config import ExperimentConfig, load_config, save_config
-from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
+from torchcontain.workflow.runlog import RunLogger, run_paths
 from torchcontain.workflow.schema import to_dict
 from train.common import (
     add_common_arguments,
+    output_run_dir,
     print_summary,
     progress_factory,
+    refuse_existing,
     resolve_device,
     run_main,
     set_threads,
@@ -88,14 +90,36 @@ def config_from_args(args) -> ExperimentConfig:
     return load_config(ExperimentConfig, args.config, overrides)
 
 
+def refuse_foreign_run(out: Path) -> None:
+    """``--resume`` of a directory that holds other files than a train.paper run writes before
+    its first checkpoint (its config, TensorBoard events) and no ``latest.pt`` exits with one
+    line: training "from the start" there would write over another run (e.g. a Monte Carlo's)."""
+    if not out.is_dir() or (out / "checkpoints" / CheckpointManager.LATEST).exists():
+        return  # a new run, a resumable one, or a file in the way (output_run_dir says so)
+    early = ("config.json", "checkpoints")
+    foreign = sorted(
+        p.name for p in out.iterdir() if p.name not in early and not p.name.startswith("events.")
+    )
+    if foreign:
+        sys.exit(
+            f"error: --resume: {out} is not a train.paper run to resume (it holds "
+            f"{', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''} and no "
+            f"checkpoints/{CheckpointManager.LATEST}); choose another --out"
+        )
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = config_from_args(args)
     warn_unreached_claims(cfg.sim.duration)
 
     # Run directory: never overwrite a previous run silently.
-    out = Path(args.out) if args.out else Path(cfg.log.run_dir) / cfg.log.name
-    run_dir = make_run_dir(out.parent, out.name, resume=args.resume)
+    out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / cfg.log.name
+    if args.export is not None:  # before the training, not after
+        refuse_existing(args.export, flag="--export")
+    if args.resume:
+        refuse_foreign_run(out)
+    run_dir = output_run_dir(out, resume=args.resume)
     paths = run_paths(run_dir)
     ckpt = CheckpointManager(run_dir, keep_steps=cfg.log.keep_step_checkpoints)
     try:

@@ -11,6 +11,7 @@ figures, an animation is drawn from the trajectory dictionary alone, with no pyp
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,7 +56,16 @@ class FlightAnimation:
 
 
 def _frames(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
-    """Sample indices of the frames: one every ``speed / fps`` seconds of flight."""
+    """Sample indices of the frames: one every ``speed / fps`` seconds of flight; more frames
+    than the flight has samples is an error (each would repeat a sample; checked before
+    they are counted out, which a tiny ``speed`` would make billions)."""
+    n = math.floor((t[-1] - t[0]) * fps / speed + 1e-9) + 1
+    if n > t.shape[0]:
+        raise AnimationError(
+            f"fps / speed: {fps:g} frames/s at {speed:g} s of flight a second make {n} frames, "
+            f"but the flight records {t.shape[0]} samples (a frame shows one): lower fps or "
+            f"raise speed"
+        )
     times = np.arange(t[0], t[-1] + 1e-9, speed / fps)
     return np.minimum(np.searchsorted(t, times - 1e-9), t.shape[0] - 1)
 

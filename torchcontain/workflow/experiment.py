@@ -467,7 +467,7 @@ class LearnerConfig:
                 f"rebuilt from its rate (D44); the position channel's noise is low-passed "
                 f"instead (data_filter_hz); got True"
             )
-        check_range(prefix + "seed", self.seed, 0)
+        check_range(prefix + "seed", self.seed, 0, 2**63 - 1)  # torch holds a signed 64-bit seed
 
 
 #: The Radau step's options that :class:`SimConfig` exposes, at the simulator's own defaults

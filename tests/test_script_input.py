@@ -1,0 +1,121 @@
+"""The scripts' input checks: bad output paths, seeds, counts, devices and flag combinations
+are one line ``error: ...`` before any work, and nothing is written over."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from torchcontain.workflow.config import ConfigError
+from train import bench, common, evaluate, lq, montecarlo, paper
+
+ROOT = Path(__file__).resolve().parents[1]
+CKPT = str(ROOT / "checkpoints" / "paper.pt")
+
+
+def test_output_files_are_checked_before_the_work(tmp_path):
+    (tmp_path / "there.json").write_text("{}")
+    with pytest.raises(SystemExit, match="--out: .*there.json exists"):
+        common.refuse_existing(tmp_path / "there.json")
+    with pytest.raises(SystemExit, match="--export: expected a file name, got '.'"):
+        common.refuse_existing("", flag="--export")
+    with pytest.raises(SystemExit, match="--out: cannot make the directory /proc/none"):
+        common.refuse_existing("/proc/none/x.json")
+    common.refuse_existing(tmp_path / "new" / "x.json")  # its directory made, the file not
+    assert (tmp_path / "new").is_dir() and not (tmp_path / "new" / "x.json").exists()
+    with pytest.raises(SystemExit, match="--out: cannot make the run directory /proc/x"):
+        common.output_run_dir("/proc/x")
+    with pytest.raises(SystemExit, match="there.json' exists and is not a directory"):
+        common.output_run_dir(tmp_path / "there.json", resume=True)
+
+
+def test_train_paper_refuses_an_existing_export_and_a_foreign_run_before_training(tmp_path):
+    (tmp_path / "policy.pt").write_bytes(b"keep")
+    with pytest.raises(SystemExit, match="--export: .*policy.pt exists"):
+        paper.main(["--export", str(tmp_path / "policy.pt"), "--out", str(tmp_path / "run")])
+    assert (tmp_path / "policy.pt").read_bytes() == b"keep" and not (tmp_path / "run").exists()
+    mc = tmp_path / "mc"  # a Monte Carlo run: --resume must not train into it
+    mc.mkdir()
+    for name in ("worlds.csv", "summary.json", "config.json"):
+        (mc / name).write_text("kept")
+    with pytest.raises(SystemExit, match=r"--resume: .*mc is not a train.paper run to resume "
+                                         r"\(it holds summary.json, worlds.csv and no "
+                                         r"checkpoints/latest.pt\)"):  # fmt: skip
+        paper.main(["--resume", "--out", str(mc)])
+    assert sorted(p.name for p in mc.iterdir()) == ["config.json", "summary.json", "worlds.csv"]
+    assert (mc / "config.json").read_text() == "kept"
+    with pytest.raises(ConfigError, match=r"learner.seed: expected a value in \[0, 9.22337e\+18\]"):
+        paper.main(["--seed", str(10**23), "--out", str(tmp_path / "s")])
+
+
+def test_threads_beyond_the_machines_cpus_are_an_error():
+    class Sim:
+        threads = (os.cpu_count() or 1) + 1
+
+    class Cfg:
+        sim = Sim
+
+    with pytest.raises(SystemExit, match=f"sim.threads: expected at most the {Sim.threads - 1} "):
+        common.set_threads(Cfg)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--set", "sim.device=cuda"], "--set sim.device: use --device"),
+        (["--duration", "nan"], "--duration: expected a finite number of seconds, got nan"),
+        (["--duration", "inf"], "--duration: expected a finite number of seconds, got inf"),
+        (["--seed", str(2**64)], r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"),
+        (["--seed", "-5"], r"--seed: expected an integer in \[0, 2\*\*63 - 1\], got -5"),
+    ],
+)
+def test_evaluate_checks_its_flags_before_flying(tmp_path, args, match):
+    with pytest.raises(SystemExit, match=match):
+        evaluate.main(["--checkpoint", CKPT, "--out", str(tmp_path / "ev"), *args])
+    assert not (tmp_path / "ev").exists()
+
+
+def test_montecarlo_merge_takes_finished_runs_only(tmp_path):
+    with pytest.raises(SystemExit, match="--merge joins runs as they were flown: --worlds, "
+                                         "--set, --seed do not apply"):  # fmt: skip
+        montecarlo.main(["--merge", str(tmp_path), "--worlds", "3", "--seed", "7",
+                         "--set", "sim.dt=abc"])  # fmt: skip
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "worlds.csv").write_text("world,learned/failure\n")  # the header alone
+    (run / "summary.json").write_text("{}")
+    (run / "config.json").write_text("{}")
+    with pytest.raises(SystemExit, match="run/worlds.csv holds no worlds"):
+        montecarlo.main(["--merge", str(run)])
+    (run / "summary.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="run: worlds.csv or summary.json is not a run's"):
+        montecarlo.main(["--merge", str(run)])
+    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"):
+        montecarlo.main(["--checkpoint", CKPT, "--worlds", "1", "--seed", "-1",
+                         "--out", str(tmp_path / "s")])  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--worlds", "-1"], "--worlds: expected comma-separated integers >= 1, got '-1'"),
+        (["--vehicles", "0"], "--vehicles: expected comma-separated integers >= 1, got '0'"),
+        (["--vehicles", "1,abc"], "--vehicles: expected comma-separated integers >= 1"),
+        (["--sections", "vehicles,bogus"], "--sections: unknown 'bogus'; expected some of "),
+        (["--device", "potato"], "--device potato: not a torch device"),
+    ],
+)
+def test_bench_checks_its_flags_before_timing(tmp_path, args, match):
+    with pytest.raises(SystemExit, match=match):
+        bench.main(["--out", str(tmp_path / "b.json"), "--quick", *args])
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
+    with pytest.raises(SystemExit, match="--device potato: not a torch device"):
+        lq.main(["--out", str(tmp_path / "lq.json"), "--device", "potato"])
+    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"):
+        lq.main(["--out", str(tmp_path / "lq.json"), "--seed", "-1"])
+    assert not (tmp_path / "lq.json").exists()
