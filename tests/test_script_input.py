@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchcontain.workflow.config import ConfigError
 from train import bench, common, evaluate, lq, montecarlo, paper
@@ -119,3 +120,10 @@ def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
     with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"):
         lq.main(["--out", str(tmp_path / "lq.json"), "--seed", "-1"])
     assert not (tmp_path / "lq.json").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_train_paper_checks_a_configured_device_before_the_run_directory(tmp_path):
+    with pytest.raises(SystemExit, match="sim.device cuda: CUDA is not available"):
+        paper.main(["--set", "sim.device=cuda", "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()

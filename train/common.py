@@ -233,22 +233,23 @@ def parse_counts(text: str, flag: str) -> tuple[int, ...]:
     return tuple(int(p) for p in parts)
 
 
-def resolve_device(device: str) -> str:
+def resolve_device(device: str, flag: str = "--device") -> str:
     """``device`` checked before anything is loaded onto it (a checkpoint mapped to a device
-    torch does not know would otherwise read as a corrupted file)."""
+    torch does not know would otherwise read as a corrupted file); ``flag`` names where it
+    came from in the message."""
     try:
         kind = torch.device(device).type
     except (RuntimeError, TypeError):
-        sys.exit(f"error: --device {device}: not a torch device (e.g. cpu, cuda, cuda:1)")
+        sys.exit(f"error: {flag} {device}: not a torch device (e.g. cpu, cuda, cuda:1)")
     if device.startswith("cuda") and not torch.cuda.is_available():
-        sys.exit(f"error: --device {device}: CUDA is not available on this machine")
+        sys.exit(f"error: {flag} {device}: CUDA is not available on this machine")
     try:  # mps, xpu, cuda:7 on a machine without them
         torch.empty(0, device=device)
     except (RuntimeError, AssertionError) as exc:
         reason = str(exc).splitlines()[0].split(". ")[0][:120]  # torch's first sentence
-        sys.exit(f"error: --device {device}: not available here ({reason})")
+        sys.exit(f"error: {flag} {device}: not available here ({reason})")
     if kind == "meta":
-        sys.exit(f"error: --device {device}: holds no data; fly on cpu or cuda")
+        sys.exit(f"error: {flag} {device}: holds no data; fly on cpu or cuda")
     return device
 
 

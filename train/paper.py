@@ -87,7 +87,9 @@ def config_from_args(args) -> ExperimentConfig:
         overrides.append(f"sim.device={resolve_device(args.device)}")
     if args.quiet:
         overrides.append("log.quiet=true")
-    return load_config(ExperimentConfig, args.config, overrides)
+    cfg = load_config(ExperimentConfig, args.config, overrides)
+    resolve_device(cfg.sim.device, flag="sim.device")  # one from --set or a file, too
+    return cfg
 
 
 def refuse_foreign_run(out: Path) -> None:
