@@ -366,6 +366,14 @@ def test_validate_catches_wrong_types_of_python_built_configs():
 def test_file_errors(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(ExperimentConfig, tmp_path / "nope.yaml")
+    with pytest.raises(ConfigError, match=f"config file '{tmp_path}' is a directory$"):
+        load_config(ExperimentConfig, tmp_path)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("sim:\n  dt: [1, 2\n  x: 3\n")
+    # One line: the parser's problem and where, not its multi-line dump.
+    with pytest.raises(ConfigError, match=r"broken.yaml: not valid YAML: expected ',' or '\]', "
+                                          r"but got ':' at line 3, column 4$"):  # fmt: skip
+        load_config(ExperimentConfig, broken)
     bad_ext = tmp_path / "c.toml"
     bad_ext.write_text("")
     with pytest.raises(ConfigError, match="extension"):

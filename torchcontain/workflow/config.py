@@ -148,8 +148,11 @@ def _yaml_load(text: str, what: str) -> Any:
         return yaml.load(text, Loader=_StrictLoader)
     except ConfigError as e:
         raise ConfigError(f"{what}: {e}") from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{what}: not valid YAML: {e}") from None
+    except yaml.YAMLError as e:  # one line: the problem and where (the parser's dump is many)
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"{what}: not valid YAML: {problem}{at}") from None
 
 
 def parse_override(item: str) -> tuple[str, Any]:
@@ -247,7 +250,8 @@ def _read_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
     path = Path(path)
     if not path.is_file():
         where = f" (the base of {str(_chain[-1])!r})" if _chain else ""
-        raise ConfigError(f"config file {str(path)!r}{where} does not exist")
+        what = "is a directory" if path.is_dir() else "does not exist"
+        raise ConfigError(f"config file {str(path)!r}{where} {what}")
     text = path.read_text()
     suffix = path.suffix.lower()
     if suffix == ".json":
