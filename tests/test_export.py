@@ -105,6 +105,11 @@ def test_export_refuses_to_overwrite(tmp_path, capsys):
     with pytest.raises(SystemExit, match="exists"):
         export_script.main(["--checkpoint", str(RELEASED), "--format", "json", "--out", str(out)])
     assert out.read_text() == "keep"
+    for fmt, name in (("onnx", "p2.json"), ("json", "p2.onnx")):
+        with pytest.raises(SystemExit, match=f"p2.{name[3:]} is named for {name[3:]}, --format is"):
+            export_script.main(["--checkpoint", str(RELEASED), "--format", fmt,
+                                "--out", str(tmp_path / name)])  # fmt: skip
+    assert not list(tmp_path.glob("p2*"))
 
 
 @pytest.mark.parametrize(

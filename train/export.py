@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torchcontain
@@ -37,10 +38,12 @@ def parse_args(argv=None):
 def main(argv=None) -> Path:
     args = parse_args(argv)
     out = Path(args.out)
+    other = {"onnx": ".json", "json": ".onnx"}[args.format]
+    if out.suffix.lower() == other:  # a file named for the other format would mislead a reader
+        sys.exit(f"error: --out: {out} is named for {other[1:]}, --format is {args.format}")
     sidecar = out.with_name(out.name + ".signals.json")
     refuse_existing(*((out, sidecar) if args.format == "onnx" else (out,)))
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, "cpu")
-    out.parent.mkdir(parents=True, exist_ok=True)
     if args.format == "json":
         b_p_hat = estimates_b_p_hat(payload["estimates"])
         obj = policy_json(policies, b_p_hat, to_dict(cfg.control), torchcontain.__version__)
