@@ -10,10 +10,10 @@ new ones to :data:`SECTIONS`):
   observers, reference extraction with limits, exact reference rate) on the paper's team
   built by ``paper_scenario()``, integrated by the checkpoint's integrator (``radau5``) at
   the evaluation step, for 1, 64,
-  1024 and 16384 worlds, float64 and float32, eager and compiled, per device: the wall time
-  of a 20 s flight, flown from its start (1 to 64 worlds the whole flight; more worlds its
-  first seconds, scaled), follower-steps/s and peak resident memory (each record in its own
-  process): ``closed_loop``.
+  1024 and 16384 worlds in float64, one world compiled and in float32, per device: the wall
+  time of a 20 s flight, flown from its start (1 to 64 worlds the whole flight; more worlds
+  its first seconds, scaled), follower-steps/s and peak resident memory (each record in its
+  own process): ``closed_loop``.
 * ``paper_team`` -- kernel-level stand-in, not the paper's controller: a team of the
   paper's vehicles with a ring graph, a model-based PD cascade and a scaled disturbance: microseconds per RK4 step (eager,
   compiled; compiled RK4 runs 1000 steps per call) and per ROS2 / ROS2-W step:
@@ -72,7 +72,10 @@ class BenchConfig:
     #: Closed loop: world counts, and the (worlds, dtype) pairs also timed compiled (each
     #: compiled record compiles its own graph: ~80 s on 2 CPU cores).
     worlds: tuple = (1, 64, 1024, 16384)
-    closed_loop_compiled: tuple = ((1, "float64"), (16384, "float32"))
+    #: Closed loop beyond every world count in float64 eager: ``(worlds, dtype, mode,
+    #: flown_s)`` records. Compiled, a step skips Radau's checks; in float32 Radau's
+    #: float64-sized tolerances make a step of the start-up ~9x dearer (1 s flown).
+    closed_loop_extra: tuple = ((1, "float64", "compiled", 20.0), (1, "float32", "eager", 1.0))
     #: Closed loop: world-seconds of flight a record flies, at most the whole flight: 1 to 64
     #: worlds the whole 20 s, 1024 worlds its first 2 s, 16384 the first 0.125 s (its wall
     #: time then extrapolated, an upper bound: the start-up's steps are the dearest).
@@ -613,25 +616,20 @@ def closed_loop_flown_s(cfg: BenchConfig, worlds: int) -> float:
 
 
 def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
-    """The learned cascade on the paper's team, as users fly it (see :func:`closed_loop_record`)."""
+    """The learned cascade on the paper's team, as users fly it (see :func:`closed_loop_record`):
+    float64 eager at every world count, then ``cfg.closed_loop_extra``'s records (quick: eager
+    ones only)."""
     worlds = cfg.worlds[:2] if cfg.quick else cfg.worlds
+    records = [(w, "float64", "eager", closed_loop_flown_s(cfg, w)) for w in worlds]
+    for w, dtype, mode, flown_s in cfg.closed_loop_extra:
+        if mode in cfg.modes:
+            records.append((w, dtype, mode, closed_loop_flown_s(cfg, w) if cfg.quick else flown_s))
     res = []
     for device in cfg.devices:
-        for w in worlds:
-            for dtype in ("float64", "float32"):
-                modes = ["eager"]
-                if "compiled" in cfg.modes and (w, dtype) in cfg.closed_loop_compiled:
-                    modes.append("compiled")
-                for mode in modes:
-                    kw = dict(
-                        checkpoint=cfg.checkpoint,
-                        worlds=w,
-                        dtype=dtype,
-                        mode=mode,
-                        device=device,
-                        flown_s=closed_loop_flown_s(cfg, w),
-                    )
-                    res.append(_record_in_subprocess(kw))
+        for w, dtype, mode, flown_s in records:
+            kw = dict(checkpoint=cfg.checkpoint, worlds=w, dtype=dtype, mode=mode, device=device,
+                      flown_s=flown_s)  # fmt: skip
+            res.append(_record_in_subprocess(kw))
     return {"closed_loop": res}
 
 
