@@ -526,7 +526,7 @@ def closed_loop_record(
     mode: str,
     device: str,
     flown_s: float = FLIGHT_S,
-    threads: int = 0,
+    threads: int | None = None,
 ) -> dict:
     """Time the learned cascade of ``checkpoint`` flying ``worlds`` copies of the paper's team.
 
@@ -540,6 +540,8 @@ def closed_loop_record(
     upper bound, the start-up's steps being the dearest). A 2-step rollout before it pays any
     compilation (``warmup_s``). ``peak_rss_mb`` is this process's peak resident memory (run
     each record in a fresh process to attribute it, as :func:`bench_closed_loop` does).
+    ``threads``: torch's CPU threads, by default the checkpoint config's ``sim.threads``
+    (as ``train.evaluate`` sets them; 0 keeps torch's default).
     """
     import resource
 
@@ -555,11 +557,12 @@ def closed_loop_record(
     n_steps = round(flown_s / FLIGHT_DT)
     if n_steps < 1 or abs(n_steps * FLIGHT_DT - flown_s) > 1e-9 * flown_s:
         raise ValueError(f"flown_s: expected a multiple of {FLIGHT_DT} s, got {flown_s!r}")
-    if threads:
-        torch.set_num_threads(threads)
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
     cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
+    threads = cfg.sim.threads if threads is None else threads
+    if threads:
+        torch.set_num_threads(threads)
     integrator = cfg.sim.integrator
     sc = paper_scenario(dtype=dt_, device=device)
     sim = make_simulator(
