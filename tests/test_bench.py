@@ -67,6 +67,7 @@ def test_bench_writes_the_documented_json(tmp_path):
         assert r["flight_wall_s"] > 0 and r["peak_rss_mb"] > 0
         # Quick: the flight's first 0.1 s (20 steps), its wall time scaled to the 20 s.
         assert r["flown_s"] == pytest.approx(0.1) and r["extrapolated"]
+        assert r["threads"] == 1  # the checkpoint's sim.threads, as train.evaluate flies it
 
 
 def test_the_closed_loop_flies_the_whole_flight_where_its_world_seconds_allow():
