@@ -532,7 +532,13 @@ class SimConfig:
         "(the figures' and metrics' sample step is dt*record_every)",
         "",
     )
-    dtype: Literal["float64", "float32"] = param("float64", "floating-point precision", "")
+    dtype: Literal["float64", "float32"] = param(
+        "float64",
+        "floating-point precision (radau5 in float32: its float64-sized tolerances keep the "
+        "start-up's steps iterating and halving, measured ~9x the cost a step: "
+        "train.bench's closed_loop section)",
+        "",
+    )
     compile: bool = param(
         False,
         "torch.compile the evaluation flights' step: compiling costs minutes on 2 CPU cores, "
