@@ -80,7 +80,7 @@ def test_script_writes_the_default_file_and_never_overwrites(tmp_path):
         (["--speed", "0"], "speed: expected a finite number > 0"),
         (["--model-based"], "trajectories_model_based.npz: no such file"),
         # 0.1 s of flight at 1e-9 s a second: 1e9 frames of 3 samples, refused before counted.
-        (["--speed", "1e-9"], r"make 10000000\d\d frames, but the flight records 3 samples"),
+        (["--speed", "1e-9"], r"make 10000000\d\d frames, more than 100000"),
         (["--out", "/proc/x.gif"], "cannot write in /proc"),
     ],
 )

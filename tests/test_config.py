@@ -586,7 +586,7 @@ def test_other_field_rules_name_their_field():
         "control.min_thrust_fraction=1": r"^control\.min_thrust_fraction: expected a value in "
         r"\[0, 1\)",
         "log.name=a/b": r"^log\.name: expected a non-empty directory name",
-        "learner.seed=-1": r"^learner\.seed: expected a value in \[0, 9\.22337e\+18\], got -1",
+        "learner.seed=-1": r"^learner\.seed: expected an integer in \[0, 2\*\*64 - 1\], got -1",
     }
     for override, pattern in cases.items():
         with pytest.raises(ConfigError, match=pattern):

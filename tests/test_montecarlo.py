@@ -207,7 +207,7 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
     with pytest.raises(SystemExit, match="--worlds: expected an integer >= 1"):
         main(["--checkpoint", CKPT, "--worlds", "0", "--out", str(tmp_path / "bad")])
     with pytest.raises(
-        SystemExit, match="--seed: expected an integer in \\[0, 2\\*\\*63 - 1\\], got -1"
+        SystemExit, match="--seed: expected an integer in \\[0, 2\\*\\*64 - 1\\], got -1"
     ):
         main(["--checkpoint", CKPT, "--worlds", "1", "--seed", "-1", "--out", str(tmp_path / "s")])
     for chunk in ("0", "-1", "big"):
@@ -397,8 +397,8 @@ def test_monte_carlo_checks_its_counts_and_seed_before_any_chunk_flies():
         flown.extend(tasks)
         return []
 
-    cases = [({"seed": -1}, "seed: expected an integer >= 0, got -1"),
-             ({"seed": 2.0}, "seed: expected an integer >= 0, got 2.0"),
+    cases = [({"seed": -1}, r"seed: expected an integer in \[0, 2\*\*64 - 1\], got -1"),
+             ({"seed": 2.0}, r"seed: expected an integer in \[0, 2\*\*64 - 1\], got 2.0"),
              ({"first": -3}, "first: expected an integer >= 0, got -3"),
              ({"n_worlds": 0}, "n_worlds: expected an integer >= 1, got 0"),
              ({"chunk": 0}, "chunk: expected an integer >= 1, got 0")]  # fmt: skip

@@ -114,9 +114,11 @@ def test_draw_worlds_rejects_what_it_cannot_draw():
     with pytest.raises(ValueError, match=r"^n_worlds: expected an integer >= 1"):
         draw_worlds(paper_scenario(), _ranges(*RANGES), 0)
     for seed in (-1, 1.5, True):
-        with pytest.raises(ValueError, match=rf"^seed: expected an integer >= 0, got {seed!r}"):
+        with pytest.raises(
+            ValueError, match=rf"^seed: expected an integer in \[0, 2\*\*64 - 1\], got {seed!r}"
+        ):
             draw_worlds(paper_scenario(), _ranges(*RANGES), 1, seed=seed)
-    with pytest.raises(ValueError, match=r"^worlds: expected integers >= 0, got -1"):
+    with pytest.raises(ValueError, match=r"^start: expected an integer >= 0, got -1"):
         draw_worlds(paper_scenario(), _ranges(*RANGES), 2, start=-1)
 
 

@@ -3,12 +3,12 @@ are one line ``error: ...`` before any work, and nothing is written over."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 import torch
 
+from torchcontain.experiments.cluster import available_cpus
 from torchcontain.workflow.config import ConfigError
 from train import bench, common, evaluate, lq, montecarlo, paper
 
@@ -22,10 +22,12 @@ def test_output_files_are_checked_before_the_work(tmp_path):
         common.refuse_existing(tmp_path / "there.json")
     with pytest.raises(SystemExit, match="--export: expected a file name, got '.'"):
         common.refuse_existing("", flag="--export")
-    with pytest.raises(SystemExit, match="--out: cannot make the directory /proc/none"):
+    with pytest.raises(SystemExit, match="--out: cannot write in /proc "):
         common.refuse_existing("/proc/none/x.json")
-    common.refuse_existing(tmp_path / "new" / "x.json")  # its directory made, the file not
-    assert (tmp_path / "new").is_dir() and not (tmp_path / "new" / "x.json").exists()
+    with pytest.raises(SystemExit, match="--out: .*there.json is a file, not a directory"):
+        common.refuse_existing(tmp_path / "there.json" / "x.json")
+    common.refuse_existing(tmp_path / "new" / "x.json")  # nothing made: the writer makes it
+    assert not (tmp_path / "new").exists()
     with pytest.raises(SystemExit, match="--out: cannot make the run directory /proc/x"):
         common.output_run_dir("/proc/x")
     with pytest.raises(SystemExit, match="there.json' exists and is not a directory"):
@@ -47,13 +49,31 @@ def test_train_paper_refuses_an_existing_export_and_a_foreign_run_before_trainin
         paper.main(["--resume", "--out", str(mc)])
     assert sorted(p.name for p in mc.iterdir()) == ["config.json", "summary.json", "worlds.csv"]
     assert (mc / "config.json").read_text() == "kept"
-    with pytest.raises(ConfigError, match=r"learner.seed: expected a value in \[0, 9.22337e\+18\]"):
+    cpus = available_cpus()
+    with pytest.raises(SystemExit, match=f"sim.threads: expected at most the {cpus} CPUs"):
+        paper.main(["--set", f"sim.threads={cpus + 1}", "--out", str(tmp_path / "t")])
+    assert not (tmp_path / "t").exists()
+    with pytest.raises(
+        ConfigError, match=r"learner.seed: expected an integer in \[0, 2\*\*64 - 1\]"
+    ):
         paper.main(["--seed", str(10**23), "--out", str(tmp_path / "s")])
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes(tmp_path):
+    run = tmp_path / "run"  # what train.paper writes before its first checkpoint
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "events.out.tfevents.1.vm.1.0").write_bytes(b"")
+    (run / ".config.json.tmp-1").write_text("")  # a write killed midway
+    paper.refuse_foreign_run(run)  # no exit
+    (run / "worlds.csv").write_text("")
+    with pytest.raises(SystemExit, match="holds worlds.csv and no checkpoints/latest.pt"):
+        paper.refuse_foreign_run(run)
 
 
 def test_threads_beyond_the_machines_cpus_are_an_error():
     class Sim:
-        threads = (os.cpu_count() or 1) + 1
+        threads = available_cpus() + 1
 
     class Cfg:
         sim = Sim
@@ -68,8 +88,8 @@ def test_threads_beyond_the_machines_cpus_are_an_error():
         (["--set", "sim.device=cuda"], "--set sim.device: use --device"),
         (["--duration", "nan"], "--duration: expected a finite number of seconds, got nan"),
         (["--duration", "inf"], "--duration: expected a finite number of seconds, got inf"),
-        (["--seed", str(2**64)], r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"),
-        (["--seed", "-5"], r"--seed: expected an integer in \[0, 2\*\*63 - 1\], got -5"),
+        (["--seed", str(2**64)], r"--seed: expected an integer in \[0, 2\*\*64 - 1\]"),
+        (["--seed", "-5"], r"--seed: expected an integer in \[0, 2\*\*64 - 1\], got -5"),
     ],
 )
 def test_evaluate_checks_its_flags_before_flying(tmp_path, args, match):
@@ -90,10 +110,14 @@ def test_montecarlo_merge_takes_finished_runs_only(tmp_path):
     (run / "config.json").write_text("{}")
     with pytest.raises(SystemExit, match="run/worlds.csv holds no worlds"):
         montecarlo.main(["--merge", str(run)])
+    (run / "worlds.csv").write_text("world,learned/failure\n0,\n")
+    (run / "summary.json").write_text("[]")
+    with pytest.raises(SystemExit, match="run/summary.json is not a run's summary"):
+        montecarlo.main(["--merge", str(run)])
     (run / "summary.json").write_text("{not json")
     with pytest.raises(SystemExit, match="run: worlds.csv or summary.json is not a run's"):
         montecarlo.main(["--merge", str(run)])
-    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"):
+    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*64 - 1\]"):
         montecarlo.main(["--checkpoint", CKPT, "--worlds", "1", "--seed", "-1",
                          "--out", str(tmp_path / "s")])  # fmt: skip
 
@@ -117,7 +141,7 @@ def test_bench_checks_its_flags_before_timing(tmp_path, args, match):
 def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
     with pytest.raises(SystemExit, match="--device potato: not a torch device"):
         lq.main(["--out", str(tmp_path / "lq.json"), "--device", "potato"])
-    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*63 - 1\]"):
+    with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*64 - 1\]"):
         lq.main(["--out", str(tmp_path / "lq.json"), "--seed", "-1"])
     assert not (tmp_path / "lq.json").exists()
 

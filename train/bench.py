@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import torch
 
@@ -195,6 +196,7 @@ def main(argv=None) -> dict:
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
     report = run(cfg)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "x") as fh:  # "x": nor a file made during the timing
         json.dump(report, fh, indent=2)
     print(_format(report))

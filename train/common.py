@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import tempfile
 import time
@@ -156,31 +155,35 @@ def write_evaluation(
 
 def set_threads(cfg) -> None:
     """Torch's CPU threads from ``sim.threads`` (0 keeps torch's default); more threads than
-    this machine has CPUs is an error (each a thread of its own: thousands crash torch)."""
-    n, cpus = cfg.sim.threads, os.cpu_count() or 1
+    this process may run on is an error (each a thread of its own: thousands crash torch)."""
+    from torchcontain.experiments.cluster import available_cpus
+
+    n, cpus = cfg.sim.threads, available_cpus()
     if n > cpus:
-        sys.exit(f"error: sim.threads: expected at most the {cpus} CPUs of this machine, got {n}")
+        sys.exit(f"error: sim.threads: expected at most the {cpus} CPUs this process may run on, "
+                 f"got {n}")  # fmt: skip
     if n:
         torch.set_num_threads(n)
 
 
 def refuse_existing(*paths, flag: str = "--out") -> None:
     """Exit with one line naming the first of ``paths`` (output files) that exists, or whose
-    directory cannot be made or written: the scripts never overwrite an output file and
-    find out before the work, not after."""
+    nearest existing folder takes no files: the scripts never overwrite an output file and
+    find out before the work, not after (the writers make missing folders)."""
     for path in map(Path, paths):
         if path.name in ("", ".", ".."):
             sys.exit(f"error: {flag}: expected a file name, got {str(path)!r}")
         if path.exists():
             sys.exit(f"error: {flag}: {path} exists; choose another name (nothing is overwritten)")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            sys.exit(f"error: {flag}: cannot make the directory {path.parent} ({_reason(exc)})")
+        # Nothing is made here (a folder made now could push a run directory to its -1): the
+        # nearest existing folder must be one that takes files.
+        base = next(p for p in path.absolute().parents if p.exists())
+        if not base.is_dir():
+            sys.exit(f"error: {flag}: {base} is a file, not a directory")
         try:  # as root os.access says yes to /proc: a file made and removed says
-            tempfile.TemporaryFile(dir=path.parent).close()
+            tempfile.TemporaryFile(dir=base).close()
         except OSError as exc:
-            sys.exit(f"error: {flag}: cannot write in {path.parent} ({_reason(exc)})")
+            sys.exit(f"error: {flag}: cannot write in {base} ({_reason(exc)})")
 
 
 def output_run_dir(out, resume: bool = False) -> Path:
@@ -200,14 +203,15 @@ def _reason(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
-#: The largest seed the scripts take: torch's generators hold a signed 64-bit seed.
-SEED_MAX = 2**63 - 1
-
-
 def check_seed(seed: int, flag: str = "--seed") -> None:
-    """Exit with one line unless ``0 <= seed <= SEED_MAX``."""
-    if not 0 <= seed <= SEED_MAX:
-        sys.exit(f"error: {flag}: expected an integer in [0, 2**63 - 1], got {seed}")
+    """Exit with one line unless ``seed`` is a seed (the library's rule,
+    :func:`~torchcontain.workflow.validators.check_seed`)."""
+    from torchcontain.workflow.validators import check_seed as library_check
+
+    try:
+        library_check(flag, seed)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
 
 
 def flight_overrides(args) -> list[str]:

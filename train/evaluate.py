@@ -61,10 +61,10 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    device = resolve_device(args.device) if args.device else "cpu"
-    payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     check_seed(args.seed)
+    device = resolve_device(args.device) if args.device else "cpu"
     overrides = flight_overrides(args) + [f"sim.device={device}"]
+    payload, cfg, policies = load_policy_checkpoint(args.checkpoint, device)
     if args.quiet:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)

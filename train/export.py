@@ -44,6 +44,7 @@ def main(argv=None) -> Path:
     sidecar = out.with_name(out.name + ".signals.json")
     refuse_existing(*((out, sidecar) if args.format == "onnx" else (out,)))
     payload, cfg, policies = load_policy_checkpoint(args.checkpoint, "cpu")
+    out.parent.mkdir(parents=True, exist_ok=True)
     if args.format == "json":
         b_p_hat = estimates_b_p_hat(payload["estimates"])
         obj = policy_json(policies, b_p_hat, to_dict(cfg.control), torchcontain.__version__)

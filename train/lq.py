@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> dict:
         device=torch.device(resolve_device(args.device)),
         systems=tuple(args.systems) if args.systems else None,
     )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "x") as fh:  # "x": nor a file made while learning
         fh.write(json.dumps(report, indent=1))
     for s in report["systems"]:

@@ -140,8 +140,10 @@ def merge(args) -> dict:
         try:
             part = read_csv(d / "worlds.csv")
             infos.append(json.loads((d / "summary.json").read_text()))
-        except (ValueError, KeyError, UnicodeDecodeError) as e:
+        except (ValueError, KeyError, TypeError, AttributeError, OSError) as e:
             sys.exit(f"error: --merge: {d}: worlds.csv or summary.json is not a run's ({e})")
+        if not isinstance(infos[-1], dict):
+            sys.exit(f"error: --merge: {d / 'summary.json'} is not a run's summary")
         if not part or "world" not in part[0]:
             sys.exit(f"error: --merge: {d / 'worlds.csv'} holds no worlds")
         if parts and part[0].keys() != parts[0][0].keys():

@@ -99,8 +99,10 @@ def refuse_foreign_run(out: Path) -> None:
     if not out.is_dir() or (out / "checkpoints" / CheckpointManager.LATEST).exists():
         return  # a new run, a resumable one, or a file in the way (output_run_dir says so)
     early = ("config.json", "checkpoints")
-    foreign = sorted(
-        p.name for p in out.iterdir() if p.name not in early and not p.name.startswith("events.")
+    foreign = sorted(  # hidden names: a killed write's leftover, a .gitkeep
+        p.name
+        for p in out.iterdir()
+        if p.name not in early and not p.name.startswith(("events.", "."))
     )
     if foreign:
         sys.exit(
@@ -114,6 +116,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = config_from_args(args)
     warn_unreached_claims(cfg.sim.duration)
+    set_threads(cfg)  # its check before the run directory
 
     # Run directory: never overwrite a previous run silently.
     out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / cfg.log.name
@@ -140,7 +143,6 @@ def main(argv=None) -> dict:
     save_config(cfg, paths.config)
     print(f"run directory: {run_dir}" + (" (resuming)" if payload else ""))
 
-    set_threads(cfg)
     torch.manual_seed(cfg.learner.seed)
     scenario = scenario_from_config(
         cfg.scenario, dtype=cfg.sim.torch_dtype, device=cfg.sim.device, plant=cfg.plant

@@ -69,15 +69,15 @@ class BenchConfig:
     quick: bool = False
     sections: tuple = ()  # () = all
     notes: list = field(default_factory=list)
-    #: Closed loop: world counts, and the (worlds, dtype) pairs also timed compiled (each
-    #: compiled record compiles its own graph: ~80 s on 2 CPU cores).
+    #: Closed loop: the world counts flown in float64 eager.
     worlds: tuple = (1, 64, 1024, 16384)
-    #: Closed loop beyond every world count in float64 eager: ``(worlds, dtype, mode,
-    #: flown_s)`` records. Compiled, a step skips Radau's checks; in float32 Radau's
-    #: float64-sized tolerances make a step of the start-up ~9x dearer (1 s flown).
-    closed_loop_extra: tuple = ((1, "float64", "compiled", 20.0), (1, "float32", "eager", 1.0))
-    #: Closed loop: world-seconds of flight a record flies, at most the whole flight: 1 to 64
-    #: worlds the whole 20 s, 1024 worlds its first 2 s, 16384 the first 0.125 s (its wall
+    #: Closed loop beyond those: ``(worlds, dtype, mode, flown_s)`` records. In float32 Radau's
+    #: float64-sized tolerances make a step of the start-up ~9x dearer (so 1 s flown). A
+    #: compiled record, e.g. ``(1, "float64", "compiled", 20.0)`` (its step skips Radau's
+    #: checks), is not among them: compiling the step took ~20 min on 2 CPU cores.
+    closed_loop_extra: tuple = ((1, "float32", "eager", 1.0),)
+    #: Closed loop: world-seconds of flight a record flies, at most the whole flight: up to
+    #: 102 worlds the whole 20 s, 1024 worlds its first 2 s, 16384 the first 0.125 s (its wall
     #: time then extrapolated, an upper bound: the start-up's steps are the dearest).
     closed_loop_world_seconds: float = 2048.0
     checkpoint: str = str(Path(__file__).resolve().parents[2] / "checkpoints" / "paper.pt")

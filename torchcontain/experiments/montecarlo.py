@@ -21,9 +21,10 @@ from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.comparison import paired_percentile_difference, worst_first
 from torchcontain.experiments.evaluation import check_team, fly, world_metrics
 from torchcontain.experiments.gains import model_based_gains
-from torchcontain.experiments.randomize import check_seed, draw_worlds
+from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.workflow.metrics import CLAIMS, METRIC_KEYS
+from torchcontain.workflow.validators import check_seed
 
 __all__ = [
     "AUTO_CHUNK_BYTES_PER_PROCESS",
@@ -344,7 +345,7 @@ def monte_carlo(
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
     if isinstance(first, bool) or not isinstance(first, int) or first < 0:
         raise ValueError(f"first: expected an integer >= 0, got {first!r}")
-    check_seed(seed)
+    check_seed("seed", seed)
     check_team(policies, nominal, cfg.learner)
     duration = cfg.sim.duration if duration is None else float(duration)
     kw = dict(dtype=nominal.followers0.dtype, device=nominal.followers0.device)

@@ -23,8 +23,9 @@ from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.noise import bind_worlds
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.topology import GraphBatch, follower_adjacency, pinning_pattern
+from torchcontain.workflow.validators import check_seed
 
-__all__ = ["DRAWN", "check_seed", "draw_worlds", "world_draws"]
+__all__ = ["DRAWN", "draw_worlds", "world_draws"]
 
 #: (name, per-world shape as a function of (n_f, n_l)) in the order the uniforms are used.
 DRAWN = (
@@ -44,13 +45,6 @@ _NEUTRAL = {"mass_scale": 1.0, "inertia_scale": 1.0, "k_omega_scale": 1.0, "arm_
             "k_tau_scale": 1.0, "disturbance_scale": 1.0}  # fmt: skip
 
 
-def check_seed(seed) -> None:
-    """Raise ``ValueError`` unless ``seed`` is an integer >= 0 (a world seed: numpy's
-    ``SeedSequence`` takes non-negative integers only)."""
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
-
-
 def _generator(seed: int, world: int) -> torch.Generator:
     state = np.random.SeedSequence([int(seed), int(world)]).generate_state(2, dtype=np.uint32)
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
@@ -63,7 +57,7 @@ def world_draws(
     float64 tensors, every name of :data:`DRAWN` (neutral where the range is null), and, with
     ``topology = (graph, pinning, mean_degree)`` (:func:`~torchcontain.sim.topology.make_graph`'s
     kinds), each world's ``A`` (W, n_f, n_f) and ``pinning`` (W, n_f, n_l)."""
-    check_seed(seed)
+    check_seed("seed", seed)
     worlds = list(worlds)
     bad = [k for k in worlds if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0]
     if bad:  # numpy's SeedSequence takes non-negative integers only
@@ -118,6 +112,8 @@ def draw_worlds(
         raise ValueError("draw_worlds: scenario is already a batch of worlds")
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
         raise ValueError(f"n_worlds: expected an integer >= 1, got {n_worlds!r}")
+    if isinstance(start, bool) or not isinstance(start, numbers.Integral) or start < 0:
+        raise ValueError(f"start: expected an integer >= 0, got {start!r}")
     n_f, n_l = scenario.n_followers, scenario.n_leaders
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
     topology = None

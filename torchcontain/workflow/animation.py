@@ -55,16 +55,19 @@ class FlightAnimation:
         )
 
 
+#: The most frames an animation draws (slow motion repeats samples; a tiny ``speed`` would
+#: ask for billions, each drawn and held in memory).
+MAX_FRAMES = 100_000
+
+
 def _frames(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
-    """Sample indices of the frames: one every ``speed / fps`` seconds of flight; more frames
-    than the flight has samples is an error (each would repeat a sample; checked before
-    they are counted out, which a tiny ``speed`` would make billions)."""
+    """Sample indices of the frames: one every ``speed / fps`` seconds of flight (at most
+    :data:`MAX_FRAMES`, counted before they are made)."""
     n = math.floor((t[-1] - t[0]) * fps / speed + 1e-9) + 1
-    if n > t.shape[0]:
+    if n > MAX_FRAMES:
         raise AnimationError(
             f"fps / speed: {fps:g} frames/s at {speed:g} s of flight a second make {n} frames, "
-            f"but the flight records {t.shape[0]} samples (a frame shows one): lower fps or "
-            f"raise speed"
+            f"more than {MAX_FRAMES}: lower fps or raise speed"
         )
     times = np.arange(t[0], t[-1] + 1e-9, speed / fps)
     return np.minimum(np.searchsorted(t, times - 1e-9), t.shape[0] - 1)

@@ -48,6 +48,7 @@ from torchcontain.workflow.validators import (
     check_nonnegative,
     check_positive,
     check_range,
+    check_seed,
     check_spd,
 )
 
@@ -467,7 +468,7 @@ class LearnerConfig:
                 f"rebuilt from its rate (D44); the position channel's noise is low-passed "
                 f"instead (data_filter_hz); got True"
             )
-        check_range(prefix + "seed", self.seed, 0, 2**63 - 1)  # torch holds a signed 64-bit seed
+        check_seed(prefix + "seed", self.seed)
 
 
 #: The Radau step's options that :class:`SimConfig` exposes, at the simulator's own defaults

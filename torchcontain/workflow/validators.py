@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
@@ -61,6 +62,21 @@ def _values(name: str, x: Any) -> list[float]:
     raise ConfigTypeError(
         f"{name}: expected a number or a sequence of numbers, got {type(x).__name__} ({_short(x)})"
     )
+
+
+#: The largest seed: torch's generators take seeds in [0, 2**64 - 1].
+SEED_MAX = 2**64 - 1
+
+
+def check_seed(name: str, seed: Any) -> None:
+    """``seed`` an integer in ``[0, SEED_MAX]`` (compared as an integer, never as a float);
+    numpy integers count, ``bool`` does not."""
+    if (
+        isinstance(seed, bool)
+        or not isinstance(seed, numbers.Integral)
+        or not (0 <= seed <= SEED_MAX)
+    ):
+        raise ConfigError(f"{name}: expected an integer in [0, 2**64 - 1], got {_short(seed)}")
 
 
 def check_positive(name: str, x: Any) -> None:
