@@ -10,8 +10,8 @@ new ones to :data:`SECTIONS`):
   observers, reference extraction with limits, exact reference rate) on the paper's team
   built by ``paper_scenario()``, integrated by the checkpoint's integrator (``radau5``) at
   the evaluation step, for 1, 64,
-  1024 and 16384 worlds in float64, one world compiled and in float32, per device: the wall
-  time of a 20 s flight, flown from its start (1 to 64 worlds the whole flight; more worlds
+  1024 and 16384 worlds in float64 and one world in float32, per device: the wall
+  time of a 20 s flight, flown from its start (up to 102 worlds the whole flight; more worlds
   its first seconds, scaled), follower-steps/s and peak resident memory (each record in its
   own process): ``closed_loop``.
 * ``paper_team`` -- kernel-level stand-in, not the paper's controller: a team of the
