@@ -81,3 +81,12 @@ def test_the_closed_loop_flies_the_whole_flight_where_its_world_seconds_allow():
     assert closed_loop_flown_s(cfg, 16384) == 0.125  # 25 steps of 5 ms
     assert closed_loop_flown_s(cfg, 10**7) == 0.05  # never under 10 steps
     assert closed_loop_flown_s(BenchConfig(quick=True), 1) == 0.1
+
+
+def test_an_unknown_section_is_an_error_before_any_timing():
+    from torchcontain.experiments.bench import BenchConfig, run
+
+    with pytest.raises(
+        ValueError, match="^sections: unknown 'bogus'; expected some of closed_loop"
+    ):
+        run(BenchConfig(sections=("vehicles", "bogus")), log=None)  # log=None: nothing may run

@@ -16,7 +16,13 @@ from pathlib import Path
 
 import torch
 
-from torchcontain.experiments.bench import OPT_IN_SECTIONS, SECTIONS, BenchConfig, run
+from torchcontain.experiments.bench import (
+    OPT_IN_SECTIONS,
+    SECTIONS,
+    BenchConfig,
+    check_sections,
+    run,
+)
 from train.common import parse_counts, refuse_existing, resolve_device, run_main
 
 
@@ -188,11 +194,10 @@ def main(argv=None) -> dict:
         cfg.worlds = parse_counts(args.worlds, "--worlds")
     if args.sections is not None:
         cfg.sections = tuple(s.strip() for s in args.sections.split(","))
-        known = [n for n, _ in SECTIONS] + list(OPT_IN_SECTIONS)
-        unknown = [s for s in cfg.sections if s not in known]
-        if unknown:
-            sys.exit(f"error: --sections: unknown {', '.join(map(repr, unknown))}; expected "
-                     f"some of {', '.join(known)}")  # fmt: skip
+        try:
+            check_sections(cfg.sections)
+        except ValueError as exc:
+            sys.exit(f"error: --{exc}")
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
     report = run(cfg)

@@ -842,7 +842,19 @@ OPT_IN_SECTIONS = {
 }
 
 
+def check_sections(sections) -> None:
+    """Raise ``ValueError`` naming any of ``sections`` that is not a section's name."""
+    known = [n for n, _ in SECTIONS] + list(OPT_IN_SECTIONS)
+    unknown = [s for s in sections if s not in known]
+    if unknown:
+        raise ValueError(
+            f"sections: unknown {', '.join(map(repr, unknown))}; expected some of "
+            f"{', '.join(known)}"
+        )
+
+
 def run(cfg: BenchConfig, log=print) -> dict:
+    check_sections(cfg.sections)  # before any timing, not silently skipped
     _allow_recompiles()
     report = {
         "machine": {
