@@ -90,3 +90,17 @@ def test_an_unknown_section_is_an_error_before_any_timing():
         ValueError, match="^sections: unknown 'bogus'; expected some of closed_loop"
     ):
         run(BenchConfig(sections=("vehicles", "bogus")), log=None)  # log=None: nothing may run
+
+
+def test_a_count_beyond_the_memory_is_an_error_before_any_timing():
+    from torchcontain.experiments.bench import BenchConfig, check_memory
+
+    # 1.1e3 bytes a vehicle, 2.6e5 a closed-loop world at least.
+    check_memory(BenchConfig(), 23 * 10**9)  # the defaults fit this project's machine
+    with pytest.raises(ValueError, match=r"^vehicles: 1e\+07 vehicles need ~11 GB in the vehicles"):
+        check_memory(BenchConfig(vehicles=(1, 10**7)), 10**10)
+    with pytest.raises(ValueError, match=r"^worlds: 1e\+05 worlds need ~26 GB in the closed_loop"):
+        check_memory(BenchConfig(worlds=(1, 10**5)), 10**10)
+    # Only the chosen sections count; quick flies the first two world counts only.
+    check_memory(BenchConfig(worlds=(1, 10**5), sections=("vehicles",)), 10**10)
+    check_memory(BenchConfig(worlds=(1, 2, 10**5), quick=True), 10**10)

@@ -251,6 +251,22 @@ def test_auto_chunk_shares_the_worlds_within_the_memory():
         auto_chunk(8, 0, 2001, 4, None)
 
 
+def test_a_run_that_cannot_fit_the_memory_is_refused():
+    from torchcontain.experiments.montecarlo import check_memory, chunk_bytes
+
+    # One paper world of 20 s at 10 ms: 0.45e9 + 1.3e3 * 2001 * 4 = 0.4604e9 bytes.
+    assert chunk_bytes(1, 2001, 4) == pytest.approx(0.4604052e9)
+    check_memory(1024, 2001, 4, 10**9)
+    check_memory(10**12, 10**12, 4, None)  # no memory known: no check
+    with pytest.raises(ValueError, match="one world's flight records 2e\\+05 samples of 4 "
+                                         "followers: ~1.49 GB in its process, more than the 1 GB"):  # fmt: skip
+        check_memory(1, 200_001, 4, 10**9)  # a 2000 s flight
+    check_memory(1, 200_001, 4, 10**9, flights_here=False)  # on a cluster's machines
+    # The rows stay here: 1.3e4 bytes a world, 1e6 worlds 13 GB.
+    with pytest.raises(ValueError, match="the rows of 1e\\+06 worlds need ~13 GB in this process"):
+        check_memory(10**6, 2001, 4, 10**10, flights_here=False)
+
+
 def test_sensitivity_names_the_parameter_that_drives_a_metric():
     rows = []
     for k, (m, d) in enumerate([(0.8, 0.0), (0.9, 3.0), (1.0, 1.0), (1.1, 2.0), (1.2, 0.5)]):

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchcontain.experiments.cluster import available_cpus
+from torchcontain.experiments.cluster import available_cpus, available_memory
 from torchcontain.workflow.config import ConfigError
 from train import bench, common, evaluate, lq, montecarlo, paper
 
@@ -125,11 +125,31 @@ def test_montecarlo_merge_takes_finished_runs_only(tmp_path):
 @pytest.mark.parametrize(
     "args, match",
     [
+        (["--worlds", "1", "--duration", "1e300"], "one world's flight records 1e\\+302 samples"),
+        (["--worlds", str(10**12)], "the rows of 1e\\+12 worlds need ~1.3e\\+07 GB"),
+    ],
+)
+@pytest.mark.skipif(available_memory() is None, reason="the OS does not say its memory")
+def test_montecarlo_refuses_a_run_beyond_the_memory_before_flying(
+    tmp_path, monkeypatch, args, match
+):
+    from torchcontain.experiments import montecarlo as mc
+
+    monkeypatch.setattr(mc, "_fly_chunk", lambda *a, **kw: pytest.fail("flew"))
+    with pytest.raises(SystemExit, match=match):
+        montecarlo.main(["--checkpoint", CKPT, "--out", str(tmp_path / "m"), "--quiet", *args])
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
         (["--worlds", "-1"], "--worlds: expected comma-separated integers >= 1, got '-1'"),
         (["--vehicles", "0"], "--vehicles: expected comma-separated integers >= 1, got '0'"),
         (["--vehicles", "1,abc"], "--vehicles: expected comma-separated integers >= 1"),
         (["--sections", "vehicles,bogus"], "--sections: unknown 'bogus'; expected some of "),
         (["--device", "potato"], "--device potato: not a torch device"),
+        (["--vehicles", str(10**12)], r"--vehicles: 1e\+12 vehicles need ~1.1e\+06 GB"),
     ],
 )
 def test_bench_checks_its_flags_before_timing(tmp_path, args, match):

@@ -20,9 +20,11 @@ from torchcontain.experiments.bench import (
     OPT_IN_SECTIONS,
     SECTIONS,
     BenchConfig,
+    check_memory,
     check_sections,
     run,
 )
+from torchcontain.experiments.cluster import available_memory
 from train.common import parse_counts, refuse_existing, resolve_device, run_main
 
 
@@ -200,6 +202,10 @@ def main(argv=None) -> dict:
             sys.exit(f"error: --{exc}")
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
+    try:
+        check_memory(cfg, available_memory())
+    except ValueError as exc:
+        sys.exit(f"error: --{exc}")
     report = run(cfg)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "x") as fh:  # "x": nor a file made during the timing

@@ -36,6 +36,8 @@ from torchcontain.experiments.montecarlo import (
     AUTO_CHUNK_MAX,
     MONTE_CARLO_RANGES,
     auto_chunk,
+    check_memory,
+    chunk_bytes,
     monte_carlo,
     summarize,
 )
@@ -274,20 +276,29 @@ def main(argv=None) -> dict:
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
+    samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
+    n_f = nominal.n_followers
+    # A Ray cluster's workers hold their chunks on their own machines; a local instance's on
+    # this one, as local processes do. The rows stay in this process either way.
+    here, local = available_memory(), args.ray in (None, "local")
+    try:
+        check_memory(args.worlds, samples, n_f, here, flights_here=local)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     backend, kind = None, "serial"
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
         workers = backend.workers
     if args.chunk == "auto":
-        samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
-        n_f = nominal.n_followers
-        # A Ray cluster's workers hold their chunks on their own machines; a local instance's
-        # on this one, as local processes do.
-        memory = available_memory() if args.ray in (None, "local") else None
-        chunk = auto_chunk(args.worlds, workers, samples, n_f, memory)
+        chunk = auto_chunk(args.worlds, workers, samples, n_f, here if local else None)
     else:
         chunk = int(args.chunk)
     n_chunks = math.ceil(args.worlds / chunk)
+    need = min(workers, n_chunks) * chunk_bytes(min(chunk, args.worlds), samples, n_f)
+    if local and here is not None and need > 0.75 * here:
+        print(f"warning: chunks of {chunk} worlds on {min(workers, n_chunks)} processes need "
+              f"~{need / 1e9:.3g} GB, {need / here:.0%} of the {here / 1e9:.3g} GB available",
+              file=sys.stderr)  # fmt: skip
     if backend is None and workers > 1:
         backend, kind = ProcessBackend(min(workers, n_chunks)), "processes"
     out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / "montecarlo"

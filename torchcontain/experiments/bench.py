@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from torchcontain import paper
+from torchcontain.experiments.cluster import available_memory
 from torchcontain.sim.disturbances import PaperDisturbance
 from torchcontain.sim.dynamics import follower_coefficients, follower_rk4_step
 from torchcontain.sim.params import GRAVITY, QuadrotorParams
@@ -618,12 +619,16 @@ def closed_loop_flown_s(cfg: BenchConfig, worlds: int) -> float:
     return max(10, math.floor(s / FLIGHT_DT + 1e-9)) * FLIGHT_DT
 
 
+def _flown_worlds(cfg: BenchConfig) -> tuple:
+    """The closed-loop section's float64 world counts (quick: the first two)."""
+    return cfg.worlds[:2] if cfg.quick else cfg.worlds
+
+
 def bench_closed_loop(cfg: BenchConfig, report: dict) -> dict:
     """The learned cascade on the paper's team, as users fly it (see :func:`closed_loop_record`):
     float64 eager at every world count, then ``cfg.closed_loop_extra``'s records (quick: eager
     ones only)."""
-    worlds = cfg.worlds[:2] if cfg.quick else cfg.worlds
-    records = [(w, "float64", "eager", closed_loop_flown_s(cfg, w)) for w in worlds]
+    records = [(w, "float64", "eager", closed_loop_flown_s(cfg, w)) for w in _flown_worlds(cfg)]
     for w, dtype, mode, flown_s in cfg.closed_loop_extra:
         if mode in cfg.modes:
             records.append((w, dtype, mode, closed_loop_flown_s(cfg, w) if cfg.quick else flown_s))
@@ -853,8 +858,39 @@ def check_sections(sections) -> None:
         )
 
 
+#: Peak memory [bytes] a vehicle adds to the ``vehicles`` section: peaks of 1.16e9 and 4.31e9
+#: bytes at 1e6 and 4e6 vehicles (``python -m train.bench --sections vehicles --vehicles N
+#: --quick``, ``/usr/bin/time``) make 1.05e3, rounded up.
+VEHICLE_BYTES = 1.1e3
+#: Peak memory [bytes] a world adds to a ``closed_loop`` record at least (the start-up's
+#: Jacobian blocks and Newton systems; a longer flight's recording adds to it): 16384 worlds'
+#: 0.125 s record peaked at 4.64e9 bytes against one world's 0.36e9 (at 7c3fc2b): 2.6e5.
+CLOSED_LOOP_WORLD_BYTES = 2.6e5
+
+
+def check_memory(cfg: BenchConfig, available_bytes: int | None) -> None:
+    """Raise ``ValueError`` where the largest ``vehicles`` or ``worlds`` count of the chosen
+    sections needs more than ``available_bytes`` (None: no check), by :data:`VEHICLE_BYTES`
+    and :data:`CLOSED_LOOP_WORLD_BYTES`."""
+    if available_bytes is None:
+        return
+    chosen = cfg.sections or [n for n, _ in SECTIONS]
+    sizes = [
+        ("vehicles", "vehicles", cfg.vehicles, VEHICLE_BYTES),
+        ("closed_loop", "worlds", _flown_worlds(cfg), CLOSED_LOOP_WORLD_BYTES),
+    ]
+    for section, name, counts, per in sizes:
+        n = max(counts, default=0)
+        if section in chosen and n * per > available_bytes:
+            raise ValueError(
+                f"{name}: {n:.3g} {name} need ~{n * per / 1e9:.3g} GB in the {section} section, "
+                f"more than the {available_bytes / 1e9:.3g} GB available"
+            )
+
+
 def run(cfg: BenchConfig, log=print) -> dict:
     check_sections(cfg.sections)  # before any timing, not silently skipped
+    check_memory(cfg, available_memory())
     _allow_recompiles()
     report = {
         "machine": {

@@ -32,7 +32,10 @@ __all__ = [
     "AUTO_CHUNK_MAX",
     "CASCADES",
     "MonteCarloResult",
+    "ROW_BYTES",
     "auto_chunk",
+    "check_memory",
+    "chunk_bytes",
     "merge_rows",
     "monte_carlo",
     "serial_map",
@@ -255,6 +258,10 @@ AUTO_CHUNK_MAX = 512
 #: (above the two peaks' 0.29e9 intercept: a margin).
 AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER = 1.3e3
 AUTO_CHUNK_BYTES_PER_PROCESS = 0.45e9
+#: Memory [bytes] a flown world's row holds in the run's process until the run ends: 1.25e4
+#: bytes a row of the paper's team (100 columns; 4 worlds' rows copied 50 times under
+#: ``tracemalloc``), rounded up.
+ROW_BYTES = 1.3e4
 
 
 def auto_chunk(
@@ -284,6 +291,40 @@ def auto_chunk(
         room = 0.75 * available_bytes / workers - AUTO_CHUNK_BYTES_PER_PROCESS
         chunk = min(chunk, int(room / per_world))
     return max(1, chunk)
+
+
+def chunk_bytes(chunk: int, samples: int, n_f: int) -> float:
+    """Peak memory [bytes] of a process flying chunks of ``chunk`` worlds of ``n_f`` followers
+    and ``samples`` recorded samples (:data:`AUTO_CHUNK_BYTES_PER_PROCESS`,
+    :data:`AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER`)."""
+    per_world = AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER * samples * n_f
+    return AUTO_CHUNK_BYTES_PER_PROCESS + chunk * per_world
+
+
+def check_memory(
+    n_worlds: int, samples: int, n_f: int, available_bytes: int | None, flights_here: bool = True
+) -> None:
+    """Raise ``ValueError`` where a run of ``n_worlds`` worlds cannot fit ``available_bytes``
+    (None: no check) however it is chunked: the rows it keeps in this process
+    (:data:`ROW_BYTES` a world) or, with ``flights_here`` (not on a remote cluster), one
+    world's flight in a process of its own (:func:`chunk_bytes`)."""
+    if available_bytes is None:
+        return
+    gb = available_bytes / 1e9
+    rows = ROW_BYTES * n_worlds
+    if rows > available_bytes:
+        raise ValueError(
+            f"the rows of {n_worlds:.3g} worlds need ~{rows / 1e9:.3g} GB in this process, more than "
+            f"the {gb:.3g} GB available: fly fewer worlds a run (runs of consecutive first "
+            "worlds merge into one)"
+        )
+    one = chunk_bytes(1, samples, n_f)
+    if flights_here and one > available_bytes:
+        raise ValueError(
+            f"one world's flight records {samples:.3g} samples of {n_f} followers: ~{one / 1e9:.3g} "
+            f"GB in its process, more than the {gb:.3g} GB available: fly a shorter flight or "
+            "record fewer samples (sim.duration, sim.record_every)"
+        )
 
 
 def monte_carlo(
