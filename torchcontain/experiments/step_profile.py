@@ -29,7 +29,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchcontain.experiments import builders
-from torchcontain.experiments.bench import _sync
+from torchcontain.experiments.bench.timing import _sync
 from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
 from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
