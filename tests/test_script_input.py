@@ -166,6 +166,16 @@ def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
     assert not (tmp_path / "lq.json").exists()
 
 
+@pytest.mark.skipif(available_memory() is None, reason="the OS does not say its memory")
+def test_a_flight_beyond_the_memory_is_refused_before_training_or_flying(tmp_path):
+    # 1e300 s at 10 ms: 1e302 samples of 4 followers, beyond any machine.
+    with pytest.raises(SystemExit, match="one world's flight records 1e\\+302 samples of 4"):
+        paper.main(["--set", "sim.duration=1e300", "--out", str(tmp_path / "run")])
+    with pytest.raises(SystemExit, match="one world's flight records 1e\\+302 samples of 4"):
+        evaluate.main(["--checkpoint", CKPT, "--duration", "1e300", "--out", str(tmp_path / "e")])
+    assert not (tmp_path / "run").exists() and not (tmp_path / "e").exists()
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_train_paper_checks_a_configured_device_before_the_run_directory(tmp_path):
     with pytest.raises(SystemExit, match="sim.device cuda: CUDA is not available"):

@@ -281,6 +281,21 @@ def warn_unreached_claims(duration: float) -> None:
               f"{', '.join(late)}; they are NaN and count as not met", file=sys.stderr)  # fmt: skip
 
 
+def check_flight_memory(cfg, worlds: int = 1, flights_here: bool = True) -> None:
+    """Exit with one line where ``worlds`` flights of ``cfg.sim.duration`` cannot fit this
+    machine's available memory however they are chunked (``montecarlo.check_memory``): before
+    any training, writing or flight."""
+    from torchcontain.experiments.cluster import available_memory
+    from torchcontain.experiments.montecarlo import check_memory
+
+    samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
+    n_f = cfg.scenario.team_size()[0]
+    try:
+        check_memory(worlds, samples, n_f, available_memory(), flights_here=flights_here)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
+
+
 def run_main(main, argv=None):
     """Run a script's ``main``; the library's own errors and the scripts' ``sys.exit("error:
     ...")`` become one line ``error: ...`` on stderr and exit status 2 (argparse's status for

@@ -24,6 +24,7 @@ from torchcontain.workflow.config import apply_overrides, save_config
 from torchcontain.workflow.runlog import run_paths
 from train.common import (
     add_common_arguments,
+    check_flight_memory,
     check_seed,
     flight_overrides,
     load_policy_checkpoint,
@@ -69,6 +70,7 @@ def main(argv=None) -> dict:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)
     warn_unreached_claims(cfg.sim.duration)
+    check_flight_memory(cfg)
     set_threads(cfg)
     torch.manual_seed(args.seed)
 

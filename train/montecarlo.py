@@ -36,7 +36,6 @@ from torchcontain.experiments.montecarlo import (
     AUTO_CHUNK_MAX,
     MONTE_CARLO_RANGES,
     auto_chunk,
-    check_memory,
     chunk_bytes,
     monte_carlo,
     summarize,
@@ -47,6 +46,7 @@ from torchcontain.workflow.config import apply_overrides, save_config, saved_con
 from torchcontain.workflow.runlog import RunLogger, progress, run_paths
 from torchcontain.workflow.schema import config_differences, to_dict
 from train.common import (
+    check_flight_memory,
     check_seed,
     flight_overrides,
     load_policy_checkpoint,
@@ -281,10 +281,7 @@ def main(argv=None) -> dict:
     # A Ray cluster's workers hold their chunks on their own machines; a local instance's on
     # this one, as local processes do. The rows stay in this process either way.
     here, local = available_memory(), args.ray in (None, "local")
-    try:
-        check_memory(args.worlds, samples, n_f, here, flights_here=local)
-    except ValueError as e:
-        sys.exit(f"error: {e}")
+    check_flight_memory(cfg, args.worlds, flights_here=local)
     backend, kind = None, "serial"
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"

@@ -32,6 +32,7 @@ from torchcontain.workflow.runlog import RunLogger, run_paths
 from torchcontain.workflow.schema import to_dict
 from train.common import (
     add_common_arguments,
+    check_flight_memory,
     output_run_dir,
     print_summary,
     progress_factory,
@@ -116,6 +117,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = config_from_args(args)
     warn_unreached_claims(cfg.sim.duration)
+    check_flight_memory(cfg)  # the evaluation's flight, before the training
     set_threads(cfg)  # its check before the run directory
 
     # Run directory: never overwrite a previous run silently.
