@@ -93,14 +93,21 @@ def test_an_unknown_section_is_an_error_before_any_timing():
 
 
 def test_a_count_beyond_the_memory_is_an_error_before_any_timing():
-    from torchcontain.experiments.bench import BenchConfig, check_memory
+    from torchcontain.experiments.bench import BenchConfig, check_memory, record_bytes
 
-    # 1.1e3 bytes a vehicle, 2.6e5 a closed-loop world at least.
-    check_memory(BenchConfig(), 23 * 10**9)  # the defaults fit this project's machine
-    with pytest.raises(ValueError, match=r"^vehicles: 1e\+07 vehicles need ~11 GB in the vehicles"):
+    # 0.36e9 bytes a process, 1.1e3 a vehicle; a closed-loop world 1.95e5 and its recording,
+    # 4 followers x 1.3e3 bytes a sample every 10 ms: 16384 worlds fly 0.125 s, 13 samples.
+    need = record_bytes(BenchConfig())
+    assert need["vehicles"] == (65536, pytest.approx(0.36e9 + 65536 * 1.1e3))
+    assert need["closed_loop"] == (16384, pytest.approx(0.36e9 + 16384 * (1.95e5 + 13 * 5.2e3)))
+    check_memory(BenchConfig(), 6 * 10**9)  # the defaults run on a machine of 8 GB
+    with pytest.raises(ValueError, match=r"^worlds: the closed_loop record of 16384 worlds "
+                                         r"needs ~4.66 GB, more than the 4 GB available"):  # fmt: skip
+        check_memory(BenchConfig(), 4 * 10**9)
+    with pytest.raises(ValueError, match=r"^vehicles: the vehicles record of 1e\+07 vehicles"):
         check_memory(BenchConfig(vehicles=(1, 10**7)), 10**10)
-    with pytest.raises(ValueError, match=r"^worlds: 1e\+05 worlds need ~26 GB in the closed_loop"):
-        check_memory(BenchConfig(worlds=(1, 10**5)), 10**10)
-    # Only the chosen sections count; quick flies the first two world counts only.
+    # Only the chosen sections count, quick flies the first two world counts only, and a GPU's
+    # records are not this machine's memory.
     check_memory(BenchConfig(worlds=(1, 10**5), sections=("vehicles",)), 10**10)
     check_memory(BenchConfig(worlds=(1, 2, 10**5), quick=True), 10**10)
+    check_memory(BenchConfig(worlds=(1, 10**5), devices=("cuda",)), 10**10)

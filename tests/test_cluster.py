@@ -167,3 +167,21 @@ def test_without_the_extra_the_backend_says_how_to_install_it(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(ClusterError, match=r"pip install -e '\.\[ray\]'"):
         RayBackend()
+
+
+def test_available_memory_counts_the_cgroups_working_set(tmp_path):
+    from torchcontain.experiments.cluster import available_memory
+
+    (tmp_path / "meminfo").write_text("MemTotal: 100 kB\nMemAvailable: 8000000 kB\n")
+    cg = tmp_path / "cg"
+    cg.mkdir()
+    assert available_memory(tmp_path / "meminfo", cg) == 8_192_000_000  # no cgroup limit read
+    (cg / "memory.max").write_text("max\n")
+    assert available_memory(tmp_path / "meminfo", cg) == 8_192_000_000
+    # A 4 GB limit, 3 GB used of which 2 GB reclaimable page cache: 3 GB available.
+    (cg / "memory.max").write_text("4000000000\n")
+    (cg / "memory.current").write_text("3000000000\n")
+    assert available_memory(tmp_path / "meminfo", cg) == 1_000_000_000  # no memory.stat
+    (cg / "memory.stat").write_text("anon 1000000000\ninactive_file 2000000000\n")
+    assert available_memory(tmp_path / "meminfo", cg) == 3_000_000_000
+    assert available_memory(tmp_path / "none", tmp_path / "none") is None

@@ -261,7 +261,11 @@ def test_a_run_that_cannot_fit_the_memory_is_refused():
     with pytest.raises(ValueError, match="one world's flight records 2e\\+05 samples of 4 "
                                          "followers: ~1.49 GB in its process, more than the 1 GB"):  # fmt: skip
         check_memory(1, 200_001, 4, 10**9)  # a 2000 s flight
-    check_memory(1, 200_001, 4, 10**9, flights_here=False)  # on a cluster's machines
+    check_memory(1, 200_001, 4, 10**9, flights_here=False)  # on a cluster's machines, a GPU
+    # train.evaluate's two cascades fly in one batch: 0.45e9 + 2 * 1.3e3 * 100_001 * 4 bytes.
+    check_memory(1, 100_001, 4, 10**9)
+    with pytest.raises(ValueError, match="^a batch of 2 worlds' flights records 1e\\+05 samples"):
+        check_memory(1, 100_001, 4, 10**9, batch=2)
     # The rows stay here: 1.3e4 bytes a world, 1e6 worlds 13 GB.
     with pytest.raises(ValueError, match="the rows of 1e\\+06 worlds need ~13 GB in this process"):
         check_memory(10**6, 2001, 4, 10**10, flights_here=False)

@@ -149,7 +149,6 @@ def test_montecarlo_refuses_a_run_beyond_the_memory_before_flying(
         (["--vehicles", "1,abc"], "--vehicles: expected comma-separated integers >= 1"),
         (["--sections", "vehicles,bogus"], "--sections: unknown 'bogus'; expected some of "),
         (["--device", "potato"], "--device potato: not a torch device"),
-        (["--vehicles", str(10**12)], r"--vehicles: 1e\+12 vehicles need ~1.1e\+06 GB"),
     ],
 )
 def test_bench_checks_its_flags_before_timing(tmp_path, args, match):
@@ -167,11 +166,48 @@ def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
 
 
 @pytest.mark.skipif(available_memory() is None, reason="the OS does not say its memory")
+def test_a_bench_record_beyond_the_memory_is_refused_before_timing(tmp_path):
+    with pytest.raises(SystemExit, match=r"--vehicles: the vehicles record of 1e\+12 vehicles "
+                                         r"needs ~1.1e\+06 GB"):  # fmt: skip
+        bench.main(["--out", str(tmp_path / "b.json"), "--quick", "--vehicles", str(10**12)])
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_montecarlo_warns_of_chunks_beyond_three_quarters_of_the_memory(
+    tmp_path, monkeypatch, capsys
+):
+    from torchcontain.experiments import cluster
+
+    class Flying(Exception):
+        pass
+
+    def fly(*a, **kw):
+        raise Flying
+
+    # 2 GB: one 20 s world (0.46 GB) fits, two processes of 2 worlds (2 x 0.47 GB) fit three
+    # quarters, two processes of 64 worlds (2 x 1.12 GB) do not.
+    monkeypatch.setattr(cluster, "available_memory", lambda: 2 * 10**9)
+    monkeypatch.setattr(montecarlo, "monte_carlo", fly)
+    args = ["--checkpoint", CKPT, "--worlds", "128", "--workers", "2", "--quiet"]
+    with pytest.raises(Flying):
+        montecarlo.main([*args, "--chunk", "64", "--out", str(tmp_path / "a")])
+    assert ("warning: chunks of 64 worlds on 2 processes need ~2.23 GB, 112% of the 2 GB "
+            "available; fewer --workers or a smaller --chunk") in capsys.readouterr().err  # fmt: skip
+    with pytest.raises(Flying):
+        montecarlo.main([*args, "--chunk", "2", "--out", str(tmp_path / "b")])
+    assert "warning: chunks" not in capsys.readouterr().err
+
+
+@pytest.mark.skipif(available_memory() is None, reason="the OS does not say its memory")
 def test_a_flight_beyond_the_memory_is_refused_before_training_or_flying(tmp_path):
     # 1e300 s at 10 ms: 1e302 samples of 4 followers, beyond any machine.
-    with pytest.raises(SystemExit, match="one world's flight records 1e\\+302 samples of 4"):
+    with pytest.raises(
+        SystemExit, match="a batch of 2 worlds' flights records 1e\\+302 samples of 4"
+    ):
         paper.main(["--set", "sim.duration=1e300", "--out", str(tmp_path / "run")])
-    with pytest.raises(SystemExit, match="one world's flight records 1e\\+302 samples of 4"):
+    with pytest.raises(
+        SystemExit, match="a batch of 2 worlds' flights records 1e\\+302 samples of 4"
+    ):
         evaluate.main(["--checkpoint", CKPT, "--duration", "1e300", "--out", str(tmp_path / "e")])
     assert not (tmp_path / "run").exists() and not (tmp_path / "e").exists()
 

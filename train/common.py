@@ -281,19 +281,22 @@ def warn_unreached_claims(duration: float) -> None:
               f"{', '.join(late)}; they are NaN and count as not met", file=sys.stderr)  # fmt: skip
 
 
-def check_flight_memory(cfg, worlds: int = 1, flights_here: bool = True) -> None:
-    """Exit with one line where ``worlds`` flights of ``cfg.sim.duration`` cannot fit this
-    machine's available memory however they are chunked (``montecarlo.check_memory``): before
-    any training, writing or flight."""
+def check_flight_memory(cfg, worlds: int = 1, batch: int = 1, flights_here: bool = True) -> int:
+    """Exit with one line where ``worlds`` flights of ``cfg.sim.duration``, at least ``batch``
+    of them recorded together, cannot fit this machine's available memory however they are
+    chunked (``montecarlo.check_memory``; flights on a GPU count their rows only): before any
+    training, writing or flight. Returns the samples a flight records."""
     from torchcontain.experiments.cluster import available_memory
     from torchcontain.experiments.montecarlo import check_memory
 
     samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
     n_f = cfg.scenario.team_size()[0]
+    here = flights_here and str(cfg.sim.device).startswith("cpu")
     try:
-        check_memory(worlds, samples, n_f, available_memory(), flights_here=flights_here)
+        check_memory(worlds, samples, n_f, available_memory(), flights_here=here, batch=batch)
     except ValueError as exc:
         sys.exit(f"error: {exc}")
+    return samples
 
 
 def run_main(main, argv=None):

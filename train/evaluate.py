@@ -70,7 +70,7 @@ def main(argv=None) -> dict:
         overrides.append("log.quiet=true")
     cfg = apply_overrides(cfg, overrides)
     warn_unreached_claims(cfg.sim.duration)
-    check_flight_memory(cfg)
+    check_flight_memory(cfg, batch=2)  # both cascades in one batch
     set_threads(cfg)
     torch.manual_seed(args.seed)
 

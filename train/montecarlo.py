@@ -276,12 +276,11 @@ def main(argv=None) -> dict:
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown
-    samples = round(cfg.sim.duration / cfg.sim.sample_dt) + 1
     n_f = nominal.n_followers
     # A Ray cluster's workers hold their chunks on their own machines; a local instance's on
     # this one, as local processes do. The rows stay in this process either way.
     here, local = available_memory(), args.ray in (None, "local")
-    check_flight_memory(cfg, args.worlds, flights_here=local)
+    samples = check_flight_memory(cfg, args.worlds, flights_here=local)
     backend, kind = None, "serial"
     if args.ray is not None:  # connect before anything is written or flown
         backend, kind = RayBackend(None if args.ray == "local" else args.ray), "ray"
@@ -291,11 +290,13 @@ def main(argv=None) -> dict:
     else:
         chunk = int(args.chunk)
     n_chunks = math.ceil(args.worlds / chunk)
-    need = min(workers, n_chunks) * chunk_bytes(min(chunk, args.worlds), samples, n_f)
-    if local and here is not None and need > 0.75 * here:
-        print(f"warning: chunks of {chunk} worlds on {min(workers, n_chunks)} processes need "
-              f"~{need / 1e9:.3g} GB, {need / here:.0%} of the {here / 1e9:.3g} GB available",
-              file=sys.stderr)  # fmt: skip
+    side = min(workers, n_chunks)  # processes flying at once
+    need = side * chunk_bytes(min(chunk, args.worlds), samples, n_f)
+    if local and device.startswith("cpu") and here is not None and need > 0.75 * here:
+        fix = "fewer --workers" if chunk == 1 else "fewer --workers or a smaller --chunk"
+        print(f"warning: chunks of {chunk} worlds on {side} process{'es' if side > 1 else ''} "
+              f"need ~{need / 1e9:.3g} GB, {need / here:.0%} of the {here / 1e9:.3g} GB "
+              f"available; {fix} would leave the machine room", file=sys.stderr)  # fmt: skip
     if backend is None and workers > 1:
         backend, kind = ProcessBackend(min(workers, n_chunks)), "processes"
     out = Path(args.out) if args.out is not None else Path(cfg.log.run_dir) / "montecarlo"

@@ -117,7 +117,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = config_from_args(args)
     warn_unreached_claims(cfg.sim.duration)
-    check_flight_memory(cfg)  # the evaluation's flight, before the training
+    check_flight_memory(cfg, batch=2)  # the evaluation's two flights, before the training
     set_threads(cfg)  # its check before the run directory
 
     # Run directory: never overwrite a previous run silently.

@@ -19,6 +19,7 @@ the same worlds as in a single process, so the merged rows are the same.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import queue
@@ -58,21 +59,27 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def available_memory() -> int | None:
+def available_memory(meminfo="/proc/meminfo", cgroup="/sys/fs/cgroup") -> int | None:
     """Bytes of memory available to new work on this machine: Linux's ``MemAvailable``, less
     where this process's cgroup (a container, a batch job) allows less (cgroup v2's
-    ``memory.max - memory.current``); None where the OS says neither."""
+    ``memory.max`` less its working set, ``memory.current`` without the reclaimable page cache,
+    ``inactive_file`` of ``memory.stat``, as container tools count it); None where the OS says
+    neither. ``meminfo`` and ``cgroup``: where they are read (a test's files)."""
     found = []
     try:
-        with open("/proc/meminfo") as f:
+        with open(meminfo) as f:
             found += [int(ln.split()[1]) * 1024 for ln in f if ln.startswith("MemAvailable:")]
     except (OSError, ValueError, IndexError):
         pass
     try:
-        cg = Path("/sys/fs/cgroup")
+        cg = Path(cgroup)
         limit = (cg / "memory.max").read_text().strip()
         if limit != "max":
-            found.append(int(limit) - int((cg / "memory.current").read_text()))
+            used = int((cg / "memory.current").read_text())
+            with contextlib.suppress(OSError, ValueError):  # older kernels: no memory.stat
+                stat = dict(ln.split() for ln in (cg / "memory.stat").read_text().splitlines())
+                used -= min(used, int(stat.get("inactive_file", 0)))
+            found.append(int(limit) - used)
     except (OSError, ValueError):
         pass
     return min(found) if found else None

@@ -302,27 +302,35 @@ def chunk_bytes(chunk: int, samples: int, n_f: int) -> float:
 
 
 def check_memory(
-    n_worlds: int, samples: int, n_f: int, available_bytes: int | None, flights_here: bool = True
+    n_worlds: int,
+    samples: int,
+    n_f: int,
+    available_bytes: int | None,
+    flights_here: bool = True,
+    batch: int = 1,
 ) -> None:
     """Raise ``ValueError`` where a run of ``n_worlds`` worlds cannot fit ``available_bytes``
     (None: no check) however it is chunked: the rows it keeps in this process
-    (:data:`ROW_BYTES` a world) or, with ``flights_here`` (not on a remote cluster), one
-    world's flight in a process of its own (:func:`chunk_bytes`)."""
+    (:data:`ROW_BYTES` a world) or, with ``flights_here`` (on this machine's CPU: not on a
+    remote cluster, nor on a GPU), the smallest batch it flies, ``batch`` worlds whose
+    recordings are held together (``train.evaluate``'s two cascades: 2), in a process of its
+    own (:func:`chunk_bytes`)."""
     if available_bytes is None:
         return
     gb = available_bytes / 1e9
     rows = ROW_BYTES * n_worlds
     if rows > available_bytes:
         raise ValueError(
-            f"the rows of {n_worlds:.3g} worlds need ~{rows / 1e9:.3g} GB in this process, more than "
-            f"the {gb:.3g} GB available: fly fewer worlds a run (runs of consecutive first "
+            f"the rows of {n_worlds:.3g} worlds need ~{rows / 1e9:.3g} GB in this process, more "
+            f"than the {gb:.3g} GB available: fly fewer worlds a run (runs of consecutive first "
             "worlds merge into one)"
         )
-    one = chunk_bytes(1, samples, n_f)
-    if flights_here and one > available_bytes:
+    least = chunk_bytes(batch, samples, n_f)
+    if flights_here and least > available_bytes:
+        what = "one world's flight" if batch == 1 else f"a batch of {batch} worlds' flights"
         raise ValueError(
-            f"one world's flight records {samples:.3g} samples of {n_f} followers: ~{one / 1e9:.3g} "
-            f"GB in its process, more than the {gb:.3g} GB available: fly a shorter flight or "
+            f"{what} records {samples:.3g} samples of {n_f} followers: ~{least / 1e9:.3g} GB "
+            f"in its process, more than the {gb:.3g} GB available: fly a shorter flight or "
             "record fewer samples (sim.duration, sim.record_every)"
         )
 

@@ -83,6 +83,7 @@ __all__ = [
     "FLIGHT_S",
     "OPT_IN_SECTIONS",
     "SECTIONS",
+    "PROCESS_BYTES",
     "VEHICLE_BYTES",
     "BenchConfig",
     "CascadePD",
@@ -93,6 +94,7 @@ __all__ = [
     "closed_loop_record",
     "paper_team",
     "ratios",
+    "record_bytes",
     "run",
 ]
 
@@ -129,33 +131,55 @@ def check_sections(sections) -> None:
         )
 
 
-#: Peak memory [bytes] a vehicle adds to the ``vehicles`` section: peaks of 1.16e9 and 4.31e9
-#: bytes at 1e6 and 4e6 vehicles (``python -m train.bench --sections vehicles --vehicles N
-#: --quick``, ``/usr/bin/time``) make 1.05e3, rounded up.
+#: Peak memory [bytes] of a benchmark process before its batch, and what a vehicle adds to the
+#: ``vehicles`` section: peaks of 0.33e9, 1.16e9 and 4.31e9 bytes at 1, 1e6 and 4e6 vehicles
+#: (``python -m train.bench --sections vehicles --vehicles N --quick``, ``/usr/bin/time``)
+#: make 1.05e3 bytes a vehicle, rounded up.
+PROCESS_BYTES = 0.36e9
 VEHICLE_BYTES = 1.1e3
-#: Peak memory [bytes] a world adds to a ``closed_loop`` record at least (the start-up's
-#: Jacobian blocks and Newton systems; a longer flight's recording adds to it): 16384 worlds'
-#: 0.125 s record peaked at 4.64e9 bytes against one world's 0.36e9 (at 7c3fc2b): 2.6e5.
-CLOSED_LOOP_WORLD_BYTES = 2.6e5
+#: Peak memory [bytes] a world adds to a ``closed_loop`` record besides its recording (the
+#: start-up's Jacobian blocks and Newton systems): 16384 worlds' 0.125 s record peaked at
+#: 4.64e9 bytes (at 7c3fc2b), less :data:`PROCESS_BYTES` and the recording's 13 samples of 4
+#: followers at ``montecarlo.AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER``: 1.94e5, rounded up.
+#: (Against the records' other peaks, 0.91e9 for 64 worlds of 20 s and 1.39e9 for 1024 of 2 s,
+#: the estimate is 14 % and 17 % high.)
+CLOSED_LOOP_WORLD_BYTES = 1.95e5
+
+
+def record_bytes(cfg: BenchConfig) -> dict[str, tuple[int, float]]:
+    """``{section: (count, bytes)}``: the largest ``vehicles`` and closed-loop ``worlds``
+    records of ``cfg`` and their estimated peak memory [bytes] (the closed loop's for the paper
+    team's 4 followers, recorded every 10 ms)."""
+    from torchcontain.experiments.montecarlo import AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER
+
+    out = {}
+    if cfg.vehicles:
+        n = max(cfg.vehicles)
+        out["vehicles"] = (n, PROCESS_BYTES + n * VEHICLE_BYTES)
+    for w in _flown_worlds(cfg):
+        samples = round(closed_loop_flown_s(cfg, w) / 0.01) + 1
+        per = CLOSED_LOOP_WORLD_BYTES + 4 * samples * AUTO_CHUNK_BYTES_PER_SAMPLE_AND_FOLLOWER
+        b = PROCESS_BYTES + w * per
+        if b > out.get("closed_loop", (0, 0.0))[1]:
+            out["closed_loop"] = (w, b)
+    return out
 
 
 def check_memory(cfg: BenchConfig, available_bytes: int | None) -> None:
-    """Raise ``ValueError`` where the largest ``vehicles`` or ``worlds`` count of the chosen
-    sections needs more than ``available_bytes`` (None: no check), by :data:`VEHICLE_BYTES`
-    and :data:`CLOSED_LOOP_WORLD_BYTES`."""
-    if available_bytes is None:
+    """Raise ``ValueError`` where a record of the chosen sections on the CPU
+    (:func:`record_bytes`) needs more than ``available_bytes`` (None: no check; records on a
+    GPU are not checked)."""
+    if available_bytes is None or "cpu" not in cfg.devices:
         return
     chosen = cfg.sections or [n for n, _ in SECTIONS]
-    sizes = [
-        ("vehicles", "vehicles", cfg.vehicles, VEHICLE_BYTES),
-        ("closed_loop", "worlds", _flown_worlds(cfg), CLOSED_LOOP_WORLD_BYTES),
-    ]
-    for section, name, counts, per in sizes:
-        n = max(counts, default=0)
-        if section in chosen and n * per > available_bytes:
+    names = {"vehicles": "vehicles", "closed_loop": "worlds"}
+    for section, (n, need) in record_bytes(cfg).items():
+        if section in chosen and need > available_bytes:
+            count = f"{n}" if n < 1e6 else f"{n:.3g}"
             raise ValueError(
-                f"{name}: {n:.3g} {name} need ~{n * per / 1e9:.3g} GB in the {section} section, "
-                f"more than the {available_bytes / 1e9:.3g} GB available"
+                f"{names[section]}: the {section} record of {count} {names[section]} needs "
+                f"~{need / 1e9:.3g} GB, more than the {available_bytes / 1e9:.3g} GB available: "
+                f"set fewer {names[section]}, or leave the section out"
             )
 
 
