@@ -1,7 +1,9 @@
 """The concrete configurations of this project: :class:`ExperimentConfig` gathers
-:class:`ScenarioConfig` (with :class:`VehicleConfig`), :class:`SimConfig`,
-:class:`ControlConfig`, :class:`LearnerConfig` (one :class:`ChannelLearnerConfig` per learned
-channel) and :class:`LogConfig`.
+:class:`ScenarioConfig` (with :class:`VehicleConfig` and :class:`RangesConfig`),
+:class:`PlantConfig`, :class:`SimConfig`, :class:`ControlConfig`, :class:`LearnerConfig` (one
+:class:`ChannelLearnerConfig` per learned channel) and :class:`LogConfig`: the world's in
+:mod:`.scenario`, the others in :mod:`.sim`, :mod:`.control` and :mod:`.learner`,
+``LogConfig`` and ``ExperimentConfig`` here.
 
 Defaults are the paper's numbers where the paper gives them (:mod:`torchcontain.paper`) and
 documented choices elsewhere (``docs/paper-deviations.md``); the controller's defaults come

@@ -17,7 +17,7 @@ from torchcontain.workflow.validators import (
 )
 
 #: The Radau step's options that :class:`SimConfig` exposes, at the simulator's own defaults
-#: (one source: the simulator's signature).
+#: (one source: ``TeamDynamics.__init__``'s signature).
 _STEP_DEFAULTS = {
     name: p.default
     for name, p in inspect.signature(TeamDynamics.__init__).parameters.items()
