@@ -285,6 +285,18 @@ def test_sensitivity_names_the_parameter_that_drives_a_metric():
     assert math.isnan(s["position_error_max_m_after_7s"]["leader_velocity"])  # not varied
 
 
+def test_sensitivity_measures_a_phase_shift_on_the_circle():
+    # A shift of 2 pi - 0.1 rad is 0.1 rad from the nominal phase: a metric that grows with
+    # the circular distance correlates 1 with it (read as |x|, 0.046 with these shifts).
+    shifts = [0.1, 2 * math.pi - 0.2, 0.3, 2 * math.pi - 0.4, math.pi]
+    rows = []
+    for k, x in enumerate(shifts):
+        dist = abs(math.remainder(x, 2 * math.pi))
+        rows.append(_row(k, 0.1 + dist, 0.05, 0.0) | {"disturbance_phase[0]": x})
+    s = summarize(rows)["sensitivity"]["position_error_max_m_after_7s"]
+    assert s["disturbance_phase"] == pytest.approx(1.0, abs=1e-12)
+
+
 class _Asked(Exception):
     """Raised by a stand-in for the chunk flight once it has seen what a test asks."""
 

@@ -48,6 +48,7 @@ CASCADES = ("learned", "model_based")
 #: disturbance x[0, 3] with random phases), laid over a checkpoint's config.
 MONTE_CARLO_RANGES = Path(__file__).resolve().parents[2] / "configs" / "montecarlo.yaml"
 _VEHICLE_SCALES = ("mass_scale", "inertia_scale", "k_omega_scale", "arm_scale", "k_tau_scale")
+_PHASES = ("disturbance_phase",)
 
 
 def wilson_interval(passed: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -89,9 +90,10 @@ def _failure(traj: dict, metrics: dict) -> str:
 
 def _sensitivity(rows: list[dict]) -> dict:
     """Pearson correlation, over the worlds, of each learned claim metric with each drawn
-    parameter's largest deviation from nominal (``max |x - 1|`` for a vehicle scale, ``max |x|``
-    otherwise, e.g. the disturbance's amplitude scale; NaN where the parameter is not varied;
-    failed flights left out)."""
+    parameter's largest deviation from nominal (``max |x - 1|`` for a vehicle scale, the angle
+    to the nominal phase on the circle for a phase shift [rad], so 2 pi - 0.1 lies 0.1 away;
+    ``max |x|`` otherwise, e.g. the disturbance's amplitude scale; NaN where the parameter is
+    not varied; failed flights left out)."""
     draws: dict[str, list[str]] = {}
     for key in rows[0] if rows else ():
         if "/" not in key and key != "world":
@@ -102,7 +104,10 @@ def _sensitivity(rows: list[dict]) -> dict:
         part = {}
         for name, cols in draws.items():
             neutral = 1.0 if name in _VEHICLE_SCALES else 0.0
-            x = np.array([max(abs(float(r[c]) - neutral) for c in cols) for r in rows])
+            x = np.array([[float(r[c]) - neutral for c in cols] for r in rows])
+            if name in _PHASES:
+                x = np.angle(np.exp(1j * x))  # wrapped to [-pi, pi]
+            x = np.abs(x).max(axis=1)
             ok = np.isfinite(y)
             valid = ok.sum() > 2 and np.ptp(x[ok]) > 0 and np.ptp(y[ok]) > 0
             part[name] = float(np.corrcoef(x[ok], y[ok])[0, 1]) if valid else math.nan
