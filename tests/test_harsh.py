@@ -10,6 +10,7 @@ preset excites the hover experiment 1000 times more weakly.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 
@@ -194,6 +195,35 @@ def test_low_passed_position_data_keep_the_channel_equation():
     assert filtered < 1.1e-5
     assert _channel_misses(*raw, A, B, D, h).max() < 1.3e-5
     assert (d.Z[:, 0, 0] - raw[0][:, 0, 0]).abs().max() > 0.1  # episode 0's first sample
+
+
+@pytest.mark.slow
+def test_the_learner_reads_the_measured_states_not_the_true_ones():
+    # D36: the learner gets what the controller measured (the ``measured`` signal), as a
+    # flight log would hold it. Under the preset's 1e-3 rad angle noise the measured attitude
+    # differs from the true one; with every true follower state replaced by NaN after the
+    # flight, the position channel's signals and the thrust-gain estimate are unchanged bit
+    # for bit. Measured (seed 0): the attitude's noise 1.0e-3 rad (RMS) in the position data;
+    # under the hover experiment's noise b_p is estimated 1.0e-6 (relative) from the true one
+    # (the noise biases the regressor's cos(phi) cos(theta) by about -sigma^2 = -1e-6; the
+    # true states gave 3.6e-13).
+    noisy = "plant.attitude_noise_std=0.001"
+    cfg, sc, _, traj = _position_data(noisy)
+    noise = traj.signals["measured"][..., 6:9] - traj.followers[..., 6:9]
+    assert 5e-4 < float(noise.pow(2).mean().sqrt()) < 2e-3
+    blind = dataclasses.replace(traj, followers=torch.full_like(traj.followers, float("nan")))
+    for seen, blind_seen in zip(position_signals(traj), position_signals(blind), strict=True):
+        assert torch.equal(seen, blind_seen)
+    cfg_a, _, _, hover = _attitude_data(plant=NOISY)
+    b_hat, _ = tr.estimate_thrust_gain(hover, cfg_a.learner.attitude.delta_T)
+    blind_hover = dataclasses.replace(
+        hover, followers=torch.full_like(hover.followers, float("nan"))
+    )
+    assert torch.equal(
+        b_hat, tr.estimate_thrust_gain(blind_hover, cfg_a.learner.attitude.delta_T)[0]
+    )
+    b_true = torch.as_tensor(sc.params.b_p, dtype=b_hat.dtype).expand_as(b_hat)
+    assert float(((b_hat - b_true) / b_true).abs().max()) < 1e-5
 
 
 def _fly_lossy(*overrides, duration=2.1):

@@ -225,7 +225,8 @@ class CascadeController(nn.Module):
     uses_accelerometer : bool
         True for ``attitude_reference="exact"``.
 
-    Signals (all ``(W, n_f, k)``): ``r``, ``r_dot``, ``r_ddot``, ``u_p`` (after limits),
+    Signals (all ``(W, n_f, k)``): ``measured`` (12: the vehicle state ``p, p_dot, Theta,
+    Theta_dot`` as the controller received it, with the sensors' noise and delay), ``r``, ``r_dot``, ``r_ddot``, ``u_p`` (after limits),
     ``u_p_raw``, ``u_ff``, ``nu`` (policy + exploration, before limits), ``u_z`` (1),
     ``theta_ref`` and ``theta_ref_dot`` (tracked by the attitude loop), ``theta_ref_raw``
     (``Theta_r`` of eq. (20)), ``delta_p`` (6 or 9), ``delta_theta`` (6 or 9), ``u_theta``,
@@ -572,6 +573,7 @@ class CascadeController(nn.Module):
             u_th = u_th + self.exploration_attitude(t)
         u = torch.cat((u_z, u_th), dim=-1)
         signals = {
+            "measured": x,
             "r": r,
             "r_dot": r_dot,
             "r_ddot": r_ddot,
@@ -616,7 +618,8 @@ class HoverAttitudeController(nn.Module):
         Integral action (D38): ``delta_Theta = [Theta - Theta_ref; Theta_dot; eta]`` with
         ``eta = int (Theta - Theta_ref) dt`` as 3 controller states (``n_states = 3``; else 0).
 
-    Signals: ``delta_theta`` (6 or 9), ``u_theta`` (3), ``theta_ref`` (3), ``u_z`` (1).
+    Signals: ``measured`` (12: the vehicle state as the controller received it),
+    ``delta_theta`` (6 or 9), ``u_theta`` (3), ``theta_ref`` (3), ``u_z`` (1).
     """
 
     def __init__(
@@ -695,5 +698,11 @@ class HoverAttitudeController(nn.Module):
         return (
             u,
             ctrl_dot,
-            {"delta_theta": delta_th, "u_theta": u_th, "theta_ref": th_ref, "u_z": u_z},
+            {
+                "measured": x,
+                "delta_theta": delta_th,
+                "u_theta": u_th,
+                "theta_ref": th_ref,
+                "u_z": u_z,
+            },
         )

@@ -6,8 +6,10 @@
    channel's behaviour policy and a behaviour position policy plus exploration on ``u_p``
    and on the disturbance force (D7).
 
-Model-free (D1): what is recorded are states, the commands as applied and the exogenous
-disturbance as the environment applies it (force [N], torque [N m]). The one number the
+Model-free (D1): what is recorded are the states as the controller measured them (the
+``measured`` signal: with the sensors' noise and delay, D36), the commands as applied and the
+exogenous disturbance as the environment applies it (force [N], torque [N m]); the true
+states (``Trajectory.followers``) are the world's and are not read here. The one number the
 cascade needs, ``b_p``, is estimated from the hover experiment (:func:`estimate_thrust_gain`).
 """
 
@@ -43,6 +45,18 @@ def _explorations(scenario: Scenario, cfg: ChannelLearnerConfig, generator: torc
     return e_u, e_d
 
 
+def measured_states(traj: Trajectory) -> torch.Tensor:
+    """The followers' states as their controllers received them, ``(T, W, n_f, 12)``: the
+    recorded ``measured`` signal (D36), which the learner reads instead of the true states."""
+    if "measured" not in traj.signals:
+        raise ValueError(
+            "the learner reads the controller's measured states (the 'measured' signal of "
+            "CascadeController and HoverAttitudeController), and this flight did not record "
+            f"them; it recorded {sorted(traj.signals)}"
+        )
+    return traj.signals["measured"]
+
+
 def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor, dict]:
     """Estimate ``b_p = k_omega / m`` of every follower from a recorded flight.
 
@@ -51,8 +65,8 @@ def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor
 
         v(t + dT) - v(t) + g e3 dT = b_p int u_z R(Theta) e3 dtau + (1 / m) int d_p dtau
 
-    with ``u_z`` the collective command as applied, ``Theta`` the measured attitude and
-    ``d_p`` the recorded disturbance force. Least squares over all intervals, axes and worlds
+    with ``u_z`` the collective command as applied, ``v`` and ``Theta`` as measured
+    (:func:`measured_states`) and ``d_p`` the recorded disturbance force. Least squares over all intervals, axes and worlds
     gives ``b_p`` (and ``1 / m`` where the force was excited). Only recorded signals and the
     kinematics ``R(Theta) e3`` enter; no acceleration is needed.
 
@@ -62,7 +76,8 @@ def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor
     report : dict
         ``inv_m_hat`` (list, NaN where ``d_p`` was not excited), ``residual_rms`` [m/s].
     """
-    v, th = traj.followers[..., 3:6], traj.followers[..., 6:9]  # (T, W, n_f, 3)
+    x = measured_states(traj)
+    v, th = x[..., 3:6], x[..., 6:9]  # (T, W, n_f, 3)
     dt = float(traj.t[1] - traj.t[0])
     n_per = round(delta_T / dt)
     n_int = (len(traj) - 1) // n_per
@@ -194,13 +209,13 @@ def achieved_virtual_input(traj: Trajectory) -> torch.Tensor:
     """``nu_a = u_z R(Theta) e3 - u_ff`` (T, W, n_f, 3): the position channel's input as applied.
 
     ``u_z`` is the collective command after the rotor limits and ``Theta`` the measured
-    attitude, so ``nu_a`` includes the attitude loop's tracking error and every limit: the
-    recorded intervals then satisfy ``delta_p_dot = A delta_p + B nu_a + D d_p`` exactly
-    (for ``b_p_hat = b_p``), whatever the attitude loop does.
+    attitude (:func:`measured_states`), so ``nu_a`` includes the attitude loop's tracking
+    error and every limit: the recorded intervals then satisfy
+    ``delta_p_dot = A delta_p + B nu_a + D d_p`` exactly (for ``b_p_hat = b_p``), whatever the
+    attitude loop does, up to the attitude sensor's noise in ``R(Theta)`` (D36).
     """
-    return (
-        traj.u_applied[..., :1] * thrust_direction(traj.followers[..., 6:9]) - traj.signals["u_ff"]
-    )
+    th = measured_states(traj)[..., 6:9]
+    return traj.u_applied[..., :1] * thrust_direction(th) - traj.signals["u_ff"]
 
 
 def position_signals(traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
