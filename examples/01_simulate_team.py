@@ -15,6 +15,17 @@ import torch
 from torchcontain import TeamSimulator, paper_scenario
 from torchcontain.sim import GRAVITY, hull_distance
 from torchcontain.sim.observer import observer_error
+from torchcontain.workflow.validators import check_multiple
+
+
+def check_duration(ap, duration: float, dt: float) -> None:
+    """One line, not a traceback, for a flight time that is not a whole number of steps."""
+    if not 0 < duration < float("inf"):
+        ap.error(f"--duration: expected a finite number > 0 [s], got {duration}")
+    try:
+        check_multiple("--duration", duration, dt, "the simulator step dt [s]")
+    except ValueError as exc:
+        ap.error(str(exc))
 
 
 class HoverPD:
@@ -39,6 +50,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=5.0, help="flight time [s]")
     args = ap.parse_args(argv)
+    dt = 1e-3  # [s], RK4
+    check_duration(ap, args.duration, dt)
 
     sc = paper_scenario()
     sim = TeamSimulator(
@@ -48,7 +61,7 @@ def main(argv=None):
         disturbance=None,
         observer_gain=sc.observer_gain,
         integrator="rk4",
-        dt=1e-3,
+        dt=dt,
     )
     state0 = sim.initial_state(sc.leaders0, sc.followers0, sc.observers0)
     z_ref = sc.followers0[:, 2] + 1.0

@@ -10,6 +10,7 @@ from torchcontain import load_trained, paper_scenario
 from torchcontain.experiments import fly
 from torchcontain.workflow.checkpoint import CheckpointError
 from torchcontain.workflow.metrics import position_errors
+from torchcontain.workflow.validators import check_multiple
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "paper.pt"
 
@@ -27,6 +28,12 @@ def main(argv=None):
     try:
         cfg, policies, b_p_hat, _ = load_trained(args.checkpoint)
     except CheckpointError as exc:  # a missing or broken file: one line, not a traceback
+        ap.error(str(exc))
+    if not 0 < args.duration < float("inf"):
+        ap.error(f"--duration: expected a finite number > 0 [s], got {args.duration}")
+    try:  # a flight is a whole number of the checkpoint's steps
+        check_multiple("--duration", args.duration, cfg.sim.dt, "the checkpoint's step sim.dt [s]")
+    except ValueError as exc:
         ap.error(str(exc))
     traj = fly(
         paper_scenario(),

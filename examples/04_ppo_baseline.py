@@ -28,6 +28,9 @@ from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 
 import torchcontain.envs  # noqa: F401  (registers torchcontain/Containment-v0)
+from torchcontain import load_trained
+from torchcontain.workflow.checkpoint import CheckpointError
+from torchcontain.workflow.runlog import make_run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,7 +68,7 @@ class Args:
     checkpoint: str = str(ROOT / "checkpoints" / "paper.pt")
     """released policy whose learned attitude loop flies inside"""
     log_dir: str = "runs/ppo"
-    """TensorBoard directory"""
+    """TensorBoard directory; where it exists, a new one beside it (runs/ppo-1, ...)"""
 
 
 def layer(n_in: int, n_out: int, std: float = 2**0.5) -> nn.Linear:
@@ -109,14 +112,32 @@ def main(argv=None) -> dict:
     for f in dataclasses.fields(Args):
         p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     args = Args(**vars(p.parse_args(argv)))
-    counts = ("total_steps", "num_envs", "num_steps", "update_epochs", "num_minibatches")
+    counts = ("total_steps", "num_envs", "num_steps", "update_epochs", "num_minibatches", "hidden")
     for name in counts:  # a count below 1 would fail deep in the env or the update loop
         if getattr(args, name) < 1:
             p.error(
                 f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}"
             )
+    batch = args.num_envs * args.num_steps
+    if args.total_steps < batch:  # fewer steps than one batch would train nothing
+        p.error(
+            f"--total-steps: expected at least one batch, --num-envs x --num-steps = {batch}, "
+            f"got {args.total_steps}"
+        )
+    if not 0 < args.learning_rate < float("inf"):
+        p.error(f"--learning-rate: expected a finite number > 0, got {args.learning_rate}")
+    if not 0.02 <= args.episode_s < float("inf"):  # the env's control period is 20 ms
+        p.error(f"--episode-s: expected at least one 20 ms control period, got {args.episode_s}")
+    if not 0 <= args.seed < 2**32:  # gymnasium's seeds
+        p.error(f"--seed: expected an integer in [0, 2**32), got {args.seed}")
+    try:  # a missing or broken checkpoint: one line, not a traceback
+        load_trained(args.checkpoint)
+    except CheckpointError as exc:
+        p.error(str(exc))
+    # A new directory beside an existing one (runs/ppo-1, ...), as train.paper makes its runs.
+    log_dir = make_run_dir(Path(args.log_dir).parent, Path(args.log_dir).name)
     torch.manual_seed(args.seed)
-    writer = SummaryWriter(args.log_dir)
+    writer = SummaryWriter(log_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -206,6 +227,7 @@ def main(argv=None) -> dict:
     writer.close()
     half = len(returns) // 2
     out = {
+        "log_dir": str(log_dir),
         "steps": step,
         "episodes": len(returns),
         "wall_s": time.perf_counter() - t0,

@@ -50,11 +50,12 @@ def test_ppo_baseline_runs_on_the_gymnasium_env(tmp_path):
     out = _run(
         "04_ppo_baseline",
         ["--total-steps", "128", "--num-envs", "2", "--num-steps", "32", "--episode-s", "0.4",
-         "--log-dir", str(tmp_path)],
+         "--log-dir", str(tmp_path / "ppo")],
     )  # fmt: skip
     assert out["steps"] == 128 and out["episodes"] == 6
     assert np.isfinite(out["return_first_half"]) and np.isfinite(out["return_second_half"])
-    assert list(tmp_path.glob("events.out.tfevents.*"))
+    assert out["log_dir"] == str(tmp_path / "ppo")
+    assert list((tmp_path / "ppo").glob("events.out.tfevents.*"))
 
 
 def test_the_examples_refuse_bad_arguments_in_one_line(capsys):
@@ -64,8 +65,27 @@ def test_the_examples_refuse_bad_arguments_in_one_line(capsys):
         stop.value.code == 2 and "'/nonexistent/paper.pt' does not exist" in capsys.readouterr().err
     )
     pytest.importorskip("gymnasium")
-    with pytest.raises(SystemExit) as stop:
-        _run("04_ppo_baseline", ["--num-envs", "0"])
-    assert stop.value.code == 2 and "--num-envs: expected an integer >= 1, got 0" in (
-        capsys.readouterr().err
-    )
+    for argv, message in [
+        (["--num-envs", "0"], "--num-envs: expected an integer >= 1, got 0"),
+        (["--hidden", "0"], "--hidden: expected an integer >= 1, got 0"),
+        (["--total-steps", "100"], "--total-steps: expected at least one batch, --num-envs x "
+         "--num-steps = 512, got 100"),
+        (["--learning-rate", "-1"], "--learning-rate: expected a finite number > 0, got -1.0"),
+        (["--episode-s", "0"], "--episode-s: expected at least one 20 ms control period, got 0.0"),
+        (["--seed", "-1"], "--seed: expected an integer in [0, 2**32), got -1"),
+        (["--checkpoint", "/nonexistent/paper.pt"], "'/nonexistent/paper.pt' does not exist"),
+    ]:  # fmt: skip
+        with pytest.raises(SystemExit) as stop:
+            _run("04_ppo_baseline", argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    for name, argv, message in [
+        ("01_simulate_team", ["--duration", "-1"], "--duration: expected a finite number > 0"),
+        ("01_simulate_team", ["--duration", "0.0015"], "--duration: expected an integer multiple "
+         "of the simulator step dt [s] = 0.001, got 0.0015"),
+        ("03_fly_released_policy", ["--duration", "nan"], "--duration: expected a finite number > 0"),
+        ("03_fly_released_policy", ["--duration", "0.001"], "--duration: expected an integer "
+         "multiple of the checkpoint's step sim.dt [s] = 0.005, got 0.001"),
+    ]:  # fmt: skip
+        with pytest.raises(SystemExit) as stop:
+            _run(name, argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err

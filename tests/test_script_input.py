@@ -57,6 +57,10 @@ def test_train_paper_refuses_an_existing_export_and_a_foreign_run_before_trainin
         ConfigError, match=r"learner.seed: expected an integer in \[0, 2\*\*64 - 1\]"
     ):
         paper.main(["--seed", str(10**23), "--out", str(tmp_path / "s")])
+    # A flight that is no whole number of steps once failed after the training.
+    with pytest.raises(ConfigError, match=r"sim.duration: expected an integer multiple of sim.dt"):
+        paper.main(["--set", "sim.duration=0.0123", "--out", str(tmp_path / "d")])
+    assert not (tmp_path / "d").exists()
 
 
 def test_a_run_killed_before_its_first_checkpoint_resumes(tmp_path):
@@ -90,10 +94,17 @@ def test_threads_beyond_the_machines_cpus_are_an_error():
         (["--duration", "inf"], "--duration: expected a finite number of seconds, got inf"),
         (["--seed", str(2**64)], r"--seed: expected an integer in \[0, 2\*\*64 - 1\]"),
         (["--seed", "-5"], r"--seed: expected an integer in \[0, 2\*\*64 - 1\], got -5"),
+        (
+            ["--duration", "0.0123"],
+            r"sim.duration: expected an integer multiple of sim.dt = "
+            r"0.005, got 0.0123 \(0.0123 / 0.005 = 2.46\)",
+        ),
+        (["--duration", "1e308"], r"sim.duration: .* \(1e\+308 / 0.005 = inf\)"),
     ],
 )
 def test_evaluate_checks_its_flags_before_flying(tmp_path, args, match):
-    with pytest.raises(SystemExit, match=match):
+    # SystemExit or ConfigError: the script's entry point prints both as one line.
+    with pytest.raises((SystemExit, ConfigError), match=match):
         evaluate.main(["--checkpoint", CKPT, "--out", str(tmp_path / "ev"), *args])
     assert not (tmp_path / "ev").exists()
 

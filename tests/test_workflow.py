@@ -20,6 +20,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -363,6 +364,24 @@ def test_resumed_weights_equal_uninterrupted_run(workflow):
     differ = {k: float((wa[k] - wb[k]).abs().max()) for k in wa if not torch.equal(wa[k], wb[k])}
     assert not differ, (
         f"killed+resumed run differs from the uninterrupted one (max abs diff): {differ}"
+    )
+
+
+def test_a_finished_run_resumes_with_other_display_settings(workflow, tmp_path):
+    # A finished run (A, written with --quiet) resumed without --quiet: nothing is relearned,
+    # the policies stay bit for bit, and its evaluation flies again. Both once failed: the
+    # finished stage was looked up among the channels, and log.quiet counted as configuration.
+    _require(workflow, "A")
+    run = tmp_path / "A"
+    shutil.copytree(workflow["A"], run)
+    res = _run(PAPER + ["--out", run, "--seed", "0", "--resume", *TINY])
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"run directory: {run} (resuming)" in res.stdout
+    assert _iterations(res.stdout) == {c: [] for c in CHANNELS}
+    wa, wr = _weights(workflow["A"]), _weights(run)
+    assert all(torch.equal(wa[k], wr[k]) for k in wa)
+    assert json.loads((run / "metrics.json").read_text())["policy_iterations_position"] == (
+        POSITION_ITERATIONS
     )
 
 

@@ -160,14 +160,28 @@ def _generator(seed: int, channel: str) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 2 + CHANNELS.index(channel))
 
 
+#: Configuration that changes only what a run shows, not what it computes: a resume may change it.
+DISPLAY_KEYS = ("log.quiet", "log.progress")
+
+
+def _without_display(config: dict) -> dict:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+    for key in DISPLAY_KEYS:
+        section, name = key.split(".")
+        if isinstance(out.get(section), dict):
+            out[section].pop(name, None)
+    return out
+
+
 def check_resumable(payload: dict, config: dict) -> None:
     """Raise :class:`~torchcontain.workflow.checkpoint.CheckpointError` naming the fields in
     which the configuration ``config`` (``to_dict``) differs from the one ``payload`` was
-    written with: a resumed run continues the same run or none."""
+    written with: a resumed run continues the same run or none. The display settings
+    (:data:`DISPLAY_KEYS`) may differ."""
     from torchcontain.workflow.checkpoint import CheckpointError
     from torchcontain.workflow.schema import config_differences
 
-    if payload["config"] != config:
+    if _without_display(payload["config"]) != _without_display(config):
         raise CheckpointError(
             "resume: the checkpoint was written with a different configuration ("
             f"{config_differences(payload['config'], config)}); resume with the same config, "
@@ -333,7 +347,7 @@ class CascadeTrainer:
         """Run (or finish) both channels; returns ``{channel: PIResult-like dict}``."""
         summary = {}
         for channel in CHANNELS:
-            if CHANNELS.index(self.stage) > CHANNELS.index(channel) or self.stage == "done":
+            if self.stage == "done" or CHANNELS.index(self.stage) > CHANNELS.index(channel):
                 pi = self._learner(channel)
                 summary[channel] = {"iterations": pi.iteration, "converged": pi.converged}
                 continue

@@ -130,7 +130,7 @@ def check_multiple(
     check_positive(name, value)
     check_positive(step_name, step)
     ratio = value / step
-    k = round(ratio)
+    k = round(ratio) if math.isfinite(ratio) else 0  # e.g. 1e308 / 1e-3: no whole count
     if k < 1 or abs(ratio - k) > rtol * max(1.0, abs(ratio)):
         raise ConfigError(
             f"{name}: expected an integer multiple of {step_name} = {step:g}, "

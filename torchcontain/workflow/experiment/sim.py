@@ -12,6 +12,7 @@ from torchcontain.sim.integrators import INTEGRATORS
 from torchcontain.sim.team_dynamics import TeamDynamics
 from torchcontain.workflow.schema import ConfigError, check_types, param
 from torchcontain.workflow.validators import (
+    check_multiple,
     check_positive,
     check_range,
 )
@@ -132,6 +133,9 @@ class SimConfig:
                 f"{prefix}dt: expected dt <= {prefix}duration = "
                 f"{self.duration:g} s, got {self.dt:g} s"
             )
+        # A flight is a whole number of steps (the rollout's own test, here before any run
+        # directory is made or any training spent).
+        check_multiple(prefix + "duration", self.duration, self.dt, prefix + "dt")
         try:
             torch.device(self.device)
         except (RuntimeError, ValueError):
