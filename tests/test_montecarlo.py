@@ -356,6 +356,26 @@ def test_montecarlo_flies_with_the_configured_simulator_options(
                      "extrapolated_iterations": 2 if extrapolated is None else extrapolated}]  # fmt: skip
 
 
+def test_a_config_without_ranges_is_named_before_the_flights(tmp_path, monkeypatch, capsys):
+    # --config replaces the acceptance's ranges; a file that sets none flies N copies of the
+    # nominal world, which the run now says before flying.
+    import torchcontain.experiments.montecarlo as mc
+    from train.montecarlo import main
+
+    def record(*args, **kwargs):
+        raise _Asked
+
+    monkeypatch.setattr(mc, "_fly_chunk", record)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("{}\n")
+    for config, warned in ((str(empty), True), (str(mc.MONTE_CARLO_RANGES), False)):
+        with pytest.raises(_Asked):
+            main(["--checkpoint", CKPT, "--worlds", "1", "--out", str(tmp_path / "t"), "--quiet",
+                  "--config", config])  # fmt: skip
+        said = capsys.readouterr().err
+        assert ("warning: no scenario.ranges are set (--config " in said) == warned, said
+
+
 def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):
     from train.montecarlo import _interrupted
 
@@ -441,3 +461,11 @@ def test_monte_carlo_checks_its_counts_and_seed_before_any_chunk_flies():
             monte_carlo(cfg, nominal, policies, payload["estimates"], n, map_chunks=map_chunks,
                         duration=0.1, **args)  # fmt: skip
     assert flown == []
+
+
+def test_merge_names_the_worlds_missing_between_its_runs():
+    from train.montecarlo import _gaps
+
+    assert _gaps([0, 1, 2]) == ""
+    assert _gaps([0, 1, 5]) == "2-4"
+    assert _gaps([0, 2, 3, 9, 10]) == "1, 4-8"

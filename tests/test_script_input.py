@@ -168,6 +168,23 @@ def test_bench_checks_its_flags_before_timing(tmp_path, args, match):
     assert not (tmp_path / "b.json").exists()
 
 
+def test_bench_checks_its_checkpoint_before_timing_and_names_unread_flags(tmp_path, capsys):
+    # A bad --checkpoint once failed only at the section that flies it, the earlier sections'
+    # timings lost; a flag no chosen section reads was silently ignored.
+    from torchcontain.workflow.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="'/nonexistent.pt' does not exist"):
+        bench.main(["--out", str(tmp_path / "b.json"), "--quick", "--vehicles", "1",
+                    "--sections", "vehicles,env", "--checkpoint", "/nonexistent.pt"])  # fmt: skip
+    said = capsys.readouterr()
+    assert not (tmp_path / "b.json").exists() and "[bench] vehicles" not in said.out + said.err
+    bench.main(["--out", str(tmp_path / "b.json"), "--quick", "--vehicles", "1",
+                "--sections", "vehicles", "--worlds", "5"])  # fmt: skip
+    assert "warning: --worlds: none of the sections vehicles reads it (those that do: " in (
+        capsys.readouterr().err
+    )
+
+
 def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
     with pytest.raises(SystemExit, match="--device potato: not a torch device"):
         lq.main(["--out", str(tmp_path / "lq.json"), "--device", "potato"])

@@ -16,9 +16,12 @@ from pathlib import Path
 
 import torch
 
+from torchcontain import load_trained
 from torchcontain.experiments.bench import (
+    CHECKPOINT_SECTIONS,
     OPT_IN_SECTIONS,
     SECTIONS,
+    WORLDS_SECTIONS,
     BenchConfig,
     check_memory,
     check_sections,
@@ -147,7 +150,12 @@ def parse_args(argv=None):
     ap.add_argument(
         "--out", required=True, help="JSON file to write (a new one: never overwritten)"
     )
-    ap.add_argument("--quick", action="store_true", help="eager only, short timings (< 30 s)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="eager only, short timings (all sections ~1.5 min on a 2-core CPU; the closed "
+        "loop on the first two --worlds)",
+    )
     ap.add_argument(
         "--device", default=None, help="cpu, cuda or all (default: cpu, plus cuda when present)"
     )
@@ -200,8 +208,18 @@ def main(argv=None) -> dict:
             check_sections(cfg.sections)
         except ValueError as exc:
             sys.exit(f"error: --{exc}")
+    chosen = cfg.sections or [n for n, _ in SECTIONS]
+    for flag, used, by in (
+        ("--checkpoint", args.checkpoint, CHECKPOINT_SECTIONS),
+        ("--worlds", args.worlds, WORLDS_SECTIONS),
+    ):
+        if used is not None and not set(chosen) & set(by):
+            print(f"warning: {flag}: none of the sections {','.join(chosen)} reads it (those "
+                  f"that do: {','.join(by)})", file=sys.stderr)  # fmt: skip
     if args.checkpoint:
         cfg.checkpoint = args.checkpoint
+    if set(chosen) & set(CHECKPOINT_SECTIONS):
+        load_trained(cfg.checkpoint)  # a missing or broken file: before minutes of timing
     try:
         check_memory(cfg, available_memory())
     except ValueError as exc:

@@ -17,12 +17,16 @@ from torchcontain.workflow.runlog import make_run_dir
 from torchcontain.workflow.runlog import progress as progress_bar
 
 
-def add_common_arguments(p: argparse.ArgumentParser) -> None:
+def add_common_arguments(
+    p: argparse.ArgumentParser, out_default: str, resumable: bool = False
+) -> None:
+    """``--out`` (its default as ``out_default`` says; ``resumable``: ``--resume`` reuses
+    it), ``--device``, ``--set``, ``--config`` and ``--quiet``."""
     p.add_argument(
         "--out",
         default=None,
-        help="run directory (default: runs/<log.name>); never overwritten: "
-        "an existing one gets a -1, -2, ... suffix (train.paper: unless --resume)",
+        help=f"run directory (default: {out_default}); never overwritten: "
+        "an existing one gets a -1, -2, ... suffix" + (" unless --resume" if resumable else ""),
     )
     p.add_argument(
         "--device", default=None, help="torch device, e.g. cpu or cuda (sets sim.device)"

@@ -56,7 +56,7 @@ def parse_args(argv=None):
         help="seeds torch's global generator (the flight is "
         "deterministic; kept for scenarios that draw)",
     )
-    add_common_arguments(p)
+    add_common_arguments(p, out_default="runs/eval, i.e. log.run_dir/eval")
     return p.parse_args(argv)
 
 

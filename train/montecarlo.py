@@ -25,6 +25,7 @@ import argparse
 import csv
 import hashlib
 import io
+import itertools
 import json
 import math
 import sys
@@ -71,7 +72,9 @@ def parse_args(argv=None):
     p.add_argument(
         "--config",
         default=str(MONTE_CARLO_RANGES),
-        help="ranges file applied to the checkpoint's config",
+        help="ranges file applied to the checkpoint's config (default: "
+        "configs/montecarlo.yaml, the acceptance's ranges; another file replaces it, and "
+        "only the ranges it sets are drawn)",
     )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override after --config, e.g. --set scenario.ranges.mass_scale=[0.9,1.1]")  # fmt: skip
@@ -79,7 +82,12 @@ def parse_args(argv=None):
         "--out", default=None, help="run directory (default runs/montecarlo; never overwritten)"
     )
     p.add_argument(
-        "--seed", type=int, default=0, help="world seed: world k of seed S is always the same"
+        "--seed",
+        type=int,
+        default=0,
+        help="world seed: world k of seed S draws the same parameters, bit for bit; its flight "
+        "is the same to the integrator's accuracy in another chunk (batched kernels round "
+        "differently, D32)",
     )
     p.add_argument("--first", type=int, default=0,
                    help="index of the first world: worlds FIRST .. FIRST+N-1 (default 0)")  # fmt: skip
@@ -129,6 +137,16 @@ def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) ->
         fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
 
 
+def _gaps(worlds: list[int]) -> str:
+    """The worlds missing between the first and the last of the sorted ``worlds``, as ranges."""
+    out = [
+        f"{a + 1}" if b - a == 2 else f"{a + 1}-{b - 1}"
+        for a, b in itertools.pairwise(worlds)
+        if b - a > 1
+    ]
+    return ", ".join(out)
+
+
 def merge(args) -> dict:
     """``--merge``: one run's outputs from several runs' files, checked before anything is written."""
     from torchcontain.experiments.montecarlo import merge_rows
@@ -176,6 +194,9 @@ def merge(args) -> dict:
         rows = merge_rows(parts, names=[str(d) for d in dirs])
     except ValueError as e:
         sys.exit(f"error: --{e}")
+    if gaps := _gaps(sorted(int(r["world"]) for r in rows)):
+        print(f"warning: --merge: the runs hold worlds {rows[0]['world']} to {rows[-1]['world']} "
+              f"but not {gaps}: the summary is of the worlds they hold", file=sys.stderr)  # fmt: skip
     out = Path(args.out) if args.out is not None else dirs[0].parent / "montecarlo_merged"
     run_dir = output_run_dir(out)
     run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
@@ -273,6 +294,10 @@ def main(argv=None) -> dict:
     overrides = [*flight_overrides(args), f"sim.device={device}"]
     cfg = apply_overrides(cfg, overrides, path=args.config)
     warn_unreached_claims(cfg.sim.duration)
+    if not cfg.scenario.ranges.varied:
+        print(f"warning: no scenario.ranges are set (--config {args.config} and --set): every "
+              "world is the nominal one (the acceptance's ranges are configs/montecarlo.yaml)",
+              file=sys.stderr)  # fmt: skip
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)
     check_team(policies, nominal)  # before anything is written or flown

@@ -47,7 +47,7 @@ from train.common import (
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.paper", description=__doc__.split("\n\n")[0])
-    add_common_arguments(p)
+    add_common_arguments(p, out_default="runs/paper, i.e. log.run_dir/log.name", resumable=True)
     p.add_argument(
         "--config", default=None, help="YAML or JSON config file (e.g. configs/paper_literal.yaml)"
     )

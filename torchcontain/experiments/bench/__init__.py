@@ -89,6 +89,8 @@ __all__ = [
     "CascadePD",
     "best_time",
     "check_memory",
+    "CHECKPOINT_SECTIONS",
+    "WORLDS_SECTIONS",
     "check_sections",
     "closed_loop_flown_s",
     "closed_loop_record",
@@ -118,6 +120,11 @@ OPT_IN_SECTIONS = {
     "radau_step": bench_radau_step,
     "env": bench_env,
 }
+
+
+#: The sections that fly ``BenchConfig.checkpoint``, and those that read ``BenchConfig.worlds``.
+CHECKPOINT_SECTIONS = ("closed_loop", "accuracy", "startup", "montecarlo", "radau_step", "env")
+WORLDS_SECTIONS = ("closed_loop",)
 
 
 def check_sections(sections) -> None:

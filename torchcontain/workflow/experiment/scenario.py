@@ -5,7 +5,7 @@ disturbances; its :class:`VehicleConfig` and :class:`RangesConfig`) and :class:`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
 
 from torchcontain import paper
@@ -113,6 +113,15 @@ class RangesConfig:
         [],
         "names drawn from a normal of mean (lo+hi)/2 and std (hi-lo)/4, clamped to [lo, hi]",
     )
+
+    @property
+    def varied(self) -> bool:
+        """Whether any world differs from the nominal scenario (a range set, or the graph)."""
+        return self.graph or any(
+            getattr(self, f.name) is not None
+            for f in fields(self)
+            if f.name not in ("graph", "normal")
+        )
 
     def validate(self, prefix: str = "") -> None:
         check_types(self, prefix)
