@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -135,7 +136,10 @@ def main(argv=None) -> dict:
     except CheckpointError as exc:
         p.error(str(exc))
     # A new directory beside an existing one (runs/ppo-1, ...), as train.paper makes its runs.
-    log_dir = make_run_dir(Path(args.log_dir).parent, Path(args.log_dir).name)
+    where = Path(os.path.abspath(args.log_dir))  # "." and ".." named by their directories
+    if where == where.parent:  # "/": no name to add a suffix to
+        p.error(f"--log-dir: expected a directory below the root, got {args.log_dir!r}")
+    log_dir = make_run_dir(where.parent, where.name)
     torch.manual_seed(args.seed)
     writer = SummaryWriter(log_dir)
     writer.add_text(

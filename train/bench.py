@@ -170,7 +170,7 @@ def parse_args(argv=None):
     ap.add_argument(
         "--checkpoint",
         default=None,
-        help="the cascade the closed loop, accuracy and env sections fly (default "
+        help="the cascade the sections " + ", ".join(CHECKPOINT_SECTIONS) + " fly (default "
         "checkpoints/paper.pt; checkpoints/paper_faithful.pt: the paper's own channels)",
     )
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")

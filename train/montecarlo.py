@@ -296,7 +296,8 @@ def main(argv=None) -> dict:
     warn_unreached_claims(cfg.sim.duration)
     if not cfg.scenario.ranges.varied:
         print(f"warning: no scenario.ranges are set (--config {args.config} and --set): every "
-              "world is the nominal one (the acceptance's ranges are configs/montecarlo.yaml)",
+              "world has the nominal parameters, only the plant's random streams (wind, sensors, "
+              "links) differ (the acceptance's ranges are configs/montecarlo.yaml)",
               file=sys.stderr)  # fmt: skip
     set_threads(cfg)
     nominal = scenario_from_config(cfg.scenario, device=cfg.sim.device, plant=cfg.plant)

@@ -19,9 +19,11 @@ disturbance as the environment applies it (force [N], torque [N m]: the scenario
 exploratory injection). No vehicle number is passed to them; the one number the cascade
 needs, the translational input gain ``b_p`` of the feedforward and hover command, is
 *estimated* from the hover experiment's recorded velocities (:func:`estimate_thrust_gain`).
-Only :func:`make_simulator` (the environment), :func:`model_based_gains` (the comparison) and
-the metrics of :func:`evaluate_cascades` (the true ``b_p`` beside its estimate) read
-``scenario.params``.
+Only the world's side reads ``scenario.params``: :func:`make_simulator` and
+:func:`~torchcontain.experiments.builders.plant_controller` (the environment and its rotors),
+:func:`model_based_gains` (the comparison) and the metrics of :func:`evaluate_cascades` (the
+true ``b_p`` beside its estimate); the learner reads the states as the controller measured
+them (D36).
 """
 
 from __future__ import annotations
@@ -184,7 +186,8 @@ def check_resumable(payload: dict, config: dict) -> None:
     if _without_display(payload["config"]) != _without_display(config):
         raise CheckpointError(
             "resume: the checkpoint was written with a different configuration ("
-            f"{config_differences(payload['config'], config)}); resume with the same config, "
+            f"{config_differences(_without_display(payload['config']), _without_display(config))}"
+            "); resume with the same config, "
             "or start a new run"
         )
 
