@@ -6,6 +6,7 @@ import os
 import random
 import stat
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -453,3 +454,15 @@ def test_the_umask_is_read_without_proc_too(monkeypatch):
         assert os.umask(0o027) == 0o027  # left as it was
     finally:
         os.umask(old)
+
+
+def test_a_checkpoint_whose_config_does_not_read_is_named_as_the_bad_file(tmp_path):
+    # Once reported as "unknown key 'sim.foo'", which reads as if the command line were wrong.
+    from torchcontain.experiments import load_trained
+
+    released = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    payload = torch.load(released, weights_only=True)
+    payload["config"]["sim"]["foo"] = 1
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=r"bad.pt': its config: unknown key 'sim.foo'"):
+        load_trained(tmp_path / "bad.pt")

@@ -491,15 +491,19 @@ def load_trained(path, dtype=torch.float64, device="cpu") -> TrainedCascade:
     ------
     CheckpointError
         The file is missing, not a training checkpoint (a key of :data:`CHECKPOINT_KEYS`
-        absent), has no learned policy of a channel or no ``b_p`` estimate; the message
-        names what is missing.
+        absent), has no learned policy of a channel or no ``b_p`` estimate, or a config that
+        does not read (an unknown key, a bad value); the message names what is wrong.
     """
-    from torchcontain.workflow.checkpoint import load_checkpoint
-    from torchcontain.workflow.config import saved_config
+    from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
+    from torchcontain.workflow.config import ConfigError, saved_config
 
     payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
+    try:
+        cfg = saved_config(payload["config"])
+    except ConfigError as exc:  # the file's fault, not the command line's
+        raise CheckpointError(f"checkpoint '{path}': its config: {exc}") from exc
     return TrainedCascade(
-        saved_config(payload["config"]),
+        cfg,
         load_policies(payload, dtype=dtype, device=device),
         estimates_b_p_hat(payload.get("estimates"), dtype=dtype, device=device),
         payload,
