@@ -376,6 +376,23 @@ def test_a_config_without_ranges_is_named_before_the_flights(tmp_path, monkeypat
         assert ("warning: no scenario.ranges are set (--config " in said) == warned, said
 
 
+def test_more_workers_than_cpus_are_named_before_the_flights(tmp_path, monkeypatch, capsys):
+    import torchcontain.experiments.cluster as cluster
+    from train.montecarlo import main
+
+    def backend(*args, **kwargs):
+        raise _Asked  # no process started: only the warning before it is asked
+
+    monkeypatch.setattr(cluster, "ProcessBackend", backend)
+    n = cluster.available_cpus() + 1
+    with pytest.raises(_Asked):
+        main(["--checkpoint", CKPT, "--worlds", str(n), "--workers", str(n), "--out",
+              str(tmp_path / "t"), "--quiet"])  # fmt: skip
+    assert f"warning: --workers {n} on the {n - 1} CPUs this process may run on" in (
+        capsys.readouterr().err
+    )
+
+
 def test_an_interrupted_run_says_what_it_kept_and_how_to_go_on(tmp_path):
     from train.montecarlo import _interrupted
 
