@@ -186,6 +186,9 @@ def test_bench_checks_its_checkpoint_before_timing_and_names_unread_flags(tmp_pa
 
 
 def test_lq_checks_its_device_and_seed_before_learning(tmp_path):
+    # --systems with no name once ran all three (~1 min) instead of saying so.
+    with pytest.raises(SystemExit):
+        lq.main(["--out", str(tmp_path / "lq.json"), "--systems"])
     with pytest.raises(SystemExit, match="--device potato: not a torch device"):
         lq.main(["--out", str(tmp_path / "lq.json"), "--device", "potato"])
     with pytest.raises(SystemExit, match=r"--seed: expected an integer in \[0, 2\*\*64 - 1\]"):

@@ -31,7 +31,7 @@ def parse_args(argv=None):
     )
     p.add_argument(
         "--systems",
-        nargs="*",
+        nargs="+",
         choices=["position", "attitude", "f16"],
         default=None,
         help="subset of systems (default: all)",
