@@ -21,7 +21,7 @@ def add_common_arguments(
     p: argparse.ArgumentParser, out_default: str, resumable: bool = False
 ) -> None:
     """``--out`` (its default as ``out_default`` says; ``resumable``: ``--resume`` reuses
-    it), ``--device``, ``--set``, ``--config`` and ``--quiet``."""
+    it), ``--device``, ``--set``, ``--strict`` and ``--quiet``."""
     p.add_argument(
         "--out",
         default=None,

@@ -66,8 +66,8 @@ def estimate_thrust_gain(traj: Trajectory, delta_T: float) -> tuple[torch.Tensor
         v(t + dT) - v(t) + g e3 dT = b_p int u_z R(Theta) e3 dtau + (1 / m) int d_p dtau
 
     with ``u_z`` the collective command as applied, ``v`` and ``Theta`` as measured
-    (:func:`measured_states`) and ``d_p`` the recorded disturbance force. Least squares over all intervals, axes and worlds
-    gives ``b_p`` (and ``1 / m`` where the force was excited). Only recorded signals and the
+    (:func:`measured_states`) and ``d_p`` the recorded disturbance force. Least squares over
+    all intervals, axes and worlds gives ``b_p`` (and ``1 / m`` where the force was excited). Only recorded signals and the
     kinematics ``R(Theta) e3`` enter; no acceleration is needed.
 
     Returns
