@@ -228,10 +228,10 @@ class CascadeController(nn.Module):
     Signals (all ``(W, n_f, k)``): ``measured`` (12: the vehicle state ``p, p_dot, Theta,
     Theta_dot`` as the controller received it, with the sensors' noise and delay), ``r``,
     ``r_dot``, ``r_ddot``, ``u_p`` (after limits), ``u_p_raw``, ``u_ff``, ``nu`` (policy +
-    exploration, before limits), ``u_z`` (1), ``theta_ref`` and ``theta_ref_dot`` (tracked by the attitude loop), ``theta_ref_raw``
-    (``Theta_r`` of eq. (20)), ``delta_p`` (6 or 9), ``delta_theta`` (6 or 9), ``u_theta``,
-    ``p_ddot`` (accelerometer, exact mode only; else zeros), ``thrust_limited`` (1),
-    ``tilt_limited`` (1).
+    exploration, before limits), ``u_z`` (1), ``theta_ref`` and ``theta_ref_dot`` (tracked by
+    the attitude loop), ``theta_ref_raw`` (``Theta_r`` of eq. (20)), ``delta_p`` (6 or 9),
+    ``delta_theta`` (6 or 9), ``u_theta``, ``p_ddot`` (accelerometer, exact mode only; else
+    zeros), ``thrust_limited`` (1), ``tilt_limited`` (1).
     """
 
     def __init__(
