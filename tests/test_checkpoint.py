@@ -466,3 +466,13 @@ def test_a_checkpoint_whose_config_does_not_read_is_named_as_the_bad_file(tmp_pa
     torch.save(payload, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match=r"bad.pt': its config: unknown key 'sim.foo'"):
         load_trained(tmp_path / "bad.pt")
+
+
+def test_a_device_that_does_not_exist_is_the_arguments_fault_not_the_files(tmp_path):
+    # Once reported as a truncated or corrupted file ("copy the file again").
+    path = save_checkpoint(tmp_path / "c.pt", {"w": torch.zeros(2)})
+    bad = ["gpu"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for device in bad:
+        with pytest.raises(ValueError, match="^map_location: "):
+            load_checkpoint(path, map_location=device)
+    assert torch.equal(load_checkpoint(path, map_location="cpu")["w"], torch.zeros(2))

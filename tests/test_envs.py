@@ -248,6 +248,12 @@ def test_bad_input_is_named():
         env.step(bad)
     one = ContainmentEnv(episode_s=0.02)
     one.reset(seed=0)
+    # The single-world env names its own shape (it once passed the vector env's message on).
+    for bad in (np.zeros((1, 4, 3)), 0.5):
+        with pytest.raises(
+            ValueError, match=r"ContainmentEnv.step: action must have shape \(4, 3\)"
+        ):
+            one.step(bad)
     one.step(np.zeros((4, 3), np.float32))
     with pytest.raises(RuntimeError, match="ended"):
         one.step(np.zeros((4, 3), np.float32))

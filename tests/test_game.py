@@ -279,3 +279,11 @@ def test_input_checks_name_the_matrix(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         solve_game_are(**args)
+
+
+def test_a_residual_tolerance_must_be_positive():
+    # rtol=0 once reached the solver and came back as "gamma2 too small", with a gamma2_min.
+    S = SYSTEMS[0]
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="rtol: expected a finite number > 0"):
+            solve_game_are(S.A, S.B, S.D, S.Q, S.R, S.gamma2, S.alpha, rtol=bad)

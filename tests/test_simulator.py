@@ -670,3 +670,13 @@ def test_world_subset_tiles_are_cached_per_block_and_never_shared():
         assert sim._per_world(2) is first  # the outer block again, after the inner one
     with world_subset(torch.tensor([0, 2]), W):  # another block: its own worlds
         assert inv_m(sim._per_world(2), [0, 2])
+
+
+def test_initial_state_refuses_a_world_count_below_one():
+    # n_worlds=0 once read as "not given" (one world) and -1 as expand's "keep that size".
+    sim = paper_sim()
+    leaders, followers = torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12)
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match=f"n_worlds must be an integer >= 1, got {bad!r}"):
+            sim.initial_state(leaders, followers, n_worlds=bad)
+    assert sim.initial_state(leaders, followers, n_worlds=3).followers.shape == (3, sim.n_f, 12)

@@ -277,6 +277,8 @@ def solve_game_are(
         device = A.device if device is None else device
     dtype = torch.float64 if dtype is None else dtype
     An, Bn, Dn, Qn, Rn, g2, a = _validate(A, B, D, Q, R, gamma2, alpha)
+    if not (isinstance(rtol, (int, float)) and math.isfinite(rtol) and rtol > 0):
+        raise ValueError(f"rtol: expected a finite number > 0, got {rtol!r}")
     try:
         P, K, L, eig_cl, eig_u, residual = _try_solve(An, Bn, Dn, Qn, Rn, g2, a, rtol)
     except GammaTooSmallError as exc:

@@ -5,6 +5,7 @@ batched form."""
 from __future__ import annotations
 
 import gymnasium
+import numpy as np
 
 from torchcontain.envs.containment import ContainmentVectorEnv
 
@@ -35,6 +36,12 @@ class ContainmentEnv(gymnasium.Env):
     def step(self, action):
         if bool(self.vector._done[0]):
             raise RuntimeError("ContainmentEnv.step: the episode has ended; call reset()")
-        obs, r, term, trunc, info = self.vector.step(action[None])
+        a = np.asarray(action)
+        want = tuple(self.action_space.shape)
+        if tuple(a.shape) != want:  # the vector env's message would name its batched shape
+            raise ValueError(
+                f"ContainmentEnv.step: action must have shape {want}, got {tuple(a.shape)}"
+            )
+        obs, r, term, trunc, info = self.vector.step(a[None])
         info = {k: v[0] for k, v in info.items() if not k.startswith("_")}
         return obs[0], float(r[0]), bool(term[0]), bool(trunc[0]), info

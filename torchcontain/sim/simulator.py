@@ -634,6 +634,10 @@ class TeamSimulator(RadauSteps, TeamDynamics):
             if ctrl is None
             else batch("ctrl", ctrl, self.n_f, n_c)
         )
+        if n_worlds is not None and (
+            isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1
+        ):  # 0 once read as "not given", and -1 as expand's "keep"
+            raise ValueError(f"initial_state: n_worlds must be an integer >= 1, got {n_worlds!r}")
         W = n_worlds or max(v.shape[0] for v in (lead, fol, obs, c))
         try:
             return TeamState(*(v.expand(W, *v.shape[1:]).clone() for v in (lead, obs, fol, c)))

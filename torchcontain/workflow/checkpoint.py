@@ -310,6 +310,21 @@ def _check_integrity(path: Path) -> None:
         )
 
 
+def _check_map_location(map_location: Any) -> None:
+    """A device named by ``map_location`` (str or torch.device) exists here: a bad one is the
+    argument's fault, not the file's (torch.load's error read as a corrupted file)."""
+    if not isinstance(map_location, (str, torch.device)):
+        return  # None, a dict or a callable: torch.load's own
+    try:
+        device = torch.device(map_location)
+    except (RuntimeError, ValueError):
+        raise ValueError(
+            f"map_location: expected a torch device such as 'cpu' or 'cuda:0', got {map_location!r}"
+        ) from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"map_location: {map_location!r}, but this torch sees no CUDA device")
+
+
 def load_checkpoint(
     path: str | os.PathLike, map_location: Any = None, expected_keys: Iterable[str] | None = None
 ) -> dict[str, Any]:
@@ -337,6 +352,8 @@ def load_checkpoint(
     CheckpointError
         Truncated/corrupted file, not a torchcontain checkpoint, unsupported
         ``format_version``, or a key mismatch.
+    ValueError
+        ``map_location`` names no device of this machine.
     """
     path = Path(path)
     if not path.is_file():
@@ -344,6 +361,7 @@ def load_checkpoint(
             f"checkpoint {str(path)!r} does not exist"
             + (" (it is a directory)" if path.is_dir() else "")
         )
+    _check_map_location(map_location)
     _check_integrity(path)
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
