@@ -132,3 +132,35 @@ def test_bad_policy_files_are_clear_errors(tmp_path, content, match):
         load_policy_json(p)
     with pytest.raises(ExportError, match="no such file"):
         load_policy_json(tmp_path / "missing.json")
+
+
+def test_the_writers_refuse_what_the_reader_would(tmp_path, released):
+    # Once written and refused only on reading (a NaN b_p_hat as a bare NaN token, a gain
+    # of 7 states), or failing deep in torch.export (channels of two team sizes).
+    from torchcontain.control.policies import LinearPolicy
+    from torchcontain.workflow.export import policy_json
+
+    _, cfg, policies = released
+    b = torch.ones(4, dtype=torch.float64)
+    K_att = policies["attitude"].K
+    for bad_b, match in ((b * float("nan"), "b_p_hat: expected finite values > 0"),
+                         (-b, "b_p_hat: expected finite values > 0"),
+                         (b[:3], "b_p_hat: expected 4 followers' estimates, got 3")):  # fmt: skip
+        with pytest.raises(ExportError, match=match):
+            policy_json(policies, bad_b, cfg.control, "test")
+    seven = {**policies, "attitude": LinearPolicy(K_att[..., :7])}
+    with pytest.raises(
+        ExportError, match=r"attitude: only .* got LinearPolicy with K of shape \(4, 3, 7\)"
+    ):
+        policy_json(seven, b, cfg.control, "test")
+    three = {**policies, "attitude": LinearPolicy(K_att[:3])}
+    for write in (lambda: policy_json(three, b, cfg.control, "test"),
+                  lambda: export_onnx(three, tmp_path / "p.onnx")):  # fmt: skip
+        with pytest.raises(ExportError, match="disagree on the team size: position 4, attitude 3"):
+            write()
+    with pytest.raises(ExportError, match=r"missing \['attitude'\]"):
+        policy_json({"position": policies["position"]}, b, cfg.control, "test")
+    # A ControlConfig is taken as its dict; a directory is named as one.
+    assert policy_json(policies, b, cfg.control, "test")["control"]["tilt_max_deg"] > 0
+    with pytest.raises(ExportError, match="a directory, not a policy file"):
+        load_policy_json(tmp_path)

@@ -27,9 +27,9 @@ ONNX graph (:func:`export_onnx`): inputs ``delta_position (batch, n_f, n_p)`` an
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
-import math
 import warnings
 from pathlib import Path
 
@@ -118,25 +118,46 @@ def signals(n_position: int, n_attitude: int) -> dict:
 
 def _gain(policy, channel: str) -> torch.Tensor:
     K = getattr(policy, "K", None)
-    if not isinstance(policy, LinearPolicy) or K.ndim != 3 or K.shape[-2] != 3:
+    if (
+        not isinstance(policy, LinearPolicy)
+        or K.ndim != 3
+        or K.shape[-2] != 3
+        or K.shape[-1] not in CHANNEL_STATE_SIZES
+    ):
         raise ExportError(
             f"{channel}: only per-follower linear policies (LinearPolicy with K of shape "
-            f"(n_f, 3, n)) export, got {type(policy).__name__}"
+            f"(n_f, 3, 6) or (n_f, 3, 9)) export, got {type(policy).__name__}"
             + ("" if K is None else f" with K of shape {tuple(K.shape)}")
         )
     return K.detach().to("cpu", torch.float64)
 
 
-def policy_json(policies: dict, b_p_hat: torch.Tensor, control: dict, library_version: str) -> dict:
-    """The JSON object of the format above (``json.dumps`` it to write)."""
+def _gains(policies) -> dict:
+    """Both channels' gains, checked: one team size (what a reader of the file checks)."""
+    missing = [c for c in CHANNELS if c not in policies]
+    if missing:
+        raise ExportError(f"policies: expected the channels {CHANNELS}, missing {missing}")
     K = {c: _gain(policies[c], c) for c in CHANNELS}
-    n_f = {c: K[c].shape[0] for c in CHANNELS}
-    b = torch.as_tensor(b_p_hat, dtype=torch.float64).cpu().reshape(-1)
-    if len(set(n_f.values())) > 1 or b.numel() != n_f["position"]:
+    if K["position"].shape[0] != K["attitude"].shape[0]:
         raise ExportError(
-            f"the channels and b_p_hat disagree on the team size: position {n_f['position']}, "
-            f"attitude {n_f['attitude']}, b_p_hat {b.numel()} followers"
+            f"the channels disagree on the team size: position {K['position'].shape[0]}, "
+            f"attitude {K['attitude'].shape[0]} followers"
         )
+    return K
+
+
+def policy_json(policies: dict, b_p_hat: torch.Tensor, control, library_version: str) -> dict:
+    """The JSON object of the format above (``json.dumps`` it to write); ``control`` a
+    ``ControlConfig`` or its dict."""
+    K = _gains(policies)
+    n_f = K["position"].shape[0]
+    b = torch.as_tensor(b_p_hat, dtype=torch.float64).cpu().reshape(-1)
+    if b.numel() != n_f:
+        raise ExportError(f"b_p_hat: expected {n_f} followers' estimates, got {b.numel()}")
+    if not bool(torch.isfinite(b).all() and (b > 0).all()):  # a gain [m/s^2 per (rad/s)^2]
+        raise ExportError(f"b_p_hat: expected finite values > 0, got {b.tolist()}")
+    if dataclasses.is_dataclass(control):
+        control = dataclasses.asdict(control)
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -157,6 +178,8 @@ def load_policy_json(path, dtype=torch.float64, device=None) -> tuple[dict, torc
         obj = json.loads(path.read_text())
     except FileNotFoundError:
         raise ExportError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ExportError(f"{path}: a directory, not a policy file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ExportError(f"{path}: not a JSON file ({e})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
@@ -188,12 +211,13 @@ def load_policy_json(path, dtype=torch.float64, device=None) -> tuple[dict, torc
     except (TypeError, ValueError) as e:
         raise ExportError(f"{path}: b_p_hat is not a numeric array ({e})") from None
     n_f = policies["position"].K.shape[0]
-    if policies["attitude"].K.shape[0] != n_f or b.numel() != n_f or not math.isfinite(b.sum()):
+    if policies["attitude"].K.shape[0] != n_f or b.numel() != n_f:
         raise ExportError(
-            f"{path}: the channels and b_p_hat disagree on the team size or b_p_hat is not "
-            f"finite: position {n_f}, attitude {policies['attitude'].K.shape[0]}, b_p_hat "
-            f"{b.numel()} followers"
+            f"{path}: the channels and b_p_hat disagree on the team size: position {n_f}, "
+            f"attitude {policies['attitude'].K.shape[0]}, b_p_hat {b.numel()} followers"
         )
+    if not bool(torch.isfinite(b).all() and (b > 0).all()):
+        raise ExportError(f"{path}: b_p_hat: expected finite values > 0, got {b.tolist()}")
     return policies, b, dict(obj.get("control", {}))
 
 
@@ -224,7 +248,7 @@ def export_onnx(policies: dict, path) -> None:
         raise ExportError(
             f"ONNX export needs the export extra: pip install -e '.[export]' ({e})"
         ) from None
-    K = {c: _gain(policies[c], c) for c in CHANNELS}
+    K = _gains(policies)
     module = _Policies(K["position"], K["attitude"]).eval()
     n_f = K["position"].shape[0]
     args = (
