@@ -476,3 +476,14 @@ def test_a_device_that_does_not_exist_is_the_arguments_fault_not_the_files(tmp_p
         with pytest.raises(ValueError, match="^map_location: "):
             load_checkpoint(path, map_location=device)
     assert torch.equal(load_checkpoint(path, map_location="cpu")["w"], torch.zeros(2))
+
+
+def test_load_trained_names_a_bad_dtype_or_device():
+    from torchcontain.experiments import load_trained
+
+    released = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    for dtype in (torch.int64, "float32"):
+        with pytest.raises(ValueError, match="^dtype: expected torch.float64 or torch.float32"):
+            load_trained(released, dtype=dtype)
+    with pytest.raises(ValueError, match="^map_location: expected a torch device"):
+        load_trained(released, device="gpu")

@@ -564,6 +564,17 @@ def test_cascade_bad_input():
         ctl(0.0, state._replace(observers=torch.zeros(2, 4, 6, dtype=torch.float64)))
     with pytest.raises(ValueError, match="ctrl"):
         ctl(0.0, state._replace(ctrl=torch.zeros(2, 3, 0, dtype=torch.float64)))
+    # Per-follower settings of another team: once a broadcast error deep in the command.
+    for kw, name in (
+        ({"b_p_hat": torch.ones(4)}, "b_p_hat"),
+        ({"yaw_ref": torch.zeros(2)}, "yaw_ref"),
+    ):
+        other = CascadeController(LinearPolicy(K_P), LinearPolicy(K_TH), oscillator_rate(0.5),
+                                  kw.get("b_p_hat", 1.0), yaw_ref=kw.get("yaw_ref", 0.0),
+                                  attitude_reference="raw", limit_knee=None, max_thrust=None,
+                                  soft_start=None)  # fmt: skip
+        with pytest.raises(ValueError, match=f"{name} has entries for .* followers, the team 3"):
+            other(0.0, state._replace(ctrl=torch.zeros(2, 3, 0, dtype=torch.float64)))
 
 
 def test_hover_attitude_controller():

@@ -497,8 +497,20 @@ class CascadeController(nn.Module):
         ).theta_r
         return (th[:W] - th[W:]) / (2.0 * h)
 
+    def _check_sizes(self, n_f: int) -> None:
+        """The per-follower settings are for this team (a mismatch once surfaced as a
+        broadcast error deep in the command)."""
+        for name in ("b_p_hat", "min_thrust", "max_thrust", "yaw_ref"):
+            v = getattr(self, name)
+            if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[-1] not in (1, n_f):
+                raise ValueError(
+                    f"CascadeController: {name} has entries for {v.shape[-1]} followers, the "
+                    f"team {n_f}"
+                )
+
     def forward(self, t, state, accelerometer=None):
         _check_team(state, self.n_states, "CascadeController")
+        self._check_sizes(state.followers.shape[-2])
         x, xi = state.followers, state.observers
         p, v, th, th_dot = x[..., 0:3], x[..., 3:6], x[..., 6:9], x[..., 9:12]
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device)

@@ -493,10 +493,14 @@ def load_trained(path, dtype=torch.float64, device="cpu") -> TrainedCascade:
         The file is missing, not a training checkpoint (a key of :data:`CHECKPOINT_KEYS`
         absent), has no learned policy of a channel or no ``b_p`` estimate, or a config that
         does not read (an unknown key, a bad value); the message names what is wrong.
+    ValueError
+        ``dtype`` is not a float dtype, or ``device`` names no device of this machine.
     """
     from torchcontain.workflow.checkpoint import CheckpointError, load_checkpoint
     from torchcontain.workflow.config import ConfigError, saved_config
 
+    if dtype not in (torch.float32, torch.float64):  # the policies' weights are real floats
+        raise ValueError(f"dtype: expected torch.float64 or torch.float32, got {dtype!r}")
     payload = load_checkpoint(path, map_location=device, expected_keys=CHECKPOINT_KEYS)
     try:
         cfg = saved_config(payload["config"])
