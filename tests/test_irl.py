@@ -446,6 +446,10 @@ def test_learner_input_checks(buffers):
         PolicyIteration(buf, v, a, d, **{**kw, "gamma2": 0.0})
     with pytest.raises(ValueError, match=r"actor: expected in_dim 3, n_out 1"):
         PolicyIteration(buf, v, approximators(3, 2, 1)[1], d, **kw)
+    # A gain of the wrong shape once failed inside the first iteration, named by LinearPolicy.
+    for K0 in (torch.zeros(1, 5, dtype=torch.float64), torch.zeros(2, 1, 3, dtype=torch.float64)):
+        with pytest.raises(ValueError, match=r"initial_policy: expected a gain of shape \(1, 3\)"):
+            PolicyIteration(buf, v, a, d, initial_policy=K0, **kw)
     with pytest.raises(TypeError, match=r"BatchedMLP critic is nonlinear"):
         PolicyIteration(buf, BatchedMLP(3), a, d, **kw)
     with pytest.raises(ValueError, match=r"solver: expected 'lstsq', 'adam'"):

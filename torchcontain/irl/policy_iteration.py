@@ -310,6 +310,14 @@ class PolicyIteration(BellmanRegression):
         if initial_policy is None:
             self._u0_in_actor = True
         elif isinstance(initial_policy, torch.Tensor):
+            shape = tuple(initial_policy.shape)
+            if shape not in ((m, nZ), (self.B, m, nZ)) and not (
+                initial_policy.ndim == 3 and shape[0] == 1 and shape[1:] == (m, nZ)
+            ):
+                raise ValueError(
+                    f"initial_policy: expected a gain of shape ({m}, {nZ}) or "
+                    f"({self.B}, {m}, {nZ}) (inputs x the data's states Z), got {shape}"
+                )
             K0 = initial_policy.to(dtype=dtype, device=device)
             # The policies' convention puts the follower (= learner) axis at -2.
             u0 = LinearPolicy(K0 if K0.ndim == 2 else K0.expand(self.B, -1, -1))
