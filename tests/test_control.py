@@ -328,6 +328,11 @@ def test_linear_policy_shared_and_per_follower():
     pol = LinearPolicy(Kf)
     assert "K" in pol.state_dict() and pol.m == 3 and pol.n == 6
     assert pol(delta.float()).dtype == torch.float32
+    # An integer input once cast K to integers and returned truncated inputs.
+    with pytest.raises(
+        TypeError, match="delta must be a floating-point tensor, got dtype torch.int64"
+    ):
+        pol(delta.long())
     with pytest.raises(ValueError, match="delta"):
         pol(torch.zeros(5, 3, 6, dtype=torch.float64))
     with pytest.raises(ValueError, match="delta"):

@@ -58,6 +58,16 @@ class LinearPolicy(nn.Module):
         return self.K.shape[-1]
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        if not isinstance(delta, torch.Tensor) or not delta.is_floating_point():
+            # K cast to an integer dtype would be truncated without a word
+            raise TypeError(
+                "LinearPolicy: delta must be a floating-point tensor, got "
+                + (
+                    f"dtype {delta.dtype}"
+                    if isinstance(delta, torch.Tensor)
+                    else type(delta).__name__
+                )
+            )
         K = self.K.to(dtype=delta.dtype)
         if delta.shape[-1] != self.n:
             raise ValueError(
