@@ -18,16 +18,6 @@ from torchcontain.sim.observer import observer_error
 from torchcontain.workflow.validators import check_multiple
 
 
-def check_duration(ap, duration: float, dt: float) -> None:
-    """One line, not a traceback, for a flight time that is not a whole number of steps."""
-    if not 0 < duration < float("inf"):
-        ap.error(f"--duration: expected a finite number > 0 [s], got {duration}")
-    try:
-        check_multiple("--duration", duration, dt, "the simulator step dt [s]")
-    except ValueError as exc:
-        ap.error(str(exc))
-
-
 class HoverPD:
     """u = [thrust for hover plus a vertical PD; attitude PD to level], per follower."""
 
@@ -51,7 +41,10 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=5.0, help="flight time [s]")
     args = ap.parse_args(argv)
     dt = 1e-3  # [s], RK4
-    check_duration(ap, args.duration, dt)
+    try:  # one line, not a traceback: a flight is a whole number of steps
+        check_multiple("--duration", args.duration, dt, "the simulator step dt [s]")
+    except ValueError as exc:
+        ap.error(str(exc))
 
     sc = paper_scenario()
     sim = TeamSimulator(

@@ -29,8 +29,6 @@ def main(argv=None):
         cfg, policies, b_p_hat, _ = load_trained(args.checkpoint)
     except CheckpointError as exc:  # a missing or broken file: one line, not a traceback
         ap.error(str(exc))
-    if not 0 < args.duration < float("inf"):
-        ap.error(f"--duration: expected a finite number > 0 [s], got {args.duration}")
     try:  # a flight is a whole number of the checkpoint's steps
         check_multiple("--duration", args.duration, cfg.sim.dt, "the checkpoint's step sim.dt [s]")
     except ValueError as exc:

@@ -79,10 +79,10 @@ def test_the_examples_refuse_bad_arguments_in_one_line(capsys):
             _run("04_ppo_baseline", argv)
         assert stop.value.code == 2 and message in capsys.readouterr().err
     for name, argv, message in [
-        ("01_simulate_team", ["--duration", "-1"], "--duration: expected a finite number > 0"),
+        ("01_simulate_team", ["--duration", "-1"], "--duration: expected a finite value > 0"),
         ("01_simulate_team", ["--duration", "0.0015"], "--duration: expected an integer multiple "
          "of the simulator step dt [s] = 0.001, got 0.0015"),
-        ("03_fly_released_policy", ["--duration", "nan"], "--duration: expected a finite number > 0"),
+        ("03_fly_released_policy", ["--duration", "nan"], "--duration: expected a finite value > 0"),
         ("03_fly_released_policy", ["--duration", "0.001"], "--duration: expected an integer "
          "multiple of the checkpoint's step sim.dt [s] = 0.005, got 0.001"),
     ]:  # fmt: skip

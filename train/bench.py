@@ -25,6 +25,7 @@ from torchcontain.experiments.bench import (
     BenchConfig,
     check_memory,
     check_sections,
+    chosen_sections,
     run,
 )
 from torchcontain.experiments.cluster import available_memory
@@ -208,7 +209,7 @@ def main(argv=None) -> dict:
             check_sections(cfg.sections)
         except ValueError as exc:
             sys.exit(f"error: --{exc}")
-    chosen = cfg.sections or [n for n, _ in SECTIONS]
+    chosen = chosen_sections(cfg)
     for flag, used, by in (
         ("--checkpoint", args.checkpoint, CHECKPOINT_SECTIONS),
         ("--worlds", args.worlds, WORLDS_SECTIONS),

@@ -277,14 +277,15 @@ def main(argv=None) -> dict:
         available_memory,
     )
 
+    cpus = available_cpus()
     if args.workers == "auto":
-        workers = available_cpus()
+        workers = cpus
     elif args.workers.isdecimal() and int(args.workers) >= 1:
         workers = int(args.workers)
     else:
         sys.exit(f"error: --workers: expected an integer >= 1 or 'auto', got {args.workers!r}")
-    if workers > available_cpus():  # each a process of its own: the extra ones only queue
-        print(f"warning: --workers {workers} on the {available_cpus()} CPUs this process may run "
+    if workers > cpus:  # each a process of its own: the extra ones only queue
+        print(f"warning: --workers {workers} on the {cpus} CPUs this process may run "
               "on: the processes take turns on them, each with its own memory", file=sys.stderr)  # fmt: skip
     device = resolve_device(args.device) if args.device else "cpu"
     for flag, on in (("--ray", args.ray is not None), (f"--workers {workers}", workers > 1)):

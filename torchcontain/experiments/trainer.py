@@ -183,12 +183,11 @@ def check_resumable(payload: dict, config: dict) -> None:
     from torchcontain.workflow.checkpoint import CheckpointError
     from torchcontain.workflow.schema import config_differences
 
-    if _without_display(payload["config"]) != _without_display(config):
+    saved, given = _without_display(payload["config"]), _without_display(config)
+    if saved != given:
         raise CheckpointError(
             "resume: the checkpoint was written with a different configuration ("
-            f"{config_differences(_without_display(payload['config']), _without_display(config))}"
-            "); resume with the same config, "
-            "or start a new run"
+            f"{config_differences(saved, given)}); resume with the same config, or start a new run"
         )
 
 

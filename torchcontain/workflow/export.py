@@ -132,6 +132,12 @@ def _gain(policy, channel: str) -> torch.Tensor:
     return K.detach().to("cpu", torch.float64)
 
 
+def _check_b_p_hat(b: torch.Tensor, where: str = "") -> None:
+    """A gain [m/s^2 per (rad/s)^2] per follower: finite and > 0, written or read."""
+    if not bool(torch.isfinite(b).all() and (b > 0).all()):
+        raise ExportError(f"{where}b_p_hat: expected finite values > 0, got {b.tolist()}")
+
+
 def _gains(policies) -> dict:
     """Both channels' gains, checked: one team size (what a reader of the file checks)."""
     missing = [c for c in CHANNELS if c not in policies]
@@ -154,8 +160,7 @@ def policy_json(policies: dict, b_p_hat: torch.Tensor, control, library_version:
     b = torch.as_tensor(b_p_hat, dtype=torch.float64).cpu().reshape(-1)
     if b.numel() != n_f:
         raise ExportError(f"b_p_hat: expected {n_f} followers' estimates, got {b.numel()}")
-    if not bool(torch.isfinite(b).all() and (b > 0).all()):  # a gain [m/s^2 per (rad/s)^2]
-        raise ExportError(f"b_p_hat: expected finite values > 0, got {b.tolist()}")
+    _check_b_p_hat(b)
     if dataclasses.is_dataclass(control):
         control = dataclasses.asdict(control)
     return {
@@ -216,8 +221,7 @@ def load_policy_json(path, dtype=torch.float64, device=None) -> tuple[dict, torc
             f"{path}: the channels and b_p_hat disagree on the team size: position {n_f}, "
             f"attitude {policies['attitude'].K.shape[0]}, b_p_hat {b.numel()} followers"
         )
-    if not bool(torch.isfinite(b).all() and (b > 0).all()):
-        raise ExportError(f"{path}: b_p_hat: expected finite values > 0, got {b.tolist()}")
+    _check_b_p_hat(b, f"{path}: ")
     return policies, b, dict(obj.get("control", {}))
 
 

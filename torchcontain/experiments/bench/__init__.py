@@ -92,6 +92,7 @@ __all__ = [
     "CHECKPOINT_SECTIONS",
     "WORLDS_SECTIONS",
     "check_sections",
+    "chosen_sections",
     "closed_loop_flown_s",
     "closed_loop_record",
     "paper_team",
@@ -172,13 +173,18 @@ def record_bytes(cfg: BenchConfig) -> dict[str, tuple[int, float]]:
     return out
 
 
+def chosen_sections(cfg: BenchConfig) -> list[str]:
+    """The sections a run of ``cfg`` times: ``cfg.sections``, or every default one."""
+    return list(cfg.sections) or [n for n, _ in SECTIONS]
+
+
 def check_memory(cfg: BenchConfig, available_bytes: int | None) -> None:
     """Raise ``ValueError`` where a record of the chosen sections on the CPU
     (:func:`record_bytes`) needs more than ``available_bytes`` (None: no check; records on a
     GPU are not checked)."""
     if available_bytes is None or "cpu" not in cfg.devices:
         return
-    chosen = cfg.sections or [n for n, _ in SECTIONS]
+    chosen = chosen_sections(cfg)
     names = {"vehicles": "vehicles", "closed_loop": "worlds"}
     for section, (n, need) in record_bytes(cfg).items():
         if section in chosen and need > available_bytes:
