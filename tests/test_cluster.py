@@ -126,7 +126,7 @@ def test_a_backend_whose_reports_went_unread_still_closes_and_a_failed_task_rais
 
 @pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
 def test_a_bad_worker_count_is_refused(workers):
-    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+    with pytest.raises(ValueError, match="ProcessBackend: workers: expected an integer >= 1"):
         ProcessBackend(workers)
 
 

@@ -212,9 +212,9 @@ def test_newton_iterations_are_checked():
     P = QuadrotorParams.paper(n_followers=2)
     A = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=D64)
     for bad in (0, 2.0, True):
-        with pytest.raises(ValueError, match="newton_iterations must be a positive int"):
+        with pytest.raises(ValueError, match="newton_iterations: expected an integer >= 1"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)
-        with pytest.raises(ValueError, match="max_newton_iterations must be a positive int"):
+        with pytest.raises(ValueError, match="max_newton_iterations: expected an integer >= 1"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), max_newton_iterations=bad)
     for bad in (0.0, -1e-5, True, "1e-5"):
         with pytest.raises(ValueError, match="local_tol must be a positive number or None"):

@@ -9,6 +9,7 @@ import dataclasses
 import math
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -454,6 +455,29 @@ def test_learner_input_checks(buffers):
         PolicyIteration(buf, BatchedMLP(3), a, d, **kw)
     with pytest.raises(ValueError, match=r"solver: expected 'lstsq', 'adam'"):
         PolicyIteration(buf, v, a, d, solver="rmsprop", **kw)
+
+
+def test_counts_refuse_bools_and_floats(buffers):
+    # These once checked `int(x) == x`: True passed as 1, 2.0 as a float count.
+    S = SETUPS["f16"].system
+    v, a, d = approximators(3, 1, 1)
+    pi = PolicyIteration(buffers["f16"], v, a, d, Q=S.Q, R=S.R, gamma2=S.gamma2, alpha=S.alpha)
+    for bad in (True, 2.0, 0):
+        with pytest.raises(ValueError, match=rf"^capacity: expected an integer >= 1, got {bad!r}$"):
+            IntervalBuffer(0.01, 0.02, capacity=bad)
+        with pytest.raises(ValueError, match=rf"^max_iter: expected an integer >= 1, got {bad!r}$"):
+            pi.run(max_iter=bad)
+        with pytest.raises(ValueError, match=rf"^in_dim: expected an integer >= 1, got {bad!r}$"):
+            PolynomialFeatures(bad)
+        with pytest.raises(ValueError, match=rf"^n_out: expected an integer >= 1, got {bad!r}$"):
+            LinearApproximator(PolynomialFeatures(3), n_out=bad)
+        with pytest.raises(ValueError, match=rf"^n: expected an integer in \[1, \d+\]"):
+            buffers["f16"].sample(bad)
+    x0 = torch.zeros(3, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"^n_steps: expected an integer >= 1, got 10\.0$"):
+        simulate_linear(S.A, S.B, S.D, x0, 0.01, 10.0, lambda t, x: x[..., :1] * 0)
+    # Any integer type still passes.
+    assert IntervalBuffer(0.01, 0.02, capacity=np.int64(5)).capacity == 5
 
 
 # ---------------------------------------------------------------------------------------- buffer

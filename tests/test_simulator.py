@@ -469,7 +469,7 @@ def test_bad_inputs_raise_clear_errors():
         sim.rollout(s._replace(observers=s.observers.float()), ctrl, 0.01)
     with pytest.raises(ValueError, match="not a whole number of steps"):
         sim.rollout(s, ctrl, 0.0105)
-    with pytest.raises(ValueError, match="record_every must be a positive int"):
+    with pytest.raises(ValueError, match="rollout: record_every: expected an integer >= 1"):
         sim.rollout(s, ctrl, 0.01, record_every=0)
     with pytest.raises(
         ValueError, match=r"controller: u must have shape \(W, n_f, 4\) = \(1, 4, 4\), got \(4, 4\)"
@@ -619,7 +619,7 @@ def test_observer_reference_of_shared_leaders_and_observers_is_computed_once():
     ):
         for a, b in zip(got, want, strict=True):
             assert torch.equal(a, b)
-    with pytest.raises(ValueError, match="repeats must be an int >= 1"):
+    with pytest.raises(ValueError, match="shared_exogenous: repeats: expected an integer >= 1"):
         with shared_exogenous(repeats=0):
             pass
 
@@ -677,6 +677,6 @@ def test_initial_state_refuses_a_world_count_below_one():
     sim = paper_sim()
     leaders, followers = torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12)
     for bad in (0, -1, 2.0, True):
-        with pytest.raises(ValueError, match=f"n_worlds must be an integer >= 1, got {bad!r}"):
+        with pytest.raises(ValueError, match=f"initial_state: n_worlds: expected an integer >= 1, got {bad!r}"):
             sim.initial_state(leaders, followers, n_worlds=bad)
     assert sim.initial_state(leaders, followers, n_worlds=3).followers.shape == (3, sim.n_f, 12)

@@ -1,6 +1,6 @@
 """Input checks shared across layers: symmetric (semi)definite matrices (the config, the game
-and the learner) and tensors that must share dtype and device. Imports nothing from the
-package.
+and the learner), tensors that must share dtype and device, and counts. Imports nothing from
+the package.
 
 Tolerances (relative, so that units do not matter):
 
@@ -12,11 +12,12 @@ Tolerances (relative, so that units do not matter):
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import torch
 
-__all__ = ["check_same_dtype_device", "check_symmetric"]
+__all__ = ["check_count", "check_same_dtype_device", "check_symmetric"]
 
 SYMMETRY_RTOL = 1e-12
 DEFINITE_RTOL = 1e-14
@@ -116,3 +117,14 @@ def check_same_dtype_device(names: str, a: torch.Tensor, b: torch.Tensor) -> Non
         raise TypeError(f"{names}: expected the same dtype, got {a.dtype} and {b.dtype}")
     if a.device != b.device:
         raise ValueError(f"{names}: expected the same device, got {a.device} and {b.device}")
+
+
+def check_count(name: str, value: Any, least: int = 1) -> int:
+    """``value`` as an ``int >= least``, else a ``ValueError`` naming it.
+
+    Any integer type passes (Python, numpy or a 0-d integer tensor's ``item()``), bools and
+    floats do not: ``True`` would read as 1 and ``2.5`` truncate without a word.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+        raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
+    return int(value)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from torchcontain import paper
+from torchcontain.checks import check_count
 from torchcontain.sim.integrators import rk4_step
 from torchcontain.sim.signals import SumOfSinusoids
 
@@ -113,10 +114,9 @@ def simulate_linear(
         raise ValueError(f"B: expected shape (..., {A.shape[-1]}, m), got {tuple(B.shape)}")
     if D.shape[-2] != A.shape[-1]:
         raise ValueError(f"D: expected shape (..., {A.shape[-1]}, q), got {tuple(D.shape)}")
-    if not (dt > 0) or int(n_steps) != n_steps or n_steps < 1:
-        raise ValueError(
-            f"dt, n_steps: expected dt > 0 and an integer n_steps >= 1, got {dt}, {n_steps}"
-        )
+    if not (dt > 0):
+        raise ValueError(f"dt: expected a step > 0 [s], got {dt}")
+    check_count("n_steps", n_steps)
 
     def mv(M, v):
         return (M @ v.unsqueeze(-1)).squeeze(-1)

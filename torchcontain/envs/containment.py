@@ -37,6 +37,7 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
+from torchcontain.checks import check_count
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.envs.clock import EpisodeClock, HeldAction
 from torchcontain.envs.design import env_design
@@ -133,8 +134,7 @@ class ContainmentVectorEnv(VectorEnv):
         array: str = "numpy",
     ):
         where = "ContainmentVectorEnv"
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"{where}: num_envs must be an integer >= 1, got {num_envs!r}")
+        check_count(f"{where}: num_envs", num_envs)
         if array not in ("numpy", "torch"):
             raise ValueError(f"{where}: array must be 'numpy' or 'torch', got {array!r}")
         for name, v in (("accel_scale", accel_scale), ("control_period", control_period)):

@@ -27,6 +27,8 @@ import socket
 from concurrent.futures import ProcessPoolExecutor, wait
 from pathlib import Path
 
+from torchcontain.checks import check_count
+
 __all__ = ["ClusterError", "ProcessBackend", "RayBackend"]
 
 #: Seconds to wait for a cluster address to accept a connection before giving up.
@@ -132,8 +134,7 @@ class ProcessBackend:
     """
 
     def __init__(self, workers: int):
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"ProcessBackend: workers must be an integer >= 1, got {workers!r}")
+        check_count("ProcessBackend: workers", workers)
         self.workers = workers
         ctx = multiprocessing.get_context("spawn")
         self._progress, self._calls = ctx.Queue(), 0

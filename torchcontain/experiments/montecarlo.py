@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from torchcontain.checks import check_count
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.comparison import paired_percentile_difference, worst_first
 from torchcontain.experiments.evaluation import check_team, fly, world_metrics
@@ -287,8 +288,7 @@ def auto_chunk(
         ("samples", samples),
         ("n_f", n_f),
     ):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"auto_chunk: {name}: expected an integer >= 1, got {v!r}")
+        check_count(f"auto_chunk: {name}", v)
     rounds = math.ceil(n_worlds / (workers * AUTO_CHUNK_MAX))
     chunk = math.ceil(n_worlds / (workers * rounds))
     if available_bytes is not None:
@@ -395,10 +395,8 @@ def monte_carlo(
     from torchcontain.experiments.trainer import estimates_b_p_hat
 
     for name, v in (("n_worlds", n_worlds), ("chunk", chunk)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
-        raise ValueError(f"first: expected an integer >= 0, got {first!r}")
+        check_count(name, v)
+    check_count("first", first, least=0)
     check_seed("seed", seed)
     check_team(policies, nominal, cfg.learner)
     duration = cfg.sim.duration if duration is None else float(duration)

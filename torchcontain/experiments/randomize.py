@@ -17,6 +17,7 @@ import numbers
 import numpy as np
 import torch
 
+from torchcontain.checks import check_count
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.sim.disturbances import PaperDisturbance, SumDisturbance
 from torchcontain.sim.graph import CommunicationGraph
@@ -110,10 +111,8 @@ def draw_worlds(
     """
     if scenario.n_worlds is not None:
         raise ValueError("draw_worlds: scenario is already a batch of worlds")
-    if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
-        raise ValueError(f"n_worlds: expected an integer >= 1, got {n_worlds!r}")
-    if isinstance(start, bool) or not isinstance(start, numbers.Integral) or start < 0:
-        raise ValueError(f"start: expected an integer >= 0, got {start!r}")
+    check_count("n_worlds", n_worlds)
+    check_count("start", start, least=0)
     n_f, n_l = scenario.n_followers, scenario.n_leaders
     kw = dict(dtype=scenario.followers0.dtype, device=scenario.followers0.device)
     topology = None

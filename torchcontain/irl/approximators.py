@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
+from torchcontain.checks import check_count
 from torchcontain.irl.bases import Features, PolynomialFeatures, _check_input
 
 __all__ = ["BatchedMLP", "LinearApproximator", "ResidualValue", "value_gradient"]
@@ -54,10 +55,8 @@ class LinearApproximator(nn.Module):
                 "features: expected a torchcontain.irl.bases.Features, got "
                 f"{type(features).__name__}"
             )
-        if int(n_out) != n_out or n_out < 1 or int(batch_size) != batch_size or batch_size < 1:
-            raise ValueError(
-                f"n_out, batch_size: expected positive integers, got {n_out!r}, {batch_size!r}"
-            )
+        check_count("n_out", n_out)
+        check_count("batch_size", batch_size)
         self.features = features.to(device=device)
         self.n_out = int(n_out)
         self.weight = nn.Parameter(

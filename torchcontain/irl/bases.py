@@ -28,6 +28,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
+from torchcontain.checks import check_count
+
 __all__ = ["CallableFeatures", "Features", "PolynomialFeatures"]
 
 
@@ -52,8 +54,7 @@ class Features(nn.Module):
 
     def __init__(self, in_dim: int, n_features: int):
         super().__init__()
-        if int(in_dim) != in_dim or in_dim < 1:
-            raise ValueError(f"in_dim: expected a positive integer, got {in_dim!r}")
+        check_count("in_dim", in_dim)
         self.in_dim = int(in_dim)
         self.n_features = int(n_features)
         self.register_buffer("divisor", torch.ones(1, self.n_features, dtype=torch.float64))
@@ -121,6 +122,7 @@ class PolynomialFeatures(Features):
         constant: bool = False,
         coords: Sequence[int] | torch.Tensor | None = None,
     ):
+        check_count("in_dim", in_dim)
         if coords is None:
             T = torch.eye(in_dim, dtype=torch.float64)
         elif isinstance(coords, torch.Tensor) and coords.ndim == 2:

@@ -29,9 +29,12 @@ name      dim            meaning
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, replace
 
 import torch
+
+from torchcontain.checks import check_count
 
 __all__ = ["IntervalBuffer", "IntervalData", "simpson_discount_weights"]
 
@@ -139,8 +142,8 @@ class IntervalBuffer:
                 f"delta_T: Simpson's rule needs an even number of sample steps per interval, got "
                 f"delta_T / dt = {steps}; use delta_T = {steps + 1} dt or resample the data"
             )
-        if capacity is not None and (int(capacity) != capacity or capacity < 1):
-            raise ValueError(f"capacity: expected a positive integer or None, got {capacity!r}")
+        if capacity is not None:
+            capacity = check_count("capacity", capacity)
         self.dt = float(dt)
         self.delta_T = steps * self.dt
         self.steps_per_interval = steps
@@ -289,7 +292,7 @@ class IntervalBuffer:
         """
         self._require()
         N = self.n_intervals
-        if int(n) != n or not (1 <= n <= N):
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not (1 <= n <= N):
             raise ValueError(
                 f"n: expected an integer in [1, {N}] (the buffered intervals), got {n!r}"
             )

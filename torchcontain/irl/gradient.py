@@ -34,6 +34,7 @@ from typing import Literal
 
 import torch
 
+from torchcontain.checks import check_count
 from torchcontain.irl.solvers import _unit_columns
 
 __all__ = [
@@ -168,11 +169,9 @@ class Gradient:
                 raise ValueError(f"Gradient.{name}: expected a finite number > 0, got {v!r}")
         for name in ("steps", "check_every", "hidden_steps"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"Gradient.{name}: expected a positive integer, got {v!r}")
-        b = self.batch_size
-        if b is not None and (isinstance(b, bool) or not isinstance(b, int) or b < 1):
-            raise ValueError(f"Gradient.batch_size: expected a positive integer or None, got {b!r}")
+            check_count(f"Gradient.{name}", v)
+        if self.batch_size is not None:
+            check_count("Gradient.batch_size", self.batch_size)
         if not (self.tol >= 0 and 0 <= self.whiten_floor < 1 and 0 <= self.momentum < 1):
             raise ValueError(
                 "Gradient: expected tol >= 0, 0 <= whiten_floor < 1, 0 <= momentum < 1, got "

@@ -43,7 +43,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from torchcontain.checks import check_symmetric
+from torchcontain.checks import check_count, check_symmetric
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, ResidualValue
 from torchcontain.irl.bellman import BellmanRegression
@@ -553,8 +553,7 @@ class PolicyIteration(BellmanRegression):
         ``hit_iteration_cap`` and emits a :class:`PolicyIterationWarning` naming the remaining
         policy changes.
         """
-        if int(max_iter) != max_iter or max_iter < 1:
-            raise ValueError(f"max_iter: expected a positive integer, got {max_iter!r}")
+        check_count("max_iter", max_iter)
         reports: list[IterationReport] = []
         while not self.converged and self.iteration < max_iter:
             rep = self.step()

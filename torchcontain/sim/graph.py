@@ -29,7 +29,7 @@ from collections.abc import Callable
 import torch
 from torch.func import jacfwd, vmap
 
-from torchcontain.checks import check_same_dtype_device
+from torchcontain.checks import check_count, check_same_dtype_device
 
 __all__ = [
     "CommunicationGraph",
@@ -434,9 +434,7 @@ class CommunicationGraph:
 
 
 def _check_n_f(n_f) -> int:
-    if isinstance(n_f, bool) or not isinstance(n_f, int) or n_f < 1:
-        raise ValueError(f"n_f: expected an integer >= 1, got {n_f!r}")
-    return n_f
+    return check_count("n_f", n_f)
 
 
 def _check_positive_scalar(name: str, x, *, allow_zero: bool) -> float:

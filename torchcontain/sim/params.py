@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from torchcontain.checks import check_count
 from torchcontain.sim.vehicles import VEHICLES
 
 #: Gravitational acceleration [m/s^2]; the inertial z axis points up.
@@ -140,10 +141,7 @@ class QuadrotorParams:
         (``"paper"`` or ``"crazyflie"``; sources and units there)."""
         if name not in VEHICLES:
             raise ValueError(f"vehicle preset: expected one of {tuple(VEHICLES)}, got {name!r}")
-        if isinstance(n_followers, bool) or not isinstance(n_followers, int) or n_followers < 1:
-            raise ValueError(
-                f"QuadrotorParams.preset: n_followers must be a positive int, got {n_followers!r}"
-            )
+        check_count("QuadrotorParams.preset: n_followers", n_followers)
         kw = {"dtype": dtype, "device": device}
         return cls(
             **{

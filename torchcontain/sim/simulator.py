@@ -24,6 +24,7 @@ from collections.abc import Callable, Collection
 import torch
 from torch._higher_order_ops.while_loop import while_loop
 
+from torchcontain.checks import check_count
 from torchcontain.sim import integrators
 from torchcontain.sim.radau import RadauSteps
 from torchcontain.sim.state import (
@@ -390,10 +391,7 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         """
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.advance")
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 0:
-            raise ValueError(
-                f"TeamSimulator.advance: n_steps must be a non-negative int, got {n_steps!r}"
-            )
+        check_count("TeamSimulator.advance: n_steps", n_steps, least=0)
         n = torch.tensor(n_steps, dtype=torch.int64, device=self.device)
         with self._radau_flight():
             x = self._advancer()(self._time(t), state.pack(), n, controller, n_c)
@@ -453,8 +451,7 @@ class TeamSimulator(RadauSteps, TeamDynamics):
             ``signals`` is a single string (a collection of names is expected).
         """
         n_c = self._n_c(controller)
-        if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
-            raise ValueError(f"rollout: record_every must be a positive int, got {record_every!r}")
+        check_count("rollout: record_every", record_every)
         duration = float(duration)
         if not math.isfinite(duration) or duration < 0:
             raise ValueError(
@@ -634,10 +631,8 @@ class TeamSimulator(RadauSteps, TeamDynamics):
             if ctrl is None
             else batch("ctrl", ctrl, self.n_f, n_c)
         )
-        if n_worlds is not None and (
-            isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1
-        ):  # 0 once read as "not given", and -1 as expand's "keep"
-            raise ValueError(f"initial_state: n_worlds must be an integer >= 1, got {n_worlds!r}")
+        if n_worlds is not None:  # 0 once read as "not given", and -1 as expand's "keep"
+            check_count("initial_state: n_worlds", n_worlds)
         W = n_worlds or max(v.shape[0] for v in (lead, fol, obs, c))
         try:
             return TeamState(*(v.expand(W, *v.shape[1:]).clone() for v in (lead, obs, fol, c)))

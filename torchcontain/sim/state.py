@@ -13,6 +13,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from torchcontain.checks import check_count
+
 __all__ = [
     "NonFiniteStateError",
     "StepInfo",
@@ -82,8 +84,7 @@ def shared_exogenous(repeats: int = 1, memo: dict | None = None):
     inputs do not match, so a wrong declaration costs time, never a result. A no-op while
     ``torch.compile`` traces (a context variable breaks the graph).
     """
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ValueError(f"shared_exogenous: repeats must be an int >= 1, got {repeats!r}")
+    check_count("shared_exogenous: repeats", repeats)
     if torch.compiler.is_compiling():  # a context variable would break the graph
         yield
         return

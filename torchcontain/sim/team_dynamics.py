@@ -41,6 +41,7 @@ from typing import NamedTuple
 import torch
 from torch.func import jvp, vmap
 
+from torchcontain.checks import check_count
 from torchcontain.sim import integrators
 from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
 from torchcontain.sim.dynamics import (
@@ -71,11 +72,8 @@ def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
 
 
 def _checked_int(name: str, v, fn: str = "TeamSimulator", least: int = 1) -> int:
-    """``v``, an int ``>= least`` (1: positive, 0: non-negative), else a ValueError naming it."""
-    if isinstance(v, bool) or not isinstance(v, int) or v < least:
-        kind = "positive" if least == 1 else "non-negative" if least == 0 else f">= {least}"
-        raise ValueError(f"{fn}: {name} must be a {kind} int, got {v!r}")
-    return v
+    """``v``, an int ``>= least``, else a ValueError naming ``fn`` and ``name``."""
+    return check_count(f"{fn}: {name}", v, least)
 
 
 class _StepGraph(NamedTuple):
@@ -520,9 +518,7 @@ class TeamDynamics:
     @staticmethod
     def _n_c(controller) -> int:
         n_c = getattr(controller, "n_states", 0)
-        if isinstance(n_c, bool) or not isinstance(n_c, int) or n_c < 0:
-            raise ValueError(f"controller.n_states must be a non-negative int, got {n_c!r}")
-        return n_c
+        return check_count("controller.n_states", n_c, least=0)
 
     def _time(self, t) -> torch.Tensor:
         if torch.is_tensor(t):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import torch
 
+from torchcontain.checks import check_count
 from torchcontain.sim.graph import CommunicationGraph
 
 __all__ = [
@@ -41,9 +42,7 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 def _check_count(name: str, n) -> int:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"{name}: expected an integer >= 1, got {n!r}")
-    return n
+    return check_count(name, n)
 
 
 def follower_adjacency(
