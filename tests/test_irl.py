@@ -471,7 +471,7 @@ def test_counts_refuse_bools_and_floats(buffers):
             PolynomialFeatures(bad)
         with pytest.raises(ValueError, match=rf"^n_out: expected an integer >= 1, got {bad!r}$"):
             LinearApproximator(PolynomialFeatures(3), n_out=bad)
-        with pytest.raises(ValueError, match=rf"^n: expected an integer in \[1, \d+\]"):
+        with pytest.raises(ValueError, match=r"^n: expected an integer in \[1, \d+\]"):
             buffers["f16"].sample(bad)
     x0 = torch.zeros(3, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"^n_steps: expected an integer >= 1, got 10\.0$"):

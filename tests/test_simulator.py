@@ -677,6 +677,8 @@ def test_initial_state_refuses_a_world_count_below_one():
     sim = paper_sim()
     leaders, followers = torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12)
     for bad in (0, -1, 2.0, True):
-        with pytest.raises(ValueError, match=f"initial_state: n_worlds: expected an integer >= 1, got {bad!r}"):
+        with pytest.raises(
+            ValueError, match=f"initial_state: n_worlds: expected an integer >= 1, got {bad!r}"
+        ):
             sim.initial_state(leaders, followers, n_worlds=bad)
     assert sim.initial_state(leaders, followers, n_worlds=3).followers.shape == (3, sim.n_f, 12)
