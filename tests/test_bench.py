@@ -68,6 +68,11 @@ def test_bench_writes_the_documented_json(tmp_path):
         # Quick: the flight's first 0.1 s (20 steps), its wall time scaled to the 20 s.
         assert r["flown_s"] == pytest.approx(0.1) and r["extrapolated"]
         assert r["threads"] == 1  # the checkpoint's sim.threads, as train.evaluate flies it
+    # The headline ratios lead with the real cascade's target, the kernel's roof after it.
+    (one,) = [r for r in data["closed_loop"] if r["dtype"] == "float64"]
+    ratios = data["ratios"]
+    assert next(iter(ratios)) == "closed_loop_cpu_1_worlds_flight_wall_s"
+    assert ratios["closed_loop_cpu_1_worlds_target_1s_flight_met"] is (one["flight_wall_s"] <= 1)
 
 
 def test_the_closed_loop_flies_the_whole_flight_where_its_world_seconds_allow():
@@ -111,3 +116,34 @@ def test_a_count_beyond_the_memory_is_an_error_before_any_timing():
     check_memory(BenchConfig(worlds=(1, 10**5), sections=("vehicles",)), 10**10)
     check_memory(BenchConfig(worlds=(1, 2, 10**5), quick=True), 10**10)
     check_memory(BenchConfig(worlds=(1, 10**5), devices=("cuda",)), 10**10)
+
+
+def test_the_closed_loop_flies_the_checkpoints_own_world(tmp_path, monkeypatch):
+    """A checkpoint learned on another plant is timed on that plant, at its own step and
+    flight length (it used to be flown on the paper's plant at 5 ms, whatever it was)."""
+    from pathlib import Path
+
+    import torch
+
+    from torchcontain.experiments import builders
+    from torchcontain.experiments.bench import closed_loop_record
+    from torchcontain.sim.actuators import RotorLag
+
+    src = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    payload = torch.load(src, weights_only=True)
+    payload["config"]["plant"]["rotor_tau"] = 0.02
+    payload["config"]["sim"].update(dt=0.001, duration=4.0, record_every=1)
+    ckpt = tmp_path / "lagged.pt"
+    torch.save(payload, ckpt)
+    flown = []
+    real = builders.plant_controller
+
+    def spy(scenario, controller):
+        flown.append(real(scenario, controller))
+        return flown[-1]
+
+    monkeypatch.setattr(builders, "plant_controller", spy)
+    r = closed_loop_record(str(ckpt), 1, "float64", "eager", "cpu", flown_s=0.003)
+    assert isinstance(flown[0], RotorLag) and flown[0].tau == 0.02
+    assert (r["dt"], r["duration_s"], r["flown_s"]) == (0.001, 4.0, 0.003)
+    assert r["extrapolated"] and r["integrator"] == "radau5"

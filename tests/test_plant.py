@@ -266,3 +266,34 @@ def test_the_accelerometer_reads_the_plants_translational_acceleration():
     assert not bool(traj.saturated.any())
     assert plant.abs().max() > 1.0 and not bool((plant[..., 0] == 0).all())
     assert torch.equal(read, plant)
+
+
+def test_accelerometer_noise_is_its_own_held_stream_added_to_the_reading():
+    """``plant.accelerometer_noise_std``: the reading (``p_ddot``) is the noise-free one plus
+    the sensors' accelerometer draw of that step, exactly (the flight is the same up to the
+    first controller call that reads it, here the only one: one 5 ms RK4 step, whose four
+    stages share the step's held draw); the position and attitude noise are drawn from their
+    own stream, unchanged by it."""
+    from pathlib import Path
+
+    from torchcontain.experiments import load_trained
+
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "paper.pt"
+    cfg, pol, b_hat, _ = load_trained(ckpt)
+    reads, measured = {}, {}
+    for std in (0.0, 0.3):
+        _, sc = _setup("plant.attitude_noise_std=1e-3", f"plant.accelerometer_noise_std={std}")
+        sim = builders.make_simulator(sc, 5e-3, "rk4")
+        cascade = builders.make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
+        ctrl = builders.plant_controller(sc, cascade)
+        with torch.no_grad():
+            traj = sim.rollout(builders.initial_state(sim, sc, ctrl), ctrl, 5e-3)
+        reads[std], measured[std] = traj.signals["p_ddot"][0], traj.signals["measured"][0]
+    draw = BlockStream(0, [0], "accelerometer", (4, 3)).sample(0)[0]
+    assert torch.equal(measured[0.3], measured[0.0])
+    torch.testing.assert_close(
+        reads[0.3][0] - reads[0.0][0], 0.3 * draw, rtol=0, atol=1e-15
+    )  # one addition: 1.1e-16 measured
+    assert float(draw.std()) > 0.3  # a draw, not zeros (12 standard normals)
+    with pytest.raises(ConfigError, match=r"plant\.accelerometer_noise_std"):
+        load_config(ExperimentConfig, None, ["plant.accelerometer_noise_std=-1"])

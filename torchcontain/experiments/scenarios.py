@@ -429,10 +429,9 @@ def apply_plant(sc: Scenario, plant) -> Scenario:
         sc.disturbance = (
             wind if getattr(sc.disturbance, "is_zero", False) else sc.disturbance + wind
         )
-    if plant.position_noise_std or plant.attitude_noise_std or plant.delay:
-        sc.sensors = Sensors(
-            plant.position_noise_std, plant.attitude_noise_std, plant.delay, seed=plant.seed
-        )
+    noise = (plant.position_noise_std, plant.attitude_noise_std, plant.accelerometer_noise_std)
+    if any(noise) or plant.delay:
+        sc.sensors = Sensors(*noise[:2], plant.delay, seed=plant.seed, accelerometer_std=noise[2])
     if plant.packet_loss is not None:
         sc.links = LinkLoss(plant.packet_loss, plant.packet_period, seed=plant.seed)
     return sc

@@ -15,7 +15,7 @@ import torch
 __all__ = ["STREAMS", "BlockStream", "bind_worlds", "world_generator"]
 
 #: Stream number of each random process of the world.
-STREAMS = {"wind": 1, "links": 2, "sensors": 3}
+STREAMS = {"wind": 1, "links": 2, "sensors": 3, "accelerometer": 4}
 
 
 def world_generator(seed: int, world: int, stream: str | None = None) -> torch.Generator:

@@ -1,5 +1,5 @@
 """What the controller measures of its own vehicle (``plant.position_noise_std``,
-``plant.attitude_noise_std``, ``plant.delay``; D36).
+``plant.attitude_noise_std``, ``plant.accelerometer_noise_std``, ``plant.delay``; D36).
 
 At the start of every simulator step the world samples each follower's sensors: position
 ``p`` [m] and attitude ``Theta`` [rad] get independent Gaussian noise (one seeded stream per
@@ -9,6 +9,10 @@ before (the initial state before ``t = d dt``), held over the step: the controll
 sampled-data at the step rate on delayed measurements. Without a delay the rates are measured
 at every stage of the step (the continuous-time loop of the paper) and only the noise is held.
 The observers exchange their own states, which are not measured, and are not delayed.
+
+The accelerometer (read by the exact attitude reference, D3) reports the vehicle's current
+acceleration under the command the controller gives, plus its own Gaussian noise [m/s^2]
+from a separate stream, held over the step; it is not delayed (D36).
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ class Sensors:
         Standard deviation of the position noise [m], per axis.
     attitude_std : float
         Standard deviation of the attitude noise [rad], per Euler angle.
+    accelerometer_std : float
+        Standard deviation of the accelerometer's noise [m/s^2], per axis.
     delay : float
         Measurement delay [s], a whole number of simulator steps.
     seed : int
@@ -42,11 +48,20 @@ class Sensors:
         World indices of the batch's rows (default ``0 .. W-1`` at the first step).
     """
 
-    def __init__(self, position_std=0.0, attitude_std=0.0, delay=0.0, seed=0, worlds=None):
+    def __init__(
+        self,
+        position_std=0.0,
+        attitude_std=0.0,
+        delay=0.0,
+        seed=0,
+        worlds=None,
+        accelerometer_std=0.0,
+    ):
         for name, v in (
             ("position_noise_std", position_std),
             ("attitude_noise_std", attitude_std),
             ("delay", delay),
+            ("accelerometer_noise_std", accelerometer_std),
         ):
             if (
                 isinstance(v, bool)
@@ -56,11 +71,32 @@ class Sensors:
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
         self.delay, self.seed, self.worlds = float(delay), int(seed), worlds
+        self.accelerometer_std = float(accelerometer_std)
         self._stream, self._history, self._held = None, {}, None
+        self._accel_stream, self._accel_noise = None, None
 
     def for_worlds(self, worlds=None) -> Sensors:
         """The same sensors bound to the world indices ``worlds`` (a randomised batch)."""
-        return Sensors(self.position_std, self.attitude_std, self.delay, self.seed, _ids(worlds))
+        return Sensors(
+            self.position_std,
+            self.attitude_std,
+            self.delay,
+            self.seed,
+            _ids(worlds),
+            self.accelerometer_std,
+        )
+
+    def _bound(self, stream, name: str, shape, W: int) -> BlockStream:
+        """``stream``, or a new one bound to this batch's worlds; refuses another batch size."""
+        if stream is None or (self.worlds is None and len(stream.worlds) != W):
+            stream = BlockStream(self.seed, range(W) if self.worlds is None else self.worlds,
+                                 name, shape)  # fmt: skip
+        if len(stream.worlds) != W:
+            raise ValueError(
+                f"sensors: the noise streams are bound to {len(stream.worlds)} worlds, "
+                f"the batch has {W}"
+            )
+        return stream
 
     def delay_steps(self, dt: float) -> int:
         """The delay in steps of ``dt``; raises unless it is a whole number of them."""
@@ -73,15 +109,12 @@ class Sensors:
         """Sample the sensors at the start of step ``k``; ``followers`` (W, n_f, 12) true states."""
         W, n_f = followers.shape[:2]
         noisy = self.position_std > 0 or self.attitude_std > 0
+        if self.accelerometer_std > 0:
+            self._accel_stream = self._bound(self._accel_stream, "accelerometer", (n_f, 3), W)
+            a = self._accel_stream.sample(k).to(followers)
+            self._accel_noise = a * self.accelerometer_std
         if noisy:
-            if self._stream is None or (self.worlds is None and len(self._stream.worlds) != W):
-                worlds = range(W) if self.worlds is None else self.worlds
-                self._stream = BlockStream(self.seed, worlds, "sensors", (n_f, 6))
-            if len(self._stream.worlds) != W:
-                raise ValueError(
-                    f"sensors: the noise streams are bound to {len(self._stream.worlds)} worlds, "
-                    f"the batch has {W}"
-                )
+            self._stream = self._bound(self._stream, "sensors", (n_f, 6), W)
             n = self._stream.sample(k).to(followers)
             std = followers.new_tensor([self.position_std] * 3 + [self.attitude_std] * 3)
             noise = followers.new_zeros(W, n_f, 12)
@@ -115,3 +148,12 @@ class Sensors:
         if held is not None:
             return tile_worlds(held, W).to(followers)
         return followers if noise is None else followers + tile_worlds(noise, W)
+
+    def accelerometer_noise(self, W: int) -> torch.Tensor | None:
+        """The accelerometer's noise of the current step (W, n_f, 3) [m/s^2], ``W`` a multiple
+        of the sampled batch; ``None`` without accelerometer noise."""
+        if self.accelerometer_std == 0:
+            return None
+        if self._accel_noise is None:
+            raise RuntimeError("sensors: accelerometer_noise() before the first begin_step()")
+        return tile_worlds(self._accel_noise, W)

@@ -594,9 +594,10 @@ class TeamDynamics:
 
         The accelerometer is ``u_z (W, n_f, 1) -> p_ddot (W, n_f, 3)`` [m/s^2]: the followers'
         translational acceleration under the collective command ``u_z`` at the current state
-        and disturbance, as an ideal accelerometer (plus the known gravity) reports it once the
-        rotors produce ``u_z``. It is the plant's response, not a model handed to the
-        controller: the controller sees numbers only, never the vehicle parameters.
+        and disturbance, as an accelerometer (plus the known gravity) reports it once the
+        rotors produce ``u_z``, with the sensors' accelerometer noise (none by default; not
+        delayed, D36). It is the plant's response, not a model handed to the controller: the
+        controller sees numbers only, never the vehicle parameters.
         """
         plant = state.followers  # the accelerometer reads the plant's response, not a reading
         if self.sensors is not None:  # the controller sees its measurements
@@ -620,7 +621,9 @@ class TeamDynamics:
                 None if d_p is None else d_p.unbind(-1),
                 self._per_world(state.leaders.shape[0])[0],
             )
-            return torch.stack(torch.broadcast_tensors(*out), dim=-1)
+            p_ddot = torch.stack(torch.broadcast_tensors(*out), dim=-1)
+            noise = None if self.sensors is None else self.sensors.accelerometer_noise(len(p_ddot))
+            return p_ddot if noise is None else p_ddot + noise.to(p_ddot)
 
         return controller(t, state, accelerometer=accelerometer)
 

@@ -8,9 +8,9 @@ kernels beside them in :mod:`.kernels`, the configuration and timing in :mod:`.t
   commands, no disturbance) for 1, 64, 4096, 65536 vehicles, float32/float64,
   eager/compiled, per device and CPU thread count: ``results``.
 * ``closed_loop`` -- what users run: the learned cascade of ``checkpoints/paper.pt`` (its
-  observers, reference extraction with limits, exact reference rate) on the paper's team
-  built by ``paper_scenario()``, integrated by the checkpoint's integrator (``radau5``) at
-  the evaluation step, for 1, 64,
+  observers, reference extraction with limits, exact reference rate) on the checkpoint's
+  world (the paper's team; another checkpoint's scenario and plant where it has them),
+  integrated by the checkpoint's integrator (``radau5``) at its step, for 1, 64,
   1024 and 16384 worlds in float64 and one world in float32, per device: the wall
   time of a 20 s flight, flown from its start (up to 102 worlds the whole flight; more worlds
   its first seconds, scaled), follower-steps/s and peak resident memory (each record in its
@@ -228,8 +228,21 @@ def run(cfg: BenchConfig, log=print) -> dict:
 
 
 def ratios(report: dict) -> dict:
-    """Headline ratios: best torch figure at the largest size against the baselines and target."""
+    """Headline figures: the learned cascade's closed loop against its targets, then the best
+    kernel figure at the largest size against the baselines and its target (the roof)."""
     out = {}
+    # What users run first: the learned cascade's closed loop (float64, per device), then
+    # the bare kernel and the stand-in team as the roof beside it.
+    for r in report.get("closed_loop", []):
+        if r["dtype"] != "float64":
+            continue
+        key = f"closed_loop_{r['device']}_{r['worlds']}_worlds"
+        out[f"{key}_flight_wall_s"] = r["flight_wall_s"]
+        out[f"{key}_follower_steps_per_s"] = r["follower_steps_per_s"]
+        target = CLOSED_LOOP_TARGETS.get((r["worlds"], r["mode"]))
+        if target is not None:
+            name, met = target
+            out[f"{key}_target_{name}_met"] = met(r)
     res = report.get("results", [])
     base = report.get("baselines", {})
     for dtype_name in ("float32", "float64"):
@@ -252,3 +265,12 @@ def ratios(report: dict) -> dict:
         out["target_50us_paper_team_step_met"] = report["paper_team_step_us"] <= 50.0
     out.update(report.get("learner_targets", {}))
     return out
+
+
+#: The closed loop's targets (README "Benchmarks"), keyed by (worlds, mode): a name for the
+#: ratios' key and a test of a ``closed_loop`` record.
+CLOSED_LOOP_TARGETS = {
+    (1, "eager"): ("1s_flight", lambda r: r["flight_wall_s"] <= 1.0),
+    (1024, "eager"): ("60s_flight", lambda r: r["flight_wall_s"] <= 60.0),
+    (16384, "eager"): ("1e7_follower_steps_per_s", lambda r: r["follower_steps_per_s"] >= 1e7),
+}

@@ -1,7 +1,8 @@
 """The sections that fly what users run: the learned cascade's closed loop
 (``closed_loop``), its accuracy and start-up (``accuracy``, ``startup``), the Monte Carlo
-(``montecarlo``), a Radau step's profile (``radau_step``), the environment (``env``) and the
-learner (``learner``)."""
+(``montecarlo``), a Radau step's profile (``radau_step``), the environment (``env``), and,
+not what users run, the learner's stand-in (``learner``: the 6-state LQ position channel on
+synthetic data, :mod:`~torchcontain.experiments.learner_bench`)."""
 # ruff: noqa: B023  -- the timed lambdas are called within their own loop iteration.
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ from torchcontain.experiments.bench.timing import BenchConfig, _allow_recompiles
 
 
 def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
-    """Position-channel policy iteration for 4 and for 1024 followers at once, least squares
+    """A stand-in's policy iteration (the 6-state LQ position channel with ``b_p = I`` on
+    synthetic data, not the default 9-state channel on recorded flights; ``train.paper``'s
+    train time is that one's) for 4 and for 1024 followers at once, least squares
     and the gradient learner (Adam), wall time per iteration and to convergence (targets on this CPU:
     4 followers <= 0.5 s, 1024 followers <= 10 s)."""
     from torchcontain.experiments.learner_bench import bench_learner
@@ -53,16 +56,18 @@ def closed_loop_record(
     flown_s: float = FLIGHT_S,
     threads: int | None = None,
 ) -> dict:
-    """Time the learned cascade of ``checkpoint`` flying ``worlds`` copies of the paper's team.
+    """Time the learned cascade of ``checkpoint`` flying ``worlds`` copies of its world.
 
-    Flies what ``train.evaluate`` flies (the checkpoint's policies and its estimated ``b_p``,
-    ``make_cascade`` with the config's limits and reference scheme, the config's integrator
-    at ``FLIGHT_DT``), as it flies it: one rollout from ``t = 0``, the start-up and its Radau
-    halvings included, recorded every ``sim.record_every`` steps with the signals
+    Flies what ``train.evaluate`` flies: the checkpoint's world (``scenario`` and ``plant``:
+    the paper's team for the released checkpoints; rotor dynamics, wind, sensors and packet
+    loss where its config has them), its policies and estimated ``b_p``, ``make_cascade`` with
+    the config's limits and reference scheme, the config's integrator at its ``sim.dt``, as it
+    flies it: one rollout from ``t = 0``, the start-up and its Radau halvings included,
+    recorded every ``sim.record_every`` steps with the signals
     :func:`~torchcontain.experiments.evaluation.fly` reads (its per-world scoring aside).
-    ``flown_s`` [s] of the ``FLIGHT_S`` flight are flown; ``flight_wall_s`` is their wall
-    time, scaled to the whole flight where ``flown_s < FLIGHT_S`` (``extrapolated``: then an
-    upper bound, the start-up's steps being the dearest). A 2-step rollout before it pays any
+    ``flown_s`` [s] of the config's ``sim.duration`` flight are flown (whole steps, at least
+    one); ``flight_wall_s`` is their wall time, scaled to the whole flight where they are
+    fewer (``extrapolated``: then an upper bound, the start-up's steps being the dearest). A 2-step rollout before it pays any
     compilation (``warmup_s``). ``peak_rss_mb`` is this process's peak resident memory (run
     each record in a fresh process to attribute it, as :func:`bench_closed_loop` does).
     ``threads``: torch's CPU threads, by default the checkpoint config's ``sim.threads``
@@ -71,30 +76,32 @@ def closed_loop_record(
     import resource
 
     from torchcontain.experiments import (
+        builders,
         initial_state,
         load_trained,
         make_cascade,
         make_simulator,
-        paper_scenario,
+        scenario_from_config,
     )
     from torchcontain.experiments.evaluation import flight_signals
 
-    n_steps = round(flown_s / FLIGHT_DT)
-    if n_steps < 1 or abs(n_steps * FLIGHT_DT - flown_s) > 1e-9 * flown_s:
-        raise ValueError(f"flown_s: expected a multiple of {FLIGHT_DT} s, got {flown_s!r}")
+    if not (isinstance(flown_s, (int, float)) and math.isfinite(flown_s) and flown_s > 0):
+        raise ValueError(f"flown_s: expected a finite time > 0 [s], got {flown_s!r}")
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
     cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
     threads = cfg.sim.threads if threads is None else threads
     if threads:
         torch.set_num_threads(threads)
-    integrator = cfg.sim.integrator
-    sc = paper_scenario(dtype=dt_, device=device)
+    integrator, dt, duration = cfg.sim.integrator, cfg.sim.dt, cfg.sim.duration
+    n_steps = max(1, math.floor(min(flown_s, duration) / dt + 1e-9))
+    sc = scenario_from_config(cfg.scenario, dt_, device, plant=cfg.plant)
     sim = make_simulator(
-        sc, FLIGHT_DT, integrator, compile=(mode == "compiled"),
+        sc, dt, integrator, compile=(mode == "compiled"),
         **cfg.sim.step_options(),
     )  # fmt: skip
-    ctrl = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
+    cascade = make_cascade(sim, pol["position"], pol["attitude"], cfg.control, b_hat)
+    ctrl = builders.plant_controller(sc, cascade)
     kw = dict(record_every=cfg.sim.record_every, signals=flight_signals(cfg.control))
 
     def flight(duration):
@@ -104,19 +111,21 @@ def closed_loop_record(
         return traj, time.perf_counter() - t0
 
     with torch.no_grad():
-        warmup = flight(2 * FLIGHT_DT)[1]
-        traj, wall = flight(n_steps * FLIGHT_DT)
+        warmup = flight(2 * dt)[1]
+        traj, wall = flight(n_steps * dt)
     n_f = sc.n_followers
     return {
         "worlds": worlds,
+        "followers": n_f,
         "dtype": dtype,
         "mode": mode,
         "device": device,
         "integrator": integrator,
-        "dt": FLIGHT_DT,
-        "flown_s": n_steps * FLIGHT_DT,
-        "extrapolated": n_steps < round(FLIGHT_S / FLIGHT_DT),
-        "flight_wall_s": wall * FLIGHT_S / (n_steps * FLIGHT_DT),
+        "dt": dt,
+        "duration_s": duration,
+        "flown_s": n_steps * dt,
+        "extrapolated": n_steps < round(duration / dt),
+        "flight_wall_s": wall * duration / (n_steps * dt),
         "step_ms": 1e3 * wall / n_steps,
         "follower_steps_per_s": worlds * n_f * n_steps / wall,
         "warmup_s": warmup,
@@ -187,10 +196,17 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     Slow (the reference alone is 16000 Radau steps, ~10 min on one CPU core): not in the
     default sections; ``python -m train.bench --sections accuracy``.
     """
-    from torchcontain.experiments import fly, load_trained, paper_scenario
+    from torchcontain.experiments import fly, load_trained, scenario_from_config
     from torchcontain.experiments.evaluation import world_metrics
 
     c, pol, b_hat, _ = load_trained(cfg.checkpoint)
+    world = scenario_from_config(c.scenario, plant=c.plant)  # the world train.evaluate flies
+    if world.sensors is not None:
+        raise ValueError(
+            "accuracy: the checkpoint's plant has sensors (plant.*_noise_std, plant.delay), "
+            "sampled once a simulator step: flights at different steps read different noise, "
+            "so their difference would not be the integrator's"
+        )
     duration = 2.0 if cfg.quick else FLIGHT_S
     claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
 
@@ -198,7 +214,7 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
         t0 = time.perf_counter()
         with torch.no_grad():
             tr = fly(
-                paper_scenario(),
+                world,
                 pol["position"],
                 pol["attitude"],
                 c.control,

@@ -329,6 +329,12 @@ class PlantConfig:
     attitude_noise_std: float = param(
         0.0, "standard deviation of the measured Euler angles' noise, per angle (D36)", "rad"
     )
+    accelerometer_noise_std: float = param(
+        0.0,
+        "standard deviation of the accelerometer's noise, per axis (read by the exact attitude "
+        "reference, D3; not delayed, D36)",
+        "m/s^2",
+    )
     delay: float = param(
         0.0,
         "delay of the measured vehicle state, a whole number of every simulator step (D36)",
@@ -349,7 +355,7 @@ class PlantConfig:
         if self.w2_max_ratio is not None:
             check_range(prefix + "w2_max_ratio", self.w2_max_ratio, 1.0, lo_open=True)
         for name in ("wind_speed", "wind_drag", "gust_start", "position_noise_std",
-                     "attitude_noise_std", "delay"):  # fmt: skip
+                     "attitude_noise_std", "accelerometer_noise_std", "delay"):  # fmt: skip
             check_nonnegative(prefix + name, getattr(self, name))
         check_range(prefix + "wind_direction", self.wind_direction)
         check_positive(prefix + "gust_duration", self.gust_duration)
