@@ -104,8 +104,8 @@ def test_attitude_reference_is_the_fixed_point_of_corrected_eq20():
         (u_p[:, 0] / u_z - torch.sin(phi) * torch.sin(ps)) / (torch.cos(ps) * torch.cos(phi))
     )
     torch.testing.assert_close(u_z, ref.u_z, rtol=1e-13, atol=0)
-    torch.testing.assert_close(phi20, phi, rtol=0, atol=1e-12)
-    torch.testing.assert_close(th20, th, rtol=0, atol=1e-12)
+    torch.testing.assert_close(phi20, phi, rtol=0, atol=4e-15)  # measured 3.3e-16
+    torch.testing.assert_close(th20, th, rtol=0, atol=8e-15)  # measured 7.9e-16
 
 
 def test_attitude_reference_hover_and_yaw_only():
@@ -139,13 +139,13 @@ def test_tilt_limit_scales_horizontal_keeps_vertical():
         atol=1e-12,
     )
     tilt_out = torch.acos(ref.u_p[:, 2] / torch.linalg.vector_norm(ref.u_p, dim=-1))
-    torch.testing.assert_close(tilt_out, torch.full_like(tilt_out, tilt_max), rtol=0, atol=1e-12)
+    torch.testing.assert_close(tilt_out, torch.full_like(tilt_out, tilt_max), rtol=0, atol=4e-15)
     # The attitude reference realises the limited vector and its tilt.
     torch.testing.assert_close(
         ref.u_z.unsqueeze(-1) * thrust_dir(ref.theta_r), ref.u_p, rtol=0, atol=1e-12
     )
     tilt_att = torch.acos(torch.cos(ref.theta_r[:, 0]) * torch.cos(ref.theta_r[:, 1]))
-    torch.testing.assert_close(tilt_att, torch.full_like(tilt_att, tilt_max), rtol=0, atol=1e-12)
+    torch.testing.assert_close(tilt_att, torch.full_like(tilt_att, tilt_max), rtol=0, atol=4e-15)
     assert (ref.saturated[:, 1] == 1).all() and (ref.saturated[:, 0] == 0).all()
 
 
@@ -275,8 +275,8 @@ def test_prefilter_matches_closed_form_and_rate_is_exact(zeta):
         x0 = np.array([theta0[0, k].item() - theta_r[0, k].item(), 0.0])
         xT = scipy.linalg.expm(A * T) @ x0
         np.testing.assert_allclose(
-            traj[-1, [k, k + 3]].numpy(), xT + [theta_r[0, k].item(), 0.0], rtol=0, atol=1e-9
-        )
+            traj[-1, [k, k + 3]].numpy(), xT + [theta_r[0, k].item(), 0.0], rtol=0, atol=3e-11
+        )  # measured 2.5e-12
     # The rate state is the time derivative of the reference state (central differences, O(h^2)).
     fd = (traj[2:, :3] - traj[:-2, :3]) / (2 * h)
     err = (fd - traj[1:-1, 3:]).abs().max().item()
@@ -296,8 +296,8 @@ def test_prefilter_steady_state():
     for _ in range(1500):
         c = rk4_step(lambda t, y: pf.derivative(y, theta_r), 0.0, c, 2e-3)
     th, rate = pf.output(c)
-    torch.testing.assert_close(th, theta_r, rtol=0, atol=1e-12)
-    torch.testing.assert_close(rate, torch.zeros_like(rate), rtol=0, atol=1e-10)
+    torch.testing.assert_close(th, theta_r, rtol=0, atol=4e-15)  # measured 3.9e-16
+    torch.testing.assert_close(rate, torch.zeros_like(rate), rtol=0, atol=5e-14)  # 4.9e-15
     d = pf.derivative(torch.cat((theta_r, torch.zeros_like(theta_r)), -1), theta_r)
     assert (d == 0).all()
 
@@ -319,12 +319,11 @@ def test_linear_policy_shared_and_per_follower():
     K = torch.randn(3, 6, generator=gen, dtype=torch.float64)
     Kf = torch.randn(4, 3, 6, generator=gen, dtype=torch.float64)
     delta = torch.randn(5, 4, 6, generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(
-        LinearPolicy(K)(delta), torch.einsum("mn,wfn->wfm", K, delta), rtol=1e-14, atol=0
-    )
-    torch.testing.assert_close(
-        LinearPolicy(Kf)(delta), torch.einsum("fmn,wfn->wfm", Kf, delta), rtol=1e-14, atol=0
-    )
+    # The product written out: one matrix-vector product a world and follower.
+    shared = torch.stack([torch.stack([K @ delta[w, f] for f in range(4)]) for w in range(5)])
+    own = torch.stack([torch.stack([Kf[f] @ delta[w, f] for f in range(4)]) for w in range(5)])
+    torch.testing.assert_close(LinearPolicy(K)(delta), shared, rtol=0, atol=1e-14)
+    torch.testing.assert_close(LinearPolicy(Kf)(delta), own, rtol=0, atol=1e-14)
     pol = LinearPolicy(Kf)
     assert "K" in pol.state_dict() and pol.m == 3 and pol.n == 6
     assert pol(delta.float()).dtype == torch.float32
@@ -443,8 +442,9 @@ def test_cascade_shapes_and_signals():
     torch.testing.assert_close(
         u[..., 0:1], torch.linalg.vector_norm(sig["u_p"], dim=-1, keepdim=True), rtol=0, atol=0
     )
+    # So the attitude command is the gain's rate columns on the measured rates alone.
     torch.testing.assert_close(
-        u[..., 1:], LinearPolicy(K_TH)(sig["delta_theta"]), rtol=1e-14, atol=0
+        u[..., 1:], state.followers[..., 9:] @ K_TH[:, 3:].mT, rtol=0, atol=1e-13
     )
     # float32 in, float32 out.
     s32 = TeamState(*(f.float() for f in state))
@@ -497,7 +497,7 @@ def test_position_channel_is_exactly_linear_under_ideal_attitude(b_true):
     )
     nu = delta @ K_P.T
     Delta = (b_true - 1.0) * (xi_dot[..., 3:] + torch.tensor([0.0, 0.0, G], dtype=torch.float64))
-    torch.testing.assert_close(delta_ddot, b_true * nu + Delta, rtol=0, atol=1e-12)
+    torch.testing.assert_close(delta_ddot, b_true * nu + Delta, rtol=0, atol=4e-14)  # 3.6e-15
     torch.testing.assert_close(sig["nu"], nu, rtol=0, atol=1e-14)
     torch.testing.assert_close(sig["u_p"] - sig["u_ff"], nu, rtol=0, atol=1e-13)
     # Hence delta_dot = A delta + B nu exactly for b_p = b_nominal.
@@ -506,7 +506,9 @@ def test_position_channel_is_exactly_linear_under_ideal_attitude(b_true):
     Bm = torch.cat((torch.zeros(3, 3), b_true * torch.eye(3))).double()
     delta_dot = torch.cat((x[..., 3:6] - xi_dot[..., :3], delta_ddot), -1)
     if b_true == 1.0:
-        torch.testing.assert_close(delta_dot, delta @ A.T + nu @ Bm.T, rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            delta_dot, delta @ A.T + nu @ Bm.T, rtol=0, atol=3e-14
+        )  # 2.7e-15
 
 
 def test_exploration_is_added():
@@ -525,7 +527,7 @@ def test_exploration_is_added():
     torch.testing.assert_close(s1["nu"] - s0["nu"], e_p(t), rtol=0, atol=1e-14)
     torch.testing.assert_close(s1["u_p_raw"] - s0["u_p_raw"], e_p(t), rtol=0, atol=1e-14)
     # The attitude policy sees the same error (prefilter state is given), so u_Theta differs by e_th.
-    torch.testing.assert_close(u1[..., 1:] - u0[..., 1:], e_th(t), rtol=0, atol=1e-9)
+    torch.testing.assert_close(u1[..., 1:] - u0[..., 1:], e_th(t), rtol=0, atol=5e-15)  # 4.3e-16
     torch.testing.assert_close(
         s1["u_z"], torch.linalg.vector_norm(s1["u_p"], dim=-1, keepdim=True), rtol=0, atol=0
     )

@@ -247,7 +247,8 @@ def test_follower_rhs_matches_independent_reference():
             P.l_t[i].numpy(),
             P.k_tau[i].item(),
         )
-        np.testing.assert_allclose(out[i].numpy(), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        # Measured 1.8e-16 of the largest rate (the same formulas in numpy).
+        np.testing.assert_allclose(out[i].numpy(), ref, rtol=0, atol=2e-15 * np.abs(ref).max())
     pdd, tdd = follower_accelerations(x, u, d_p, d_t, P)
     torch.testing.assert_close(pdd, out[:, 3:6], rtol=0, atol=0)
     torch.testing.assert_close(tdd, out[:, 9:], rtol=0, atol=0)

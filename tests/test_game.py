@@ -205,7 +205,25 @@ def test_gamma_below_minimum_is_a_clear_error(S):
 
 def test_f16_gamma_min_and_attitude_bound():
     S = f16_short_period()
-    assert minimum_gamma2(S.A, S.B, S.D, S.Q, S.R, S.alpha) == pytest.approx(12.00406, rel=1e-5)
+    g2min = minimum_gamma2(S.A, S.B, S.D, S.Q, S.R, S.alpha)
+    # Independently: below gamma2_min the game ARE's Hamiltonian
+    # [[A_a, -(B R^-1 B^T - D D^T / gamma2)], [-Q, -A_a^T]], A_a = A - alpha/2 I, has
+    # eigenvalues on the imaginary axis. Bisection on that (numpy's eigenvalues) gives
+    # 12.0040512; minimum_gamma2 bisects the ARE's acceptance to its rtol 1e-6 (measured
+    # 4.8e-7 apart), and 12.00406 is both to the digits shown.
+    A, B, D, Q, R = (np.asarray(x, dtype=float) for x in (S.A, S.B, S.D, S.Q, S.R))
+    A_a = A - S.alpha / 2 * np.eye(3)
+
+    def imaginary_axis(g2):
+        G = B @ np.linalg.solve(R, B.T) - D @ D.T / g2
+        H = np.block([[A_a, -G], [-Q, -A_a.T]])
+        return np.abs(np.linalg.eigvals(H).real).min() < 1e-9
+
+    lo, hi = 1.0, 100.0
+    for _ in range(60):
+        lo, hi = ((lo + hi) / 2, hi) if imaginary_axis((lo + hi) / 2) else (lo, (lo + hi) / 2)
+    assert g2min == pytest.approx(hi, rel=2e-6)
+    assert g2min == pytest.approx(12.00406, rel=1e-6)
     # Attitude channel: B and D act on the same coordinates, so gamma2_min = r (J / b_Theta)^2
     # (cheap control).
     S = attitude_channel()

@@ -81,12 +81,12 @@ def test_residual_from_forward_passes_equals_the_row_form_with_its_autograd_grad
         w = torch.cat([mod.weight.reshape(1, -1) for mod in mods], -1)
         Theta = torch.cat([vcols, pcols], -1)[:, idx]
         rows = (Theta @ w.unsqueeze(-1)).squeeze(-1) - y[:, idx]
-        assert rel(res, rows) <= 1e-10
+        assert rel(res, rows) <= 3e-15  # measured 2.2e-16
         g_res = torch.autograd.grad(res.pow(2).mean(), [mod.weight for mod in mods])
         w_leaf = w.detach().requires_grad_(True)
         loss = ((Theta @ w_leaf.unsqueeze(-1)).squeeze(-1) - y[:, idx]).pow(2).mean()
         (g_rows,) = torch.autograd.grad(loss, w_leaf)
-        assert rel(torch.cat([g.reshape(1, -1) for g in g_res], -1), g_rows) <= 1e-10
+        assert rel(torch.cat([g.reshape(1, -1) for g in g_res], -1), g_rows) <= 3e-14  # 3.1e-15
 
 
 def test_full_batch_closed_form_equals_autograd_of_the_rows():
@@ -102,7 +102,7 @@ def test_full_batch_closed_form_equals_autograd_of_the_rows():
     r0 = torch.randn(3, 200, generator=gen, dtype=F64)
     for floor in (1e-13, 1e-4):  # no direction floored / the weakest ones floored
         T, X, *_, h = _whitening(Tn, Gradient(whiten_floor=floor))
-        assert rel(X, Tn @ T) <= 1e-9  # the stable form of the same product (measured 1e-11)
+        assert rel(X, Tn @ T) <= 2e-13  # the stable form of the same product (measured 1.6e-14)
         floored = bool((h < 1.0 - 1e-12).any())
         assert floored == (floor > 1e-6)  # the floor acts on the ~1e-6 columns only
         phi = torch.randn(3, 12, generator=gen, dtype=F64, requires_grad=True)
@@ -110,26 +110,28 @@ def test_full_batch_closed_form_equals_autograd_of_the_rows():
         (g_auto,) = torch.autograd.grad(rows.sum(), phi)
         b = (X.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) / 200
         loss, g = _gram_loss_and_grad(phi.detach(), h, b, r0.pow(2).mean(1))
-        assert rel(loss, rows) <= 1e-13
-        assert rel(g, g_auto) <= 2e-13
+        assert rel(loss, rows) <= 4e-15  # measured 3.7e-16
+        assert rel(g, g_auto) <= 8e-15  # measured 8.0e-16
 
 
 @pytest.mark.parametrize(
-    "solver",
+    "solver, tol",  # tol: 10x the measured 2.1e-11, 2.6e-15 and 1.4e-9
     [
-        Gradient(optimizer="sgd", lr=0.5, schedule="constant", steps=400),
-        Gradient(optimizer="lbfgs", lr=1.0, schedule="constant", steps=5),
-        Gradient(batch_size=64, steps=3000, lr=0.05),
+        (Gradient(optimizer="sgd", lr=0.5, schedule="constant", steps=400), 2e-10),
+        (Gradient(optimizer="lbfgs", lr=1.0, schedule="constant", steps=5), 3e-14),
+        (Gradient(batch_size=64, steps=3000, lr=0.05), 1.5e-8),
     ],
     ids=["sgd", "lbfgs", "adam-minibatch"],
 )
-def test_other_optimizers_and_minibatches_reach_the_least_squares_solution(position_buffer, solver):
+def test_other_optimizers_and_minibatches_reach_the_least_squares_solution(
+    position_buffer, solver, tol
+):
     ls = make_pi(position_buffer)
     gd = make_pi(position_buffer, solver=solver)
     for _ in range(3):
         ls.step()
         gd.step()
-    assert rel(gd.actor.gain()[0], ls.actor.gain()[0]) <= 1e-6
+    assert rel(gd.actor.gain()[0], ls.actor.gain()[0]) <= tol
 
 
 def test_mlp_value_learns_the_position_channel(position_buffer):

@@ -159,8 +159,9 @@ def test_actor_and_disturbance_agree_with_value_gradient(buffers):
         gJ = value_gradient(pi.value, Z)
         u_model = -0.5 * gJ @ (torch.linalg.solve(S.R, S.B.T)).T
         d_model = gJ @ S.D / (2 * S.gamma2)
-        assert rel(pi.actor(Z), u_model) <= 1e-7
-        assert rel(pi.disturbance(Z), d_model) <= 1e-7
+        # Measured at most 1.6e-11 and 2.8e-11 over the three steps.
+        assert rel(pi.actor(Z), u_model) <= 3e-10
+        assert rel(pi.disturbance(Z), d_model) <= 3e-10
 
 
 def test_mlp_critic_with_adam_learns_f16(buffers):
@@ -191,7 +192,7 @@ def test_mlp_critic_with_adam_learns_f16(buffers):
     # Measured: gain 4.1e-3, disturbance gain 3.8e-3, greedy actor 9.4e-3.
     assert rep.condition_number_whitened < 1.0 + 1e-9 and rep.rank == rep.n_unknowns == 6
     assert rel(pi.actor.gain()[0], sol.K) <= 2e-2
-    assert rel(pi.disturbance.gain()[0], sol.L) <= 5e-2
+    assert rel(pi.disturbance.gain()[0], sol.L) <= 3e-2
     Z = buf.data().Z[:, :200, 0]
     gJ = value_gradient(pi.value, Z)
     assert rel(pi.actor(Z), -0.5 * gJ @ (torch.linalg.solve(S.R, S.B.T)).T) <= 5e-2
@@ -237,16 +238,18 @@ def test_moment_form_equals_sample_by_sample_quadrature(buffers):
     va, pa, ya = a.regression()
     vb, pb, yb = b.regression()
     torch.testing.assert_close(va, vb, rtol=1e-13, atol=0)
-    torch.testing.assert_close(pa, pb, rtol=1e-11, atol=1e-13 * float(pa.abs().max()))
-    torch.testing.assert_close(ya, yb, rtol=1e-11, atol=1e-13 * float(ya.abs().max()))
+    # The same sums in another order: measured 2.1e-16 of the largest entry, the step's
+    # policy change 3.5e-16 relative, the gain 5.6e-17 on entries ~0.4.
+    torch.testing.assert_close(pa, pb, rtol=0, atol=3e-15 * float(pa.abs().max()))
+    torch.testing.assert_close(ya, yb, rtol=0, atol=3e-15 * float(ya.abs().max()))
     ra, rb = a.step(), b.step()
-    assert ra.policy_change_u == pytest.approx(rb.policy_change_u, rel=1e-9)
-    torch.testing.assert_close(a.actor.gain(), b.actor.gain(), rtol=1e-9, atol=1e-12)
+    assert ra.policy_change_u == pytest.approx(rb.policy_change_u, rel=4e-15)
+    torch.testing.assert_close(a.actor.gain(), b.actor.gain(), rtol=0, atol=6e-16)
     # and after one step the sample form of the now-linear policy agrees as well
     p1, y1 = a._policy_regression_moments()
     p2, y2 = a._policy_regression_samples(a.current_u(), a.current_delta())
-    torch.testing.assert_close(p1, p2, rtol=1e-10, atol=1e-12 * float(p1.abs().max()))
-    torch.testing.assert_close(y1, y2, rtol=1e-10, atol=1e-12 * float(y1.abs().max()))
+    torch.testing.assert_close(p1, p2, rtol=0, atol=3e-15 * float(p1.abs().max()))
+    torch.testing.assert_close(y1, y2, rtol=0, atol=3e-15 * float(y1.abs().max()))
 
 
 def test_iteration_cap_is_reported(buffers):
@@ -349,7 +352,8 @@ def test_batched_learners_with_their_own_systems_and_weights():
     s = pi.solution()
     for k, b in enumerate(gains):
         sol = solve_game_are(base.A, base.B * b, base.D, Qs[k], base.R, float(g2[k]), base.alpha)
-        assert rel(s["P"][k], sol.P) <= 1e-7 and rel(s["K"][k], sol.K) <= 1e-7
+        # Measured at most 7.1e-11 over the three learners.
+        assert rel(s["P"][k], sol.P) <= 7e-10 and rel(s["K"][k], sol.K) <= 7e-10
 
 
 def test_known_drift_term_is_accounted_for():
@@ -391,8 +395,8 @@ def test_known_drift_term_is_accounted_for():
             res = pi.run(10)
         assert res.converged or not with_drift
         errors[with_drift] = rel(pi.solution()["K"][0], sol.K)
-    assert errors[True] <= 1e-7
-    assert errors[False] >= 1e-3
+    assert errors[True] <= 7e-11  # measured 6.9e-12
+    assert errors[False] >= 1e-3  # measured 0.51
 
 
 def test_ridge_and_rcond_options(buffers):
@@ -403,7 +407,7 @@ def test_ridge_and_rcond_options(buffers):
         buffers["position"], S, solver=LeastSquares(ridge=1e-10), eps_u=1e-8, eps_delta=1e-8
     )
     ridged.run(8)
-    assert rel(ridged.actor.gain(), exact.actor.gain()) <= 1e-6
+    assert rel(ridged.actor.gain(), exact.actor.gain()) <= 4e-7  # the ridge's bias: 4.4e-8
     strict = make_pi(buffers["position"], S, solver=LeastSquares(rcond=0.5))
     with pytest.raises(RankDeficientError):
         strict.step()
@@ -422,10 +426,11 @@ def test_float32_learns_position_channel():
 def test_identified_model_and_initial_gain(buffers):
     S = SETUPS["attitude"].system
     A, B, D, res = identify_linear(buffers["attitude"])
-    assert rel(A[0], S.A) <= 1e-6 and rel(B[0], S.B) <= 1e-6 and rel(D[0], S.D) <= 1e-6
-    assert float(res) < 1e-6
+    # Measured: A 5.3e-7, B 8.1e-10, D 1.1e-7, residual 1.5e-9, K0 2.7e-9.
+    assert rel(A[0], S.A) <= 5e-6 and rel(B[0], S.B) <= 8e-9 and rel(D[0], S.D) <= 1e-6
+    assert float(res) < 2e-8
     K0 = initial_gain_from_data(buffers["attitude"], S.Q, S.R, S.gamma2, S.alpha)
-    assert K0.shape == (1, 3, 6) and rel(K0[0], star("attitude").K) <= 1e-5
+    assert K0.shape == (1, 3, 6) and rel(K0[0], star("attitude").K) <= 3e-8
 
 
 # ---------------------------------------------------------------------------------------- input che
@@ -589,7 +594,7 @@ def test_polynomial_kernel_gain_and_normalisation_roundtrip():
     K = torch.randn(2, 3, 4, generator=g, dtype=F64)
     actor.fit_normalization(Z * 100)
     actor.set_gain(K)
-    torch.testing.assert_close(actor.gain(), K, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(actor.gain(), K, rtol=0, atol=1e-15)  # measured 1.1e-16
     torch.testing.assert_close(actor(Z), Z @ K.transpose(1, 2), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="gain: defined for purely linear features"):
         J.gain()
@@ -642,9 +647,9 @@ def test_bench_learner_smoke():
     for r in out["results"]:
         assert r["n_followers"] == 2 and r["to_convergence_s"] > 0 and r["iterations"] >= 1
     lst = next(r for r in out["results"] if r["solver"] == "lstsq")
-    assert lst["converged"] and lst["rel_error_K"] <= 1e-7
+    assert lst["converged"] and lst["rel_error_K"] <= 1e-8  # measured 9.3e-10
     ad = next(r for r in out["results"] if r["solver"] == "adam")
-    assert ad["converged"] and ad["rel_error_K"] <= 1e-3
+    assert ad["converged"] and ad["rel_error_K"] <= 2e-8  # measured 2.0e-9
 
 
 def test_augmented_channel_with_tracking_error_and_reference_state():
@@ -684,4 +689,5 @@ def test_augmented_channel_with_tracking_error_and_reference_state():
     res = pi.run(10)
     sol = solve_game_are(A, B, D, T.T @ S.Q @ T, S.R, S.gamma2, S.alpha)
     assert res.converged
-    assert rel(pi.solution()["P"][0], sol.P) <= 1e-6 and rel(pi.solution()["K"][0], sol.K) <= 1e-6
+    # Measured 3.2e-12 (P) and 5.1e-12 (K).
+    assert rel(pi.solution()["P"][0], sol.P) <= 5e-11 and rel(pi.solution()["K"][0], sol.K) <= 5e-11

@@ -113,11 +113,11 @@ def test_montecarlo_script_is_deterministic_per_world_and_checks_its_input(
                 assert a[key] == b[key]
             elif "/" not in key:  # the draws: exact
                 assert a[key] == b[key], key
-            else:  # the flights: to the integrator's accuracy (D32)
+            else:  # the flights: to rounding (D32; measured 2.3e-11 at most over both cascades)
                 x, y = float(a[key]), float(b[key])
-                assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= 1e-6 * max(1.0, abs(x)), (
-                    key
-                )
+                assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= 3e-10 * max(
+                    1.0, abs(x)
+                ), key
     assert float(rows2[0]["mass_scale[0]"]) != float(rows2[1]["mass_scale[0]"])
     # A run stopped after its first chunk keeps that chunk's worlds (world 0) as a run of its
     # own, and without a terminal it reports one line a chunk.

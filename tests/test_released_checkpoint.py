@@ -58,7 +58,7 @@ def test_released_policies_are_the_game_are_gains_of_the_paper_plant(name):
     torch.testing.assert_close(
         estimates_b_p_hat(payload["estimates"]),
         torch.ones(4, dtype=torch.float64),
-        rtol=1e-9,
+        rtol=1e-13,  # measured 7.3e-15 for both releases
         atol=0,
     )
 

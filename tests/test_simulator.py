@@ -174,7 +174,8 @@ def test_world_in_a_batch_of_1000_equals_world_alone():
         alone = sim.rollout(TeamState(*(v[w : w + 1] for v in s0)), ctrl, 0.02, record_every=10)
         for name in ("leaders", "observers", "followers", "u_applied", "accel", "xi_dot"):
             a, b = getattr(batch, name)[:, w : w + 1], getattr(alone, name)
-            assert (a - b).abs().max() <= 1e-12 * b.abs().max(), name
+            # Measured exactly equal; a few ulps allowed for batched kernels elsewhere.
+            assert (a - b).abs().max() <= 1e-15 * b.abs().max(), name
 
 
 def test_heterogeneous_worlds_with_per_world_params_rk4_and_ros2():
@@ -205,7 +206,7 @@ def test_heterogeneous_worlds_with_per_world_params_rk4_and_ros2():
             d = (
                 batch.followers[:, w : w + 1] - alone.followers
             ).abs().max() / alone.followers.abs().max()
-            assert d <= 1e-12, (integrator, w, d)
+            assert d <= 1e-15, (integrator, w, d)  # measured exactly equal
 
 
 def test_hover_is_an_equilibrium_of_the_team():
@@ -369,7 +370,8 @@ def test_float32_runs_and_tracks_float64():
     a = sim64.rollout(s64, HoverPD(sim64), 0.2, record_every=100)
     b = sim32.rollout(s32, HoverPD(sim32), 0.2, record_every=100)
     assert b.followers.dtype == torch.float32
-    assert (b.followers.double() - a.followers).abs().max() <= 1e-4 * a.followers.abs().max()
+    # float32's rounding over 0.2 s: measured 1.1e-6 of the largest state.
+    assert (b.followers.double() - a.followers).abs().max() <= 1e-5 * a.followers.abs().max()
 
 
 def test_accepts_a_graph_object():
@@ -420,7 +422,7 @@ def test_a_nonfinite_world_does_not_stop_the_others(record_every):
     alone = sim.rollout(
         TeamState(*(v[:2] for v in s0)), HoverPD(sim), 0.05, record_every=record_every
     )
-    torch.testing.assert_close(traj.followers[:, :2], alone.followers, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(traj.followers[:, :2], alone.followers, rtol=0, atol=0)
     assert alone.nonfinite == []
 
 

@@ -219,7 +219,7 @@ def test_attitude_channel_learned_from_data_matches_the_game_are(paper_setup):
 def test_world_policies_fly_each_world_as_alone(paper_setup):
     """Two cascades as two worlds of one batch (exact reference rate) equal each flown alone: the
     per-world dispatch survives the controller's batch copies and the Jacobian's tangents (ROS2
-    with the exact Jacobian: equal to ~5e-14; ROS2-W's finite-difference blocks depend on the
+    with the exact Jacobian: equal to 2.0e-12 relative, measured; ROS2-W's finite-difference blocks depend on the
     batch's rounding and move the result by ~1e-6 relative, with or without WorldPolicies)."""
     cfg, sc, K = paper_setup
     other = {c: 0.9 * K[c] for c in K}
@@ -249,7 +249,8 @@ def test_world_policies_fly_each_world_as_alone(paper_setup):
     )
     for a, b in zip(alone, both, strict=True):
         for key in ("follower_pos", "follower_att", "follower_att_ref"):
-            assert abs(a[key] - b[key]).max() <= 1e-9 * max(1.0, abs(a[key]).max()), key
+            # Measured 2.0e-12 (follower_att).
+            assert abs(a[key] - b[key]).max() <= 2e-11 * max(1.0, abs(a[key]).max()), key
     assert abs(both[0]["follower_att"] - both[1]["follower_att"]).max() > 1e-6
 
 
