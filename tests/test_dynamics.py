@@ -273,7 +273,7 @@ def test_torque_free_rotation_conserves_kinetic_energy():
     for _ in range(2000):
         x = follower_rk4_step(x, u, None, None, P, 1e-4)
     E1 = 0.5 * (P.J * x[:, 9:] ** 2).sum()
-    assert abs(E1 / E0 - 1) < 1e-12
+    assert abs(E1 / E0 - 1) < 3e-14  # RK4 at 1e-4 s over 0.2 s: measured 2.6e-15
     assert (
         x[:, 9:] - torch.tensor([3.0, -2.0, 1.0], dtype=D64)
     ).abs().max() > 1e-3  # it did precess

@@ -185,7 +185,7 @@ def test_minimum_gamma2_scalar_closed_form(a, alpha):
     a_s = a - alpha / 2
     exact = d * d / (b * b / r + (a_s * a_s / q if a_s < 0 else 0.0))
     g2min = minimum_gamma2([[a]], [[b]], [[d]], [[q]], [[r]], alpha, rtol=1e-9)
-    assert g2min == pytest.approx(exact, rel=1e-6)
+    assert g2min == pytest.approx(exact, rel=5e-9)  # bisected to rtol 1e-9: measured 5.7e-10
     solve_game_are([[a]], [[b]], [[d]], [[q]], [[r]], g2min * 1.001, alpha)
     with pytest.raises(GammaTooSmallError):
         solve_game_are([[a]], [[b]], [[d]], [[q]], [[r]], g2min * 0.999, alpha)
