@@ -425,17 +425,25 @@ def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path, umask):
 def test_resume_with_another_configuration_names_what_differs():
     from torchcontain import experiments as tr
     from torchcontain.experiments.scenarios import paper_scenario
+    from torchcontain.experiments.trainer import check_resumable
 
     trainer = tr.CascadeTrainer(ExperimentConfig(), paper_scenario())
     other = to_dict(ExperimentConfig())
     other["learner"]["position"]["gamma2"] = 7.0
     with pytest.raises(CheckpointError, match=r"\(learner\.position\.gamma2 7\.0 -> .*\); resume"):
         trainer.load_payload({"config": other, "counters": {"stage": "attitude"}})
-    del other["learner"]["position"]["integral_weight"]  # as if written before the field
+    # A field added since the checkpoint reads as the version that wrote it meant it: integral
+    # action's weight as the paper's channels (None), not today's default ...
+    del other["learner"]["position"]["integral_weight"]
     with pytest.raises(CheckpointError) as err:
         trainer.load_payload({"config": other, "counters": {"stage": "attitude"}})
-    msg = str(err.value)  # the field both have first, the one it lacks after it
-    assert msg.index("gamma2 7.0") < msg.index("learner.position.integral_weight (absent) -> ")
+    msg = str(err.value)
+    assert msg.index("gamma2 7.0") < msg.index("learner.position.integral_weight None -> ")
+    # ... and one whose default is today's (the accelerometer's noise) stops no resume: a
+    # library update alone once refused every run written before it.
+    same = to_dict(ExperimentConfig())
+    del same["plant"]["accelerometer_noise_std"]
+    check_resumable({"config": same}, to_dict(ExperimentConfig()))
 
 
 def test_the_umask_is_read_without_proc_too(monkeypatch):

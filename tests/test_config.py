@@ -535,7 +535,8 @@ def test_non_pd_R_names_field():
         load_config(ExperimentConfig, None, ["learner.position.Q=[1, 1, 1]"])
 
 
-@pytest.mark.parametrize("value", ["0", "-1", ".nan", ".inf"])
+# "inf" and "nan" are floats too, as YAML's .inf: they once read as strings ("expected float").
+@pytest.mark.parametrize("value", ["0", "-1", ".nan", ".inf", "inf", "nan", "-Infinity"])
 def test_gamma2_must_be_positive(value):
     with pytest.raises(
         ConfigError,

@@ -248,3 +248,35 @@ def test_train_paper_checks_a_configured_device_before_the_run_directory(tmp_pat
     with pytest.raises(SystemExit, match="sim.device cuda: CUDA is not available"):
         paper.main(["--set", "sim.device=cuda", "--out", str(tmp_path / "run")])
     assert not (tmp_path / "run").exists()
+
+
+def test_a_checkpoint_is_read_with_this_commands_display_and_its_stage_said(tmp_path, capsys):
+    """A checkpoint of ``train.paper --quiet`` once made every later evaluation of it silent
+    (the released paper_faithful.pt among them); one written mid-training flew without a word;
+    an exported policy read as a corrupted checkpoint."""
+    payload = torch.load(CKPT, weights_only=True)
+    payload["config"]["log"].update(quiet=True, progress=False)
+    payload["counters"].update(stage="position", iterations_position=3)
+    mid = tmp_path / "mid.pt"
+    torch.save(payload, mid)
+    _, cfg, _ = common.load_policy_checkpoint(mid, "cpu")
+    assert (cfg.log.quiet, cfg.log.progress) == (False, True)  # LogConfig's defaults
+    err = capsys.readouterr().err
+    assert "mid.pt was written mid-training (stage 'position', 3 position and 3 attitude" in err
+    common.load_policy_checkpoint(CKPT, "cpu")
+    assert capsys.readouterr().err == ""  # a finished run's checkpoint: no warning
+    from train import export
+
+    exported = tmp_path / "policy.json"
+    export.main(["--checkpoint", CKPT, "--format", "json", "--out", str(exported)])
+    with pytest.raises(SystemExit, match=r"policy.json' is an exported JSON policy \(train.export"):
+        common.load_policy_checkpoint(exported, "cpu")
+
+
+def test_ctrl_c_is_one_line_and_status_130(capsys):
+    def main(argv):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as e:
+        common.run_main(main, interrupted="interrupted: kept what it had")
+    assert e.value.code == 130 and capsys.readouterr().err == "interrupted: kept what it had\n"

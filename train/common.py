@@ -263,14 +263,32 @@ def resolve_device(device: str, flag: str = "--device") -> str:
 
 def load_policy_checkpoint(path, device: str):
     """``(payload, cfg, policies)`` of a checkpoint (float64 policies on ``device``); a bad file
-    exits with one line ``error: ...``."""
-    from torchcontain.experiments.trainer import load_trained
+    exits with one line ``error: ...``.
+
+    The display settings (``DISPLAY_KEYS``: ``log.quiet``, ``log.progress``) are this command's,
+    not the training run's: a checkpoint of ``train.paper --quiet`` once made every later
+    evaluation of it silent. A checkpoint written mid-training (its ``counters.stage`` not
+    ``done``) is flown as asked, with a warning on stderr."""
+    import dataclasses
+
+    from torchcontain.experiments.trainer import DISPLAY_KEYS, load_trained
     from torchcontain.workflow.checkpoint import CheckpointError
+    from torchcontain.workflow.config import LogConfig
 
     try:
         cfg, policies, _, payload = load_trained(path, device=device)
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
+    default = LogConfig()
+    display = {k.split(".")[1]: getattr(default, k.split(".")[1]) for k in DISPLAY_KEYS}
+    cfg = dataclasses.replace(cfg, log=dataclasses.replace(cfg.log, **display))
+    counters = payload.get("counters", {})
+    if counters.get("stage", "done") != "done":
+        print(f"warning: {path} was written mid-training (stage {counters['stage']!r}, "
+              f"{counters.get('iterations_position', 0)} position and "
+              f"{counters.get('iterations_attitude', 0)} attitude iterations): its policies are "
+              "not the run's final ones (train.paper --resume finishes the run)",
+              file=sys.stderr)  # fmt: skip
     return payload, cfg, policies
 
 
@@ -303,10 +321,11 @@ def check_flight_memory(cfg, worlds: int = 1, batch: int = 1, flights_here: bool
     return samples
 
 
-def run_main(main, argv=None):
+def run_main(main, argv=None, interrupted: str = "interrupted"):
     """Run a script's ``main``; the library's own errors and the scripts' ``sys.exit("error:
     ...")`` become one line ``error: ...`` on stderr and exit status 2 (argparse's status for
-    bad usage), not a traceback."""
+    bad usage), not a traceback; Ctrl-C becomes the line ``interrupted`` and status 130 (the
+    shell's for SIGINT), the script's own words on what was kept."""
     from torchcontain.control.game import GammaTooSmallError
     from torchcontain.experiments.cluster import ClusterError
     from torchcontain.irl.gradient import NonFiniteLossError
@@ -318,6 +337,9 @@ def run_main(main, argv=None):
 
     try:
         return main(argv)
+    except KeyboardInterrupt:
+        print(interrupted, file=sys.stderr)
+        raise SystemExit(130) from None
     except SystemExit as exc:
         if not isinstance(exc.code, str):  # argparse's 2, an interrupted run's 130, 0
             raise

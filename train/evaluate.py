@@ -93,9 +93,11 @@ def main(argv=None) -> dict:
         strict=args.strict,
         values=load_values(payload, cfg.learner),
     )
-    metrics = write_evaluation(
-        ev, run_dir, extra={"checkpoint": str(args.checkpoint)}, animation=cfg.log.animation
-    )
+    extra = {
+        "checkpoint": str(args.checkpoint),
+        "checkpoint_stage": payload.get("counters", {}).get("stage"),  # "done": training ended
+    }
+    metrics = write_evaluation(ev, run_dir, extra=extra, animation=cfg.log.animation)
     if not cfg.log.quiet:
         print_summary(metrics)
         print(f"outputs in {run_dir}")
@@ -103,4 +105,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    run_main(main)
+    run_main(main, interrupted="interrupted: no metrics written (the flights had not ended)")

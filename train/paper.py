@@ -258,4 +258,8 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    run_main(main)
+    run_main(
+        main,
+        interrupted="interrupted: the run directory keeps its last checkpoint (one a policy "
+        "iteration); the same command with --resume continues it",
+    )

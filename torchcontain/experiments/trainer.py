@@ -179,11 +179,18 @@ def check_resumable(payload: dict, config: dict) -> None:
     """Raise :class:`~torchcontain.workflow.checkpoint.CheckpointError` naming the fields in
     which the configuration ``config`` (``to_dict``) differs from the one ``payload`` was
     written with: a resumed run continues the same run or none. The display settings
-    (:data:`DISPLAY_KEYS`) may differ."""
+    (:data:`DISPLAY_KEYS`) may differ, and the saved configuration is read as the version that
+    wrote it meant it (:func:`~torchcontain.workflow.config.saved_config`: a field added since
+    takes the default it had then, so a library update alone does not stop a resume)."""
     from torchcontain.workflow.checkpoint import CheckpointError
-    from torchcontain.workflow.schema import config_differences
+    from torchcontain.workflow.config import ConfigError, saved_config
+    from torchcontain.workflow.schema import config_differences, to_dict
 
-    saved, given = _without_display(payload["config"]), _without_display(config)
+    try:
+        written = to_dict(saved_config(payload["config"]))
+    except ConfigError as exc:
+        raise CheckpointError(f"resume: the checkpoint's config: {exc}") from exc
+    saved, given = _without_display(written), _without_display(config)
     if saved != given:
         raise CheckpointError(
             "resume: the checkpoint was written with a different configuration ("

@@ -295,7 +295,29 @@ _BAD_FILE_ADVICE = (
 )
 
 
+def _exported_policy(path: Path) -> str | None:
+    """What ``train.export`` wrote at ``path`` ("JSON", "ONNX"), or None: a policy file, which
+    reads as a damaged checkpoint to the zip check."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if head.lstrip().startswith(b"{") and b'"torchcontain-policy"' in head:
+        return "JSON"
+    if path.suffix.lower() == ".onnx":
+        return "ONNX"
+    return None
+
+
 def _check_integrity(path: Path) -> None:
+    kind = _exported_policy(path)
+    if kind is not None:
+        reader = (
+            "torchcontain.workflow.export.load_policy_json" if kind == "JSON" else "onnxruntime"
+        )
+        raise CheckpointError(
+            f"{str(path)!r} is an exported {kind} policy (train.export), not a checkpoint: "
+            f"the scripts read the checkpoint it was exported from (read the policy itself "
+            f"with {reader})"
+        )
     try:
         with zipfile.ZipFile(path) as zf:
             bad = zf.testzip()

@@ -204,6 +204,9 @@ def _type_name(tp: Any) -> str:
     return str(tp)
 
 
+_NON_FINITE = ("inf", "+inf", "-inf", "infinity", "+infinity", "-infinity", "nan")
+
+
 def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
     """Check ``value`` against the annotation ``tp`` and return the canonical value.
 
@@ -243,8 +246,11 @@ def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
         if isinstance(value, int) and not isinstance(value, bool):
             return int(value)
     elif tp is float:
-        # ints are exact floats; bools are not numbers here.
+        # ints are exact floats; bools are not numbers here. "inf" and "nan" are floats as
+        # YAML's ".inf" and ".nan" are (the field's own check then says whether they may be).
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str) and value.strip().lower() in _NON_FINITE:
             return float(value)
     elif tp is str:
         if isinstance(value, str):
