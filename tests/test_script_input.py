@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -280,3 +281,43 @@ def test_ctrl_c_is_one_line_and_status_130(capsys):
     with pytest.raises(SystemExit) as e:
         common.run_main(main, interrupted="interrupted: kept what it had")
     assert e.value.code == 130 and capsys.readouterr().err == "interrupted: kept what it had\n"
+
+
+def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
+    """Both cascades' claim scalars, the model-based one under ``eval/model_based/``; a claim
+    whose window the flight ends before (NaN) is not logged (it once was, with a raw warning
+    after the script's own one-line note)."""
+    from types import SimpleNamespace
+
+    nan = float("nan")
+
+    def flight(position, attitude):
+        return {
+            "position_error_max_m_after_7s": position,
+            "attitude_error_max_deg_after_3s": attitude,
+            "hull_distance_max_m_after_10s": nan,
+        }
+
+    ev = SimpleNamespace(
+        metrics={
+            **flight(0.1, 0.2),
+            "observer_error_max_final": 1e-9,
+            "eval_sim_steps_per_s": 100.0,
+            "model_based": flight(0.3, 0.4),
+        },
+        trajectories={"learned": {"t": np.zeros(2)}, "model_based": {"t": np.zeros(2)}},
+        figures={},
+    )
+    logged = {}
+    logger = SimpleNamespace(
+        scalars=lambda values, step: logged.update(values), image=lambda *a: None
+    )
+    common.write_evaluation(ev, tmp_path, logger=logger)
+    assert logged == {
+        "eval/position_error_max_m": 0.1,
+        "eval/attitude_error_max_deg": 0.2,
+        "eval/model_based/position_error_max_m": 0.3,
+        "eval/model_based/attitude_error_max_deg": 0.4,
+        "eval/observer_error_max_final": 1e-9,
+        "time/sim_steps_per_s": 100.0,
+    }

@@ -434,10 +434,18 @@ def test_tensorboard_events(workflow):
     with open(run / "metrics.json") as f:
         metrics = json.load(f)
     final = counters["global_step"]
-    for tag, key in (
+    claims = (
         ("eval/position_error_max_m", "position_error_max_m_after_7s"),
         ("eval/attitude_error_max_deg", "attitude_error_max_deg_after_3s"),
         ("eval/hull_distance_max_m", "hull_distance_max_m_after_10s"),
+    )
+    # A claim whose window the flight ends before is NaN in metrics.json and not logged
+    # (tests/test_script_input.py has the flown ones of both cascades).
+    unflown = [(t, k) for t, k in claims if metrics["t_final_s"] < WINDOWED[k]]
+    for tag, key in unflown:
+        assert math.isnan(metrics[key]) and tag not in tags["scalars"], tag
+    for tag, key in (
+        *(c for c in claims if c not in unflown),
         ("eval/observer_error_max_final", "observer_error_max_final"),
         ("time/sim_steps_per_s", "eval_sim_steps_per_s"),
         *((f"eval/gain_rel_error/{c}", f"gain_rel_error_{c}_max") for c in CHANNELS),

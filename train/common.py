@@ -8,6 +8,7 @@ import math
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -126,17 +127,22 @@ def write_evaluation(
                         label="learned cascade")  # fmt: skip
     metrics = {**ev.metrics, **(extra or {})}
     if logger is not None:
-        logger.scalars(
-            {
-                # The issue's tag names (README), holding the claims' metrics.
-                "eval/position_error_max_m": metrics["position_error_max_m_after_7s"],
-                "eval/attitude_error_max_deg": metrics["attitude_error_max_deg_after_3s"],
-                "eval/hull_distance_max_m": metrics["hull_distance_max_m_after_10s"],
-                "eval/observer_error_max_final": metrics["observer_error_max_final"],
-                "time/sim_steps_per_s": metrics["eval_sim_steps_per_s"],
-            },
-            step,
-        )
+        # The issue's tag names (README), holding the claims' metrics, for both cascades; a
+        # claim the flight ends before is NaN, said once by warn_unreached_claims, not logged.
+        claims = {
+            "position_error_max_m": "position_error_max_m_after_7s",
+            "attitude_error_max_deg": "attitude_error_max_deg_after_3s",
+            "hull_distance_max_m": "hull_distance_max_m_after_10s",
+        }
+        scalars = {
+            f"eval/{prefix}{tag}": m[key]
+            for prefix, m in (("", metrics), ("model_based/", metrics["model_based"]))
+            for tag, key in claims.items()
+            if math.isfinite(m[key])
+        }
+        scalars["eval/observer_error_max_final"] = metrics["observer_error_max_final"]
+        scalars["time/sim_steps_per_s"] = metrics["eval_sim_steps_per_s"]
+        logger.scalars(scalars, step)
         # The learning errors against the game ARE, where the run has them.
         logger.scalars(
             {
@@ -335,6 +341,9 @@ def run_main(main, argv=None, interrupted: str = "interrupted"):
     from torchcontain.workflow.config import ConfigError
     from torchcontain.workflow.export import ExportError
 
+    # A script's warnings read as its own one-line notes, without the library's source line.
+    formatwarning = warnings.formatwarning
+    warnings.formatwarning = lambda message, category, *a, **k: f"warning: {message}\n"
     try:
         return main(argv)
     except KeyboardInterrupt:
@@ -357,6 +366,8 @@ def run_main(main, argv=None, interrupted: str = "interrupted"):
     ) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+    finally:
+        warnings.formatwarning = formatwarning
 
 
 #: Frame rate [1/s] and playback speed (s of flight per s shown) of the scripts' animations.
