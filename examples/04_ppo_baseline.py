@@ -16,7 +16,10 @@ pipeline working, not a controller that rivals the learned cascade (README, "Gym
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import inspect
+import itertools
 import os
 import time
 from dataclasses import dataclass
@@ -48,8 +51,8 @@ class Args:
     """episode length [s] (100 control periods of 20 ms)"""
     learning_rate: float = 3e-4
     """Adam step size"""
-    gamma: float = 0.99
-    """discount per control period"""
+    gamma: float | None = None
+    """discount per control period (default: the env's, the paper's e^(-alpha 20 ms) = 0.9992)"""
     gae_lambda: float = 0.95
     """GAE lambda"""
     update_epochs: int = 4
@@ -108,10 +111,26 @@ class Agent(nn.Module):
         return action, logp, dist.entropy().sum((-2, -1)), self.value(obs)
 
 
+def field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of a dataclass (as CleanRL's tyro shows them)."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {
+        a.target.id: b.value.value
+        for a, b in itertools.pairwise(body)
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
+    }
+
+
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    docs = field_docs(Args)
     for f in dataclasses.fields(Args):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+        kind = {"int": int, "float": float, "str": str, "float | None": float}[f.type]
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default,
+                       help=docs[f.name])  # fmt: skip
     args = Args(**vars(p.parse_args(argv)))
     counts = ("total_steps", "num_envs", "num_steps", "update_epochs", "num_minibatches", "hidden")
     for name in counts:  # a count below 1 would fail deep in the env or the update loop
@@ -125,6 +144,8 @@ def main(argv=None) -> dict:
             f"--total-steps: expected at least one batch, --num-envs x --num-steps = {batch}, "
             f"got {args.total_steps}"
         )
+    if args.gamma is not None and not 0 < args.gamma <= 1:
+        p.error(f"--gamma: expected a discount in (0, 1], got {args.gamma}")
     if not 0 < args.learning_rate < float("inf"):
         p.error(f"--learning-rate: expected a finite number > 0, got {args.learning_rate}")
     if not 0.02 <= args.episode_s < float("inf"):  # the env's control period is 20 ms
@@ -142,16 +163,18 @@ def main(argv=None) -> dict:
     log_dir = make_run_dir(where.parent, where.name)
     torch.manual_seed(args.seed)
     writer = SummaryWriter(log_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
 
     envs = gymnasium.make_vec(
         "torchcontain/Containment-v0",
         num_envs=args.num_envs,
         checkpoint=args.checkpoint,
         episode_s=args.episode_s,
+    )
+    if args.gamma is None:  # the paper's discount over one control period
+        args.gamma = envs.discount
+    writer.add_text(
+        "config/hparams",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
     envs = gymnasium.wrappers.vector.RecordEpisodeStatistics(envs)
     envs = gymnasium.wrappers.vector.NormalizeObservation(envs)
@@ -234,6 +257,7 @@ def main(argv=None) -> dict:
         "log_dir": str(log_dir),
         "steps": step,
         "episodes": len(returns),
+        "gamma": args.gamma,
         "wall_s": time.perf_counter() - t0,
         "return_first_half": float(np.mean(returns[:half])) if half else float("nan"),
         "return_second_half": float(np.mean(returns[half:])) if half else float("nan"),

@@ -71,6 +71,12 @@ def test_script_writes_the_default_file_and_never_overwrites(tmp_path):
     np.savez(tmp_path / "trajectories_model_based.npz", **_flight(T=3))
     mb = animate_script.main([str(tmp_path), "--model-based", "--fps", "1"])
     assert mb == tmp_path / "figures" / "animation_model_based.gif"
+    # The .npz file itself reads as its run directory's (it once looked for
+    # trajectories.npz/trajectories.npz).
+    src = tmp_path / "trajectories_model_based.npz"
+    assert animate_script.main([str(src), "--fps", "1"]) == mb.with_name(f"{mb.stem}-1.gif")
+    with pytest.raises(SystemExit, match="--model-based: name the run directory"):
+        animate_script.main([str(src), "--model-based"])
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,7 @@
 """The newcomer's examples run and do what they say."""
 
 import importlib.util
+import math
 import sys
 from pathlib import Path
 
@@ -53,6 +54,8 @@ def test_ppo_baseline_runs_on_the_gymnasium_env(tmp_path):
          "--log-dir", str(tmp_path / "ppo")],
     )  # fmt: skip
     assert out["steps"] == 128 and out["episodes"] == 6
+    # The discount defaults to the env's: the paper's e^(-alpha_p T), alpha_p = 0.04, T = 20 ms.
+    assert out["gamma"] == pytest.approx(math.exp(-0.04 * 0.02), rel=1e-15)
     assert np.isfinite(out["return_first_half"]) and np.isfinite(out["return_second_half"])
     assert out["log_dir"] == str(tmp_path / "ppo")
     assert list((tmp_path / "ppo").glob("events.out.tfevents.*"))
@@ -73,6 +76,7 @@ def test_the_examples_refuse_bad_arguments_in_one_line(capsys):
         (["--learning-rate", "-1"], "--learning-rate: expected a finite number > 0, got -1.0"),
         (["--episode-s", "0"], "--episode-s: expected at least one 20 ms control period, got 0.0"),
         (["--seed", "-1"], "--seed: expected an integer in [0, 2**32), got -1"),
+        (["--gamma", "1.5"], "--gamma: expected a discount in (0, 1], got 1.5"),
         (["--checkpoint", "/nonexistent/paper.pt"], "'/nonexistent/paper.pt' does not exist"),
     ]:  # fmt: skip
         with pytest.raises(SystemExit) as stop:

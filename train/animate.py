@@ -1,9 +1,10 @@
 """Animate a run's flight: the 3D team, the leaders' hull, the observers' references, trails.
 
-    python -m train.animate RUN_DIR [--out FILE.gif|FILE.mp4] [--fps F] [--speed S]
-                            [--model-based]
+    python -m train.animate RUN_DIR|TRAJECTORIES.npz [--out FILE.gif|FILE.mp4] [--fps F]
+                            [--speed S] [--model-based]
 
-Reads ``RUN_DIR/trajectories.npz`` (``--model-based``: ``trajectories_model_based.npz``), as
+Reads ``RUN_DIR/trajectories.npz`` (``--model-based``: ``trajectories_model_based.npz``; or
+the ``.npz`` file given, whose folder is then the run directory), as
 written by ``train.paper`` and ``train.evaluate`` (which also write the learned flight's
 animation by default, ``log.animation``), and writes the first of
 ``RUN_DIR/figures/animation.gif``, ``animation-1.gif``, ... that does not exist
@@ -34,7 +35,9 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(
         prog="python -m train.animate", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument("run_dir", help="run directory holding trajectories.npz")
+    p.add_argument(
+        "run_dir", help="run directory holding trajectories.npz, or one of its .npz files"
+    )
     p.add_argument(
         "--out",
         default=None,
@@ -52,7 +55,13 @@ def parse_args(argv=None):
 def main(argv=None) -> Path:
     args = parse_args(argv)
     run_dir = Path(args.run_dir)
-    src = run_dir / ("trajectories_model_based.npz" if args.model_based else "trajectories.npz")
+    if run_dir.suffix == ".npz" and run_dir.is_file():  # the file itself
+        if args.model_based:
+            sys.exit("error: --model-based: name the run directory, or the model-based file")
+        src, run_dir = run_dir, run_dir.parent
+        args.model_based = "model_based" in src.stem
+    else:
+        src = run_dir / ("trajectories_model_based.npz" if args.model_based else "trajectories.npz")
     if not src.is_file():
         sys.exit(f"error: {src}: no such file (a run directory of train.paper or train.evaluate?)")
     if args.out:
