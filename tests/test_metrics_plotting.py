@@ -240,3 +240,24 @@ def test_plot_paper_figures_writes_pngs(tmp_path):
         assert p == tmp_path / "figures" / f"{name}.png"
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_the_monte_carlo_figures_name_each_claim_with_its_unit():
+    """The axes once read the raw metric keys and the limit "claim < 0.5" without a unit."""
+    from torchcontain.workflow.metrics import CLAIM_LABELS, CLAIMS
+    from torchcontain.workflow.plotting import make_montecarlo_figures
+
+    assert CLAIM_LABELS.keys() == CLAIMS.keys()
+    rows = [
+        {f"{c}/{k}": v * (1 + w) for c in ("learned", "model_based") for k, v in CLAIMS.items()}
+        for w in range(3)
+    ]
+    figs = make_montecarlo_figures(rows)
+    ecdf, paired = figs["claims_ecdf"].axes, figs["claims_paired"].axes
+    assert [a.get_xlabel() for a in ecdf] == [
+        "largest position error, t >= 7 s [m]",
+        "largest attitude error, t >= 3 s [deg]",
+        "largest distance outside the hull, t >= 10 s [m]",
+    ]
+    assert ecdf[1].get_legend().get_texts()[-1].get_text() == "claim < 0.2 deg"
+    assert paired[0].get_ylabel() == "learned minus model-based [m]"

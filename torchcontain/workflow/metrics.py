@@ -167,6 +167,12 @@ CLAIMS = {
     "attitude_error_max_deg_after_3s": 0.2,
     "hull_distance_max_m_after_10s": 1e-3,
 }
+#: Each claim's words and unit, for axes and legends.
+CLAIM_LABELS = {
+    "position_error_max_m_after_7s": ("largest position error, t >= 7 s", "m"),
+    "attitude_error_max_deg_after_3s": ("largest attitude error, t >= 3 s", "deg"),
+    "hull_distance_max_m_after_10s": ("largest distance outside the hull, t >= 10 s", "m"),
+}
 #: The time [s] from which each claim of :data:`CLAIMS` is measured, read from its key.
 CLAIM_START_S = {k: float(re.search(r"_after_([\d.]+)s$", k).group(1)) for k in CLAIMS}
 

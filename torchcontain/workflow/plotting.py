@@ -427,6 +427,8 @@ def plot_paper_figures(
 
 
 def _paired_figure(rows: list[dict], claims: dict) -> Figure:
+    from torchcontain.workflow.metrics import CLAIM_LABELS
+
     fig = _new_figure(4.2 * len(claims), 3.6)
     for ax, key in zip(fig.subplots(1, len(claims)), claims, strict=True):
         a = np.array([r[f"learned/{key}"] for r in rows], dtype=float)
@@ -438,8 +440,9 @@ def _paired_figure(rows: list[dict], claims: dict) -> Figure:
         if np.isfinite(p99):  # a failed flight at the p99 has no place on the axis
             ax.axvline(p99, color="k", lw=0.8, ls=":", label="model-based p99")
             ax.legend(fontsize=8)
-        ax.set_xlabel(f"model-based {key}")
-        ax.set_ylabel("learned minus model-based")
+        words, unit = CLAIM_LABELS[key]
+        ax.set_xlabel(f"model-based: {words} [{unit}]", fontsize=8)
+        ax.set_ylabel(f"learned minus model-based [{unit}]")
         ax.grid(alpha=0.3)
     fig.suptitle(f"Paired differences over {len(rows)} worlds (the same world under both cascades)")
     return fig
@@ -452,7 +455,7 @@ def make_montecarlo_figures(rows: list[dict], worst=None) -> dict[str, Figure]:
     against its model-based one, the model-based p99 dotted: where the two cascades differ, and
     whether the tail does) and, when ``worst = (cascade, world, traj)`` is given, the paper's
     figures of that flight, names prefixed ``worst_``."""
-    from torchcontain.workflow.metrics import CLAIMS
+    from torchcontain.workflow.metrics import CLAIM_LABELS, CLAIMS
 
     fig = _new_figure(4.2 * len(CLAIMS), 3.6)
     axes = fig.subplots(1, len(CLAIMS))
@@ -462,9 +465,10 @@ def make_montecarlo_figures(rows: list[dict], worst=None) -> dict[str, Figure]:
             v = np.array([r[f"{c}/{key}"] for r in rows], dtype=float)
             v = np.sort(np.where(np.isfinite(v), v, np.inf))
             ax.step(v, np.arange(1, n + 1) / n, style, where="post", label=c.replace("_", "-"))
-        ax.axvline(limit, color="k", lw=0.8, ls=":", label=f"claim < {limit:g}")
+        words, unit = CLAIM_LABELS[key]
+        ax.axvline(limit, color="k", lw=0.8, ls=":", label=f"claim < {limit:g} {unit}")
         ax.set_xscale("log")
-        ax.set_xlabel(key)
+        ax.set_xlabel(f"{words} [{unit}]", fontsize=8)
         ax.set_ylabel("fraction of worlds")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
