@@ -3,6 +3,7 @@ are one line ``error: ...`` before any work, and nothing is written over."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -286,7 +287,7 @@ def test_ctrl_c_is_one_line_and_status_130(capsys):
 def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
     """Both cascades' claim scalars, the model-based one under ``eval/model_based/``; a claim
     whose window the flight ends before (NaN) is not logged (it once was, with a raw warning
-    after the script's own one-line note)."""
+    after the script's own one-line note); a flight gone non-finite logs its NaN."""
     from types import SimpleNamespace
 
     nan = float("nan")
@@ -300,7 +301,8 @@ def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
 
     ev = SimpleNamespace(
         metrics={
-            **flight(0.1, 0.2),
+            **flight(0.1, nan),  # its attitude went non-finite
+            "t_final_s": 8.0,  # the hull's window (t >= 10 s) not reached
             "observer_error_max_final": 1e-9,
             "eval_sim_steps_per_s": 100.0,
             "model_based": flight(0.3, 0.4),
@@ -313,9 +315,9 @@ def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
         scalars=lambda values, step: logged.update(values), image=lambda *a: None
     )
     common.write_evaluation(ev, tmp_path, logger=logger)
+    assert math.isnan(logged.pop("eval/attitude_error_max_deg"))
     assert logged == {
         "eval/position_error_max_m": 0.1,
-        "eval/attitude_error_max_deg": 0.2,
         "eval/model_based/position_error_max_m": 0.3,
         "eval/model_based/attitude_error_max_deg": 0.4,
         "eval/observer_error_max_final": 1e-9,

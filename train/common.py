@@ -127,8 +127,11 @@ def write_evaluation(
                         label="learned cascade")  # fmt: skip
     metrics = {**ev.metrics, **(extra or {})}
     if logger is not None:
-        # The issue's tag names (README), holding the claims' metrics, for both cascades; a
-        # claim the flight ends before is NaN, said once by warn_unreached_claims, not logged.
+        # The issue's tag names (README), holding the claims' metrics, for both cascades. A
+        # claim whose window the flight ends before has no value (warn_unreached_claims says
+        # so once) and is not logged; a flight that went non-finite logs its NaN.
+        from torchcontain.workflow.metrics import CLAIM_START_S
+
         claims = {
             "position_error_max_m": "position_error_max_m_after_7s",
             "attitude_error_max_deg": "attitude_error_max_deg_after_3s",
@@ -138,7 +141,7 @@ def write_evaluation(
             f"eval/{prefix}{tag}": m[key]
             for prefix, m in (("", metrics), ("model_based/", metrics["model_based"]))
             for tag, key in claims.items()
-            if math.isfinite(m[key])
+            if metrics["t_final_s"] >= CLAIM_START_S[key]
         }
         scalars["eval/observer_error_max_final"] = metrics["observer_error_max_final"]
         scalars["time/sim_steps_per_s"] = metrics["eval_sim_steps_per_s"]
