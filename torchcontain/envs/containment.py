@@ -84,7 +84,9 @@ class ContainmentVectorEnv(VectorEnv):
     control_period : float
         Time between actions [s], a whole number of simulator steps ``sim.dt``.
     episode_s : float, optional
-        Episode length [s] (default ``sim.duration``).
+        Episode length [s] (default ``sim.duration``): an episode is truncated at the first
+        control period that ends at or after it, so a length that is not a whole number of
+        periods is rounded up to one.
     accel_scale : float
         Acceleration of a unit action [m/s^2].
     start_jitter_m : float
