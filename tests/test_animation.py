@@ -77,6 +77,8 @@ def test_script_writes_the_default_file_and_never_overwrites(tmp_path):
     assert animate_script.main([str(src), "--fps", "1"]) == mb.with_name(f"{mb.stem}-1.gif")
     with pytest.raises(SystemExit, match="--model-based: name the run directory"):
         animate_script.main([str(src), "--model-based"])
+    with pytest.raises(SystemExit, match=r"none.npz: no such file$"):
+        animate_script.main([str(tmp_path / "none.npz")])
 
 
 @pytest.mark.parametrize(

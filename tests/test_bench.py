@@ -71,8 +71,18 @@ def test_bench_writes_the_documented_json(tmp_path):
     # The headline ratios lead with the real cascade's target, the kernel's roof after it.
     (one,) = [r for r in data["closed_loop"] if r["dtype"] == "float64"]
     ratios = data["ratios"]
-    assert next(iter(ratios)) == "closed_loop_cpu_1_worlds_flight_wall_s"
-    assert ratios["closed_loop_cpu_1_worlds_target_1s_flight_met"] is (one["flight_wall_s"] <= 1)
+    assert next(iter(ratios)) == "closed_loop_cpu_eager_1_worlds_flight_wall_s"
+    met = ratios["closed_loop_cpu_eager_1_worlds_target_1s_flight_met"]
+    assert met is (one["flight_wall_s"] <= 1)
+    # A compiled record keeps its own key; a flight other than the paper's 20 s has no target.
+    from torchcontain.experiments.bench import ratios
+
+    compiled = {**one, "mode": "compiled", "flight_wall_s": 5.0}
+    other = {**one, "worlds": 1024, "duration_s": 4.0}
+    r = ratios({"closed_loop": [one, compiled, other]})
+    assert r["closed_loop_cpu_eager_1_worlds_flight_wall_s"] == one["flight_wall_s"]
+    assert r["closed_loop_cpu_compiled_1_worlds_flight_wall_s"] == 5.0
+    assert not any(k.startswith("closed_loop_cpu_eager_1024_worlds_target") for k in r)
 
 
 def test_the_closed_loop_flies_the_whole_flight_where_its_world_seconds_allow():

@@ -495,3 +495,18 @@ def test_load_trained_names_a_bad_dtype_or_device():
             load_trained(released, dtype=dtype)
     with pytest.raises(ValueError, match="^map_location: expected a torch device"):
         load_trained(released, device="gpu")
+
+
+def test_an_unreadable_checkpoint_is_one_line(tmp_path, monkeypatch):
+    path = tmp_path / "x.pt"
+    path.write_bytes(b"PK")
+    real_open = open
+
+    def refuse(p, *a, **k):
+        if str(p) == str(path):
+            raise PermissionError(13, "Permission denied", str(p))
+        return real_open(p, *a, **k)
+
+    monkeypatch.setattr("builtins.open", refuse)
+    with pytest.raises(CheckpointError, match=r"x.pt' cannot be read \(\[Errno 13\] Permission"):
+        load_checkpoint(path)

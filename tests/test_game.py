@@ -252,6 +252,18 @@ def test_returns_inputs_dtype_and_device():
     assert sol.closed_loop_eigs.dtype == torch.complex64
     sol = solve_game_are(S.A.numpy(), S.B.numpy(), S.D.numpy(), S.Q.numpy(), S.R.numpy(), S.gamma2)
     assert sol.P.dtype == torch.float64
+    # An integer A once gave integer gains (K truncated to -1, -1); now float64, numpy's way.
+    A = torch.tensor([[0, 1], [0, 0]])
+    B = torch.tensor([[0.0], [1.0]])
+    sol = solve_game_are(A, B, B, torch.eye(2), torch.eye(1), 10.0)
+    assert sol.K.dtype == torch.float64
+    torch.testing.assert_close(
+        sol.K, solve_game_are(A.double(), B, B, torch.eye(2), torch.eye(1), 10.0).K, rtol=0, atol=0
+    )
+    with pytest.raises(TypeError, match=r"^dtype: expected a floating-point torch dtype"):
+        solve_game_are(A.double(), B, B, torch.eye(2), torch.eye(1), 10.0, dtype=torch.int32)
+    with pytest.raises(TypeError, match=r"^A: expected a real matrix, got a complex one"):
+        solve_game_are(A.to(torch.complex128), B, B, torch.eye(2), torch.eye(1), 10.0)
 
 
 @pytest.mark.parametrize(

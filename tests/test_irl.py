@@ -510,8 +510,14 @@ def test_buffer_splits_shares_end_samples_and_checks_grid():
         IntervalBuffer(0.01, 0.065)
     with pytest.raises(ValueError, match=r"even number of sample steps.*delta_T / dt = 5"):
         IntervalBuffer(0.01, 0.05)
-    with pytest.raises(ValueError, match=r"u: expected 19 samples"):
+    with pytest.raises(ValueError, match=r"u: expected shape \(2, 19, dim\) like Z's leading"):
         buf.append(Z, Z[:, :13, :1], Z[..., :1])
+    # One episode of u beside two of Z once went in and broadcast over Z's intervals.
+    episodes = Z.reshape(2, 1, T, 2).expand(2, 2, T, 2).contiguous()
+    with pytest.raises(
+        ValueError, match=r"u: expected shape \(2, 2, 19, dim\) .* got \(2, 19, 1\)"
+    ):
+        buf.append(episodes, Z[..., :1], episodes[..., :1])
     with pytest.raises(ValueError, match=r"Z: expected shape \(B=2, T, 2\)"):
         buf.append(Z[..., :1], Z[..., :1], Z[..., :1])
     with pytest.raises(ValueError, match=r"delta: the buffer does not hold this field"):
@@ -691,3 +697,57 @@ def test_augmented_channel_with_tracking_error_and_reference_state():
     assert res.converged
     # Measured 3.2e-12 (P) and 5.1e-12 (K).
     assert rel(pi.solution()["P"][0], sol.P) <= 5e-11 and rel(pi.solution()["K"][0], sol.K) <= 5e-11
+
+
+def test_hand_made_learner_inputs_are_checked(buffers):
+    """What a user builds by hand is checked where it once learned silently wrong (a u of one
+    episode broadcast over 300, a negative ridge read as none, negative Simpson weights)."""
+    from dataclasses import replace
+
+    from torchcontain.experiments.collection import error_from_rate
+    from torchcontain.experiments.trainer import estimates_b_p_hat
+    from torchcontain.workflow.checkpoint import CheckpointError
+
+    S = SETUPS["f16"].system
+    d = buffers["f16"].data()
+    v, a, dist = approximators(3, 1, 1)
+    kw = dict(Q=S.Q, R=S.R, gamma2=S.gamma2, alpha=S.alpha)
+    for bad, match in [
+        (replace(d, u=d.u[:, :10]), r"^u: expected shape \(1, \d+, \d+, dim\) like Z"),
+        (replace(d, dt=-d.dt), r"^dt: expected a finite sample step > 0"),
+        (replace(d, Z=d.Z.clone().index_fill_(1, torch.tensor([0]), float("nan"))),
+         r"^Z: expected finite values"),
+        (replace(d, Delta=d.Delta.float()), r"^Delta: expected dtype/device torch.float64"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            PolicyIteration(bad, v, a, dist, **kw)
+    for bad in (dict(ridge=-1.0), dict(ridge=float("nan")), dict(rcond=-1.0), dict(rcond=1.0)):
+        with pytest.raises(ValueError, match=r"^LeastSquares\.(ridge|rcond): expected"):
+            LeastSquares(**bad)
+    for args, match in [
+        ((5, -0.1, 0.0), r"^dt: expected a finite sample step > 0"),
+        ((5, 0.1, -10.0), r"^alpha: expected finite discount rates >= 0"),
+        ((5, 0.1, float("nan")), r"^alpha: expected finite discount rates >= 0"),
+        ((5, 0.1, torch.ones(2, 3)), r"^alpha: .* got \(2, 3\)"),
+        ((5.0, 0.1, 0.0), r"^n_samples: expected an integer >= 3"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            simpson_discount_weights(*args)
+    delta = torch.zeros(5, 1, 4, 6, dtype=F64)
+    for dt in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match=r"^error_from_rate: dt: expected a finite sample"):
+            error_from_rate(delta, dt)
+    for b in ([-1.0, 0.5], [float("nan")], [[1.0]]):
+        with pytest.raises(CheckpointError, match=r"estimates\.b_p_hat: expected one finite gain"):
+            estimates_b_p_hat({"b_p_hat": b})
+
+
+def test_batched_mlp_refuses_float_widths():
+    # int() once truncated them: BatchedMLP(2.7, [True]) built in_dim 2 and a width-1 layer.
+    for kwargs, match in [
+        (dict(in_dim=2.7), r"^in_dim: expected an integer >= 1, got 2.7"),
+        (dict(in_dim=2, hidden=[True]), r"^hidden\[0\]: expected an integer >= 1, got True"),
+        (dict(in_dim=2, batch_size=2.5), r"^batch_size: expected an integer >= 1, got 2.5"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            BatchedMLP(**kwargs)

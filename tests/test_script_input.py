@@ -290,24 +290,22 @@ def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
     after the script's own one-line note); a flight gone non-finite logs its NaN."""
     from types import SimpleNamespace
 
+    from torchcontain.workflow.metrics import METRIC_KEYS
+
     nan = float("nan")
-
-    def flight(position, attitude):
-        return {
-            "position_error_max_m_after_7s": position,
-            "attitude_error_max_deg_after_3s": attitude,
-            "hull_distance_max_m_after_10s": nan,
-        }
-
+    # An 8 s flight (the hull's window, t >= 10 s, not reached) whose learned cascade was
+    # lost: world_metrics gives it NaN in every metric, its recording runs to the end.
+    lost = dict.fromkeys(METRIC_KEYS, nan)
+    flown = {
+        **lost,
+        "position_error_max_m_after_7s": 0.3,
+        "attitude_error_max_deg_after_3s": 0.4,
+        "t_final_s": 8.0,
+    }
+    t = np.linspace(0.0, 8.0, 5)
     ev = SimpleNamespace(
-        metrics={
-            **flight(0.1, nan),  # its attitude went non-finite
-            "t_final_s": 8.0,  # the hull's window (t >= 10 s) not reached
-            "observer_error_max_final": 1e-9,
-            "eval_sim_steps_per_s": 100.0,
-            "model_based": flight(0.3, 0.4),
-        },
-        trajectories={"learned": {"t": np.zeros(2)}, "model_based": {"t": np.zeros(2)}},
+        metrics={**lost, "eval_sim_steps_per_s": 100.0, "model_based": flown},
+        trajectories={"learned": {"t": t}, "model_based": {"t": t}},
         figures={},
     )
     logged = {}
@@ -315,11 +313,10 @@ def test_the_evaluation_logs_each_cascades_flown_claims_only(tmp_path):
         scalars=lambda values, step: logged.update(values), image=lambda *a: None
     )
     common.write_evaluation(ev, tmp_path, logger=logger)
-    assert math.isnan(logged.pop("eval/attitude_error_max_deg"))
+    for tag in ("position_error_max_m", "attitude_error_max_deg", "observer_error_max_final"):
+        assert math.isnan(logged.pop(f"eval/{tag}")), tag  # lost: its NaN, logged
     assert logged == {
-        "eval/position_error_max_m": 0.1,
         "eval/model_based/position_error_max_m": 0.3,
         "eval/model_based/attitude_error_max_deg": 0.4,
-        "eval/observer_error_max_final": 1e-9,
         "time/sim_steps_per_s": 100.0,
     }

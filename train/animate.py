@@ -55,7 +55,9 @@ def parse_args(argv=None):
 def main(argv=None) -> Path:
     args = parse_args(argv)
     run_dir = Path(args.run_dir)
-    if run_dir.suffix == ".npz" and run_dir.is_file():  # the file itself
+    if run_dir.suffix == ".npz" and not run_dir.is_file():
+        sys.exit(f"error: {run_dir}: no such file")
+    if run_dir.suffix == ".npz":  # the file itself
         if args.model_based:
             sys.exit("error: --model-based: name the run directory, or the model-based file")
         src, run_dir = run_dir, run_dir.parent

@@ -129,7 +129,8 @@ def write_evaluation(
     if logger is not None:
         # The issue's tag names (README), holding the claims' metrics, for both cascades. A
         # claim whose window the flight ends before has no value (warn_unreached_claims says
-        # so once) and is not logged; a flight that went non-finite logs its NaN.
+        # so once) and is not logged; a flight that went non-finite logs its NaN. The flight's
+        # planned end is its recording's last time (a lost flight's states are NaN, not its t).
         from torchcontain.workflow.metrics import CLAIM_START_S
 
         claims = {
@@ -137,11 +138,15 @@ def write_evaluation(
             "attitude_error_max_deg": "attitude_error_max_deg_after_3s",
             "hull_distance_max_m": "hull_distance_max_m_after_10s",
         }
+        cascades = (
+            ("", metrics, "learned"),
+            ("model_based/", metrics["model_based"], "model_based"),
+        )
         scalars = {
             f"eval/{prefix}{tag}": m[key]
-            for prefix, m in (("", metrics), ("model_based/", metrics["model_based"]))
+            for prefix, m, c in cascades
             for tag, key in claims.items()
-            if metrics["t_final_s"] >= CLAIM_START_S[key]
+            if float(ev.trajectories[c]["t"][-1]) >= CLAIM_START_S[key] - 1e-9
         }
         scalars["eval/observer_error_max_final"] = metrics["observer_error_max_final"]
         scalars["time/sim_steps_per_s"] = metrics["eval_sim_steps_per_s"]

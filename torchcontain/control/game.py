@@ -273,9 +273,17 @@ def solve_game_are(
         On malformed inputs.
     """
     if isinstance(A, torch.Tensor):
-        dtype = A.dtype if dtype is None else dtype
+        # An integer A gives float64 results (numpy's promotion), not truncated gains.
+        dtype = (
+            (A.dtype if A.dtype.is_floating_point else torch.float64) if dtype is None else dtype
+        )
         device = A.device if device is None else device
     dtype = torch.float64 if dtype is None else dtype
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype: expected a floating-point torch dtype, got {dtype!r}")
+    for name, M in (("A", A), ("B", B), ("D", D), ("Q", Q), ("R", R)):
+        if M.is_complex() if isinstance(M, torch.Tensor) else np.iscomplexobj(M):
+            raise TypeError(f"{name}: expected a real matrix, got a complex one")
     An, Bn, Dn, Qn, Rn, g2, a = _validate(A, B, D, Q, R, gamma2, alpha)
     if not (isinstance(rtol, (int, float)) and math.isfinite(rtol) and rtol > 0):
         raise ValueError(f"rtol: expected a finite number > 0, got {rtol!r}")

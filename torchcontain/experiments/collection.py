@@ -191,11 +191,17 @@ def error_from_rate(delta: torch.Tensor, dt: float) -> torch.Tensor:
     noise itself. With integral action ``eta`` is rebuilt as ``eta(0) + int e``, the integral
     of the rebuilt error (the controller integrated the measured one).
     """
+    if not isinstance(delta, torch.Tensor):
+        raise TypeError(
+            f"error_from_rate: delta: expected a torch.Tensor, got {type(delta).__name__}"
+        )
     if delta.ndim != 4 or delta.shape[-1] not in (6, 9) or delta.shape[0] < 2:
         raise ValueError(
             f"error_from_rate: delta must have shape (T >= 2, W, n_f, 6 or 9), "
             f"got {tuple(delta.shape)}"
         )
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (0 < dt < math.inf):
+        raise ValueError(f"error_from_rate: dt: expected a finite sample step > 0 [s], got {dt!r}")
     e, e_dot = delta[..., 0:3], delta[..., 3:6]
     integral = _cumulative_trapezoid(e_dot, dt)
     e_hat = (e - integral).mean(dim=0, keepdim=True) + integral

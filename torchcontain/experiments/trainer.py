@@ -473,7 +473,13 @@ def estimates_b_p_hat(estimates: dict | None, dtype=torch.float64, device=None) 
             "checkpoint: no estimated input gain (estimates.b_p_hat); it is written "
             "after the attitude data collection"
         )
-    return torch.as_tensor(estimates["b_p_hat"], dtype=dtype, device=device)
+    b = torch.as_tensor(estimates["b_p_hat"], dtype=dtype, device=device)
+    if b.ndim != 1 or not bool(torch.isfinite(b).all() and (b > 0).all()):
+        raise CheckpointError(
+            "checkpoint: estimates.b_p_hat: expected one finite gain > 0 a follower, shape "
+            f"(n_f,), got {b.tolist()}"
+        )
+    return b
 
 
 class TrainedCascade(NamedTuple):

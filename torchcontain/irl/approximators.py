@@ -200,13 +200,13 @@ class BatchedMLP(nn.Module):
             raise ValueError(f"output: expected 'linear' or 'square', got {output!r}")
         if output == "square" and n_out != 1:
             raise ValueError(f"n_out: output='square' gives one output, got n_out = {n_out}")
-        last = int(square_dim) if output == "square" else int(n_out)
-        widths = [int(in_dim), *[int(h) for h in hidden], last]
-        if any(w < 1 for w in widths) or int(batch_size) < 1:
-            raise ValueError(
-                f"in_dim, hidden, n_out/square_dim, batch_size: expected positive integers, got "
-                f"widths {widths}, batch_size {batch_size}"
-            )
+        last = check_count("square_dim", square_dim) if output == "square" else None
+        widths = [
+            check_count("in_dim", in_dim),
+            *[check_count(f"hidden[{i}]", h) for i, h in enumerate(hidden)],
+            last if last is not None else check_count("n_out", n_out),
+        ]
+        batch_size = check_count("batch_size", batch_size)
         self.in_dim, self.n_out, self.output = widths[0], int(n_out), output
         self.activation = activation
         self.weights = nn.ParameterList()

@@ -76,6 +76,42 @@ class IntervalData:
         """The tracking error ``delta`` of the cost (``Z`` when none was recorded)."""
         return self.Z if self.delta is None else self.delta
 
+    def check(self) -> IntervalData:
+        """``self``, or a ``ValueError`` naming the field: every tensor ``(B, N, S, dim)``
+        with ``Z``'s ``B, N, S`` (``drift``: ``Z``'s ``dim`` too), ``Z``'s dtype and device,
+        finite values, ``S`` odd and at least 3 (composite Simpson), ``dt`` finite and > 0."""
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt: expected a finite sample step > 0 [s], got {self.dt!r}")
+        if not isinstance(self.Z, torch.Tensor) or self.Z.ndim != 4:
+            got = tuple(self.Z.shape) if isinstance(self.Z, torch.Tensor) else type(self.Z)
+            raise ValueError(f"Z: expected a tensor of shape (B, N, S, dim), got {got}")
+        B, N, S, n = self.Z.shape
+        if S < 3 or S % 2 == 0:
+            raise ValueError(f"Z: expected an odd number S >= 3 of samples an interval, got {S}")
+        for name in _FIELDS:
+            v = getattr(self, name)
+            if v is None:
+                continue
+            lead = (B, N, S, n) if name == "drift" else (B, N, S)
+            if (
+                not isinstance(v, torch.Tensor)
+                or v.ndim != 4
+                or tuple(v.shape[: len(lead)]) != lead
+            ):
+                got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+                raise ValueError(
+                    f"{name}: expected shape ({', '.join(map(str, lead))}{', dim' * (name != 'drift')}) "
+                    f"like Z, got {got}"
+                )
+            if v.dtype != self.Z.dtype or v.device != self.Z.device:
+                raise ValueError(
+                    f"{name}: expected dtype/device {self.Z.dtype}/{self.Z.device} like Z, got "
+                    f"{v.dtype}/{v.device}"
+                )
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        return self
+
     def to(self, *args, **kwargs) -> IntervalData:
         return replace(
             self,
@@ -91,10 +127,20 @@ def simpson_discount_weights(
 ) -> torch.Tensor:
     """Weights ``c_s``: ``sum_s c_s f(t_s) ~= int_0^{delta_T} exp(-alpha tau) f(tau) dtau``.
 
-    Composite Simpson rule (order 4) on ``S = n_samples`` equally spaced samples, times the
-    discount factor at each node. ``alpha`` is a float or a tensor of shape ``(B,)``
-    (per-learner discount); the result has shape ``(S,)`` or ``(B, S)``.
+    Composite Simpson rule (order 4) on ``S = n_samples`` equally spaced samples ``dt`` [s]
+    apart, times the discount factor at each node. ``alpha`` [1/s], ``>= 0``, is a float or a
+    tensor of shape ``(B,)`` (per-learner discount); the result has shape ``(S,)`` or
+    ``(B, S)``.
     """
+    check_count("n_samples", n_samples, least=3)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (0 < dt < math.inf):
+        raise ValueError(f"dt: expected a finite sample step > 0 [s], got {dt!r}")
+    a = torch.as_tensor(alpha, dtype=torch.float64)
+    if a.ndim > 1 or not bool(torch.isfinite(a).all() and (a >= 0).all()):
+        raise ValueError(
+            f"alpha: expected finite discount rates >= 0 [1/s], a number or shape (B,), got "
+            f"{alpha if a.ndim == 0 else tuple(a.shape) if a.ndim > 1 else alpha}"
+        )
     n_sub = n_samples - 1
     if n_sub < 2 or n_sub % 2:
         raise ValueError(
@@ -221,6 +267,14 @@ class IntervalBuffer:
             Known part of ``dZ/dt`` excluded from the value's HJI equation.
         """
         new = {"Z": self._split("Z", Z, None)}
+        lead = tuple(Z.shape[:-1])
+        given = {"u": u, "Delta": Delta, "delta": delta, "drift": drift}
+        for name, v in given.items():  # one u per interval of Z, never broadcast over them
+            if isinstance(v, torch.Tensor) and tuple(v.shape[:-1]) != lead:
+                raise ValueError(
+                    f"{name}: expected shape ({', '.join(map(str, lead))}, dim) like Z's "
+                    f"leading dimensions, got {tuple(v.shape)}"
+                )
         T = Z.shape[-2]
         new["u"] = self._split("u", u, T)
         new["Delta"] = self._split("Delta", Delta, T)

@@ -220,6 +220,7 @@ class PolicyIteration(BellmanRegression):
             raise TypeError(
                 f"data: expected an IntervalBuffer or IntervalData, got {type(data).__name__}"
             )
+        data.check()  # one hand-made IntervalData of mismatched sizes once learned silently
         if isinstance(solver, str):
             if solver not in ("lstsq", "adam", "sgd", "lbfgs"):
                 raise ValueError(

@@ -36,6 +36,16 @@ class LeastSquares:
     ridge: float = 0.0
     rcond: float | None = None
 
+    def __post_init__(self):
+        r = self.ridge
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r < math.inf):
+            raise ValueError(f"LeastSquares.ridge: expected a finite number >= 0, got {r!r}")
+        c = self.rcond
+        if c is not None and (
+            isinstance(c, bool) or not isinstance(c, (int, float)) or not (0 <= c < 1)
+        ):  # a negative one counted every singular value, the rank guard silently off
+            raise ValueError(f"LeastSquares.rcond: expected a number in [0, 1) or None, got {c!r}")
+
 
 def _unit_columns(Theta: torch.Tensor, y: torch.Tensor):
     """Column RMS ``col`` (B, P), target RMS ``ys`` (B,), unit-RMS ``Theta / col``, ``y / ys``."""

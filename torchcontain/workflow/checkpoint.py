@@ -308,7 +308,10 @@ def _exported_policy(path: Path) -> str | None:
 
 
 def _check_integrity(path: Path) -> None:
-    kind = _exported_policy(path)
+    try:
+        kind = _exported_policy(path)
+    except OSError as e:  # unreadable: one line, as a damaged file is
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read ({e})") from e
     if kind is not None:
         reader = (
             "torchcontain.workflow.export.load_policy_json" if kind == "JSON" else "onnxruntime"

@@ -204,7 +204,7 @@ def _type_name(tp: Any) -> str:
     return str(tp)
 
 
-_NON_FINITE = ("inf", "+inf", "-inf", "infinity", "+infinity", "-infinity", "nan")
+_NON_FINITE = ("inf", "+inf", "-inf", "infinity", "+infinity", "-infinity", "nan", "+nan", "-nan")
 
 
 def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:

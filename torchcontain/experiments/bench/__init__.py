@@ -236,11 +236,12 @@ def ratios(report: dict) -> dict:
     for r in report.get("closed_loop", []):
         if r["dtype"] != "float64":
             continue
-        key = f"closed_loop_{r['device']}_{r['worlds']}_worlds"
+        key = f"closed_loop_{r['device']}_{r['mode']}_{r['worlds']}_worlds"
         out[f"{key}_flight_wall_s"] = r["flight_wall_s"]
         out[f"{key}_follower_steps_per_s"] = r["follower_steps_per_s"]
         target = CLOSED_LOOP_TARGETS.get((r["worlds"], r["mode"]))
-        if target is not None:
+        paper_flight = r.get("duration_s", FLIGHT_S) == FLIGHT_S and r.get("followers", 4) == 4
+        if target is not None and paper_flight:  # the targets are the paper team's 20 s flight
             name, met = target
             out[f"{key}_target_{name}_met"] = met(r)
     res = report.get("results", [])
@@ -268,7 +269,7 @@ def ratios(report: dict) -> dict:
 
 
 #: The closed loop's targets (README "Benchmarks"), keyed by (worlds, mode): a name for the
-#: ratios' key and a test of a ``closed_loop`` record.
+#: ratios' key and a test of a ``closed_loop`` record of the paper team's 20 s flight.
 CLOSED_LOOP_TARGETS = {
     (1, "eager"): ("1s_flight", lambda r: r["flight_wall_s"] <= 1.0),
     (1024, "eager"): ("60s_flight", lambda r: r["flight_wall_s"] <= 60.0),

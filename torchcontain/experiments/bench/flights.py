@@ -204,8 +204,8 @@ def bench_accuracy(cfg: BenchConfig, report: dict) -> dict:
     if world.sensors is not None:
         raise ValueError(
             "accuracy: the checkpoint's plant has sensors (plant.*_noise_std, plant.delay), "
-            "sampled once a simulator step: flights at different steps read different noise, "
-            "so their difference would not be the integrator's"
+            "sampled and held once a simulator step: flights at different steps measure "
+            "different signals, so their difference would not be the integrator's"
         )
     duration = 2.0 if cfg.quick else FLIGHT_S
     claims = ("position_error_max_m_after_7s", "attitude_error_max_deg_after_3s")
