@@ -826,3 +826,25 @@ def test_soft_start_begins_at_hover():
     _, _, sig1 = ctl(1.0, state)
     _, _, ref = cascade(prefilter=False)(1.0, state)
     torch.testing.assert_close(sig1["u_p"], ref["u_p"], rtol=0, atol=0)
+
+
+def test_world_policies_and_learned_gains_name_a_wrong_argument():
+    # Once a ZeroDivisionError, an IndexError and an AttributeError from inside.
+    from torchcontain.control.policies import WorldPolicies
+    from torchcontain.experiments.gains import learned_gains
+
+    with pytest.raises(ValueError, match=r"^WorldPolicies: expected at least one policy"):
+        WorldPolicies([])
+    pol = WorldPolicies([LinearPolicy(torch.eye(3, 6, dtype=torch.float64))] * 2)
+    with pytest.raises(
+        ValueError, match=r"^WorldPolicies: delta: expected shape \(W, \.\.\., n\), got \(6,\)"
+    ):
+        pol(torch.zeros(6, dtype=torch.float64))
+    with pytest.raises(TypeError, match=r"^policies: expected linear policies .* position: Tensor"):
+        learned_gains({"position": torch.zeros(4, 3, 6)})
+
+
+def test_linear_policy_names_a_device_mismatch():
+    pol = LinearPolicy(torch.eye(3, 6, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"^LinearPolicy: delta is on meta, the gain K on cpu"):
+        pol(torch.empty(2, 6, dtype=torch.float64, device="meta"))

@@ -224,6 +224,9 @@ def test_f16_gamma_min_and_attitude_bound():
         lo, hi = ((lo + hi) / 2, hi) if imaginary_axis((lo + hi) / 2) else (lo, (lo + hi) / 2)
     assert g2min == pytest.approx(hi, rel=2e-6)
     assert g2min == pytest.approx(12.00406, rel=1e-6)
+    # A bracket that cannot hold it once read as "no gamma2 <= -1" (GammaTooSmallError).
+    with pytest.raises(ValueError, match=r"^gamma2_floor, gamma2_max: expected 0 < "):
+        minimum_gamma2(S.A, S.B, S.D, S.Q, S.R, S.alpha, gamma2_max=-1.0)
     # Attitude channel: B and D act on the same coordinates, so gamma2_min = r (J / b_Theta)^2
     # (cheap control).
     S = attitude_channel()

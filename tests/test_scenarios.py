@@ -235,3 +235,14 @@ def test_crazyflie_config_is_the_paper_design_in_acceleration_units():
         acc_c = bc[:, None] * Kc[ch][0]
         err = (acc_c[rows] - acc_p[rows]).norm() / acc_p[rows].norm()
         assert err <= 1e-6, (ch, float(err))
+
+
+def test_scenario_from_config_names_a_whole_experiment_config():
+    # Once "AttributeError: ... no attribute 'team_size'".
+    from torchcontain.experiments.scenarios import scenario_from_config
+
+    cfg = load_config(ExperimentConfig, None, [])
+    with pytest.raises(TypeError, match=r"^cfg: expected a ScenarioConfig \(pass its \.scenario\)"):
+        scenario_from_config(cfg)
+    with pytest.raises(TypeError, match=r"^plant: expected a PlantConfig or None, got dict"):
+        scenario_from_config(cfg.scenario, plant={})

@@ -684,3 +684,27 @@ def test_initial_state_refuses_a_world_count_below_one():
         ):
             sim.initial_state(leaders, followers, n_worlds=bad)
     assert sim.initial_state(leaders, followers, n_worlds=3).followers.shape == (3, sim.n_f, 12)
+
+
+def test_a_callers_time_is_one_finite_number():
+    """A batch of times went nine frames deep before a broadcast error; a NaN time flew a NaN
+    state without a word; a negative controller-state width failed inside torch.zeros."""
+    sim = paper_sim()
+    s0 = sim.initial_state(torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12))
+    ctrl = HoverPD(sim)
+    for call, name in [
+        (lambda t: sim.step(t, s0, ctrl), "TeamSimulator.step: t"),
+        (lambda t: sim.advance(t, s0, ctrl, 1), "TeamSimulator.advance: t"),
+        (lambda t: sim.rollout(s0, ctrl, 2 * sim.dt, t0=t), "rollout: t0"),
+    ]:
+        with pytest.raises(ValueError, match=rf"^{name}: expected one time \[s\], got a tensor"):
+            call(torch.tensor([0.0, 1.0, 2.0]))
+        for bad in (float("nan"), float("inf"), "0"):
+            with pytest.raises(ValueError, match=rf"^{name}: expected a finite time \[s\]"):
+                call(bad)
+    # One-element tensors and numbers are times.
+    assert torch.equal(
+        sim.step(torch.tensor([0.0]), s0, ctrl).followers, sim.step(0, s0, ctrl).followers
+    )
+    with pytest.raises(ValueError, match=r"^initial_state: n_c: expected an integer >= 0, got -1"):
+        sim.initial_state(torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12), n_c=-1)

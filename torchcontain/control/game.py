@@ -339,6 +339,17 @@ def minimum_gamma2(
     below ``(1 - rtol) * result`` fail. Returns ``0.0`` if ``D = 0`` or if every tested level
     down to ``gamma2_floor`` is feasible.
 
+    Parameters
+    ----------
+    A, B, D, Q, R : array-like
+        As for :func:`solve_game_are`: ``(n, n)``, ``(n, m)``, ``(n, q)``, ``(n, n)``, ``(m, m)``.
+    alpha : float
+        Discount rate [1/s], ``>= 0``.
+    rtol : float
+        Relative width of the final bracket.
+    gamma2_max, gamma2_floor : float
+        The bracket's search limits (``gamma2``'s units: those of ``u^T R u`` over ``|Delta|^2``).
+
     Raises
     ------
     GammaTooSmallError
@@ -348,6 +359,11 @@ def minimum_gamma2(
     An, Bn, Dn, Qn, Rn, _, a = _validate(A, B, D, Q, R, 1.0, alpha)
     if not (rtol > 0):
         raise ValueError(f"rtol: expected > 0, got {rtol}")
+    if not (0 < gamma2_floor < gamma2_max < math.inf):  # a bad bracket read as "no gamma2"
+        raise ValueError(
+            f"gamma2_floor, gamma2_max: expected 0 < gamma2_floor < gamma2_max < inf, got "
+            f"{gamma2_floor!r}, {gamma2_max!r}"
+        )
     if not np.any(Dn):
         return 0.0
 

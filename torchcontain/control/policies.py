@@ -68,6 +68,11 @@ class LinearPolicy(nn.Module):
                     else type(delta).__name__
                 )
             )
+        if delta.device != self.K.device:  # torch's own message names neither tensor
+            raise ValueError(
+                f"LinearPolicy: delta is on {delta.device}, the gain K on {self.K.device}; move "
+                "the policy with .to(device) (load_trained(..., device=...) does)"
+            )
         K = self.K.to(dtype=delta.dtype)
         if delta.shape[-1] != self.n:
             raise ValueError(
@@ -100,6 +105,8 @@ class WorldPolicies(nn.Module):
     def __init__(self, policies):
         super().__init__()
         self.policies = nn.ModuleList(policies)
+        if not len(self.policies):
+            raise ValueError("WorldPolicies: expected at least one policy, got none")
         dims = {getattr(p, "n", None) for p in self.policies}
         if len(dims) > 1:
             raise ValueError(f"WorldPolicies: the policies take states of different sizes {dims}")
@@ -110,6 +117,9 @@ class WorldPolicies(nn.Module):
         return getattr(self.policies[0], "n", None)
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        if not isinstance(delta, torch.Tensor) or delta.ndim < 2:
+            got = tuple(delta.shape) if isinstance(delta, torch.Tensor) else type(delta).__name__
+            raise ValueError(f"WorldPolicies: delta: expected shape (W, ..., n), got {got}")
         W = len(self.policies)
         rows = batch_worlds(delta.shape[0], delta.device)  # inside a world subset (D29)
         if rows is None:

@@ -47,7 +47,9 @@ def make_simulator(
     """The environment: the only place (with :func:`plant_controller` and
     :func:`model_based_gains`) that reads the plant.
 
-    ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
+    ``dt`` is the simulator step [s]; ``integrator`` one of ``"radau5"`` (the evaluation
+    default, D27), ``"rk4"``, ``"ros2"``, ``"ros2w"``, ``"exp2"``; ``disturbance`` replaces
+    the scenario's (forces [N], torques [N m]). ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
     ``exogenous_substeps``, ``compile``). The rotor limit is ``scenario.w2_max_ratio`` times
     the hover value, per rotor.
     """
@@ -157,6 +159,10 @@ def plant_controller(scenario: Scenario, controller):
 def initial_state(
     sim: TeamSimulator, scenario: Scenario, controller, n_worlds: int | None = None
 ) -> TeamState:
+    """The scenario's start (leaders, followers, observers; positions [m], velocities [m/s],
+    angles [rad], rates [rad/s]) for ``sim``, in ``n_worlds`` copies (default: the scenario's
+    worlds), with the controller's own states from its ``initial_state`` where it has any
+    (``controller.n_states``: the reference prefilter, the integral of the position error)."""
     n_c = getattr(controller, "n_states", 0)
     s0 = sim.initial_state(
         scenario.leaders0, scenario.followers0, scenario.observers0, n_c=n_c, n_worlds=n_worlds
@@ -167,6 +173,10 @@ def initial_state(
 def exploration_signal(
     shape, cfg: ChannelLearnerConfig, amplitude: float, generator: torch.Generator, dtype, device
 ):
+    """A random sum of ``cfg.exploration_terms`` sinusoids of ``shape``, frequencies in
+    ``[cfg.exploration_w_min, cfg.exploration_w_max]`` [rad/s], each of ``amplitude`` (the
+    channel input's units: m/s^2 or (rad/s)^2, N or N m for a disturbance injection), drawn
+    from ``generator``: the off-policy behaviour's excitation (D18, D22)."""
     return SumOfSinusoids.random(
         shape,
         cfg.exploration_terms,

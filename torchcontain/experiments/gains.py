@@ -67,4 +67,10 @@ def model_based_gains(scenario: Scenario, learner: LearnerConfig) -> dict[str, t
 
 def learned_gains(policies: dict[str, LinearPolicy]) -> dict[str, torch.Tensor]:
     """``K`` (n_f, 3, n) of each learned actor, ``u = K delta`` (n = 6, or 9 with integral action)."""
+    bad = [c for c, p in policies.items() if not isinstance(getattr(p, "K", None), torch.Tensor)]
+    if bad:
+        raise TypeError(
+            f"policies: expected linear policies with a gain K (LinearPolicy) for each channel, "
+            f"got {', '.join(f'{c}: {type(policies[c]).__name__}' for c in bad)}"
+        )
     return {c: p.K.detach() for c, p in policies.items()}

@@ -354,8 +354,14 @@ def scenario_from_config(
     observer gain below the eq.-(7) bound (unless ``observer_gain_check='warn'``), shapes of
     the initial states and of per-follower vehicle numbers. Errors name the field.
     """
+    from torchcontain.workflow.experiment import PlantConfig, ScenarioConfig
     from torchcontain.workflow.schema import ConfigError
 
+    if not isinstance(cfg, ScenarioConfig):  # e.g. the whole ExperimentConfig
+        hint = " (pass its .scenario)" if hasattr(cfg, "scenario") else ""
+        raise TypeError(f"cfg: expected a ScenarioConfig{hint}, got {type(cfg).__name__}")
+    if plant is not None and not isinstance(plant, PlantConfig):
+        raise TypeError(f"plant: expected a PlantConfig or None, got {type(plant).__name__}")
     n_f, n_l = cfg.team_size()
     kw = dict(dtype=dtype, device=device)
     try:

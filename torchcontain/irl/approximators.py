@@ -57,6 +57,8 @@ class LinearApproximator(nn.Module):
             )
         check_count("n_out", n_out)
         check_count("batch_size", batch_size)
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype: expected a floating-point torch dtype, got {dtype!r}")
         self.features = features.to(device=device)
         self.n_out = int(n_out)
         self.weight = nn.Parameter(
@@ -72,6 +74,11 @@ class LinearApproximator(nn.Module):
         return self.weight.shape[0]
 
     def forward(self, Z: torch.Tensor) -> torch.Tensor:
+        if isinstance(Z, torch.Tensor) and Z.dtype != self.weight.dtype:
+            raise TypeError(
+                f"Z: expected dtype {self.weight.dtype} like the approximator's weights, got "
+                f"{Z.dtype} (convert the data, or build the approximator with its dtype)"
+            )
         phi = self.features(Z)  # (B, ..., p)
         B = phi.shape[0]
         if B != self.batch_size:
@@ -141,6 +148,8 @@ class LinearApproximator(nn.Module):
             raise ValueError(
                 f"K: expected shape (B, {self.n_out}, {self.in_dim}), got {tuple(K.shape)}"
             )
+        if not bool(torch.isfinite(K).all()):
+            raise ValueError("K: expected finite values, got NaN or inf")
         T = poly.T.to(K.dtype)
         Ky = K @ torch.linalg.pinv(T)  # y-coordinate gain
         if not torch.allclose(

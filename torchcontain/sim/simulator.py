@@ -37,6 +37,20 @@ from torchcontain.sim.state import (
 from torchcontain.sim.team_dynamics import TeamDynamics
 
 
+def _check_time(name: str, t) -> float:
+    """A start time [s]: one finite number (a 0-d or one-element tensor too), as a float; a
+    batch of times is the integrators' own business, not a caller's."""
+    if isinstance(t, torch.Tensor):
+        if t.numel() != 1:
+            raise ValueError(
+                f"{name}: expected one time [s], got a tensor of shape {tuple(t.shape)}"
+            )
+        t = t.item()
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        raise ValueError(f"{name}: expected a finite time [s], got {t!r}")
+    return float(t)
+
+
 class TeamSimulator(RadauSteps, TeamDynamics):
     """Fixed-step simulator of ``W`` quadrotor teams.
 
@@ -376,9 +390,10 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         return loop
 
     def step(self, t, state: TeamState, controller) -> TeamState:
-        """Advance ``state`` from ``t`` by one step ``dt`` (no finiteness check; see rollout)."""
+        """Advance ``state`` from ``t`` [s] by one step ``dt`` (no finiteness check; see rollout)."""
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.step")
+        t = _check_time("TeamSimulator.step: t", t)
         with self._holding_flight(None):  # a lone step: fresh Jacobians, Z = 0 (D46, D47)
             x_next, _ = self._stepper(False)(self._time(t), state.pack(), controller, n_c)
         return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
@@ -391,6 +406,7 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         """
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.advance")
+        t = _check_time("TeamSimulator.advance: t", t)
         check_count("TeamSimulator.advance: n_steps", n_steps, least=0)
         n = torch.tensor(n_steps, dtype=torch.int64, device=self.device)
         with self._radau_flight():
@@ -457,8 +473,7 @@ class TeamSimulator(RadauSteps, TeamDynamics):
             raise ValueError(
                 f"rollout: duration must be a finite non-negative number of seconds, got {duration!r}"
             )
-        if not math.isfinite(float(t0)):
-            raise ValueError(f"rollout: t0 must be finite, got {t0!r}")
+        t0 = _check_time("rollout: t0", t0)
         n_steps = round(duration / self.dt)
         if abs(n_steps * self.dt - duration) > 1e-9 * max(duration, self.dt):
             raise ValueError(
@@ -611,6 +626,8 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         the vehicle: the paper does not give the observers' initial states);
         ``ctrl`` defaults to zeros of width ``n_c``.
         """
+
+        check_count("initial_state: n_c", n_c, least=0)
 
         def batch(name, v, rows, cols):
             v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
