@@ -848,3 +848,16 @@ def test_linear_policy_names_a_device_mismatch():
     pol = LinearPolicy(torch.eye(3, 6, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"^LinearPolicy: delta is on meta, the gain K on cpu"):
         pol(torch.empty(2, 6, dtype=torch.float64, device="meta"))
+
+
+def test_per_vehicle_thrust_limits_of_another_size_are_named():
+    # Once torch's "The size of tensor a (4) must match ... (3)" from inside the limiter.
+    from torchcontain.control.reference import attitude_reference
+
+    u_p = torch.zeros(4, 3, dtype=torch.float64)
+    for name in ("min_thrust", "max_thrust"):
+        kw = {"max_thrust": 30.0} if name == "min_thrust" else {}
+        with pytest.raises(
+            ValueError, match=rf"^attitude_reference: {name} must broadcast to \(4,\)"
+        ):
+            attitude_reference(u_p, **{name: torch.ones(3, dtype=torch.float64), **kw})

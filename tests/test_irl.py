@@ -751,3 +751,13 @@ def test_batched_mlp_refuses_float_widths():
     ]:
         with pytest.raises(ValueError, match=match):
             BatchedMLP(**kwargs)
+
+
+def test_identify_linear_names_what_it_was_given(buffers):
+    with pytest.raises(
+        TypeError, match=r"^data: expected an IntervalBuffer or IntervalData, got int"
+    ):
+        identify_linear(1)
+    d = buffers["f16"].data()
+    with pytest.raises(ValueError, match=r"^dt: expected a finite sample step > 0"):
+        identify_linear(dataclasses.replace(d, dt=float("nan")))

@@ -312,19 +312,25 @@ def attitude_reference(
         raise TypeError(f"attitude_reference: u_p must be floating point, got {u_p.dtype}")
     _check_limits(tilt_max, min_thrust, "attitude_reference", max_thrust, knee)
     psi_t = torch.as_tensor(psi_r, dtype=u_p.dtype, device=u_p.device)
+    for name, v in (("psi_r", psi_t), ("min_thrust", min_thrust), ("max_thrust", max_thrust)):
+        if isinstance(v, torch.Tensor):  # per-vehicle values: one per u_p, never more
+            _check_batch(name, v.shape, u_p.shape[:-1])
+    return _attitude_reference(u_p, psi_t, tilt_max, min_thrust, max_thrust, knee)
+
+
+def _check_batch(name: str, shape, batch) -> None:
+    """A ``ValueError`` unless ``shape`` broadcasts to ``batch`` without enlarging it."""
     try:
-        torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1])
+        out = torch.broadcast_shapes(shape, batch)
     except RuntimeError:
         raise ValueError(
-            f"attitude_reference: psi_r must broadcast to {tuple(u_p.shape[:-1])}, "
-            f"got shape {tuple(psi_t.shape)}"
+            f"attitude_reference: {name} must broadcast to {tuple(batch)}, got shape {tuple(shape)}"
         ) from None
-    if torch.broadcast_shapes(psi_t.shape, u_p.shape[:-1]) != u_p.shape[:-1]:
+    if out != batch:
         raise ValueError(
-            f"attitude_reference: psi_r of shape {tuple(psi_t.shape)} would enlarge "
-            f"the batch shape {tuple(u_p.shape[:-1])} of u_p"
+            f"attitude_reference: {name} of shape {tuple(shape)} would enlarge the batch shape "
+            f"{tuple(batch)} of u_p"
         )
-    return _attitude_reference(u_p, psi_t, tilt_max, min_thrust, max_thrust, knee)
 
 
 def time_step_fd(dtype: torch.dtype) -> float:

@@ -47,6 +47,11 @@ def identify_linear(
     """
     if isinstance(data, IntervalBuffer):
         data = data.data()
+    if not isinstance(data, IntervalData):
+        raise TypeError(
+            f"data: expected an IntervalBuffer or IntervalData, got {type(data).__name__}"
+        )
+    data.check()
     Z, u, Dl = data.Z, data.u, data.Delta
     _, N, S, n = Z.shape
     m, q = u.shape[-1], Dl.shape[-1]
