@@ -49,8 +49,9 @@ def make_simulator(
 
     ``dt`` is the simulator step [s]; ``integrator`` one of ``"radau5"`` (the evaluation
     default, D27), ``"rk4"``, ``"ros2"``, ``"ros2w"``, ``"exp2"``; ``disturbance`` replaces
-    the scenario's (forces [N], torques [N m]). ``options`` go to :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g.
-    ``exogenous_substeps``, ``compile``). The rotor limit is ``scenario.w2_max_ratio`` times
+    the scenario's (forces [N], torques [N m]). ``options`` go to
+    :class:`~torchcontain.sim.simulator.TeamSimulator` (e.g. ``exogenous_substeps``,
+    ``compile``). The rotor limit is ``scenario.w2_max_ratio`` times
     the hover value, per rotor.
     """
     if scenario.w2_max_ratio is not None:
