@@ -510,8 +510,10 @@ def test_buffer_splits_shares_end_samples_and_checks_grid():
         IntervalBuffer(0.01, 0.065)
     with pytest.raises(ValueError, match=r"even number of sample steps.*delta_T / dt = 5"):
         IntervalBuffer(0.01, 0.05)
-    with pytest.raises(ValueError, match=r"u: expected shape \(2, 19, dim\) like Z's leading"):
+    with pytest.raises(ValueError, match=r"u: expected shape \(2, 1, 19, dim\) like Z's leading"):
         buf.append(Z, Z[:, :13, :1], Z[..., :1])
+    # Both documented layouts of one episode mix: (B, T, d) beside (B, 1, T, d).
+    assert buf.append(Z, Z[..., :1].unsqueeze(1), Z[..., :1]) == 3
     # One episode of u beside two of Z once went in and broadcast over Z's intervals.
     episodes = Z.reshape(2, 1, T, 2).expand(2, 2, T, 2).contiguous()
     with pytest.raises(
@@ -761,3 +763,32 @@ def test_identify_linear_names_what_it_was_given(buffers):
     d = buffers["f16"].data()
     with pytest.raises(ValueError, match=r"^dt: expected a finite sample step > 0"):
         identify_linear(dataclasses.replace(d, dt=float("nan")))
+
+
+def test_the_remaining_learner_input_checks(buffers):
+    from dataclasses import replace
+
+    from torchcontain.experiments.collection import error_from_rate
+
+    d = buffers["f16"].data()
+    for bad, match in [
+        (replace(d, Z=d.Z[:, :, :-1], u=d.u[:, :, :-1], Delta=d.Delta[:, :, :-1]),
+         r"^Z: expected an odd number S >= 3 of samples an interval"),
+        (replace(d, drift=d.Z[..., :1]), r"^drift: expected shape \(1, \d+, \d+, 3\) like Z"),
+        (replace(d, dt=True), r"^dt: expected a finite sample step > 0"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            bad.check()
+    approx = LinearApproximator(PolynomialFeatures(3), 1)
+    with pytest.raises(TypeError, match=r"^Z: expected dtype torch.float64 like the approx"):
+        approx(d.Z.float())
+    with pytest.raises(TypeError, match=r"^dtype: expected a floating-point torch dtype"):
+        LinearApproximator(PolynomialFeatures(3), 1, dtype=torch.long)
+    linear = LinearApproximator(PolynomialFeatures(3, quadratic=False, linear=True), 2)
+    with pytest.raises(ValueError, match=r"^K: expected finite values"):
+        linear.set_gain(torch.full((2, 3), float("nan"), dtype=F64))
+    with pytest.raises(TypeError, match=r"^error_from_rate: delta: expected a torch.Tensor"):
+        error_from_rate(np.zeros((5, 1, 4, 6)), 0.01)
+    # numpy scalars are numbers (only bools are refused).
+    assert simpson_discount_weights(5, np.float32(0.1), 0.0).shape == (5,)
+    assert LeastSquares(ridge=np.float32(1e-6), rcond=np.float64(1e-9)).ridge > 0

@@ -702,7 +702,10 @@ def test_a_callers_time_is_one_finite_number():
         for bad in (float("nan"), float("inf"), "0"):
             with pytest.raises(ValueError, match=rf"^{name}: expected a finite time \[s\]"):
                 call(bad)
-    # One-element tensors and numbers are times.
+    # One-element tensors and numbers, numpy's too, are times.
+    assert torch.equal(
+        sim.step(np.float32(0.0), s0, ctrl).followers, sim.step(0, s0, ctrl).followers
+    )
     assert torch.equal(
         sim.step(torch.tensor([0.0]), s0, ctrl).followers, sim.step(0, s0, ctrl).followers
     )

@@ -80,7 +80,8 @@ class IntervalData:
         """``self``, or a ``ValueError`` naming the field: every tensor ``(B, N, S, dim)``
         with ``Z``'s ``B, N, S`` (``drift``: ``Z``'s ``dim`` too), ``Z``'s dtype and device,
         finite values, ``S`` odd and at least 3 (composite Simpson), ``dt`` finite and > 0."""
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+        dt = self.dt
+        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
             raise ValueError(f"dt: expected a finite sample step > 0 [s], got {self.dt!r}")
         if not isinstance(self.Z, torch.Tensor) or self.Z.ndim != 4:
             got = tuple(self.Z.shape) if isinstance(self.Z, torch.Tensor) else type(self.Z)
@@ -133,8 +134,9 @@ def simpson_discount_weights(
     ``(B, S)``.
     """
     check_count("n_samples", n_samples, least=3)
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (0 < dt < math.inf):
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
         raise ValueError(f"dt: expected a finite sample step > 0 [s], got {dt!r}")
+    dt = float(dt)
     a = torch.as_tensor(alpha, dtype=torch.float64)
     if a.ndim > 1 or not bool(torch.isfinite(a).all() and (a >= 0).all()):
         raise ValueError(
@@ -267,13 +269,16 @@ class IntervalBuffer:
             Known part of ``dZ/dt`` excluded from the value's HJI equation.
         """
         new = {"Z": self._split("Z", Z, None)}
-        lead = tuple(Z.shape[:-1])
+
+        def lead(x):  # (B, T, d) is one episode: (B, 1, T, d)
+            return tuple((x.unsqueeze(1) if x.ndim == 3 else x).shape[:-1])
+
         given = {"u": u, "Delta": Delta, "delta": delta, "drift": drift}
         for name, v in given.items():  # one u per interval of Z, never broadcast over them
-            if isinstance(v, torch.Tensor) and tuple(v.shape[:-1]) != lead:
+            if isinstance(v, torch.Tensor) and v.ndim in (3, 4) and lead(v) != lead(Z):
                 raise ValueError(
-                    f"{name}: expected shape ({', '.join(map(str, lead))}, dim) like Z's "
-                    f"leading dimensions, got {tuple(v.shape)}"
+                    f"{name}: expected shape ({', '.join(map(str, lead(Z)))}, dim) like Z's "
+                    f"leading dimensions (B, episodes, T), got {tuple(v.shape)}"
                 )
         T = Z.shape[-2]
         new["u"] = self._split("u", u, T)

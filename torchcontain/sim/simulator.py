@@ -19,6 +19,7 @@ attitude loop has eigenvalues near -3e7 1/s, where RK4 needs dt < 1e-7 s).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Collection
 
 import torch
@@ -46,7 +47,7 @@ def _check_time(name: str, t) -> float:
                 f"{name}: expected one time [s], got a tensor of shape {tuple(t.shape)}"
             )
         t = t.item()
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+    if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
         raise ValueError(f"{name}: expected a finite time [s], got {t!r}")
     return float(t)
 
