@@ -12,12 +12,13 @@ Tolerances (relative, so that units do not matter):
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Any
 
 import torch
 
-__all__ = ["check_count", "check_same_dtype_device", "check_symmetric"]
+__all__ = ["check_count", "check_same_dtype_device", "check_step", "check_symmetric"]
 
 SYMMETRY_RTOL = 1e-12
 DEFINITE_RTOL = 1e-14
@@ -128,3 +129,11 @@ def check_count(name: str, value: Any, least: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
         raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
     return int(value)
+
+
+def check_step(name: str, dt: Any) -> float:
+    """``dt`` as a float, a finite sample step ``> 0`` [s] (any real number type, not a bool),
+    else a ``ValueError`` naming it."""
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
+        raise ValueError(f"{name}: expected a finite sample step > 0 [s], got {dt!r}")
+    return float(dt)

@@ -133,20 +133,15 @@ def write_evaluation(
         # planned end is its recording's last time (a lost flight's states are NaN, not its t).
         from torchcontain.workflow.metrics import CLAIM_START_S
 
-        claims = {
-            "position_error_max_m": "position_error_max_m_after_7s",
-            "attitude_error_max_deg": "attitude_error_max_deg_after_3s",
-            "hull_distance_max_m": "hull_distance_max_m_after_10s",
-        }
         cascades = (
             ("", metrics, "learned"),
             ("model_based/", metrics["model_based"], "model_based"),
         )
-        scalars = {
-            f"eval/{prefix}{tag}": m[key]
+        scalars = {  # the tag is the claim's key without its window: eval/position_error_max_m
+            f"eval/{prefix}{key.rsplit('_after_', 1)[0]}": m[key]
             for prefix, m, c in cascades
-            for tag, key in claims.items()
-            if float(ev.trajectories[c]["t"][-1]) >= CLAIM_START_S[key] - 1e-9
+            for key, start in CLAIM_START_S.items()
+            if float(ev.trajectories[c]["t"][-1]) >= start - 1e-9
         }
         scalars["eval/observer_error_max_final"] = metrics["observer_error_max_final"]
         scalars["time/sim_steps_per_s"] = metrics["eval_sim_steps_per_s"]
@@ -293,8 +288,8 @@ def load_policy_checkpoint(path, device: str):
         cfg, policies, _, payload = load_trained(path, device=device)
     except CheckpointError as exc:
         sys.exit(f"error: {exc}")
-    default = LogConfig()
-    display = {k.split(".")[1]: getattr(default, k.split(".")[1]) for k in DISPLAY_KEYS}
+    names = [key.split(".")[1] for key in DISPLAY_KEYS]  # all in log
+    display = {name: getattr(LogConfig(), name) for name in names}
     cfg = dataclasses.replace(cfg, log=dataclasses.replace(cfg.log, **display))
     counters = payload.get("counters", {})
     if counters.get("stage", "done") != "done":

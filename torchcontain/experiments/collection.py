@@ -16,13 +16,13 @@ cascade needs, ``b_p``, is estimated from the hover experiment (:func:`estimate_
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
 import torchcontain.experiments.builders as builders
+from torchcontain.checks import check_step
 from torchcontain.control.cascade import HoverAttitudeController
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.experiments.scenarios import Scenario
@@ -201,8 +201,7 @@ def error_from_rate(delta: torch.Tensor, dt: float) -> torch.Tensor:
             f"error_from_rate: delta must have shape (T >= 2, W, n_f, 6 or 9), "
             f"got {tuple(delta.shape)}"
         )
-    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
-        raise ValueError(f"error_from_rate: dt: expected a finite sample step > 0 [s], got {dt!r}")
+    check_step("error_from_rate: dt", dt)
     e, e_dot = delta[..., 0:3], delta[..., 3:6]
     integral = _cumulative_trapezoid(e_dot, dt)
     e_hat = (e - integral).mean(dim=0, keepdim=True) + integral

@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, check_step
 
 __all__ = ["IntervalBuffer", "IntervalData", "simpson_discount_weights"]
 
@@ -80,9 +80,7 @@ class IntervalData:
         """``self``, or a ``ValueError`` naming the field: every tensor ``(B, N, S, dim)``
         with ``Z``'s ``B, N, S`` (``drift``: ``Z``'s ``dim`` too), ``Z``'s dtype and device,
         finite values, ``S`` odd and at least 3 (composite Simpson), ``dt`` finite and > 0."""
-        dt = self.dt
-        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
-            raise ValueError(f"dt: expected a finite sample step > 0 [s], got {self.dt!r}")
+        check_step("dt", self.dt)
         if not isinstance(self.Z, torch.Tensor) or self.Z.ndim != 4:
             got = tuple(self.Z.shape) if isinstance(self.Z, torch.Tensor) else type(self.Z)
             raise ValueError(f"Z: expected a tensor of shape (B, N, S, dim), got {got}")
@@ -100,10 +98,8 @@ class IntervalData:
                 or tuple(v.shape[: len(lead)]) != lead
             ):
                 got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
-                raise ValueError(
-                    f"{name}: expected shape ({', '.join(map(str, lead))}{', dim' * (name != 'drift')}) "
-                    f"like Z, got {got}"
-                )
+                dims = ", ".join(map(str, lead)) + ("" if name == "drift" else ", dim")
+                raise ValueError(f"{name}: expected shape ({dims}) like Z, got {got}")
             if v.dtype != self.Z.dtype or v.device != self.Z.device:
                 raise ValueError(
                     f"{name}: expected dtype/device {self.Z.dtype}/{self.Z.device} like Z, got "
@@ -134,9 +130,7 @@ def simpson_discount_weights(
     ``(B, S)``.
     """
     check_count("n_samples", n_samples, least=3)
-    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
-        raise ValueError(f"dt: expected a finite sample step > 0 [s], got {dt!r}")
-    dt = float(dt)
+    dt = check_step("dt", dt)
     a = torch.as_tensor(alpha, dtype=torch.float64)
     if a.ndim > 1 or not bool(torch.isfinite(a).all() and (a >= 0).all()):
         raise ValueError(

@@ -46,12 +46,13 @@ def identify_linear(
     Columns are scaled to unit RMS before solving (the attitude channel's ``B`` is ~3.4e6).
     """
     if isinstance(data, IntervalBuffer):
-        data = data.data()
-    if not isinstance(data, IntervalData):
+        data = data.data()  # append checked it
+    elif isinstance(data, IntervalData):
+        data.check()
+    else:
         raise TypeError(
             f"data: expected an IntervalBuffer or IntervalData, got {type(data).__name__}"
         )
-    data.check()
     Z, u, Dl = data.Z, data.u, data.Delta
     _, N, S, n = Z.shape
     m, q = u.shape[-1], Dl.shape[-1]

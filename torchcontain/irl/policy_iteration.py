@@ -215,12 +215,13 @@ class PolicyIteration(BellmanRegression):
         seed: int = 0,
     ):
         if isinstance(data, IntervalBuffer):
-            data = data.data()
-        if not isinstance(data, IntervalData):
+            data = data.data()  # append checked it
+        elif isinstance(data, IntervalData):
+            data.check()  # one hand-made IntervalData of mismatched sizes once learned silently
+        else:
             raise TypeError(
                 f"data: expected an IntervalBuffer or IntervalData, got {type(data).__name__}"
             )
-        data.check()  # one hand-made IntervalData of mismatched sizes once learned silently
         if isinstance(solver, str):
             if solver not in ("lstsq", "adam", "sgd", "lbfgs"):
                 raise ValueError(

@@ -184,7 +184,7 @@ class CommunicationGraph:
         With ``bidirectional=True`` also from ``i + 1``. Dtype and device follow
         ``pinning`` (float64 for array-likes).
         """
-        n_f = _check_n_f(n_f)
+        n_f = check_count("n_f", n_f)
         pinning = _as_matrix("pinning", pinning, None, None)
         A = torch.zeros(n_f, n_f, dtype=pinning.dtype, device=pinning.device)
         if n_f > 1:
@@ -199,7 +199,7 @@ class CommunicationGraph:
         cls, n_f: int, pinning, *, weight: float = 1.0, require_strongly_connected: bool = True
     ) -> CommunicationGraph:
         """Complete graph: every follower receives from every other with ``weight``."""
-        n_f = _check_n_f(n_f)
+        n_f = check_count("n_f", n_f)
         pinning = _as_matrix("pinning", pinning, None, None)
         eye = torch.eye(n_f, dtype=pinning.dtype, device=pinning.device)
         A = weight * (torch.ones_like(eye) - eye)
@@ -431,10 +431,6 @@ class CommunicationGraph:
             p_tilde = torch.kron(ones, p_l[..., v, :].unsqueeze(-1)).squeeze(-1)
             e = e - (torch.kron(Phi_v, eye_d) @ (p_bar - p_tilde).unsqueeze(-1)).squeeze(-1)
         return e.reshape(batch + (self.n_f, d))
-
-
-def _check_n_f(n_f) -> int:
-    return check_count("n_f", n_f)
 
 
 def _check_positive_scalar(name: str, x, *, allow_zero: bool) -> float:

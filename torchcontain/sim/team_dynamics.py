@@ -71,11 +71,6 @@ def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
     return float(v)
 
 
-def _checked_int(name: str, v, fn: str = "TeamSimulator", least: int = 1) -> int:
-    """``v``, an int ``>= least``, else a ValueError naming ``fn`` and ``name``."""
-    return check_count(f"{fn}: {name}", v, least)
-
-
 class _StepGraph(NamedTuple):
     """A packet-loss step's links (:meth:`TeamDynamics._begin_step`), each for the true batch."""
 
@@ -191,12 +186,16 @@ class TeamDynamics:
         self.w2_max = w2_max
         self._coeffs = follower_coefficients(params)  # batch (n_f,) or (W, n_f)
         self._compile = compile
-        self.exogenous_substeps = _checked_int("exogenous_substeps", exogenous_substeps)
-        self.newton_iterations = _checked_int("newton_iterations", newton_iterations)
-        self.max_newton_iterations = _checked_int("max_newton_iterations", max_newton_iterations)
-        self.jacobian_reuse = _checked_int("jacobian_reuse", jacobian_reuse)
-        self.extrapolated_iterations = _checked_int(
-            "extrapolated_iterations", extrapolated_iterations, least=0
+        self.exogenous_substeps = check_count(
+            "TeamSimulator: exogenous_substeps", exogenous_substeps
+        )
+        self.newton_iterations = check_count("TeamSimulator: newton_iterations", newton_iterations)
+        self.max_newton_iterations = check_count(
+            "TeamSimulator: max_newton_iterations", max_newton_iterations
+        )
+        self.jacobian_reuse = check_count("TeamSimulator: jacobian_reuse", jacobian_reuse)
+        self.extrapolated_iterations = check_count(
+            "TeamSimulator: extrapolated_iterations", extrapolated_iterations, least=0
         )
         # What the Radau steps carry within one rollout/advance (Jacobians, last stages).
         self._flight = None
@@ -210,7 +209,9 @@ class TeamDynamics:
             )
         self.local_tol = local_tol
         if max_halvings is not None:  # else the class's RADAU_MAX_HALVINGS
-            self.RADAU_MAX_HALVINGS = _checked_int("max_halvings", max_halvings, least=0)
+            self.RADAU_MAX_HALVINGS = check_count(
+                "TeamSimulator: max_halvings", max_halvings, least=0
+            )
         self._compiled = {}
         self._tiles = {}
         # The world's step-synchronous parts: sampled at the start of every step (_begin_step).

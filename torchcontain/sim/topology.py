@@ -41,10 +41,6 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
 
 
-def _check_count(name: str, n) -> int:
-    return check_count(name, n)
-
-
 def follower_adjacency(
     kind: str,
     n_f: int,
@@ -62,7 +58,7 @@ def follower_adjacency(
     ``[1, n_f - 1]`` (ignored for ``n_f = 1``, which has no edges).
     """
     _check_choice("graph", kind, GRAPHS)
-    n_f = _check_count("n_followers", n_f)
+    n_f = check_count("n_followers", n_f)
     A = torch.zeros(n_f, n_f, dtype=dtype)
     if n_f == 1:
         return A.to(device)
@@ -98,7 +94,7 @@ def pinning_pattern(
     """Unit-weight leader pinning (n_f, n_l) of a pattern in :data:`PINNINGS`; every leader is
     heard by at least one follower."""
     _check_choice("pinning", kind, PINNINGS)
-    n_f, n_l = _check_count("n_followers", n_f), _check_count("n_leaders", n_l)
+    n_f, n_l = check_count("n_followers", n_f), check_count("n_leaders", n_l)
     P = torch.zeros(n_f, n_l, dtype=dtype)
     i = torch.arange(n_f)
     if kind == "sparse":

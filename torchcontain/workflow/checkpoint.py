@@ -298,9 +298,11 @@ _BAD_FILE_ADVICE = (
 def _exported_policy(path: Path) -> str | None:
     """What ``train.export`` wrote at ``path`` ("JSON", "ONNX"), or None: a policy file, which
     reads as a damaged checkpoint to the zip check."""
+    from torchcontain.workflow.export import FORMAT  # local: the loader needs no policies
+
     with open(path, "rb") as f:
         head = f.read(4096)
-    if head.lstrip().startswith(b"{") and b'"torchcontain-policy"' in head:
+    if head.lstrip().startswith(b"{") and f'"{FORMAT}"'.encode() in head:
         return "JSON"
     if path.suffix.lower() == ".onnx":
         return "ONNX"

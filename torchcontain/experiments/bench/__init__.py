@@ -231,8 +231,6 @@ def ratios(report: dict) -> dict:
     """Headline figures: the learned cascade's closed loop against its targets, then the best
     kernel figure at the largest size against the baselines and its target (the roof)."""
     out = {}
-    # What users run first: the learned cascade's closed loop (float64, per device), then
-    # the bare kernel and the stand-in team as the roof beside it.
     for r in report.get("closed_loop", []):
         if r["dtype"] != "float64":
             continue
@@ -240,7 +238,7 @@ def ratios(report: dict) -> dict:
         out[f"{key}_flight_wall_s"] = r["flight_wall_s"]
         out[f"{key}_follower_steps_per_s"] = r["follower_steps_per_s"]
         target = CLOSED_LOOP_TARGETS.get((r["worlds"], r["mode"]))
-        paper_flight = r.get("duration_s", FLIGHT_S) == FLIGHT_S and r.get("followers", 4) == 4
+        paper_flight = r["duration_s"] == FLIGHT_S and r["followers"] == 4
         if target is not None and paper_flight:  # the targets are the paper team's 20 s flight
             name, met = target
             out[f"{key}_target_{name}_met"] = met(r)

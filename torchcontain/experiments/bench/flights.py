@@ -68,8 +68,9 @@ def closed_loop_record(
     ``flown_s`` [s] of the config's ``sim.duration`` flight are flown (whole steps, at least
     one); ``flight_wall_s`` is their wall time, scaled to the whole flight where they are
     fewer (``extrapolated``: then an upper bound, the start-up's steps being the dearest). A
-    2-step rollout before it pays any compilation (``warmup_s``). ``peak_rss_mb`` is this process's peak resident memory (run
-    each record in a fresh process to attribute it, as :func:`bench_closed_loop` does).
+    2-step rollout before it pays any compilation (``warmup_s``). ``peak_rss_mb`` is this
+    process's peak resident memory (run each record in a fresh process to attribute it, as
+    :func:`bench_closed_loop` does).
     ``threads``: torch's CPU threads, by default the checkpoint config's ``sim.threads``
     (as ``train.evaluate`` sets them; 0 keeps torch's default).
     """
