@@ -147,7 +147,7 @@ def test_unloadable_payload_rejected_with_path(tmp_path):
             save_checkpoint(tmp_path / "c.pt", payload)
     with pytest.raises(ValueError, match="reserved"):
         save_checkpoint(tmp_path / "c.pt", {"format_version": 2})
-    with pytest.raises(ValueError, match="step: expected an int >= 0"):
+    with pytest.raises(ValueError, match=r"^step: expected an integer >= 0"):
         save_checkpoint(tmp_path / "c.pt", {}, step=-1)
     assert not any(tmp_path.iterdir())  # nothing written on a rejected payload
 

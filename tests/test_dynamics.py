@@ -129,6 +129,10 @@ def test_params_type_errors():
         )
     with pytest.raises(ValueError, match=r"batch shape \(n_f,\) or \(W, n_f\)"):
         QuadrotorParams(m=1.0, J=[1.0] * 3, k_omega=1.0, l_t=[1.0, 1.0], k_tau=1.0)
+    # An empty team once passed, and a simulator of it flew nothing without a word.
+    for m in (torch.ones(0, dtype=D64), torch.ones(0, 4, dtype=D64)):
+        with pytest.raises(ValueError, match=r"at least one follower and one world, got batch"):
+            QuadrotorParams(m=m, J=[1.0] * 3, k_omega=1.0, l_t=[1.0, 1.0], k_tau=1.0)
 
 
 # ---------------------------------------------------------------------- kinematics
@@ -431,5 +435,8 @@ def test_observer_error_and_rate_match_the_sums_of_eq7():
         observer_error(xi, zeta, _Graph(A, Pn), Pn)
     with pytest.raises(ValueError, match="gain must be a finite positive number"):
         observer_rhs(xi, zeta, A, Pn, paper_leader_dynamics, -1.0)
+    for bad in ("5", True):  # "5" failed in the product, True flew as a gain of 1
+        with pytest.raises(TypeError, match=r"^observer_rhs: gain must be a number or a tensor"):
+            observer_rhs(xi, zeta, A, Pn, paper_leader_dynamics, bad)
     with pytest.raises(ValueError, match=r"xi must have shape \(W, n_f, 6\)"):
         observer_error(xi[..., :3], zeta, A, Pn)

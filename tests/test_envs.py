@@ -103,7 +103,7 @@ def test_next_step_autoreset_restarts_the_whole_world():
     # On a plant with packet loss (held values outside the state); the restarted world's
     # observation equals the first one. The paper's attitude loop tracking the exact reference
     # survives neither lost packets (they make the reference jump: measured, it diverges in
-    # the third control period) nor a sensor delay (issue 11); the env's default prefilter
+    # the third control period) nor a sensor delay (D36); the env's default prefilter
     # reference survives the packets. The delay line's restart is tested below.
     env = ContainmentVectorEnv(
         2,

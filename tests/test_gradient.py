@@ -389,13 +389,16 @@ def test_the_trainers_mlp_value_and_its_hidden_layer_settings_come_from_the_conf
     cfg = load_config(ExperimentConfig, None, over)
     trainer = tr.CascadeTrainer(cfg, paper_scenario())
     buf = trainer._collect("attitude")
-    pi = tr.make_learner(buf, cfg.learner.attitude, 0)
+    # 64 intervals against 103 (then 139) unknowns: said, not silent (the settings are the test's)
+    with pytest.warns(PolicyIterationWarning, match=r"has 103 unknowns and the data 64 equat"):
+        pi = tr.make_learner(buf, cfg.learner.attitude, 0)
     assert isinstance(pi.value, ResidualValue) and pi.value.mlp.weights[0].shape[1] == 4
     s = pi.solver
     assert (s.hidden_steps, s.hidden_lr, s.hidden_lr_decay, s.output_ridge) == (3, 0.5, 0.25, 1e-3)
     h = pi.step().history  # the per-step curves: the hidden steps, then the last linear solve
     assert len(h.loss) == len(h.grad_norm) == len(h.lr) > 3
-    plain = tr.make_learner(buf, dataclasses.replace(cfg.learner.attitude, mlp_skip=False), 0)
+    with pytest.warns(PolicyIterationWarning, match=r"has 139 unknowns and the data 64 equat"):
+        plain = tr.make_learner(buf, dataclasses.replace(cfg.learner.attitude, mlp_skip=False), 0)
     assert isinstance(plain.value, BatchedMLP) and plain.value.output == "square"
     for key, match in (
         ("gd_hidden_lr_decay=0", "gd_hidden_lr_decay: expected a number in"),

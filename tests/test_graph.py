@@ -113,6 +113,10 @@ def test_equilibrium_is_inside_leader_hull():
     e = g.containment_error(p_f, p_l)
     torch.testing.assert_close(e, torch.zeros_like(p_f), rtol=0, atol=1e-13)
     assert hull_distance(p_f, p_l).max() < 1e-12
+    # Batches that do not broadcast once failed inside the matmul with torch's wording.
+    for f in (g.containment_error, g.containment_error_compact):
+        with pytest.raises(ValueError, match=r"^p_f, p_l: expected leading \(batch\) dim"):
+            f(p_f[:2], p_l[:3])
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -163,10 +167,17 @@ def test_check_observer_gain_warns_below_bound():
         warnings.simplefilter("error")
         g.check_observer_gain(1.01 * bound, 4.0)
     for bad in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="gain: expected a finite scalar > 0"):
+        with pytest.raises(ValueError, match=r"^gain: expected a finite number > 0 \[1/s\]"):
             g.check_observer_gain(bad, 4.0)
-    with pytest.raises(ValueError, match="lipschitz: expected a finite scalar >= 0"):
+    # float() once read "50" as 50 and True as 1.
+    for bad in ("50", True):
+        with pytest.raises(TypeError, match=r"^gain: expected a finite number > 0 \[1/s\], got"):
+            g.check_observer_gain(bad, 4.0)
+        with pytest.raises(TypeError, match=r"^lipschitz: expected a finite number >= 0"):
+            g.observer_gain_lower_bound(bad)
+    with pytest.raises(ValueError, match=r"^lipschitz: expected a finite number >= 0 \[1/s\]"):
         g.observer_gain_lower_bound(-1.0)
+    assert g.check_observer_gain(np.float32(1.01 * bound), torch.tensor(4.0)) == bound
 
 
 def test_lipschitz_estimate_paper_f_l():

@@ -485,6 +485,23 @@ def test_counts_refuse_bools_and_floats(buffers):
     assert IntervalBuffer(0.01, 0.02, capacity=np.int64(5)).capacity == 5
 
 
+@pytest.mark.parametrize("bad", ["5", True])
+def test_a_string_or_bool_weight_is_refused_by_name(buffers, bad):
+    # torch.as_tensor failed on "5" with "invalid data type 'str'" and read True as 1.0.
+    S = SETUPS["f16"].system
+    v, a, d = approximators(3, 1, 1)
+    kw = dict(Q=S.Q, R=S.R, gamma2=S.gamma2, alpha=S.alpha)
+    for name in ("gamma2", "alpha"):
+        with pytest.raises(TypeError, match=rf"^{name}: expected real numbers, got"):
+            PolicyIteration(buffers["f16"], v, a, d, **{**kw, name: bad})
+        with pytest.raises(TypeError, match=r"^gamma2, alpha: expected real scalars"):
+            g = {"gamma2": S.gamma2, "alpha": S.alpha, name: bad}
+            solve_game_are(S.A, S.B, S.D, S.Q, S.R, **g)
+    # numpy's scalars and a per-learner tensor still pass.
+    pi = PolicyIteration(buffers["f16"], v, a, d, **{**kw, "gamma2": np.float32(S.gamma2)})
+    assert float(pi.gamma2[0]) == float(np.float32(S.gamma2))
+
+
 # ---------------------------------------------------------------------------------------- buffer
 def test_buffer_splits_shares_end_samples_and_checks_grid():
     buf = IntervalBuffer(0.01, 0.06)
@@ -597,6 +614,11 @@ def test_polynomial_kernel_gain_and_normalisation_roundtrip():
         rtol=1e-12,
         atol=1e-12,
     )
+    for bad, what in ((Z.numpy(), "ndarray"), (Z.long(), "torch.int64 tensor")):
+        with pytest.raises(
+            TypeError, match=rf"^value_gradient: Z must be a floating-point tensor, got a {what}$"
+        ):
+            value_gradient(J, bad)  # numpy once failed inside .detach() with an AttributeError
     assert e.shape == (2, 50, 2)
     actor = LinearApproximator(PolynomialFeatures(4, quadratic=False, linear=True), 3, batch_size=2)
     K = torch.randn(2, 3, 4, generator=g, dtype=F64)
@@ -735,6 +757,9 @@ def test_hand_made_learner_inputs_are_checked(buffers):
     ]:
         with pytest.raises(ValueError, match=match):
             simpson_discount_weights(*args)
+    for bad in ("0.1", True):  # torch.as_tensor: "invalid data type 'str'", True as 1
+        with pytest.raises(TypeError, match=r"^alpha: expected real numbers, got"):
+            simpson_discount_weights(5, 0.1, bad)
     delta = torch.zeros(5, 1, 4, 6, dtype=F64)
     for dt in (-0.01, float("nan")):
         with pytest.raises(ValueError, match=r"^error_from_rate: dt: expected a finite sample"):

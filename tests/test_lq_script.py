@@ -11,7 +11,16 @@ import pytest
 from torchcontain.control.game import solve_game_are
 
 ROOT = Path(__file__).resolve().parents[1]
-KEYS = {"P", "K", "rel_error_P", "rel_error_K", "iterations", "condition_number", "wall_s"}
+KEYS = {
+    "P",
+    "K",
+    "rel_error_P",
+    "rel_error_K",
+    "iterations",
+    "condition_number",
+    "condition_number_max",
+    "wall_s",
+}
 # Measured (python -m train.lq): P and K within 2.7e-11, 9.7e-12 (least squares) and 2.8e-9,
 # 2.1e-9 (Adam) of the game ARE.
 TOL = {
@@ -61,7 +70,7 @@ def test_lq_script_writes_the_documented_json(tmp_path):
                 and r["rel_error_K"] <= TOL[s["name"], solver]
             )
             assert 1 <= r["iterations"] <= MAX_ITER[s["name"]] and r["converged"]
-            assert r["condition_number"] >= 1 and r["wall_s"] > 0
+            assert r["condition_number_max"] >= r["condition_number"] >= 1 and r["wall_s"] > 0
 
 
 def test_lq_script_cli_needs_out():

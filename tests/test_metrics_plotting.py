@@ -9,8 +9,10 @@ import pytest
 from matplotlib.figure import Figure
 
 from torchcontain.workflow.metrics import (
+    attitude_errors_deg,
     flight_metrics,
     follower_hull_distance,
+    position_errors,
     validate_trajectory,
     wrap_angle,
 )
@@ -66,6 +68,18 @@ def test_wrap_angle():
     np.testing.assert_allclose(
         wrap_angle(a), [0.0, np.pi, np.pi, np.pi, 0.1, -0.1], rtol=0, atol=1e-12
     )
+
+
+def test_error_helpers_name_arrays_that_differ_in_shape():
+    # numpy's "operands could not be broadcast" named neither array, and (T, 1, 3) against
+    # (T, 4, 3) broadcast without a word.
+    a, b = np.zeros((10, 4, 3)), np.zeros((10, 1, 3))
+    with pytest.raises(ValueError, match=r"^traj\['follower_pos'\], traj\['follower_ref_pos'\]: "):
+        position_errors({"follower_pos": a, "follower_ref_pos": b})
+    with pytest.raises(ValueError, match=r"got \(10, 4, 3\) and \(10, 1, 3\)$"):
+        attitude_errors_deg({"follower_att": a, "follower_att_ref": b})
+    e = position_errors({"follower_pos": a + [3.0, 4.0, 0.0], "follower_ref_pos": a})
+    assert e.shape == (10, 4) and (e == 5.0).all()
 
 
 def test_flight_metrics_closed_forms():

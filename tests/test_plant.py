@@ -237,6 +237,25 @@ def test_dryden_without_mean_wind_and_an_odd_packet_period_are_refused():
         LinkLoss(2.0)
 
 
+def test_the_wind_and_its_filters_name_a_bad_number():
+    # Before: "5" failed inside math.isfinite unnamed, True flew as 1 m/s, a seed of 1.7 as 1,
+    # a negative sample period was kept, and dryden_filters(0, 10) returned inf/NaN filters.
+    for kw, err, match in [
+        (dict(speed="5"), ValueError, r"^wind_speed: expected a finite value >= 0, got '5'"),
+        (dict(speed=True), ValueError, r"^wind_speed: expected a finite value >= 0, got True"),
+        (dict(seed=1.7), ValueError, r"^wind seed: expected an integer in \[0, 2\*\*64 - 1\]"),
+        (dict(sample_period=-1), ValueError, r"^wind sample_period: expected a finite sample"),
+        (dict(direction="north"), TypeError, r"^wind_direction: expected a finite number"),
+    ]:
+        with pytest.raises(err, match=match):
+            WindDisturbance("steady", **{"speed": 5.0, **kw})
+    with pytest.raises(ValueError, match=r"^wind_speed: expected a finite number > 0 \[m/s\]"):
+        dryden_filters(0.0, 10.0)
+    with pytest.raises(TypeError, match=r"^wind_speed: expected a finite number > 0 \[m/s\]"):
+        dryden_scales("5", 10.0)
+    assert WindDisturbance("steady", np.float32(4.0), seed=np.int64(3)).speed == 4.0
+
+
 # ---------------------------------------------------------------------------- accelerometer
 def test_the_accelerometer_reads_the_plants_translational_acceleration():
     """The exact attitude reference's accelerometer (``p_ddot``: the response to the commanded

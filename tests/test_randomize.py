@@ -14,8 +14,9 @@ from torchcontain.experiments.scenarios import paper_scenario, scenario_from_con
 from torchcontain.sim.disturbances import ZeroDisturbance
 from torchcontain.workflow.config import ConfigError, ExperimentConfig, RangesConfig, load_config
 
-#: The ranges of issue 12's Monte Carlo acceptance (mass +-20 %, inertia +-30 %, starts in a
-#: 20 m cube around the paper's, disturbance amplitudes x[0, 3] with random phases).
+#: The ranges of the Monte Carlo acceptance (README "Monte Carlo": mass +-20 %, inertia
+#: +-30 %, starts in a 20 m cube around the paper's, disturbance amplitudes x[0, 3] with
+#: random phases).
 RANGES = [
     "scenario.ranges.mass_scale=[0.8, 1.2]",
     "scenario.ranges.inertia_scale=[0.7, 1.3]",

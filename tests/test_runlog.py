@@ -124,10 +124,12 @@ def test_tag_and_value_checks(tmp_path):
             log.scalar(bad, 1.0, 0)
     with pytest.raises(ValueError, match="tag"):
         log.text("notes", "x")
-    with pytest.raises(ValueError, match=r"step: expected an int >= 0, got -1"):
+    with pytest.raises(ValueError, match=r"^step: expected an integer >= 0, got -1$"):
         log.scalar("train/x", 1.0, -1)
     with pytest.raises(ValueError, match="step"):
         log.scalar("train/x", 1.0, 1.5)
+    with RunLogger(tmp_path / "numpy_step") as other:  # numpy's integers are steps (refused)
+        other.scalar("train/x", 1.0, np.int64(3))
     with pytest.raises(TypeError, match="got bool"):
         log.scalar("train/x", True, 0)
     with pytest.raises(TypeError, match="expected a real number"):

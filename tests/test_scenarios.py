@@ -9,7 +9,13 @@ import pytest
 import torch
 
 from torchcontain import paper
-from torchcontain.experiments.scenarios import paper_scenario, random_scenario, scenario_from_config
+from torchcontain.experiments.scenarios import (
+    paper_scenario,
+    random_scenario,
+    random_team,
+    scenario_from_config,
+    team_scenario,
+)
 from torchcontain.sim.graph import ObserverGainWarning, _reachability
 from torchcontain.sim.leaders import LinearLeaderDynamics
 from torchcontain.sim.params import GRAVITY, QuadrotorParams
@@ -70,14 +76,28 @@ def test_every_leader_is_heard(kind, n_f, n_l):
     [
         (lambda: follower_adjacency("star", 4), r"^graph: expected one of"),
         (lambda: follower_adjacency("random", 4, mean_degree=3.5), r"^mean_degree: .*\[1, 3\]"),
-        (lambda: follower_adjacency("ring", 0), r"^n_followers: expected an integer >= 1"),
-        (lambda: pinning_pattern("sparse", 4, 0), r"^n_leaders: expected an integer >= 1"),
+        (lambda: follower_adjacency("ring", 0), r"^n_f: expected an integer >= 1"),
+        (lambda: pinning_pattern("sparse", 4, 0), r"^n_l: expected an integer >= 1"),
         (lambda: pinning_pattern("all", 4, 2), r"^pinning: expected one of"),
+        # These were read by float() and int(): "2" as 2, a seed of 1.5 as 1.
+        (lambda: follower_adjacency("random", 4, mean_degree="2"), r"^mean_degree: .*got '2'"),
+        (lambda: random_team(4, 5, seed=1.5), r"^seed: expected an integer in \[0, 2\*\*64 - 1\]"),
     ],
 )
 def test_generator_errors_name_the_argument(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize("key", ["observer_gain", "leader_lipschitz"])
+def test_a_string_gain_is_refused_by_name(key):
+    # observer_gain="50" once failed comparing it with 0 ("'<' not supported"), and a string
+    # Lipschitz constant was read by float().
+    sc = paper_scenario()
+    with pytest.raises(
+        TypeError, match=rf"^{key}: expected a finite number >?=? 0 \[1/s\], got str"
+    ):
+        team_scenario(sc.graph, sc.leaders0, sc.followers0[:, :3], **{key: "50"})
 
 
 # ---------------------------------------------------------------------- scenarios

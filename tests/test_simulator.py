@@ -709,5 +709,13 @@ def test_a_callers_time_is_one_finite_number():
     assert torch.equal(
         sim.step(torch.tensor([0.0]), s0, ctrl).followers, sim.step(0, s0, ctrl).followers
     )
+    # float() once flew duration=True as 1 s and the string "0.01" as 10 ms.
+    for bad in (True, "0.01", -sim.dt, float("nan")):
+        with pytest.raises(ValueError, match=r"^rollout: duration must be a finite non-negative"):
+            sim.rollout(s0, ctrl, bad)
+    assert sim.rollout(s0, ctrl, np.float32(0.125), record_every=25).t.shape == (6,)
+    # The message once showed the state with a world axis the caller never passed.
+    with pytest.raises(ValueError, match=r"^initial_state: followers must have .* got \(3, 12\)$"):
+        sim.initial_state(torch.zeros(sim.n_l, 6), torch.zeros(3, 12))
     with pytest.raises(ValueError, match=r"^initial_state: n_c: expected an integer >= 0, got -1"):
         sim.initial_state(torch.zeros(sim.n_l, 6), torch.zeros(sim.n_f, 12), n_c=-1)

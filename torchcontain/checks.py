@@ -18,11 +18,23 @@ from typing import Any
 
 import torch
 
-__all__ = ["check_count", "check_same_dtype_device", "check_step", "check_symmetric"]
+__all__ = [
+    "as_real_tensor",
+    "check_count",
+    "check_real",
+    "check_same_dtype_device",
+    "check_seed",
+    "check_step",
+    "check_symmetric",
+    "is_real",
+]
 
 SYMMETRY_RTOL = 1e-12
 DEFINITE_RTOL = 1e-14
 SEMIDEFINITE_RTOL = 1e-12
+
+#: The largest seed: torch's generators take seeds in [0, 2**64 - 1].
+SEED_MAX = 2**64 - 1
 
 
 def check_symmetric(
@@ -131,9 +143,79 @@ def check_count(name: str, value: Any, least: int = 1) -> int:
     return int(value)
 
 
+def is_real(value: Any) -> bool:
+    """Whether ``value`` is one real number of any type (Python, numpy's ``float32`` or
+    ``int64``), not a bool: ``isinstance(v, (int, float))`` refuses numpy's scalars other
+    than ``float64`` and lets ``True`` through as 1."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def check_step(name: str, dt: Any) -> float:
     """``dt`` as a float, a finite sample step ``> 0`` [s] (any real number type, not a bool),
     else a ``ValueError`` naming it."""
-    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not (0 < dt < math.inf):
+    if not is_real(dt) or not (0 < dt < math.inf):
         raise ValueError(f"{name}: expected a finite sample step > 0 [s], got {dt!r}")
     return float(dt)
+
+
+def check_real(
+    name: str,
+    value: Any,
+    *,
+    above: float | None = None,
+    at_least: float | None = None,
+    at_most: float | None = None,
+    unit: str = "",
+) -> float:
+    """``value`` as a float: one finite real number (any real type or a 0-d real tensor, not a
+    bool or a string) with ``value > above``, ``value >= at_least``, ``value <= at_most``
+    where given. Else a ``TypeError`` (not a number) or ``ValueError`` (out of range) naming
+    it; ``unit`` (e.g. ``"s"``) is shown in the message."""
+    bounds = [
+        f"> {above:g}" if above is not None else "",
+        f">= {at_least:g}" if at_least is not None else "",
+    ]
+    bounds.append(f"<= {at_most:g}" if at_most is not None else "")
+    cond = " and ".join(b for b in bounds if b)
+    want = f"a finite number{' ' + cond if cond else ''}{f' [{unit}]' if unit else ''}"
+    if isinstance(value, torch.Tensor) and value.ndim == 0 and value.is_floating_point():
+        value = value.item()
+    if not is_real(value):
+        raise TypeError(f"{name}: expected {want}, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not (
+        math.isfinite(v)
+        and (above is None or v > above)
+        and (at_least is None or v >= at_least)
+        and (at_most is None or v <= at_most)
+    ):
+        raise ValueError(f"{name}: expected {want}, got {value!r}")
+    return v
+
+
+def check_seed(name: str, seed: Any, error: type[Exception] = ValueError) -> int:
+    """``seed`` as an ``int`` in ``[0, SEED_MAX]`` (any integer type, not a bool or a float:
+    ``int(1.7)`` would truncate without a word), else ``error`` naming it."""
+    if (
+        isinstance(seed, bool)
+        or not isinstance(seed, numbers.Integral)
+        or not 0 <= seed <= SEED_MAX
+    ):
+        raise error(f"{name}: expected an integer in [0, 2**64 - 1], got {str(seed)[:60]}")
+    return int(seed)
+
+
+def as_real_tensor(name: str, value: Any, dtype: torch.dtype, device=None) -> torch.Tensor:
+    """``value`` (numbers, nested sequences, an array or a tensor) as a real tensor, else a
+    ``TypeError`` naming it: ``torch.as_tensor`` reads ``True`` as 1 and fails on a string
+    with "invalid data type 'str'". Values and shapes are the caller's to check."""
+    if isinstance(value, (bool, str)) or (
+        isinstance(value, torch.Tensor) and (value.dtype == torch.bool or value.is_complex())
+    ):
+        raise TypeError(f"{name}: expected real numbers, got {type(value).__name__} {value!r}")
+    try:
+        return torch.as_tensor(value, dtype=dtype, device=device)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(
+            f"{name}: expected real numbers, got {type(value).__name__} {str(value)[:60]}"
+        ) from None

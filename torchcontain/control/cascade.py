@@ -44,6 +44,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from torchcontain.checks import is_real
 from torchcontain.control.prefilter import PositionReferenceFilter, ReferencePrefilter
 from torchcontain.control.reference import (
     DEFAULT_LIMIT_KNEE,
@@ -297,7 +298,7 @@ class CascadeController(nn.Module):
                 )
             position_filter = position_filter or PositionReferenceFilter()
         if soft_start is not None and not (
-            isinstance(soft_start, (int, float)) and math.isfinite(soft_start) and soft_start > 0
+            is_real(soft_start) and math.isfinite(soft_start) and soft_start > 0
         ):
             raise ValueError(
                 f"{where}: soft_start must be a positive time in s or None, got {soft_start!r}"

@@ -43,7 +43,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torchcontain.checks import check_symmetric
+from torchcontain.checks import check_symmetric, is_real
 
 __all__ = [
     "GameSolution",
@@ -143,6 +143,8 @@ def _validate(A, B, D, Q, R, gamma2, alpha):
         )
     Qn, Rn = check_weights(Q, R, n, Bn.shape[1])
     try:
+        if isinstance(gamma2, (bool, str)) or isinstance(alpha, (bool, str)):
+            raise TypeError  # float() would read "5" as 5.0 and True as 1.0
         g2 = float(gamma2)
         a = float(alpha)
     except (TypeError, ValueError) as exc:
@@ -285,7 +287,7 @@ def solve_game_are(
         if M.is_complex() if isinstance(M, torch.Tensor) else np.iscomplexobj(M):
             raise TypeError(f"{name}: expected a real matrix, got a complex one")
     An, Bn, Dn, Qn, Rn, g2, a = _validate(A, B, D, Q, R, gamma2, alpha)
-    if not (isinstance(rtol, (int, float)) and math.isfinite(rtol) and rtol > 0):
+    if not (is_real(rtol) and math.isfinite(rtol) and rtol > 0):
         raise ValueError(f"rtol: expected a finite number > 0, got {rtol!r}")
     try:
         P, K, L, eig_cl, eig_u, residual = _try_solve(An, Bn, Dn, Qn, Rn, g2, a, rtol)

@@ -10,6 +10,7 @@ import math
 import torch
 from torch import nn
 
+from torchcontain.checks import is_real
 from torchcontain.sim.signals import smoothstep
 
 __all__ = [
@@ -166,7 +167,7 @@ class PositionReferenceFilter(nn.Module):
         super().__init__()
         where = "PositionReferenceFilter"
         for name, v in (("omega", omega), ("start_omega", start_omega), ("start_time", start_time)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
+            if not is_real(v):
                 raise TypeError(f"{where}: {name} must be a float, got {type(v).__name__}")
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{where}: {name} must be finite and > 0, got {v!r}")

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import torch
 
+from torchcontain.checks import is_real
 from torchcontain.sim.observer import coupling_matrix
 from torchcontain.sim.params import GRAVITY
 from torchcontain.sim.state import exogenous_sharing
@@ -89,7 +90,7 @@ def _check_limits(
     tilt_max, min_thrust, where: str, max_thrust=None, knee=None, knee_name: str = "knee"
 ) -> None:
     if tilt_max is not None:
-        if isinstance(tilt_max, torch.Tensor) or not isinstance(tilt_max, (int, float)):
+        if not is_real(tilt_max):
             raise TypeError(
                 f"{where}: tilt_max must be a float in (0, pi/2) rad or None, "
                 f"got {type(tilt_max).__name__}"
@@ -123,7 +124,7 @@ def _check_limits(
                 f"{where}: max_thrust must exceed min_thrust, got max_thrust={max_thrust!r}, "
                 f"min_thrust={min_thrust!r}"
             )
-    if knee is not None and not (isinstance(knee, (int, float)) and 0.0 < knee < 1.0):
+    if knee is not None and not (is_real(knee) and 0.0 < knee < 1.0):
         raise ValueError(f"{where}: {knee_name} must lie in (0, 1) or be None, got {knee!r}")
 
 

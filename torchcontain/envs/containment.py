@@ -37,7 +37,7 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, is_real
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.envs.clock import EpisodeClock, HeldAction
 from torchcontain.envs.design import env_design
@@ -140,9 +140,9 @@ class ContainmentVectorEnv(VectorEnv):
         if array not in ("numpy", "torch"):
             raise ValueError(f"{where}: array must be 'numpy' or 'torch', got {array!r}")
         for name, v in (("accel_scale", accel_scale), ("control_period", control_period)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (is_real(v) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{where}: {name} must be a finite number > 0, got {v!r}")
-        if not (isinstance(start_jitter_m, (int, float)) and 0 <= start_jitter_m < math.inf):
+        if not (is_real(start_jitter_m) and 0 <= start_jitter_m < math.inf):
             raise ValueError(f"{where}: start_jitter_m must be >= 0 m, got {start_jitter_m!r}")
         overrides = [*overrides, f"control.attitude_reference={attitude_reference}"]
         d = env_design(num_envs, checkpoint, config, overrides, randomize, world_seed, device)
@@ -175,7 +175,7 @@ class ContainmentVectorEnv(VectorEnv):
         )
         kw = dict(dtype=self.sim.dtype, device=self.device)
         ramp = self.control_period if action_ramp is None else action_ramp
-        if not (isinstance(ramp, (int, float)) and 0 < ramp <= self.control_period):
+        if not (is_real(ramp) and 0 < ramp <= self.control_period):
             raise ValueError(
                 f"{where}: action_ramp must be in (0, control_period = {self.control_period}] s, "
                 f"got {action_ramp!r}"

@@ -182,8 +182,10 @@ def lq_report(
 
     ``{"systems": [{"name", "A", "B", "D", "Q", "R", "gamma2", "alpha", "P_star", "K_star",
     "record_s", "results": {solver: {"P", "K", "rel_error_P", "rel_error_K", "rel_error_L",
-    "iterations", "converged", "condition_number", "initial_policy", "wall_s"}}}]}``; ``P`` and
-    ``K`` in the coordinates of ``A`` with ``u = K x``.
+    "iterations", "converged", "condition_number", "condition_number_max", "initial_policy",
+    "wall_s"}}}]}``; ``P`` and ``K`` in the coordinates of ``A`` with ``u = K x``;
+    ``condition_number`` is the last iteration's (of the columns of (18)),
+    ``condition_number_max`` the largest over the iterations.
     """
     out = {"seed": seed, "dtype": str(dtype).replace("torch.", ""), "systems": []}
     for name, setup in lq_setups().items():
@@ -218,6 +220,9 @@ def lq_report(
                 "iterations": res.iterations,
                 "converged": res.converged,
                 "condition_number": res.last.condition_number if res.last else float("nan"),
+                "condition_number_max": max(
+                    (r.condition_number for r in res.reports), default=float("nan")
+                ),
                 "initial_policy": setup.solvers[solver].initial,
                 "wall_s": wall,
             }

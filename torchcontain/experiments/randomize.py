@@ -21,7 +21,7 @@ from torchcontain.checks import check_count
 from torchcontain.experiments.scenarios import Scenario
 from torchcontain.sim.disturbances import PaperDisturbance, SumDisturbance
 from torchcontain.sim.graph import CommunicationGraph
-from torchcontain.sim.noise import bind_worlds
+from torchcontain.sim.noise import bind_worlds, world_generator
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.sim.topology import GraphBatch, follower_adjacency, pinning_pattern
 from torchcontain.workflow.validators import check_seed
@@ -46,11 +46,6 @@ _NEUTRAL = {"mass_scale": 1.0, "inertia_scale": 1.0, "k_omega_scale": 1.0, "arm_
             "k_tau_scale": 1.0, "disturbance_scale": 1.0}  # fmt: skip
 
 
-def _generator(seed: int, world: int) -> torch.Generator:
-    state = np.random.SeedSequence([int(seed), int(world)]).generate_state(2, dtype=np.uint32)
-    return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
-
-
 def world_draws(
     ranges, n_f: int, n_l: int, worlds, seed: int = 0, topology=None
 ) -> dict[str, torch.Tensor]:
@@ -70,7 +65,7 @@ def world_draws(
     if topology:
         out["A"], out["pinning"] = [], []
     for k in worlds:
-        gen = _generator(seed, k)
+        gen = world_generator(seed, k)
         u = torch.rand(sum(sizes), generator=gen, dtype=torch.float64)
         for (name, sh), part in zip(shapes, u.split(sizes), strict=True):
             rng = getattr(ranges, name)

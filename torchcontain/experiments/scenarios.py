@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchcontain import paper
+from torchcontain.checks import check_real, check_seed, is_real
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
 from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, LinearLeaderDynamics, paper_leader_dynamics
@@ -152,6 +153,8 @@ def team_scenario(
         raise ValueError(f"disturbance: expected one of {DISTURBANCES}, got {disturbance!r}")
     if gain_check not in GAIN_CHECKS:
         raise ValueError(f"gain_check: expected one of {GAIN_CHECKS}, got {gain_check!r}")
+    observer_gain = check_real("observer_gain", observer_gain, above=0, unit="1/s")
+    leader_lipschitz = check_real("leader_lipschitz", leader_lipschitz, at_least=0, unit="1/s")
     n_f, n_l = graph.n_f, graph.n_l
     kw = dict(dtype=graph.dtype, device=graph.device)
     leaders0 = _points("leaders0", leaders0, None, (n_l, 6), kw)
@@ -164,7 +167,7 @@ def team_scenario(
             f"{tuple(params.batch_shape)}"
         )
     bound = graph.observer_gain_lower_bound(leader_lipschitz)
-    if gain_check == "error" and 0 < observer_gain < bound:
+    if gain_check == "error" and observer_gain < bound:
         raise ValueError(
             f"observer_gain: varrho_l = {observer_gain:g} 1/s is below the sufficient bound "
             f"{bound:.4g} 1/s of eq. (7) for this graph (Lipschitz constant "
@@ -277,9 +280,9 @@ def random_team(
     followers' positions (uniform in the cube of side ``spread`` [m] centred at the origin)
     are drawn in that order from a ``torch.Generator`` seeded with ``seed``.
     """
-    if not (isinstance(spread, (int, float)) and spread > 0):
+    if not (is_real(spread) and math.isfinite(spread) and spread > 0):
         raise ValueError(f"spread: expected a positive side length [m], got {spread!r}")
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(check_seed("seed", seed))
     g = make_graph(graph, pinning, n_followers, n_leaders, mean_degree=mean_degree, generator=gen)
     box = lambda n: spread * (torch.rand(n, 3, generator=gen, dtype=torch.float64) - 0.5)  # noqa: E731
     return g, box(n_leaders), box(n_followers)

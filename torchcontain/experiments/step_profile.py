@@ -29,7 +29,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchcontain.experiments import builders
-from torchcontain.experiments.bench.timing import _sync
+from torchcontain.experiments.bench.timing import _sync, torch_threads
 from torchcontain.experiments.montecarlo import MONTE_CARLO_RANGES
 from torchcontain.experiments.randomize import draw_worlds
 from torchcontain.experiments.scenarios import scenario_from_config
@@ -102,17 +102,11 @@ def radau_step_profile(
     nominal = scenario_from_config(cfg.scenario, device=b_p_hat.device, plant=cfg.plant)
     n_warm = round(warmup_s / cfg.sim.dt)
     steps = cfg.sim.jacobian_reuse if steps is None else steps
-    before = torch.get_num_threads()
-    try:
-        if threads is not None:
-            torch.set_num_threads(threads)
-        with torch.no_grad():
-            return [
-                _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats)
-                for W in worlds
-            ]
-    finally:
-        torch.set_num_threads(before)
+    with torch_threads(threads), torch.no_grad():
+        return [
+            _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats)
+            for W in worlds
+        ]
 
 
 def _profile_batch(cfg, nominal, policies, b_p_hat, W, n_warm, steps, repeats) -> dict:

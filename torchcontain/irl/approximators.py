@@ -361,6 +361,9 @@ def value_gradient(value: nn.Module, Z: torch.Tensor, create_graph: bool = False
     Returns a tensor shaped like ``Z``. Each sample's value depends on its own ``Z`` only, so
     the gradient of the sum is the per-sample gradient.
     """
+    if not (isinstance(Z, torch.Tensor) and Z.is_floating_point()):
+        what = f"{Z.dtype} tensor" if isinstance(Z, torch.Tensor) else type(Z).__name__
+        raise TypeError(f"value_gradient: Z must be a floating-point tensor, got a {what}")
     with torch.enable_grad():
         Zg = Z.detach().requires_grad_(True)
         J = value(Zg)

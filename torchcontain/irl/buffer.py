@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from torchcontain.checks import check_count, check_step
+from torchcontain.checks import as_real_tensor, check_count, check_step, is_real
 
 __all__ = ["IntervalBuffer", "IntervalData", "simpson_discount_weights"]
 
@@ -131,7 +131,7 @@ def simpson_discount_weights(
     """
     check_count("n_samples", n_samples, least=3)
     dt = check_step("dt", dt)
-    a = torch.as_tensor(alpha, dtype=torch.float64)
+    a = as_real_tensor("alpha", alpha, torch.float64)
     if a.ndim > 1 or not bool(torch.isfinite(a).all() and (a >= 0).all()):
         raise ValueError(
             f"alpha: expected finite discount rates >= 0 [1/s], a number or shape (B,), got "
@@ -168,9 +168,9 @@ class IntervalBuffer:
     """
 
     def __init__(self, dt: float, delta_T: float, capacity: int | None = None):
-        if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
+        if not (is_real(dt) and dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt: expected a positive sample step [s], got {dt!r}")
-        if not (isinstance(delta_T, (int, float)) and delta_T > 0 and math.isfinite(delta_T)):
+        if not (is_real(delta_T) and delta_T > 0 and math.isfinite(delta_T)):
             raise ValueError(f"delta_T: expected a positive interval length [s], got {delta_T!r}")
         ratio = delta_T / dt
         steps = round(ratio)

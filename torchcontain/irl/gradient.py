@@ -34,7 +34,7 @@ from typing import Literal
 
 import torch
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, is_real
 from torchcontain.irl.solvers import _unit_columns
 
 __all__ = [
@@ -165,7 +165,7 @@ class Gradient:
                 )
         for name in ("lr", "lr_final", "hidden_lr"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (is_real(v) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Gradient.{name}: expected a finite number > 0, got {v!r}")
         for name in ("steps", "check_every", "hidden_steps"):
             v = getattr(self, name)
@@ -178,10 +178,10 @@ class Gradient:
                 f"{self.tol!r}, {self.whiten_floor!r}, {self.momentum!r}"
             )
         d = self.hidden_lr_decay
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 < d <= 1):
+        if not is_real(d) or not (0 < d <= 1):
             raise ValueError(f"Gradient.hidden_lr_decay: expected a number in (0, 1], got {d!r}")
         r = self.output_ridge
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r < math.inf):
+        if not is_real(r) or not (0 <= r < math.inf):
             raise ValueError(f"Gradient.output_ridge: expected a finite number >= 0, got {r!r}")
 
 

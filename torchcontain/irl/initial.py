@@ -23,16 +23,9 @@ import numpy as np
 import torch
 
 from torchcontain.control.game import GammaTooSmallError, solve_game_are
-from torchcontain.irl.buffer import IntervalBuffer, IntervalData
+from torchcontain.irl.buffer import IntervalBuffer, IntervalData, simpson_discount_weights
 
 __all__ = ["identify_linear", "initial_gain_from_data"]
-
-
-def _simpson(n_samples: int, dt: float, dtype, device) -> torch.Tensor:
-    w = torch.ones(n_samples, dtype=dtype, device=device)
-    w[1:-1:2] = 4.0
-    w[2:-1:2] = 2.0
-    return w * (dt / 3.0)
 
 
 @torch.no_grad()
@@ -61,7 +54,7 @@ def identify_linear(
             f"data: identifying a linear model needs at least n + m + q = {n + m + q} intervals, "
             f"got {N}"
         )
-    w = _simpson(S, data.dt, Z.dtype, Z.device)
+    w = simpson_discount_weights(S, data.dt, 0.0, Z.dtype, Z.device)
     X = torch.cat([Z, u, Dl], -1)  # (B, N, S, n + m + q)
     Phi = (X * w[:, None]).sum(2)  # (B, N, n + m + q)
     Y = Z[:, :, -1] - Z[:, :, 0]  # (B, N, n)

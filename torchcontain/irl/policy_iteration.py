@@ -43,7 +43,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from torchcontain.checks import check_count, check_symmetric
+from torchcontain.checks import as_real_tensor, check_count, check_seed, check_symmetric
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.irl.approximators import BatchedMLP, LinearApproximator, ResidualValue
 from torchcontain.irl.bellman import BellmanRegression
@@ -132,7 +132,7 @@ def _as_batched_matrix(name: str, M, B: int, n: int, dtype, device, definite: bo
 
 
 def _as_batched_scalar(name: str, v, B: int, dtype, device, positive: bool) -> torch.Tensor:
-    v = torch.as_tensor(v, dtype=dtype, device=device)
+    v = as_real_tensor(name, v, dtype, device)
     if v.ndim > 1 or (v.ndim == 1 and v.shape[0] not in (1, B)):
         raise ValueError(
             f"{name}: expected a scalar or a tensor of shape ({B},), got shape {tuple(v.shape)}"
@@ -341,7 +341,7 @@ class PolicyIteration(BellmanRegression):
             for mod in (value, actor, disturbance):
                 mod.fit_normalization(Z)
         self.generator = torch.Generator(device=device)
-        self.generator.manual_seed(int(seed))
+        self.generator.manual_seed(check_seed("seed", seed))
         self.iteration = 0
         self.started = False  # False: u^n is still the initial policy
         self.converged = False

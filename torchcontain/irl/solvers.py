@@ -8,10 +8,11 @@ Rank-deficient data raises :class:`RankDeficientError`.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 
 import torch
+
+from torchcontain.checks import is_real
 
 __all__ = ["LeastSquares", "RankDeficientError", "least_squares"]
 
@@ -39,11 +40,11 @@ class LeastSquares:
 
     def __post_init__(self):
         r = self.ridge
-        if isinstance(r, bool) or not isinstance(r, numbers.Real) or not (0 <= r < math.inf):
+        if not is_real(r) or not (0 <= r < math.inf):
             raise ValueError(f"LeastSquares.ridge: expected a finite number >= 0, got {r!r}")
         c = self.rcond
         if c is not None and (
-            isinstance(c, bool) or not isinstance(c, numbers.Real) or not (0 <= c < 1)
+            not is_real(c) or not (0 <= c < 1)
         ):  # a negative one counted every singular value, the rank guard silently off
             raise ValueError(f"LeastSquares.rcond: expected a number in [0, 1) or None, got {c!r}")
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import torch
 
+from torchcontain.checks import is_real
 from torchcontain.sim.signals import SumOfSinusoids
 from torchcontain.sim.state import tile_worlds
 
@@ -110,7 +111,7 @@ class PaperDisturbance(Disturbance):
 
     @staticmethod
     def _checked(name, v):
-        if isinstance(v, bool) or not isinstance(v, (int, float, torch.Tensor)):
+        if not (is_real(v) or isinstance(v, torch.Tensor)):
             raise ValueError(f"PaperDisturbance: {name} must be a number or a tensor, got {v!r}")
         if torch.is_tensor(v):
             if not bool(torch.isfinite(v).all()):

@@ -29,7 +29,7 @@ from collections.abc import Callable
 import torch
 from torch.func import jacfwd, vmap
 
-from torchcontain.checks import check_count, check_same_dtype_device
+from torchcontain.checks import check_count, check_real, check_same_dtype_device
 
 __all__ = [
     "CommunicationGraph",
@@ -327,7 +327,7 @@ class CommunicationGraph:
         float
             The bound on ``varrho_l`` (1/s).
         """
-        chi = _check_positive_scalar("lipschitz", lipschitz, allow_zero=True)
+        chi = check_real("lipschitz", lipschitz, at_least=0, unit="1/s")
         if Psi is None:
             Psi, Pi = self.Psi_f, self.Pi_f
         else:
@@ -342,7 +342,7 @@ class CommunicationGraph:
 
         Raises ``ValueError`` for a non-positive or non-finite ``gain``. Returns the bound.
         """
-        g = _check_positive_scalar("gain", gain, allow_zero=False)
+        g = check_real("gain", gain, above=0, unit="1/s")
         bound = self.observer_gain_lower_bound(lipschitz, Psi)
         if g < bound:
             warnings.warn(
@@ -379,6 +379,13 @@ class CommunicationGraph:
                 f"p_f, p_l: expected the same last dimension, got {tuple(p_f.shape)} and "
                 f"{tuple(p_l.shape)}"
             )
+        try:
+            torch.broadcast_shapes(p_f.shape[:-2], p_l.shape[:-2])
+        except RuntimeError:
+            raise ValueError(
+                f"p_f, p_l: expected leading (batch) dimensions that broadcast, got "
+                f"{tuple(p_f.shape)} and {tuple(p_l.shape)}"
+            ) from None
 
     def containment_error(self, p_f: torch.Tensor, p_l: torch.Tensor) -> torch.Tensor:
         """Local containment errors of eq. (5).
@@ -431,18 +438,6 @@ class CommunicationGraph:
             p_tilde = torch.kron(ones, p_l[..., v, :].unsqueeze(-1)).squeeze(-1)
             e = e - (torch.kron(Phi_v, eye_d) @ (p_bar - p_tilde).unsqueeze(-1)).squeeze(-1)
         return e.reshape(batch + (self.n_f, d))
-
-
-def _check_positive_scalar(name: str, x, *, allow_zero: bool) -> float:
-    try:
-        val = float(x)
-    except (TypeError, ValueError, RuntimeError):
-        raise TypeError(f"{name}: expected a real scalar, got {type(x).__name__}") from None
-    ok = val >= 0 if allow_zero else val > 0
-    if not (ok and val < float("inf")):
-        cond = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name}: expected a finite scalar {cond}, got {val}")
-    return val
 
 
 def _check_Psi(Psi, n_f: int, dtype, device) -> torch.Tensor:

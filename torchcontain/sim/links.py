@@ -19,6 +19,7 @@ import math
 
 import torch
 
+from torchcontain.checks import check_seed, is_real
 from torchcontain.sim.noise import BlockStream, _ids
 
 __all__ = ["LinkLoss"]
@@ -39,11 +40,12 @@ class LinkLoss:
     """
 
     def __init__(self, p: float, period: float | None = None, seed: int = 0, worlds=None):
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0.0 <= p <= 1.0):
+        if not is_real(p) or not (0.0 <= p <= 1.0):
             raise ValueError(f"packet_loss: expected a probability in [0, 1], got {p!r}")
-        if period is not None and not (math.isfinite(period) and period > 0):
+        if period is not None and not (is_real(period) and math.isfinite(period) and period > 0):
             raise ValueError(f"packet_period: expected a finite period > 0 s, got {period!r}")
-        self.p, self.period, self.seed, self.worlds = float(p), period, int(seed), worlds
+        self.p, self.period = float(p), period
+        self.seed, self.worlds = check_seed("packet_loss seed", seed), worlds
         self._stream, self._index = None, None
 
     def for_worlds(self, worlds=None) -> LinkLoss:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from torchcontain.checks import check_seed
+
 __all__ = ["STREAMS", "BlockStream", "bind_worlds", "world_generator"]
 
 #: Stream number of each random process of the world.
@@ -20,7 +22,7 @@ STREAMS = {"wind": 1, "links": 2, "sensors": 3, "accelerometer": 4}
 
 def world_generator(seed: int, world: int, stream: str | None = None) -> torch.Generator:
     """The generator of ``world`` for ``seed`` (and ``stream``, a key of :data:`STREAMS`)."""
-    key = [int(seed), int(world)] + ([] if stream is None else [STREAMS[stream]])
+    key = [check_seed("seed", seed), int(world)] + ([] if stream is None else [STREAMS[stream]])
     state = np.random.SeedSequence(key).generate_state(2, dtype=np.uint32)
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 

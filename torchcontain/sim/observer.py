@@ -19,6 +19,8 @@ from collections.abc import Callable
 
 import torch
 
+from torchcontain.checks import is_real
+
 __all__ = ["OBSERVER_INITS", "coupling_matrix", "graph_tensors", "observer_error", "observer_rhs"]
 
 
@@ -175,6 +177,10 @@ def observer_rhs(
     """
     _check_states(xi, zeta, "observer_rhs")
     A, pinning = graph_tensors(A, pinning, xi.shape[-2], zeta.shape[-2], "observer_rhs")
-    if isinstance(gain, (int, float)) and not (gain > 0 and gain != float("inf")):
+    if not (is_real(gain) or isinstance(gain, torch.Tensor)):
+        raise TypeError(
+            f"observer_rhs: gain must be a number or a tensor, got {type(gain).__name__} {gain!r}"
+        )
+    if is_real(gain) and not (gain > 0 and gain != float("inf")):
         raise ValueError(f"observer_rhs: gain must be a finite positive number, got {gain!r}")
     return f_l(xi) + gain * _error(xi, zeta, A, pinning)

@@ -115,6 +115,11 @@ class QuadrotorParams:
                 "QuadrotorParams: expected a batch shape (n_f,) or (W, n_f), got "
                 f"{tuple(batch)} from " + ", ".join(f"{n}: {s}" for n, s in batch_shapes.items())
             )
+        if 0 in batch:
+            raise ValueError(
+                "QuadrotorParams: expected at least one follower and one world, got batch shape "
+                f"{tuple(batch)} (n_f last)"
+            )
         for name, trail, meaning in _FIELDS:
             v = values[name].expand(*batch, *((trail,) if trail else ())).clone()
             bad = ~(torch.isfinite(v) & (v > 0))

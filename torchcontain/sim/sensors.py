@@ -21,6 +21,7 @@ import math
 
 import torch
 
+from torchcontain.checks import check_seed, is_real
 from torchcontain.sim.noise import BlockStream, _ids
 from torchcontain.sim.state import tile_worlds
 
@@ -63,14 +64,10 @@ class Sensors:
             ("delay", delay),
             ("accelerometer_noise_std", accelerometer_std),
         ):
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float))
-                or not (math.isfinite(v) and v >= 0)
-            ):
+            if not is_real(v) or not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
-        self.delay, self.seed, self.worlds = float(delay), int(seed), worlds
+        self.delay, self.seed, self.worlds = float(delay), check_seed("sensor seed", seed), worlds
         self.accelerometer_std = float(accelerometer_std)
         self._stream, self._history, self._held = None, {}, None
         self._accel_stream, self._accel_noise = None, None

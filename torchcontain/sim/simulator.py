@@ -19,13 +19,12 @@ attitude loop has eigenvalues near -3e7 1/s, where RK4 needs dt < 1e-7 s).
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Collection
 
 import torch
 from torch._higher_order_ops.while_loop import while_loop
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, is_real
 from torchcontain.sim import integrators
 from torchcontain.sim.radau import RadauSteps
 from torchcontain.sim.state import (
@@ -47,7 +46,7 @@ def _check_time(name: str, t) -> float:
                 f"{name}: expected one time [s], got a tensor of shape {tuple(t.shape)}"
             )
         t = t.item()
-    if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
+    if not is_real(t) or not math.isfinite(t):
         raise ValueError(f"{name}: expected a finite time [s], got {t!r}")
     return float(t)
 
@@ -469,12 +468,12 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         """
         n_c = self._n_c(controller)
         check_count("rollout: record_every", record_every)
-        duration = float(duration)
-        if not math.isfinite(duration) or duration < 0:
+        if not is_real(duration) or not math.isfinite(duration) or duration < 0:
             raise ValueError(
                 f"rollout: duration must be a finite non-negative number of seconds, got {duration!r}"
             )
         t0 = _check_time("rollout: t0", t0)
+        duration = float(duration)
         n_steps = round(duration / self.dt)
         if abs(n_steps * self.dt - duration) > 1e-9 * max(duration, self.dt):
             raise ValueError(
@@ -632,14 +631,12 @@ class TeamSimulator(RadauSteps, TeamDynamics):
 
         def batch(name, v, rows, cols):
             v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
-            if v.ndim == 2:
-                v = v.unsqueeze(0)
-            if v.ndim != 3 or tuple(v.shape[1:]) != (rows, cols):
+            if v.ndim not in (2, 3) or tuple(v.shape[-2:]) != (rows, cols):
                 raise ValueError(
                     f"initial_state: {name} must have shape ({rows}, {cols}) or (W, {rows}, {cols}), "
                     f"got {tuple(v.shape)}"
                 )
-            return v
+            return v.unsqueeze(0) if v.ndim == 2 else v
 
         lead = batch("leaders", leaders, self.n_l, 6)
         fol = batch("followers", followers, self.n_f, 12)

@@ -41,7 +41,7 @@ from typing import NamedTuple
 import torch
 from torch.func import jvp, vmap
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, is_real
 from torchcontain.sim import integrators
 from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
 from torchcontain.sim.dynamics import (
@@ -66,7 +66,7 @@ from torchcontain.sim.state import (
 
 
 def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+    if not is_real(v) or not math.isfinite(v) or v <= 0:
         raise ValueError(f"{fn}: {name} must be a finite positive number, got {v!r}")
     return float(v)
 
@@ -199,11 +199,7 @@ class TeamDynamics:
         )
         # What the Radau steps carry within one rollout/advance (Jacobians, last stages).
         self._flight = None
-        if local_tol is not None and not (
-            isinstance(local_tol, (int, float))
-            and not isinstance(local_tol, bool)
-            and local_tol > 0
-        ):
+        if local_tol is not None and not (is_real(local_tol) and local_tol > 0):
             raise ValueError(
                 f"TeamSimulator: local_tol must be a positive number or None, got {local_tol!r}"
             )

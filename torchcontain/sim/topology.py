@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from torchcontain.checks import check_count
+from torchcontain.checks import check_count, is_real
 from torchcontain.sim.graph import CommunicationGraph
 
 __all__ = [
@@ -58,7 +58,7 @@ def follower_adjacency(
     ``[1, n_f - 1]`` (ignored for ``n_f = 1``, which has no edges).
     """
     _check_choice("graph", kind, GRAPHS)
-    n_f = check_count("n_followers", n_f)
+    n_f = check_count("n_f", n_f)
     A = torch.zeros(n_f, n_f, dtype=dtype)
     if n_f == 1:
         return A.to(device)
@@ -68,7 +68,7 @@ def follower_adjacency(
     elif kind == "complete":
         A = 1.0 - torch.eye(n_f, dtype=dtype)
     else:
-        if not 1.0 <= float(mean_degree) <= n_f - 1:
+        if not (is_real(mean_degree) and 1.0 <= mean_degree <= n_f - 1):  # float() takes "2"
             raise ValueError(
                 f"mean_degree: expected a mean in-degree in [1, n_f - 1] = [1, {n_f - 1}] for "
                 f"{n_f} followers, got {mean_degree!r}"
@@ -94,7 +94,7 @@ def pinning_pattern(
     """Unit-weight leader pinning (n_f, n_l) of a pattern in :data:`PINNINGS`; every leader is
     heard by at least one follower."""
     _check_choice("pinning", kind, PINNINGS)
-    n_f, n_l = check_count("n_followers", n_f), check_count("n_leaders", n_l)
+    n_f, n_l = check_count("n_f", n_f), check_count("n_l", n_l)
     P = torch.zeros(n_f, n_l, dtype=dtype)
     i = torch.arange(n_f)
     if kind == "sparse":

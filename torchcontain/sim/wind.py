@@ -30,6 +30,7 @@ import math
 import numpy as np
 import torch
 
+from torchcontain.checks import check_real, check_seed, check_step, is_real
 from torchcontain.sim.disturbances import Disturbance
 from torchcontain.sim.noise import BlockStream, _ids
 from torchcontain.sim.state import subset_size, tile_worlds
@@ -42,8 +43,10 @@ _FT = 0.3048  # m per ft
 
 
 def dryden_scales(speed: float, altitude: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(sigma (3,) [m/s], L (3,) [m])`` of the u, v, w components (module docstring)."""
-    h = altitude / _FT
+    """``(sigma (3,) [m/s], L (3,) [m])`` of the u, v, w components (module docstring), for
+    the mean wind ``speed`` > 0 [m/s] at ``altitude`` [m] above ground (0 < h < 304.8 m)."""
+    check_real("wind_speed", speed, above=0, unit="m/s")  # L / speed is the filters' time scale
+    h = check_real("wind_altitude", altitude, unit="m") / _FT
     if not 0 < h < 1000:
         raise ValueError(
             f"wind_altitude: the low-altitude Dryden model needs 0 < h < 304.8 m, got {altitude!r}"
@@ -54,7 +57,10 @@ def dryden_scales(speed: float, altitude: float) -> tuple[np.ndarray, np.ndarray
 
 
 def dryden_filters(speed: float, altitude: float):
-    """The forming filters ``H_u, H_v, H_w`` as ``(num, den)`` polynomials in ``s``."""
+    """The forming filters ``H_u, H_v, H_w`` as ``(num, den)`` polynomials in ``s`` [1/s] of
+    the Dryden turbulence for the mean wind ``speed`` > 0 [m/s] at ``altitude`` [m]
+    (:func:`dryden_scales`); white noise of unit intensity through them gives the gust
+    velocities [m/s]."""
     sigma, L = dryden_scales(speed, altitude)
     T = L / speed
     u = ([sigma[0] * math.sqrt(2 * T[0] / math.pi)], [T[0], 1.0])
@@ -98,16 +104,20 @@ class WindDisturbance(Disturbance):
         if kind not in WINDS[1:]:
             raise ValueError(f"wind: expected one of {WINDS[1:]}, got {kind!r}")
         for name, v in (("wind_speed", speed), ("wind_drag", drag)):
-            if not (math.isfinite(v) and v >= 0):
+            if not (is_real(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
+        for name, v in (("wind_direction", direction), ("gust_start", gust_start)):
+            check_real(name, v)
+        sample_period = check_step("wind sample_period", sample_period)
+        seed = check_seed("wind seed", seed)
         if kind == "dryden" and not speed > 0:
             raise ValueError("wind_speed: Dryden turbulence needs a mean wind speed > 0 m/s")
-        if kind == "gust" and not gust_duration > 0:
+        if kind == "gust" and not (is_real(gust_duration) and gust_duration > 0):
             raise ValueError(f"gust_duration: expected > 0 s, got {gust_duration!r}")
         self.kind, self.speed, self.drag = kind, float(speed), float(drag)
         self.direction, self.altitude = float(direction), float(altitude)
         self.gust_start, self.gust_duration = float(gust_start), float(gust_duration)
-        self.seed, self.worlds, self.sample_period = int(seed), worlds, float(sample_period)
+        self.seed, self.worlds, self.sample_period = seed, worlds, sample_period
         self._stream = None
         if kind == "dryden":
             import scipy.signal  # here: its import costs every process ~0.7 s, calm or not

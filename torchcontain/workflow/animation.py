@@ -22,6 +22,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from torchcontain.checks import is_real
 from torchcontain.workflow.plotting import _follower_colors, _hull_faces
 
 __all__ = ["AnimationError", "FlightAnimation", "animate", "encoder_available", "save_animation"]
@@ -93,7 +94,7 @@ def animate(
         Shown in the title (e.g. ``"learned cascade"``).
     """
     for name, v in (("fps", fps), ("speed", speed), ("trail_s", trail_s)):
-        if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+        if not (is_real(v) and np.isfinite(v) and v > 0):
             raise AnimationError(f"{name}: expected a finite number > 0, got {v!r}")
     try:
         t = np.asarray(traj["t"], float)

@@ -69,6 +69,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcontain.checks import check_count
+
 __all__ = [
     "FORMAT_VERSION",
     "METADATA_KEYS",
@@ -226,8 +228,7 @@ def _serialize(payload: Mapping[str, Any], step: int | None) -> bytes:
         raise ValueError(
             f"payload: keys {clash} are reserved for checkpoint metadata {list(METADATA_KEYS)}"
         )
-    if step is not None and (type(step) is not int or step < 0):
-        raise ValueError(f"step: expected an int >= 0, got {step!r}")
+    step = None if step is None else check_count("step", step, least=0)
     import torchcontain
 
     obj: dict[str, Any] = {

@@ -29,6 +29,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from torchcontain.checks import is_real
+
 __all__ = [
     "CLAIMS",
     "CLAIM_START_S",
@@ -131,21 +133,26 @@ def follower_hull_distance(leader_pos: np.ndarray, follower_pos: np.ndarray) -> 
     return d.numpy()
 
 
+def _difference(traj: Mapping[str, np.ndarray], key: str, ref: str) -> np.ndarray:
+    """``traj[key] - traj[ref]`` of two ``(T, n_f, 3)`` arrays of the same shape (numpy would
+    broadcast, or fail in its own words, without naming them)."""
+    a, b = np.asarray(traj[key], float), np.asarray(traj[ref], float)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[-1] != 3:
+        raise ValueError(
+            f"traj[{key!r}], traj[{ref!r}]: expected two arrays of one shape (T, n_f, 3), got "
+            f"{a.shape} and {b.shape}"
+        )
+    return a - b
+
+
 def position_errors(traj: Mapping[str, np.ndarray]) -> np.ndarray:
     """``|p - p_ref|`` [m] per time and follower, shape ``(T, n_f)``."""
-    return np.linalg.norm(
-        np.asarray(traj["follower_pos"], float) - np.asarray(traj["follower_ref_pos"], float),
-        axis=-1,
-    )
+    return np.linalg.norm(_difference(traj, "follower_pos", "follower_ref_pos"), axis=-1)
 
 
 def attitude_errors_deg(traj: Mapping[str, np.ndarray]) -> np.ndarray:
     """``Theta - Theta_ref`` wrapped to ``(-180, 180]`` deg, shape ``(T, n_f, 3)``."""
-    return np.degrees(
-        wrap_angle(
-            np.asarray(traj["follower_att"], float) - np.asarray(traj["follower_att_ref"], float)
-        )
-    )
+    return np.degrees(wrap_angle(_difference(traj, "follower_att", "follower_att_ref")))
 
 
 def _min_separation(p: np.ndarray) -> float:
@@ -245,7 +252,7 @@ def flight_metrics(
         ("attitude_after", attitude_after),
         ("hull_after", hull_after),
     ):
-        if not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_real(v) or not math.isfinite(v):
             raise ValueError(f"{name}: expected a finite time in s, got {v!r}")
     t = np.asarray(traj["t"], dtype=float)
     e_p = position_errors(traj)  # (T, n_f)

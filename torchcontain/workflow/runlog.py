@@ -26,6 +26,7 @@ duplicates.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import re
 import sys
@@ -34,6 +35,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from torchcontain.checks import check_count
 
 __all__ = [
     "SCALAR_NAMESPACES",
@@ -125,12 +128,6 @@ def make_run_dir(root: str | os.PathLike, name: str, resume: bool = False) -> Pa
     raise RuntimeError(f"make_run_dir: no free name {name}-N under {str(root)!r}")
 
 
-def _check_step(step: Any) -> int:
-    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
-        raise ValueError(f"step: expected an int >= 0, got {step!r}")
-    return int(step)
-
-
 class RunLogger:
     """TensorBoard logging into a run directory, with namespaced tags.
 
@@ -166,7 +163,7 @@ class RunLogger:
         self._warned: set[str] = set()
         self._writer = None
         if purge_step is not None:
-            _check_step(purge_step)
+            check_count("purge_step", purge_step, least=0)
         if self.enabled:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -193,7 +190,7 @@ class RunLogger:
     def scalar(self, tag: str, value: Any, step: int) -> None:
         """Log one scalar (a number, a 0-dim/1-element tensor or numpy scalar)."""
         self._check_tag(tag, scalar=True)
-        step = _check_step(step)
+        step = check_count("step", step, least=0)
         if isinstance(value, bool):
             raise TypeError(f"value of {tag!r}: expected a real number, got bool")
         try:
@@ -223,7 +220,7 @@ class RunLogger:
     def text(self, tag: str, markdown: str, step: int = 0) -> None:
         """Log a markdown text (tables render in TensorBoard's Text tab)."""
         self._check_tag(tag, scalar=False)
-        step = _check_step(step)
+        step = check_count("step", step, least=0)
         if not isinstance(markdown, str):
             raise TypeError(f"markdown: expected str, got {type(markdown).__name__}")
         if self._writer is not None:
@@ -241,7 +238,7 @@ class RunLogger:
         Its pixels are logged as they are: a figure written to disk is not drawn again, which
         for the evaluation's line plots of 20 s flights is most of the cost of logging it."""
         self._check_tag(tag, scalar=False)
-        step = _check_step(step)
+        step = check_count("step", step, least=0)
         path = Path(png)
         with open(path, "rb") as f:  # a missing file fails here, by its name
             if f.read(8) != b"\x89PNG\r\n\x1a\n":
@@ -258,7 +255,7 @@ class RunLogger:
         """Log a matplotlib figure as an image (closed afterwards unless ``close=False``).
         A figure also saved to disk is logged cheaper from its file (:meth:`image`)."""
         self._check_tag(tag, scalar=False)
-        step = _check_step(step)
+        step = check_count("step", step, least=0)
         if not hasattr(figure, "savefig"):
             raise TypeError(f"figure: expected a matplotlib Figure, got {type(figure).__name__}")
         if self._writer is not None:
@@ -307,7 +304,7 @@ def progress(
     """
     from tqdm import tqdm
 
-    if isinstance(iterable, int) and not isinstance(iterable, bool):
+    if isinstance(iterable, numbers.Integral) and not isinstance(iterable, bool):
         total, iterable = iterable, None
     disable = (not enabled) or not _stderr_is_tty()
     return tqdm(

@@ -18,6 +18,8 @@ from collections.abc import Mapping
 from dataclasses import MISSING, field
 from typing import Any, Literal, Union
 
+from torchcontain.checks import is_real
+
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message starts with the dotted field name."""
@@ -248,7 +250,7 @@ def _coerce(value: Any, tp: Any, key: str, base: Any = None) -> Any:
     elif tp is float:
         # ints are exact floats; bools are not numbers here. "inf" and "nan" are floats as
         # YAML's ".inf" and ".nan" are (the field's own check then says whether they may be).
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if is_real(value):
             return float(value)
         if isinstance(value, str) and value.strip().lower() in _NON_FINITE:
             return float(value)

@@ -4,13 +4,13 @@
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 
-from torchcontain.checks import check_symmetric
+from torchcontain import checks
+from torchcontain.checks import check_symmetric, is_real
 from torchcontain.workflow.schema import ConfigError, ConfigTypeError, _short
 
 
@@ -50,7 +50,7 @@ def check_psd(
 def _values(name: str, x: Any) -> list[float]:
     if isinstance(x, bool):
         raise ConfigTypeError(f"{name}: expected a number, got bool ({x})")
-    if isinstance(x, (int, float)):
+    if is_real(x):
         return [float(x)]
     if isinstance(x, torch.Tensor):
         return [float(v) for v in x.detach().reshape(-1).tolist()]
@@ -64,19 +64,10 @@ def _values(name: str, x: Any) -> list[float]:
     )
 
 
-#: The largest seed: torch's generators take seeds in [0, 2**64 - 1].
-SEED_MAX = 2**64 - 1
-
-
 def check_seed(name: str, seed: Any) -> None:
-    """``seed`` an integer in ``[0, SEED_MAX]`` (compared as an integer, never as a float);
-    numpy integers count, ``bool`` does not."""
-    if (
-        isinstance(seed, bool)
-        or not isinstance(seed, numbers.Integral)
-        or not (0 <= seed <= SEED_MAX)
-    ):
-        raise ConfigError(f"{name}: expected an integer in [0, 2**64 - 1], got {_short(seed)}")
+    """``seed`` an integer in ``[0, SEED_MAX]`` (:func:`torchcontain.checks.check_seed`),
+    else a ``ConfigError``."""
+    checks.check_seed(name, seed, error=ConfigError)
 
 
 def check_positive(name: str, x: Any) -> None:

@@ -14,7 +14,13 @@ import time
 import numpy as np
 import torch
 
-from torchcontain.experiments.bench.timing import BenchConfig, _allow_recompiles, _sync
+from torchcontain.checks import is_real
+from torchcontain.experiments.bench.timing import (
+    BenchConfig,
+    _allow_recompiles,
+    _sync,
+    torch_threads,
+)
 
 
 def bench_learner_section(cfg: BenchConfig, report: dict) -> dict:
@@ -86,14 +92,12 @@ def closed_loop_record(
     )
     from torchcontain.experiments.evaluation import flight_signals
 
-    if not (isinstance(flown_s, (int, float)) and math.isfinite(flown_s) and flown_s > 0):
+    if not (is_real(flown_s) and math.isfinite(flown_s) and flown_s > 0):
         raise ValueError(f"flown_s: expected a finite time > 0 [s], got {flown_s!r}")
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
     cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
     threads = cfg.sim.threads if threads is None else threads
-    if threads:
-        torch.set_num_threads(threads)
     integrator, dt, duration = cfg.sim.integrator, cfg.sim.dt, cfg.sim.duration
     n_steps = max(1, math.floor(min(flown_s, duration) / dt + 1e-9))
     sc = scenario_from_config(cfg.scenario, dt_, device, plant=cfg.plant)
@@ -111,9 +115,10 @@ def closed_loop_record(
         _sync(device)
         return traj, time.perf_counter() - t0
 
-    with torch.no_grad():
+    with torch_threads(threads), torch.no_grad():
         warmup = flight(2 * dt)[1]
         traj, wall = flight(n_steps * dt)
+        threads = torch.get_num_threads()
     n_f = sc.n_followers
     return {
         "worlds": worlds,
@@ -131,7 +136,7 @@ def closed_loop_record(
         "follower_steps_per_s": worlds * n_f * n_steps / wall,
         "warmup_s": warmup,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "threads": torch.get_num_threads(),
+        "threads": threads,
         "finite": bool(torch.isfinite(traj.followers[-1]).all()),
     }
 
@@ -295,14 +300,13 @@ def bench_montecarlo(cfg: BenchConfig, report: dict) -> dict:
     default_threads = torch.get_num_threads()
 
     def flight(threads, workers=1):
-        torch.set_num_threads(threads)
         t0 = time.perf_counter()
-        try:
-            with ProcessBackend(workers) if workers > 1 else contextlib.nullcontext() as backend:
-                res = monte_carlo(c, nominal, pol, payload["estimates"], n, chunk=chunk,
-                                  duration=duration, map_chunks=backend and backend.map)  # fmt: skip
-        finally:
-            torch.set_num_threads(default_threads)
+        with (
+            torch_threads(threads),
+            ProcessBackend(workers) if workers > 1 else contextlib.nullcontext() as backend,
+        ):
+            res = monte_carlo(c, nominal, pol, payload["estimates"], n, chunk=chunk,
+                              duration=duration, map_chunks=backend and backend.map)  # fmt: skip
         wall = time.perf_counter() - t0
         return res.rows, {"how": "processes" if workers > 1 else "serial", "threads": threads,
                           "workers": workers, "worlds": n, "chunk": chunk,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -90,3 +91,16 @@ def _thread_counts(cfg: BenchConfig, device: str):
         return list(cfg.threads)
     d = torch.get_num_threads()
     return [d] if d == 1 else [d, 1]
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """torch's CPU thread count set to ``n`` inside the block (``None`` or 0: left as it is)
+    and restored after it, so that one record's setting never leaks into the next."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 from torchcontain import paper
+from torchcontain.checks import is_real
 from torchcontain.sim.leaders import LEADER_DYNAMICS
 from torchcontain.sim.observer import OBSERVER_INITS
 from torchcontain.sim.topology import GRAPHS, PINNINGS
@@ -64,13 +65,7 @@ class VehicleConfig:
                 raise ConfigError(
                     f"{prefix}{name}: expected {k} numbers or a list of {k}-lists, got {v!r}"
                 )
-            if not all(
-                isinstance(x, (int, float))
-                and not isinstance(x, bool)
-                and math.isfinite(x)
-                and x > 0
-                for x in vals
-            ):
+            if not all(is_real(x) and math.isfinite(x) and x > 0 for x in vals):
                 raise ConfigError(f"{prefix}{name}: expected finite positive numbers, got {v!r}")
 
 
