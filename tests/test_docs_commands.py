@@ -48,9 +48,9 @@ CHECKED = [(w, c) for w, c in COMMANDS if not re.search(r"\[|…|\.\.\.|\$", c)]
 
 
 def test_the_docs_show_commands():
-    # The extractor found them: 55 distinct commands at the time of writing, 45 of them checked
-    # (the rest are synopses with placeholders).
-    assert len(COMMANDS) >= 40 and len(CHECKED) >= 30
+    # The extractor found them: 68 distinct commands at the time of writing, 57 of them checked
+    # (the rest are synopses with placeholders); a broken extractor would find far fewer.
+    assert len(COMMANDS) >= 60 and len(CHECKED) >= 50
 
 
 def _option(argv: list[str], flag: str) -> str | None:
@@ -112,10 +112,26 @@ def test_the_tests_the_docs_cite_exist():
             assert re.search(rf"def {test}\b", source), f"{where}: no test {test} in {path}"
 
 
+def _short_names() -> list[tuple[str, str]]:
+    """Names written without the package, ``sim.graph.CommunicationGraph``: a subpackage, one
+    of its modules and an attribute (a config key such as ``sim.dt`` names no module)."""
+    pkg = ROOT / "torchcontain"
+    out = []
+    for where, name in _cited(
+        r"(?<![\w.])(?:sim|control|irl|workflow|experiments|envs)(?:\.\w+){2,}"
+    ):
+        sub, mod = name.split(".")[:2]
+        if (pkg / sub / f"{mod}.py").exists() or (pkg / sub / mod / "__init__.py").exists():
+            out.append((where, "torchcontain." + name))
+    return out
+
+
 def test_the_library_names_the_docs_cite_exist():
     cited = _cited(r"\btorchcontain(?:\.\w+)+")
     assert len(cited) >= 10  # 18 at the time of writing
-    for where, name in cited:
+    short = _short_names()  # how P7's sim.graph.containment_error_compact slipped through
+    assert len(short) >= 25  # 32 at the time of writing
+    for where, name in cited + short:
         parts = name.split(".")
         for i in range(len(parts), 0, -1):  # the longest importable prefix, then attributes
             try:

@@ -176,7 +176,8 @@ def exploration_signal(
 ):
     """A random sum of ``cfg.exploration_terms`` sinusoids of ``shape``, frequencies in
     ``[cfg.exploration_w_min, cfg.exploration_w_max]`` [rad/s], each of ``amplitude`` (the
-    channel input's units: m/s^2 or (rad/s)^2, N or N m for a disturbance injection), drawn
+    channel input's units: (rad/s)^2 for the commands ``u_p`` and ``u_Theta``, N or N m for a
+    disturbance injection), drawn
     from ``generator``: the off-policy behaviour's excitation (D18, D22)."""
     return SumOfSinusoids.random(
         shape,

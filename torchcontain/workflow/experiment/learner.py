@@ -147,7 +147,7 @@ class ChannelLearnerConfig:
         1.0,
         "amplitude of the sum-of-sinusoids exploration added to the behaviour input "
         "(RMS = amplitude/sqrt(2))",
-        "input units (m/s^2 or (rad/s)^2)",
+        "the channel input's units ((rad/s)^2: u_p and u_Theta are rotor commands)",
     )
     exploration_terms: int = param(10, "number of sinusoids per input channel", "")
     exploration_w_min: float = param(0.5, "lowest exploration frequency", "rad/s")
