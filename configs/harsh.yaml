@@ -37,8 +37,9 @@ learner:
   position:
     # Learning under the position noise (D43): one 4 Hz low-pass on every recorded signal keeps
     # the channel equation and passes the noise in its band only; longer intervals and more
-    # episodes make up for the excitation it removes (unfiltered: 1.55 from the game ARE at
-    # the cap; filtered: 2.5e-2).
+    # episodes make up for the excitation it removes (gain_rel_error_position_max of
+    # `python -m train.paper --config configs/harsh.yaml` at 0747522: 3.0e-2; unfiltered,
+    # `--set learner.position.data_filter_hz=null`: 1.08, not converged at the 30-iteration cap).
     data_filter_hz: 4.0
     delta_T: 0.24
     episodes: 8

@@ -92,6 +92,29 @@ def _no_acceleration(u_z):
     return torch.zeros(u_z.shape[:-1] + (3,), dtype=u_z.dtype)
 
 
+def test_the_cascade_reads_the_accelerometer_at_the_collective_it_returns():
+    """The exact reference's rate reads the plant's acceleration at the command the cascade
+    applies (D3, D36): the collective it hands the accelerometer, once a call, is the u_z it
+    returns, also where the thrust limits cut the demand."""
+    cfg = _cfg()
+    sc = paper_scenario()
+    K = _gains(sc, cfg)
+    sim = tr.make_simulator(sc, 5e-3, "radau5")
+    ctrl = tr.make_cascade(sim, LinearPolicy(K["position"]), LinearPolicy(K["attitude"]),
+                           cfg.control, sc.params.b_p)  # fmt: skip
+    s0 = tr.initial_state(sim, sc, ctrl)
+    seen = []
+
+    def accelerometer(u_z):
+        seen.append(u_z.clone())
+        return _no_acceleration(u_z)
+
+    for t in (0.5, 3.0):  # inside the soft start (the demand limited) and after it
+        seen.clear()
+        u, _, _ = ctrl(t, s0, accelerometer=accelerometer)
+        assert len(seen) == 1 and torch.equal(seen[0][..., 0], u[..., 0]), t
+
+
 def test_the_integrals_are_the_controller_states_and_their_rates_the_errors():
     """eta_p_dot = e (data collection) or e / (1 + |e|^2 / band^2) (flight), eta_Theta_dot =
     Theta - Theta_ref; both integrals enter the channels' states last."""

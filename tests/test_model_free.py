@@ -14,15 +14,18 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
 
 from torchcontain import experiments as tr
 from torchcontain.experiments import builders
-from torchcontain.experiments.scenarios import paper_scenario
+from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.sim.params import QuadrotorParams
 from torchcontain.workflow.config import ExperimentConfig, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("model_free")]
 
@@ -114,29 +117,48 @@ INTEGRAL = [
 ]
 
 
-@pytest.mark.parametrize("channels", ["paper", "integral"])
+#: The harsher plant (configs/harsh.yaml, D40): rotors with a lag and a speed limit (built from
+#: the hover speed, so from m and k_omega), Dryden wind through its drag, sensor noise, packet
+#: loss, the filtered reference, low-passed position data and angles rebuilt from the rate;
+#: with small learners, as above (~90 s for both runs alone on this CPU).
+HARSH = [
+    "learner.attitude.n_intervals=64",
+    "learner.attitude.episodes=16",
+    "learner.attitude.max_iterations=2",
+    "learner.position.n_intervals=64",
+    "learner.position.episodes=8",
+    "learner.position.max_iterations=2",
+    "learner.position.warmup_s=1.2",
+]
+
+
+@pytest.mark.parametrize("channels", ["paper", "integral", "harsh"])
 def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
-    """Bit-equal weights whether or not the code could read the true vehicle numbers (a small
-    configuration: bit-equality does not need accuracy, >= 57 intervals per learner do), for
-    the paper's channels and for the integral-action ones (whose integrals are controller
-    states, not vehicle numbers)."""
-    cfg = load_config(
-        ExperimentConfig,
-        None,
-        [
-            "learner.attitude.n_intervals=64",
-            "learner.attitude.episodes=16",
-            "learner.attitude.max_iterations=3",
-            "sim.position_dt=0.004",
-            "learner.position.delta_T=0.064",
-            "learner.position.n_intervals=60",
-            "learner.position.episodes=4",
-            "learner.position.warmup_s=0.2",
-            "learner.position.max_iterations=3",
-        ]
-        + (INTEGRAL if channels == "integral" else PAPER_CHANNELS),
-    )
-    sc = paper_scenario()
+    """Bit-equal weights, buffers, b_p estimate and flight whether or not the code could read
+    the true vehicle numbers (a small configuration: bit-equality does not need accuracy,
+    >= 57 intervals per learner do), for the paper's channels, the integral-action ones (whose
+    integrals are controller states, not vehicle numbers) and the harsher plant's design on
+    its plant (whose rotors and their limit are numbers of the world too, so both world
+    builders keep the truth, and every other reader sees rotors 25x slower with a limit 4.5x
+    higher)."""
+    small = [
+        "learner.attitude.n_intervals=64",
+        "learner.attitude.episodes=16",
+        "learner.attitude.max_iterations=3",
+        "sim.position_dt=0.004",
+        "learner.position.delta_T=0.064",
+        "learner.position.n_intervals=60",
+        "learner.position.episodes=4",
+        "learner.position.warmup_s=0.2",
+        "learner.position.max_iterations=3",
+    ]
+    if channels == "harsh":
+        cfg = load_config(ExperimentConfig, ROOT / "configs" / "harsh.yaml", HARSH)
+    else:
+        cfg = load_config(
+            ExperimentConfig, None, small + (INTEGRAL if channels == "integral" else PAPER_CHANNELS)
+        )
+    sc = scenario_from_config(cfg.scenario, plant=cfg.plant)
     truth = sc.params
     wrong = QuadrotorParams(
         m=truth.m * 3.0,
@@ -145,6 +167,12 @@ def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
         l_t=truth.l_t * 5.0,
         k_tau=truth.k_tau * 11.0,
     )
+    world = dict(params=truth, rotor_tau=sc.rotor_tau, w2_max_ratio=sc.w2_max_ratio)
+    leaky_sc = dataclasses.replace(sc, params=wrong)
+    if sc.rotor_tau is not None:
+        leaky_sc = dataclasses.replace(
+            leaky_sc, rotor_tau=25.0 * sc.rotor_tau, w2_max_ratio=4.5 * sc.w2_max_ratio
+        )
 
     def flight(trainer, scenario):
         return tr.fly(
@@ -156,27 +184,35 @@ def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
             0.3,
             cfg.sim.dt,
             cfg.sim.integrator,
+            record_dt=cfg.sim.dt * cfg.sim.record_every,
         )[0]
 
     base_run = _train(cfg, sc)
-    base, base_flight = base_run.payload(include_replay=False), flight(base_run, sc)
-    real = tr.make_simulator
+    base, base_flight = base_run.payload(include_replay=True), flight(base_run, sc)
+    real_sim, real_rotors = builders.make_simulator, builders.plant_controller
 
     def environment(scenario, *a, **k):
         # The dynamics keep the true plant (the simulator precomputes its coefficients);
         # the scenario and the simulator's own `params` show wrong numbers to any reader.
-        sim = real(dataclasses.replace(scenario, params=truth), *a, **k)
+        sim = real_sim(dataclasses.replace(scenario, **world), *a, **k)
         sim.params = wrong
         return sim
 
-    monkeypatch.setattr(builders, "make_simulator", environment)  # every environment is built there
-    leaky_sc = dataclasses.replace(sc, params=wrong)
+    def rotors(scenario, controller):  # the world's rotors are built from its hover speed
+        return real_rotors(dataclasses.replace(scenario, **world), controller)
+
+    # Every environment is built by these two.
+    monkeypatch.setattr(builders, "make_simulator", environment)
+    monkeypatch.setattr(builders, "plant_controller", rotors)
     leaky_run = _train(cfg, leaky_sc)
-    leaky, leaky_flight = leaky_run.payload(include_replay=False), flight(leaky_run, leaky_sc)
+    leaky, leaky_flight = leaky_run.payload(include_replay=True), flight(leaky_run, leaky_sc)
     for c in ("attitude", "position"):
         for part in ("value", "actor", "disturbance"):
             for key, v in base["policies"][c][part].items():
                 assert torch.equal(v, leaky["policies"][c][part][key]), (c, part, key)
+        for key, v in base["replay"][c].items():
+            if torch.is_tensor(v):
+                assert torch.equal(v, leaky["replay"][c][key]), (c, "replay", key)
     assert torch.equal(base["estimates"]["b_p_hat"], leaky["estimates"]["b_p_hat"])
     for key, v in base_flight.items():
         assert (v == leaky_flight[key]).all(), key

@@ -481,7 +481,7 @@ def test_monte_carlo_checks_its_counts_and_seed_before_any_chunk_flies():
 
 
 def test_merge_names_the_worlds_missing_between_its_runs():
-    from train.montecarlo import _gaps
+    from torchcontain.experiments.montecarlo_runs import world_gaps as _gaps
 
     assert _gaps([0, 1, 2]) == ""
     assert _gaps([0, 1, 5]) == "2-4"

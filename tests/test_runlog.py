@@ -16,7 +16,8 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from torchcontain.workflow.config import ExperimentConfig, config_table
-from torchcontain.workflow.runlog import RunLogger, make_run_dir, progress, run_paths
+from torchcontain.workflow.runlog import RunLogger, make_run_dir, run_paths
+from train.common import progress
 
 # The tags the training workflow must write (TensorBoard monitoring, README).
 ISSUE_TAGS = [

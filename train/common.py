@@ -5,17 +5,56 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import numbers
 import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from torchcontain.workflow.runlog import make_run_dir
-from torchcontain.workflow.runlog import progress as progress_bar
+
+
+def _stderr_is_tty() -> bool:
+    try:
+        return bool(sys.stderr.isatty())
+    except (AttributeError, ValueError):  # replaced or closed stream
+        return False
+
+
+def progress(
+    iterable: Iterable | int | None = None,
+    desc: str | None = None,
+    enabled: bool = True,
+    total: int | None = None,
+    **tqdm_kwargs: Any,
+):
+    """A :class:`tqdm.tqdm` progress bar on stderr, disabled when ``enabled`` is False or
+    stderr is not a terminal.
+
+    ``iterable`` may be an iterable (wrapped) or an int (the total, for a bar advanced
+    with ``.update(n)``). The returned object is always iterable / updatable, so callers
+    need no branch for the disabled case.
+    """
+    from tqdm import tqdm
+
+    if isinstance(iterable, numbers.Integral) and not isinstance(iterable, bool):
+        total, iterable = iterable, None
+    disable = (not enabled) or not _stderr_is_tty()
+    return tqdm(
+        iterable,
+        desc=desc,
+        total=total,
+        disable=disable,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        **tqdm_kwargs,
+    )
 
 
 def add_common_arguments(
@@ -56,7 +95,7 @@ def progress_factory(enabled: bool):
         return None
 
     def make(desc: str):
-        bar = progress_bar(
+        bar = progress(
             100,
             desc=desc,
             enabled=True,

@@ -25,7 +25,6 @@ import argparse
 import csv
 import hashlib
 import io
-import itertools
 import json
 import math
 import sys
@@ -41,17 +40,18 @@ from torchcontain.experiments.montecarlo import (
     monte_carlo,
     summarize,
 )
+from torchcontain.experiments.montecarlo_runs import MergeError, merge_runs
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
-from torchcontain.workflow.config import apply_overrides, save_config, saved_config
-from torchcontain.workflow.runlog import RunLogger, progress, run_paths
-from torchcontain.workflow.schema import config_differences, to_dict
+from torchcontain.workflow.config import apply_overrides, save_config
+from torchcontain.workflow.runlog import RunLogger, run_paths
 from train.common import (
     check_flight_memory,
     check_seed,
     flight_overrides,
     load_policy_checkpoint,
     output_run_dir,
+    progress,
     resolve_device,
     run_main,
     set_threads,
@@ -117,15 +117,6 @@ def write_csv(path: Path, rows: list[dict]) -> None:
     atomic_write_bytes(path, buf.getvalue().encode())
 
 
-def read_csv(path: Path) -> list[dict]:
-    """``worlds.csv`` as :func:`write_csv` wrote it: ``world`` an int, ``*/failure`` a kind
-    (``""`` for none), every other column a float."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    conv = lambda k, v: int(v) if k == "world" else v if k.endswith("/failure") else float(v)  # noqa: E731
-    return [{k: conv(k, v) for k, v in r.items()} for r in rows]
-
-
 def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) -> None:
     """``worlds.csv``, ``summary.json`` and the figures of a run."""
     from torchcontain.workflow.plotting import make_montecarlo_figures
@@ -137,78 +128,23 @@ def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) ->
         fig.savefig(run_dir / "figures" / f"{name}.png", dpi=120)
 
 
-def _gaps(worlds: list[int]) -> str:
-    """The worlds missing between the first and the last of the sorted ``worlds``, as ranges."""
-    out = [
-        f"{a + 1}" if b - a == 2 else f"{a + 1}-{b - 1}"
-        for a, b in itertools.pairwise(worlds)
-        if b - a > 1
-    ]
-    return ", ".join(out)
-
-
 def merge(args) -> dict:
     """``--merge``: one run's outputs from several runs' files, checked before anything is written."""
-    from torchcontain.experiments.montecarlo import merge_rows
-
-    dirs = [Path(d) for d in args.merge]
-    parts, infos, configs = [], [], []
-    for d in dirs:
-        for name in ("worlds.csv", "summary.json", "config.json"):
-            if not (d / name).is_file():
-                sys.exit(f"error: --merge: {d} has no {name} (not a train.montecarlo run)")
-        try:
-            part = read_csv(d / "worlds.csv")
-            infos.append(json.loads((d / "summary.json").read_text()))
-        except (ValueError, KeyError, TypeError, AttributeError, OSError) as e:
-            sys.exit(f"error: --merge: {d}: worlds.csv or summary.json is not a run's ({e})")
-        if not isinstance(infos[-1], dict):
-            sys.exit(f"error: --merge: {d / 'summary.json'} is not a run's summary")
-        if not part or "world" not in part[0]:
-            sys.exit(f"error: --merge: {d / 'worlds.csv'} holds no worlds")
-        if parts and part[0].keys() != parts[0][0].keys():
-            sys.exit(f"error: --merge: {d / 'worlds.csv'} has other columns than "
-                     f"{dirs[0] / 'worlds.csv'}")  # fmt: skip
-        parts.append(part)
-        try:  # as the run meant it: a field added since takes its default (saved_config)
-            cfg = saved_config(json.loads((d / "config.json").read_text())).validate()
-            configs.append(to_dict(cfg))
-        except (ValueError, TypeError) as e:
-            sys.exit(f"error: --merge: {d / 'config.json'}: {e}")
-    # The same checkpoint is the same bytes wherever it lay (runs written before the hash
-    # was recorded compare their paths).
-    same = "checkpoint_sha256" if all("checkpoint_sha256" in s for s in infos) else "checkpoint"
-    for i in range(1, len(dirs)):
-        for key in ("seed", same):
-            if infos[i].get(key) != infos[0].get(key):
-                sys.exit(f"error: --merge: {dirs[i]} has {key} {infos[i].get(key)!r}, {dirs[0]} "
-                         f"{infos[0].get(key)!r}")  # fmt: skip
-        differ = config_differences(configs[0], configs[i])
-        if differ:
-            sys.exit(f"error: --merge: {dirs[0]} and {dirs[i]} differ in config: {differ}")
-    old = [str(d) for d, s in zip(dirs, infos, strict=True) if "duration_s" not in s]
-    if old and len(old) < len(dirs):  # a run from before --duration was recorded
-        print(f"warning: --merge: {', '.join(old)} predate the recorded flight duration: their "
-              "config.json's sim.duration may not be what they flew", file=sys.stderr)  # fmt: skip
     try:
-        rows = merge_rows(parts, names=[str(d) for d in dirs])
-    except ValueError as e:
-        sys.exit(f"error: --{e}")
-    if gaps := _gaps(sorted(int(r["world"]) for r in rows)):
-        print(f"warning: --merge: the runs hold worlds {rows[0]['world']} to {rows[-1]['world']} "
-              f"but not {gaps}: the summary is of the worlds they hold", file=sys.stderr)  # fmt: skip
-    out = Path(args.out) if args.out is not None else dirs[0].parent / "montecarlo_merged"
+        m = merge_runs([Path(d) for d in args.merge])
+    except MergeError as e:
+        sys.exit(f"error: --merge: {e}")
+    for w in m.warnings:
+        print(f"warning: --merge: {w}", file=sys.stderr)
+    out = (
+        Path(args.out) if args.out is not None else Path(args.merge[0]).parent / "montecarlo_merged"
+    )
     run_dir = output_run_dir(out)
-    run_paths(run_dir).config.write_text(json.dumps(configs[0], indent=2) + "\n")
-    summary = {**summarize(rows), "seed": infos[0].get("seed"),
-               "checkpoint": infos[0].get("checkpoint"),
-               **{k: infos[0][k] for k in ("checkpoint_sha256", "duration_s")
-                  if all(k in s for s in infos)},
-               "wall_s": sum(float(s.get("wall_s", 0.0)) for s in infos),
-               "merged_from": [str(d) for d in dirs]}  # fmt: skip
-    write_outputs(run_dir, rows, summary)
+    run_paths(run_dir).config.write_text(json.dumps(m.config, indent=2) + "\n")
+    summary = {**summarize(m.rows), **m.summary}
+    write_outputs(run_dir, m.rows, summary)
     if not args.quiet:
-        _print_summary(summary, len(rows), run_dir)
+        _print_summary(summary, len(m.rows), run_dir)
     return summary
 
 

@@ -510,6 +510,15 @@ class CascadeController(nn.Module):
                 )
 
     def forward(self, t, state, accelerometer=None):
+        """The cascade's command at time ``t`` [s] for ``state`` (a ``TeamState``).
+
+        ``accelerometer(u_z (W, n_f, 1)) -> p_ddot (W, n_f, 3)`` [m/s^2]: the followers'
+        measured acceleration under the collective ``u_z`` it is called with (the one this
+        call returns; needed by ``attitude_reference="exact"``, passed by the simulator).
+        Returns ``(u, ctrl_dot, signals)``: ``u (W, n_f, 4) = [u_z, u_phi, u_theta, u_psi]``
+        [(rad/s)^2], the controller states' rates ``(W, n_f, n_states)`` (or None) and the
+        recorded signals (the class docstring lists them).
+        """
         _check_team(state, self.n_states, "CascadeController")
         self._check_sizes(state.followers.shape[-2])
         x, xi = state.followers, state.observers

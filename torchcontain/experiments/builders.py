@@ -44,8 +44,8 @@ def hover_w2(scenario: Scenario) -> torch.Tensor:
 def make_simulator(
     scenario: Scenario, dt: float, integrator: str, disturbance=None, **options
 ) -> TeamSimulator:
-    """The environment: the only place (with :func:`plant_controller` and
-    :func:`model_based_gains`) that reads the plant.
+    """The environment: with :func:`plant_controller` the world's side of the plant's readers
+    (the comparison's and the reports' are listed in D1; the learner is none of them).
 
     ``dt`` is the simulator step [s]; ``integrator`` one of ``"radau5"`` (the evaluation
     default, D27), ``"rk4"``, ``"ros2"``, ``"ros2w"``, ``"exp2"``; ``disturbance`` replaces

@@ -42,7 +42,13 @@ def fly(
     per world (``n_worlds`` copies of the scenario in one batch; with :class:`WorldPolicies`
     each world flies its own policies).
 
-    Keys: ``t`` (T,), ``leader_pos`` (T, n_l, 3), ``follower_pos``, ``follower_ref_pos``
+    ``duration`` [s] is flown from ``t = 0`` at the integrator's step ``dt`` [s] (``"radau5"``,
+    ``"ros2w"``, ``"ros2"``, ``"exp2"`` or ``"rk4"``) and recorded every ``record_dt`` [s], a
+    multiple of ``dt``; ``b_p_hat`` (n_f,) is the position channel's input-gain estimate
+    [m/s^2 per (rad/s)^2] the cascade's feedforward and limits use; ``progress`` is called
+    with the fraction flown.
+
+    Keys: ``t`` (T,) [s], ``leader_pos`` (T, n_l, 3), ``follower_pos``, ``follower_ref_pos``
     (T, n_f, 3) [m], ``follower_att``, ``follower_att_ref`` (T, n_f, 3) [rad] (``Theta_r`` of
     eq. (20), the reference the paper's attitude claim is measured against),
     ``follower_att_ref_tracked`` (only when the attitude loop tracks a smoothed reference:
@@ -209,7 +215,9 @@ def evaluate_cascades(
     Both cascades use the same estimated input gain ``estimates["b_p_hat"]`` (like with
     like); the model-based one has the game-ARE gains of the true plant (eq. (14)) with the
     ``D`` of the learner's ``Delta`` units (:func:`~torchcontain.experiments.gains.channel_matrices`).
-    Nothing is written: the scripts write ``metrics.json``, the trajectories and the figures.
+    ``duration`` [s]: the flight's length, default ``cfg.sim.duration``; ``progress(desc)`` may
+    return a ``fraction -> None`` callback, as for the trainer. Nothing is written: the
+    scripts write ``metrics.json``, the trajectories and the figures.
     ``strict=False`` (default): a cascade whose flight goes non-finite gets NaN metrics and its
     ``nonfinite`` message, counted in ``non_finite_worlds``, and the other flies on; ``True``
     raises :class:`~torchcontain.sim.NonFiniteStateError`. ``values``: the learned value

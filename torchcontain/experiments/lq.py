@@ -66,10 +66,11 @@ def lq_setups() -> dict[str, LQSetup]:
     """The three verification systems of the learner.
 
     Both solvers start from the behaviour policy with the same tolerances. (ii), the attitude
-    channel, then needs ~24 iterations (the Kleinman overshoot-and-halve phase from a gain 3e-4
-    times the optimum, whose equations have condition numbers up to ~1e11: the gradient
-    learner's whitening is what lets it through, D28). Its ``eps_delta`` is looser because the
-    worst-case attitude disturbance is ~1e-6 of the recorded one (its changes are noise).
+    channel, then needs 24 iterations (the Kleinman overshoot-and-halve phase from a gain 3e-4
+    times the optimum, whose equations have condition numbers up to 3.1e11,
+    ``condition_number_max``: the gradient learner's whitening is what lets it through, D28).
+    Its ``eps_delta`` is looser because the worst-case attitude disturbance is ~1e-6 of the
+    recorded one (its changes are noise).
     """
     return {
         "position": LQSetup(

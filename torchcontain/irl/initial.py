@@ -4,7 +4,8 @@ Policy iteration (Kleinman's Newton iteration in disguise) converges from any ad
 ``u^0``, but from a weak one it first overshoots to a gain far above the optimum and then
 roughly halves it per iteration: ~``log2(overshoot)`` extra iterations, each solved from
 badly conditioned equations (the attitude channel from a behaviour loop 3e-4 times the optimal
-gain: ~23 iterations, condition numbers up to 1e11). A good ``u^0`` removes that phase.
+gain: 24 iterations, condition numbers up to 3.1e11, ``train.lq``'s ``condition_number_max``;
+2.8e6 from the identified start, in 2). A good ``u^0`` removes that phase.
 
 :func:`initial_gain_from_data` builds one from the *recorded data only* (never from the true
 model): it identifies a linear model ``dZ/dt ~= A Z + B u + D Delta`` from the same intervals

@@ -390,7 +390,13 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         return loop
 
     def step(self, t, state: TeamState, controller) -> TeamState:
-        """Advance ``state`` from ``t`` [s] by one step ``dt`` (no finiteness check; see rollout)."""
+        """Advance ``state`` from ``t`` [s] by one step ``dt`` [s] under ``controller``.
+
+        ``state``: a :class:`TeamState` of ``W`` worlds (``leaders (W, n_l, 6)``, ``observers
+        (W, n_f, 6)``, ``followers (W, n_f, 12)``, ``ctrl (W, n_f, n_c)``; layouts and units in
+        ``docs/conventions.md``); returns the state at ``t + dt``. A lone step starts Radau
+        from fresh Jacobian blocks (D46, D47). No finiteness check; see :meth:`rollout`.
+        """
         n_c = self._n_c(controller)
         state = self._check_state(state, n_c, "TeamSimulator.step")
         t = _check_time("TeamSimulator.step: t", t)
@@ -399,7 +405,8 @@ class TeamSimulator(RadauSteps, TeamDynamics):
         return TeamState.unpack(x_next, self.n_l, self.n_f, n_c)
 
     def advance(self, t, state: TeamState, controller, n_steps: int) -> TeamState:
-        """``n_steps`` steps from ``(t, state)``, returning only the final state.
+        """``n_steps`` steps of ``dt`` [s] from ``(t [s], state)`` (a :class:`TeamState`, as
+        for :meth:`step`), returning only the final state.
 
         With ``compile`` and RK4 the loop runs inside one compiled call (the fastest way
         to step a small team). No finiteness check; see :meth:`rollout`.
@@ -621,10 +628,12 @@ class TeamSimulator(RadauSteps, TeamDynamics):
     ) -> TeamState:
         """Build a :class:`TeamState`, broadcasting unbatched inputs to ``n_worlds``.
 
-        ``leaders`` (n_l, 6) or (W, n_l, 6); ``followers`` (n_f, 12) or (W, n_f, 12);
-        ``observers`` default to each follower's own ``[p, v]`` (the reference starts at
-        the vehicle: the paper does not give the observers' initial states);
-        ``ctrl`` defaults to zeros of width ``n_c``.
+        ``leaders`` (n_l, 6) or (W, n_l, 6): ``[p (m), v (m/s)]``; ``followers`` (n_f, 12) or
+        (W, n_f, 12): ``[p (m), v (m/s), Theta (rad), Theta_dot (rad/s)]``; ``observers``
+        (n_f, 6) or (W, n_f, 6), ``[p_hat_r (m), v_hat_r (m/s)]``, default each follower's own
+        ``[p, v]`` (the reference starts at the vehicle: the paper does not give the
+        observers' initial states); ``ctrl`` (n_f, n_c) or (W, n_f, n_c), default zeros of
+        width ``n_c``. ``n_worlds`` default: the largest ``W`` given (1 if none).
         """
 
         check_count("initial_state: n_c", n_c, least=0)

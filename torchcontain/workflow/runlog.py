@@ -1,4 +1,4 @@
-"""Run directories, TensorBoard logging and progress bars.
+"""Run directories and TensorBoard logging (progress bars are the scripts': train/common.py).
 
 Run directory layout (:func:`run_paths`)::
 
@@ -26,10 +26,8 @@ duplicates.
 from __future__ import annotations
 
 import math
-import numbers
 import os
 import re
-import sys
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -43,7 +41,6 @@ __all__ = [
     "RunLogger",
     "RunPaths",
     "make_run_dir",
-    "progress",
     "run_paths",
 ]
 
@@ -279,40 +276,3 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _stderr_is_tty() -> bool:
-    try:
-        return bool(sys.stderr.isatty())
-    except (AttributeError, ValueError):  # replaced or closed stream
-        return False
-
-
-def progress(
-    iterable: Iterable | int | None = None,
-    desc: str | None = None,
-    enabled: bool = True,
-    total: int | None = None,
-    **tqdm_kwargs: Any,
-):
-    """A :class:`tqdm.tqdm` progress bar on stderr, disabled when ``enabled`` is False or
-    stderr is not a terminal.
-
-    ``iterable`` may be an iterable (wrapped) or an int (the total, for a bar advanced
-    with ``.update(n)``). The returned object is always iterable / updatable, so callers
-    need no branch for the disabled case.
-    """
-    from tqdm import tqdm
-
-    if isinstance(iterable, numbers.Integral) and not isinstance(iterable, bool):
-        total, iterable = iterable, None
-    disable = (not enabled) or not _stderr_is_tty()
-    return tqdm(
-        iterable,
-        desc=desc,
-        total=total,
-        disable=disable,
-        file=sys.stderr,
-        dynamic_ncols=True,
-        **tqdm_kwargs,
-    )

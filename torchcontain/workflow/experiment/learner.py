@@ -352,7 +352,8 @@ def _position_channel() -> ChannelLearnerConfig:
     # Integral action by default (D38): the state [e; e_dot; eta] has 99 unknowns in eq. (18),
     # recorded as 4 episodes of 50 intervals of 0.06 s (3 s each, flown under the behaviour
     # policy after a 1.5 s warm-up that holds the observers' start-up transient; the episodes
-    # after the first from random initial errors). Exploration of 1 m/s^2 on u_p and of 4 N on
+    # after the first from random initial errors). Exploration of 1 (rad/s)^2 on u_p (1 m/s^2 on
+    # the paper's vehicle) and of 4 N on
     # Delta_p (measured, `python -m train.paper`: learned gain within 2.6e-5 of the augmented
     # game ARE). The paper's channel [e; e_dot] (configs/paper_faithful.yaml) needs 80 intervals
     # of one episode (condition number ~9e5, gain within 3.6e-5 in the release, 5.3e-5 learned

@@ -35,7 +35,7 @@ class SimConfig:
         2e-3,
         "integration step (RK4) of the position-channel data flight, "
         "recorded at every step (the learner needs data that satisfy the "
-        "dynamics closely; measured gain error 3.6e-5 at 2e-3 s, 2.2e-6 at "
+        "dynamics closely; measured gain error 2.6e-5 at 2e-3 s, 1.6e-6 at "
         "1e-3 s; D7)",
         "s",
     )
