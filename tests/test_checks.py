@@ -23,6 +23,15 @@ def test_is_real_takes_every_real_type_and_refuses_bools_strings_and_tensors():
 
 def test_numpy_float32_scalars_are_read_as_their_value():
     # `isinstance(v, (int, float))` refused these: numpy's float32 is not a Python float.
+    # A value float32 cannot hold is read as the float64 of what it holds, before any
+    # arithmetic (numpy 2 keeps float32 * float in float32): 0.01 is 0.009999999776...
+    inexact = IntervalBuffer(np.float32(0.01), np.float32(0.02))  # exactly 2 steps
+    assert inexact.dt == float(np.float32(0.01)) and type(inexact.dt) is float
+    with pytest.raises(ValueError, match=r"^delta_T: expected an integer multiple"):
+        IntervalBuffer(np.float32(0.01), 0.06)  # 6.0000001 steps, as float64 reads them
+    assert LinkLoss(0.1, period=np.float32(0.01)).period == float(np.float32(0.01))
+    with pytest.raises(ValueError, match=r"packet_period: 0\.00999"):
+        LinkLoss(0.1, period=np.float32(0.01)).period_steps(0.005)  # not a whole 2 steps
     f32 = np.float32
     assert IntervalBuffer(f32(0.5), f32(1.0)).n_samples == IntervalBuffer(0.5, 1.0).n_samples
     assert LinkLoss(f32(0.25), period=f32(0.5)).p == 0.25
@@ -40,7 +49,7 @@ def test_numpy_float32_scalars_are_read_as_their_value():
 
 @pytest.mark.parametrize("bad", [True, "0.5"])
 def test_a_bool_or_a_string_is_refused_by_name(bad):
-    with pytest.raises(ValueError, match=r"^dt: expected a positive sample step"):
+    with pytest.raises(TypeError, match=r"^dt: expected a finite number > 0 \[s\], got"):
         IntervalBuffer(bad, 1.0)
     with pytest.raises(ValueError, match=r"^packet_loss: expected a probability"):
         LinkLoss(bad)

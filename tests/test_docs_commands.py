@@ -130,7 +130,7 @@ def test_the_library_names_the_docs_cite_exist():
     cited = _cited(r"\btorchcontain(?:\.\w+)+")
     assert len(cited) >= 10  # 18 at the time of writing
     short = _short_names()  # how P7's sim.graph.containment_error_compact slipped through
-    assert len(short) >= 25  # 32 at the time of writing
+    assert len(short) >= 25  # 33 at the time of writing
     for where, name in cited + short:
         parts = name.split(".")
         for i in range(len(parts), 0, -1):  # the longest importable prefix, then attributes

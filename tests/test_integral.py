@@ -95,7 +95,7 @@ def _no_acceleration(u_z):
 def test_the_cascade_reads_the_accelerometer_at_the_collective_it_returns():
     """The exact reference's rate reads the plant's acceleration at the command the cascade
     applies (D3, D36): the collective it hands the accelerometer, once a call, is the u_z it
-    returns, also where the thrust limits cut the demand."""
+    returns, also where the limits cut the demand (the team's start, far from its targets)."""
     cfg = _cfg()
     sc = paper_scenario()
     K = _gains(sc, cfg)
@@ -109,9 +109,10 @@ def test_the_cascade_reads_the_accelerometer_at_the_collective_it_returns():
         seen.append(u_z.clone())
         return _no_acceleration(u_z)
 
-    for t in (0.5, 3.0):  # inside the soft start (the demand limited) and after it
+    for t, limited in ((0.0, False), (0.5, True)):  # hover at t = 0; far off, the demand limited
         seen.clear()
-        u, _, _ = ctrl(t, s0, accelerometer=accelerometer)
+        u, _, sig = ctrl(t, s0, accelerometer=accelerometer)
+        assert bool(sig["thrust_limited"].any() | sig["tilt_limited"].any()) == limited, t
         assert len(seen) == 1 and torch.equal(seen[0][..., 0], u[..., 0]), t
 
 

@@ -210,9 +210,10 @@ def test_vehicle_numbers_do_not_leak(monkeypatch, channels):
         for part in ("value", "actor", "disturbance"):
             for key, v in base["policies"][c][part].items():
                 assert torch.equal(v, leaky["policies"][c][part][key]), (c, part, key)
+        assert base["replay"][c].keys() == leaky["replay"][c].keys()
         for key, v in base["replay"][c].items():
-            if torch.is_tensor(v):
-                assert torch.equal(v, leaky["replay"][c][key]), (c, "replay", key)
+            w = leaky["replay"][c][key]
+            assert torch.equal(v, w) if torch.is_tensor(v) else v == w, (c, "replay", key)
     assert torch.equal(base["estimates"]["b_p_hat"], leaky["estimates"]["b_p_hat"])
     for key, v in base_flight.items():
         assert (v == leaky_flight[key]).all(), key

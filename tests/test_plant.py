@@ -241,8 +241,15 @@ def test_the_wind_and_its_filters_name_a_bad_number():
     # Before: "5" failed inside math.isfinite unnamed, True flew as 1 m/s, a seed of 1.7 as 1,
     # a negative sample period was kept, and dryden_filters(0, 10) returned inf/NaN filters.
     for kw, err, match in [
-        (dict(speed="5"), ValueError, r"^wind_speed: expected a finite value >= 0, got '5'"),
-        (dict(speed=True), ValueError, r"^wind_speed: expected a finite value >= 0, got True"),
+        (
+            dict(speed="5"),
+            TypeError,
+            r"^wind_speed: expected a finite number >= 0 \[m/s\], got str",
+        ),
+        (dict(speed=True), TypeError, r"^wind_speed: expected a finite number >= 0 .* got bool"),
+        (dict(speed=-1.0), ValueError, r"^wind_speed: expected a finite number >= 0 .* got -1"),
+        (dict(altitude="10"), TypeError, r"^wind_altitude: expected a finite number > 0 \[m\]"),
+        (dict(gust_duration=0.0), ValueError, r"^gust_duration: expected a finite number > 0"),
         (dict(seed=1.7), ValueError, r"^wind seed: expected an integer in \[0, 2\*\*64 - 1\]"),
         (dict(sample_period=-1), ValueError, r"^wind sample_period: expected a finite sample"),
         (dict(direction="north"), TypeError, r"^wind_direction: expected a finite number"),

@@ -129,7 +129,7 @@ def test_tag_and_value_checks(tmp_path):
         log.scalar("train/x", 1.0, -1)
     with pytest.raises(ValueError, match="step"):
         log.scalar("train/x", 1.0, 1.5)
-    with RunLogger(tmp_path / "numpy_step") as other:  # numpy's integers are steps (refused)
+    with RunLogger(tmp_path / "numpy_step") as other:  # numpy's integers are steps (refused before)
         other.scalar("train/x", 1.0, np.int64(3))
     with pytest.raises(TypeError, match="got bool"):
         log.scalar("train/x", True, 0)

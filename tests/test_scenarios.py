@@ -89,13 +89,13 @@ def test_generator_errors_name_the_argument(call, match):
         call()
 
 
-@pytest.mark.parametrize("key", ["observer_gain", "leader_lipschitz"])
-def test_a_string_gain_is_refused_by_name(key):
+@pytest.mark.parametrize("key, bound", [("observer_gain", "> 0"), ("leader_lipschitz", ">= 0")])
+def test_a_string_gain_is_refused_by_name(key, bound):
     # observer_gain="50" once failed comparing it with 0 ("'<' not supported"), and a string
     # Lipschitz constant was read by float().
     sc = paper_scenario()
     with pytest.raises(
-        TypeError, match=rf"^{key}: expected a finite number >?=? 0 \[1/s\], got str"
+        TypeError, match=rf"^{key}: expected a finite number {bound} \[1/s\], got str"
     ):
         team_scenario(sc.graph, sc.leaders0, sc.followers0[:, :3], **{key: "50"})
 

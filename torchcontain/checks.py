@@ -1,6 +1,6 @@
 """Input checks shared across layers: symmetric (semi)definite matrices (the config, the game
-and the learner), tensors that must share dtype and device, and counts. Imports nothing from
-the package.
+and the learner), tensors that must share dtype and device, counts, real numbers (any real
+type, not a bool or a string), seeds and real tensors. Imports nothing from the package.
 
 Tolerances (relative, so that units do not matter):
 
@@ -16,6 +16,7 @@ import math
 import numbers
 from typing import Any
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -158,6 +159,13 @@ def check_step(name: str, dt: Any) -> float:
     return float(dt)
 
 
+def _zero_d_real(value: Any) -> bool:
+    """A 0-d tensor or array of a real, non-bool dtype (its ``item()`` is the number)."""
+    if isinstance(value, torch.Tensor):
+        return value.ndim == 0 and not (value.dtype == torch.bool or value.is_complex())
+    return isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"
+
+
 def check_real(
     name: str,
     value: Any,
@@ -168,7 +176,7 @@ def check_real(
     unit: str = "",
 ) -> float:
     """``value`` as a float: one finite real number (any real type or a 0-d real tensor, not a
-    bool or a string) with ``value > above``, ``value >= at_least``, ``value <= at_most``
+    bool or a string; a 0-d real tensor or array counts) with ``value > above``, ``value >= at_least``, ``value <= at_most``
     where given. Else a ``TypeError`` (not a number) or ``ValueError`` (out of range) naming
     it; ``unit`` (e.g. ``"s"``) is shown in the message."""
     bounds = [
@@ -178,7 +186,7 @@ def check_real(
     bounds.append(f"<= {at_most:g}" if at_most is not None else "")
     cond = " and ".join(b for b in bounds if b)
     want = f"a finite number{' ' + cond if cond else ''}{f' [{unit}]' if unit else ''}"
-    if isinstance(value, torch.Tensor) and value.ndim == 0 and value.is_floating_point():
+    if _zero_d_real(value):
         value = value.item()
     if not is_real(value):
         raise TypeError(f"{name}: expected {want}, got {type(value).__name__} {value!r}")
@@ -194,14 +202,17 @@ def check_real(
 
 
 def check_seed(name: str, seed: Any, error: type[Exception] = ValueError) -> int:
-    """``seed`` as an ``int`` in ``[0, SEED_MAX]`` (any integer type, not a bool or a float:
-    ``int(1.7)`` would truncate without a word), else ``error`` naming it."""
+    """``seed`` as an ``int`` in ``[0, SEED_MAX]`` (any integer type or a 0-d integer tensor,
+    not a bool or a float: ``int(1.7)`` would truncate without a word), else ``error`` naming
+    it."""
+    if isinstance(seed, torch.Tensor) and seed.ndim == 0 and not seed.is_floating_point():
+        seed = seed.item()  # a bool tensor's item() is a bool, refused below
     if (
         isinstance(seed, bool)
         or not isinstance(seed, numbers.Integral)
         or not 0 <= seed <= SEED_MAX
     ):
-        raise error(f"{name}: expected an integer in [0, 2**64 - 1], got {str(seed)[:60]}")
+        raise error(f"{name}: expected an integer in [0, 2**64 - 1], got {repr(seed)[:60]}")
     return int(seed)
 
 
@@ -209,9 +220,14 @@ def as_real_tensor(name: str, value: Any, dtype: torch.dtype, device=None) -> to
     """``value`` (numbers, nested sequences, an array or a tensor) as a real tensor, else a
     ``TypeError`` naming it: ``torch.as_tensor`` reads ``True`` as 1 and fails on a string
     with "invalid data type 'str'". Values and shapes are the caller's to check."""
-    if isinstance(value, (bool, str)) or (
-        isinstance(value, torch.Tensor) and (value.dtype == torch.bool or value.is_complex())
-    ):
+    if isinstance(value, torch.Tensor):
+        bad = value.dtype == torch.bool or value.is_complex()
+    else:
+        try:  # numpy reads what torch would: bools (np.bool_, [True]), strings, complex
+            bad = np.asarray(value).dtype.kind not in "iuf"
+        except (TypeError, ValueError):  # ragged sequences: torch's own error below
+            bad = False
+    if bad:
         raise TypeError(f"{name}: expected real numbers, got {type(value).__name__} {value!r}")
     try:
         return torch.as_tensor(value, dtype=dtype, device=device)

@@ -1,10 +1,7 @@
 """Model-based reference gains (comparison only) and the gains of learned policies.
 
-The learner never reads the plant (``scenario.params``, D1). Its readers, all on the world's
-or the comparison's side, are listed in D1: this module (the comparison),
-:func:`~torchcontain.experiments.builders.make_simulator` and
-:func:`~torchcontain.experiments.builders.plant_controller` (the world and its rotors), the
-world generators, the metrics' true ``b_p`` and the Gymnasium env's model-based inner loop.
+The learner never reads the plant (``scenario.params``); this module, the comparison, is one
+of the readers on the world's and the comparison's side that D1 lists.
 """
 
 from __future__ import annotations

@@ -301,8 +301,11 @@ def random_scenario(
     device=None,
     **options,
 ) -> Scenario:
-    """A random team (:func:`random_team`), leaders and followers at rest; ``options`` go to
-    :func:`team_scenario`."""
+    """A random team of ``n_followers`` and ``n_leaders`` at rest: the graph of topology
+    ``graph`` (``mean_degree`` its mean in-degree for ``"random"``) and pinning ``pinning``,
+    leaders and followers uniform in a cube of side ``spread`` [m], all drawn from ``seed``
+    (:func:`random_team`); ``dtype`` and ``device`` of the tensors; ``options`` (e.g.
+    ``params``, ``observer_gain`` [1/s], ``disturbance``) go to :func:`team_scenario`."""
     g, p_l, p_f = random_team(
         n_followers,
         n_leaders,

@@ -19,11 +19,8 @@ disturbance as the environment applies it (force [N], torque [N m]: the scenario
 exploratory injection). No vehicle number is passed to them; the one number the cascade
 needs, the translational input gain ``b_p`` of the feedforward and hover command, is
 *estimated* from the hover experiment's recorded velocities (:func:`estimate_thrust_gain`).
-Only the world's and the comparison's side read ``scenario.params`` (the list is D1's):
-:func:`make_simulator` and :func:`~torchcontain.experiments.builders.plant_controller` (the
-environment and its rotors), :func:`model_based_gains` (the comparison) and the metrics of
-:func:`evaluate_cascades` (the true ``b_p`` beside its estimate); the learner reads the
-states as the controller measured them (D36).
+Only the world's and the comparison's side read ``scenario.params`` (D1 lists them); the
+learner reads the states as the controller measured them (D36).
 """
 
 from __future__ import annotations

@@ -28,13 +28,12 @@ name      dim            meaning
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import dataclass, replace
 
 import torch
 
-from torchcontain.checks import as_real_tensor, check_count, check_step, is_real
+from torchcontain.checks import as_real_tensor, check_count, check_real, check_step
 
 __all__ = ["IntervalBuffer", "IntervalData", "simpson_discount_weights"]
 
@@ -65,10 +64,12 @@ class IntervalData:
 
     @property
     def n_samples(self) -> int:
+        """Samples per interval ``S`` (both ends included)."""
         return self.Z.shape[2]
 
     @property
     def delta_T(self) -> float:
+        """The interval length ``(S - 1) dt`` [s]."""
         return (self.n_samples - 1) * self.dt
 
     @property
@@ -168,10 +169,9 @@ class IntervalBuffer:
     """
 
     def __init__(self, dt: float, delta_T: float, capacity: int | None = None):
-        if not (is_real(dt) and dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt: expected a positive sample step [s], got {dt!r}")
-        if not (is_real(delta_T) and delta_T > 0 and math.isfinite(delta_T)):
-            raise ValueError(f"delta_T: expected a positive interval length [s], got {delta_T!r}")
+        # As floats before any arithmetic: numpy's float32 would keep the ratio in float32.
+        dt = check_real("dt", dt, above=0, unit="s")
+        delta_T = check_real("delta_T", delta_T, above=0, unit="s")
         ratio = delta_T / dt
         steps = round(ratio)
         if steps < 2 or abs(ratio - steps) > 1e-9 * ratio:

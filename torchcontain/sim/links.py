@@ -44,7 +44,7 @@ class LinkLoss:
             raise ValueError(f"packet_loss: expected a probability in [0, 1], got {p!r}")
         if period is not None and not (is_real(period) and math.isfinite(period) and period > 0):
             raise ValueError(f"packet_period: expected a finite period > 0 s, got {period!r}")
-        self.p, self.period = float(p), period
+        self.p, self.period = float(p), None if period is None else float(period)
         self.seed, self.worlds = check_seed("packet_loss seed", seed), worlds
         self._stream, self._index = None, None
 
@@ -53,7 +53,7 @@ class LinkLoss:
         return LinkLoss(self.p, self.period, self.seed, _ids(worlds))
 
     def period_steps(self, dt: float) -> int:
-        """The packet period in steps of ``dt``; raises unless it is a whole number of them."""
+        """The packet period in steps of ``dt`` [s]; raises unless it is a whole number of them."""
         if self.period is None:
             return 1
         n = round(self.period / dt)

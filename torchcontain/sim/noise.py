@@ -71,7 +71,8 @@ class BlockStream:
     def __init__(self, seed, worlds, stream, shape, block=256, kind="normal"):
         if kind not in ("normal", "uniform"):
             raise ValueError(f"BlockStream: kind must be 'normal' or 'uniform', got {kind!r}")
-        self.seed, self.worlds, self.stream = int(seed), [int(w) for w in worlds], stream
+        self.seed, self.worlds = check_seed("seed", seed), [int(w) for w in worlds]
+        self.stream = stream
         self.shape, self.block, self.kind = tuple(shape), int(block), kind
         self._restart()
 

@@ -96,14 +96,15 @@ class Sensors:
         return stream
 
     def delay_steps(self, dt: float) -> int:
-        """The delay in steps of ``dt``; raises unless it is a whole number of them."""
+        """The delay in steps of ``dt`` [s]; raises unless it is a whole number of them."""
         d = round(self.delay / dt)
         if abs(d * dt - self.delay) > 1e-9 * max(self.delay, dt):
             raise ValueError(f"delay: {self.delay} s is not a whole number of steps dt = {dt} s")
         return d
 
     def begin_step(self, k: int, followers: torch.Tensor, dt: float) -> None:
-        """Sample the sensors at the start of step ``k``; ``followers`` (W, n_f, 12) true states."""
+        """Sample the sensors at the start of step ``k`` (of ``dt`` [s]); ``followers``
+        (W, n_f, 12) the true states (layout and units in ``docs/conventions.md``)."""
         W, n_f = followers.shape[:2]
         noisy = self.position_std > 0 or self.attitude_std > 0
         if self.accelerometer_std > 0:

@@ -79,4 +79,6 @@ class SumOfSinusoids(torch.nn.Module):
         return cls(a, w, ph)
 
     def forward(self, t: torch.Tensor | float) -> torch.Tensor:
+        """The signal at time ``t`` [s] (a number or a tensor broadcasting against the batch
+        shape): ``sum_k a_k sin(w_k t + phi_k)``, in the amplitudes' units."""
         return (self.amplitude * torch.sin(self.frequency * t + self.phase)).sum(-1)

@@ -30,7 +30,7 @@ import math
 import numpy as np
 import torch
 
-from torchcontain.checks import check_real, check_seed, check_step, is_real
+from torchcontain.checks import check_real, check_seed, check_step
 from torchcontain.sim.disturbances import Disturbance
 from torchcontain.sim.noise import BlockStream, _ids
 from torchcontain.sim.state import subset_size, tile_worlds
@@ -103,17 +103,16 @@ class WindDisturbance(Disturbance):
                  gust_duration=2.0, seed=0, worlds=None, sample_period=0.02):  # fmt: skip
         if kind not in WINDS[1:]:
             raise ValueError(f"wind: expected one of {WINDS[1:]}, got {kind!r}")
-        for name, v in (("wind_speed", speed), ("wind_drag", drag)):
-            if not (is_real(v) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
-        for name, v in (("wind_direction", direction), ("gust_start", gust_start)):
-            check_real(name, v)
+        speed = check_real("wind_speed", speed, at_least=0, unit="m/s")
+        drag = check_real("wind_drag", drag, at_least=0, unit="N s/m")
+        direction = check_real("wind_direction", direction, unit="rad")
+        altitude = check_real("wind_altitude", altitude, above=0, unit="m")
+        gust_start = check_real("gust_start", gust_start, unit="s")
+        gust_duration = check_real("gust_duration", gust_duration, above=0, unit="s")
         sample_period = check_step("wind sample_period", sample_period)
         seed = check_seed("wind seed", seed)
         if kind == "dryden" and not speed > 0:
             raise ValueError("wind_speed: Dryden turbulence needs a mean wind speed > 0 m/s")
-        if kind == "gust" and not (is_real(gust_duration) and gust_duration > 0):
-            raise ValueError(f"gust_duration: expected > 0 s, got {gust_duration!r}")
         self.kind, self.speed, self.drag = kind, float(speed), float(drag)
         self.direction, self.altitude = float(direction), float(altitude)
         self.gust_start, self.gust_duration = float(gust_start), float(gust_duration)

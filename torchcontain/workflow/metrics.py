@@ -134,19 +134,20 @@ def follower_hull_distance(leader_pos: np.ndarray, follower_pos: np.ndarray) -> 
 
 
 def _difference(traj: Mapping[str, np.ndarray], key: str, ref: str) -> np.ndarray:
-    """``traj[key] - traj[ref]`` of two ``(T, n_f, 3)`` arrays of the same shape (numpy would
-    broadcast, or fail in its own words, without naming them)."""
+    """``traj[key] - traj[ref]`` of two ``(..., 3)`` arrays of the same shape, e.g. ``(T, n_f,
+    3)`` (numpy would broadcast, or fail in its own words, without naming them)."""
     a, b = np.asarray(traj[key], float), np.asarray(traj[ref], float)
-    if a.shape != b.shape or a.ndim != 3 or a.shape[-1] != 3:
+    if a.shape != b.shape or a.ndim < 1 or a.shape[-1] != 3:
         raise ValueError(
-            f"traj[{key!r}], traj[{ref!r}]: expected two arrays of one shape (T, n_f, 3), got "
+            f"traj[{key!r}], traj[{ref!r}]: expected two arrays of one shape (..., 3), got "
             f"{a.shape} and {b.shape}"
         )
     return a - b
 
 
 def position_errors(traj: Mapping[str, np.ndarray]) -> np.ndarray:
-    """``|p - p_ref|`` [m] per time and follower, shape ``(T, n_f)``."""
+    """``|p - p_ref|`` [m] per time and follower, shape ``(T, n_f)`` (any leading axes: those
+    of the arrays)."""
     return np.linalg.norm(_difference(traj, "follower_pos", "follower_ref_pos"), axis=-1)
 
 
