@@ -115,7 +115,9 @@ def test_equilibrium_is_inside_leader_hull():
     assert hull_distance(p_f, p_l).max() < 1e-12
     # Batches that do not broadcast once failed inside the matmul with torch's wording.
     for f in (g.containment_error, g.containment_error_compact):
-        with pytest.raises(ValueError, match=r"^p_f, p_l: expected leading \(batch\) dim"):
+        with pytest.raises(
+            ValueError, match=r"^p_f, p_l: leading \(batch\) dimensions do not broadcast: p_f \(2,"
+        ):
             f(p_f[:2], p_l[:3])
 
 

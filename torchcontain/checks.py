@@ -21,6 +21,7 @@ import torch
 
 __all__ = [
     "as_real_tensor",
+    "check_batches_broadcast",
     "check_count",
     "check_real",
     "check_same_dtype_device",
@@ -131,6 +132,19 @@ def check_same_dtype_device(names: str, a: torch.Tensor, b: torch.Tensor) -> Non
         raise TypeError(f"{names}: expected the same dtype, got {a.dtype} and {b.dtype}")
     if a.device != b.device:
         raise ValueError(f"{names}: expected the same device, got {a.device} and {b.device}")
+
+
+def check_batches_broadcast(names: str, a: torch.Tensor, b: torch.Tensor, core: int = 2):
+    """The broadcast of ``a``'s and ``b``'s leading (batch) axes, all but their last ``core``,
+    else a ``ValueError``; ``names`` is how the message calls them, e.g. ``"p_f, p_l"``."""
+    try:
+        return torch.broadcast_shapes(a.shape[:-core], b.shape[:-core])
+    except RuntimeError:
+        first, second = names.split(", ")
+        raise ValueError(
+            f"{names}: leading (batch) dimensions do not broadcast: {first} "
+            f"{tuple(a.shape)}, {second} {tuple(b.shape)}"
+        ) from None
 
 
 def check_count(name: str, value: Any, least: int = 1) -> int:

@@ -29,7 +29,12 @@ from collections.abc import Callable
 import torch
 from torch.func import jacfwd, vmap
 
-from torchcontain.checks import check_count, check_real, check_same_dtype_device
+from torchcontain.checks import (
+    check_batches_broadcast,
+    check_count,
+    check_real,
+    check_same_dtype_device,
+)
 
 __all__ = [
     "CommunicationGraph",
@@ -379,13 +384,7 @@ class CommunicationGraph:
                 f"p_f, p_l: expected the same last dimension, got {tuple(p_f.shape)} and "
                 f"{tuple(p_l.shape)}"
             )
-        try:
-            torch.broadcast_shapes(p_f.shape[:-2], p_l.shape[:-2])
-        except RuntimeError:
-            raise ValueError(
-                f"p_f, p_l: expected leading (batch) dimensions that broadcast, got "
-                f"{tuple(p_f.shape)} and {tuple(p_l.shape)}"
-            ) from None
+        check_batches_broadcast("p_f, p_l", p_f, p_l)
 
     def containment_error(self, p_f: torch.Tensor, p_l: torch.Tensor) -> torch.Tensor:
         """Local containment errors of eq. (5).

@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import torch
 
-from torchcontain.checks import check_same_dtype_device
+from torchcontain.checks import check_batches_broadcast, check_same_dtype_device
 
 __all__ = ["HullProjection", "hull_distance", "hull_projection"]
 
@@ -101,13 +101,7 @@ def _validate(points: torch.Tensor, vertices: torch.Tensor, check_finite: bool) 
         raise ValueError(
             f"vertices: expected at least one vertex (n_v >= 1), got shape {tuple(vertices.shape)}"
         )
-    try:
-        torch.broadcast_shapes(points.shape[:-2], vertices.shape[:-2])
-    except RuntimeError:
-        raise ValueError(
-            f"points, vertices: leading (batch) dimensions do not broadcast: points "
-            f"{tuple(points.shape)}, vertices {tuple(vertices.shape)}"
-        ) from None
+    check_batches_broadcast("points, vertices", points, vertices)
     if check_finite:
         for name, t in (("points", points), ("vertices", vertices)):
             if not bool(torch.isfinite(t).all()):
