@@ -51,11 +51,11 @@ def test_numpy_float32_scalars_are_read_as_their_value():
 def test_a_bool_or_a_string_is_refused_by_name(bad):
     with pytest.raises(TypeError, match=r"^dt: expected a finite number > 0 \[s\], got"):
         IntervalBuffer(bad, 1.0)
-    with pytest.raises(ValueError, match=r"^packet_loss: expected a probability"):
+    with pytest.raises(TypeError, match=r"^packet_loss: expected a finite number >= 0 and <= 1"):
         LinkLoss(bad)
-    with pytest.raises(ValueError, match=r"^packet_period: expected a finite period"):
+    with pytest.raises(TypeError, match=r"^packet_period: expected a finite number > 0 \[s\]"):
         LinkLoss(0.1, period=bad)
-    with pytest.raises(ValueError, match=r"^position_noise_std: expected a finite value"):
+    with pytest.raises(TypeError, match=r"^position_noise_std: expected a finite number >= 0"):
         Sensors(position_std=bad)
     with pytest.raises(TypeError, match=r"^PositionReferenceFilter: omega must be a float"):
         PositionReferenceFilter(omega=bad)

@@ -216,8 +216,13 @@ def test_newton_iterations_are_checked():
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), newton_iterations=bad)
         with pytest.raises(ValueError, match="max_newton_iterations: expected an integer >= 1"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), max_newton_iterations=bad)
-    for bad in (0.0, -1e-5, True, "1e-5"):
-        with pytest.raises(ValueError, match="local_tol must be a positive number or None"):
+    for bad, err in (
+        (0.0, ValueError),
+        (-1e-5, ValueError),
+        (True, TypeError),
+        ("1e-5", TypeError),
+    ):
+        with pytest.raises(err, match=r"^TeamSimulator: local_tol: expected a finite number > 0"):
             TeamSimulator(P, A, torch.ones(2, 1, dtype=D64), local_tol=bad)
 
 

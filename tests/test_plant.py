@@ -233,7 +233,7 @@ def test_dryden_without_mean_wind_and_an_odd_packet_period_are_refused():
         load_config(ExperimentConfig, None, ["plant.wind=dryden", "plant.wind_speed=0"])
     with pytest.raises(ConfigError, match=r"plant\.packet_period"):
         load_config(ExperimentConfig, None, ["plant.packet_loss=0.1", "plant.packet_period=0.003"])
-    with pytest.raises(ValueError, match="packet_loss: expected a probability"):
+    with pytest.raises(ValueError, match=r"^packet_loss: expected a finite number >= 0 and <= 1"):
         LinkLoss(2.0)
 
 

@@ -448,7 +448,7 @@ def test_bad_inputs_raise_clear_errors():
         TeamSimulator(P, -A, pin)
     with pytest.raises(ValueError, match="pinning contains NaN"):
         TeamSimulator(P, A, pin * float("nan"))
-    with pytest.raises(ValueError, match="dt must be a finite positive number"):
+    with pytest.raises(ValueError, match=r"^TeamSimulator: dt: expected a finite number > 0 \[s\]"):
         TeamSimulator(P, A, pin, dt=0.0)
     with pytest.raises(ValueError, match="integrator must be one of"):
         TeamSimulator(P, A, pin, integrator="euler")

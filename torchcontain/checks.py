@@ -186,19 +186,17 @@ def check_real(
     *,
     above: float | None = None,
     at_least: float | None = None,
+    below: float | None = None,
     at_most: float | None = None,
     unit: str = "",
 ) -> float:
-    """``value`` as a float: one finite real number (any real type or a 0-d real tensor, not a
-    bool or a string; a 0-d real tensor or array counts) with ``value > above``, ``value >= at_least``, ``value <= at_most``
-    where given. Else a ``TypeError`` (not a number) or ``ValueError`` (out of range) naming
-    it; ``unit`` (e.g. ``"s"``) is shown in the message."""
-    bounds = [
-        f"> {above:g}" if above is not None else "",
-        f">= {at_least:g}" if at_least is not None else "",
-    ]
-    bounds.append(f"<= {at_most:g}" if at_most is not None else "")
-    cond = " and ".join(b for b in bounds if b)
+    """``value`` as a float: one finite real number (any real type, not a bool or a string; a
+    0-d real tensor or array counts) with ``value > above``, ``value >= at_least``,
+    ``value < below`` and ``value <= at_most`` where given. Else a ``TypeError`` (not a
+    number) or ``ValueError`` (out of range) naming it; ``unit`` (e.g. ``"s"``) is shown in
+    the message."""
+    ops = ((">", above), (">=", at_least), ("<", below), ("<=", at_most))
+    cond = " and ".join(f"{op} {b:g}" for op, b in ops if b is not None)
     want = f"a finite number{' ' + cond if cond else ''}{f' [{unit}]' if unit else ''}"
     if _zero_d_real(value):
         value = value.item()
@@ -209,6 +207,7 @@ def check_real(
         math.isfinite(v)
         and (above is None or v > above)
         and (at_least is None or v >= at_least)
+        and (below is None or v < below)
         and (at_most is None or v <= at_most)
     ):
         raise ValueError(f"{name}: expected {want}, got {value!r}")

@@ -22,9 +22,7 @@ and CDF figures, flying nothing.
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
-import io
 import json
 import math
 import sys
@@ -40,7 +38,7 @@ from torchcontain.experiments.montecarlo import (
     monte_carlo,
     summarize,
 )
-from torchcontain.experiments.montecarlo_runs import MergeError, merge_runs
+from torchcontain.experiments.montecarlo_runs import MergeError, merge_runs, write_csv
 from torchcontain.experiments.scenarios import scenario_from_config
 from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import apply_overrides, save_config
@@ -106,15 +104,6 @@ def parse_args(argv=None):
                         "or HOST:PORT of a running cluster (needs the ray extra)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     return p.parse_args(argv)
-
-
-def write_csv(path: Path, rows: list[dict]) -> None:
-    """``rows`` as CSV, written atomically (a run stopped mid-write keeps the last file)."""
-    buf = io.StringIO(newline="")
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def write_outputs(run_dir: Path, rows: list[dict], summary: dict, worst=None) -> None:

@@ -44,7 +44,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from torchcontain.checks import is_real
+from torchcontain.checks import check_real
 from torchcontain.control.prefilter import PositionReferenceFilter, ReferencePrefilter
 from torchcontain.control.reference import (
     DEFAULT_LIMIT_KNEE,
@@ -297,12 +297,8 @@ class CascadeController(nn.Module):
                     f"rates (r, r_dot, r_ddot, r_dddot), e.g. ObserverReference; got None"
                 )
             position_filter = position_filter or PositionReferenceFilter()
-        if soft_start is not None and not (
-            is_real(soft_start) and math.isfinite(soft_start) and soft_start > 0
-        ):
-            raise ValueError(
-                f"{where}: soft_start must be a positive time in s or None, got {soft_start!r}"
-            )
+        if soft_start is not None:
+            soft_start = check_real(f"{where}: soft_start", soft_start, above=0, unit="s")
         b = (
             torch.as_tensor(b_p_hat, dtype=torch.float64)
             if not isinstance(b_p_hat, torch.Tensor)

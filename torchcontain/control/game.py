@@ -43,7 +43,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torchcontain.checks import check_symmetric, is_real
+from torchcontain.checks import check_real, check_symmetric
 
 __all__ = [
     "GameSolution",
@@ -287,8 +287,7 @@ def solve_game_are(
         if M.is_complex() if isinstance(M, torch.Tensor) else np.iscomplexobj(M):
             raise TypeError(f"{name}: expected a real matrix, got a complex one")
     An, Bn, Dn, Qn, Rn, g2, a = _validate(A, B, D, Q, R, gamma2, alpha)
-    if not (is_real(rtol) and math.isfinite(rtol) and rtol > 0):
-        raise ValueError(f"rtol: expected a finite number > 0, got {rtol!r}")
+    rtol = check_real("rtol", rtol, above=0)
     try:
         P, K, L, eig_cl, eig_u, residual = _try_solve(An, Bn, Dn, Qn, Rn, g2, a, rtol)
     except GammaTooSmallError as exc:

@@ -37,7 +37,7 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from torchcontain.checks import check_count, is_real
+from torchcontain.checks import check_count, check_real
 from torchcontain.control.policies import LinearPolicy
 from torchcontain.envs.clock import EpisodeClock, HeldAction
 from torchcontain.envs.design import env_design
@@ -139,11 +139,11 @@ class ContainmentVectorEnv(VectorEnv):
         check_count(f"{where}: num_envs", num_envs)
         if array not in ("numpy", "torch"):
             raise ValueError(f"{where}: array must be 'numpy' or 'torch', got {array!r}")
-        for name, v in (("accel_scale", accel_scale), ("control_period", control_period)):
-            if not (is_real(v) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{where}: {name} must be a finite number > 0, got {v!r}")
-        if not (is_real(start_jitter_m) and 0 <= start_jitter_m < math.inf):
-            raise ValueError(f"{where}: start_jitter_m must be >= 0 m, got {start_jitter_m!r}")
+        accel_scale = check_real(f"{where}: accel_scale", accel_scale, above=0, unit="m/s^2")
+        control_period = check_real(f"{where}: control_period", control_period, above=0, unit="s")
+        start_jitter_m = check_real(
+            f"{where}: start_jitter_m", start_jitter_m, at_least=0, unit="m"
+        )
         overrides = [*overrides, f"control.attitude_reference={attitude_reference}"]
         d = env_design(num_envs, checkpoint, config, overrides, randomize, world_seed, device)
         cfg, sc = d.cfg, d.worlds
@@ -175,11 +175,9 @@ class ContainmentVectorEnv(VectorEnv):
         )
         kw = dict(dtype=self.sim.dtype, device=self.device)
         ramp = self.control_period if action_ramp is None else action_ramp
-        if not (is_real(ramp) and 0 < ramp <= self.control_period):
-            raise ValueError(
-                f"{where}: action_ramp must be in (0, control_period = {self.control_period}] s, "
-                f"got {action_ramp!r}"
-            )
+        ramp = check_real(
+            f"{where}: action_ramp", ramp, above=0, at_most=self.control_period, unit="s"
+        )
         self._action = HeldAction(W, n_f, ramp=float(ramp), **kw)
         zero = LinearPolicy(torch.zeros(n_f, 3, 6, **kw))  # the agent is the position policy
         cascade = make_cascade(

@@ -1,19 +1,22 @@
-"""A Monte Carlo run's files read back, and several runs of one design joined into one
-(``train.montecarlo --merge``): every check before anything is written, no printing."""
+"""A Monte Carlo run's ``worlds.csv`` written and read back, and several runs of one design
+joined into one (``train.montecarlo --merge``): every check before anything is written, no
+printing."""
 
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchcontain.experiments.montecarlo import merge_rows
+from torchcontain.workflow.checkpoint import atomic_write_bytes
 from torchcontain.workflow.config import saved_config
 from torchcontain.workflow.schema import config_differences, to_dict
 
-__all__ = ["MergeError", "MergedRuns", "merge_runs", "read_csv", "world_gaps"]
+__all__ = ["MergeError", "MergedRuns", "merge_runs", "read_csv", "world_gaps", "write_csv"]
 
 #: The files of a ``train.montecarlo`` run that a merge reads.
 RUN_FILES = ("worlds.csv", "summary.json", "config.json")
@@ -34,8 +37,17 @@ class MergedRuns:
     warnings: list[str] = field(default_factory=list)
 
 
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """``rows`` as CSV, written atomically (a run stopped mid-write keeps the last file)."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
 def read_csv(path: Path) -> list[dict]:
-    """``worlds.csv`` as ``train.montecarlo`` wrote it: ``world`` an int, ``*/failure`` a kind
+    """``worlds.csv`` as :func:`write_csv` wrote it: ``world`` an int, ``*/failure`` a kind
     (``""`` for none), every other column a float."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchcontain import paper
-from torchcontain.checks import check_real, check_seed, is_real
+from torchcontain.checks import check_real, check_seed
 from torchcontain.sim.disturbances import PaperDisturbance, ZeroDisturbance
 from torchcontain.sim.graph import CommunicationGraph
 from torchcontain.sim.leaders import LIPSCHITZ_PAPER, LinearLeaderDynamics, paper_leader_dynamics
@@ -280,8 +280,7 @@ def random_team(
     followers' positions (uniform in the cube of side ``spread`` [m] centred at the origin)
     are drawn in that order from a ``torch.Generator`` seeded with ``seed``.
     """
-    if not (is_real(spread) and math.isfinite(spread) and spread > 0):
-        raise ValueError(f"spread: expected a positive side length [m], got {spread!r}")
+    spread = check_real("spread", spread, above=0, unit="m")  # the cube's side
     gen = torch.Generator().manual_seed(check_seed("seed", seed))
     g = make_graph(graph, pinning, n_followers, n_leaders, mean_degree=mean_degree, generator=gen)
     box = lambda n: spread * (torch.rand(n, 3, generator=gen, dtype=torch.float64) - 0.5)  # noqa: E731

@@ -34,7 +34,7 @@ from typing import Literal
 
 import torch
 
-from torchcontain.checks import check_count, is_real
+from torchcontain.checks import check_count, check_real
 from torchcontain.irl.solvers import _unit_columns
 
 __all__ = [
@@ -164,9 +164,7 @@ class Gradient:
                     f"Gradient.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
                 )
         for name in ("lr", "lr_final", "hidden_lr"):
-            v = getattr(self, name)
-            if not (is_real(v) and math.isfinite(v) and v > 0):
-                raise ValueError(f"Gradient.{name}: expected a finite number > 0, got {v!r}")
+            check_real(f"Gradient.{name}", getattr(self, name), above=0)
         for name in ("steps", "check_every", "hidden_steps"):
             v = getattr(self, name)
             check_count(f"Gradient.{name}", v)
@@ -177,12 +175,8 @@ class Gradient:
                 "Gradient: expected tol >= 0, 0 <= whiten_floor < 1, 0 <= momentum < 1, got "
                 f"{self.tol!r}, {self.whiten_floor!r}, {self.momentum!r}"
             )
-        d = self.hidden_lr_decay
-        if not is_real(d) or not (0 < d <= 1):
-            raise ValueError(f"Gradient.hidden_lr_decay: expected a number in (0, 1], got {d!r}")
-        r = self.output_ridge
-        if not is_real(r) or not (0 <= r < math.inf):
-            raise ValueError(f"Gradient.output_ridge: expected a finite number >= 0, got {r!r}")
+        check_real("Gradient.hidden_lr_decay", self.hidden_lr_decay, above=0, at_most=1)
+        check_real("Gradient.output_ridge", self.output_ridge, at_least=0)
 
 
 @dataclass

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchcontain.checks import is_real
+from torchcontain.checks import check_real
 
 __all__ = ["LeastSquares", "RankDeficientError", "least_squares"]
 
@@ -39,14 +39,9 @@ class LeastSquares:
     rcond: float | None = None
 
     def __post_init__(self):
-        r = self.ridge
-        if not is_real(r) or not (0 <= r < math.inf):
-            raise ValueError(f"LeastSquares.ridge: expected a finite number >= 0, got {r!r}")
-        c = self.rcond
-        if c is not None and (
-            not is_real(c) or not (0 <= c < 1)
-        ):  # a negative one counted every singular value, the rank guard silently off
-            raise ValueError(f"LeastSquares.rcond: expected a number in [0, 1) or None, got {c!r}")
+        check_real("LeastSquares.ridge", self.ridge, at_least=0)
+        if self.rcond is not None:  # a negative one counted every singular value: no rank guard
+            check_real("LeastSquares.rcond", self.rcond, at_least=0, below=1)
 
 
 def _unit_columns(Theta: torch.Tensor, y: torch.Tensor):

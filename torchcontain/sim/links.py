@@ -15,11 +15,9 @@ paper's followers within 20 ms.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from torchcontain.checks import check_seed, is_real
+from torchcontain.checks import check_real, check_seed
 from torchcontain.sim.noise import BlockStream, _ids
 
 __all__ = ["LinkLoss"]
@@ -40,11 +38,10 @@ class LinkLoss:
     """
 
     def __init__(self, p: float, period: float | None = None, seed: int = 0, worlds=None):
-        if not is_real(p) or not (0.0 <= p <= 1.0):
-            raise ValueError(f"packet_loss: expected a probability in [0, 1], got {p!r}")
-        if period is not None and not (is_real(period) and math.isfinite(period) and period > 0):
-            raise ValueError(f"packet_period: expected a finite period > 0 s, got {period!r}")
-        self.p, self.period = float(p), None if period is None else float(period)
+        self.p = check_real("packet_loss", p, at_least=0, at_most=1)  # a probability
+        self.period = (
+            None if period is None else check_real("packet_period", period, above=0, unit="s")
+        )
         self.seed, self.worlds = check_seed("packet_loss seed", seed), worlds
         self._stream, self._index = None, None
 

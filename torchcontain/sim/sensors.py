@@ -17,11 +17,9 @@ from a separate stream, held over the step; it is not delayed (D36).
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from torchcontain.checks import check_seed, is_real
+from torchcontain.checks import check_real, check_seed
 from torchcontain.sim.noise import BlockStream, _ids
 from torchcontain.sim.state import tile_worlds
 
@@ -64,8 +62,7 @@ class Sensors:
             ("delay", delay),
             ("accelerometer_noise_std", accelerometer_std),
         ):
-            if not is_real(v) or not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
+            check_real(name, v, at_least=0)
         self.position_std, self.attitude_std = float(position_std), float(attitude_std)
         self.delay, self.seed, self.worlds = float(delay), check_seed("sensor seed", seed), worlds
         self.accelerometer_std = float(accelerometer_std)

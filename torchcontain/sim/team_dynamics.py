@@ -41,7 +41,7 @@ from typing import NamedTuple
 import torch
 from torch.func import jvp, vmap
 
-from torchcontain.checks import check_count, is_real
+from torchcontain.checks import check_count, check_real
 from torchcontain.sim import integrators
 from torchcontain.sim.disturbances import ZeroDisturbance, check_disturbance_output
 from torchcontain.sim.dynamics import (
@@ -63,12 +63,6 @@ from torchcontain.sim.state import (
     subset_cache,
     tile_worlds,
 )
-
-
-def _positive_float(name: str, v, fn: str = "TeamSimulator") -> float:
-    if not is_real(v) or not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{fn}: {name} must be a finite positive number, got {v!r}")
-    return float(v)
 
 
 class _StepGraph(NamedTuple):
@@ -158,7 +152,7 @@ class TeamDynamics:
             raise TypeError(
                 f"TeamSimulator: disturbance must be callable, got {type(disturbance).__name__}"
             )
-        self.observer_gain = _positive_float("observer_gain", observer_gain)
+        self.observer_gain = check_real("TeamSimulator: observer_gain", observer_gain, above=0)
         # The observers' coupling as one product on [leaders; observers] (observer_coupling),
         # derived once: A, pinning and the gain are fixed after construction.
         self._L = coupling_matrix(self.A, self.pinning, self.observer_gain)
@@ -168,7 +162,7 @@ class TeamDynamics:
                 f"got {integrator!r}"
             )
         self.integrator = integrator
-        self.dt = _positive_float("dt", dt)
+        self.dt = check_real("TeamSimulator: dt", dt, above=0, unit="s")
         if w2_max is not None:
             w = torch.as_tensor(w2_max, dtype=self.dtype, device=self.device)
             if not (torch.isfinite(w) & (w > 0)).all():
@@ -199,11 +193,11 @@ class TeamDynamics:
         )
         # What the Radau steps carry within one rollout/advance (Jacobians, last stages).
         self._flight = None
-        if local_tol is not None and not (is_real(local_tol) and local_tol > 0):
-            raise ValueError(
-                f"TeamSimulator: local_tol must be a positive number or None, got {local_tol!r}"
-            )
-        self.local_tol = local_tol
+        self.local_tol = (
+            None
+            if local_tol is None
+            else check_real("TeamSimulator: local_tol", local_tol, above=0)
+        )
         if max_halvings is not None:  # else the class's RADAU_MAX_HALVINGS
             self.RADAU_MAX_HALVINGS = check_count(
                 "TeamSimulator: max_halvings", max_halvings, least=0

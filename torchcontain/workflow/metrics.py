@@ -29,7 +29,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from torchcontain.checks import is_real
+from torchcontain.checks import check_real
 
 __all__ = [
     "CLAIMS",
@@ -253,8 +253,7 @@ def flight_metrics(
         ("attitude_after", attitude_after),
         ("hull_after", hull_after),
     ):
-        if not is_real(v) or not math.isfinite(v):
-            raise ValueError(f"{name}: expected a finite time in s, got {v!r}")
+        check_real(name, v, unit="s")
     t = np.asarray(traj["t"], dtype=float)
     e_p = position_errors(traj)  # (T, n_f)
     e_att = np.abs(attitude_errors_deg(traj)).max(axis=-1)  # (T, n_f)

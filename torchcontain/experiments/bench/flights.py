@@ -14,7 +14,7 @@ import time
 import numpy as np
 import torch
 
-from torchcontain.checks import is_real
+from torchcontain.checks import check_real
 from torchcontain.experiments.bench.timing import (
     BenchConfig,
     _allow_recompiles,
@@ -92,8 +92,7 @@ def closed_loop_record(
     )
     from torchcontain.experiments.evaluation import flight_signals
 
-    if not (is_real(flown_s) and math.isfinite(flown_s) and flown_s > 0):
-        raise ValueError(f"flown_s: expected a finite time > 0 [s], got {flown_s!r}")
+    flown_s = check_real("flown_s", flown_s, above=0, unit="s")
     _allow_recompiles()
     dt_ = getattr(torch, dtype)
     cfg, pol, b_hat, _ = load_trained(checkpoint, dt_, device)
