@@ -27,6 +27,9 @@ class ContainmentEnv(gymnasium.Env):
         self.action_space = self.vector.single_action_space
 
     def reset(self, *, seed=None, options=None):
+        """Start an episode: ``(observation (n_f, 18 + 6 n_f + 6 n_l) float32, {})``, the layout
+        of :mod:`torchcontain.envs.containment`. ``seed`` seeds the start offsets (the same
+        seed, the same episode); ``options`` go to the vector env's ``reset``."""
         super().reset(seed=seed)
         if seed is not None or self.vector._np_random is None:
             self.vector._np_random = self.np_random  # one generator: the env's
@@ -34,6 +37,10 @@ class ContainmentEnv(gymnasium.Env):
         return obs[0], {}
 
     def step(self, action):
+        """One control period under ``action`` (n_f, 3) in [-1, 1], the followers' commanded
+        accelerations over ``accel_scale`` [m/s^2]: ``(observation, reward, terminated,
+        truncated, info)``, the reward being minus the position-channel cost (11) over the period
+        (D39). After an episode ends, call :meth:`reset`."""
         if bool(self.vector._done[0]):
             raise RuntimeError("ContainmentEnv.step: the episode has ended; call reset()")
         a = np.asarray(action)
