@@ -149,8 +149,8 @@ def simpson_discount_weights(
     w[2:-1:2] = 2.0
     w = w * (dt / 3.0)
     tau = dt * torch.arange(n_samples, dtype=dtype, device=device)
-    alpha = torch.as_tensor(alpha, dtype=dtype, device=device)
-    return w * torch.exp(-alpha.unsqueeze(-1) * tau) if alpha.ndim else w * torch.exp(-alpha * tau)
+    # The checked rates, not a second conversion of the input; (S,) for one rate, (B, S) for B.
+    return w * torch.exp(-a.to(dtype=dtype, device=device)[..., None] * tau)
 
 
 class IntervalBuffer:
